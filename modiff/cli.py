@@ -1,0 +1,53 @@
+"""The ``modiff`` command. Each subcommand lives in its own module, imported only when chosen,
+so ``modiff serve`` never imports torch."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+# subcommand -> (module, one-line help). Each module exposes add_arguments(parser) and run(args).
+COMMANDS: dict[str, tuple[str, str]] = {
+    "prepare": ("model.data.prepare", "convert BVH / DeepMimic / MoGlow files into a 20 fps clip file"),
+    "train": ("model.nn.train", "train MoDiff (or the LSTM variant) on a prepared clip file"),
+    "export": ("model.nn.export", "export a training run to an ONNX bundle"),
+    "eval": ("model.eval.cli", "footstep, bone-length and reconstruction evaluation with report"),
+    "generate": ("model.runtime.cli", "generate motion from a bundle, without the service"),
+    "reconstruct": ("model.runtime.cli", "fill missing joints and frames with a bundle"),
+    "serve": ("service.cli", "run the HTTP and gRPC service"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: modiff COMMAND [options]", "", "commands:"]
+    lines += [f"  {name:<12} {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += ["", "modiff COMMAND --help shows a command's options."]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    name = argv[0]
+    if name not in COMMANDS:
+        print(f"modiff: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    parser = argparse.ArgumentParser(prog=f"modiff {name}", description=COMMANDS[name][1])
+    parser.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
+    if getattr(module, "COMMAND_TAKES_NAME", False):
+        module.add_arguments(parser, name)
+    else:
+        module.add_arguments(parser)
+    args = parser.parse_args(argv[1:])
+    args.command = name
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    return int(module.run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
