@@ -1,0 +1,464 @@
+"""A model bundle: ``manifest.json`` plus the two ONNX graphs, loaded for serving (torch-free).
+
+The manifest describes everything the runtime needs (docs/CONTRACTS.md, "Bundle"): skeleton,
+window sizes, noise schedule, normalization statistics, the default sampler and the names of the
+tensors that travel from the encoder to the decoder. ``load_bundle`` checks the files against the
+manifest before anything runs, and every problem is a ``BundleError`` naming the file.
+
+The exporter (model/nn/export.py) writes a bundle with ``write_manifest(dir, manifest_dict)``,
+which fills in the sha256 of each ONNX file and validates the result by reading it back.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from model.runtime.samplers import SamplerSpec
+from model.runtime.schedule import NoiseSchedule
+from model.skeleton import Skeleton
+
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1  # newest manifest format this runtime reads
+MANIFEST_NAME = "manifest.json"
+ENCODER_INPUTS = ("motion", "control")
+DECODER_INPUTS = ("y_s", "step")
+STD_FLOOR = 1e-3  # the same floor as model.data.normalization
+
+
+class BundleError(Exception):
+    """A bundle that cannot be used; the message names the file and the problem."""
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file's bytes (read in 1 MiB chunks)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class Normalization:
+    """Per-feature mean and std (float32) of poses (P,) and controls (C,); z = (x - mean) / std."""
+
+    pose_mean: np.ndarray
+    pose_std: np.ndarray
+    control_mean: np.ndarray
+    control_std: np.ndarray
+
+    def __post_init__(self) -> None:
+        for name in ("pose_mean", "pose_std", "control_mean", "control_std"):
+            v = np.asarray(getattr(self, name), dtype=np.float32)
+            if v.ndim != 1 or not np.all(np.isfinite(v)):
+                raise ValueError(f"normalization.{name}: expected a finite 1-d list, got shape {v.shape}")
+            if name.endswith("std"):
+                if np.any(v <= 0):
+                    raise ValueError(f"normalization.{name}: every std must be > 0")
+                v = np.maximum(v, np.float32(STD_FLOOR))
+            object.__setattr__(self, name, v)
+        if self.pose_mean.shape != self.pose_std.shape:
+            raise ValueError("normalization: pose_mean and pose_std differ in length")
+        if self.control_mean.shape != self.control_std.shape:
+            raise ValueError("normalization: control_mean and control_std differ in length")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Normalization":
+        return cls(*(np.asarray(d[k], dtype=np.float32) for k in ("pose_mean", "pose_std", "control_mean", "control_std")))
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k).astype(float).tolist() for k in ("pose_mean", "pose_std", "control_mean", "control_std")}
+
+    def normalize_pose(self, x: np.ndarray) -> np.ndarray:
+        """(..., P) raw -> normalized float32 (NaN stays NaN)."""
+        return ((np.asarray(x, np.float32) - self.pose_mean) / self.pose_std).astype(np.float32)
+
+    def denormalize_pose(self, z: np.ndarray) -> np.ndarray:
+        """(..., P) normalized -> raw float32."""
+        return (np.asarray(z, np.float32) * self.pose_std + self.pose_mean).astype(np.float32)
+
+    def normalize_control(self, a: np.ndarray) -> np.ndarray:
+        """(..., C) raw -> normalized float32."""
+        return ((np.asarray(a, np.float32) - self.control_mean) / self.control_std).astype(np.float32)
+
+    def denormalize_control(self, z: np.ndarray) -> np.ndarray:
+        """(..., C) normalized -> raw float32."""
+        return (np.asarray(z, np.float32) * self.control_std + self.control_mean).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class GraphSpec:
+    """One ONNX file of the bundle as the manifest names it."""
+
+    file: str
+    sha256: str
+    inputs: tuple[str, ...]  # encoder: ("motion", "control"); decoder: ("y_s", "step", *context)
+    outputs: tuple[str, ...]  # encoder: the context tensors; decoder: ("eps",)
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """The parsed ``manifest.json`` (docs/CONTRACTS.md, "Bundle")."""
+
+    format_version: int
+    model: dict
+    skeleton: Skeleton
+    fps: float
+    history_frames: int  # T_h
+    horizon_frames: int  # T_p
+    pose_dim: int  # P = 3 J
+    control_dim: int  # 3: dx, dz, dr
+    schedule: NoiseSchedule
+    normalization: Normalization
+    default_sampler: SamplerSpec
+    frames_per_step: int  # frames committed per autoregressive step by default (1..T_p)
+    encoder: GraphSpec
+    decoder: GraphSpec
+    training: dict = field(default_factory=dict)
+    control_sign: str = "dr > 0 turns left (towards +x)"
+    extra: dict = field(default_factory=dict)  # unknown top-level keys, kept on a round trip
+
+    @property
+    def context_inputs(self) -> tuple[str, ...]:
+        """Names of the encoder outputs the decoder consumes, in the decoder's input order."""
+        return self.decoder.inputs[len(DECODER_INPUTS):]
+
+    @property
+    def decoder_output(self) -> str:
+        return self.decoder.outputs[0]
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Manifest":
+        """Parse and validate a manifest dict; raises ValueError naming the field on a problem."""
+        if not isinstance(d, dict):
+            raise ValueError("manifest: expected a JSON object")
+        version = d.get("format_version")
+        if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+            raise ValueError(f"format_version: expected a positive integer, got {version!r}")
+        if version > FORMAT_VERSION:
+            raise ValueError(
+                f"format_version {version} is newer than this runtime supports ({FORMAT_VERSION}); upgrade modiff"
+            )
+        known = {
+            "format_version", "model", "skeleton", "fps", "history_frames", "horizon_frames", "pose_dim",
+            "control_dim", "schedule", "normalization", "default_sampler", "encoder", "decoder", "training",
+            "control_sign",
+        }
+        missing = sorted(k for k in known - {"training", "control_sign"} if k not in d)
+        if missing:
+            raise ValueError(f"manifest: missing field(s) {missing}")
+        try:
+            skeleton = Skeleton.from_dict(d["skeleton"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"skeleton: {e}") from None
+        ints = {}
+        for k in ("history_frames", "horizon_frames", "pose_dim", "control_dim"):
+            v = d[k]
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{k}: expected a positive integer, got {v!r}")
+            ints[k] = v
+        if ints["pose_dim"] != skeleton.pose_dim:
+            raise ValueError(f"pose_dim: {ints['pose_dim']} but skeleton {skeleton.name} has {skeleton.pose_dim}")
+        if ints["control_dim"] != 3:
+            raise ValueError(f"control_dim: expected 3 ([dx, dz, dr]), got {ints['control_dim']}")
+        try:
+            schedule = NoiseSchedule.from_dict(d["schedule"])
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"schedule: {e}") from None
+        try:
+            norm = Normalization.from_dict(d["normalization"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"normalization: {e}") from None
+        if norm.pose_mean.shape != (ints["pose_dim"],) or norm.control_mean.shape != (ints["control_dim"],):
+            raise ValueError(
+                f"normalization: expected {ints['pose_dim']} pose and {ints['control_dim']} control statistics, "
+                f"got {norm.pose_mean.shape[0]} and {norm.control_mean.shape[0]}"
+            )
+        ds = d["default_sampler"]
+        try:
+            sampler = SamplerSpec(name=str(ds["name"]), steps=int(ds["steps"]))
+            sampler.validate(schedule)
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"default_sampler: {e}") from None
+        fps_ = int(ds.get("frames_per_step", 1))
+        if not 1 <= fps_ <= ints["horizon_frames"]:
+            raise ValueError(f"default_sampler.frames_per_step: expected 1..{ints['horizon_frames']}, got {fps_}")
+        enc, dec = d["encoder"], d["decoder"]
+        try:
+            encoder = GraphSpec(
+                file=str(enc["file"]), sha256=str(enc.get("sha256", "")),
+                inputs=tuple(enc.get("inputs", ENCODER_INPUTS)), outputs=tuple(enc["outputs"]),
+            )
+            decoder = GraphSpec(
+                file=str(dec["file"]), sha256=str(dec.get("sha256", "")),
+                inputs=DECODER_INPUTS + tuple(dec["context_inputs"]), outputs=(str(dec.get("output", "eps")),),
+            )
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"encoder/decoder: missing or malformed field {e}") from None
+        if tuple(encoder.inputs) != ENCODER_INPUTS:
+            raise ValueError(f"encoder.inputs: expected {list(ENCODER_INPUTS)}, got {list(encoder.inputs)}")
+        if not encoder.outputs:
+            raise ValueError("encoder.outputs: expected at least one tensor name")
+        ctx = decoder.inputs[len(DECODER_INPUTS):]
+        unknown = [n for n in ctx if n not in encoder.outputs]
+        if unknown:
+            raise ValueError(f"decoder.context_inputs: {unknown} are not encoder outputs {list(encoder.outputs)}")
+        return cls(
+            format_version=version, model=dict(d["model"]), skeleton=skeleton, fps=float(d["fps"]),
+            history_frames=ints["history_frames"], horizon_frames=ints["horizon_frames"],
+            pose_dim=ints["pose_dim"], control_dim=ints["control_dim"], schedule=schedule,
+            normalization=norm, default_sampler=sampler, frames_per_step=fps_, encoder=encoder,
+            decoder=decoder, training=dict(d.get("training", {})),
+            control_sign=str(d.get("control_sign", "dr > 0 turns left (towards +x)")),
+            extra={k: v for k, v in d.items() if k not in known},
+        )
+
+    def to_dict(self) -> dict:
+        """The JSON-ready dict (inverse of from_dict)."""
+        d = {
+            "format_version": self.format_version,
+            "model": dict(self.model),
+            "skeleton": self.skeleton.to_dict(),
+            "fps": self.fps,
+            "history_frames": self.history_frames,
+            "horizon_frames": self.horizon_frames,
+            "pose_dim": self.pose_dim,
+            "control_dim": self.control_dim,
+            "schedule": self.schedule.to_dict(),
+            "normalization": self.normalization.to_dict(),
+            "default_sampler": {**self.default_sampler.to_dict(), "frames_per_step": self.frames_per_step},
+            "encoder": {"file": self.encoder.file, "sha256": self.encoder.sha256,
+                        "inputs": list(self.encoder.inputs), "outputs": list(self.encoder.outputs)},
+            "decoder": {"file": self.decoder.file, "sha256": self.decoder.sha256,
+                        "context_inputs": list(self.context_inputs), "output": self.decoder_output},
+            "training": dict(self.training),
+            "control_sign": self.control_sign,
+        }
+        d.update(self.extra)
+        return d
+
+
+def read_manifest(path: str | os.PathLike) -> Manifest:
+    """Read ``DIR/manifest.json`` (or the file itself); BundleError on any problem."""
+    p = Path(path)
+    mpath = p / MANIFEST_NAME if p.is_dir() else p
+    if not mpath.is_file():
+        raise BundleError(f"{mpath.name}: not found in bundle {p.name or p}")
+    try:
+        d = json.loads(mpath.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise BundleError(f"{mpath.name}: not readable JSON ({e})") from None
+    try:
+        return Manifest.from_dict(d)
+    except ValueError as e:
+        raise BundleError(f"{mpath.name}: {e}") from None
+
+
+def write_manifest(directory: str | os.PathLike, manifest_dict: dict) -> Manifest:
+    """Write ``DIR/manifest.json`` for the ONNX files already in DIR; returns the parsed manifest.
+
+    The sha256 of ``encoder.file`` and ``decoder.file`` is computed here (any value given is
+    replaced), ``format_version`` defaults to FORMAT_VERSION, the dict is validated with
+    ``Manifest.from_dict`` and written with sorted keys. Raises BundleError when a file is missing
+    or the manifest is invalid.
+    """
+    directory = Path(directory)
+    d = json.loads(json.dumps(manifest_dict))  # deep copy, and proof that it is JSON-serializable
+    d.setdefault("format_version", FORMAT_VERSION)
+    for part in ("encoder", "decoder"):
+        spec = d.get(part)
+        if not isinstance(spec, dict) or "file" not in spec:
+            raise BundleError(f"{MANIFEST_NAME}: {part}.file is missing")
+        f = directory / spec["file"]
+        if not f.is_file():
+            raise BundleError(f"{spec['file']}: not found in {directory.name}")
+        spec["sha256"] = file_sha256(f)
+    try:
+        manifest = Manifest.from_dict(d)
+    except ValueError as e:
+        raise BundleError(f"{MANIFEST_NAME}: {e}") from None
+    tmp = directory / (MANIFEST_NAME + ".tmp")
+    tmp.write_text(json.dumps(manifest.to_dict(), indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    os.replace(tmp, directory / MANIFEST_NAME)
+    return manifest
+
+
+def _session_options(intra_threads: int, inter_threads: int):
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = int(intra_threads)
+    so.inter_op_num_threads = int(inter_threads)
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # Idle worker threads otherwise spin and steal the other core (docs PERF-NOTES).
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    so.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    so.log_severity_level = 3
+    return so
+
+
+def _check_io(file: str, kind: str, args: dict, expected: dict[str, tuple[Any, tuple]]) -> None:
+    """Compare an ONNX graph's inputs or outputs to the expected (dtype, dims); None = any dim."""
+    for name, (dtype, dims) in expected.items():
+        if name not in args:
+            raise BundleError(f"{file}: {kind} {name!r} missing (graph has {sorted(args)})")
+        a = args[name]
+        if dtype is not None and a.type != dtype:
+            raise BundleError(f"{file}: {kind} {name!r} has type {a.type}, expected {dtype}")
+        shape = a.shape
+        if dims is None:
+            if shape and isinstance(shape[0], int):
+                raise BundleError(f"{file}: {kind} {name!r} has a static batch axis {shape[0]}, expected dynamic")
+            continue
+        if len(shape) != len(dims):
+            raise BundleError(f"{file}: {kind} {name!r} has shape {shape}, expected rank {len(dims)} {list(dims)}")
+        if isinstance(shape[0], int):
+            raise BundleError(f"{file}: {kind} {name!r} has a static batch axis {shape[0]}, expected dynamic")
+        for i, (got, want) in enumerate(zip(shape, dims)):
+            if i and want is not None and isinstance(got, int) and got != want:
+                raise BundleError(f"{file}: {kind} {name!r} axis {i} is {got}, expected {want} (shape {shape})")
+
+
+class Bundle:
+    """A loaded bundle: the manifest and one onnxruntime session per graph (created once).
+
+    Sessions are safe to call from several threads; ``encode`` and ``denoise`` take and return
+    normalized, batch-first arrays.
+    """
+
+    def __init__(self, path: Path, manifest: Manifest, encoder_session, decoder_session) -> None:
+        self.path = path
+        self.manifest = manifest
+        self.schedule = manifest.schedule
+        self.normalization = manifest.normalization
+        self._enc = encoder_session
+        self._dec = decoder_session
+        self._enc_outputs = list(manifest.encoder.outputs)
+        self._ctx = list(manifest.context_inputs)
+        self._eps = manifest.decoder_output
+
+    @property
+    def history_frames(self) -> int:
+        return self.manifest.history_frames
+
+    @property
+    def horizon_frames(self) -> int:
+        return self.manifest.horizon_frames
+
+    @property
+    def pose_dim(self) -> int:
+        return self.manifest.pose_dim
+
+    @property
+    def context_inputs(self) -> tuple[str, ...]:
+        return self.manifest.context_inputs
+
+    def encode(self, motion_n: np.ndarray, control_n: np.ndarray) -> dict[str, np.ndarray]:
+        """Run the encoder once.
+
+        Args:
+            motion_n: normalized history poses, (B, T_h, P).
+            control_n: normalized controls, (B, T_h + T_p, 3).
+        Returns:
+            {name: array} for every encoder output the decoder consumes, each batch-first (B, ...).
+        """
+        m = self.manifest
+        motion_n = np.ascontiguousarray(motion_n, dtype=np.float32)
+        control_n = np.ascontiguousarray(control_n, dtype=np.float32)
+        if motion_n.ndim != 3 or motion_n.shape[1:] != (m.history_frames, m.pose_dim):
+            raise ValueError(f"motion: expected (B, {m.history_frames}, {m.pose_dim}), got {motion_n.shape}")
+        if control_n.shape != (motion_n.shape[0], m.history_frames + m.horizon_frames, m.control_dim):
+            raise ValueError(
+                f"control: expected ({motion_n.shape[0]}, {m.history_frames + m.horizon_frames}, "
+                f"{m.control_dim}), got {control_n.shape}"
+            )
+        outs = self._enc.run(self._ctx, {"motion": motion_n, "control": control_n})
+        return dict(zip(self._ctx, outs))
+
+    def denoise(self, y_s: np.ndarray, step: np.ndarray, context: dict[str, np.ndarray]) -> np.ndarray:
+        """Run the decoder once: predicted noise for rows at any mix of diffusion steps.
+
+        Args:
+            y_s: noisy future poses, (B, T_p, P).
+            step: diffusion step per row, int in [1, S], (B,).
+            context: encoder outputs by name, each (B, ...), rows aligned with y_s.
+        Returns:
+            eps, float32 (B, T_p, P).
+        """
+        m = self.manifest
+        y_s = np.ascontiguousarray(y_s, dtype=np.float32)
+        step = np.ascontiguousarray(step, dtype=np.int64).reshape(-1)
+        if y_s.ndim != 3 or y_s.shape[1:] != (m.horizon_frames, m.pose_dim) or step.shape[0] != y_s.shape[0]:
+            raise ValueError(f"y_s/step: expected (B, {m.horizon_frames}, {m.pose_dim}) and (B,), got {y_s.shape}, {step.shape}")
+        feed = {"y_s": y_s, "step": step}
+        for name in self._ctx:
+            feed[name] = np.ascontiguousarray(context[name])
+        return self._dec.run([self._eps], feed)[0]
+
+
+def load_bundle(path: str | os.PathLike, intra_threads: int = 1, inter_threads: int = 1) -> Bundle:
+    """Load and check a bundle directory.
+
+    Checks, each failure a BundleError naming the file: manifest present, valid and not newer than
+    FORMAT_VERSION; each ONNX file present with the manifest's sha256; each graph loadable by
+    onnxruntime, with the manifest's input and output names, float32/int64 types, a dynamic batch
+    axis and the static dims T_h, T_p, P, 3 where the graph fixes them.
+
+    Args:
+        path: the bundle directory.
+        intra_threads, inter_threads: onnxruntime thread counts per session (spinning is off).
+    """
+    import onnxruntime as ort
+
+    root = Path(path)
+    if not root.is_dir():
+        raise BundleError(f"{root.name or root}: bundle directory not found")
+    manifest = read_manifest(root)
+    T_h, T_p, P, C = manifest.history_frames, manifest.horizon_frames, manifest.pose_dim, manifest.control_dim
+    so = _session_options(intra_threads, inter_threads)
+    sessions = []
+    for spec in (manifest.encoder, manifest.decoder):
+        f = root / spec.file
+        if not f.is_file():
+            raise BundleError(f"{spec.file}: not found in bundle {root.name}")
+        digest = file_sha256(f)
+        if digest != spec.sha256:
+            raise BundleError(f"{spec.file}: sha256 {digest[:12]}... does not match the manifest's {spec.sha256[:12] or '(none)'}...")
+        try:
+            sess = ort.InferenceSession(str(f), sess_options=so, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises several exception types for a bad graph
+            raise BundleError(f"{spec.file}: onnxruntime cannot load the graph ({str(e).splitlines()[0][:200]})") from None
+        sessions.append(sess)
+    enc, dec = sessions
+    f32, i64 = "tensor(float)", "tensor(int64)"
+    enc_in = {a.name: a for a in enc.get_inputs()}
+    enc_out = {a.name: a for a in enc.get_outputs()}
+    dec_in = {a.name: a for a in dec.get_inputs()}
+    dec_out = {a.name: a for a in dec.get_outputs()}
+    ef, df = manifest.encoder.file, manifest.decoder.file
+    _check_io(ef, "input", enc_in, {"motion": (f32, (None, T_h, P)), "control": (f32, (None, T_h + T_p, C))})
+    extra = sorted(set(enc_in) - set(ENCODER_INPUTS))
+    if extra:
+        raise BundleError(f"{ef}: unexpected input(s) {extra}")
+    _check_io(ef, "output", enc_out, {n: (None, None) for n in manifest.encoder.outputs})
+    ctx_types = {n: enc_out[n].type for n in manifest.context_inputs}
+    _check_io(df, "input", dec_in, {
+        "y_s": (f32, (None, T_p, P)), "step": (i64, (None,)),
+        **{n: (ctx_types[n], None) for n in manifest.context_inputs},
+    })
+    extra = sorted(set(dec_in) - set(manifest.decoder.inputs))
+    if extra:
+        raise BundleError(f"{df}: input(s) {extra} not listed in the manifest's decoder.context_inputs")
+    _check_io(df, "output", dec_out, {manifest.decoder_output: (f32, (None, T_p, P))})
+    log.info("loaded bundle %s (%s %s)", root.name, manifest.model.get("name"), manifest.model.get("version"))
+    return Bundle(root, manifest, enc, dec)
