@@ -33,13 +33,16 @@ class SamplerSpec:
     def timesteps(self, schedule: NoiseSchedule) -> np.ndarray:
         """The decreasing steps visited, e.g. [S, ..., 1] for the full schedule.
 
-        A strided plan takes ``steps`` evenly spaced steps from [1, S], always including S and 1.
+        A strided plan takes ``steps`` evenly spaced steps from [1, S], always including S and 1
+        (a one-step plan is [S]: it moves from S straight to 0).
         Returns int64 of shape (steps,); step i moves from plan[i] to plan[i + 1] (0 after the last).
         """
         self.validate(schedule)
         S, n = schedule.steps, int(self.steps)
         if n == S:
             return np.arange(S, 0, -1, dtype=np.int64)
+        if n == 1:  # one call must start from pure noise (step S) and land on x0
+            return np.array([S], dtype=np.int64)
         plan = np.unique(np.round(np.linspace(1, S, n)).astype(np.int64))[::-1]
         return plan.copy()
 
