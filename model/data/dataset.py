@@ -1,0 +1,82 @@
+"""The prepared data file of `modiff prepare` (CONTRACTS "Prepared data file"): save and load."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from model.skeleton import Skeleton
+
+
+@dataclass
+class PreparedData:
+    """Clips and their provenance.
+
+    clips: (N, F, 3J + 3) float32, poses then controls [dx, dz, dr].
+    skeleton: the clips' skeleton. fps: frame rate (20.0).
+    source: (N,) source file name of each clip. segment: (N,) contiguous take index.
+    start: (N,) first frame of each clip inside its segment.
+    """
+
+    clips: np.ndarray
+    skeleton: Skeleton
+    fps: float
+    source: np.ndarray
+    segment: np.ndarray
+    start: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.clips)
+        if self.clips.ndim != 3 or self.clips.shape[-1] != self.skeleton.pose_dim + 3:
+            raise ValueError(
+                f"clips must be (N, F, {self.skeleton.pose_dim + 3}) for skeleton {self.skeleton.name}, got {self.clips.shape}"
+            )
+        if not (len(self.source) == len(self.segment) == len(self.start) == n):
+            raise ValueError("source, segment and start must have one entry per clip")
+
+    @property
+    def pose_dim(self) -> int:
+        return self.skeleton.pose_dim
+
+    def subset(self, index: np.ndarray) -> "PreparedData":
+        """The clips at `index` (e.g. one part of `model.data.clips.split`)."""
+        return PreparedData(self.clips[index], self.skeleton, self.fps, self.source[index], self.segment[index], self.start[index])
+
+
+def save_prepared(path: str | Path, data: PreparedData) -> None:
+    """Write `data` as the CONTRACTS .npz (loadable with allow_pickle=False)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as f:  # a file object: np.savez would otherwise append ".npz"
+        np.savez_compressed(
+            f,
+            clips=np.asarray(data.clips, dtype=np.float32),
+            skeleton=np.array(json.dumps(data.skeleton.to_dict())),
+            fps=np.array(float(data.fps)),
+            source=np.asarray(data.source, dtype=str),
+            segment=np.asarray(data.segment, dtype=np.int64),
+            start=np.asarray(data.start, dtype=np.int64),
+        )
+
+
+def load_prepared(path: str | Path) -> PreparedData:
+    """Read a prepared .npz. Raises ValueError naming the file when a key is missing or malformed."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = {"clips", "skeleton", "fps", "source", "segment", "start"} - set(z.files)
+            if missing:
+                raise ValueError(f"{path}: not a prepared clip file (missing {sorted(missing)})")
+            return PreparedData(
+                clips=z["clips"].astype(np.float32),
+                skeleton=Skeleton.from_dict(json.loads(str(z["skeleton"]))),
+                fps=float(z["fps"]),
+                source=z["source"].astype(str),
+                segment=z["segment"].astype(np.int64),
+                start=z["start"].astype(np.int64),
+            )
+    except (OSError, KeyError) as e:
+        raise ValueError(f"{path}: cannot read prepared clips ({e})") from None
