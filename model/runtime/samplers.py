@@ -50,6 +50,15 @@ class SamplerSpec:
         return {"name": self.name, "steps": int(self.steps)}
 
 
+def as_sampler(sampler) -> "SamplerSpec | None":
+    """A SamplerSpec from a SamplerSpec, a {"name", "steps"} dict, or None (kept: the default)."""
+    if sampler is None or isinstance(sampler, SamplerSpec):
+        return sampler
+    if isinstance(sampler, dict):
+        return SamplerSpec(name=str(sampler["name"]), steps=int(sampler["steps"]))
+    raise TypeError(f"sampler: expected SamplerSpec, dict or None, got {type(sampler).__name__}")
+
+
 def next_steps(plan: np.ndarray) -> np.ndarray:
     """For each entry of a plan, the step it moves to (the following entry, 0 after the last)."""
     return np.concatenate([plan[1:], [0]]).astype(np.int64)

@@ -1,0 +1,284 @@
+"""Fill missing joints and frames of a motion with a bundle (paper section III-E), torch-free.
+
+A joint is missing in a frame when any of its three values is NaN (API.md); a missing joint is
+regenerated as a whole and marked in ``filled``; every observed joint is returned bit for bit.
+
+Methods:
+
+``"paper"``: the paper's procedure, as read here. Repeat until nothing is missing: let A be the
+first frame with a missing joint; take the history window of T_h frames that starts
+``T_h // 2`` frames before A (clipped to the motion), so it holds the observed frames just before
+the hole; (1) generate T_h frames forward from that window, its missing values fed as 0 in
+normalized space (the mean pose, as the model saw under diffusion data dropout); (2) reverse the
+generated frames and the controls in time (``reverse_controls``: the augmentation's time
+reversal) and, with that reversed context, generate backwards from the window's last frame down
+to A; (3) fill the holes of frames A .. window end with the backward frames. Every committed frame
+(forward or backward) takes the observed values where the motion has them before it is fed back
+as context, so the passes stay on the observed motion wherever it exists. Each round fills at
+least frame A, so the loop ends.
+
+``"inpaint"``: masked diffusion (RePaint-style, without resampling jumps). A forward pass
+generates frames T_h .. F-1 from the first T_h frames (missing values as 0); a backward pass
+over the reversed motion then generates frames T_h-1 .. 0 when they have holes. In both, before
+every network call the observed entries of the sample are replaced by the observed values
+diffused to the current step, so the observed joints steer the whole denoising.
+
+``"naive"``: the baseline: linear interpolation in time per value, held constant before the first
+and after the last observation; the bundle's mean pose where a joint is never observed.
+
+Each request runs as a sequence of ``GenerationJob`` rounds; ``reconstruct_many`` drives the
+rounds of several requests together with ``tick``, so their network calls are batched.
+"""
+
+from __future__ import annotations
+
+from typing import Iterator, NamedTuple
+
+import numpy as np
+
+from model.runtime.bundle import Bundle
+from model.runtime.rollout import GenerationJob, make_rng, tick
+from model.runtime.samplers import SamplerSpec, as_sampler
+from model.runtime.trajectory import rotate
+
+METHODS = ("paper", "inpaint", "naive")
+
+
+class Reconstruction(NamedTuple):
+    poses: np.ndarray  # (F, P) raw poses, observed joints unchanged
+    filled: np.ndarray  # (F, J) bool, True where a joint was missing and has been filled
+
+
+def missing_joints(poses: np.ndarray) -> np.ndarray:
+    """(F, 3J) with NaN -> (F, J) bool: a joint is missing when any of its values is NaN."""
+    p = np.asarray(poses)
+    return np.isnan(p.reshape(p.shape[0], -1, 3)).any(axis=-1)
+
+
+def reverse_controls(controls: np.ndarray) -> np.ndarray:
+    """Controls of the time-reversed motion: (n, 3) -> (n, 3), raw units.
+
+    Reversed frame k is frame n-1-k; its control is the step back from frame n-1-k to n-2-k,
+    in frame n-1-k's local frame: ``(dx', dz') = -R(-dr)·(dx, dz)``, ``dr' = -dr`` of control
+    n-2-k (to first order simply the negated control, shifted by one). The last reversed frame
+    has no successor: its control repeats the previous one (the clip convention).
+    """
+    c = np.asarray(controls, dtype=np.float64).reshape(-1, 3)
+    n = c.shape[0]
+    if n == 0:
+        return c.astype(np.float32)
+    src = c[np.arange(n - 2, -1, -1)] if n > 1 else c[:1]  # controls n-2 .. 0
+    dx, dz = rotate(-src[:, 2], src[:, 0], src[:, 1])  # R(-dr)·(dx, dz)
+    rev = np.stack([-dx, -dz, -src[:, 2]], axis=1)
+    if n > 1:
+        rev = np.concatenate([rev, rev[-1:]])
+    return rev.astype(np.float32)
+
+
+def _rows(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """a[idx] with NaN rows where idx falls outside a."""
+    out = np.full((len(idx), a.shape[1]), np.nan, np.float32)
+    ok = (idx >= 0) & (idx < a.shape[0])
+    out[ok] = a[idx[ok]]
+    return out
+
+
+def _ctrl(c: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Controls at frame indices, clamped to the motion (beyond the ends the end control repeats)."""
+    return c[np.clip(idx, 0, c.shape[0] - 1)]
+
+
+def _step_controls_back(c: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """Reversed-time controls of original frames ``frames``: the step from frame i back to i-1."""
+    back = _ctrl(c, frames - 1)  # control of frame i-1 moves i-1 -> i
+    dx, dz = rotate(-back[:, 2].astype(np.float64), back[:, 0], back[:, 1])
+    return np.stack([-dx, -dz, -back[:, 2]], axis=1).astype(np.float32)
+
+
+def _fill(cur: np.ndarray, idx: np.ndarray, values: np.ndarray) -> None:
+    """cur[idx] = values where cur is NaN (idx inside cur)."""
+    ok = (idx >= 0) & (idx < cur.shape[0])
+    rows = cur[idx[ok]]
+    cur[idx[ok]] = np.where(np.isnan(rows), values[ok], rows)
+
+
+class _Task:
+    """One reconstruction request: a generator of job rounds over the working copy ``cur``."""
+
+    def __init__(self, bundle: Bundle, poses: np.ndarray, controls: np.ndarray, method: str,
+                 rng: np.random.Generator, sampler: SamplerSpec | None, frames_per_step: int | None) -> None:
+        self.bundle, self.m = bundle, bundle.manifest
+        self.cur = poses  # (F, P) raw, NaN = missing (whole joints)
+        self.ctrl = controls  # (F, 3) raw
+        self.rng, self.sampler, self.fps = rng, sampler, frames_per_step
+        self._rounds = self._paper() if method == "paper" else self._inpaint()
+        self.jobs: list[GenerationJob] = []
+        self.finished = False
+        self.advance()
+
+    def advance(self) -> None:
+        try:
+            self.jobs = next(self._rounds)
+        except StopIteration:
+            self.jobs, self.finished = [], True
+
+    def _job(self, hist_poses, hist_ctrl, controls, observed, inpaint=False) -> GenerationJob:
+        norm = self.m.normalization
+        return GenerationJob(
+            self.m, hist_poses, hist_ctrl, controls, rng=self.rng, sampler=self.sampler,
+            frames_per_step=self.fps, observed=norm.normalize_pose(observed), inpaint=inpaint,
+        )
+
+    @staticmethod
+    def _result(job: GenerationJob, observed: np.ndarray) -> np.ndarray:
+        """The job's frames (n, P) raw, with the observed values exactly as given."""
+        return np.where(np.isnan(observed), job.frames, observed).astype(np.float32)
+
+    def _paper(self) -> Iterator[list[GenerationJob]]:
+        T_h, F, cur, c = self.m.history_frames, self.cur.shape[0], self.cur, self.ctrl
+        while True:
+            holes = np.flatnonzero(np.isnan(cur).any(axis=1))
+            if holes.size == 0:
+                return
+            A = int(holes[0])
+            t = min(max(0, A - T_h // 2) + T_h - 1, F - 1)  # last frame of the history window
+            hist = np.arange(t - T_h + 1, t + 1)  # (T_h,) may start below 0 for short motions
+            fut = np.arange(t + 1, t + T_h + 1)  # (T_h,)
+            obs_fut = _rows(cur, fut)
+            fwd = self._job(_rows(cur, hist), _ctrl(c, hist), _ctrl(c, fut), obs_fut)
+            yield [fwd]
+            ahead = self._result(fwd, obs_fut)  # (T_h, P) frames t+1 .. t+T_h
+            # Reversed time: history = frames t+T_h .. t+1, then generate frames t, t-1, .., A.
+            rev_hist = fut[::-1]
+            back = np.arange(t, A - 1, -1)  # (t - A + 1,)
+            obs_back = _rows(cur, back)
+            bwd = self._job(ahead[::-1], _step_controls_back(c, rev_hist), _step_controls_back(c, back), obs_back)
+            yield [bwd]
+            _fill(cur, back, self._result(bwd, obs_back))
+
+    def _inpaint(self) -> Iterator[list[GenerationJob]]:
+        T_h, F, cur, c = self.m.history_frames, self.cur.shape[0], self.cur, self.ctrl
+        first = np.arange(0, T_h)
+        if F > T_h:
+            fut = np.arange(T_h, F)
+            obs = _rows(cur, fut)
+            job = self._job(_rows(cur, first), _ctrl(c, first), _ctrl(c, fut), obs, inpaint=True)
+            yield [job]
+            _fill(cur, fut, self._result(job, obs))
+        back = np.arange(min(T_h, F) - 1, -1, -1)  # frames T_h-1 .. 0
+        if not np.isnan(cur[back]).any():
+            return
+        rev_hist = np.arange(2 * T_h - 1, T_h - 1, -1)  # frames 2T_h-1 .. T_h (NaN beyond F)
+        obs = _rows(cur, back)
+        job = self._job(_rows(cur, rev_hist), _step_controls_back(c, rev_hist), _step_controls_back(c, back),
+                        obs, inpaint=True)
+        yield [job]
+        _fill(cur, back, self._result(job, obs))
+
+
+def _validate(m, poses: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    p = np.array(poses, dtype=np.float32)
+    c = np.asarray(controls, dtype=np.float32)
+    if p.ndim != 2 or p.shape[1] != m.pose_dim or p.shape[0] < 1:
+        raise ValueError(f"poses: expected (F >= 1, {m.pose_dim}), got {p.shape}")
+    if c.shape != (p.shape[0], 3):
+        raise ValueError(f"controls: expected ({p.shape[0]}, 3), got {c.shape}")
+    if not np.all(np.isfinite(c)):
+        raise ValueError("controls: every value must be finite")
+    if np.isinf(p).any():
+        raise ValueError("poses: values must be finite or NaN (missing)")
+    missing = missing_joints(p)  # (F, J)
+    if missing.all():
+        raise ValueError("poses: nothing is observed")
+    p.reshape(p.shape[0], -1, 3)[missing] = np.nan  # a joint with any NaN is missing as a whole
+    return p, c, missing
+
+
+def naive_fill(poses: np.ndarray, mean_pose: np.ndarray) -> np.ndarray:
+    """Baseline: per value, linear interpolation in time between observations (held constant
+    outside them); ``mean_pose`` (P,) where a value is never observed. (F, P) -> (F, P)."""
+    p = np.array(poses, dtype=np.float64)
+    t = np.arange(p.shape[0])
+    for col in range(p.shape[1]):
+        ok = ~np.isnan(p[:, col])
+        if not ok.any():
+            p[:, col] = mean_pose[col]
+        elif not ok.all():
+            p[~ok, col] = np.interp(t[~ok], t[ok], p[ok, col])
+    return p.astype(np.float32)
+
+
+def reconstruct_many(
+    bundle: Bundle,
+    poses: list[np.ndarray],
+    controls: list[np.ndarray],
+    method: str = "paper",
+    seeds: list[int] | None = None,
+    rngs: list[np.random.Generator] | None = None,
+    sampler: SamplerSpec | dict | None = None,
+    frames_per_step: int | None = None,
+) -> list[Reconstruction]:
+    """``reconstruct`` for several motions; their job rounds share encoder and decoder calls."""
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {list(METHODS)}, got {method!r}")
+    m = bundle.manifest
+    n = len(poses)
+    if len(controls) != n:
+        raise ValueError(f"controls: expected {n} motions, got {len(controls)}")
+    sampler = as_sampler(sampler)
+    if sampler is not None:
+        sampler.validate(m.schedule)
+    checked = [_validate(m, p, c) for p, c in zip(poses, controls)]
+    originals = [np.array(p, dtype=np.float32) for p in poses]
+    if method == "naive":
+        mean = m.normalization.pose_mean
+        return [Reconstruction(np.where(np.isnan(p), naive_fill(p, mean), p).astype(np.float32), miss)
+                for p, _, miss in checked]
+    if rngs is None:
+        if seeds is None:
+            raise ValueError("seed: either seeds or rngs is required")
+        rngs = [make_rng(s) for s in seeds]
+    tasks = [_Task(bundle, p, c, method, r, sampler, frames_per_step) for (p, c, _), r in zip(checked, rngs)]
+    while True:
+        active = [t for t in tasks if not t.finished]
+        if not active:
+            break
+        tick(bundle, [j for t in active for j in t.jobs if not j.done])
+        for t in active:
+            if all(j.done for j in t.jobs):
+                t.advance()
+    out = []
+    for t, orig, (_, _, miss) in zip(tasks, originals, checked):
+        keep = ~np.repeat(miss, 3, axis=1)  # (F, P) observed values
+        out.append(Reconstruction(np.where(keep, orig, t.cur).astype(np.float32), miss))
+    return out
+
+
+def reconstruct(
+    bundle: Bundle,
+    poses: np.ndarray,
+    controls: np.ndarray,
+    method: str = "paper",
+    seed: int | None = None,
+    rng: np.random.Generator | None = None,
+    sampler: SamplerSpec | dict | None = None,
+    frames_per_step: int | None = None,
+) -> Reconstruction:
+    """Fill the missing joints and frames of one motion.
+
+    Args:
+        bundle: a loaded bundle.
+        poses: raw poses (F, P), NaN where missing (a joint with any NaN is missing as a whole).
+        controls: raw controls (F, 3), complete.
+        method: "paper" (III-E, default), "inpaint" (masked diffusion) or "naive" (baseline).
+        seed, rng: the request's randomness (one is required except for "naive").
+        sampler: SamplerSpec or {"name", "steps"} (default: the bundle's).
+        frames_per_step: frames kept per denoising loop (default: the bundle's).
+    Returns:
+        Reconstruction(poses (F, P) with observed joints unchanged, filled (F, J) bool).
+    Raises:
+        ValueError for inconsistent shapes, non-finite controls or nothing observed.
+    """
+    rngs = None if rng is None else [rng]
+    seeds = None if seed is None else [seed]
+    return reconstruct_many(bundle, [poses], [controls], method, seeds, rngs, sampler, frames_per_step)[0]

@@ -1,0 +1,400 @@
+"""One request's autoregressive diffusion rollout as a state machine, and the batched tick.
+
+A ``GenerationJob`` holds one request's state in normalized space: the last T_h poses, the
+controls received so far, its own ``np.random.Generator`` and its sampler plan. It moves through
+
+    encode -> denoise (one plan entry per tick) -> commit frames -> encode ... -> done
+
+and, for a streaming request, waits in ``starved`` when it has no control for its next frame.
+``tick(bundle, jobs)`` advances every job by one network call: one encoder call for all jobs in
+``encode`` (those then take their first denoising step in the same tick) and one decoder call for
+all jobs in ``denoise``, whatever their step, followed by one vectorized update per sampler kind.
+Every per-row operation is independent of the other rows, so a job yields the same frames
+batched or alone.
+
+Window (docs/CONTRACTS.md, "Windows"): before generating frame j (0-based) the job has the poses
+of frames j-T_h .. j-1 (history frames first) and uses the controls of frames j-T_h .. j+T_p-1.
+Controls beyond the last one received repeat the last one.
+
+Randomness (docs/CONTRACTS.md): per autoregressive step the job draws ``y_S`` (T_p, P) float32,
+then, for ``ddpm`` only, one ``z`` (T_p, P) just before every update whose ``s_prev > 0``. An
+inpainting job (reconstruction) additionally draws the noise of the forward-diffused observed
+values, (T_p, P), just before each network call; plain generation never does.
+
+Streaming look-ahead: a streaming job may generate frame j as soon as control j has arrived
+(``lookahead = 0``, the API's "one frame per control as soon as it is ready"); the look-ahead
+controls j+1 .. j+T_p-1 that have not arrived yet are padded with the last received control, as
+for the end of a finite request. With ``lookahead = k`` it waits until controls j .. j+k have
+arrived (or the stream is closed). The controls are fixed when the window is encoded: only the
+frames whose own control was known then are committed (so ``frames_per_step > 1`` commits fewer
+frames while controls trickle in). A stream that receives all controls before a frame is encoded
+gives exactly the frames of the equivalent non-streaming request.
+"""
+
+from __future__ import annotations
+
+import threading
+from enum import Enum
+
+import numpy as np
+
+from model.runtime.bundle import Bundle, Manifest
+from model.runtime.samplers import SamplerSpec, ddim_step, ddpm_step, next_steps
+
+
+class Phase(str, Enum):
+    ENCODE = "encode"
+    DENOISE = "denoise"
+    STARVED = "starved"
+    DONE = "done"
+
+
+def make_rng(seed: int | None = None, rng: np.random.Generator | None = None) -> np.random.Generator:
+    """The request's generator: ``rng`` as given, else ``Generator(PCG64(seed))`` (seed required)."""
+    if rng is not None:
+        return rng
+    if seed is None:
+        raise ValueError("seed: either seed or rng is required")
+    if not 0 <= int(seed) < 2**63:
+        raise ValueError(f"seed: expected an integer in [0, 2^63), got {seed}")
+    return np.random.Generator(np.random.PCG64(int(seed)))
+
+
+class GenerationJob:
+    """One request's autoregressive state (normalized space), driven by ``tick``.
+
+    Args:
+        manifest: the bundle's manifest (window sizes, schedule, normalization, defaults).
+        history_poses: raw poses (H, P), H >= 1; the last T_h are used (fewer: padded at the front
+            as missing). NaN marks a missing value, fed to the encoder as 0 in normalized space
+            (the mean pose), as the model saw under diffusion data dropout.
+        history_controls: raw controls (H, 3), one per history pose.
+        controls: raw controls of the frames to generate (N, 3); may be empty when streaming.
+        seed, rng: the request's randomness (``rng`` is used as is; else ``PCG64(seed)``).
+        sampler: SamplerSpec (default: the manifest's).
+        frames_per_step: frames committed per autoregressive step, 1..T_p (default: manifest's).
+        frames: number of frames to generate when not streaming (default len(controls); extra
+            frames repeat the last control).
+        streaming: controls arrive with ``push_controls``; the job ends after ``close()``.
+        lookahead: streaming only: future controls required beyond control j before frame j is
+            generated (0..T_p-1; 0 = as soon as control j arrives).
+        observed: optional normalized (N, P) values of the frames to generate, NaN where unknown:
+            committed frames take these values where known (reconstruction).
+        inpaint: with ``observed``, replace the known entries of the sample by their forward-
+            diffused values before every network call (RePaint-style masked diffusion).
+    """
+
+    def __init__(
+        self,
+        manifest: Manifest,
+        history_poses: np.ndarray,
+        history_controls: np.ndarray,
+        controls: np.ndarray | None = None,
+        *,
+        seed: int | None = None,
+        rng: np.random.Generator | None = None,
+        sampler: SamplerSpec | None = None,
+        frames_per_step: int | None = None,
+        frames: int | None = None,
+        streaming: bool = False,
+        lookahead: int = 0,
+        observed: np.ndarray | None = None,
+        inpaint: bool = False,
+    ) -> None:
+        m = manifest
+        self.manifest = m
+        self.T_h, self.T_p, self.P = m.history_frames, m.horizon_frames, m.pose_dim
+        self.schedule = m.schedule
+        norm = m.normalization
+        self.sampler = sampler if sampler is not None else m.default_sampler
+        self.plan = self.sampler.timesteps(self.schedule)  # (K,) decreasing, validates the spec
+        self.plan_next = next_steps(self.plan)  # (K,)
+        self.frames_per_step = int(frames_per_step if frames_per_step is not None else m.frames_per_step)
+        if not 1 <= self.frames_per_step <= self.T_p:
+            raise ValueError(f"frames_per_step: expected an integer in [1, {self.T_p}], got {frames_per_step}")
+        if not 0 <= int(lookahead) < self.T_p:
+            raise ValueError(f"lookahead: expected an integer in [0, {self.T_p - 1}], got {lookahead}")
+        self.lookahead = int(lookahead)
+        self.rng = make_rng(seed, rng)
+        self.seed = seed
+
+        hp = np.asarray(history_poses, dtype=np.float32)
+        hc = np.asarray(history_controls, dtype=np.float32)
+        if hp.ndim != 2 or hp.shape[1] != self.P or hp.shape[0] < 1:
+            raise ValueError(f"history.poses: expected (H >= 1, {self.P}), got {hp.shape}")
+        if hc.shape != (hp.shape[0], 3):
+            raise ValueError(f"history.controls: expected ({hp.shape[0]}, 3), got {hc.shape}")
+        if not np.all(np.isfinite(hc)):
+            raise ValueError("history.controls: every value must be finite")
+        hp, hc = hp[-self.T_h:], hc[-self.T_h:]
+        pad = self.T_h - hp.shape[0]
+        hist = np.nan_to_num(norm.normalize_pose(hp), nan=0.0)  # (<=T_h, P)
+        hctl = norm.normalize_control(hc)
+        if pad:  # too short a history: missing frames in front, their controls repeat the first
+            hist = np.concatenate([np.zeros((pad, self.P), np.float32), hist])
+            hctl = np.concatenate([np.repeat(hctl[:1], pad, axis=0), hctl])
+        self._hist = hist.astype(np.float32)  # (T_h, P): poses of frames j-T_h .. j-1
+        # Controls of history frames then future frames: index T_h + j is frame j's control.
+        self._ctrl = np.concatenate([hctl.astype(np.float32), self._check_controls(controls, "controls")])
+        self._lock = threading.Lock()
+        self.streaming = bool(streaming)
+        self.closed = not self.streaming
+        n_given = self.controls_received
+        if self.streaming:
+            self.total: int | None = None
+        else:
+            self.total = int(frames) if frames is not None else n_given
+            if self.total < 0:
+                raise ValueError(f"frames: expected >= 0, got {frames}")
+            if self.total > 0 and n_given == 0:
+                raise ValueError("controls: at least one control is required")
+        if observed is not None:
+            observed = np.asarray(observed, np.float32)
+            if observed.ndim != 2 or observed.shape[1] != self.P:
+                raise ValueError(f"observed: expected (N, {self.P}), got {observed.shape}")
+        elif inpaint:
+            raise ValueError("inpaint requires observed values")
+        self._observed = observed  # (N_obs, P) normalized, NaN = unknown
+        self.inpaint = bool(inpaint)
+
+        self.frames_done = 0
+        self._frames_n: list[np.ndarray] = []  # committed normalized frames, each (P,)
+        self._y: np.ndarray | None = None  # (T_p, P) current sample
+        self._k = 0  # index into plan
+        self.context: dict[str, np.ndarray] | None = None  # encoder outputs, each (1, ...)
+        self._commit_n = 0
+        self.phase = Phase.ENCODE
+        self._update_ready()
+
+    # ----- controls and lifecycle ---------------------------------------------------------
+    def _check_controls(self, controls, field: str) -> np.ndarray:
+        if controls is None or np.size(controls) == 0:
+            return np.empty((0, 3), np.float32)
+        c = np.asarray(controls, dtype=np.float32)
+        if c.shape == (3,):
+            c = c[None]
+        if c.ndim != 2 or c.shape[1] != 3:
+            raise ValueError(f"{field}: expected (N, 3) controls, got shape {c.shape}")
+        if not np.all(np.isfinite(c)):
+            raise ValueError(f"{field}: every value must be finite")
+        return self.manifest.normalization.normalize_control(c)
+
+    @property
+    def controls_received(self) -> int:
+        """Future controls known so far (frames that may be generated)."""
+        return self._ctrl.shape[0] - self.T_h
+
+    def push_controls(self, controls: np.ndarray) -> None:
+        """Streaming: append raw controls (k, 3); a starved job becomes ready."""
+        if not self.streaming:
+            raise RuntimeError("push_controls: not a streaming job")
+        c = self._check_controls(controls, "controls")
+        with self._lock:
+            if self.closed:
+                raise RuntimeError("push_controls: the stream is closed")
+            self._ctrl = np.concatenate([self._ctrl, c])
+            self._update_ready()
+
+    def close(self) -> None:
+        """Streaming: no more controls; the job ends after the frames it has controls for."""
+        with self._lock:
+            if not self.closed:
+                self.closed = True
+                self.total = self.controls_received
+            self._update_ready()
+
+    def _update_ready(self) -> None:
+        """encode <-> starved <-> done transitions between autoregressive steps."""
+        if self.phase not in (Phase.ENCODE, Phase.STARVED):
+            return
+        total = self.total
+        if total is not None and self.frames_done >= total:
+            self.phase = Phase.DONE
+            return
+        if not self.streaming:
+            self.phase = Phase.ENCODE
+            return
+        avail = self.controls_received - self.frames_done
+        need = 1 if self.closed else 1 + self.lookahead
+        self.phase = Phase.ENCODE if avail >= need else Phase.STARVED
+
+    @property
+    def done(self) -> bool:
+        return self.phase is Phase.DONE
+
+    @property
+    def frames_n(self) -> np.ndarray:
+        """Committed frames in normalized space, (n, P)."""
+        return np.stack(self._frames_n) if self._frames_n else np.empty((0, self.P), np.float32)
+
+    @property
+    def frames(self) -> np.ndarray:
+        """Committed frames in raw units, (n, P)."""
+        return self.manifest.normalization.denormalize_pose(self.frames_n)
+
+    # ----- the steps tick drives ----------------------------------------------------------
+    def window(self) -> tuple[np.ndarray, np.ndarray]:
+        """Encoder inputs for the next frame: motion (T_h, P), control (T_h + T_p, 3), normalized."""
+        j = self.frames_done
+        with self._lock:
+            ctrl = self._ctrl
+            idx = np.minimum(np.arange(j, j + self.T_h + self.T_p), ctrl.shape[0] - 1)  # repeat the last
+            control = ctrl[idx]
+            n_known = ctrl.shape[0] - self.T_h - j  # frames from j on with their own control
+        # Streaming commits only frames whose own control was known at encode time.
+        remaining = n_known if self.streaming else self.total - j
+        self._commit_n = max(1, min(self.frames_per_step, remaining))
+        return self._hist, control
+
+    def start_step(self, context: dict[str, np.ndarray]) -> None:
+        """After encoding: keep the context rows (each (1, ...)) and draw y_S (T_p, P)."""
+        self.context = context
+        self._y = self.rng.standard_normal((self.T_p, self.P), dtype=np.float32)
+        self._k = 0
+        self.phase = Phase.DENOISE
+
+    @property
+    def step(self) -> int:
+        """Current diffusion step s of the plan (valid in denoise)."""
+        return int(self.plan[self._k])
+
+    @property
+    def step_prev(self) -> int:
+        return int(self.plan_next[self._k])
+
+    def _known(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Observed values of the horizon frames j .. j+T_p-1: (values (T_p, P), mask (T_p, P))."""
+        if self._observed is None:
+            return None
+        j = self.frames_done
+        vals = np.full((self.T_p, self.P), np.nan, np.float32)
+        seg = self._observed[j:j + self.T_p]
+        vals[: seg.shape[0]] = seg
+        mask = ~np.isnan(vals)
+        return np.where(mask, vals, 0.0).astype(np.float32), mask
+
+    def sample_for_network(self) -> np.ndarray:
+        """y_s (T_p, P) to feed the decoder; for inpainting, known entries are replaced by
+        sqrt(a_bar_s) x_obs + sqrt(1 - a_bar_s) n (n drawn here)."""
+        if not self.inpaint:
+            return self._y
+        known = self._known()
+        noise = self.rng.standard_normal((self.T_p, self.P), dtype=np.float32)
+        vals, mask = known
+        ab = float(self.schedule.alpha_bar(self.step))
+        diffused = np.sqrt(ab) * vals + np.sqrt(1.0 - ab) * noise
+        self._y = np.where(mask, diffused, self._y).astype(np.float32)
+        return self._y
+
+    def draw_z(self) -> np.ndarray:
+        """DDPM noise for the coming update: drawn only when s_prev > 0 (zeros otherwise)."""
+        if self.step_prev > 0:
+            return self.rng.standard_normal((self.T_p, self.P), dtype=np.float32)
+        return np.zeros((self.T_p, self.P), np.float32)
+
+    def finish_step(self, y_prev: np.ndarray) -> np.ndarray | None:
+        """Store the updated sample; after the last plan entry commit frames and return them raw."""
+        self._y = y_prev
+        self._k += 1
+        if self._k < len(self.plan):
+            return None
+        y0 = self._y  # (T_p, P)
+        known = self._known()
+        if known is not None:
+            vals, mask = known
+            y0 = np.where(mask, vals, y0).astype(np.float32)
+        n = self._commit_n
+        new = y0[:n]  # (n, P)
+        self._frames_n.extend(new)
+        self._hist = np.concatenate([self._hist, new])[-self.T_h:]
+        self.frames_done += n
+        self.context = None
+        self._y = None
+        with self._lock:
+            self.phase = Phase.ENCODE
+            self._update_ready()
+        return self.manifest.normalization.denormalize_pose(new)
+
+
+class TickResult(dict):
+    """``{job: raw frames (n, P)}`` for the jobs that committed frames in this tick, plus counts:
+    ``encoder_batch`` (rows encoded), ``decoder_batch`` (rows denoised = diffusion steps executed),
+    ``frames_committed`` and ``jobs_finished``."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.encoder_batch = 0
+        self.decoder_batch = 0
+        self.frames_committed = 0
+        self.jobs_finished = 0
+
+    @property
+    def steps_executed(self) -> int:
+        return self.decoder_batch
+
+
+def _concat_context(contexts: list[dict[str, np.ndarray]], names: tuple[str, ...]) -> dict[str, np.ndarray]:
+    if len(contexts) == 1:
+        return contexts[0]
+    return {n: np.concatenate([c[n] for c in contexts], axis=0) for n in names}
+
+
+def tick(bundle: Bundle, jobs) -> TickResult:
+    """Advance every job by one network call; returns the frames committed per job.
+
+    Jobs in ``encode`` are encoded together (one encoder call) and take their first denoising
+    step in this tick; all jobs in ``denoise`` share one decoder call (rows at any steps), then one
+    ``ddpm_step`` and one ``ddim_step`` over the rows of each kind. Jobs in ``starved`` or
+    ``done`` are skipped. All jobs must belong to ``bundle``.
+    """
+    result = TickResult()
+    jobs = list(jobs)
+    for job in jobs:
+        if job.phase is Phase.STARVED:
+            with job._lock:
+                job._update_ready()
+
+    enc = [j for j in jobs if j.phase is Phase.ENCODE]
+    if enc:
+        windows = [j.window() for j in enc]
+        motion = np.stack([w[0] for w in windows])  # (B, T_h, P)
+        control = np.stack([w[1] for w in windows])  # (B, T_h + T_p, 3)
+        ctx = bundle.encode(motion, control)
+        for i, job in enumerate(enc):
+            job.start_step({n: v[i:i + 1] for n, v in ctx.items()})
+        result.encoder_batch = len(enc)
+
+    den = [j for j in jobs if j.phase is Phase.DENOISE]
+    if not den:
+        return result
+    y = np.stack([j.sample_for_network() for j in den])  # (B, T_p, P)
+    s = np.array([j.step for j in den], dtype=np.int64)  # (B,)
+    s_prev = np.array([j.step_prev for j in den], dtype=np.int64)  # (B,)
+    eps = bundle.denoise(y, s, _concat_context([j.context for j in den], bundle.context_inputs))
+    y_prev = np.empty_like(y)
+    kinds = np.array([j.sampler.name for j in den])
+    ddpm = np.flatnonzero(kinds == "ddpm")
+    if ddpm.size:
+        z = np.stack([den[i].draw_z() for i in ddpm])  # (b, T_p, P)
+        y_prev[ddpm] = ddpm_step(bundle.schedule, y[ddpm], eps[ddpm], s[ddpm], s_prev[ddpm], z)
+    ddim = np.flatnonzero(kinds == "ddim")
+    if ddim.size:
+        y_prev[ddim] = ddim_step(bundle.schedule, y[ddim], eps[ddim], s[ddim], s_prev[ddim])
+    result.decoder_batch = len(den)
+    for i, job in enumerate(den):
+        out = job.finish_step(y_prev[i])
+        if out is not None:
+            result[job] = out
+            result.frames_committed += out.shape[0]
+            result.jobs_finished += job.done
+    return result
+
+
+def run_to_completion(bundle: Bundle, jobs) -> None:
+    """Tick until no job can progress (all done, or starved streams)."""
+    jobs = list(jobs)
+    while True:
+        active = [j for j in jobs if j.phase in (Phase.ENCODE, Phase.DENOISE)]
+        if not active:
+            return
+        tick(bundle, active)

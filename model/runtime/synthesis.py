@@ -1,0 +1,112 @@
+"""Motion synthesis from a bundle: ``generate`` (one request) and ``generate_many`` (a batch).
+
+Both drive ``GenerationJob`` with ``tick``, as the service's engine does, so a request gives the
+same frames here, batched here, or in the service.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from model.runtime.bundle import Bundle
+from model.runtime.rollout import GenerationJob, make_rng, run_to_completion
+from model.runtime.samplers import SamplerSpec, as_sampler
+from model.runtime.trajectory import generation_trajectory
+
+
+@dataclass(frozen=True)
+class GenerationResult:
+    frames: np.ndarray  # (N, P) generated poses, raw units, local frame
+    trajectory: np.ndarray  # (N, 3) root (X, Z, heading) at each generated frame
+    seed: int | None
+    sampler: SamplerSpec
+    frames_per_step: int
+
+
+def _job(bundle: Bundle, history_poses, history_controls, controls, seed, rng, sampler, frames_per_step, frames):
+    m = bundle.manifest
+    hp = np.asarray(history_poses, np.float32)
+    if hp.ndim != 2 or hp.shape[0] < m.history_frames:
+        raise ValueError(f"history.poses: expected at least {m.history_frames} frames, got shape {hp.shape}")
+    if not np.all(np.isfinite(hp)):
+        raise ValueError("history.poses: every value must be finite")
+    return GenerationJob(
+        m, hp, history_controls, controls, seed=seed, rng=rng, sampler=sampler,
+        frames_per_step=frames_per_step, frames=frames,
+    )
+
+
+def _trajectory(history_controls, controls, n: int) -> np.ndarray:
+    c = np.asarray(controls, np.float32).reshape(-1, 3)
+    if c.shape[0] < n:  # frames beyond the last control repeat it
+        c = np.concatenate([c, np.repeat(c[-1:], n - c.shape[0], axis=0)])
+    return generation_trajectory(np.asarray(history_controls, np.float32).reshape(-1, 3)[-1], c[:n])
+
+
+def generate_many(
+    bundle: Bundle,
+    histories: list[np.ndarray],
+    history_controls: list[np.ndarray],
+    controls: list[np.ndarray],
+    seeds: list[int] | None = None,
+    rngs: list[np.random.Generator] | None = None,
+    sampler: SamplerSpec | dict | None = None,
+    frames_per_step: int | None = None,
+    frames: int | None = None,
+) -> list[GenerationResult]:
+    """``generate`` for several requests, batched (one encoder / decoder call per tick for all).
+
+    Args are lists with one entry per request (see ``generate``); ``seeds`` or ``rngs`` is
+    required; ``sampler``, ``frames_per_step`` and ``frames`` apply to every request.
+    """
+    n = len(histories)
+    if len(history_controls) != n or len(controls) != n:
+        raise ValueError(f"generate_many: {n} histories but {len(history_controls)} history controls "
+                         f"and {len(controls)} control sequences")
+    if rngs is None:
+        if seeds is None:
+            raise ValueError("seed: either seeds or rngs is required")
+        if len(seeds) != n:
+            raise ValueError(f"seeds: expected {n}, got {len(seeds)}")
+        rngs = [make_rng(s) for s in seeds]
+    seeds = list(seeds) if seeds is not None else [None] * n
+    sampler = as_sampler(sampler)
+    jobs = [_job(bundle, h, hc, c, s, r, sampler, frames_per_step, frames)
+            for h, hc, c, s, r in zip(histories, history_controls, controls, seeds, rngs)]
+    run_to_completion(bundle, jobs)
+    return [GenerationResult(j.frames, _trajectory(hc, c, j.total), s, j.sampler, j.frames_per_step)
+            for j, hc, c, s in zip(jobs, history_controls, controls, seeds)]
+
+
+def generate(
+    bundle: Bundle,
+    history_poses: np.ndarray,
+    history_controls: np.ndarray,
+    controls: np.ndarray,
+    seed: int | None = None,
+    rng: np.random.Generator | None = None,
+    sampler: SamplerSpec | dict | None = None,
+    frames_per_step: int | None = None,
+    frames: int | None = None,
+) -> GenerationResult:
+    """Synthesize frames that follow a history under controls.
+
+    Args:
+        bundle: a loaded bundle.
+        history_poses: raw poses (H, P), H >= T_h; only the last T_h frames are used.
+        history_controls: raw controls (H, 3), one per history pose.
+        controls: raw controls (N, 3), control i for generated frame i.
+        seed, rng: randomness (``rng`` wins; one of them is required).
+        sampler: SamplerSpec or {"name", "steps"} (default: the bundle's).
+        frames_per_step: frames kept per denoising loop, 1..T_p (default: the bundle's).
+        frames: frames to generate (default N; frames beyond N repeat the last control).
+    Returns:
+        GenerationResult with frames (N, P) and trajectory (N, 3).
+    """
+    return generate_many(
+        bundle, [history_poses], [history_controls], [controls],
+        seeds=None if seed is None else [seed], rngs=None if rng is None else [rng],
+        sampler=sampler, frames_per_step=frames_per_step, frames=frames,
+    )[0]
