@@ -1,0 +1,91 @@
+"""``modiff eval``: footstep, bone-length and reconstruction evaluation of bundles and runs.
+
+    modiff eval --bundle modiff-drop=bundles/drop --bundle bundles/nodrop --run runs/lstm \\
+        --data data/clips.npz --out reports/eval --sampler ddpm:100 --sampler ddim:20 --seeds 3
+
+writes ``report.md``, ``report.json`` and PNG figures into ``--out`` (docs/EVALUATION.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``modiff eval``."""
+    src = parser.add_argument_group("models (at least one; a row label may prefix the path: LABEL=DIR)")
+    src.add_argument("--bundle", action="append", default=[], metavar="[LABEL=]DIR",
+                     help="a bundle directory, run by the torch-free runtime (repeatable)")
+    src.add_argument("--run", action="append", default=[], metavar="[LABEL=]RUN_DIR",
+                     help="a training run directory, sampled by the PyTorch reference sampler (repeatable)")
+    parser.add_argument("--data", required=True, metavar="FILE.npz", help="prepared clip file (modiff prepare)")
+    parser.add_argument("--out", required=True, metavar="REPORT_DIR", help="directory for report.md, report.json, figures")
+    parser.add_argument("--sampler", action="append", default=None, metavar="NAME[:STEPS]",
+                        help="sampler setting, e.g. ddpm:100 or ddim:20; repeatable (default: ddpm over the full schedule)")
+    parser.add_argument("--frames-per-step", action="append", type=int, default=None, metavar="K",
+                        help="frames committed per denoising loop, repeatable; 0 = the model's default (default 1)")
+    parser.add_argument("--seeds", type=int, default=3, help="samples per clip (default 3)")
+    parser.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+    parser.add_argument("--max-clips", type=int, default=None, help="evaluate at most N held-back clips")
+    parser.add_argument("--horizon", type=int, default=None, help="frames to generate (default: the rest of each clip)")
+    parser.add_argument("--split-fraction", type=float, default=None,
+                        help="fraction of segments held back (default: the training default)")
+    parser.add_argument("--split-seed", type=int, default=None, help="seed of the split (default: the training default)")
+    parser.add_argument("--all-clips", action="store_true", help="evaluate every clip of the file, not only the held-back split")
+    parser.add_argument("--no-incomplete", action="store_true", help="skip Table II (incomplete input)")
+    parser.add_argument("--incomplete-context", choices=("zero", "reconstructed"), default="zero",
+                        help="Table II generation context: missing joints set to 0 (paper) or reconstructed first")
+    parser.add_argument("--v-tol-max", type=float, default=40.0, help="largest v_tol of the sweep, cm/s (default 40)")
+    parser.add_argument("--v-tol-step", type=float, default=1.0, help="step of the v_tol sweep, cm/s (default 1)")
+    parser.add_argument("--min-step-frames", type=int, default=1, help="shortest footstep in speed samples (default 1)")
+    parser.add_argument("--threads", type=int, default=1, help="onnxruntime threads per bundle session (default 1)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Evaluate every model under every setting and write the report. Returns the exit status."""
+    import numpy as np
+
+    from model.eval import protocol as P
+    from model.eval.report import write_report
+    from model.eval.sources import BundleSource, RunSource, parse_source_arg, settings_from
+
+    if not args.bundle and not args.run:
+        log.error("give at least one --bundle or --run")
+        return 2
+    try:
+        settings = settings_from(args.sampler, args.frames_per_step)
+        v_tols = np.arange(args.v_tol_step, args.v_tol_max + 1e-9, args.v_tol_step)
+        protocol = P.Protocol(
+            seeds=args.seeds, seed0=args.seed, horizon=args.horizon, v_tols=tuple(float(v) for v in v_tols),
+            min_frames=args.min_step_frames, incomplete=not args.no_incomplete,
+            incomplete_context=args.incomplete_context,
+        )
+    except ValueError as e:
+        log.error("%s", e)
+        return 2
+    test = P.load_test_set(
+        args.data, max_clips=args.max_clips,
+        fraction=P.DEFAULT_VAL_FRACTION if args.split_fraction is None else args.split_fraction,
+        seed=P.DEFAULT_SPLIT_SEED if args.split_seed is None else args.split_seed,
+        all_clips=args.all_clips,
+    )
+    log.info("%d test clips from %s (%s)", len(test.indices), test.file, ", ".join(sorted(set(test.sources))))
+    sources = []
+    for text in args.bundle:
+        label, path = parse_source_arg(text)
+        sources.append(BundleSource(path, label, threads=args.threads))
+    for text in args.run:
+        label, path = parse_source_arg(text)
+        sources.append(RunSource(path, label))
+    t0 = time.perf_counter()
+    result = P.evaluate(test, sources, settings, protocol, progress=not args.no_progress)
+    result.report["seconds"] = round(time.perf_counter() - t0, 1)
+    written = write_report(result, args.out, test.skeleton)
+    log.info("evaluated %d model(s) x %d setting(s) in %.1f s; report: %s", len(sources), len(settings),
+             time.perf_counter() - t0, written[-1])
+    return 0

@@ -1,0 +1,393 @@
+"""The evaluation protocol of the paper's Tables I and II, batched over clips and seeds.
+
+Test clips are the held-back segments of a prepared clip file. Each clip is conditioned on its
+first T_h recorded frames and on its recorded controls, and the model generates the rest; the
+recorded clips, measured by the same code, give the reference row.
+
+- Table I ("complete"): the history is complete.
+- Table II ("incomplete"): the right-arm joints of the T_h history frames are missing. The model
+  generates the continuation from that incomplete context (the missing values set to 0, as the
+  paper does, or filled by reconstruction first) and reconstructs the missing joints with the
+  runtime's reconstruct.
+
+Every clip is sampled with ``seeds`` seeds; one model call takes all clips and seeds together.
+Metrics are computed per seed over all test clips, then reported as mean and spread over seeds.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from model.eval import metrics as M
+from model.eval.sources import Setting, Source
+from model.skeleton import Skeleton
+
+log = logging.getLogger(__name__)
+
+METRICS = ("f_est", "v_tol95", "mu", "sigma", "f_max", "rmse", "skate", "diversity", "rmse_ge", "rmse_re", "pos_rmse_re")
+SEED_STRIDE = 1_000_003  # row seed = (seed0 + k) * SEED_STRIDE + clip index in the file
+DEFAULT_VAL_FRACTION = 0.15  # model.nn.config.TrainConfig.val_fraction
+DEFAULT_SPLIT_SEED = 0  # model.nn.config.TrainConfig.seed
+
+
+@dataclass
+class TestSet:
+    """Held-back clips of a prepared file (docs/CONTRACTS.md, "Prepared data file")."""
+
+    clips: np.ndarray  # (N, T, P + 3) float32: poses then controls
+    skeleton: Skeleton
+    fps: float
+    indices: np.ndarray  # (N,) index of each clip in the file
+    sources: list[str]  # source file name per clip
+    file: str  # the data file's name (no directory)
+
+    @property
+    def poses(self) -> np.ndarray:
+        return self.clips[..., : self.skeleton.pose_dim]
+
+    @property
+    def controls(self) -> np.ndarray:
+        return self.clips[..., self.skeleton.pose_dim:]
+
+
+def held_back_segments(segment: np.ndarray, fraction: float = DEFAULT_VAL_FRACTION, seed: int = DEFAULT_SPLIT_SEED) -> np.ndarray:
+    """Boolean mask of the clips in the held-back split.
+
+    Uses the data package's split when it provides one (so evaluation and training hold back the
+    same segments); otherwise splits by segment: a seeded permutation of the distinct segments,
+    the first ``max(1, round(fraction * n))`` held back.
+    """
+    segment = np.asarray(segment)
+    try:
+        from model.data.clips import split_segments  # the training split, when it exists
+    except ImportError:
+        split_segments = None
+    if split_segments is not None:
+        _, val = split_segments(segment, fraction, seed)
+        return np.isin(np.arange(len(segment)), np.asarray(val)) if np.asarray(val).dtype != bool else np.asarray(val)
+    unique = np.unique(segment)
+    order = np.random.default_rng(seed).permutation(len(unique))
+    n_val = max(1, int(round(fraction * len(unique)))) if len(unique) > 1 else 0
+    return np.isin(segment, unique[order[:n_val]])
+
+
+def load_test_set(
+    path: str | Path,
+    max_clips: int | None = None,
+    fraction: float = DEFAULT_VAL_FRACTION,
+    seed: int = DEFAULT_SPLIT_SEED,
+    all_clips: bool = False,
+) -> TestSet:
+    """Read a prepared clip file and keep its held-back clips (or every clip with ``all_clips``).
+
+    Args:
+        path: the ``.npz`` written by ``modiff prepare``.
+        max_clips: keep at most this many test clips, spread evenly over the split.
+        fraction, seed: the split (the training defaults).
+    """
+    path = Path(path)
+    with np.load(path, allow_pickle=False) as z:
+        clips = np.asarray(z["clips"], np.float32)
+        skeleton = Skeleton.from_dict(json.loads(str(z["skeleton"])))
+        fps = float(z["fps"])
+        segment = np.asarray(z["segment"]) if "segment" in z else np.arange(len(clips))
+        names = [str(s) for s in z["source"]] if "source" in z else [""] * len(clips)
+    if clips.ndim != 3 or clips.shape[2] != skeleton.pose_dim + 3:
+        raise ValueError(f"{path.name}: clips: expected (N, T, {skeleton.pose_dim + 3}), got {clips.shape}")
+    keep = np.ones(len(clips), bool) if all_clips else held_back_segments(segment, fraction, seed)
+    idx = np.nonzero(keep)[0]
+    if len(idx) == 0:
+        raise ValueError(f"{path.name}: the held-back split is empty ({len(np.unique(segment))} segments)")
+    if max_clips is not None and max_clips < len(idx):
+        idx = idx[np.unique(np.linspace(0, len(idx) - 1, max_clips).round().astype(int))]
+    return TestSet(clips[idx], skeleton, fps, idx, [names[i] for i in idx], path.name)
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """Options of an evaluation (all recorded in report.json)."""
+
+    seeds: int = 3  # samples per clip (paired across models: the same seeds for every model)
+    seed0: int = 0  # first seed
+    horizon: int | None = None  # frames to generate after the history (None: the rest of the clip)
+    v_tols: tuple[float, ...] = tuple(float(v) for v in M.DEFAULT_V_TOLS)  # sweep, cm/s
+    fraction: float = M.DEFAULT_FRACTION  # 0.95 for v_tol^95
+    min_frames: int = 1  # shortest footstep, in speed samples
+    skate_height_cm: float = M.DEFAULT_SKATE_HEIGHT_CM
+    incomplete: bool = True  # also run Table II
+    incomplete_context: str = "zero"  # Table II generation context: "zero" (paper) or "reconstructed"
+
+    def __post_init__(self) -> None:
+        if self.seeds < 1:
+            raise ValueError(f"seeds: expected >= 1, got {self.seeds}")
+        if self.incomplete_context not in ("zero", "reconstructed"):
+            raise ValueError(f"incomplete_context: expected 'zero' or 'reconstructed', got {self.incomplete_context!r}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["v_tols"] = list(self.v_tols)
+        return d
+
+
+@dataclass
+class Measurement:
+    """Metrics of one model (or the recorded data) under one setting and condition, per seed."""
+
+    label: str
+    recorded: bool = False
+    per_seed: dict[str, list] = field(default_factory=dict)  # metric -> one value per seed
+    curves: list[np.ndarray] = field(default_factory=list)  # per seed: footsteps over the sweep
+    per_bone: list[np.ndarray] = field(default_factory=list)  # per seed: (B,) bone RMSE
+    f_est_per_clip: list[list[int]] = field(default_factory=list)
+    extra: dict = field(default_factory=dict)
+
+    def add(self, values: dict) -> None:
+        for k, v in values.items():
+            self.per_seed.setdefault(k, []).append(v)
+
+    def summary(self) -> dict:
+        """JSON-ready: mean, std and per-seed values of each metric, the mean curve, per-bone RMSE."""
+        out = {"model": self.label, "recorded": self.recorded, "metrics": {}}
+        for k in METRICS:
+            values = self.per_seed.get(k)
+            if values is None:
+                continue
+            mean, std = M.mean_std(values)
+            out["metrics"][k] = {"mean": _num(mean), "std": _num(std), "per_seed": [_num(v) for v in values]}
+        if self.curves:
+            c = np.asarray(self.curves, np.float64)
+            out["curve"] = {"mean": c.mean(0).tolist(), "std": c.std(0).tolist()}
+        if self.per_bone:
+            out["per_bone_rmse"] = np.asarray(self.per_bone).mean(0).tolist()
+        if self.f_est_per_clip:
+            out["f_est_per_clip"] = self.f_est_per_clip
+        out.update(self.extra)
+        return out
+
+
+def measure_motion(
+    poses: np.ndarray,
+    controls: np.ndarray,
+    start: int,
+    reference: np.ndarray,
+    skeleton: Skeleton,
+    fps: float,
+    protocol: Protocol,
+) -> tuple[dict, M.FootstepSummary, np.ndarray]:
+    """Footstep, bone-length and skating metrics of frames ``start ..`` of full clips.
+
+    Args:
+        poses: ``(N, T, P)`` history followed by the frames to measure. controls: ``(N, T, 3)``.
+        start: first measured frame (T_h); its heel speed uses frame ``start - 1``, so the seam
+            between history and generation is measured too.
+        reference: ``(N, B)`` recorded bone lengths (cm).
+    Returns:
+        (metrics, footstep summary, per-bone RMSE).
+    """
+    world = M.world_positions(poses, controls)  # (N, T, J, 3)
+    speeds = M.heel_speeds(world, skeleton, fps)[:, max(start - 1, 0):]  # (N, F, H)
+    steps = M.footstep_analysis(speeds, fps, np.asarray(protocol.v_tols), protocol.fraction, protocol.min_frames)
+    rmse, per_bone = M.bone_length_errors(poses[:, start:], reference, skeleton)
+    skate = M.foot_skate(world[:, max(start - 1, 0):], skeleton, fps, protocol.skate_height_cm)
+    values = {"f_est": steps.f_est, "v_tol95": steps.v_tol95, "mu": steps.mu, "sigma": steps.sigma,
+              "f_max": steps.f_max, "rmse": rmse, "skate": skate}
+    return values, steps, per_bone
+
+
+@dataclass
+class EvalResult:
+    """What ``evaluate`` returns: the JSON-ready report and example motions for the figures."""
+
+    report: dict
+    examples: dict = field(default_factory=dict)  # (setting slug, condition) -> {label: (T, P) poses}
+    controls: np.ndarray | None = None  # (T, 3) controls of the example clip
+
+
+def row_seeds(indices: np.ndarray, seeds: int, seed0: int = 0) -> np.ndarray:
+    """``(K, N)`` seeds: sample k of clip n (file index i) uses ``(seed0 + k) * SEED_STRIDE + i``."""
+    k = np.arange(seeds)[:, None] + seed0
+    return ((k * SEED_STRIDE + np.asarray(indices)[None, :]) % (2**53)).astype(np.int64)
+
+
+def _progress(total: int, enabled: bool):
+    if not enabled:
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return None
+    return tqdm(total=total, desc="modiff eval", unit="call")
+
+
+def evaluate(
+    test: TestSet,
+    sources: list[Source],
+    settings: list[Setting],
+    protocol: Protocol = Protocol(),
+    progress: bool = True,
+) -> EvalResult:
+    """Run the protocol for every source and setting.
+
+    Args:
+        test: the held-back clips. sources: models (bundles or runs), sharing T_h and skeleton.
+        settings: sampler settings; every model is run under each.
+        protocol: seeds, horizon and metric options.
+        progress: show a tqdm bar (one tick per model call).
+    Returns:
+        An ``EvalResult`` whose ``report`` is written as report.json.
+    """
+    if not sources:
+        raise ValueError("evaluate: no model to evaluate (give --bundle or --run)")
+    sk, fps = test.skeleton, test.fps
+    for s in sources:
+        if s.skeleton.pose_dim != sk.pose_dim or s.skeleton.joints != sk.joints:
+            raise ValueError(f"{s.label}: skeleton {s.skeleton.name} does not match the data's {sk.name}")
+        if abs(s.fps - fps) > 1e-6:
+            raise ValueError(f"{s.label}: {s.fps} fps but the data has {fps}")
+    t_hs = {s.history_frames for s in sources}
+    if len(t_hs) != 1:
+        raise ValueError(f"models differ in history length T_h {sorted(t_hs)}: the reference rows would differ")
+    T_h = t_hs.pop()
+    N, T, P = test.poses.shape
+    F = T - T_h if protocol.horizon is None else min(int(protocol.horizon), T - T_h)
+    if F < 1:
+        raise ValueError(f"clips of {T} frames leave nothing to generate after T_h = {T_h}")
+    K = protocol.seeds
+    poses = test.poses[:, : T_h + F].astype(np.float64)  # (N, T_h + F, P)
+    controls = test.controls[:, : T_h + F].astype(np.float64)
+    reference = M.reference_bone_lengths(test.poses, sk)  # (N, B), whole recorded clips
+    seeds = row_seeds(test.indices, K, protocol.seed0)  # (K, N)
+    arm = M.right_arm_joints(sk)
+    arm_bones = M.bones_touching(sk, arm)
+    arm_cols = np.zeros(P, bool)
+    for j in arm:
+        arm_cols[3 * j: 3 * j + 3] = True
+
+    # The recorded data: the same code on the same frames.
+    recorded = Measurement("Recorded data", recorded=True)
+    values, steps, per_bone = measure_motion(poses, controls, T_h, reference, sk, fps, protocol)
+    recorded.add(values)
+    recorded.curves.append(steps.curve)
+    recorded.per_bone.append(per_bone)
+    recorded.f_est_per_clip.append(steps.per_clip.tolist())
+
+    calls_per = 1 + (1 if protocol.incomplete else 0) + (1 if protocol.incomplete and protocol.incomplete_context == "reconstructed" else 0)
+    bar = _progress(len(settings) * len(sources) * calls_per, progress)
+    results, examples = [], {}
+    try:
+        for setting in settings:
+            complete_rows, incomplete_rows = [recorded], [recorded]
+            examples[(setting.slug, "complete")] = {"Recorded data": poses[0]}
+            examples[(setting.slug, "incomplete")] = {"Recorded data": poses[0]}
+            for src in sources:
+                rows = _evaluate_source(src, setting, protocol, poses, controls, T_h, F, reference, seeds,
+                                        arm_cols, arm_bones, sk, fps, bar, examples)
+                complete_rows.append(rows[0])
+                if rows[1] is not None:
+                    incomplete_rows.append(rows[1])
+            entry = {"setting": setting.to_dict(), "label": setting.label, "slug": setting.slug,
+                     "complete": {"rows": [r.summary() for r in complete_rows]}}
+            if protocol.incomplete:
+                inc = [r.summary() for r in incomplete_rows]
+                for metric in ("rmse_ge", "rmse_re", "pos_rmse_re"):
+                    inc[0]["metrics"][metric] = {"mean": None, "std": None, "per_seed": []}
+                entry["incomplete"] = {"rows": inc}
+            results.append(entry)
+    finally:
+        if bar is not None:
+            bar.close()
+    report = {
+        "data": {"file": test.file, "clips": int(N), "clip_indices": test.indices.tolist(), "sources": sorted(set(test.sources)),
+                 "frames": int(T_h + F), "history_frames": int(T_h), "generated_frames": int(F), "fps": fps,
+                 "skeleton": sk.name, "unit_cm": sk.unit_cm, "missing_joints": [sk.joints[j] for j in arm]},
+        "protocol": protocol.to_dict(),
+        "bones": [f"{sk.joints[p]}-{sk.joints[c]}" for p, c in sk.bones()],
+        "models": [s.describe() for s in sources],
+        "settings": results,
+    }
+    return EvalResult(report, examples, controls[0])
+
+
+def _evaluate_source(src, setting, protocol, poses, controls, T_h, F, reference, seeds, arm_cols, arm_bones, sk, fps, bar, examples):
+    """Table I (and II) rows of one model under one setting."""
+    K, N = seeds.shape
+    P = poses.shape[-1]
+    hist = np.broadcast_to(poses[None, :, :T_h], (K, N, T_h, P)).reshape(K * N, T_h, P)
+    ctl = np.broadcast_to(controls[None], (K,) + controls.shape).reshape(K * N, T_h + F, 3)
+    flat_seeds = seeds.reshape(-1)
+    incomplete = protocol.incomplete
+
+    filled = None
+    if incomplete:
+        # Reconstruction window: the T_h past frames with the right arm missing, then T_h frames
+        # to come (all missing) under their recorded controls: the paper generates those forward,
+        # reverses time and fills the holes (Sec. III-E).
+        W = min(2 * T_h, T_h + F)
+        window = np.broadcast_to(poses[None, :, :W], (K, N, W, P)).reshape(K * N, W, P).astype(np.float32).copy()
+        window[:, :T_h, arm_cols] = np.nan
+        window[:, T_h:] = np.nan
+        t0 = time.perf_counter()
+        out = src.reconstruct(window, ctl[:, :W].astype(np.float32), flat_seeds, setting)
+        _tick(bar, f"{src.label}: reconstruct", t0)
+        filled = np.asarray(out, np.float64)[:, :T_h]  # (K*N, T_h, P)
+
+    # One generate call for every clip and seed, complete and incomplete contexts together.
+    contexts = [hist]
+    if incomplete:
+        if protocol.incomplete_context == "zero":
+            zeroed = hist.copy()
+            zeroed[:, :, arm_cols] = 0.0
+            contexts.append(zeroed)
+        else:
+            contexts.append(filled)
+    batch_hist = np.concatenate(contexts).astype(np.float32)
+    batch_ctl = np.concatenate([ctl] * len(contexts)).astype(np.float32)
+    batch_seeds = np.concatenate([flat_seeds] * len(contexts))
+    t0 = time.perf_counter()
+    generated = np.asarray(src.generate(batch_hist, batch_ctl, batch_seeds, setting), np.float64)
+    _tick(bar, f"{src.label}: generate {len(batch_seeds)} x {F} frames", t0)
+    if generated.shape != (len(batch_seeds), F, P):
+        raise ValueError(f"{src.label}: generate returned {generated.shape}, expected {(len(batch_seeds), F, P)}")
+    generated = generated.reshape(len(contexts), K, N, F, P)
+
+    rows = []
+    for c, condition in enumerate(["complete", "incomplete"][: len(contexts)]):
+        row = Measurement(src.label)
+        gen = generated[c]  # (K, N, F, P)
+        for k in range(K):
+            full = np.concatenate([poses[:, :T_h], gen[k]], axis=1)  # recorded history + generation
+            values, steps, per_bone = measure_motion(full, controls, T_h, reference, sk, fps, protocol)
+            if condition == "incomplete":
+                values["rmse_ge"] = values["rmse"]
+                past = filled.reshape(K, N, T_h, P)[k]
+                values["rmse_re"] = M.bone_length_errors(past, reference, sk, bones=arm_bones)[0]
+                mask = np.broadcast_to(arm_cols, past.shape)
+                values["pos_rmse_re"] = M.masked_rmse(past, poses[:, :T_h], mask, sk.unit_cm)
+            row.add(values)
+            row.curves.append(steps.curve)
+            row.per_bone.append(per_bone)
+            row.f_est_per_clip.append(steps.per_clip.tolist())
+        div = M.diversity(gen, sk.unit_cm)
+        row.per_seed["diversity"] = [div]
+        example = np.concatenate([poses[0, :T_h], gen[0, 0]], axis=0)
+        if condition == "incomplete":
+            example[:T_h] = filled[0]
+        examples[(setting.slug, condition)][src.label] = example
+        rows.append(row)
+    return rows[0], (rows[1] if len(rows) > 1 else None)
+
+
+def _tick(bar, what: str, t0: float) -> None:
+    log.info("%s: %.1f s", what, time.perf_counter() - t0)
+    if bar is not None:
+        bar.update(1)
+
+
+def _num(x):
+    return None if x is None or not np.isfinite(x) else float(x)

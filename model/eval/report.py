@@ -1,0 +1,309 @@
+"""Report files of an evaluation: report.md (the paper's table layout), report.json and figures.
+
+Tables follow the paper: the recorded data first, then one row per model, and in every column
+the model value closest to the recorded data's in bold (for the RMSE columns, whose recorded value
+is 0 or undefined, the smallest). Values are means over seeds, with the standard deviation over
+seeds after "±" when there are several seeds. Figures use matplotlib's Agg backend (no display).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+
+from model.eval import metrics as M
+from model.skeleton import Skeleton
+
+log = logging.getLogger(__name__)
+
+# column key -> (header, decimals, target rule): "recorded" = closest to the recorded row's value,
+# "zero" = closest to 0 (the recorded data's error is 0 or undefined), None = never bold.
+COLUMNS = {
+    "f_est": ("f_est", 0, "recorded"),
+    "v_tol95": ("v_tol^95 (cm/s)", 0, "recorded"),
+    "mu": ("μ (s)", 3, "recorded"),
+    "sigma": ("σ (s)", 3, "recorded"),
+    "rmse": ("RMSE (cm)", 3, "zero"),
+    "rmse_ge": ("RMSE_ge (cm)", 3, "zero"),
+    "rmse_re": ("RMSE_re (cm)", 3, "zero"),
+    "f_max": ("f_max", 0, "recorded"),
+    "skate": ("skate (cm/s)", 2, "recorded"),
+    "diversity": ("diversity (cm)", 2, None),
+    "pos_rmse_re": ("position RMSE_re (cm)", 2, "zero"),
+}
+TABLE_I = ("f_est", "v_tol95", "mu", "sigma", "rmse")
+TABLE_II = ("f_est", "v_tol95", "mu", "sigma", "rmse_ge", "rmse_re")
+EXTRA_I = ("f_max", "skate", "diversity")
+EXTRA_II = ("f_max", "skate", "diversity", "pos_rmse_re")
+TITLES = {"complete": "Table I: complete input", "incomplete": "Table II: incomplete input (right arm of the past frames missing)"}
+
+
+def _mean(row: dict, key: str):
+    entry = row.get("metrics", {}).get(key)
+    return None if entry is None else entry.get("mean")
+
+
+def _round(x: float, decimals: int) -> float:
+    return round(float(x), decimals)
+
+
+def closest_rows(values: list, target: float | None, decimals: int) -> set[int]:
+    """Indices of the values closest to ``target`` at the displayed precision (ties: all of them).
+
+    None and non-finite values never win; an empty set when no value qualifies or target is None.
+    """
+    if target is None or not math.isfinite(target):
+        return set()
+    t = _round(target, decimals)
+    dist = {i: abs(_round(v, decimals) - t) for i, v in enumerate(values) if v is not None and math.isfinite(v)}
+    if not dist:
+        return set()
+    best = min(dist.values())
+    return {i for i, d in dist.items() if abs(d - best) < 0.5 * 10.0 ** (-decimals)}
+
+
+def format_value(entry: dict | None, decimals: int) -> str:
+    """``mean ± std`` (std only with several finite per-seed values), ``-`` for a missing value."""
+    if entry is None or entry.get("mean") is None:
+        return "-"
+    text = f"{entry['mean']:.{decimals}f}"
+    finite = [v for v in entry.get("per_seed", []) if v is not None]
+    if len(finite) > 1 and entry.get("std") is not None:
+        text += f" ± {entry['std']:.{max(decimals, 1)}f}"
+    return text
+
+
+def markdown_table(rows: list[dict], columns: tuple[str, ...]) -> str:
+    """One table: the first row is the recorded data, bold marks the model value closest to it."""
+    header = "| Model | " + " | ".join(COLUMNS[c][0] for c in columns) + " |"
+    lines = [header, "|" + "---|" * (len(columns) + 1)]
+    recorded, models = rows[0], rows[1:]
+    bold = {}
+    for c in columns:
+        _, decimals, rule = COLUMNS[c]
+        target = _mean(recorded, c) if rule == "recorded" else (0.0 if rule == "zero" else None)
+        bold[c] = closest_rows([_mean(r, c) for r in models], target, decimals)
+    for i, row in enumerate(rows):
+        cells = []
+        for c in columns:
+            text = format_value(row.get("metrics", {}).get(c), COLUMNS[c][1])
+            if i > 0 and (i - 1) in bold[c] and text != "-":
+                text = f"**{text}**"
+            cells.append(text)
+        lines.append(f"| {row['model']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def markdown_report(report: dict, figures: dict[str, list[str]] | None = None) -> str:
+    """The whole report.md: data and protocol, then per setting Table I and II and their figures."""
+    d, p = report["data"], report["protocol"]
+    seeds = p["seeds"]
+    lines = [
+        "# MoDiff evaluation",
+        "",
+        f"Data: `{d['file']}`, {d['clips']} held-back clips of {d['frames']} frames at {d['fps']:g} fps "
+        f"(skeleton {d['skeleton']}); each clip conditioned on its first {d['history_frames']} recorded frames and "
+        f"its recorded controls, {d['generated_frames']} frames generated; {seeds} seed(s) per clip.",
+        "",
+        f"Footsteps: a heel is in contact while its horizontal speed in the world frame is below v_tol, swept over "
+        f"{p['v_tols'][0]:g}..{p['v_tols'][-1]:g} cm/s; v_tol^95 = the smallest swept v_tol whose total "
+        f"footstep count reaches {p['fraction']:.0%} of the sweep's maximum (f_max); f_est = the total count "
+        f"over all clips at v_tol^95; μ, σ = mean and std of the step durations there (s). "
+        f"RMSE = bone-length RMSE against the recorded clip's bone lengths. Values are means over seeds "
+        f"(± std over seeds). Definitions: docs/EVALUATION.md.",
+        "",
+        "Models: " + ", ".join(f"{m['label']} ({m['kind']} `{m['path']}`)" for m in report["models"]) + ".",
+    ]
+    for entry in report["settings"]:
+        lines += ["", f"## Sampler {entry['label']}"]
+        for condition in ("complete", "incomplete"):
+            if condition not in entry:
+                continue
+            rows = entry[condition]["rows"]
+            main, extra = (TABLE_I, EXTRA_I) if condition == "complete" else (TABLE_II, EXTRA_II)
+            lines += ["", f"### {TITLES[condition]}", "", markdown_table(rows, main), "",
+                      "Additional metrics (foot skating: mean heel speed while the heel is below "
+                      f"{p['skate_height_cm']:g} cm; diversity: mean pairwise distance between seeds):", "",
+                      markdown_table(rows, extra)]
+            for fig in (figures or {}).get(f"{entry['slug']}/{condition}", []):
+                lines += ["", f"![{fig}]({fig})"]
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------
+# Figures
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _colors(n: int):
+    plt = _pyplot()
+    cmap = plt.get_cmap("tab10")
+    return [cmap(i % 10) for i in range(n)]
+
+
+def plot_footsteps(rows: list[dict], v_tols: list[float], fraction: float, path: Path, title: str) -> Path:
+    """f_est against v_tol for every row (the paper's Fig. 3), v_tol^95 marked with a black dot."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7.0, 4.2), dpi=120)
+    v = np.asarray(v_tols, float)
+    for row, color in zip(rows, ["black"] + _colors(len(rows) - 1)):
+        curve = np.asarray(row.get("curve", {}).get("mean", []), float)
+        if curve.size != v.size:
+            continue
+        std = np.asarray(row["curve"]["std"], float)
+        lw, ls = (2.2, "-") if row.get("recorded") else (1.6, "-")
+        ax.plot(v, curve, ls, color=color, lw=lw, label=row["model"])
+        if np.any(std > 0):
+            ax.fill_between(v, curve - std, curve + std, color=color, alpha=0.15, lw=0)
+        v95 = M.v_tol_at_fraction(v, curve, fraction)
+        if np.isfinite(v95):
+            ax.plot([v95], [curve[np.argmax(v == v95)]], "o", color="black", ms=6, zorder=5)
+    ax.plot([], [], "o", color="black", label=f"$v_{{tol}}^{{{round(fraction * 100)}}}$")
+    ax.set_xlabel("$v_{tol}$ (cm/s)")
+    ax.set_ylabel("$f_{est}$ (footsteps, all test clips)")
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def plot_bone_errors(rows: list[dict], bone_names: list[str], path: Path, title: str) -> Path:
+    """Bone-length RMSE (cm) per bone, one bar per row (the recorded data in grey: its own spread)."""
+    plt = _pyplot()
+    models = [r for r in rows if r.get("per_bone_rmse")]
+    n_b = len(bone_names)
+    fig, ax = plt.subplots(figsize=(7.0, 0.32 * n_b * max(1, len(models)) ** 0.5 + 1.6), dpi=120)
+    height = 0.8 / max(1, len(models))
+    y = np.arange(n_b)
+    colors = ["0.55" if r.get("recorded") else c for r, c in zip(models, _colors(len(models)))]
+    for i, (row, color) in enumerate(zip(models, colors)):
+        ax.barh(y + (i - (len(models) - 1) / 2) * height, row["per_bone_rmse"], height=height, color=color, label=row["model"])
+    ax.set_yticks(y)
+    ax.set_yticklabels(bone_names, fontsize=7)
+    ax.invert_yaxis()
+    ax.set_xlabel("bone-length RMSE (cm)")
+    ax.set_title(title, fontsize=10)
+    ax.grid(axis="x", alpha=0.3)
+    if models:
+        ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def _side(skeleton: Skeleton) -> list[str]:
+    side = ["c"] * skeleton.num_joints
+    for left, right in skeleton.pairs:
+        side[left], side[right] = "l", "r"
+    return side
+
+
+def plot_snapshots(
+    examples: dict[str, np.ndarray],
+    skeleton: Skeleton,
+    history_frames: int,
+    path: Path,
+    title: str,
+    highlight: list[int] | None = None,
+    snapshots: int = 9,
+) -> Path:
+    """Side views (forward to the right, up) of evenly spaced frames, one strip per motion.
+
+    Args:
+        examples: label -> ``(T, P)`` poses (the recorded clip first); history frames are shaded.
+        highlight: joints drawn in green in the history frames (the reconstructed right arm).
+    """
+    plt = _pyplot()
+    labels = list(examples)
+    T = min(len(e) for e in examples.values())
+    frames = np.unique(np.linspace(0, T - 1, snapshots).round().astype(int))
+    all_pos = np.concatenate([M.positions(examples[k][frames]) for k in labels])  # (*, J, 3)
+    spacing = 1.3 * max(float(np.ptp(all_pos[..., 2], axis=-1).max()), 0.3)
+    height = float(all_pos[..., 1].max()) * 1.1 + 0.05
+    side = _side(skeleton)
+    colors = {"l": "tab:blue", "r": "tab:red", "c": "0.35"}
+    hl = set(highlight or [])
+    fig, axes = plt.subplots(len(labels), 1, figsize=(1.05 * len(frames) + 1.0, 1.7 * len(labels) + 0.6), dpi=120, squeeze=False)
+    for ax, label in zip(axes[:, 0], labels):
+        pos = M.positions(examples[label])  # (T, J, 3)
+        for i, f in enumerate(frames):
+            x0 = i * spacing
+            if f < history_frames:
+                ax.axvspan(x0 - spacing / 2, x0 + spacing / 2, color="0.93", lw=0)
+            for parent, child in skeleton.bones():
+                c = colors[side[child]]
+                if f < history_frames and child in hl and not label.startswith("Recorded"):
+                    c = "tab:green"
+                ax.plot(x0 + pos[f, [parent, child], 2] - pos[f, 0, 2], pos[f, [parent, child], 1], color=c, lw=1.4)
+            ax.text(x0, -0.12 * height, f"t={f}", ha="center", va="top", fontsize=6)
+        ax.axhline(0.0, color="0.6", lw=0.6)
+        ax.set_xlim(-spacing / 2, (len(frames) - 0.5) * spacing)
+        ax.set_ylim(-0.2 * height, height)
+        ax.set_aspect("equal")
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_ylabel(label, fontsize=8)
+        for s in ax.spines.values():
+            s.set_visible(False)
+    axes[0, 0].set_title(title + "  (grey: given history; blue/red: left/right limbs)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def write_report(result, out_dir: str | Path, skeleton: Skeleton) -> list[Path]:
+    """Write report.json, the figures and report.md into ``out_dir`` (created).
+
+    Args:
+        result: an ``EvalResult`` from ``model.eval.protocol.evaluate``.
+        skeleton: the data's skeleton (bone names and snapshot drawing).
+    Returns:
+        The paths written.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    report = result.report
+    written, figures = [], {}
+    p = report["protocol"]
+    T_h = report["data"]["history_frames"]
+    arm = M.right_arm_joints(skeleton)
+    for entry in report["settings"]:
+        for condition in ("complete", "incomplete"):
+            if condition not in entry:
+                continue
+            rows = entry[condition]["rows"]
+            stem = f"{entry['slug']}_{condition}"
+            title = f"{TITLES[condition].split(':')[0]}, {condition} input, sampler {entry['label']}"
+            names = []
+            written.append(plot_footsteps(rows, p["v_tols"], p["fraction"], out / f"footsteps_{stem}.png", title))
+            written.append(plot_bone_errors(rows, report["bones"], out / f"bones_{stem}.png", title))
+            names += [f"footsteps_{stem}.png", f"bones_{stem}.png"]
+            examples = result.examples.get((entry["slug"], condition))
+            if examples:
+                written.append(plot_snapshots(examples, skeleton, T_h, out / f"snapshots_{stem}.png", title,
+                                              highlight=arm if condition == "incomplete" else None))
+                names.append(f"snapshots_{stem}.png")
+            figures[f"{entry['slug']}/{condition}"] = names
+    report = dict(report, figures=figures)
+    (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    (out / "report.md").write_text(markdown_report(report, figures), encoding="utf-8")
+    written += [out / "report.json", out / "report.md"]
+    log.info("report written to %s (%d files)", out, len(written))
+    return written

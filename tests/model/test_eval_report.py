@@ -1,0 +1,281 @@
+"""Protocol and report on a tiny case: synthetic walking clips and models whose outputs are known."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from model.eval import protocol as P
+from model.eval import report as R
+from model.eval.sources import Setting, Source, parse_sampler, parse_source_arg, settings_from
+from model.skeleton import HUMANOID3D
+
+SK = HUMANOID3D
+FPS = 20.0
+T = 40  # frames per clip
+STANCE, SWING = 12, 8  # frames: a 1 s gait cycle at 20 fps
+
+
+def walking_clip(speed: float, phase: int) -> np.ndarray:
+    """(T, P + 3) straight walk at ``speed`` m/s: heels planted (world-fixed, on the floor) for
+    STANCE frames, then swung forward and up for SWING frames; the other joints ride with the root."""
+    rng = np.random.default_rng(1)
+    rest = np.zeros((SK.num_joints, 3))
+    for j, p in enumerate(SK.parents):
+        if p >= 0:
+            rest[j] = rest[p] + rng.normal(0.0, 0.15, 3)
+    rest[:, 1] += 1.0
+    step = speed / FPS  # root advance per frame (m)
+    cycle = STANCE + SWING
+    root_z = np.arange(T) * step
+    world = np.repeat(rest[None], T, axis=0)
+    world[:, :, 2] += root_z[:, None]
+    for side, heel in enumerate(SK.heels):
+        z, y = np.zeros(T), np.zeros(T)
+        for t in range(T):
+            c = (t + phase + side * cycle // 2) % cycle
+            start = t - c  # first frame of this cycle: the heel lands at the root's position then
+            plant = start * step
+            if c < STANCE:
+                z[t], y[t] = plant, 0.0
+            else:
+                u = (c - STANCE + 1) / SWING  # 0..1 across the swing
+                z[t] = plant + u * cycle * step
+                y[t] = 0.06 + 0.1 * np.sin(np.pi * u)  # above the 5 cm skating height
+        world[:, heel, 2], world[:, heel, 1] = z, y
+        world[:, heel, 0] = rest[heel, 0]
+    local = world.copy()
+    local[:, :, 2] -= root_z[:, None]  # facing +z, no turn: local = world - root ground point
+    controls = np.tile([0.0, step, 0.0], (T, 1))
+    return np.concatenate([local.reshape(T, -1), controls], axis=1).astype(np.float32)
+
+
+def write_data(path: Path, n_segments: int = 6, clips_per_segment: int = 2) -> Path:
+    clips, segment, start, source = [], [], [], []
+    for s in range(n_segments):
+        for c in range(clips_per_segment):
+            clips.append(walking_clip(0.8 + 0.1 * s + 0.05 * c, phase=3 * c + s))
+            segment.append(s)
+            start.append(20 * c)
+            source.append(f"walk{s}.txt")
+    np.savez(path, clips=np.stack(clips), skeleton=np.array(json.dumps(SK.to_dict())), fps=np.array(FPS),
+             source=np.array(source), segment=np.array(segment), start=np.array(start))
+    return path
+
+
+class OracleSource(Source):
+    """Returns the recorded continuation of the clip whose controls it is given, plus seeded
+    Gaussian noise of ``noise`` metres (0: a perfect model)."""
+
+    kind = "bundle"
+
+    def __init__(self, clips: np.ndarray, label: str, noise: float = 0.0):
+        self.clips = clips
+        self.label, self.path, self.noise = label, Path(label), noise
+        self.skeleton, self.fps = SK, FPS
+        self.history_frames, self.horizon_frames = 10, 10
+        self.schedule_steps, self.default_frames_per_step = 100, 1
+        self.info = {}
+        self.calls = []
+
+    def _match(self, controls: np.ndarray) -> int:
+        P_ = SK.pose_dim
+        d = np.abs(self.clips[:, : len(controls), P_:] - controls[None]).sum(axis=(1, 2))
+        return int(np.argmin(d))
+
+    def generate(self, history, controls, seeds, setting):
+        self.calls.append(("generate", len(seeds), setting))
+        t_h = history.shape[1]
+        out = []
+        for c, s in zip(controls, seeds):
+            clip = self.clips[self._match(c)]
+            rng = np.random.default_rng(int(s))
+            out.append(clip[t_h: len(c), : SK.pose_dim] + self.noise * rng.standard_normal((len(c) - t_h, SK.pose_dim)))
+        return np.stack(out)
+
+    def reconstruct(self, poses, controls, seeds, setting):
+        self.calls.append(("reconstruct", len(seeds), setting))
+        out = []
+        for p, c, s in zip(poses, controls, seeds):
+            clip = self.clips[self._match(c)][: len(p), : SK.pose_dim]
+            rng = np.random.default_rng(int(s))
+            guess = clip + self.noise * rng.standard_normal(clip.shape)
+            out.append(np.where(np.isnan(p), guess, p))
+        return np.stack(out)
+
+
+# --- table logic -------------------------------------------------------------------------------
+
+
+def test_closest_rows_picks_the_value_nearest_the_recorded_one():
+    assert R.closest_rows([280, 284, 253, 314], 289, 0) == {1}
+    assert R.closest_rows([284, 294], 289, 0) == {0, 1}  # tie: both bold
+    assert R.closest_rows([0.0721, 0.0724, 0.089], 0.0, 3) == {0, 1}  # equal as displayed (0.072)
+    assert R.closest_rows([None, float("nan"), 5.0], 5.0, 0) == {2}
+    assert R.closest_rows([None], 5.0, 0) == set()
+    assert R.closest_rows([1.0, 2.0], None, 0) == set()
+
+
+def _row(name, recorded=False, **values):
+    return {"model": name, "recorded": recorded,
+            "metrics": {k: {"mean": v, "std": 0.5 if v is not None else None, "per_seed": [v, v]} for k, v in values.items()}}
+
+
+def test_markdown_table_layout_and_bold():
+    rows = [_row("Recorded data", True, f_est=289, rmse=0.0, v_tol95=5.0),
+            _row("MoDiff (drop)", f_est=284, rmse=0.072, v_tol95=5.0),
+            _row("LSTM (drop)", f_est=281, rmse=0.115, v_tol95=5.0)]
+    rows[0]["metrics"]["rmse"]["per_seed"] = [0.0]  # one value: no spread
+    table = R.markdown_table(rows, ("f_est", "v_tol95", "rmse")).splitlines()
+    assert table[0].startswith("| Model | f_est | v_tol^95 (cm/s) | RMSE (cm) |")
+    assert table[2].startswith("| Recorded data | 289 ± 0.5 | 5 ± 0.5 | 0.000 |")
+    assert "**284 ± 0.5**" in table[3] and "**0.072 ± 0.500**" in table[3]
+    assert "**5 ± 0.5**" in table[3] and "**5 ± 0.5**" in table[4]  # tied: both bold
+    assert "**281" not in table[4] and "**0.115" not in table[4]
+
+
+def test_sampler_settings_parse():
+    assert parse_sampler("ddpm:100") == ("ddpm", 100)
+    assert parse_sampler("DDIM") == ("ddim", 0)
+    with pytest.raises(ValueError):
+        parse_sampler("euler:10")
+    with pytest.raises(ValueError):
+        parse_sampler("ddim:0")
+    s = settings_from(["ddpm:100", "ddim:20"], [1, 5])
+    assert [x.slug for x in s] == ["ddpm100_k1", "ddpm100_k5", "ddim20_k1", "ddim20_k5"]
+    assert settings_from(None, None) == [Setting("ddpm", 0, 1)]
+    assert Setting("ddpm", 0, 1).resolve(100, 2) == ("ddpm", 100, 1)
+    assert Setting("ddim", 20, 0).resolve(100, 2) == ("ddim", 20, 2)
+    assert parse_source_arg("MoDiff-drop=bundles/a") == ("MoDiff-drop", "bundles/a")
+    assert parse_source_arg("some/dir=x") == (None, "some/dir=x")
+
+
+# --- protocol and report files -----------------------------------------------------------------
+
+
+def test_test_set_holds_back_whole_segments(tmp_path):
+    path = write_data(tmp_path / "clips.npz")
+    test = P.load_test_set(path, fraction=0.34)
+    with np.load(path) as z:
+        segment = z["segment"]
+    held = set(segment[test.indices])
+    assert len(held) == 2  # round(0.34 * 6)
+    assert set(np.nonzero(np.isin(segment, list(held)))[0]) == set(test.indices)  # whole segments
+    assert P.load_test_set(path, fraction=0.34).indices.tolist() == test.indices.tolist()  # seeded
+    assert len(P.load_test_set(path, max_clips=1, fraction=0.34).indices) == 1
+    assert len(P.load_test_set(path, all_clips=True).indices) == 12
+
+
+def test_row_seeds_are_distinct_and_paired():
+    s = P.row_seeds(np.array([3, 7]), 3)
+    assert s.shape == (3, 2) and len(set(s.ravel())) == 6
+    assert s[0].tolist() == [3, 7]
+
+
+@pytest.fixture(scope="module")
+def evaluated(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("eval")
+    test = P.load_test_set(write_data(tmp / "clips.npz"), all_clips=True)
+    oracle = OracleSource(test.clips, "oracle")
+    noisy = OracleSource(test.clips, "noisy", noise=0.01)
+    settings = [Setting("ddpm", 0, 1), Setting("ddim", 5, 1)]
+    protocol = P.Protocol(seeds=2, v_tols=tuple(float(v) for v in range(1, 31)))
+    result = P.evaluate(test, [oracle, noisy], settings, protocol, progress=False)
+    written = R.write_report(result, tmp / "report", SK)
+    return test, result, written, tmp / "report", (oracle, noisy)
+
+
+def expected_footsteps(test) -> int:
+    """Runs of zero world heel speed over the measured samples (T_h - 1 .. T - 2), counted directly."""
+    total = 0
+    for clip in test.clips:
+        heels = clip[:, : SK.pose_dim].reshape(T, -1, 3)[:, list(SK.heels)]  # (T, 2, 3) local
+        step = clip[0, SK.pose_dim + 1]  # the root's forward advance per frame
+        world_speed = np.linalg.norm(np.diff(heels[..., [0, 2]], axis=0) + np.array([0.0, step]), axis=-1)
+        stopped = (world_speed[10 - 1:] < 1e-6).astype(int)  # (F, H)
+        total += int(np.sum(np.diff(np.concatenate([np.zeros((1, 2), int), stopped]), axis=0) == 1))
+    return total
+
+
+def test_recorded_row_and_a_perfect_model_agree(evaluated):
+    test, result, _, _, _ = evaluated
+    table = result.report["settings"][0]["complete"]["rows"]
+    recorded, oracle, noisy = table
+    assert recorded["model"] == "Recorded data" and recorded["recorded"]
+    assert recorded["metrics"]["f_est"]["mean"] == expected_footsteps(test) > 0
+    assert recorded["metrics"]["v_tol95"]["mean"] == 1.0  # planted heels are exactly still
+    assert recorded["metrics"]["skate"]["mean"] == pytest.approx(0.0, abs=1e-3)  # float32 data
+    for k in ("f_est", "v_tol95", "mu", "sigma", "rmse", "skate"):
+        assert oracle["metrics"][k]["mean"] == pytest.approx(recorded["metrics"][k]["mean"], abs=1e-6), k
+    assert oracle["metrics"]["diversity"]["mean"] == pytest.approx(0.0)
+    assert noisy["metrics"]["rmse"]["mean"] > 0.5  # 1 cm noise per coordinate stretches bones
+    assert noisy["metrics"]["diversity"]["mean"] > 1.0
+    assert len(noisy["metrics"]["f_est"]["per_seed"]) == 2
+
+
+def test_incomplete_table(evaluated):
+    _, result, _, _, (oracle_src, _) = evaluated
+    rows = result.report["settings"][0]["incomplete"]["rows"]
+    recorded, oracle, noisy = rows
+    assert recorded["metrics"]["rmse_ge"]["mean"] is None
+    assert oracle["metrics"]["rmse_re"]["mean"] == pytest.approx(0.0, abs=1e-6)
+    assert oracle["metrics"]["pos_rmse_re"]["mean"] == pytest.approx(0.0, abs=1e-6)
+    # 1 cm of noise on every filled coordinate: position RMSE about 1 cm.
+    assert noisy["metrics"]["pos_rmse_re"]["mean"] == pytest.approx(1.0, rel=0.2)
+    assert noisy["metrics"]["rmse_re"]["mean"] > 0.3
+    # One reconstruct and one generate call (complete + incomplete contexts together) per setting.
+    kinds = [c[0] for c in oracle_src.calls]
+    assert kinds == ["reconstruct", "generate"] * 2
+    n_rows = 2 * 12  # seeds x clips
+    assert [c[1] for c in oracle_src.calls] == [n_rows, 2 * n_rows] * 2
+
+
+def test_report_files(evaluated):
+    _, _, written, out, _ = evaluated
+    names = {p.name for p in written}
+    assert {"report.md", "report.json"} <= names
+    for slug in ("ddpmS_k1", "ddim5_k1"):
+        for cond in ("complete", "incomplete"):
+            for kind in ("footsteps", "bones", "snapshots"):
+                f = out / f"{kind}_{slug}_{cond}.png"
+                assert f.is_file() and f.stat().st_size > 5000, f
+                assert f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    md = (out / "report.md").read_text()
+    assert md.count("### Table I: complete input") == 2 and md.count("### Table II") == 2
+    assert "| Model | f_est | v_tol^95 (cm/s) | μ (s) | σ (s) | RMSE (cm) |" in md
+    assert "| RMSE_ge (cm) | RMSE_re (cm) |" in md
+    lines = [l for l in md.splitlines() if l.startswith("| oracle |")]
+    assert lines and all("**" in l for l in lines)
+    first_table = md.split("### Table I")[1].split("\n\n")[1].splitlines()
+    assert first_table[2].startswith("| Recorded data |")
+    report = json.loads((out / "report.json").read_text())
+    assert report["data"]["missing_joints"] == ["right_shoulder", "right_elbow", "right_wrist"]
+    assert len(report["settings"]) == 2 and report["protocol"]["seeds"] == 2
+    assert report["figures"]["ddpmS_k1/complete"][0] == "footsteps_ddpmS_k1_complete.png"
+
+
+def test_mismatched_models_are_refused(tmp_path):
+    test = P.load_test_set(write_data(tmp_path / "clips.npz"), all_clips=True)
+    a, b = OracleSource(test.clips, "a"), OracleSource(test.clips, "b")
+    b.history_frames = 5
+    with pytest.raises(ValueError, match="T_h"):
+        P.evaluate(test, [a, b], [Setting()], P.Protocol(seeds=1), progress=False)
+    with pytest.raises(ValueError, match="no model"):
+        P.evaluate(test, [], [Setting()], P.Protocol(seeds=1), progress=False)
+
+
+def test_cli_arguments_parse():
+    from model.eval import cli
+
+    parser = argparse.ArgumentParser()
+    cli.add_arguments(parser)
+    args = parser.parse_args(["--bundle", "x=b1", "--bundle", "b2", "--run", "r", "--data", "d.npz", "--out", "o",
+                              "--sampler", "ddpm:100", "--sampler", "ddim:20", "--frames-per-step", "2", "--seeds", "3",
+                              "--max-clips", "10"])
+    assert args.bundle == ["x=b1", "b2"] and args.run == ["r"] and args.sampler == ["ddpm:100", "ddim:20"]
+    assert args.frames_per_step == [2] and args.seeds == 3 and args.max_clips == 10
+    assert cli.run(parser.parse_args(["--data", "d.npz", "--out", "o"])) == 2  # no model given
