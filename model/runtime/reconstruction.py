@@ -14,8 +14,9 @@ generated frames and the controls in time (``reverse_controls``: the augmentatio
 reversal) and, with that reversed context, generate backwards from the window's last frame down
 to A; (3) fill the holes of frames A .. window end with the backward frames. Every committed frame
 (forward or backward) takes the observed values where the motion has them before it is fed back
-as context, so the passes stay on the observed motion wherever it exists. Each round fills at
-least frame A, so the loop ends.
+as context, so the passes stay on the observed motion wherever it exists. Frames after the last
+frame with any observed joint are filled by the forward pass directly (coming back from a
+generated future would add nothing). Each round fills at least frame A, so the loop ends.
 
 ``"inpaint"``: masked diffusion (RePaint-style, without resampling jumps). A forward pass
 generates frames T_h .. F-1 from the first T_h frames (missing values as 0); a backward pass
@@ -148,6 +149,11 @@ class _Task:
             fwd = self._job(_rows(cur, hist), _ctrl(c, hist), _ctrl(c, fut), obs_fut)
             yield [fwd]
             ahead = self._result(fwd, obs_fut)  # (T_h, P) frames t+1 .. t+T_h
+            # Frames after the last observation have no future to come back from: the forward
+            # pass is all there is to know about them, so it fills them directly.
+            seen = np.flatnonzero(~np.isnan(cur).all(axis=1))
+            trailing = fut[fut > seen[-1]]
+            _fill(cur, trailing, ahead[trailing - fut[0]])
             # Reversed time: history = frames t+T_h .. t+1, then generate frames t, t-1, .., A.
             rev_hist = fut[::-1]
             back = np.arange(t, A - 1, -1)  # (t - A + 1,)

@@ -1,0 +1,291 @@
+"""``modiff generate`` and ``modiff reconstruct``: the runtime without the service (torch-free).
+
+Clip files are prepared data files (docs/CONTRACTS.md): ``FILE.npz[:clip]`` picks clip ``clip``
+(default 0) of ``clips`` (N, 80, 3J + 3), poses then controls.
+
+Named controls (``--controls``): comma-separated segments ``NAME[:FRAMES]``; a segment without
+FRAMES lasts until ``--frames``. Speeds come from the bundle's normalization statistics, so they
+are typical of its training data: the forward speed is the root-mean-square of dz,
+sqrt(mean_dz^2 + std_dz^2) per frame (time-reversal augmentation makes mean dz alone close to 0),
+the lateral speed half of it; a turn is a fixed yaw rate (``--yaw-rate``, default 90 degrees per
+second at the bundle's fps) with the data's sign, dr > 0 turns left (towards +x).
+
+    walk           [0, v, 0]              run          [0, 2 v, 0]
+    turn-left      [0, v, +w]             turn-right   [0, v, -w]
+    spin-left      [0, 0, +w]             spin-right   [0, 0, -w]
+    strafe-left    [+v/2, 0, 0]           strafe-right [-v/2, 0, 0]
+    backward       [0, -v, 0]             stop         [0, 0, 0]
+
+Missing parts (``--missing``, comma-separated, repeatable): ``right-arm``, ``left-arm``,
+``right-leg``, ``left-leg`` (the shoulder or hip joint and every joint below it),
+``joints:NAME+NAME`` (names or indices), each optionally limited to frames ``@A-B``;
+``frames:A-B`` drops whole frames. Frame ranges are 0-based and inclusive.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+
+COMMAND_TAKES_NAME = True
+log = logging.getLogger(__name__)
+
+NAMED_CONTROLS = {  # (lateral in v, forward in v, yaw in w)
+    "walk": (0.0, 1.0, 0.0), "run": (0.0, 2.0, 0.0), "turn-left": (0.0, 1.0, 1.0),
+    "turn-right": (0.0, 1.0, -1.0), "spin-left": (0.0, 0.0, 1.0), "spin-right": (0.0, 0.0, -1.0),
+    "strafe-left": (0.5, 0.0, 0.0), "strafe-right": (-0.5, 0.0, 0.0), "backward": (0.0, -1.0, 0.0),
+    "stop": (0.0, 0.0, 0.0),
+}
+DEFAULT_YAW_DEG_PER_S = 90.0
+
+
+def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
+    """Options of ``modiff generate`` or ``modiff reconstruct`` (``name``)."""
+    parser.add_argument("--bundle", type=Path, default=None,
+                        help="bundle directory (default: the bundle shipped with modiff)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--sampler", choices=("ddpm", "ddim"), default=None, help="sampler (default: the bundle's)")
+    parser.add_argument("--steps", type=int, default=None,
+                        help="network calls per frame: 1..S (default: the bundle's; with --sampler alone, S for ddpm)")
+    parser.add_argument("--frames-per-step", type=int, default=None, help="frames kept per denoising loop (1..T_p)")
+    parser.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (default 1)")
+    parser.add_argument("--out", type=Path, required=True, help="output .npz")
+    if name == "generate":
+        parser.add_argument("--history", required=True, help="FILE.npz[:clip]: the history is the clip's first T_h frames")
+        parser.add_argument("--history-start", type=int, default=0, help="first history frame inside the clip")
+        parser.add_argument("--controls", required=True,
+                            help="FILE.npz[:clip] (its frames after the history) or named segments, e.g. walk:40,turn-left")
+        parser.add_argument("--frames", type=int, default=None,
+                            help="frames to generate (default: all the file's controls, or 100 for named controls)")
+        parser.add_argument("--speed", type=float, default=None, help="forward speed per frame for named controls")
+        parser.add_argument("--yaw-rate", type=float, default=None, help="turn rate in radians per frame for named controls")
+    elif name == "reconstruct":
+        parser.add_argument("--input", required=True, help="FILE.npz[:clip]: the motion to damage and reconstruct")
+        parser.add_argument("--missing", action="append", required=True,
+                            help="right-arm, left-leg, joints:NAME+NAME, each with optional @A-B; frames:A-B")
+        parser.add_argument("--method", choices=("paper", "inpaint", "naive"), default="paper",
+                            help="paper (Sec. III-E, default), inpaint (masked diffusion) or naive (interpolation)")
+    else:
+        raise ValueError(f"model.runtime.cli: unknown command {name!r}")
+
+
+# ----- inputs ---------------------------------------------------------------------------------
+def parse_clip_arg(text: str) -> tuple[Path, int]:
+    """``FILE.npz[:clip]`` -> (path, clip index)."""
+    path, sep, idx = text.rpartition(":")
+    if sep and path.endswith(".npz") and idx.isdigit():
+        return Path(path), int(idx)
+    return Path(text), 0
+
+
+def load_clip(text: str, pose_dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """Poses (80, P) and controls (80, 3) of one clip of a prepared file."""
+    path, idx = parse_clip_arg(text)
+    if not path.is_file():
+        raise SystemExit(f"{path.name}: file not found")
+    with np.load(path, allow_pickle=False) as z:
+        if "clips" not in z.files:
+            raise SystemExit(f"{path.name}: not a prepared clip file (no 'clips' array)")
+        clips = z["clips"]
+        name = json.loads(str(z["skeleton"]))["name"] if "skeleton" in z.files else "?"
+    if not 0 <= idx < clips.shape[0]:
+        raise SystemExit(f"{path.name}: clip {idx} out of range (file has {clips.shape[0]})")
+    if clips.shape[-1] != pose_dim + 3:
+        raise SystemExit(f"{path.name}: clips have {clips.shape[-1] - 3} pose values (skeleton {name}), "
+                         f"the bundle expects {pose_dim}")
+    clip = clips[idx].astype(np.float32)
+    return clip[:, :pose_dim], clip[:, pose_dim:]
+
+
+def typical_speeds(manifest) -> tuple[float, float]:
+    """(forward speed per frame, yaw rate per frame) for named controls, from the bundle."""
+    n = manifest.normalization
+    v = float(math.hypot(n.control_mean[1], n.control_std[1]))
+    w = math.radians(DEFAULT_YAW_DEG_PER_S) / float(manifest.fps)
+    return v, w
+
+
+def named_controls(spec: str, frames: int, speed: float, yaw_rate: float) -> np.ndarray:
+    """Controls (frames, 3) from ``NAME[:FRAMES],...`` (see the module docstring)."""
+    rows: list[np.ndarray] = []
+    for seg in [s.strip() for s in spec.split(",") if s.strip()]:
+        name, _, count = seg.partition(":")
+        if name not in NAMED_CONTROLS:
+            raise SystemExit(f"--controls: unknown control {name!r} (expected one of {', '.join(NAMED_CONTROLS)})")
+        n = int(count) if count else max(frames - sum(len(r) for r in rows), 0)
+        a, b, c = NAMED_CONTROLS[name]
+        rows.append(np.tile(np.array([a * speed, b * speed, c * yaw_rate], np.float32), (n, 1)))
+    out = np.concatenate(rows) if rows else np.empty((0, 3), np.float32)
+    if out.shape[0] == 0:
+        raise SystemExit("--controls: no frames")
+    if out.shape[0] < frames:
+        out = np.concatenate([out, np.repeat(out[-1:], frames - out.shape[0], axis=0)])
+    return out[:frames]
+
+
+def _frame_range(text: str, F: int) -> np.ndarray:
+    a, _, b = text.partition("-")
+    lo, hi = int(a), int(b) if b else int(a)
+    if not (0 <= lo <= hi < F):
+        raise SystemExit(f"--missing: frame range {text} outside 0-{F - 1}")
+    return np.arange(lo, hi + 1)
+
+
+def limb_joints(skeleton, root: int) -> list[int]:
+    """``root`` and every joint below it."""
+    joints = [root]
+    for j, parent in enumerate(skeleton.parents):
+        if parent in joints and j not in joints:
+            joints.append(j)
+    return joints
+
+
+def missing_mask(specs: list[str], skeleton, F: int) -> np.ndarray:
+    """(F, J) bool mask of the joints to remove, from ``--missing`` specs."""
+    J = skeleton.num_joints
+    mask = np.zeros((F, J), bool)
+    limbs = {"right-arm": skeleton.shoulders[1], "left-arm": skeleton.shoulders[0],
+             "right-leg": skeleton.hips[1], "left-leg": skeleton.hips[0]}
+    for spec in [s.strip() for arg in specs for s in arg.split(",") if s.strip()]:
+        if spec.startswith("frames:"):
+            mask[_frame_range(spec[len("frames:"):], F)] = True
+            continue
+        what, _, rng = spec.partition("@")
+        frames = _frame_range(rng, F) if rng else np.arange(F)
+        if what in limbs:
+            joints = limb_joints(skeleton, limbs[what])
+        elif what.startswith("joints:"):
+            joints = []
+            for tok in what[len("joints:"):].split("+"):
+                if tok.isdigit() and int(tok) < J:
+                    joints.append(int(tok))
+                elif tok in skeleton.joints:
+                    joints.append(skeleton.joints.index(tok))
+                else:
+                    raise SystemExit(f"--missing: unknown joint {tok!r} (skeleton {skeleton.name})")
+        else:
+            raise SystemExit(f"--missing: cannot read {spec!r} (expected right-arm, left-arm, right-leg, "
+                             "left-leg, joints:NAME+NAME, optionally @A-B, or frames:A-B)")
+        mask[np.ix_(frames, joints)] = True
+    return mask
+
+
+def _bundle_path(arg: Path | None) -> Path:
+    if arg is not None:
+        return arg
+    import modiff
+
+    return Path(modiff.__file__).parent / "bundles" / "default"
+
+
+def _sampler(args, manifest):
+    from model.runtime.samplers import SamplerSpec
+
+    if args.sampler is None and args.steps is None:
+        return manifest.default_sampler
+    name = args.sampler or manifest.default_sampler.name
+    if args.steps is not None:
+        steps = args.steps
+    elif name == manifest.default_sampler.name:
+        steps = manifest.default_sampler.steps
+    else:
+        steps = manifest.schedule.steps
+    spec = SamplerSpec(name=name, steps=int(steps))
+    try:
+        spec.validate(manifest.schedule)
+    except ValueError as e:
+        raise SystemExit(f"--steps: {e}") from None
+    return spec
+
+
+def _write(path: Path, **arrays) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, **arrays)
+    log.info("wrote %s", path)
+
+
+# ----- commands -------------------------------------------------------------------------------
+def _generate(args, bundle) -> int:
+    from model.runtime.synthesis import generate
+    from model.runtime.trajectory import to_world
+
+    m = bundle.manifest
+    T_h = m.history_frames
+    poses, ctl = load_clip(args.history, m.pose_dim)
+    s0 = args.history_start
+    if not 0 <= s0 <= poses.shape[0] - T_h:
+        raise SystemExit(f"--history-start: expected 0..{poses.shape[0] - T_h}, got {s0}")
+    hist_p, hist_c = poses[s0:s0 + T_h], ctl[s0:s0 + T_h]
+    named = parse_clip_arg(args.controls)[0].suffix != ".npz"
+    if named:
+        v, w = typical_speeds(m)
+        frames = args.frames or 100
+        controls = named_controls(args.controls, frames, args.speed if args.speed is not None else v,
+                                  args.yaw_rate if args.yaw_rate is not None else w)
+    else:
+        _, fctl = load_clip(args.controls, m.pose_dim)
+        same = parse_clip_arg(args.controls) == parse_clip_arg(args.history)
+        controls = fctl[s0 + T_h:] if same else fctl
+        frames = args.frames or controls.shape[0]
+        if controls.shape[0] == 0:
+            raise SystemExit("--controls: the clip has no frames after the history")
+    if frames < 1:
+        raise SystemExit("--frames: expected >= 1")
+    sampler = _sampler(args, m)
+    res = generate(bundle, hist_p, hist_c, controls[:frames], seed=args.seed, sampler=sampler,
+                   frames_per_step=args.frames_per_step, frames=frames)
+    controls = controls[:frames]
+    if controls.shape[0] < frames:
+        controls = np.concatenate([controls, np.repeat(controls[-1:], frames - controls.shape[0], axis=0)])
+    log.info("generated %d frames (%s, %d steps, %d frames per step, seed %d)", frames, res.sampler.name,
+             res.sampler.steps, res.frames_per_step, args.seed)
+    _write(args.out, frames=res.frames, trajectory=res.trajectory, world=to_world(res.frames, res.trajectory),
+           controls=controls.astype(np.float32), history_poses=hist_p, history_controls=hist_c,
+           seed=np.int64(args.seed), sampler=json.dumps(res.sampler.to_dict()),
+           frames_per_step=np.int64(res.frames_per_step), skeleton=json.dumps(m.skeleton.to_dict()),
+           fps=np.float64(m.fps), model=json.dumps(m.model))
+    return 0
+
+
+def _reconstruct(args, bundle) -> int:
+    from model.runtime.reconstruction import reconstruct
+
+    m = bundle.manifest
+    truth, ctl = load_clip(args.input, m.pose_dim)
+    F, J = truth.shape[0], m.skeleton.num_joints
+    removed = missing_mask(args.missing, m.skeleton, F)  # (F, J)
+    damaged = truth.copy()
+    damaged.reshape(F, J, 3)[removed] = np.nan
+    sampler = _sampler(args, m)
+    res = reconstruct(bundle, damaged, ctl, method=args.method, seed=args.seed, sampler=sampler,
+                      frames_per_step=args.frames_per_step)
+    err = np.linalg.norm((res.poses - truth).reshape(F, J, 3), axis=-1)[res.filled]  # (n_filled,)
+    log.info("reconstructed %d missing joints (%s): mean position error %.2f cm", int(res.filled.sum()),
+             args.method, float(err.mean() * m.skeleton.unit_cm) if err.size else 0.0)
+    _write(args.out, poses=res.poses, filled=res.filled, input=damaged, truth=truth, controls=ctl,
+           method=args.method, seed=np.int64(args.seed), sampler=json.dumps(sampler.to_dict()),
+           skeleton=json.dumps(m.skeleton.to_dict()), fps=np.float64(m.fps), model=json.dumps(m.model))
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``args.command`` ("generate" or "reconstruct"); returns the exit status."""
+    from model.runtime.bundle import BundleError, load_bundle
+
+    try:
+        bundle = load_bundle(_bundle_path(args.bundle), intra_threads=args.threads)
+    except BundleError as e:
+        log.error("%s", e)
+        return 1
+    try:
+        if args.command == "generate":
+            return _generate(args, bundle)
+        return _reconstruct(args, bundle)
+    except ValueError as e:
+        log.error("%s", e)
+        return 2
