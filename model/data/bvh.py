@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from model.data.motion import Take
-from model.data.rotations import forward_kinematics, qaxis, qmul, resample
+from model.data.rotations import forward_kinematics, qaxis, qmul, resample, snap_frame_time
 from model.skeleton import CMU21, Skeleton
 
 UNITS = {"cmu": 0.056444, "cm": 0.01, "m": 1.0, "mm": 0.001, "inch": 0.0254}
@@ -250,7 +250,7 @@ def read_bvh(path: str | Path, skeleton: Skeleton = CMU21, fps: float = 20.0, un
     else:
         unit, scale = f"{units} m/unit", float(units)
     root, quats = local_rotations(bvh)
-    times = np.arange(len(root)) * bvh.frame_time  # (F,)
+    times = np.arange(len(root)) * float(snap_frame_time(bvh.frame_time))  # (F,)
     root, quats = resample(times, root, quats, fps)  # (T, 3), (T, J, 4)
     world = forward_kinematics(bvh.parents, bvh.offsets * scale, quats, root * scale)  # (T, Jbvh, 3)
     notes = [f"units {unit} (x{scale:g} m)", f"{len(times)} frames at {1.0 / bvh.frame_time:.1f} fps"]

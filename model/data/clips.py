@@ -134,3 +134,14 @@ def split(
     val = take(fractions[1], reserve=1)
     parts = (remaining, val, test)
     return tuple(np.flatnonzero(np.isin(segment, ids[p])) for p in parts)  # type: ignore[return-value]
+
+
+def split_segments(segment: np.ndarray, fraction: float = 0.15, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Two-way split by segment: (train, held-back) clip indices with `fraction` of the clips held back.
+
+    The held-back part is exactly the validation part of `split(segment, (1 - f, f, 0), seed)`
+    (and the test part of `split(segment, (1 - f, 0, f), seed)`), so training and evaluation that
+    use the same fraction and seed hold back the same segments.
+    """
+    train, held, _ = split(segment, (1.0 - fraction, fraction, 0.0), seed)
+    return train, held

@@ -25,7 +25,18 @@ from pathlib import Path
 import numpy as np
 
 from model.data.motion import Take
-from model.data.rotations import forward_kinematics, qaxis, qconj, qmul, qnormalize, qrot, qslerp, resample, yaw_quat
+from model.data.rotations import (
+    forward_kinematics,
+    qaxis,
+    qconj,
+    qmul,
+    qnormalize,
+    qrot,
+    qslerp,
+    resample,
+    snap_frame_time,
+    yaw_quat,
+)
 from model.skeleton import HUMANOID3D
 
 DEFAULT_LOOP_SECONDS = 12.0
@@ -117,7 +128,7 @@ def frames_to_rotations(frames: np.ndarray, character: Character) -> tuple[np.nd
 
     Revolute joints become rotations about their local z axis, fixed joints the identity.
     """
-    times = np.concatenate([[0.0], np.cumsum(frames[:-1, 0])])  # (F,) duration of frame i ends it
+    times = np.concatenate([[0.0], np.cumsum(snap_frame_time(frames[:-1, 0]))])  # (F,) frame i lasts frames[i, 0]
     root = frames[:, 1:4].copy()
     quats = np.zeros((len(frames), len(character.names), 4))
     quats[..., 0] = 1.0
@@ -149,7 +160,7 @@ def tile_cycle(times: np.ndarray, root: np.ndarray, quats: np.ndarray, seconds: 
     """
     n = len(times)
     period = float(times[-1] - times[0])
-    cycles = max(1, math.ceil(seconds / period))
+    cycles = max(1, math.ceil(seconds / period - 1e-6))  # 96 x (1/24) s is 4 s, not a bit less
     alpha = np.linspace(0.0, 1.0, n)  # (F,) share of the seam residual removed at each frame
 
     # split the root rotation into yaw (carried by the cycle transform) and the rest (tilt)

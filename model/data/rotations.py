@@ -72,6 +72,17 @@ def yaw_quat(angle: np.ndarray) -> np.ndarray:
     return qaxis("y", angle)
 
 
+def snap_frame_time(dt: np.ndarray) -> np.ndarray:
+    """Frame durations written rounded (0.0083333, 0.033332) snapped to 1/integer fps within 1e-4.
+
+    Without this, a 120 fps file written as 0.0083333 s drifts against the 20 fps grid and the
+    output frames fall a few microseconds off the source frames.
+    """
+    dt = np.asarray(dt, dtype=np.float64)
+    fps = np.round(1.0 / dt)
+    return np.where((fps > 0) & (np.abs(1.0 / (dt * np.maximum(fps, 1.0)) - 1.0) < 1e-4), 1.0 / np.maximum(fps, 1.0), dt)
+
+
 def resample_times(duration: float, fps: float) -> np.ndarray:
     """Output sample times 0, 1/fps, ... up to `duration` (inclusive within 1e-6 s)."""
     n = int(np.floor(duration * fps + 1e-6)) + 1
