@@ -32,10 +32,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
     parser.add_argument("--max-clips", type=int, default=None, help="evaluate at most N held-back clips")
     parser.add_argument("--horizon", type=int, default=None, help="frames to generate (default: the rest of each clip)")
-    parser.add_argument("--split-fraction", type=float, default=None,
-                        help="fraction of segments held back (default: the training default)")
-    parser.add_argument("--split-seed", type=int, default=None, help="seed of the split (default: the training default)")
-    parser.add_argument("--all-clips", action="store_true", help="evaluate every clip of the file, not only the held-back split")
+    parser.add_argument("--split-val", type=float, default=None,
+                        help="validation fraction of the training's segment split (default: the training default, 0.1)")
+    parser.add_argument("--split-test", type=float, default=None,
+                        help="test fraction of the training's segment split (default: the training default, 0.1)")
+    parser.add_argument("--split-seed", type=int, default=None, help="seed of the split (default: the training default, 0)")
+    parser.add_argument("--all-clips", action="store_true", help="evaluate every clip of the file, not only the test split")
     parser.add_argument("--no-incomplete", action="store_true", help="skip Table II (incomplete input)")
     parser.add_argument("--incomplete-context", choices=("zero", "reconstructed"), default="zero",
                         help="Table II generation context: missing joints set to 0 (paper) or reconstructed first")
@@ -70,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     test = P.load_test_set(
         args.data, max_clips=args.max_clips,
-        fraction=P.DEFAULT_VAL_FRACTION if args.split_fraction is None else args.split_fraction,
+        val_fraction=P.DEFAULT_VAL_FRACTION if args.split_val is None else args.split_val,
+        test_fraction=P.DEFAULT_TEST_FRACTION if args.split_test is None else args.split_test,
         seed=P.DEFAULT_SPLIT_SEED if args.split_seed is None else args.split_seed,
         all_clips=args.all_clips,
     )

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from model.runtime.trajectory import integrate, to_world
 from model.skeleton import Skeleton
 
 # Default tolerance sweep (cm/s): integers, like the paper's v_tol values (Table I: 5 and 6).
@@ -27,51 +28,35 @@ DEFAULT_SKATE_HEIGHT_CM = 5.0
 # World placement
 
 
-def integrate_controls(controls: np.ndarray) -> np.ndarray:
+def clip_trajectory(controls: np.ndarray) -> np.ndarray:
     """Root ground trajectory of a clip from its per-frame controls (docs/CONTRACTS.md).
 
-    Frame 0 starts at (X, Z, h) = (0, 0, 0); frame t+1 = frame t advanced by control t:
-    ``(X, Z) += R(h)·(dx, dz); h += dr`` with ``R(h)·(a, b) = (a cos h + b sin h, -a sin h + b cos h)``.
+    Frame 0 is at (X, Z, h) = (0, 0, 0); control t moves the root from frame t to t + 1 with
+    ``model.runtime.trajectory.integrate`` (``(X, Z) += R(h)·(dx, dz); h += dr``).
 
     Args:
-        controls: ``(..., T, 3)`` ``[dx, dz, dr]``; the last frame's control is not used.
+        controls: ``(T, 3)`` ``[dx, dz, dr]``; the last frame's control is not used.
     Returns:
-        ``(..., T, 3)`` float64 ``[X, Z, h]`` per frame.
+        ``(T, 3)`` float64 ``[X, Z, h]`` per frame.
     """
-    c = np.asarray(controls, dtype=np.float64)
-    dx, dz, dr = c[..., :-1, 0], c[..., :-1, 1], c[..., :-1, 2]
-    zeros = np.zeros(c.shape[:-2] + (1,))
-    h = np.concatenate([zeros, np.cumsum(dr, axis=-1)], axis=-1)  # (..., T): heading of frame t
-    cos, sin = np.cos(h[..., :-1]), np.sin(h[..., :-1])
-    step_x = dx * cos + dz * sin
-    step_z = -dx * sin + dz * cos
-    x = np.concatenate([zeros, np.cumsum(step_x, axis=-1)], axis=-1)
-    z = np.concatenate([zeros, np.cumsum(step_z, axis=-1)], axis=-1)
-    return np.stack([x, z, h], axis=-1)
-
-
-def to_world(poses: np.ndarray, trajectory: np.ndarray) -> np.ndarray:
-    """Place local poses in the world: rotate each frame by its heading about +y, add (X, 0, Z).
-
-    Args:
-        poses: ``(..., T, 3J)`` local poses (root-relative horizontally, facing +z).
-        trajectory: ``(..., T, 3)`` ``[X, Z, h]`` per frame (``integrate_controls``).
-    Returns:
-        ``(..., T, J, 3)`` float64 world positions, same units as the poses.
-    """
-    p = np.asarray(poses, dtype=np.float64)
-    p = p.reshape(p.shape[:-1] + (-1, 3))  # (..., T, J, 3)
-    tr = np.asarray(trajectory, dtype=np.float64)
-    cos, sin = np.cos(tr[..., 2])[..., None], np.sin(tr[..., 2])[..., None]  # (..., T, 1)
-    a, y, b = p[..., 0], p[..., 1], p[..., 2]
-    x_w = a * cos + b * sin + tr[..., 0:1]
-    z_w = -a * sin + b * cos + tr[..., 1:2]
-    return np.stack([x_w, y, z_w], axis=-1)
+    c = np.asarray(controls, dtype=np.float64).reshape(-1, 3)
+    return np.concatenate([np.zeros((1, 3)), integrate(c[:-1])]) if len(c) > 1 else np.zeros((len(c), 3))
 
 
 def world_positions(poses: np.ndarray, controls: np.ndarray) -> np.ndarray:
-    """World positions ``(..., T, J, 3)`` of local poses moved along their controls' trajectory."""
-    return to_world(poses, integrate_controls(controls))
+    """World positions of local poses moved along their controls' trajectory.
+
+    Args:
+        poses: ``(..., T, 3J)`` local poses. controls: ``(..., T, 3)``, the same leading axes.
+    Returns:
+        ``(..., T, J, 3)`` float64, same units as the poses (``model.runtime.trajectory.to_world``).
+    """
+    p = np.asarray(poses, dtype=np.float64)
+    c = np.asarray(controls, dtype=np.float64)
+    lead, (T, P) = p.shape[:-2], p.shape[-2:]
+    flat_p, flat_c = p.reshape(-1, T, P), c.reshape(-1, T, 3)
+    out = np.stack([to_world(q, clip_trajectory(u)) for q, u in zip(flat_p, flat_c)]).astype(np.float64)
+    return out.reshape(lead + (T, P // 3, 3))
 
 
 def positions(poses: np.ndarray) -> np.ndarray:

@@ -1,6 +1,6 @@
 """The evaluation protocol of the paper's Tables I and II, batched over clips and seeds.
 
-Test clips are the held-back segments of a prepared clip file. Each clip is conditioned on its
+Test clips are the test segments of a prepared clip file (the training's split, never trained on). Each clip is conditioned on its
 first T_h recorded frames and on its recorded controls, and the model generates the rest; the
 recorded clips, measured by the same code, give the reference row.
 
@@ -32,8 +32,10 @@ log = logging.getLogger(__name__)
 
 METRICS = ("f_est", "v_tol95", "mu", "sigma", "f_max", "rmse", "skate", "diversity", "rmse_ge", "rmse_re", "pos_rmse_re")
 SEED_STRIDE = 1_000_003  # row seed = (seed0 + k) * SEED_STRIDE + clip index in the file
-DEFAULT_VAL_FRACTION = 0.15  # model.nn.config.TrainConfig.val_fraction
-DEFAULT_SPLIT_SEED = 0  # model.nn.config.TrainConfig.seed
+# The training's split (model.nn.config.TrainConfig: val_fraction, test_fraction, split_seed).
+DEFAULT_VAL_FRACTION = 0.1
+DEFAULT_TEST_FRACTION = 0.1
+DEFAULT_SPLIT_SEED = 0
 
 
 @dataclass
@@ -56,40 +58,40 @@ class TestSet:
         return self.clips[..., self.skeleton.pose_dim:]
 
 
-def held_back_segments(segment: np.ndarray, fraction: float = DEFAULT_VAL_FRACTION, seed: int = DEFAULT_SPLIT_SEED) -> np.ndarray:
-    """Boolean mask of the clips in the held-back split.
+def test_indices(
+    segment: np.ndarray,
+    val_fraction: float = DEFAULT_VAL_FRACTION,
+    test_fraction: float = DEFAULT_TEST_FRACTION,
+    seed: int = DEFAULT_SPLIT_SEED,
+) -> np.ndarray:
+    """Indices of the test clips: the test part of the training's segment split.
 
-    Uses the data package's split when it provides one (so evaluation and training hold back the
-    same segments); otherwise splits by segment: a seeded permutation of the distinct segments,
-    the first ``max(1, round(fraction * n))`` held back.
+    ``model.data.clips.split(segment, (1 - val - test, val, test), seed)`` is the split training
+    makes (``model.nn.train``); with the training's fractions and seed, evaluation holds back the
+    same whole segments, never trained on.
     """
-    segment = np.asarray(segment)
-    try:
-        from model.data.clips import split_segments  # the training split, when it exists
-    except ImportError:
-        split_segments = None
-    if split_segments is not None:
-        _, val = split_segments(segment, fraction, seed)
-        return np.isin(np.arange(len(segment)), np.asarray(val)) if np.asarray(val).dtype != bool else np.asarray(val)
-    unique = np.unique(segment)
-    order = np.random.default_rng(seed).permutation(len(unique))
-    n_val = max(1, int(round(fraction * len(unique)))) if len(unique) > 1 else 0
-    return np.isin(segment, unique[order[:n_val]])
+    from model.data.clips import split
+
+    if not 0.0 < test_fraction < 1.0 or not 0.0 <= val_fraction < 1.0 - test_fraction:
+        raise ValueError(f"split fractions: expected 0 < test < 1 and 0 <= val < 1 - test, got {val_fraction}, {test_fraction}")
+    _, _, test = split(np.asarray(segment), (1.0 - val_fraction - test_fraction, val_fraction, test_fraction), seed)
+    return np.asarray(test, dtype=np.int64)
 
 
 def load_test_set(
     path: str | Path,
     max_clips: int | None = None,
-    fraction: float = DEFAULT_VAL_FRACTION,
+    val_fraction: float = DEFAULT_VAL_FRACTION,
+    test_fraction: float = DEFAULT_TEST_FRACTION,
     seed: int = DEFAULT_SPLIT_SEED,
     all_clips: bool = False,
 ) -> TestSet:
-    """Read a prepared clip file and keep its held-back clips (or every clip with ``all_clips``).
+    """Read a prepared clip file and keep its test clips (or every clip with ``all_clips``).
 
     Args:
         path: the ``.npz`` written by ``modiff prepare``.
         max_clips: keep at most this many test clips, spread evenly over the split.
-        fraction, seed: the split (the training defaults).
+        val_fraction, test_fraction, seed: the training's split (``test_indices``).
     """
     path = Path(path)
     with np.load(path, allow_pickle=False) as z:
@@ -100,10 +102,9 @@ def load_test_set(
         names = [str(s) for s in z["source"]] if "source" in z else [""] * len(clips)
     if clips.ndim != 3 or clips.shape[2] != skeleton.pose_dim + 3:
         raise ValueError(f"{path.name}: clips: expected (N, T, {skeleton.pose_dim + 3}), got {clips.shape}")
-    keep = np.ones(len(clips), bool) if all_clips else held_back_segments(segment, fraction, seed)
-    idx = np.nonzero(keep)[0]
+    idx = np.arange(len(clips)) if all_clips else test_indices(segment, val_fraction, test_fraction, seed)
     if len(idx) == 0:
-        raise ValueError(f"{path.name}: the held-back split is empty ({len(np.unique(segment))} segments)")
+        raise ValueError(f"{path.name}: the test split is empty ({len(np.unique(segment))} segments)")
     if max_clips is not None and max_clips < len(idx):
         idx = idx[np.unique(np.linspace(0, len(idx) - 1, max_clips).round().astype(int))]
     return TestSet(clips[idx], skeleton, fps, idx, [names[i] for i in idx], path.name)
@@ -121,7 +122,9 @@ class Protocol:
     min_frames: int = 1  # shortest footstep, in speed samples
     skate_height_cm: float = M.DEFAULT_SKATE_HEIGHT_CM
     incomplete: bool = True  # also run Table II
-    incomplete_context: str = "zero"  # Table II generation context: "zero" (paper) or "reconstructed"
+    # Table II generation context: "zero" (the paper: missing values 0 in the network's normalized
+    # space, i.e. the training mean pose) or "reconstructed" (filled by reconstruct first).
+    incomplete_context: str = "zero"
 
     def __post_init__(self) -> None:
         if self.seeds < 1:
@@ -250,6 +253,12 @@ def evaluate(
             raise ValueError(f"{s.label}: skeleton {s.skeleton.name} does not match the data's {sk.name}")
         if abs(s.fps - fps) > 1e-6:
             raise ValueError(f"{s.label}: {s.fps} fps but the data has {fps}")
+        if s.data_file and s.data_file != test.file:
+            log.warning("%s was trained on %s, evaluated on %s: its test split may have been trained on",
+                        s.label, s.data_file, test.file)
+        if s.test_indices is not None and not set(test.indices.tolist()) <= set(s.test_indices):
+            log.warning("%s: %d evaluated clips are not in its run's own test split", s.label,
+                        len(set(test.indices.tolist()) - set(s.test_indices)))
     t_hs = {s.history_frames for s in sources}
     if len(t_hs) != 1:
         raise ValueError(f"models differ in history length T_h {sorted(t_hs)}: the reference rows would differ")
@@ -342,7 +351,7 @@ def _evaluate_source(src, setting, protocol, poses, controls, T_h, F, reference,
     if incomplete:
         if protocol.incomplete_context == "zero":
             zeroed = hist.copy()
-            zeroed[:, :, arm_cols] = 0.0
+            zeroed[:, :, arm_cols] = src.pose_mean[arm_cols]  # normalized 0
             contexts.append(zeroed)
         else:
             contexts.append(filled)

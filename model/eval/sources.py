@@ -102,6 +102,9 @@ class Source:
     horizon_frames: int
     schedule_steps: int
     default_frames_per_step: int
+    pose_mean: np.ndarray  # (P,) raw pose that the network sees as 0 (normalized): a missing value
+    test_indices: list[int] | None = None  # the run's own test clips, when it recorded them
+    data_file: str | None = None  # the prepared file the model was trained on, when known
     info: dict  # model description for the report (name, encoder, dropout, ...)
 
     def generate(self, history: np.ndarray, controls: np.ndarray, seeds: np.ndarray, setting: Setting) -> np.ndarray:
@@ -132,6 +135,8 @@ class BundleSource(Source):
         self.history_frames, self.horizon_frames = m.history_frames, m.horizon_frames
         self.schedule_steps = m.schedule.config.steps
         self.default_frames_per_step = m.frames_per_step
+        self.pose_mean = np.asarray(m.normalization.pose_mean, np.float64)
+        self.data_file = m.training.get("data_file") or None
         self.info = {"model": dict(m.model), "training": _training_summary(m.training)}
         self.label = label or _default_label(self.path, m.model, m.training)
 
@@ -177,35 +182,26 @@ class RunSource(Source):
 
 
 def _call_generate_many(synthesis, bundle, history, controls, seeds, name, steps, k):
-    """Adapter over ``synthesis.generate_many`` (kept in one place while that API settles)."""
+    """``synthesis.generate_many`` over rows: (B, T_h, P), (B, T_h + F, 3) -> (B, F, P)."""
     t_h = history.shape[1]
     out = synthesis.generate_many(
-        bundle,
-        histories=[h for h in history],
-        history_controls=[c[:t_h] for c in controls],
-        controls=[c[t_h:] for c in controls],
-        seeds=[int(s) for s in seeds],
-        sampler={"name": name, "steps": steps},
-        frames_per_step=k,
+        bundle, [h for h in history], [c[:t_h] for c in controls], [c[t_h:] for c in controls],
+        seeds=[int(s) for s in seeds], sampler={"name": name, "steps": steps}, frames_per_step=k,
     )
-    return np.stack([np.asarray(getattr(o, "frames", o), np.float32) for o in out])
+    return np.stack([np.asarray(o.frames, np.float32) for o in out])
 
 
 def _call_reconstruct(reconstruction, bundle, poses, controls, seeds, name, steps, k):
-    """Adapter over ``reconstruction.reconstruct`` (one call per row if it takes one request)."""
-    many = getattr(reconstruction, "reconstruct_many", None)
-    sampler = {"name": name, "steps": steps}
-    if many is not None:
-        out = many(bundle, [p for p in poses], [c for c in controls], seeds=[int(s) for s in seeds],
-                   sampler=sampler, frames_per_step=k)
-    else:
-        out = [reconstruction.reconstruct(bundle, p, c, seed=int(s), sampler=sampler, frames_per_step=k)
-               for p, c, s in zip(poses, controls, seeds)]
-    return np.stack([np.asarray(getattr(o, "poses", o), np.float32) for o in out])
+    """``reconstruction.reconstruct_many`` (the paper's method) over rows: (B, F, P) -> (B, F, P)."""
+    out = reconstruction.reconstruct_many(
+        bundle, [p for p in poses], [c for c in controls], method="paper", seeds=[int(s) for s in seeds],
+        sampler={"name": name, "steps": steps}, frames_per_step=k,
+    )
+    return np.stack([np.asarray(o.poses, np.float32) for o in out])
 
 
 def _training_summary(training: dict) -> dict:
-    keep = ("steps", "seconds", "dropout", "preset", "encoder")
+    keep = ("steps", "seconds", "diffusion_dropout", "weights", "parameters", "validation_loss", "data_file")
     return {k: training[k] for k in keep if k in training}
 
 

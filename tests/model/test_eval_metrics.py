@@ -37,15 +37,17 @@ def flat(pos: np.ndarray) -> np.ndarray:
 # --- world placement ---------------------------------------------------------------------------
 
 
-def test_integrate_controls_follows_the_contract():
+def test_world_placement_follows_the_contract():
     # Turn left by 90 degrees at frame 1, then walk forward: forward is now +X in the world.
     controls = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, np.pi / 2], [0.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
-    tr = M.integrate_controls(controls)
+    tr = M.clip_trajectory(controls)
     np.testing.assert_allclose(tr[:, :2], [[0, 0], [0, 1], [0, 1], [1, 1]], atol=1e-12)
     np.testing.assert_allclose(tr[:, 2], [0, 0, np.pi / 2, np.pi / 2])
-    # Local +x (the character's left) maps to world (cos h, -sin h).
-    world = M.to_world(np.array([[1.0, 0.5, 0.0]] * 4), tr)
-    np.testing.assert_allclose(world[3, 0], [1.0 + 0.0, 0.5, 1.0 - 1.0], atol=1e-12)
+    # Local +x (the character's left) maps to world (cos h, -sin h): at frame 3, (0, -1) + root.
+    world = M.world_positions(np.array([[1.0, 0.5, 0.0]] * 4), controls)
+    np.testing.assert_allclose(world[3, 0], [1.0, 0.5, 0.0], atol=1e-6)
+    batched = M.world_positions(np.zeros((2, 3, 4, 3)), np.zeros((2, 3, 4, 3)))
+    assert batched.shape == (2, 3, 4, 1, 3)
 
 
 def test_world_speed_of_a_static_pose_is_the_root_speed():
@@ -55,12 +57,12 @@ def test_world_speed_of_a_static_pose_is_the_root_speed():
     speeds = M.heel_speeds(M.world_positions(poses, controls), SK, FPS)
     # A heel off the root's axis moves on a circle: speed = |R(h)(dx, dz) + rotation of offset|,
     # constant over time; for a heel at the root's ground point it is exactly 40 cm/s.
-    assert np.ptp(speeds, axis=0).max() < 1e-9
+    assert np.ptp(speeds, axis=0).max() < 1e-3  # cm/s; to_world returns float32
     centred = sequence(t)
     centred[:, SK.heels, 0] = 0.0
     centred[:, SK.heels, 2] = 0.0
     speeds = M.heel_speeds(M.world_positions(flat(centred), controls), SK, FPS)
-    np.testing.assert_allclose(speeds, 40.0, rtol=1e-9)
+    np.testing.assert_allclose(speeds, 40.0, rtol=1e-5)
 
 
 # --- footsteps ---------------------------------------------------------------------------------

@@ -79,6 +79,7 @@ class OracleSource(Source):
         self.skeleton, self.fps = SK, FPS
         self.history_frames, self.horizon_frames = 10, 10
         self.schedule_steps, self.default_frames_per_step = 100, 1
+        self.pose_mean = clips[..., : SK.pose_dim].reshape(-1, SK.pose_dim).mean(axis=0)
         self.info = {}
         self.calls = []
 
@@ -157,17 +158,22 @@ def test_sampler_settings_parse():
 # --- protocol and report files -----------------------------------------------------------------
 
 
-def test_test_set_holds_back_whole_segments(tmp_path):
+def test_test_set_is_the_training_splits_test_part(tmp_path):
+    from model.data.clips import split
+
     path = write_data(tmp_path / "clips.npz")
-    test = P.load_test_set(path, fraction=0.34)
+    test = P.load_test_set(path)
     with np.load(path) as z:
         segment = z["segment"]
+    assert test.indices.tolist() == split(segment, (0.8, 0.1, 0.1), 0)[2].tolist()
     held = set(segment[test.indices])
-    assert len(held) == 2  # round(0.34 * 6)
     assert set(np.nonzero(np.isin(segment, list(held)))[0]) == set(test.indices)  # whole segments
-    assert P.load_test_set(path, fraction=0.34).indices.tolist() == test.indices.tolist()  # seeded
-    assert len(P.load_test_set(path, max_clips=1, fraction=0.34).indices) == 1
+    other = P.load_test_set(path, val_fraction=0.2, test_fraction=0.3, seed=1)
+    assert other.indices.tolist() == split(segment, (0.5, 0.2, 0.3), 1)[2].tolist()
+    assert len(P.load_test_set(path, max_clips=1, test_fraction=0.3).indices) == 1
     assert len(P.load_test_set(path, all_clips=True).indices) == 12
+    with pytest.raises(ValueError):
+        P.load_test_set(path, test_fraction=0.0)
 
 
 def test_row_seeds_are_distinct_and_paired():
@@ -279,3 +285,38 @@ def test_cli_arguments_parse():
     assert args.bundle == ["x=b1", "b2"] and args.run == ["r"] and args.sampler == ["ddpm:100", "ddim:20"]
     assert args.frames_per_step == [2] and args.seeds == 3 and args.max_clips == 10
     assert cli.run(parser.parse_args(["--data", "d.npz", "--out", "o"])) == 2  # no model given
+
+
+def test_modiff_eval_end_to_end_on_an_analytic_bundle(tmp_path, analytic_bundle_dir):
+    from model.eval import cli
+    from tests.fixtures.bundles import make_analytic_bundle
+
+    other = make_analytic_bundle(tmp_path / "noisy-bundle", imperfection=0.2, seed=1)
+    data = write_data(tmp_path / "clips.npz", n_segments=10)
+    parser = argparse.ArgumentParser()
+    cli.add_arguments(parser)
+    out = tmp_path / "report"
+    args = parser.parse_args([
+        "--bundle", f"perfect={analytic_bundle_dir}", "--bundle", str(other), "--data", str(data), "--out", str(out),
+        "--sampler", "ddim:2", "--frames-per-step", "5", "--seeds", "2", "--max-clips", "3", "--split-test", "0.3",
+        "--incomplete-context", "reconstructed", "--no-progress",
+    ])
+    assert cli.run(args) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert [m["label"] for m in report["models"]] == ["perfect", "noisy-bundle"]
+    assert report["data"]["clips"] == 3 and report["data"]["generated_frames"] == T - 10
+    rows = report["settings"][0]["incomplete"]["rows"]
+    assert [r["model"] for r in rows] == ["Recorded data", "perfect", "noisy-bundle"]
+    assert all(r["metrics"]["rmse_re"]["mean"] is not None for r in rows[1:])
+    md = (out / "report.md").read_text()
+    assert "| perfect |" in md and "| noisy-bundle |" in md
+    assert (out / "snapshots_ddim2_k5_incomplete.png").is_file()
+
+
+def test_the_evaluation_never_imports_torch():
+    import subprocess
+    import sys
+
+    code = ("import sys, model.eval.cli, model.eval.protocol, model.eval.report, model.eval.sources, model.eval.metrics; "
+            "sys.exit('torch' in sys.modules or 'matplotlib' in sys.modules)")
+    assert subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[2]).returncode == 0
