@@ -14,21 +14,18 @@ from pathlib import Path
 
 import numpy as np
 
-from model.data.bvh import UNITS, BvhError, read_bvh
+from model.data.bvh import UNITS
 from model.data.clips import CLIP_SECONDS, OVERLAP, slice_clips
 from model.data.dataset import PreparedData, save_prepared
-from model.data.deepmimic import DEFAULT_LOOP_SECONDS, HUMANOID3D_CHARACTER, DeepMimicError, load_character, read_deepmimic
-from model.data.moglow import MoGlowError, read_moglow
-from model.data.motion import Take
+from model.data.deepmimic import DEFAULT_LOOP_SECONDS, HUMANOID3D_CHARACTER, load_character
+from model.data.moglow import read_moglow
+from model.data.readers import KINDS, file_kind, read_take
 from model.data.representation import FACING_SIGMA_S, to_representation
 from model.skeleton import SKELETONS, Skeleton, get_skeleton
 
 log = logging.getLogger(__name__)
 
-FPS = 20.0
-KINDS = {".bvh": "bvh", ".txt": "deepmimic", ".json": "deepmimic", ".npz": "moglow"}
-# which skeleton each kind of file yields
-KIND_SKELETON = {"bvh": "cmu21", "deepmimic": "humanoid3d"}
+FPS = 20.0  # CONTRACTS: prepared clips are 20 fps
 
 
 class PrepareError(ValueError):
@@ -50,8 +47,7 @@ def find_sources(paths: list[str | Path]) -> list[Path]:
                     continue
                 found.append(f)
         elif p.is_file():
-            if p.suffix.lower() not in KINDS:
-                raise PrepareError(f"{p}: unsupported file type {p.suffix!r} (expected {', '.join(sorted(KINDS))})")
+            file_kind(p)  # ReaderError for an unsupported type
             found.append(p)
         else:
             raise PrepareError(f"{p}: no such file or directory")
@@ -74,7 +70,8 @@ def prepare(
     """Convert source files into prepared clips (4 s, 20 fps, 50 % overlap), one segment per take.
 
     Raises:
-        PrepareError (or a reader's error, both ValueError) naming the file that fails.
+        ValueError (PrepareError, ReaderError, BvhError, DeepMimicError, MoGlowError) naming the
+        file that fails.
     """
     length = int(round(CLIP_SECONDS * FPS))
     hop = int(round(length * (1.0 - OVERLAP)))
@@ -82,11 +79,7 @@ def prepare(
     clips, source, segment, start = [], [], [], []
     next_segment = 0
     for path in sources:
-        kind = KINDS[path.suffix.lower()]
-        wanted = KIND_SKELETON.get(kind)
-        if wanted is not None and wanted != skeleton.name:
-            raise PrepareError(f"{path}: a {kind} file gives {wanted} joints, not {skeleton.name} (use --skeleton {wanted})")
-        if kind == "moglow":
+        if file_kind(path) == "moglow":
             c, index, s = read_moglow(path, skeleton, length, hop)
             clips.append(c)
             source += [path.name] * len(c)
@@ -95,11 +88,7 @@ def prepare(
             next_segment += int(index.max()) + 1 if len(index) else 0
             log.info("%s: %d MoGlow clips", path.name, len(c))
             continue
-        take: Take
-        if kind == "bvh":
-            take = read_bvh(path, skeleton, FPS, units)
-        else:
-            take = read_deepmimic(path, FPS, character, loop_seconds)
+        take = read_take(path, skeleton, FPS, units, loop_seconds, character)
         rep = to_representation(take.positions, skeleton, take.fps, facing_sigma_s)
         c, s = slice_clips(rep.poses, rep.controls, length, hop)
         log_fn = log.warning if len(c) == 0 else log.info
@@ -160,10 +149,14 @@ def run(args: argparse.Namespace) -> int:
         if not sources:
             raise PrepareError(f"no supported file in {args.sources}")
         data = prepare(sources, skeleton, args.units, args.loop_seconds, args.facing_sigma, args.character)
-    except (PrepareError, BvhError, DeepMimicError, MoGlowError, ValueError) as e:
+    except ValueError as e:  # every reader error is a ValueError whose message names the file
         log.error("%s", e)
         return 2
-    save_prepared(args.out, data)
+    try:
+        save_prepared(args.out, data)
+    except OSError as e:
+        log.error("%s: cannot write (%s)", args.out, e.strerror or e)
+        return 2
     n_seg = len(np.unique(data.segment))
     log.info(
         "wrote %s: %d clips x %d frames (%d values/frame) from %d segments of %d files",

@@ -1,0 +1,56 @@
+"""One entry point for the motion readers: a source file in, a Take (world positions at 20 fps) out."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from model.data.bvh import read_bvh
+from model.data.deepmimic import DEFAULT_LOOP_SECONDS, HUMANOID3D_CHARACTER, Character, read_deepmimic
+from model.data.motion import Take
+from model.skeleton import Skeleton
+
+# file extension -> reader kind; MoGlow .npz files hold finished clips, not takes
+KINDS = {".bvh": "bvh", ".txt": "deepmimic", ".json": "deepmimic", ".npz": "moglow"}
+# the skeleton each kind of take file yields
+KIND_SKELETON = {"bvh": "cmu21", "deepmimic": "humanoid3d"}
+
+
+class ReaderError(ValueError):
+    """A file no reader can turn into a take of the requested skeleton; the message names it."""
+
+
+def file_kind(path: str | Path) -> str:
+    """'bvh', 'deepmimic' or 'moglow' from the extension; ReaderError for anything else."""
+    path = Path(path)
+    try:
+        return KINDS[path.suffix.lower()]
+    except KeyError:
+        raise ReaderError(f"{path}: unsupported file type {path.suffix!r} (expected {', '.join(sorted(KINDS))})") from None
+
+
+def read_take(
+    path: str | Path,
+    skeleton: Skeleton,
+    fps: float = 20.0,
+    units: str | float = "auto",
+    loop_seconds: float = DEFAULT_LOOP_SECONDS,
+    character: Character = HUMANOID3D_CHARACTER,
+) -> Take:
+    """Read a BVH (cmu21) or DeepMimic (humanoid3d) file as a Take of `skeleton` positions at `fps`.
+
+    Args:
+        units: BVH length unit (see model.data.bvh). loop_seconds: tiling of looped DeepMimic cycles.
+        character: DeepMimic character (joint offsets).
+    Raises:
+        ReaderError when the file type does not give `skeleton` (or is a MoGlow clip file), and the
+        readers' BvhError / DeepMimicError (all ValueError, naming the file) when reading fails.
+    """
+    kind = file_kind(path)
+    wanted = KIND_SKELETON.get(kind)
+    if wanted is None:
+        raise ReaderError(f"{path}: a MoGlow .npz holds prepared clips, not a take (use model.data.moglow.read_moglow)")
+    if wanted != skeleton.name:
+        raise ReaderError(f"{path}: a {kind} file gives {wanted} joints, not {skeleton.name} (use --skeleton {wanted})")
+    if kind == "bvh":
+        return read_bvh(path, skeleton, fps, units)
+    return read_deepmimic(path, fps, character, loop_seconds)
