@@ -1,0 +1,185 @@
+"""Bundle loading: manifest round trip, ONNX calls, and every error naming its file."""
+
+import hashlib
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from model.runtime.bundle import BundleError, Manifest, file_sha256, load_bundle, read_manifest, write_manifest
+from model.runtime.samplers import SamplerSpec
+from model.skeleton import CMU21, HUMANOID3D
+from tests.fixtures.bundles import AnalyticModel, make_analytic_bundle
+
+
+@pytest.fixture
+def bundle_copy(analytic_bundle_dir, tmp_path):
+    dst = tmp_path / "bundle"
+    shutil.copytree(analytic_bundle_dir, dst)
+    return dst
+
+
+def _edit_manifest(path, **changes):
+    d = json.loads((path / "manifest.json").read_text())
+    d.update(changes)
+    (path / "manifest.json").write_text(json.dumps(d))
+
+
+def test_manifest_fields_and_round_trip(analytic_bundle_dir):
+    m = read_manifest(analytic_bundle_dir)
+    assert (m.history_frames, m.horizon_frames, m.pose_dim, m.control_dim) == (10, 10, 45, 3)
+    assert m.skeleton == HUMANOID3D
+    assert m.schedule.steps == 100
+    assert m.default_sampler == SamplerSpec("ddim", 20) and m.frames_per_step == 1
+    assert m.context_inputs == ("memory",) and m.decoder_output == "eps"
+    again = Manifest.from_dict(json.loads(json.dumps(m.to_dict())))
+    assert again.to_dict() == m.to_dict()
+    np.testing.assert_array_equal(again.normalization.pose_std, m.normalization.pose_std)
+
+
+def test_manifest_keeps_unknown_fields(bundle_copy):
+    _edit_manifest(bundle_copy, notes={"by": "tests"})
+    assert read_manifest(bundle_copy).to_dict()["notes"] == {"by": "tests"}
+
+
+def test_encode_and_denoise_match_the_analytic_model(analytic_bundle_dir):
+    b = load_bundle(analytic_bundle_dir)
+    am = AnalyticModel.from_dir(analytic_bundle_dir)
+    rng = np.random.default_rng(0)
+    motion = rng.normal(size=(3, 10, 45)).astype(np.float32)
+    control = rng.normal(size=(3, 20, 3)).astype(np.float32)
+    ctx = b.encode(motion, control)
+    assert set(ctx) == {"memory"} and ctx["memory"].shape == (3, 10, 45)
+    x0 = am.target(motion, control)
+    np.testing.assert_allclose(ctx["memory"], x0, atol=1e-5)
+    y = rng.normal(size=(3, 10, 45)).astype(np.float32)
+    step = np.array([100, 37, 2])
+    eps = b.denoise(y, step, ctx)
+    assert eps.dtype == np.float32 and eps.shape == (3, 10, 45)
+    np.testing.assert_allclose(eps, am.eps(y, step, x0), rtol=1e-4, atol=1e-4)
+
+
+def test_bad_call_shapes_raise(analytic_bundle_dir):
+    b = load_bundle(analytic_bundle_dir)
+    with pytest.raises(ValueError, match="motion"):
+        b.encode(np.zeros((1, 9, 45), np.float32), np.zeros((1, 19, 3), np.float32))
+    with pytest.raises(ValueError, match="control"):
+        b.encode(np.zeros((1, 10, 45), np.float32), np.zeros((1, 19, 3), np.float32))
+
+
+def test_sessions_have_spinning_off_and_thread_counts(analytic_bundle_dir):
+    b = load_bundle(analytic_bundle_dir, intra_threads=2, inter_threads=1)
+    for sess in (b._enc, b._dec):
+        so = sess.get_session_options()
+        assert so.intra_op_num_threads == 2
+        assert so.get_session_config_entry("session.intra_op.allow_spinning") == "0"
+
+
+def test_write_manifest_hashes_files(bundle_copy):
+    d = json.loads((bundle_copy / "manifest.json").read_text())
+    d["encoder"]["sha256"] = "stale"
+    m = write_manifest(bundle_copy, d)
+    digest = hashlib.sha256((bundle_copy / "encoder.onnx").read_bytes()).hexdigest()
+    assert m.encoder.sha256 == digest == file_sha256(bundle_copy / "encoder.onnx")
+    load_bundle(bundle_copy)
+
+
+def test_write_manifest_missing_graph(bundle_copy):
+    d = json.loads((bundle_copy / "manifest.json").read_text())
+    (bundle_copy / "decoder.onnx").unlink()
+    with pytest.raises(BundleError, match="decoder.onnx"):
+        write_manifest(bundle_copy, d)
+
+
+def test_missing_onnx_file(bundle_copy):
+    (bundle_copy / "decoder.onnx").unlink()
+    with pytest.raises(BundleError, match=r"decoder\.onnx: not found"):
+        load_bundle(bundle_copy)
+
+
+def test_missing_manifest(bundle_copy):
+    (bundle_copy / "manifest.json").unlink()
+    with pytest.raises(BundleError, match=r"manifest\.json"):
+        load_bundle(bundle_copy)
+
+
+def test_not_a_directory(tmp_path):
+    with pytest.raises(BundleError, match="nowhere"):
+        load_bundle(tmp_path / "nowhere")
+
+
+def test_hash_mismatch(bundle_copy):
+    with open(bundle_copy / "encoder.onnx", "ab") as f:
+        f.write(b"\0")
+    with pytest.raises(BundleError, match=r"encoder\.onnx: sha256"):
+        load_bundle(bundle_copy)
+
+
+def test_corrupt_onnx(bundle_copy):
+    (bundle_copy / "encoder.onnx").write_bytes(b"this is not a protobuf")
+    d = json.loads((bundle_copy / "manifest.json").read_text())
+    d["encoder"]["sha256"] = file_sha256(bundle_copy / "encoder.onnx")  # hash matches, content is bad
+    (bundle_copy / "manifest.json").write_text(json.dumps(d))
+    with pytest.raises(BundleError, match=r"encoder\.onnx: onnxruntime cannot load"):
+        load_bundle(bundle_copy)
+
+
+def test_newer_format_version(tmp_path):
+    path = make_analytic_bundle(tmp_path / "b", format_version=2)
+    with pytest.raises(BundleError, match=r"manifest\.json: format_version 2 is newer"):
+        load_bundle(path)
+
+
+def test_invalid_manifest_field(bundle_copy):
+    _edit_manifest(bundle_copy, pose_dim=63)
+    with pytest.raises(BundleError, match=r"manifest\.json: pose_dim"):
+        load_bundle(bundle_copy)
+
+
+def test_graph_window_does_not_match_manifest(bundle_copy):
+    _edit_manifest(bundle_copy, history_frames=12)
+    with pytest.raises(BundleError, match=r"encoder\.onnx: input 'motion' axis 1 is 10, expected 12"):
+        load_bundle(bundle_copy)
+
+
+def test_graph_horizon_does_not_match_manifest(bundle_copy):
+    _edit_manifest(bundle_copy, horizon_frames=8, default_sampler={"name": "ddim", "steps": 20, "frames_per_step": 1})
+    with pytest.raises(BundleError, match=r"encoder\.onnx: input 'control' axis 1 is 20, expected 18"):
+        load_bundle(bundle_copy)
+
+
+def test_graph_pose_dim_does_not_match_manifest(tmp_path):
+    """A cmu21 manifest over humanoid3d graphs: the decoder's pose axis disagrees."""
+    path = make_analytic_bundle(tmp_path / "b")
+    other = make_analytic_bundle(tmp_path / "c", skeleton=CMU21)
+    shutil.copy(other / "manifest.json", path / "manifest.json")
+    d = json.loads((path / "manifest.json").read_text())
+    d["encoder"]["sha256"] = file_sha256(path / "encoder.onnx")
+    d["decoder"]["sha256"] = file_sha256(path / "decoder.onnx")
+    (path / "manifest.json").write_text(json.dumps(d))
+    with pytest.raises(BundleError, match=r"encoder\.onnx: input 'motion' axis 2 is 45, expected 63"):
+        load_bundle(path)
+
+
+def test_static_batch_axis_rejected(tmp_path):
+    path = make_analytic_bundle(tmp_path / "b", static_batch=1)
+    with pytest.raises(BundleError, match=r"encoder\.onnx: .*static batch axis"):
+        load_bundle(path)
+
+
+def test_unknown_context_name(bundle_copy):
+    d = json.loads((bundle_copy / "manifest.json").read_text())
+    d["encoder"]["outputs"] = ["memory", "cross_k"]
+    d["decoder"]["context_inputs"] = ["memory", "cross_k"]
+    (bundle_copy / "manifest.json").write_text(json.dumps(d))
+    with pytest.raises(BundleError, match=r"encoder\.onnx: output 'cross_k' missing"):
+        load_bundle(bundle_copy)
+
+
+def test_context_not_produced_by_encoder(bundle_copy):
+    d = json.loads((bundle_copy / "manifest.json").read_text())
+    d["decoder"]["context_inputs"] = ["memory", "other"]
+    (bundle_copy / "manifest.json").write_text(json.dumps(d))
+    with pytest.raises(BundleError, match=r"manifest\.json: decoder\.context_inputs"):
+        load_bundle(bundle_copy)

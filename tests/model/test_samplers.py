@@ -1,0 +1,133 @@
+"""DDPM / DDIM updates: plans, the paper's Algorithm 2 by hand, perfect-predictor recovery."""
+
+import math
+
+import numpy as np
+import pytest
+
+from model.runtime.samplers import SamplerSpec, as_sampler, ddim_step, ddpm_step, next_steps, predict_x0
+from model.runtime.schedule import NoiseSchedule, ScheduleConfig
+
+SCHED = NoiseSchedule()
+COSINE = NoiseSchedule(ScheduleConfig(steps=40, kind="cosine"))
+
+
+def perfect_eps(schedule, y, x0, s):
+    ab = schedule.alpha_bar(s).reshape(-1, *([1] * (y.ndim - 1)))
+    return (y - np.sqrt(ab) * x0) / np.sqrt(1 - ab)
+
+
+def test_full_plan_is_every_step():
+    plan = SamplerSpec("ddpm", 100).timesteps(SCHED)
+    np.testing.assert_array_equal(plan, np.arange(100, 0, -1))
+    np.testing.assert_array_equal(next_steps(plan), np.arange(99, -1, -1))
+
+
+@pytest.mark.parametrize("n", [2, 3, 7, 10, 20, 33, 50, 99])
+def test_strided_plans_include_S_and_1(n):
+    plan = SamplerSpec("ddim", n).timesteps(SCHED)
+    assert len(plan) == n
+    assert plan[0] == 100 and plan[-1] == 1
+    assert np.all(np.diff(plan) < 0)
+    assert plan.dtype == np.int64
+
+
+def test_one_step_plan_starts_from_pure_noise():
+    np.testing.assert_array_equal(SamplerSpec("ddim", 1).timesteps(SCHED), [100])
+    np.testing.assert_array_equal(next_steps(np.array([100])), [0])
+
+
+@pytest.mark.parametrize("spec", [SamplerSpec("ddim", 0), SamplerSpec("ddim", 101), SamplerSpec("euler", 10)])
+def test_invalid_specs(spec):
+    with pytest.raises(ValueError):
+        spec.timesteps(SCHED)
+
+
+def test_as_sampler():
+    assert as_sampler({"name": "ddim", "steps": 5}) == SamplerSpec("ddim", 5)
+    assert as_sampler(None) is None
+    with pytest.raises(TypeError):
+        as_sampler("ddim")
+
+
+@pytest.mark.parametrize("schedule", [SCHED, COSINE])
+@pytest.mark.parametrize("n", [1, 2, 5, 17, "full"])
+def test_ddim_with_perfect_predictor_recovers_x0(schedule, n):
+    steps = schedule.steps if n == "full" else n
+    plan = SamplerSpec("ddim", steps).timesteps(schedule)
+    rng = np.random.default_rng(1)
+    x0 = rng.normal(size=(3, 4, 5))
+    y = rng.standard_normal(x0.shape)
+    for s, sp in zip(plan, next_steps(plan)):
+        ss, spp = np.full(3, s), np.full(3, sp)
+        y = ddim_step(schedule, y.astype(np.float64), perfect_eps(schedule, y, x0, ss), ss, spp).astype(np.float64)
+    np.testing.assert_allclose(y, x0, atol=2e-5)
+
+
+def test_ddpm_step_is_algorithm_2():
+    """y_{s-1} = (y_s - beta_s / sqrt(1 - a_bar_s) eps) / sqrt(alpha_s) + sqrt(beta_s) z, z = 0 at s = 1."""
+    betas = np.linspace(1e-4, 0.1, 100)
+    rng = np.random.default_rng(2)
+    for s in (100, 57, 2, 1):
+        a_bar = np.prod(1 - betas[:s])
+        y, eps, z = (rng.standard_normal((1, 6)) for _ in range(3))
+        expected = (y - betas[s - 1] / math.sqrt(1 - a_bar) * eps) / math.sqrt(1 - betas[s - 1])
+        if s > 1:
+            expected = expected + math.sqrt(betas[s - 1]) * z
+        got = ddpm_step(SCHED, y, eps, np.array([s]), np.array([s - 1]), z)
+        np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_ddpm_mean_with_exact_noise_is_the_posterior_mean():
+    """With eps the true noise, the DDPM mean is mu_tilde(y_s, y_0) of the paper (eq. 7)."""
+    rng = np.random.default_rng(3)
+    x0 = rng.normal(size=(1, 8))
+    for s in (80, 10, 2):
+        ab, ab_prev, beta = SCHED.alpha_bar(s), SCHED.alpha_bar(s - 1), SCHED.betas[s - 1]
+        y = SCHED.add_noise(x0, rng.standard_normal(x0.shape), s)
+        mu_tilde = math.sqrt(ab_prev) * beta / (1 - ab) * x0 + math.sqrt(1 - beta) * (1 - ab_prev) / (1 - ab) * y
+        got = ddpm_step(SCHED, y, perfect_eps(SCHED, y, x0, np.array([s])), np.array([s]), np.array([s - 1]), np.zeros_like(y))
+        np.testing.assert_allclose(got, mu_tilde, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("n", [100, 13])
+def test_ddpm_loop_with_perfect_predictor_ends_on_x0(n):
+    plan = SamplerSpec("ddpm", n).timesteps(SCHED)
+    rng = np.random.default_rng(4)
+    x0 = rng.normal(size=(2, 10, 3))
+    y = rng.standard_normal(x0.shape)
+    for s, sp in zip(plan, next_steps(plan)):
+        ss, spp = np.full(2, s), np.full(2, sp)
+        z = rng.standard_normal(x0.shape)
+        y = ddpm_step(SCHED, y, perfect_eps(SCHED, y, x0, ss), ss, spp, z).astype(np.float64)
+    np.testing.assert_allclose(y, x0, atol=1e-4)
+
+
+def test_final_ddpm_step_ignores_z():
+    y, eps = np.ones((1, 3)), np.zeros((1, 3))
+    a = ddpm_step(SCHED, y, eps, np.array([1]), np.array([0]), np.full((1, 3), 5.0))
+    b = ddpm_step(SCHED, y, eps, np.array([1]), np.array([0]), np.zeros((1, 3)))
+    np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("kind", ["ddpm", "ddim"])
+def test_mixed_step_batch_equals_per_row_updates(kind):
+    rng = np.random.default_rng(5)
+    s = np.array([100, 61, 7, 1])
+    s_prev = np.array([99, 40, 3, 0])
+    y, eps, z = (rng.standard_normal((4, 10, 6)).astype(np.float32) for _ in range(3))
+    if kind == "ddpm":
+        batch = ddpm_step(SCHED, y, eps, s, s_prev, z)
+        rows = [ddpm_step(SCHED, y[i:i + 1], eps[i:i + 1], s[i:i + 1], s_prev[i:i + 1], z[i:i + 1]) for i in range(4)]
+    else:
+        batch = ddim_step(SCHED, y, eps, s, s_prev)
+        rows = [ddim_step(SCHED, y[i:i + 1], eps[i:i + 1], s[i:i + 1], s_prev[i:i + 1]) for i in range(4)]
+    np.testing.assert_array_equal(batch, np.concatenate(rows))
+    assert batch.dtype == np.float32
+
+
+def test_predict_x0_inverts_add_noise():
+    rng = np.random.default_rng(6)
+    x0, noise = rng.normal(size=(3, 5)), rng.normal(size=(3, 5))
+    s = np.array([3, 50, 100])
+    np.testing.assert_allclose(predict_x0(SCHED, SCHED.add_noise(x0, noise, s), noise, s), x0, atol=1e-9)
