@@ -43,7 +43,9 @@ class PreparedData:
 
     def subset(self, index: np.ndarray) -> "PreparedData":
         """The clips at `index` (e.g. one part of `model.data.clips.split`)."""
-        return PreparedData(self.clips[index], self.skeleton, self.fps, self.source[index], self.segment[index], self.start[index])
+        return PreparedData(
+            self.clips[index], self.skeleton, self.fps, self.source[index], self.segment[index], self.start[index]
+        )
 
 
 def save_prepared(path: str | Path, data: PreparedData) -> None:

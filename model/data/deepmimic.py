@@ -152,7 +152,9 @@ def root_yaw(q: np.ndarray) -> np.ndarray:
     return np.arctan2(-fwd[..., 2], fwd[..., 0])  # R_y(a) maps +x to (cos a, 0, -sin a)
 
 
-def tile_cycle(times: np.ndarray, root: np.ndarray, quats: np.ndarray, seconds: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+def tile_cycle(
+    times: np.ndarray, root: np.ndarray, quats: np.ndarray, seconds: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Repeat one looped cycle (frame F-1 = frame 0 carried by the cycle's root motion) to >= `seconds`.
 
     Args: times (F,), root (F, 3), quats (F, J, 4) of the cycle (root rotation world-space).
@@ -170,8 +172,8 @@ def tile_cycle(times: np.ndarray, root: np.ndarray, quats: np.ndarray, seconds: 
     local[:, 0] = rest
     # spread the residual q_last^-1 q_first over the cycle so the last frame equals the first
     residual = qmul(qconj(local[-1]), local[0])  # (J, 4)
-    identity = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0]), residual.shape)
-    corr = qslerp(np.broadcast_to(identity, local.shape), np.broadcast_to(residual, local.shape), np.broadcast_to(alpha[:, None], local.shape[:2]))
+    identity = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0]), local.shape)
+    corr = qslerp(identity, np.broadcast_to(residual, local.shape), np.broadcast_to(alpha[:, None], local.shape[:2]))
     local = qmul(local, corr)  # (F, J, 4)
     root = root.copy()
     root[:, 1] += alpha * (root[0, 1] - root[-1, 1])

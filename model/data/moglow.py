@@ -20,7 +20,9 @@ class MoGlowError(ValueError):
     """A MoGlow .npz that cannot be read; the message names the file."""
 
 
-def read_moglow(path: str | Path, skeleton: Skeleton = CMU21, length: int = 80, hop: int = 40) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def read_moglow(
+    path: str | Path, skeleton: Skeleton = CMU21, length: int = 80, hop: int = 40
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Read a MoGlow locomotion .npz.
 
     Args:

@@ -9,7 +9,7 @@ import numpy as np
 STD_FLOOR = 1e-3
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # eq on arrays would be ambiguous
 class Normalizer:
     """Standardize poses (..., P) and controls (..., 3): x_n = (x - mean) / std, std >= 1e-3.
 

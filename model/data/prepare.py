@@ -92,7 +92,10 @@ def prepare(
         rep = to_representation(take.positions, skeleton, take.fps, facing_sigma_s)
         c, s = slice_clips(rep.poses, rep.controls, length, hop)
         log_fn = log.warning if len(c) == 0 else log.info
-        log_fn("%s: %d frames at %g fps (%.1f s) -> %d clips [%s]", path.name, take.num_frames, take.fps, take.seconds, len(c), "; ".join(take.notes))
+        log_fn(
+            "%s: %d frames at %g fps (%.1f s) -> %d clips [%s]",
+            path.name, take.num_frames, take.fps, take.seconds, len(c), "; ".join(take.notes),
+        )
         if len(c) == 0:
             continue  # shorter than one clip: contributes nothing (and takes no segment index)
         clips.append(c)

@@ -127,7 +127,8 @@ def test_bvh_missing_toe_without_end_site_is_an_error(tmp_path):
 
 def test_bvh_malformed_file_error(tmp_path):
     path = tmp_path / "junk.bvh"
-    path.write_text("HIERARCHY\nROOT Hips\n{\n OFFSET 0 0 0\n CHANNELS 3 Xposition Yposition Zposition\n}\nMOTION\nFrames: 2\nFrame Time: 0.1\n1 2 3\n")
+    hierarchy = "HIERARCHY\nROOT Hips\n{\n OFFSET 0 0 0\n CHANNELS 3 Xposition Yposition Zposition\n}\n"
+    path.write_text(hierarchy + "MOTION\nFrames: 2\nFrame Time: 0.1\n1 2 3\n")  # 3 numbers for 2 frames
     with pytest.raises(BvhError, match="junk.bvh"):
         parse_bvh(path)
     with pytest.raises(BvhError, match="nothere.bvh"):
@@ -251,7 +252,8 @@ def prepare_args(*argv: str) -> argparse.Namespace:
 
 def test_prepare_writes_the_contract_file(tmp_path):
     out = tmp_path / "h.npz"
-    assert run(prepare_args(str(TURN_LEFT), str(MOCAP / "deepmimic" / "humanoid3d_walk.txt"), "--skeleton", "humanoid3d", "--out", str(out))) == 0
+    walk = MOCAP / "deepmimic" / "humanoid3d_walk.txt"
+    assert run(prepare_args(str(TURN_LEFT), str(walk), "--skeleton", "humanoid3d", "--out", str(out))) == 0
     with np.load(out, allow_pickle=False) as z:
         assert set(z.files) == {"clips", "skeleton", "fps", "source", "segment", "start"}
         assert z["clips"].dtype == np.float32 and z["clips"].shape[1:] == (80, 48)
