@@ -44,6 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--v-tol-max", type=float, default=40.0, help="largest v_tol of the sweep, cm/s (default 40)")
     parser.add_argument("--v-tol-step", type=float, default=1.0, help="step of the v_tol sweep, cm/s (default 1)")
     parser.add_argument("--min-step-frames", type=int, default=1, help="shortest footstep in speed samples (default 1)")
+    parser.add_argument("--skate-height", type=float, default=None,
+                        help="heel height (cm) below which a moving heel skates (default 2.5)")
     parser.add_argument("--threads", type=int, default=1, help="onnxruntime threads per bundle session (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -65,18 +67,23 @@ def run(args: argparse.Namespace) -> int:
         protocol = P.Protocol(
             seeds=args.seeds, seed0=args.seed, horizon=args.horizon, v_tols=tuple(float(v) for v in v_tols),
             min_frames=args.min_step_frames, incomplete=not args.no_incomplete,
+            skate_height_cm=P.Protocol.skate_height_cm if args.skate_height is None else args.skate_height,
             incomplete_context=args.incomplete_context,
         )
     except ValueError as e:
         log.error("%s", e)
         return 2
-    test = P.load_test_set(
-        args.data, max_clips=args.max_clips,
-        val_fraction=P.DEFAULT_VAL_FRACTION if args.split_val is None else args.split_val,
-        test_fraction=P.DEFAULT_TEST_FRACTION if args.split_test is None else args.split_test,
-        seed=P.DEFAULT_SPLIT_SEED if args.split_seed is None else args.split_seed,
-        all_clips=args.all_clips,
-    )
+    try:
+        test = P.load_test_set(
+            args.data, max_clips=args.max_clips,
+            val_fraction=P.DEFAULT_VAL_FRACTION if args.split_val is None else args.split_val,
+            test_fraction=P.DEFAULT_TEST_FRACTION if args.split_test is None else args.split_test,
+            seed=P.DEFAULT_SPLIT_SEED if args.split_seed is None else args.split_seed,
+            all_clips=args.all_clips,
+        )
+    except (OSError, KeyError, ValueError) as e:
+        log.error("--data %s: %s", args.data, e)
+        return 2
     log.info("%d test clips from %s (%s)", len(test.indices), test.file, ", ".join(sorted(set(test.sources))))
     sources = []
     for text in args.bundle:

@@ -20,8 +20,9 @@ from model.skeleton import Skeleton
 # Default tolerance sweep (cm/s): integers, like the paper's v_tol values (Table I: 5 and 6).
 DEFAULT_V_TOLS = np.arange(1.0, 41.0, 1.0)
 DEFAULT_FRACTION = 0.95
-# A heel is "low" (on or near the floor) for the skating metric while its height is below this.
-DEFAULT_SKATE_HEIGHT_CM = 5.0
+# A heel is "low" (on the floor) for the skating metric while its height is below this. The heel
+# joints are ankles: a planted ankle reads 0-3 cm above the floor in the recorded humanoid3d data.
+DEFAULT_SKATE_HEIGHT_CM = 2.5
 
 
 # ---------------------------------------------------------------------------------------------

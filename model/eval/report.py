@@ -105,7 +105,8 @@ def markdown_report(report: dict, figures: dict[str, list[str]] | None = None) -
     lines = [
         "# MoDiff evaluation",
         "",
-        f"Data: `{d['file']}`, {d['clips']} held-back clips of {d['frames']} frames at {d['fps']:g} fps "
+        f"Data: `{d['file']}`, {d['clips']} test clips (the training's held-back test segments: "
+        f"{', '.join(d['sources'])}) of {d['frames']} frames at {d['fps']:g} fps "
         f"(skeleton {d['skeleton']}); each clip conditioned on its first {d['history_frames']} recorded frames and "
         f"its recorded controls, {d['generated_frames']} frames generated; {seeds} seed(s) per clip.",
         "",
