@@ -19,6 +19,8 @@ class PreparedData:
     skeleton: the clips' skeleton. fps: frame rate (20.0).
     source: (N,) source file name of each clip. segment: (N,) contiguous take index.
     start: (N,) first frame of each clip inside its segment.
+    licence: terms of the source data ("" = not recorded); stored as an optional 0-d str
+    `licence` (an addition to CONTRACTS that training copies into the bundle manifest).
     """
 
     clips: np.ndarray
@@ -27,6 +29,7 @@ class PreparedData:
     source: np.ndarray
     segment: np.ndarray
     start: np.ndarray
+    licence: str = ""
 
     def __post_init__(self) -> None:
         n = len(self.clips)
@@ -44,7 +47,8 @@ class PreparedData:
     def subset(self, index: np.ndarray) -> "PreparedData":
         """The clips at `index` (e.g. one part of `model.data.clips.split`)."""
         return PreparedData(
-            self.clips[index], self.skeleton, self.fps, self.source[index], self.segment[index], self.start[index]
+            self.clips[index], self.skeleton, self.fps, self.source[index], self.segment[index], self.start[index],
+            self.licence,
         )
 
 
@@ -52,16 +56,18 @@ def save_prepared(path: str | Path, data: PreparedData) -> None:
     """Write `data` as the CONTRACTS .npz (loadable with allow_pickle=False)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = dict(
+        clips=np.asarray(data.clips, dtype=np.float32),
+        skeleton=np.array(json.dumps(data.skeleton.to_dict())),
+        fps=np.array(float(data.fps)),
+        source=np.asarray(data.source, dtype=str),
+        segment=np.asarray(data.segment, dtype=np.int64),
+        start=np.asarray(data.start, dtype=np.int64),
+    )
+    if data.licence:
+        arrays["licence"] = np.array(data.licence)
     with open(path, "wb") as f:  # a file object: np.savez would otherwise append ".npz"
-        np.savez_compressed(
-            f,
-            clips=np.asarray(data.clips, dtype=np.float32),
-            skeleton=np.array(json.dumps(data.skeleton.to_dict())),
-            fps=np.array(float(data.fps)),
-            source=np.asarray(data.source, dtype=str),
-            segment=np.asarray(data.segment, dtype=np.int64),
-            start=np.asarray(data.start, dtype=np.int64),
-        )
+        np.savez_compressed(f, **arrays)
 
 
 def load_prepared(path: str | Path) -> PreparedData:
@@ -79,6 +85,7 @@ def load_prepared(path: str | Path) -> PreparedData:
                 source=z["source"].astype(str),
                 segment=z["segment"].astype(np.int64),
                 start=z["start"].astype(np.int64),
+                licence=str(z["licence"]) if "licence" in z.files else "",
             )
     except (OSError, KeyError) as e:
         raise ValueError(f"{path}: cannot read prepared clips ({e})") from None

@@ -142,6 +142,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"Gaussian smoothing of the facing direction, seconds (default {FACING_SIGMA_S:.3f})",
     )
     parser.add_argument("--character", default=None, help="DeepMimic character file (default: built-in humanoid3d)")
+    parser.add_argument("--licence", default="", help="licence / terms of the source data, stored in the file as `licence`")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -152,6 +153,7 @@ def run(args: argparse.Namespace) -> int:
         if not sources:
             raise PrepareError(f"no supported file in {args.sources}")
         data = prepare(sources, skeleton, args.units, args.loop_seconds, args.facing_sigma, args.character)
+        data.licence = args.licence
     except ValueError as e:  # every reader error is a ValueError whose message names the file
         log.error("%s", e)
         return 2

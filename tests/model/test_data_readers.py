@@ -253,9 +253,10 @@ def prepare_args(*argv: str) -> argparse.Namespace:
 def test_prepare_writes_the_contract_file(tmp_path):
     out = tmp_path / "h.npz"
     walk = MOCAP / "deepmimic" / "humanoid3d_walk.txt"
-    assert run(prepare_args(str(TURN_LEFT), str(walk), "--skeleton", "humanoid3d", "--out", str(out))) == 0
+    assert run(prepare_args(str(TURN_LEFT), str(walk), "--skeleton", "humanoid3d", "--out", str(out), "--licence", "MIT")) == 0
     with np.load(out, allow_pickle=False) as z:
-        assert set(z.files) == {"clips", "skeleton", "fps", "source", "segment", "start"}
+        assert set(z.files) == {"clips", "skeleton", "fps", "source", "segment", "start", "licence"}
+        assert str(z["licence"]) == "MIT"
         assert z["clips"].dtype == np.float32 and z["clips"].shape[1:] == (80, 48)
         assert json.loads(str(z["skeleton"]))["name"] == "humanoid3d" and float(z["fps"]) == 20.0
         assert set(z["source"].tolist()) == {"turn_left0.txt", "humanoid3d_walk.txt"}
@@ -272,6 +273,9 @@ def test_prepare_mixes_bvh_and_moglow_and_numbers_segments(tmp_path):
     out = tmp_path / "c.npz"
     assert run(prepare_args(str(BVH_131), str(moglow), "--skeleton", "cmu21", "--out", str(out))) == 0
     data = load_prepared(out)
+    assert data.licence == ""
+    with np.load(out, allow_pickle=False) as z:
+        assert "licence" not in z.files  # only written when given
     assert len(data.clips) == 3 + 3
     assert data.segment.tolist() == [0, 0, 0, 1, 2, 3]
 
