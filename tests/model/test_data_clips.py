@@ -207,3 +207,13 @@ def test_normalizer_floors_std():
     assert np.all(norm.pose_std == np.float32(1e-3)) and np.all(norm.control_std == np.float32(1e-3))
     assert np.isfinite(norm.normalize_clips(clips)).all()
     assert norm.pose_mean[0] == 5.0
+
+
+def test_runtime_trajectory_integrates_our_controls_to_the_same_path(take):
+    trajectory = pytest.importorskip("model.runtime.trajectory")
+    t, skeleton, rep = take
+    P = skeleton.pose_dim
+    start = (rep.root_xz[0, 0], rep.root_xz[0, 1], rep.heading[0])
+    states = trajectory.integrate(as_clip(rep)[:-1, P:], start)  # (T-1, 3): after each control
+    np.testing.assert_allclose(states[:, :2], rep.root_xz[1:], atol=1e-9)
+    np.testing.assert_allclose(wrap_angle(states[:, 2] - rep.heading[1:]), 0.0, atol=1e-9)
