@@ -3,8 +3,9 @@
 Clip files are prepared data files (docs/CONTRACTS.md): ``FILE.npz[:clip]`` picks clip ``clip``
 (default 0) of ``clips`` (N, 80, 3J + 3), poses then controls.
 
-Named controls (``--controls``): comma-separated segments ``NAME[:FRAMES]``; a segment without
-FRAMES lasts until ``--frames``. Speeds come from the bundle's normalization statistics, so they
+Named controls (``--controls``): comma-separated segments ``NAME[:FRAMES]``; segments without
+FRAMES share the frames of ``--frames`` that the others leave (``walk,turn-left:20`` with
+``--frames 100``: 80 frames of walking, then 20 of turning). Speeds come from the bundle's normalization statistics, so they
 are typical of its training data: the forward speed is the root-mean-square of dz,
 sqrt(mean_dz^2 + std_dz^2) per frame (time-reversal augmentation makes mean dz alone close to 0),
 the lateral speed half of it; a turn is a fixed yaw rate (``--yaw-rate``, default 90 degrees per
@@ -112,12 +113,21 @@ def typical_speeds(manifest) -> tuple[float, float]:
 
 def named_controls(spec: str, frames: int, speed: float, yaw_rate: float) -> np.ndarray:
     """Controls (frames, 3) from ``NAME[:FRAMES],...`` (see the module docstring)."""
-    rows: list[np.ndarray] = []
+    segs = []
     for seg in [s.strip() for s in spec.split(",") if s.strip()]:
         name, _, count = seg.partition(":")
         if name not in NAMED_CONTROLS:
             raise SystemExit(f"--controls: unknown control {name!r} (expected one of {', '.join(NAMED_CONTROLS)})")
-        n = int(count) if count else max(frames - sum(len(r) for r in rows), 0)
+        if count and not count.isdigit():
+            raise SystemExit(f"--controls: {seg!r}: expected NAME or NAME:FRAMES")
+        segs.append((name, int(count) if count else None))
+    # Segments without a length share the frames the others leave (the first ones take the rest).
+    open_ = [i for i, (_, n) in enumerate(segs) if n is None]
+    left = max(frames - sum(n for _, n in segs if n is not None), 0)
+    for k, i in enumerate(open_):
+        segs[i] = (segs[i][0], left // len(open_) + (k < left % len(open_)))
+    rows: list[np.ndarray] = []
+    for name, n in segs:
         a, b, c = NAMED_CONTROLS[name]
         rows.append(np.tile(np.array([a * speed, b * speed, c * yaw_rate], np.float32), (n, 1)))
     out = np.concatenate(rows) if rows else np.empty((0, 3), np.float32)

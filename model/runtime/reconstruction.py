@@ -16,7 +16,8 @@ to A; (3) fill the holes of frames A .. window end with the backward frames. Eve
 (forward or backward) takes the observed values where the motion has them before it is fed back
 as context, so the passes stay on the observed motion wherever it exists. Frames after the last
 frame with any observed joint are filled by the forward pass directly (coming back from a
-generated future would add nothing). Each round fills at least frame A, so the loop ends.
+generated future would add nothing); once only those remain, they are generated forward from the
+T_h frames before them. Each round fills at least frame A, so the loop ends.
 
 ``"inpaint"``: masked diffusion (RePaint-style, without resampling jumps). A forward pass
 generates frames T_h .. F-1 from the first T_h frames (missing values as 0); a backward pass
@@ -142,6 +143,16 @@ class _Task:
             if holes.size == 0:
                 return
             A = int(holes[0])
+            last_seen = int(np.flatnonzero(~np.isnan(cur).all(axis=1))[-1])
+            if A > last_seen:
+                # Only frames after the last observation remain: nothing comes after them to
+                # reverse from, so they are the forward continuation of the complete frames.
+                hist = np.arange(A - T_h, A)
+                fut = np.arange(A, min(A + T_h, F))
+                fwd = self._job(_rows(cur, hist), _ctrl(c, hist), _ctrl(c, fut), _rows(cur, fut))
+                yield [fwd]
+                _fill(cur, fut, fwd.frames)
+                continue
             t = min(max(0, A - T_h // 2) + T_h - 1, F - 1)  # last frame of the history window
             hist = np.arange(t - T_h + 1, t + 1)  # (T_h,) may start below 0 for short motions
             fut = np.arange(t + 1, t + T_h + 1)  # (T_h,)
@@ -151,8 +162,7 @@ class _Task:
             ahead = self._result(fwd, obs_fut)  # (T_h, P) frames t+1 .. t+T_h
             # Frames after the last observation have no future to come back from: the forward
             # pass is all there is to know about them, so it fills them directly.
-            seen = np.flatnonzero(~np.isnan(cur).all(axis=1))
-            trailing = fut[fut > seen[-1]]
+            trailing = fut[fut > last_seen]
             _fill(cur, trailing, ahead[trailing - fut[0]])
             # Reversed time: history = frames t+T_h .. t+1, then generate frames t, t-1, .., A.
             rev_hist = fut[::-1]

@@ -1,0 +1,88 @@
+"""Trajectory integration and world placement (CONTRACTS / API conventions)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from model.runtime.trajectory import controls_from_states, generation_trajectory, integrate, to_world, wrap_angle
+
+
+def test_straight_walk_goes_along_plus_z():
+    st = integrate(np.tile([0.0, 0.1, 0.0], (5, 1)))
+    np.testing.assert_allclose(st[:, 1], [0.1, 0.2, 0.3, 0.4, 0.5])
+    np.testing.assert_allclose(st[:, [0, 2]], 0.0)
+
+
+def test_lateral_step_goes_towards_plus_x_which_is_left():
+    st = integrate(np.array([[0.2, 0.0, 0.0]]))
+    np.testing.assert_allclose(st[0], [0.2, 0.0, 0.0])
+
+
+def test_positive_dr_turns_towards_plus_x():
+    st = integrate(np.array([[0.0, 0.0, math.pi / 2], [0.0, 1.0, 0.0]]))
+    np.testing.assert_allclose(st[-1, :2], [1.0, 0.0], atol=1e-12)  # facing (sin h, cos h) = +x
+
+
+def test_constant_turn_is_a_circle_of_the_expected_radius():
+    v, w, n = 0.05, 0.04, 400
+    st = integrate(np.tile([0.0, v, w], (n, 1)))
+    pts = np.concatenate([[[0.0, 0.0]], st[:, :2]])
+    R = v / (2 * math.sin(w / 2))  # circumradius of the polygon of chords of length v, angle w
+    # Centre: equidistant from three points.
+    (ax, az), (bx, bz), (cx, cz) = pts[0], pts[50], pts[120]
+    d = 2 * (ax * (bz - cz) + bx * (cz - az) + cx * (az - bz))
+    ux = ((ax**2 + az**2) * (bz - cz) + (bx**2 + bz**2) * (cz - az) + (cx**2 + cz**2) * (az - bz)) / d
+    uz = ((ax**2 + az**2) * (cx - bx) + (bx**2 + bz**2) * (ax - cx) + (cx**2 + cz**2) * (bx - ax)) / d
+    np.testing.assert_allclose(np.hypot(pts[:, 0] - ux, pts[:, 1] - uz), R, rtol=1e-9)
+    assert ux > 0 and abs(uz) < R  # a left turn circles a centre on the +x side
+    assert ux == pytest.approx(R * math.cos(w / 2), rel=1e-9)
+
+
+def test_generation_trajectory_starts_with_the_last_history_control():
+    last = np.array([0.0, 0.1, 0.2])
+    ctl = np.array([[0.1, 0.0, 0.0], [0.0, 0.3, 0.0], [9.0, 9.0, 9.0]])
+    tr = generation_trajectory(last, ctl)
+    assert tr.shape == (3, 3) and tr.dtype == np.float32
+    np.testing.assert_allclose(tr[0], [0.0, 0.1, 0.2], atol=1e-7)
+    c, s = math.cos(0.2), math.sin(0.2)
+    np.testing.assert_allclose(tr[1], [0.1 * c, 0.1 - 0.1 * s, 0.2], atol=1e-7)  # R(h)·(0.1, 0)
+    np.testing.assert_allclose(tr[2], [0.1 * c + 0.3 * s, 0.1 - 0.1 * s + 0.3 * c, 0.2], atol=1e-6)  # last unused
+
+
+def test_controls_from_states_inverts_integrate():
+    rng = np.random.default_rng(0)
+    ctl = rng.normal(0, [0.02, 0.06, 0.05], size=(50, 3))
+    st = np.concatenate([[[0.0, 0.0, 0.0]], integrate(ctl)])
+    np.testing.assert_allclose(controls_from_states(st), ctl, atol=1e-12)
+
+
+def test_to_world_rotates_and_translates():
+    pose = np.array([[0.0, 1.0, 1.0, 1.0, 0.5, 0.0]])  # joint 0 ahead, joint 1 to the left
+    tr = np.array([[2.0, 3.0, math.pi / 2]])
+    w = to_world(pose, tr)
+    np.testing.assert_allclose(w[0, :3], [3.0, 1.0, 3.0], atol=1e-6)  # ahead = +x when facing +x
+    np.testing.assert_allclose(w[0, 3:], [2.0, 0.5, 2.0], atol=1e-6)  # left of +x-facing = -z
+
+
+def test_agrees_with_the_data_representation():
+    """The data pipeline derives controls from world motion; integrating them must retrace it."""
+    from model.data.representation import controls_from_path
+    from model.data.representation import to_world as data_to_world
+
+    rng = np.random.default_rng(1)
+    heading = np.cumsum(rng.normal(0, 0.05, 40))
+    heading -= heading[0]
+    steps = rng.normal(0, 0.05, (39, 2))
+    root = np.concatenate([[[0.0, 0.0]], np.cumsum(steps, axis=0)])
+    ctl = controls_from_path(root, heading)
+    st = integrate(ctl[:-1])  # frames 1..39
+    np.testing.assert_allclose(st[:, :2], root[1:], atol=1e-12)
+    np.testing.assert_allclose(st[:, 2], heading[1:], atol=1e-12)
+    poses = rng.normal(size=(40, 45))
+    traj = np.concatenate([[[0.0, 0.0, 0.0]], st])
+    np.testing.assert_allclose(to_world(poses, traj).reshape(40, 15, 3), data_to_world(poses, ctl), atol=1e-5)
+
+
+def test_wrap_angle():
+    np.testing.assert_allclose(wrap_angle(np.array([0.0, 3 * math.pi, -3.5 * math.pi])), [0.0, -math.pi, 0.5 * math.pi])
