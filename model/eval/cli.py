@@ -46,7 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-step-frames", type=int, default=1, help="shortest footstep in speed samples (default 1)")
     parser.add_argument("--skate-height", type=float, default=None,
                         help="heel height (cm) below which a moving heel skates (default 2.5)")
-    parser.add_argument("--threads", type=int, default=1, help="onnxruntime threads per bundle session (default 1)")
+    parser.add_argument("--threads", type=int, default=1, help="onnxruntime threads per bundle session, torch threads for runs (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -91,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
         sources.append(BundleSource(path, label, threads=args.threads))
     for text in args.run:
         label, path = parse_source_arg(text)
-        sources.append(RunSource(path, label))
+        sources.append(RunSource(path, label, threads=args.threads))
     t0 = time.perf_counter()
     result = P.evaluate(test, sources, settings, protocol, progress=not args.no_progress)
     result.report["seconds"] = round(time.perf_counter() - t0, 1)

@@ -152,33 +152,105 @@ class BundleSource(Source):
 
 
 class RunSource(Source):
-    """A training run directory sampled by the PyTorch reference sampler
-    (``model.nn.reference_sampler``), imported only here."""
+    """A training run directory: the checkpoint's network in PyTorch (imported only here).
+
+    Generation goes through the batched reference sampler (``model.nn.reference_sampler.sample``);
+    reconstruction, which has no PyTorch twin, runs the runtime's ``reconstruct_many`` with the
+    torch network behind a bundle-like adapter (``TorchBundle``). Both draw their noise as the
+    contract says, so a run and its exported bundle give the same frames up to float error.
+    """
 
     kind = "run"
 
-    def __init__(self, path: str | Path, label: str | None = None) -> None:
+    def __init__(self, path: str | Path, label: str | None = None, use_ema: bool = True, threads: int = 1) -> None:
+        import torch
+
+        from model.nn.export import load_run
+
+        # Intra-op threads: on a small shared CPU torch's spinning workers cost far more than they
+        # give (a tiny model ran 20x slower with 2 threads than with 1 beside another job).
+        torch.set_num_threads(max(1, int(threads)))
         self.path = Path(path)
-        self._sampler_module = importlib.import_module("model.nn.reference_sampler")
-        self.model = self._sampler_module.load_run(self.path)
-        m = self.model
-        self.skeleton, self.fps = m.skeleton, float(m.fps)
-        self.history_frames, self.horizon_frames = int(m.history_frames), int(m.horizon_frames)
-        self.schedule_steps = int(m.schedule.config.steps)
-        self.default_frames_per_step = int(getattr(m, "frames_per_step", 1))
-        description = dict(getattr(m, "description", {}) or {})
-        self.info = {"model": description.get("model", {}), "training": _training_summary(description.get("training", {}))}
-        self.label = label or _default_label(self.path, self.info["model"], description.get("training", {}))
+        self.network, self.cfg, ck = load_run(self.path, use_ema)
+        self.bundle = TorchBundle(self.network, self.cfg, ck)
+        m = self.bundle.manifest
+        self.skeleton, self.fps = m.skeleton, m.fps
+        self.history_frames, self.horizon_frames = m.history_frames, m.horizon_frames
+        self.schedule_steps = m.schedule.config.steps
+        self.default_frames_per_step = m.frames_per_step
+        self.pose_mean = np.asarray(m.normalization.pose_mean, np.float64)
+        data = ck.get("data", {}) or {}
+        self.data_file = data.get("file") or None
+        test = (data.get("indices") or {}).get("test")
+        self.test_indices = [int(i) for i in test] if test else None
+        self.info = {"model": dict(m.model), "training": _training_summary(m.training)}
+        self.label = label or _default_label(self.path, m.model, m.training)
 
     def generate(self, history, controls, seeds, setting):
+        from model.nn.reference_sampler import sample
+        from model.runtime.rollout import make_rng
+        from model.runtime.samplers import SamplerSpec
+
         name, steps, k = setting.resolve(self.schedule_steps, self.default_frames_per_step)
-        return np.asarray(self._sampler_module.generate_many(
-            self.model, history, controls, seeds=seeds, sampler=name, steps=steps, frames_per_step=k), np.float32)
+        norm = self.bundle.manifest.normalization
+        t_h = history.shape[1]
+        out = sample(
+            self.network, self.bundle.schedule, norm.normalize_pose(history), norm.normalize_control(controls[:, :t_h]),
+            norm.normalize_control(controls[:, t_h:]), [make_rng(int(s)) for s in seeds],
+            sampler=SamplerSpec(name, steps), frames_per_step=k,
+        )
+        return norm.denormalize_pose(out)
 
     def reconstruct(self, poses, controls, seeds, setting):
+        reconstruction = importlib.import_module("model.runtime.reconstruction")
         name, steps, k = setting.resolve(self.schedule_steps, self.default_frames_per_step)
-        return np.asarray(self._sampler_module.reconstruct_many(
-            self.model, poses, controls, seeds=seeds, sampler=name, steps=steps, frames_per_step=k), np.float32)
+        return _call_reconstruct(reconstruction, self.bundle, poses, controls, seeds, name, steps, k)
+
+
+class TorchBundle:
+    """The runtime's view of a bundle (``manifest``, ``schedule``, ``encode``, ``denoise``) over a
+    PyTorch network, so the runtime's rollout and reconstruction can drive a training run."""
+
+    def __init__(self, network, cfg, checkpoint: dict) -> None:
+        from model.runtime.bundle import Manifest
+
+        names = list(type(network).CONTEXT_NAMES)
+        m = cfg.model
+        self.network = network.eval()
+        self.manifest = Manifest.from_dict({
+            "format_version": 1,
+            "model": {"name": f"run-{cfg.preset}", "version": "run", "preset": cfg.preset, "encoder": m.encoder},
+            "skeleton": checkpoint["skeleton"], "fps": float(checkpoint["fps"]),
+            "history_frames": m.history_frames, "horizon_frames": m.horizon_frames, "pose_dim": m.pose_dim,
+            "control_dim": m.control_dim, "schedule": cfg.diffusion.schedule.to_dict(),
+            "normalization": checkpoint["normalization"], "default_sampler": cfg.diffusion.default_sampler.to_dict(),
+            "encoder": {"file": "checkpoint.pt", "outputs": names},
+            "decoder": {"file": "checkpoint.pt", "context_inputs": names, "output": "eps"},
+            "training": {"steps": int(checkpoint.get("step", 0)), "seconds": float(checkpoint.get("seconds", 0.0)),
+                         "diffusion_dropout": bool(cfg.dropout.enabled), "data_file": (checkpoint.get("data") or {}).get("file", "")},
+        })
+        self.schedule = self.manifest.schedule
+        self.normalization = self.manifest.normalization
+        self.context_inputs = tuple(names)
+
+    def encode(self, motion_n: np.ndarray, control_n: np.ndarray) -> dict[str, np.ndarray]:
+        """Encoder outputs (numpy, batch-first) for normalized motion (B, T_h, P) and control (B, T_h+T_p, 3)."""
+        import torch
+
+        with torch.no_grad():
+            ctx = self.network.encode(torch.from_numpy(np.ascontiguousarray(motion_n, np.float32)),
+                                      torch.from_numpy(np.ascontiguousarray(control_n, np.float32)))
+        return {k: v.numpy() for k, v in ctx.items()}
+
+    def denoise(self, y_s: np.ndarray, step: np.ndarray, context: dict[str, np.ndarray]) -> np.ndarray:
+        """Predicted noise (B, T_p, P) for rows at any mix of steps."""
+        import torch
+
+        with torch.no_grad():
+            eps = self.network.denoise(torch.from_numpy(np.ascontiguousarray(y_s, np.float32)),
+                                       torch.from_numpy(np.ascontiguousarray(step, np.int64).reshape(-1)),
+                                       {k: torch.from_numpy(np.ascontiguousarray(context[k])) for k in self.context_inputs})
+        return eps.numpy()
 
 
 def _call_generate_many(synthesis, bundle, history, controls, seeds, name, steps, k):

@@ -320,3 +320,32 @@ def test_the_evaluation_never_imports_torch():
     code = ("import sys, model.eval.cli, model.eval.protocol, model.eval.report, model.eval.sources, model.eval.metrics; "
             "sys.exit('torch' in sys.modules or 'matplotlib' in sys.modules)")
     assert subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[2]).returncode == 0
+
+
+def test_a_training_run_through_the_reference_sampler(tmp_path):
+    pytest.importorskip("torch")
+    from model.eval.sources import RunSource
+    from model.nn.config import get_preset
+    from model.nn.train import train
+
+    data = write_data(tmp_path / "clips.npz", n_segments=10)
+    cfg = get_preset("tiny")
+    cfg = cfg.replace(train={"max_steps": 2, "val_windows": 8, "eval_every": 2, "checkpoint_every": 2})
+    train(cfg, data, tmp_path / "run", threads=1, progress=False)
+    run = RunSource(tmp_path / "run", "tiny run")
+    assert run.data_file == "clips.npz" and run.test_indices
+    test = P.load_test_set(data, max_clips=2)
+    assert set(test.indices) <= set(run.test_indices)
+    setting = Setting("ddim", 2, 5)
+    seeds = np.array([1, 2])
+    gen = run.generate(test.poses[:, :10], test.controls[:, :20], seeds, setting)
+    assert gen.shape == (2, 10, SK.pose_dim) and np.isfinite(gen).all()
+    again = run.generate(test.poses[:, :10], test.controls[:, :20], seeds, setting)
+    np.testing.assert_array_equal(gen, again)  # seeded
+    window = test.poses[:, :20].copy()
+    window[:, :10, 18:27] = np.nan
+    filled = run.reconstruct(window, test.controls[:, :20], seeds, setting)
+    assert np.isfinite(filled).all()
+    np.testing.assert_array_equal(filled[:, :, :18], test.poses[:, :20, :18])  # observed values kept
+    result = P.evaluate(test, [run], [setting], P.Protocol(seeds=1), progress=False)
+    assert result.report["models"][0]["kind"] == "run"
