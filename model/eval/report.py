@@ -67,13 +67,17 @@ def closest_rows(values: list, target: float | None, decimals: int) -> set[int]:
 
 
 def format_value(entry: dict | None, decimals: int) -> str:
-    """``mean ± std`` (std only with several finite per-seed values), ``-`` for a missing value."""
+    """``mean ± std`` (std only with several finite per-seed values; ``(n/K seeds)`` when only n of
+    the K seeds define the value), ``-`` for a missing value."""
     if entry is None or entry.get("mean") is None:
         return "-"
     text = f"{entry['mean']:.{decimals}f}"
-    finite = [v for v in entry.get("per_seed", []) if v is not None]
+    per_seed = entry.get("per_seed", [])
+    finite = [v for v in per_seed if v is not None]
     if len(finite) > 1 and entry.get("std") is not None:
         text += f" ± {entry['std']:.{max(decimals, 1)}f}"
+    if 0 < len(finite) < len(per_seed):
+        text += f" ({len(finite)}/{len(per_seed)} seeds)"
     return text
 
 
@@ -233,36 +237,44 @@ def plot_snapshots(
     plt = _pyplot()
     labels = list(examples)
     T = min(len(e) for e in examples.values())
-    frames = np.unique(np.linspace(0, T - 1, snapshots).round().astype(int))
-    all_pos = np.concatenate([M.positions(examples[k][frames]) for k in labels])  # (*, J, 3)
-    spacing = 1.3 * max(float(np.ptp(all_pos[..., 2], axis=-1).max()), 0.3)
-    height = float(all_pos[..., 1].max()) * 1.1 + 0.05
+    # Two history frames (the first and the last), then evenly spaced generated frames.
+    rest = np.linspace(min(history_frames, T - 1), T - 1, max(1, snapshots - 2)).round().astype(int)
+    frames = np.unique(np.concatenate([[0, max(history_frames - 1, 0)], rest]))
+    # Scale from the recorded motion, so that a model whose joints fly away cannot shrink it.
+    ref = M.positions(examples[labels[0]][frames])  # (n, J, 3)
+    spacing = max(1.4 * float(np.ptp(ref[..., 2], axis=-1).max()), 0.6 * float(ref[..., 1].max()), 0.3)
+    top = 1.15 * float(ref[..., 1].max()) + 0.05
+    bottom = -0.18 * top
     side = _side(skeleton)
     colors = {"l": "tab:blue", "r": "tab:red", "c": "0.35"}
     hl = set(highlight or [])
-    fig, axes = plt.subplots(len(labels), 1, figsize=(1.05 * len(frames) + 1.0, 1.7 * len(labels) + 0.6), dpi=120, squeeze=False)
+    inch = 0.95  # width of one snapshot
+    row_h = inch * (top - bottom) / spacing
+    fig, axes = plt.subplots(len(labels), 1, figsize=(inch * len(frames) + 0.5, row_h * len(labels) + 0.5),
+                             dpi=130, squeeze=False)
     for ax, label in zip(axes[:, 0], labels):
         pos = M.positions(examples[label])  # (T, J, 3)
         for i, f in enumerate(frames):
             x0 = i * spacing
             if f < history_frames:
-                ax.axvspan(x0 - spacing / 2, x0 + spacing / 2, color="0.93", lw=0)
+                ax.axvspan(x0 - spacing / 2, x0 + spacing / 2, color="0.92", lw=0)
             for parent, child in skeleton.bones():
                 c = colors[side[child]]
                 if f < history_frames and child in hl and not label.startswith("Recorded"):
                     c = "tab:green"
                 ax.plot(x0 + pos[f, [parent, child], 2] - pos[f, 0, 2], pos[f, [parent, child], 1], color=c, lw=1.4)
-            ax.text(x0, -0.12 * height, f"t={f}", ha="center", va="top", fontsize=6)
+            ax.text(x0, bottom * 0.35, f"t={f}", ha="center", va="top", fontsize=6)
         ax.axhline(0.0, color="0.6", lw=0.6)
         ax.set_xlim(-spacing / 2, (len(frames) - 0.5) * spacing)
-        ax.set_ylim(-0.2 * height, height)
+        ax.set_ylim(bottom, top)
         ax.set_aspect("equal")
         ax.set_xticks([])
         ax.set_yticks([])
         ax.set_ylabel(label, fontsize=8)
         for s in ax.spines.values():
             s.set_visible(False)
-    axes[0, 0].set_title(title + "  (grey: given history; blue/red: left/right limbs)", fontsize=9)
+    note = "grey: given history; blue/red: left/right limbs" + ("; green: reconstructed" if hl else "")
+    fig.suptitle(f"{title}\n({note})", fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
