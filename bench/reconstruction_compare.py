@@ -1,0 +1,187 @@
+"""Compare the reconstruction methods of the runtime on real clips and write a markdown table.
+
+    python bench/reconstruction_compare.py --bundle BUNDLE_DIR --data data/prepared/humanoid3d.npz \
+        --clips 16 --seeds 2 --out reconstruction.md
+
+Each test clip (the training's held-back split, ``model.eval.protocol.load_test_set``) is cut to a
+window of ``--frames`` frames (default 3 T_h) and damaged in three ways:
+
+- ``right arm, past``: the right shoulder and every joint below it removed from the first T_h
+  frames (the paper's Table II setting); the later frames stay observed;
+- ``right arm, all frames``: the same joints removed from every frame;
+- ``frames dropped``: ``--gap`` whole frames (default T_h) removed after the first T_h.
+
+Then ``paper`` (Sec. III-E), ``inpaint`` (masked diffusion) and the ``naive`` baseline (linear
+interpolation in time, mean pose where never observed) fill the holes, and the filled values are
+compared with the recording: position RMSE and mean joint error over the filled joints, the bone
+length RMSE of the bones that end in a filled joint (against the clip's recorded lengths), the
+velocity RMSE over frame steps that touch a filled joint, and the wall time. Stochastic methods
+run with ``--seeds`` seeds; the table gives mean ± std over seeds. Runs on any bundle.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger("bench.reconstruction_compare")
+
+METHODS = ("paper", "inpaint", "naive")
+
+
+def limb(skeleton, root: int) -> list[int]:
+    """``root`` and every joint below it."""
+    joints = [root]
+    for j, parent in enumerate(skeleton.parents):
+        if parent in joints and j not in joints:
+            joints.append(j)
+    return joints
+
+
+def scenarios(skeleton, F: int, T_h: int, gap: int) -> dict[str, np.ndarray]:
+    """Named (F, J) bool masks of the joints to remove."""
+    J = skeleton.num_joints
+    arm = limb(skeleton, skeleton.shoulders[1])
+    past = np.zeros((F, J), bool)
+    past[:T_h, arm] = True
+    every = np.zeros((F, J), bool)
+    every[:, arm] = True
+    frames = np.zeros((F, J), bool)
+    frames[T_h:min(F, T_h + gap)] = True
+    return {"right arm, past": past, "right arm, all frames": every, f"{gap} frames dropped": frames}
+
+
+def measure(pred: np.ndarray, truth: np.ndarray, removed: np.ndarray, skeleton, fps: float) -> dict[str, float]:
+    """Errors of the filled values (cm, cm/s) over a batch: pred/truth (N, F, P), removed (N, F, J)."""
+    cm = skeleton.unit_cm
+    N, F, _ = pred.shape
+    p = pred.reshape(N, F, -1, 3).astype(np.float64)  # (N, F, J, 3)
+    t = truth.reshape(N, F, -1, 3).astype(np.float64)
+    d = p - t
+    pos_rmse = float(np.sqrt((d[removed] ** 2).mean()) * cm)
+    joint_err = float(np.linalg.norm(d, axis=-1)[removed].mean() * cm)
+    bones = np.asarray(skeleton.bones())  # (B, 2) parent, child
+    length = lambda x: np.linalg.norm(x[..., bones[:, 1], :] - x[..., bones[:, 0], :], axis=-1)  # noqa: E731
+    ref = length(t).mean(axis=1, keepdims=True)  # (N, 1, B) recorded length per clip
+    touched = removed[..., bones[:, 1]] | removed[..., bones[:, 0]]  # (N, F, B)
+    bone_rmse = float(np.sqrt(((length(p) - ref)[touched] ** 2).mean()) * cm) if touched.any() else float("nan")
+    step = removed[:, 1:] | removed[:, :-1]  # (N, F-1, J)
+    dv = np.diff(p, axis=1) - np.diff(t, axis=1)  # (N, F-1, J, 3)
+    vel_rmse = float(np.sqrt((dv[step] ** 2).mean()) * cm * fps) if step.any() else float("nan")
+    return {"pos_rmse": pos_rmse, "joint_err": joint_err, "bone_rmse": bone_rmse, "vel_rmse": vel_rmse}
+
+
+def _fmt(values: list[float], decimals: int = 2) -> str:
+    v = np.asarray(values, np.float64)
+    if len(v) == 1 or np.allclose(v, v[0]):
+        return f"{v.mean():.{decimals}f}"
+    return f"{v.mean():.{decimals}f} ± {v.std():.{decimals}f}"
+
+
+def run(args: argparse.Namespace) -> int:
+    from model.eval.protocol import load_test_set
+    from model.runtime.bundle import load_bundle
+    from model.runtime.reconstruction import reconstruct_many
+    from model.runtime.samplers import SamplerSpec
+
+    bundle = load_bundle(args.bundle, intra_threads=args.threads)
+    m = bundle.manifest
+    test = load_test_set(args.data, max_clips=args.clips, all_clips=args.all_clips)
+    if test.skeleton.pose_dim != m.pose_dim:
+        log.error("%s: skeleton %s does not match the bundle's %s", Path(args.data).name, test.skeleton.name, m.skeleton.name)
+        return 2
+    T_h = m.history_frames
+    F = min(args.frames or 3 * T_h, test.clips.shape[1])
+    gap = args.gap or T_h
+    poses, controls = test.poses[:, :F], test.controls[:, :F]  # (N, F, P), (N, F, 3)
+    N = len(poses)
+    if args.sampler or args.steps:
+        name = args.sampler or m.default_sampler.name
+        steps = args.steps or (m.default_sampler.steps if name == m.default_sampler.name else m.schedule.steps)
+        sampler = SamplerSpec(name, steps)
+    else:
+        sampler = m.default_sampler
+    fps_ = args.frames_per_step or m.frames_per_step
+    log.info("%d clips x %d frames, sampler %s %d, %d frames per step", N, F, sampler.name, sampler.steps, fps_)
+
+    rows = []
+    for scen, removed in scenarios(m.skeleton, F, T_h, gap).items():
+        damaged = poses.copy()
+        damaged.reshape(N, F, -1, 3)[:, removed] = np.nan
+        mask = np.broadcast_to(removed, (N,) + removed.shape)
+        for method in args.methods:
+            seeds = [0] if method == "naive" else list(range(args.seeds))
+            per_seed, seconds = [], 0.0
+            for k in seeds:
+                t0 = time.perf_counter()
+                out = reconstruct_many(bundle, list(damaged), list(controls), method=method,
+                                       seeds=[k * 100_003 + i for i in range(N)], sampler=sampler, frames_per_step=fps_)
+                seconds += time.perf_counter() - t0
+                pred = np.stack([o.poses for o in out])
+                assert np.array_equal(pred[~np.isnan(damaged)], damaged[~np.isnan(damaged)])
+                per_seed.append(measure(pred, poses, mask, m.skeleton, m.fps))
+            row = {"scenario": scen, "method": method, "seconds_per_clip": seconds / (len(seeds) * N)}
+            for key in ("pos_rmse", "joint_err", "bone_rmse", "vel_rmse"):
+                row[key] = [s[key] for s in per_seed]
+            rows.append(row)
+            log.info("%s / %s: position RMSE %s cm (%.2f s per clip)", scen, method, _fmt(row["pos_rmse"]),
+                     row["seconds_per_clip"])
+
+    lines = [
+        f"# Reconstruction: paper (III-E) vs inpainting vs naive interpolation",
+        "",
+        f"- bundle: `{Path(args.bundle).name}` ({m.model.get('name')} {m.model.get('version')}), "
+        f"sampler {sampler.name} {sampler.steps} steps, {fps_} frame(s) per step",
+        f"- data: `{test.file}`, {N} {'clips' if args.all_clips else 'held-back test clips'} "
+        f"x {F} frames at {m.fps:g} fps; seeds per stochastic method: {args.seeds}",
+        "- errors over the filled joints only, against the recording; bone RMSE over bones ending in "
+        "a filled joint, against each clip's recorded lengths; mean ± std over seeds",
+        "",
+        "| scenario | method | position RMSE (cm) | joint error (cm) | bone-length RMSE (cm) | velocity RMSE (cm/s) | s / clip |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in rows:
+        lines.append(f"| {r['scenario']} | {r['method']} | {_fmt(r['pos_rmse'])} | {_fmt(r['joint_err'])} | "
+                     f"{_fmt(r['bone_rmse'])} | {_fmt(r['vel_rmse'], 1)} | {r['seconds_per_clip']:.3f} |")
+    text = "\n".join(lines) + "\n"
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text)
+        Path(args.out).with_suffix(".json").write_text(json.dumps(rows, indent=2) + "\n")
+        log.info("wrote %s", args.out)
+    sys.stdout.write(text)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--bundle", type=Path, required=True, help="bundle directory")
+    p.add_argument("--data", type=Path, required=True, help="prepared clip file (.npz)")
+    p.add_argument("--clips", type=int, default=16, help="test clips to use, spread over the split (default 16)")
+    p.add_argument("--all-clips", action="store_true", help="use every clip, not the held-back test split")
+    p.add_argument("--frames", type=int, default=None, help="window length in frames (default 3 T_h)")
+    p.add_argument("--gap", type=int, default=None, help="whole frames dropped after the first T_h (default T_h)")
+    p.add_argument("--seeds", type=int, default=2, help="seeds per stochastic method (default 2)")
+    p.add_argument("--methods", type=lambda s: s.split(","), default=list(METHODS), help="comma-separated subset")
+    p.add_argument("--sampler", choices=("ddpm", "ddim"), default=None, help="sampler (default: the bundle's)")
+    p.add_argument("--steps", type=int, default=None, help="sampler steps")
+    p.add_argument("--frames-per-step", type=int, default=None, help="frames kept per denoising loop")
+    p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
+    p.add_argument("--out", type=Path, default=None, help="markdown file to write (and a .json beside it)")
+    p.add_argument("--log-level", default="INFO")
+    args = p.parse_args(argv)
+    bad = [x for x in args.methods if x not in METHODS]
+    if bad:
+        p.error(f"--methods: unknown {bad} (expected a subset of {','.join(METHODS)})")
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    return run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
