@@ -138,7 +138,7 @@ class BundleSource(Source):
         self.pose_mean = np.asarray(m.normalization.pose_mean, np.float64)
         self.data_file = m.training.get("data_file") or None
         self.info = {"model": dict(m.model), "training": _training_summary(m.training)}
-        self.label = label or _default_label(self.path, m.model, m.training)
+        self.label = label or self.path.name or str(m.model.get("name", "model"))
 
     def generate(self, history, controls, seeds, setting):
         synthesis = importlib.import_module("model.runtime.synthesis")
@@ -184,7 +184,7 @@ class RunSource(Source):
         test = (data.get("indices") or {}).get("test")
         self.test_indices = [int(i) for i in test] if test else None
         self.info = {"model": dict(m.model), "training": _training_summary(m.training)}
-        self.label = label or _default_label(self.path, m.model, m.training)
+        self.label = label or self.path.name or str(m.model.get("name", "model"))
 
     def generate(self, history, controls, seeds, setting):
         from model.nn.reference_sampler import sample
@@ -275,11 +275,6 @@ def _call_reconstruct(reconstruction, bundle, poses, controls, seeds, name, step
 def _training_summary(training: dict) -> dict:
     keep = ("steps", "seconds", "diffusion_dropout", "weights", "parameters", "validation_loss", "data_file")
     return {k: training[k] for k in keep if k in training}
-
-
-def _default_label(path: Path, model: dict, training: dict) -> str:
-    """A readable row label: the directory name (it usually says the variant: modiff-drop, lstm-nodrop)."""
-    return path.name or str(model.get("name", "model"))
 
 
 def parse_source_arg(text: str) -> tuple[str | None, str]:
