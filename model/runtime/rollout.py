@@ -33,6 +33,7 @@ gives exactly the frames of the equivalent non-streaming request.
 
 from __future__ import annotations
 
+import hashlib
 import threading
 from enum import Enum
 
@@ -47,6 +48,12 @@ class Phase(str, Enum):
     DENOISE = "denoise"
     STARVED = "starved"
     DONE = "done"
+
+
+def seed_for(session_id: str) -> int:
+    """The seed of a request without one: sha256 of the session id (UTF-8), first 8 bytes
+    big-endian, mod 2**53 (docs/CONTRACTS.md), so any replica gives the same frames."""
+    return int.from_bytes(hashlib.sha256(session_id.encode("utf-8")).digest()[:8], "big") % 2**53
 
 
 def make_rng(seed: int | None = None, rng: np.random.Generator | None = None) -> np.random.Generator:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from model.runtime.bundle import load_bundle
-from model.runtime.rollout import GenerationJob, Phase, run_to_completion, tick
+from model.runtime.rollout import GenerationJob, Phase, run_to_completion, seed_for, tick
 from model.runtime.samplers import SamplerSpec
 from tests.fixtures.bundles import AnalyticModel, make_analytic_bundle
 
@@ -255,3 +255,11 @@ def test_stream_commits_only_frames_with_known_controls(imperfect):
     job.push_controls(ctl[2:5])
     run_to_completion(bundle, [job])
     assert job.frames_done == 5
+
+
+def test_seed_for_session_ids():
+    import hashlib
+
+    digest = hashlib.sha256(b"player-7").digest()
+    assert seed_for("player-7") == int.from_bytes(digest[:8], "big") % 2**53
+    assert 0 <= seed_for("x") < 2**53 and seed_for("a") != seed_for("b")
