@@ -1,0 +1,243 @@
+"""``modiff export RUN_DIR --out BUNDLE_DIR``: a training run to an ONNX bundle (docs/CONTRACTS.md).
+
+Two graphs, batch-first with a dynamic batch axis:
+- ``encoder.onnx``: motion (B, T_h, P), control (B, T_h+T_p, 3) -> cross_k, cross_v
+  (B, L, H, M, Dh): the decoder's per-layer cross-attention keys and values, computed once per
+  autoregressive step;
+- ``decoder.onnx``: y_s (B, T_p, P), step (B,) int64, cross_k, cross_v -> eps (B, T_p, P).
+Both are exported with ``torch.onnx.export(..., dynamo=True)`` and checked against PyTorch with
+onnxruntime (batch 1 and 5, mixed steps) before ``manifest.json`` is written
+(``model.runtime.bundle.write_manifest`` fills in the sha256 of each file).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from model.nn.config import Config
+from model.nn.network import MoDiff
+from model.skeleton import Skeleton
+
+log = logging.getLogger(__name__)
+
+ENCODER_FILE = "encoder.onnx"
+DECODER_FILE = "decoder.onnx"
+CONTEXT = list(MoDiff.CONTEXT_NAMES)  # ["cross_k", "cross_v"]
+PARITY_ATOL = 1e-4
+CONTROL_SIGN = "dr > 0 turns left (towards +x)"
+
+
+class EncoderGraph(nn.Module):
+    """What encoder.onnx computes: the encoder and the decoder's cross-attention K/V projection."""
+
+    def __init__(self, model: MoDiff):
+        super().__init__()
+        self.model = model
+
+    def forward(self, motion: torch.Tensor, control: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        ctx = self.model.encode(motion, control)
+        return ctx["cross_k"], ctx["cross_v"]  # (B, L, H, M, Dh) each
+
+
+class DecoderGraph(nn.Module):
+    """What decoder.onnx computes: one noise prediction from y_s, per-row steps and the context."""
+
+    def __init__(self, model: MoDiff):
+        super().__init__()
+        self.model = model
+
+    def forward(self, y_s: torch.Tensor, step: torch.Tensor, cross_k: torch.Tensor, cross_v: torch.Tensor) -> torch.Tensor:
+        return self.model.denoiser(y_s, step, cross_k, cross_v)  # (B, T_p, P)
+
+
+def example_inputs(cfg: Config, batch: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    """Random normalized network inputs (motion, control, y_s, mixed steps) for export and parity checks."""
+    m = cfg.model
+    g = torch.Generator().manual_seed(seed)
+    S = cfg.diffusion.schedule.steps
+    return {
+        "motion": torch.randn(batch, m.history_frames, m.pose_dim, generator=g),
+        "control": torch.randn(batch, m.history_frames + m.horizon_frames, m.control_dim, generator=g),
+        "y_s": torch.randn(batch, m.horizon_frames, m.pose_dim, generator=g),
+        "step": torch.randint(1, S + 1, (batch,), generator=g, dtype=torch.int64),
+    }
+
+
+def _onnx_export(module: nn.Module, args: tuple, path: Path, input_names: list[str], output_names: list[str]) -> None:
+    batch = torch.export.Dim("batch", min=1, max=65536)
+    dynamic = {name: {0: batch} for name in input_names}
+    # the exporter's passes log every rewrite at INFO; keep train/export logs readable
+    for name in ("onnxscript", "onnx_ir", "torch.onnx", "torch.export"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            module, args, str(path), dynamo=True, input_names=input_names, output_names=output_names,
+            dynamic_shapes=dynamic, external_data=False, verbose=False,
+        )
+
+
+def _session(path: Path):
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.log_severity_level = 3
+    so.intra_op_num_threads = 1
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+
+def check_parity(model: MoDiff, cfg: Config, out: Path, batches: tuple[int, ...] = (1, 5), inputs: list[dict] | None = None,
+                 atol: float = PARITY_ATOL) -> float:
+    """Largest |onnxruntime - torch| over encoder and decoder outputs; raises if above ``atol``.
+
+    Args:
+        inputs: optional list of input dicts (motion, control, y_s, step as tensors); random ones
+            at each batch size of ``batches`` when absent.
+    """
+    enc, dec = _session(out / ENCODER_FILE), _session(out / DECODER_FILE)
+    worst = 0.0
+    cases = inputs if inputs is not None else [example_inputs(cfg, b, seed=100 + b) for b in batches]
+    for x in cases:
+        with torch.no_grad():
+            ctx = model.encode(x["motion"], x["control"])
+            eps = model.denoise(x["y_s"], x["step"], ctx)
+        got_ctx = dict(zip(CONTEXT, enc.run(CONTEXT, {"motion": x["motion"].numpy(), "control": x["control"].numpy()})))
+        got_eps = dec.run(["eps"], {"y_s": x["y_s"].numpy(), "step": x["step"].numpy(), **got_ctx})[0]
+        for name in CONTEXT:
+            worst = max(worst, float(np.abs(got_ctx[name] - ctx[name].numpy()).max()))
+        worst = max(worst, float(np.abs(got_eps - eps.numpy()).max()))
+    if worst > atol:
+        raise RuntimeError(f"ONNX parity check failed: max |onnxruntime - torch| = {worst:.3g} > {atol}")
+    return worst
+
+
+def export_model(
+    model: MoDiff,
+    cfg: Config,
+    out: str | Path,
+    *,
+    normalization: dict,
+    skeleton: Skeleton,
+    fps: float,
+    training: dict,
+    name: str | None = None,
+    version: str = "1.0.0",
+    default_sampler: dict | None = None,
+):
+    """Write encoder.onnx, decoder.onnx and manifest.json for ``model`` into ``out``.
+
+    Args:
+        model: the network (put in eval mode here).
+        cfg: its configuration (window sizes, schedule, default sampler).
+        normalization: CONTRACTS normalization dict (pose/control mean and std lists).
+        skeleton, fps: the data's skeleton and frame rate.
+        training: the manifest's ``training`` section (data, licence, steps, seconds, ...).
+        name, version: model name (default ``modiff-{skeleton}-{preset}``) and version.
+        default_sampler: overrides the config's default sampler ({name, steps, frames_per_step}).
+    Returns:
+        the parsed ``model.runtime.bundle.Manifest`` as written.
+    """
+    from model.runtime.bundle import write_manifest
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    model = model.eval()
+    m = cfg.model
+    x = example_inputs(cfg, batch=3)
+    with torch.no_grad():
+        ctx = model.encode(x["motion"], x["control"])
+    _onnx_export(EncoderGraph(model), (x["motion"], x["control"]), out / ENCODER_FILE, ["motion", "control"], CONTEXT)
+    _onnx_export(DecoderGraph(model), (x["y_s"], x["step"], ctx["cross_k"], ctx["cross_v"]), out / DECODER_FILE,
+                 ["y_s", "step", *CONTEXT], ["eps"])
+    worst = check_parity(model, cfg, out)
+    log.info("exported %s and %s; onnxruntime matches torch to %.2g (batch 1 and 5, mixed steps)",
+             ENCODER_FILE, DECODER_FILE, worst)
+    sampler = {**cfg.diffusion.default_sampler.to_dict(), **(default_sampler or {})}
+    manifest = {
+        "format_version": 1,
+        "model": {"name": name or f"modiff-{skeleton.name}-{cfg.preset}", "version": version, "preset": cfg.preset,
+                  "encoder": m.encoder},
+        "skeleton": skeleton.to_dict(),
+        "fps": float(fps),
+        "history_frames": m.history_frames,
+        "horizon_frames": m.horizon_frames,
+        "pose_dim": m.pose_dim,
+        "control_dim": m.control_dim,
+        "schedule": cfg.diffusion.schedule.to_dict(),
+        "normalization": {k: [float(v) for v in normalization[k]] for k in ("pose_mean", "pose_std", "control_mean", "control_std")},
+        "default_sampler": sampler,
+        "encoder": {"file": ENCODER_FILE, "inputs": ["motion", "control"], "outputs": CONTEXT},
+        "decoder": {"file": DECODER_FILE, "context_inputs": CONTEXT, "output": "eps"},
+        "training": {**training, "parity_max_abs_error": worst},
+        "control_sign": CONTROL_SIGN,
+    }
+    return write_manifest(out, manifest)
+
+
+def load_run(run_dir: str | Path, use_ema: bool = True) -> tuple[MoDiff, Config, dict]:
+    """Rebuild the trained network from ``RUN_DIR/checkpoint.pt`` (EMA weights when present)."""
+    from model.nn.train import CHECKPOINT
+
+    ck = torch.load(Path(run_dir) / CHECKPOINT, map_location="cpu", weights_only=True)
+    cfg = Config.from_dict(ck["config"])
+    model = MoDiff(cfg.model)
+    state = ck["ema"] if use_ema and ck.get("ema") is not None else ck["model"]
+    model.load_state_dict(state)
+    return model.eval(), cfg, ck
+
+
+def export_run(run_dir: str | Path, out: str | Path, name: str | None = None, version: str = "1.0.0",
+               use_ema: bool = True, licence: str | None = None, default_sampler: dict | None = None):
+    """Export a training run directory to a bundle; returns the written Manifest."""
+    model, cfg, ck = load_run(run_dir, use_ema)
+    data = ck.get("data", {})
+    val = ck.get("history", {}).get("val") or []
+    training = {
+        "data": list(data.get("sources", [])),
+        "licence": licence or data.get("licence") or "see the provenance of the source files (data/mocap/PROVENANCE.md)",
+        "steps": int(ck["step"]),
+        "seconds": float(ck["seconds"]),
+        "data_file": data.get("file", ""),
+        "train_sources": list(data.get("train_sources", [])),
+        "diffusion_dropout": bool(cfg.dropout.enabled),
+        "weights": "ema" if use_ema and ck.get("ema") is not None else "raw",
+        "parameters": int(ck.get("parameters", 0)),
+        "validation_loss": float(val[-1][1]) if val else None,
+    }
+    return export_model(
+        model, cfg, out, normalization=ck["normalization"], skeleton=Skeleton.from_dict(ck["skeleton"]),
+        fps=float(ck["fps"]), training=training, name=name, version=version, default_sampler=default_sampler,
+    )
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("run_dir", help="training run directory (with checkpoint.pt)")
+    parser.add_argument("--out", required=True, help="bundle directory to write")
+    parser.add_argument("--name", default=None, help="model name (default modiff-SKELETON-PRESET)")
+    parser.add_argument("--version", default="1.0.0", help="model version (default 1.0.0)")
+    parser.add_argument("--raw-weights", action="store_true", help="export the raw weights, not the EMA")
+    parser.add_argument("--licence", default=None, help="licence text of the training data for the manifest")
+    parser.add_argument("--sampler", choices=("ddpm", "ddim"), default=None, help="default sampler override")
+    parser.add_argument("--sampler-steps", type=int, default=None, help="default sampler steps override")
+    parser.add_argument("--frames-per-step", type=int, default=None, help="default frames kept per step override")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    sampler = {k: v for k, v in (("name", args.sampler), ("steps", args.sampler_steps),
+                                 ("frames_per_step", args.frames_per_step)) if v is not None}
+    manifest = export_run(args.run_dir, args.out, name=args.name, version=args.version, use_ema=not args.raw_weights,
+                          licence=args.licence, default_sampler=sampler or None)
+    log.info("bundle %s written to %s (%s, %d training steps)", manifest.model.get("name"), args.out,
+             manifest.default_sampler.to_dict(), manifest.training.get("steps", 0))
+    return 0

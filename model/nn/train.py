@@ -1,0 +1,431 @@
+"""``modiff train``: diffusion training of MoDiff with diffusion data dropout (paper Algorithm 1).
+
+One optimiser step: sample windows, a step s ~ U{1..S} and noise eps per row, form
+y_s = sqrt(a_bar_s) y0 + sqrt(1 - a_bar_s) eps, replace the motion context by its diffused
+version at the same s with probability p_d (``dropout.diffusion_dropout``), and regress eps with
+MSE. The schedule is the numpy ``NoiseSchedule`` read through ``torch.from_numpy``.
+
+RUN_DIR gets ``train.log`` and ``checkpoint.pt`` (config, weights, EMA weights, optimizer, RNG
+states, normalization, skeleton, data provenance, step/epoch): a run resumes (``--resume``) and
+exports from the directory alone. Under torchrun (WORLD_SIZE > 1) the model is wrapped in
+DistributedDataParallel and each process takes its share of every global batch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from model.nn.config import ENCODERS, PRESETS, Config, get_preset
+from model.data.dataset import PreparedData, load_prepared
+from model.nn.data import Splits, Windows, make_splits
+from model.nn.dropout import DropoutScheduler, diffusion_dropout
+from model.nn.network import MoDiff, count_parameters
+from model.runtime.schedule import NoiseSchedule
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT = "checkpoint.pt"
+LOG_FILE = "train.log"
+CHECKPOINT_FORMAT = 1
+VAL_SEED = 20240601  # fixed draws (windows, steps, noise) of the validation loss, identical for every run
+
+
+# ----------------------------------------------------------------------------------------- CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="configuration preset (default cpu)")
+    parser.add_argument("--data", required=True, help="prepared clip file (.npz from modiff prepare)")
+    parser.add_argument("--out", required=True, help="run directory (train.log, checkpoint.pt)")
+    parser.add_argument("--max-steps", type=int, default=None, help="train for this many optimiser steps")
+    parser.add_argument("--epochs", type=int, default=None, help="train for this many epochs (overrides the preset's max_steps)")
+    parser.add_argument("--no-dropout", action="store_true", help="switch diffusion data dropout off")
+    parser.add_argument("--encoder", choices=ENCODERS, default=None, help="transformer (MoDiff) or lstm (TimeGrad-style)")
+    parser.add_argument("--horizon", type=int, default=None, help="T_p, future frames per window (default from preset)")
+    parser.add_argument("--batch-size", type=int, default=None, help="global batch size (default from preset)")
+    parser.add_argument("--lr", type=float, default=None, help="learning rate (default from preset)")
+    parser.add_argument("--seed", type=int, default=None, help="random seed (default from preset)")
+    parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads per process (default: cores / processes)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    """The preset with the command line's overrides applied."""
+    cfg = get_preset(args.preset)
+    model, train, dropout = {}, {}, {}
+    if args.encoder:
+        model["encoder"] = args.encoder
+    if args.horizon:
+        model["horizon_frames"] = args.horizon
+    if args.epochs is not None:
+        train.update(epochs=args.epochs, max_steps=0)
+    if args.max_steps is not None:
+        train["max_steps"] = args.max_steps
+    for key in ("batch_size", "lr", "seed"):
+        if getattr(args, key) is not None:
+            train[key] = getattr(args, key)
+    if args.no_dropout:
+        dropout["enabled"] = False
+    return cfg.replace(model=model, train=train, dropout=dropout)
+
+
+def run(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    if args.resume:
+        if not (out / CHECKPOINT).is_file():
+            log.error("--resume: %s not found", out / CHECKPOINT)
+            return 2
+        cfg = Config.from_dict(torch.load(out / CHECKPOINT, map_location="cpu", weights_only=True)["config"])
+        if args.max_steps is not None or args.epochs is not None:  # a resumed run may be extended
+            cfg = cfg.replace(train={"max_steps": args.max_steps} if args.max_steps is not None
+                              else {"epochs": args.epochs, "max_steps": 0})
+    else:
+        cfg = config_from_args(args)
+    train(cfg, args.data, out, resume=args.resume, threads=args.threads, progress=not args.no_progress)
+    return 0
+
+
+# ------------------------------------------------------------------------------------ training
+
+
+@dataclass
+class Dist:
+    """Process group facts (one process without torchrun)."""
+
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+    device: torch.device = torch.device("cpu")
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def _init_distributed() -> Dist:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    cuda = torch.cuda.is_available()
+    if world <= 1:
+        return Dist(device=torch.device("cuda" if cuda else "cpu"))
+    import torch.distributed as dist
+
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    if cuda:
+        torch.cuda.set_device(local_rank)
+    dist.init_process_group(backend="nccl" if cuda else "gloo")
+    return Dist(dist.get_rank(), world, local_rank, torch.device(f"cuda:{local_rank}" if cuda else "cpu"))
+
+
+def _set_threads(threads: int | None, d: Dist) -> None:
+    if d.device.type == "cpu":
+        local_world = int(os.environ.get("LOCAL_WORLD_SIZE", str(d.world)))
+        torch.set_num_threads(threads or max(1, (os.cpu_count() or 1) // local_world))
+
+
+def lr_at(cfg: Config, step: int, total: int) -> float:
+    """Linear warm-up to lr, then cosine decay to lr * min_lr_ratio at ``total``."""
+    t = cfg.train
+    if t.warmup_steps and step < t.warmup_steps:
+        return t.lr * (step + 1) / t.warmup_steps
+    if t.min_lr_ratio >= 1.0:
+        return t.lr
+    frac = min(1.0, (step - t.warmup_steps) / max(1, total - t.warmup_steps))
+    return t.lr * (t.min_lr_ratio + (1.0 - t.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * frac)))
+
+
+def diffusion_loss(
+    model: torch.nn.Module,
+    motion: torch.Tensor,
+    control: torch.Tensor,
+    y0: torch.Tensor,
+    alpha_bars: torch.Tensor,
+    rate: float,
+    generator: torch.Generator | None,
+    s: torch.Tensor | None = None,
+    noise: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Algorithm 1's loss || eps - eps_theta(sqrt(a_bar_s) y0 + sqrt(1 - a_bar_s) eps, s, x_d, c) ||^2.
+
+    Args:
+        motion (B, T_h, P), control (B, T_h+T_p, 3), y0 (B, T_p, P): a normalized batch.
+        alpha_bars: (S,) float32 tensor of a_bar_1..a_bar_S.
+        rate: diffusion data dropout rate p_d.
+        generator: draws s, eps and the dropout (unless s and noise are given).
+    Returns:
+        the mean squared error (a scalar tensor).
+    """
+    B, S = y0.shape[0], alpha_bars.shape[0]
+    if s is None:
+        s = torch.randint(1, S + 1, (B,), generator=generator, device=y0.device)  # (B,)
+    if noise is None:
+        noise = torch.randn(y0.shape, generator=generator, device=y0.device)  # (B, T_p, P)
+    ab = alpha_bars[s - 1].view(B, 1, 1)
+    y_s = ab.sqrt() * y0 + (1.0 - ab).sqrt() * noise  # eq. 2
+    x_d, _ = diffusion_dropout(motion, s, rate, alpha_bars, generator=generator)
+    return F.mse_loss(model(x_d, control, y_s, s), noise)
+
+
+class Trainer:
+    """State of one training run; ``fit`` trains to the configured length, checkpointing as it goes."""
+
+    def __init__(self, cfg: Config, data: PreparedData, data_file: str, out: Path, d: Dist, progress: bool = True):
+        self.out, self.d, self.progress = out, d, progress
+        self.data, self.data_file = data, data_file
+        t = cfg.train
+        splits: Splits = make_splits(
+            data, (1.0 - t.val_fraction - t.test_fraction, t.val_fraction, t.test_fraction), t.split_seed, t.augment
+        )
+        P = data.skeleton.pose_dim
+        if cfg.model.pose_dim != P:
+            cfg = cfg.replace(model={"pose_dim": P})
+        self.cfg = cfg
+        self.splits = splits
+        m = cfg.model
+        self.windows = Windows(splits.train, P, m.history_frames, m.horizon_frames)
+        self.val_windows = Windows(splits.val, P, m.history_frames, m.horizon_frames)
+        if t.batch_size % d.world:
+            raise ValueError(f"train.batch_size {t.batch_size} must be divisible by the number of processes {d.world}")
+        self.steps_per_epoch = max(1, len(self.windows) // t.batch_size)
+        self.total_steps = t.max_steps if t.max_steps > 0 else t.epochs * self.steps_per_epoch
+        self.schedule = NoiseSchedule(cfg.diffusion.schedule)
+        self.alpha_bars = torch.from_numpy(self.schedule.alpha_bars).to(torch.float32).to(d.device)  # (S,)
+        self.dropout = DropoutScheduler(cfg.dropout)
+
+        torch.manual_seed(t.seed)
+        self.model = MoDiff(cfg.model).to(d.device)
+        self.ema = copy.deepcopy(self.model).requires_grad_(False) if t.ema_decay > 0 else None
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=t.lr, weight_decay=t.weight_decay)
+        self.net = self.model
+        if d.world > 1:
+            from torch.nn.parallel import DistributedDataParallel as DDP
+
+            self.net = DDP(self.model, device_ids=[d.local_rank] if d.device.type == "cuda" else None)
+        # Randomness: a numpy generator orders the windows; a torch generator (one stream per
+        # process) draws steps, noise and dropout; the global torch RNG drives Bernoulli dropout.
+        self.window_rng = np.random.default_rng(t.seed)
+        self.noise_gen = torch.Generator(device=d.device).manual_seed(t.seed * 1000 + d.rank + 1)
+        self.step = 0
+        self.epoch = 0
+        self.seconds = 0.0
+        self.epoch_rng_state = self.window_rng.bit_generator.state
+        self.history: dict[str, list] = {"val": [], "train": []}
+        self.val_batch = self._fixed_val_batch()
+
+    # ------------------------------------------------------------------ checkpoint
+    def state(self) -> dict:
+        """Everything a checkpoint stores (weights, optimizer, RNG, config, data provenance)."""
+        d = self.data
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "config": self.cfg.to_dict(),
+            "model": self.model.state_dict(),
+            "ema": self.ema.state_dict() if self.ema is not None else None,
+            "optimizer": self.opt.state_dict(),
+            "normalization": self.splits.normalization.to_dict(),
+            "skeleton": d.skeleton.to_dict(),
+            "fps": d.fps,
+            "data": {
+                "file": self.data_file,
+                "sources": sorted(set(d.source.tolist())),
+                "train_sources": sorted(set(d.source[self.splits.indices["train"]].tolist())),
+                "split_seed": self.cfg.train.split_seed,
+                "indices": self.splits.indices,
+            },
+            "step": self.step,
+            "epoch": self.epoch,
+            "total_steps": self.total_steps,
+            "seconds": self.seconds,
+            "parameters": count_parameters(self.model),
+            "rng": {
+                "torch": torch.get_rng_state(),
+                "noise": self.noise_gen.get_state(),
+                "window_epoch_start": self.epoch_rng_state,
+            },
+            "history": self.history,
+        }
+
+    def save(self) -> None:
+        if not self.d.main:
+            return
+        tmp = self.out / (CHECKPOINT + ".tmp")
+        torch.save(self.state(), tmp)
+        os.replace(tmp, self.out / CHECKPOINT)
+        log.info("checkpoint: step %d, epoch %d -> %s", self.step, self.epoch, CHECKPOINT)
+
+    def load(self, ck: dict) -> None:
+        self.model.load_state_dict(ck["model"])
+        if self.ema is not None and ck.get("ema") is not None:
+            self.ema.load_state_dict(ck["ema"])
+        self.opt.load_state_dict(ck["optimizer"])
+        self.step, self.epoch, self.seconds = int(ck["step"]), int(ck["epoch"]), float(ck["seconds"])
+        self.history = ck.get("history", self.history)
+        torch.set_rng_state(ck["rng"]["torch"])
+        if self.d.world == 1:  # per-process noise streams: only a same-size run restores them exactly
+            self.noise_gen.set_state(ck["rng"]["noise"])
+        self.epoch_rng_state = ck["rng"]["window_epoch_start"]
+        log.info("resumed from step %d (epoch %d, %.0f s trained)", self.step, self.epoch, self.seconds)
+
+    # ------------------------------------------------------------------ loop
+    def _fixed_val_batch(self) -> tuple[torch.Tensor, ...]:
+        g = np.random.default_rng(VAL_SEED)
+        n = min(self.cfg.train.val_windows, len(self.val_windows))
+        idx = g.choice(len(self.val_windows), size=n, replace=False)
+        motion, control, y0 = self.val_windows.get(idx)
+        s = torch.from_numpy(g.integers(1, self.schedule.steps + 1, size=n))
+        noise = torch.from_numpy(g.standard_normal(y0.shape, dtype=np.float32))
+        return tuple(x.to(self.d.device) for x in (motion, control, y0, s, noise))
+
+    @torch.no_grad()
+    def validate(self, model: torch.nn.Module | None = None) -> float:
+        """MSE on the fixed validation windows (clean motion context, fixed steps and noise)."""
+        model = model or self.model
+        was = model.training
+        model.eval()
+        motion, control, y0, s, noise = self.val_batch
+        total = 0.0
+        for i in range(0, len(y0), 256):
+            sl = slice(i, i + 256)
+            loss = diffusion_loss(model, motion[sl], control[sl], y0[sl], self.alpha_bars, 0.0, None, s[sl], noise[sl])
+            total += float(loss) * len(y0[sl])
+        model.train(was)
+        return total / max(1, len(y0))
+
+    def _ema_update(self) -> None:
+        decay = min(self.cfg.train.ema_decay, (1 + self.step) / (10 + self.step))  # short warm-up
+        with torch.no_grad():
+            for e, p in zip(self.ema.parameters(), self.model.parameters()):
+                e.lerp_(p, 1.0 - decay)
+
+    def fit(self) -> dict:
+        """Train until ``total_steps``; returns a summary (step, seconds, last losses)."""
+        t, d = self.cfg.train, self.d
+        B_local = t.batch_size // d.world
+        log.info(
+            "training %s (%s encoder, %d parameters) on %s: %d training windows from %d clips, %d validation "
+            "windows; batch %d, %d steps/epoch, %d steps; dropout %s",
+            self.cfg.preset, self.cfg.model.encoder, count_parameters(self.model), self.data_file, len(self.windows),
+            len(self.splits.train), len(self.val_windows), t.batch_size, self.steps_per_epoch, self.total_steps,
+            "on" if self.cfg.dropout.enabled else "off",
+        )
+        bar = None
+        if self.progress and d.main:
+            from tqdm import tqdm
+
+            bar = tqdm(total=self.total_steps, initial=self.step, unit="step", dynamic_ncols=True, mininterval=1.0)
+        self.model.train()
+        window_loss, window_n, t_last, step_last = 0.0, 0, time.perf_counter(), self.step
+        last_val = float("nan")
+        while self.step < self.total_steps:
+            # windows of this epoch: the permutation is redrawn from the epoch's saved RNG state,
+            # so a resumed run continues the same order mid-epoch
+            self.window_rng.bit_generator.state = self.epoch_rng_state
+            perm = self.window_rng.permutation(len(self.windows))
+            next_epoch_state = self.window_rng.bit_generator.state
+            k = self.step - self.epoch * self.steps_per_epoch if self.total_steps > 0 else 0
+            k = max(0, min(k, self.steps_per_epoch))
+            for k in range(k, self.steps_per_epoch):
+                if self.step >= self.total_steps:
+                    break
+                t0 = time.perf_counter()
+                idx = perm[k * t.batch_size : (k + 1) * t.batch_size][d.rank * B_local : (d.rank + 1) * B_local]
+                motion, control, y0 = (x.to(d.device, non_blocking=True) for x in self.windows.get(idx))
+                rate = self.dropout.rate_at_step(self.step, self.total_steps)
+                lr = lr_at(self.cfg, self.step, self.total_steps)
+                for g in self.opt.param_groups:
+                    g["lr"] = lr
+                loss = diffusion_loss(self.net, motion, control, y0, self.alpha_bars, rate, self.noise_gen)
+                self.opt.zero_grad(set_to_none=True)
+                loss.backward()
+                if t.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.grad_clip)
+                self.opt.step()
+                if self.ema is not None:
+                    self._ema_update()
+                self.step += 1
+                self.seconds += time.perf_counter() - t0
+                lv = loss.item()
+                window_loss += lv
+                window_n += 1
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{lv:.4f}", p_d=f"{rate:.2f}", val=f"{last_val:.4f}", refresh=False)
+                if self.step % t.log_every == 0 or self.step == self.total_steps:
+                    now = time.perf_counter()
+                    sps = (now - t_last) / max(1, self.step - step_last)
+                    self.history["train"].append([self.step, window_loss / window_n])
+                    log.info("step %d/%d epoch %d loss %.5f lr %.2e p_d %.2f %.3f s/step",
+                             self.step, self.total_steps, self.epoch, window_loss / window_n, lr, rate, sps)
+                    window_loss, window_n, t_last, step_last = 0.0, 0, now, self.step
+                if d.main and (self.step % t.eval_every == 0 or self.step == self.total_steps):
+                    last_val = self.validate(self.ema if self.ema is not None else self.model)
+                    self.history["val"].append([self.step, last_val])
+                    log.info("step %d validation loss %.5f%s", self.step, last_val, " (EMA weights)" if self.ema else "")
+                if self.step % t.checkpoint_every == 0 or self.step == self.total_steps:
+                    self.save()
+            else:
+                self.epoch += 1
+                self.epoch_rng_state = next_epoch_state
+                continue
+            break
+        if bar is not None:
+            bar.close()
+        return {"step": self.step, "epoch": self.epoch, "seconds": self.seconds, "history": self.history}
+
+
+def _add_file_log(out: Path) -> logging.Handler:
+    handler = logging.FileHandler(out / LOG_FILE, encoding="utf-8")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    logging.getLogger("model").addHandler(handler)
+    if logging.getLogger("model").getEffectiveLevel() > logging.INFO:
+        logging.getLogger("model").setLevel(logging.INFO)
+    return handler
+
+
+def train(cfg: Config, data_path: str | Path, out: str | Path, resume: bool = False, threads: int | None = None,
+          progress: bool = True) -> dict:
+    """Train (or resume) a run in ``out``; returns the Trainer's summary.
+
+    Args:
+        cfg: the full configuration (ignored in favour of the checkpoint's when resuming, except
+            the training length).
+        data_path: prepared clip file.
+        out: run directory, created if missing.
+        resume: continue from ``out/checkpoint.pt``.
+        threads: torch CPU threads (default: cores / local processes).
+    """
+    out = Path(out)
+    d = _init_distributed()
+    _set_threads(threads, d)
+    handler = None
+    try:
+        if d.main:
+            out.mkdir(parents=True, exist_ok=True)
+            handler = _add_file_log(out)
+        ck = torch.load(out / CHECKPOINT, map_location="cpu", weights_only=True) if resume else None
+        trainer = Trainer(cfg, load_prepared(data_path), Path(data_path).name, out, d, progress=progress)
+        if ck is not None:
+            trainer.load(ck)
+        summary = trainer.fit()
+        log.info("done: %d steps, %.0f s of training (%.3f s/step)", trainer.step, trainer.seconds,
+                 trainer.seconds / max(1, trainer.step))
+        return summary
+    finally:
+        if handler is not None:
+            logging.getLogger("model").removeHandler(handler)
+            handler.close()
+        if d.world > 1:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
