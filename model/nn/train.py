@@ -308,9 +308,13 @@ class Trainer:
             for e, p in zip(self.ema.parameters(), self.model.parameters()):
                 e.lerp_(p, 1.0 - decay)
 
-    def fit(self) -> dict:
-        """Train until ``total_steps``; returns a summary (step, seconds, last losses)."""
+    def fit(self, until: int | None = None) -> dict:
+        """Train until ``total_steps`` (or stop early after step ``until``, checkpointed, as if interrupted).
+
+        Returns a summary (step, epoch, seconds, loss history).
+        """
         t, d = self.cfg.train, self.d
+        stop = min(self.total_steps, until) if until is not None else self.total_steps
         B_local = t.batch_size // d.world
         log.info(
             "training %s (%s encoder, %d parameters) on %s: %d training windows from %d clips, %d validation "
@@ -327,7 +331,7 @@ class Trainer:
         self.model.train()
         window_loss, window_n, t_last, step_last = 0.0, 0, time.perf_counter(), self.step
         last_val = float("nan")
-        while self.step < self.total_steps:
+        while self.step < stop:
             # windows of this epoch: the permutation is redrawn from the epoch's saved RNG state,
             # so a resumed run continues the same order mid-epoch
             self.window_rng.bit_generator.state = self.epoch_rng_state
@@ -336,7 +340,7 @@ class Trainer:
             k = self.step - self.epoch * self.steps_per_epoch if self.total_steps > 0 else 0
             k = max(0, min(k, self.steps_per_epoch))
             for k in range(k, self.steps_per_epoch):
-                if self.step >= self.total_steps:
+                if self.step >= stop:
                     break
                 t0 = time.perf_counter()
                 idx = perm[k * t.batch_size : (k + 1) * t.batch_size][d.rank * B_local : (d.rank + 1) * B_local]
@@ -372,7 +376,7 @@ class Trainer:
                     last_val = self.validate(self.ema if self.ema is not None else self.model)
                     self.history["val"].append([self.step, last_val])
                     log.info("step %d validation loss %.5f%s", self.step, last_val, " (EMA weights)" if self.ema else "")
-                if self.step % t.checkpoint_every == 0 or self.step == self.total_steps:
+                if self.step % t.checkpoint_every == 0 or self.step in (self.total_steps, stop):
                     self.save()
             else:
                 self.epoch += 1
@@ -394,7 +398,7 @@ def _add_file_log(out: Path) -> logging.Handler:
 
 
 def train(cfg: Config, data_path: str | Path, out: str | Path, resume: bool = False, threads: int | None = None,
-          progress: bool = True) -> dict:
+          progress: bool = True, until: int | None = None) -> dict:
     """Train (or resume) a run in ``out``; returns the Trainer's summary.
 
     Args:
@@ -404,6 +408,8 @@ def train(cfg: Config, data_path: str | Path, out: str | Path, resume: bool = Fa
         out: run directory, created if missing.
         resume: continue from ``out/checkpoint.pt``.
         threads: torch CPU threads (default: cores / local processes).
+        progress: show a tqdm bar.
+        until: stop (with a checkpoint) after this step, as an interrupted run would.
     """
     out = Path(out)
     d = _init_distributed()
@@ -417,7 +423,7 @@ def train(cfg: Config, data_path: str | Path, out: str | Path, resume: bool = Fa
         trainer = Trainer(cfg, load_prepared(data_path), Path(data_path).name, out, d, progress=progress)
         if ck is not None:
             trainer.load(ck)
-        summary = trainer.fit()
+        summary = trainer.fit(until)
         log.info("done: %d steps, %.0f s of training (%.3f s/step)", trainer.step, trainer.seconds,
                  trainer.seconds / max(1, trainer.step))
         return summary
