@@ -23,9 +23,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--run", action="append", default=[], metavar="[LABEL=]RUN_DIR",
                      help="a training run directory, sampled by the PyTorch reference sampler (repeatable)")
     parser.add_argument("--data", required=True, metavar="FILE.npz", help="prepared clip file (modiff prepare)")
-    parser.add_argument("--out", required=True, metavar="REPORT_DIR", help="directory for report.md, report.json, figures")
+    parser.add_argument("--out", required=True, metavar="REPORT_DIR",
+                        help="directory for report.md, report.json and the figures")
     parser.add_argument("--sampler", action="append", default=None, metavar="NAME[:STEPS]",
-                        help="sampler setting, e.g. ddpm:100 or ddim:20; repeatable (default: ddpm over the full schedule)")
+                        help="sampler setting, e.g. ddpm:100 or ddim:20; repeatable "
+                             "(default: ddpm over the full schedule)")
     parser.add_argument("--frames-per-step", action="append", type=int, default=None, metavar="K",
                         help="frames committed per denoising loop, repeatable; 0 = the model's default (default 1)")
     parser.add_argument("--seeds", type=int, default=3, help="samples per clip (default 3)")
@@ -36,8 +38,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="validation fraction of the training's segment split (default: the training default, 0.1)")
     parser.add_argument("--split-test", type=float, default=None,
                         help="test fraction of the training's segment split (default: the training default, 0.1)")
-    parser.add_argument("--split-seed", type=int, default=None, help="seed of the split (default: the training default, 0)")
-    parser.add_argument("--all-clips", action="store_true", help="evaluate every clip of the file, not only the test split")
+    parser.add_argument("--split-seed", type=int, default=None,
+                        help="seed of the split (default: the training default, 0)")
+    parser.add_argument("--all-clips", action="store_true",
+                        help="evaluate every clip of the file, not only the test split")
     parser.add_argument("--no-incomplete", action="store_true", help="skip Table II (incomplete input)")
     parser.add_argument("--incomplete-context", choices=("zero", "reconstructed"), default="zero",
                         help="Table II generation context: missing joints set to 0 (paper) or reconstructed first")
@@ -46,7 +50,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-step-frames", type=int, default=1, help="shortest footstep in speed samples (default 1)")
     parser.add_argument("--skate-height", type=float, default=None,
                         help="heel height (cm) below which a moving heel skates (default 2.5)")
-    parser.add_argument("--threads", type=int, default=1, help="onnxruntime threads per bundle session, torch threads for runs (default 1)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="onnxruntime threads per bundle session, torch threads for runs (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

@@ -1,8 +1,9 @@
 """The evaluation protocol of the paper's Tables I and II, batched over clips and seeds.
 
-Test clips are the test segments of a prepared clip file (the training's split, never trained on). Each clip is conditioned on its
-first T_h recorded frames and on its recorded controls, and the model generates the rest; the
-recorded clips, measured by the same code, give the reference row.
+Test clips are the test segments of a prepared clip file (the training's split, never trained
+on). Each clip is conditioned on its first T_h recorded frames and on its recorded controls, and
+the model generates the rest; the recorded clips, measured by the same code, give the reference
+row.
 
 - Table I ("complete"): the history is complete.
 - Table II ("incomplete"): the right-arm joints of the T_h history frames are missing. The model
@@ -30,7 +31,8 @@ from model.skeleton import Skeleton
 
 log = logging.getLogger(__name__)
 
-METRICS = ("f_est", "v_tol95", "mu", "sigma", "f_max", "rmse", "skate", "diversity", "rmse_ge", "rmse_re", "pos_rmse_re")
+METRICS = ("f_est", "v_tol95", "mu", "sigma", "f_max", "rmse", "skate", "diversity",
+           "rmse_ge", "rmse_re", "pos_rmse_re")
 SEED_STRIDE = 1_000_003  # row seed = (seed0 + k) * SEED_STRIDE + clip index in the file
 # The training's split (model.nn.config.TrainConfig: val_fraction, test_fraction, split_seed).
 DEFAULT_VAL_FRACTION = 0.1
@@ -73,7 +75,8 @@ def test_indices(
     from model.data.clips import split
 
     if not 0.0 < test_fraction < 1.0 or not 0.0 <= val_fraction < 1.0 - test_fraction:
-        raise ValueError(f"split fractions: expected 0 < test < 1 and 0 <= val < 1 - test, got {val_fraction}, {test_fraction}")
+        raise ValueError(f"split fractions: expected 0 < test < 1 and 0 <= val < 1 - test, "
+                         f"got {val_fraction}, {test_fraction}")
     _, _, test = split(np.asarray(segment), (1.0 - val_fraction - test_fraction, val_fraction, test_fraction), seed)
     return np.asarray(test, dtype=np.int64)
 
@@ -286,7 +289,7 @@ def evaluate(
     recorded.per_bone.append(per_bone)
     recorded.f_est_per_clip.append(steps.per_clip.tolist())
 
-    calls_per = 1 + (1 if protocol.incomplete else 0) + (1 if protocol.incomplete and protocol.incomplete_context == "reconstructed" else 0)
+    calls_per = 2 if protocol.incomplete else 1  # (reconstruct and) one generate per model and setting
     bar = _progress(len(settings) * len(sources) * calls_per, progress)
     results, examples = [], {}
     try:
@@ -312,7 +315,8 @@ def evaluate(
         if bar is not None:
             bar.close()
     report = {
-        "data": {"file": test.file, "clips": int(N), "clip_indices": test.indices.tolist(), "sources": sorted(set(test.sources)),
+        "data": {"file": test.file, "clips": int(N), "clip_indices": test.indices.tolist(),
+                 "sources": sorted(set(test.sources)),
                  "frames": int(T_h + F), "history_frames": int(T_h), "generated_frames": int(F), "fps": fps,
                  "skeleton": sk.name, "unit_cm": sk.unit_cm, "missing_joints": [sk.joints[j] for j in arm]},
         "protocol": protocol.to_dict(),
@@ -323,7 +327,8 @@ def evaluate(
     return EvalResult(report, examples, controls[0])
 
 
-def _evaluate_source(src, setting, protocol, poses, controls, T_h, F, reference, seeds, arm_cols, arm_bones, sk, fps, bar, examples):
+def _evaluate_source(src, setting, protocol, poses, controls, T_h, F, reference, seeds, arm_cols, arm_bones,
+                     sk, fps, bar, examples):
     """Table I (and II) rows of one model under one setting."""
     K, N = seeds.shape
     P = poses.shape[-1]

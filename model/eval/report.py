@@ -39,7 +39,8 @@ TABLE_I = ("f_est", "v_tol95", "mu", "sigma", "rmse")
 TABLE_II = ("f_est", "v_tol95", "mu", "sigma", "rmse_ge", "rmse_re")
 EXTRA_I = ("f_max", "skate", "diversity")
 EXTRA_II = ("f_max", "skate", "diversity", "pos_rmse_re")
-TITLES = {"complete": "Table I: complete input", "incomplete": "Table II: incomplete input (right arm of the past frames missing)"}
+TITLES = {"complete": "Table I: complete input",
+          "incomplete": "Table II: incomplete input (right arm of the past frames missing)"}
 
 
 def _mean(row: dict, key: str):
@@ -197,7 +198,8 @@ def plot_bone_errors(rows: list[dict], bone_names: list[str], path: Path, title:
     y = np.arange(n_b)
     colors = ["0.55" if r.get("recorded") else c for r, c in zip(models, _colors(len(models)))]
     for i, (row, color) in enumerate(zip(models, colors)):
-        ax.barh(y + (i - (len(models) - 1) / 2) * height, row["per_bone_rmse"], height=height, color=color, label=row["model"])
+        offset = (i - (len(models) - 1) / 2) * height
+        ax.barh(y + offset, row["per_bone_rmse"], height=height, color=color, label=row["model"])
     ax.set_yticks(y)
     ax.set_yticklabels(bone_names, fontsize=7)
     ax.invert_yaxis()

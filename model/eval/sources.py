@@ -227,7 +227,8 @@ class TorchBundle:
             "encoder": {"file": "checkpoint.pt", "outputs": names},
             "decoder": {"file": "checkpoint.pt", "context_inputs": names, "output": "eps"},
             "training": {"steps": int(checkpoint.get("step", 0)), "seconds": float(checkpoint.get("seconds", 0.0)),
-                         "diffusion_dropout": bool(cfg.dropout.enabled), "data_file": (checkpoint.get("data") or {}).get("file", "")},
+                         "diffusion_dropout": bool(cfg.dropout.enabled),
+                         "data_file": (checkpoint.get("data") or {}).get("file", "")},
         })
         self.schedule = self.manifest.schedule
         self.normalization = self.manifest.normalization
@@ -247,9 +248,9 @@ class TorchBundle:
         import torch
 
         with torch.no_grad():
+            ctx = {k: torch.from_numpy(np.ascontiguousarray(context[k])) for k in self.context_inputs}
             eps = self.network.denoise(torch.from_numpy(np.ascontiguousarray(y_s, np.float32)),
-                                       torch.from_numpy(np.ascontiguousarray(step, np.int64).reshape(-1)),
-                                       {k: torch.from_numpy(np.ascontiguousarray(context[k])) for k in self.context_inputs})
+                                       torch.from_numpy(np.ascontiguousarray(step, np.int64).reshape(-1)), ctx)
         return eps.numpy()
 
 

@@ -123,7 +123,8 @@ def test_closest_rows_picks_the_value_nearest_the_recorded_one():
 
 def _row(name, recorded=False, **values):
     return {"model": name, "recorded": recorded,
-            "metrics": {k: {"mean": v, "std": 0.5 if v is not None else None, "per_seed": [v, v]} for k, v in values.items()}}
+            "metrics": {k: {"mean": v, "std": 0.5 if v is not None else None, "per_seed": [v, v]}
+                        for k, v in values.items()}}
 
 
 def test_markdown_table_layout_and_bold():
@@ -317,7 +318,8 @@ def test_the_evaluation_never_imports_torch():
     import subprocess
     import sys
 
-    code = ("import sys, model.eval.cli, model.eval.protocol, model.eval.report, model.eval.sources, model.eval.metrics; "
+    code = ("import sys, model.eval.cli, model.eval.protocol, model.eval.report, model.eval.sources, "
+            "model.eval.metrics; "
             "sys.exit('torch' in sys.modules or 'matplotlib' in sys.modules)")
     assert subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[2]).returncode == 0
 
