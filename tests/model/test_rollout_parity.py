@@ -8,14 +8,13 @@ import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
-export = pytest.importorskip("model.nn.export")
+pytest.importorskip("model.nn.export")
 reference = pytest.importorskip("model.nn.reference_sampler")
 
 from model.runtime.bundle import load_bundle  # noqa: E402
 from model.runtime.rollout import GenerationJob, run_to_completion  # noqa: E402
 from model.runtime.samplers import SamplerSpec  # noqa: E402
-from model.skeleton import HUMANOID3D  # noqa: E402
-from tests.fixtures.bundles import analytic_normalization  # noqa: E402
+from tests.fixtures.bundles import TINY_TORCH, make_tiny_bundle  # noqa: E402
 
 TOL = 2e-4  # normalized units, over a whole rollout
 pytestmark = pytest.mark.slow  # one real export (tens of seconds on a shared 2-core machine)
@@ -23,17 +22,15 @@ pytestmark = pytest.mark.slow  # one real export (tens of seconds on a shared 2-
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    """A tiny random MoDiff exported through the real exporter, with the torch model beside it."""
-    from model.nn.config import get_preset
+    """The tiny random MoDiff exported through the real exporter, and its torch twin."""
+    from model.nn.config import Config
     from model.nn.network import MoDiff
 
-    cfg = get_preset("tiny")
-    torch.manual_seed(0)
-    model = MoDiff(cfg.model).eval()
-    out = tmp_path_factory.mktemp("tiny_bundle")
-    export.export_model(model, cfg, out, normalization=analytic_normalization(HUMANOID3D, seed=4),
-                        skeleton=HUMANOID3D, fps=20.0, training={"data": [], "licence": "test"})
-    return model, load_bundle(out)
+    path = make_tiny_bundle(tmp_path_factory.mktemp("tiny_bundle"))
+    ck = torch.load(path / TINY_TORCH, map_location="cpu", weights_only=True)
+    model = MoDiff(Config.from_dict(ck["config"]).model)
+    model.load_state_dict(ck["model"])
+    return model.eval(), load_bundle(path)
 
 
 def _inputs(bundle, B, N, seed=0):
