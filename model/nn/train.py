@@ -337,9 +337,8 @@ class Trainer:
             self.window_rng.bit_generator.state = self.epoch_rng_state
             perm = self.window_rng.permutation(len(self.windows))
             next_epoch_state = self.window_rng.bit_generator.state
-            k = self.step - self.epoch * self.steps_per_epoch if self.total_steps > 0 else 0
-            k = max(0, min(k, self.steps_per_epoch))
-            for k in range(k, self.steps_per_epoch):
+            first = max(0, self.step - self.epoch * self.steps_per_epoch)
+            for k in range(first, self.steps_per_epoch):
                 if self.step >= stop:
                     break
                 t0 = time.perf_counter()
@@ -359,6 +358,9 @@ class Trainer:
                     self._ema_update()
                 self.step += 1
                 self.seconds += time.perf_counter() - t0
+                if k == self.steps_per_epoch - 1:  # epoch done: the next permutation starts from here
+                    self.epoch += 1
+                    self.epoch_rng_state = next_epoch_state
                 lv = loss.item()
                 window_loss += lv
                 window_n += 1
@@ -378,11 +380,6 @@ class Trainer:
                     log.info("step %d validation loss %.5f%s", self.step, last_val, " (EMA weights)" if self.ema else "")
                 if self.step % t.checkpoint_every == 0 or self.step in (self.total_steps, stop):
                     self.save()
-            else:
-                self.epoch += 1
-                self.epoch_rng_state = next_epoch_state
-                continue
-            break
         if bar is not None:
             bar.close()
         return {"step": self.step, "epoch": self.epoch, "seconds": self.seconds, "history": self.history}
