@@ -26,6 +26,7 @@ from model.skeleton import SKELETONS, Skeleton, get_skeleton
 log = logging.getLogger(__name__)
 
 FPS = 20.0  # CONTRACTS: prepared clips are 20 fps
+DEFAULT_BLOCK_CLIPS = 5  # clips per segment of a natural take (5 clips at 50 % overlap = 12 s)
 
 
 class PrepareError(ValueError):
@@ -66,8 +67,14 @@ def prepare(
     loop_seconds: float = DEFAULT_LOOP_SECONDS,
     facing_sigma_s: float = FACING_SIGMA_S,
     character_file: str | Path | None = None,
+    block_clips: int = DEFAULT_BLOCK_CLIPS,
 ) -> PreparedData:
-    """Convert source files into prepared clips (4 s, 20 fps, 50 % overlap), one segment per take.
+    """Convert source files into prepared clips (4 s, 20 fps, 50 % overlap).
+
+    A looped cycle tiled into a take is one segment (its clips repeat one cycle, so splitting it
+    would leak). A natural take is cut into blocks of `block_clips` consecutive clips, each its
+    own segment; the one clip that would straddle two blocks is dropped, so no two segments share
+    a frame and a segment split can hold back parts of every long take (0: one segment per take).
 
     Raises:
         ValueError (PrepareError, ReaderError, BvhError, DeepMimicError, MoGlowError) naming the
@@ -98,11 +105,20 @@ def prepare(
         )
         if len(c) == 0:
             continue  # shorter than one clip: contributes nothing (and takes no segment index)
+        looped = any(n.startswith("looped cycle") for n in take.notes)
+        if looped or block_clips <= 0 or len(c) <= block_clips:
+            seg = np.zeros(len(c), dtype=np.int64)
+        else:
+            # clip k -> block k // (block_clips + 1); position block_clips of each period is the straddler
+            period = block_clips + 1
+            keep = (np.arange(len(c)) % period) != block_clips
+            c, s = c[keep], s[keep]
+            seg = np.flatnonzero(keep) // period
         clips.append(c)
         source += [take.name] * len(c)
-        segment.append(np.full(len(c), next_segment))
+        segment.append(seg + next_segment)
         start.append(s)
-        next_segment += 1
+        next_segment += int(seg.max()) + 1
     if not clips:
         raise PrepareError(f"no clip of {length} frames could be cut from {len(sources)} source file(s)")
     return PreparedData(
@@ -141,6 +157,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--facing-sigma", type=float, default=FACING_SIGMA_S,
         help=f"Gaussian smoothing of the facing direction, seconds (default {FACING_SIGMA_S:.3f})",
     )
+    parser.add_argument(
+        "--block-clips", type=int, default=DEFAULT_BLOCK_CLIPS,
+        help=f"cut natural takes into segments of this many clips, dropping the straddling clip "
+        f"(default {DEFAULT_BLOCK_CLIPS}; 0: one segment per take)",
+    )
     parser.add_argument("--character", default=None, help="DeepMimic character file (default: built-in humanoid3d)")
     parser.add_argument("--licence", default="", help="licence / terms of the source data, stored in the file as `licence`")
 
@@ -152,7 +173,7 @@ def run(args: argparse.Namespace) -> int:
         sources = find_sources(args.sources)
         if not sources:
             raise PrepareError(f"no supported file in {args.sources}")
-        data = prepare(sources, skeleton, args.units, args.loop_seconds, args.facing_sigma, args.character)
+        data = prepare(sources, skeleton, args.units, args.loop_seconds, args.facing_sigma, args.character, args.block_clips)
         data.licence = args.licence
     except ValueError as e:  # every reader error is a ValueError whose message names the file
         log.error("%s", e)
