@@ -1,0 +1,423 @@
+"""Request and response models of the public API, validated against the loaded model.
+
+The request models check everything a client can get wrong, in one place for both transports:
+JSON types (pydantic), then, in each model's ``model_validator``, session ids, seeds, sampler
+names and step ranges, finiteness as float32 (so ``1e308`` is rejected), pose and control
+lengths, history length, frame limits, and that a reconstruction observes something. The checks
+that depend on the model read a ``ModelLimits`` from the validation context
+(``model_validate(data, context={"limits": limits})``); the validated request then carries a
+numpy ``*Spec`` for the engine (``req.spec``).
+
+Every failure is an ``InvalidRequest`` whose messages read ``field.path[i]: expected ..., got ...``,
+for example ``history.poses[3]: expected 63 numbers, got 60``.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Any, Optional
+
+import numpy as np
+from pydantic import (
+    BaseModel, ConfigDict, Field, PrivateAttr, StrictFloat, StrictInt, ValidationError, ValidationInfo,
+    model_validator,
+)
+
+from service.errors import InvalidRequest
+
+SAMPLER_NAMES = ("ddpm", "ddim")
+METHODS = ("paper", "inpaint")
+SESSION_ID_RE = re.compile(r"[A-Za-z0-9._:-]{1,128}")
+SEED_LIMIT = 2**53
+F32_MAX = float(np.finfo(np.float32).max)
+
+# --------------------------------------------------------------------------- request models
+
+
+class SamplerIn(BaseModel):
+    """A sampler choice: ``ddpm`` (the paper's, with the model's diffusion steps) or ``ddim``."""
+
+    model_config = ConfigDict(extra="forbid")
+    name: str = Field(description="sampler name", json_schema_extra={"enum": list(SAMPLER_NAMES)})
+    steps: StrictInt = Field(description="network calls per autoregressive step, 1..diffusion_steps")
+
+
+class HistoryIn(BaseModel):
+    """Past frames; only the last ``history_frames`` are used."""
+
+    model_config = ConfigDict(extra="forbid")
+    poses: list[list[StrictFloat]] = Field(description="at least history_frames poses of pose_dim numbers")
+    controls: list[list[StrictFloat]] = Field(description="one [dx, dz, dr] per history pose")
+
+
+class _Validated(BaseModel):
+    """A request model whose model-aware checks run when the context carries ``limits``."""
+
+    _spec: Any = PrivateAttr(None)
+
+    @property
+    def spec(self):
+        """The engine's numpy spec (set when validated with a ``limits`` context)."""
+        if self._spec is None:
+            raise RuntimeError("validate with context={'limits': ModelLimits} to get a spec")
+        return self._spec
+
+    @model_validator(mode="after")
+    def _against_model(self, info: ValidationInfo):
+        limits = (info.context or {}).get("limits")
+        self._context_free_checks()
+        if limits is not None:
+            self._spec = self._build_spec(limits)
+        return self
+
+    def _context_free_checks(self) -> None:
+        raise NotImplementedError
+
+    def _build_spec(self, limits: "ModelLimits"):
+        raise NotImplementedError
+
+
+class GenerateRequest(_Validated):
+    """``POST /generate``: frames that follow ``history`` under ``controls`` (one per frame)."""
+
+    model_config = ConfigDict(extra="forbid")
+    session_id: str = Field(description="1-128 characters from [A-Za-z0-9._:-]", examples=["player-7"])
+    history: HistoryIn
+    controls: list[list[StrictFloat]] = Field(description="[dx, dz, dr] per frame to generate")
+    seed: Optional[StrictInt] = Field(None, description="integer in [0, 2^53); absent: derived from session_id")
+    sampler: Optional[SamplerIn] = Field(None, description="absent: the model's default sampler")
+
+    def _context_free_checks(self) -> None:
+        check_session_id(self.session_id)
+        check_seed(self.seed)
+        check_sampler_name(self.sampler)
+
+    def _build_spec(self, limits: "ModelLimits") -> "GenerateSpec":
+        poses, hist_controls = _history(self.history, limits)
+        check_frame_count(len(self.controls), "controls", limits)
+        controls = rows_to_array(self.controls, limits.control_dim, "controls")
+        return GenerateSpec(self.session_id, poses, hist_controls, controls, self.seed,
+                            check_sampler(self.sampler, limits))
+
+
+class StreamStartIn(_Validated):
+    """The first message of a stream (gRPC ``StreamStart``); messages name fields ``start.*``."""
+
+    model_config = ConfigDict(extra="forbid")
+    session_id: str
+    history: HistoryIn
+    seed: Optional[StrictInt] = None
+    sampler: Optional[SamplerIn] = None
+
+    def _context_free_checks(self) -> None:
+        check_session_id(self.session_id, "start.session_id")
+        check_seed(self.seed, "start.seed")
+        check_sampler_name(self.sampler, "start.sampler")
+
+    def _build_spec(self, limits: "ModelLimits") -> "GenerateSpec":
+        poses, hist_controls = _history(self.history, limits, "start.history")
+        return GenerateSpec(self.session_id, poses, hist_controls, np.zeros((0, limits.control_dim), np.float32),
+                            self.seed, check_sampler(self.sampler, limits, "start.sampler"))
+
+
+class ReconstructRequest(_Validated):
+    """``POST /reconstruct``: fill the missing joints (any ``null`` of its three values) and frames."""
+
+    model_config = ConfigDict(extra="forbid")
+    session_id: str = Field(description="1-128 characters from [A-Za-z0-9._:-]", examples=["clip-3"])
+    poses: list[list[Optional[StrictFloat]]] = Field(description="F poses, null where missing")
+    controls: list[list[StrictFloat]] = Field(description="one [dx, dz, dr] per pose")
+    method: str = Field("paper", json_schema_extra={"enum": list(METHODS)},
+                        description="'paper' (generate forward, reverse time, fill) or 'inpaint'")
+    seed: Optional[StrictInt] = Field(None, description="integer in [0, 2^53); absent: derived from session_id")
+    sampler: Optional[SamplerIn] = None
+
+    def _context_free_checks(self) -> None:
+        check_session_id(self.session_id)
+        check_seed(self.seed)
+        check_sampler_name(self.sampler)
+        if self.method not in METHODS:
+            _fail(f"method: expected one of {list(METHODS)}, got {self.method[:40]!r}")
+
+    def _build_spec(self, limits: "ModelLimits") -> "ReconstructSpec":
+        check_frame_count(len(self.poses), "poses", limits)
+        poses = rows_to_array(self.poses, limits.pose_dim, "poses", allow_missing=True)
+        if len(self.controls) != len(self.poses):
+            _fail(f"controls: expected {len(self.poses)} controls (one per pose), got {len(self.controls)}")
+        controls = rows_to_array(self.controls, limits.control_dim, "controls")
+        F = len(poses)
+        missing = np.isnan(poses).reshape(F, -1, 3).any(axis=2)  # (F, J)
+        if missing.all():
+            _fail("poses: expected at least one observed joint (three numbers), got none")
+        poses = poses.reshape(F, -1, 3)
+        poses[missing] = np.nan  # a joint with any missing value is missing as a whole
+        return ReconstructSpec(self.session_id, poses.reshape(F, -1), controls, self.method, self.seed,
+                               check_sampler(self.sampler, limits))
+
+
+# --------------------------------------------------------------------------- response models
+
+
+class SamplerOut(BaseModel):
+    name: str
+    steps: int
+
+
+class ModelRef(BaseModel):
+    name: str
+    version: str
+
+
+class GenerateResponse(BaseModel):
+    """``POST /generate`` result: N frames and the root trajectory integrated from the controls."""
+
+    session_id: str
+    frames: list[list[float]] = Field(description="N poses of pose_dim numbers")
+    trajectory: list[list[float]] = Field(description="N [x, z, heading]: root state at each frame")
+    seed: int
+    sampler: SamplerOut
+    model: ModelRef
+
+
+class ReconstructResponse(BaseModel):
+    """``POST /reconstruct`` result: complete poses (observed values unchanged) and what was filled."""
+
+    session_id: str
+    poses: list[list[float]]
+    filled: list[list[bool]] = Field(description="per frame, per joint: true where the value was filled")
+    seed: int
+    sampler: SamplerOut
+    model: ModelRef
+
+
+class SkeletonOut(BaseModel):
+    name: str
+    joints: list[str]
+    parents: list[int]
+    heels: list[int]
+    toes: list[int]
+
+
+class ModelInfoResponse(BaseModel):
+    """``GET /model``: what a client needs to build requests for the loaded model."""
+
+    name: str
+    version: str
+    skeleton: SkeletonOut
+    fps: float
+    history_frames: int
+    horizon_frames: int
+    pose_dim: int
+    control_dim: int
+    diffusion_steps: int
+    default_sampler: SamplerOut
+    control_sign: str
+    limits: dict[str, float | int]
+
+
+class ErrorBody(BaseModel):
+    """Every error response: a stable ``code``, a human ``message`` and, for 422, all ``errors``."""
+
+    code: str
+    message: str
+    errors: list[str] = []
+
+
+# --------------------------------------------------------------------------- validated specs
+
+
+@dataclass(frozen=True)
+class ModelLimits:
+    """What validation needs to know about the loaded model and the service's limits."""
+
+    pose_dim: int
+    control_dim: int
+    history_frames: int
+    diffusion_steps: int
+    default_sampler: tuple[str, int]
+    max_frames: int
+
+
+@dataclass(frozen=True)
+class SamplerChoice:
+    """A validated sampler: name in SAMPLER_NAMES, 1 <= steps <= diffusion steps."""
+
+    name: str
+    steps: int
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "steps": self.steps}
+
+
+@dataclass(frozen=True)
+class GenerateSpec:
+    """A validated generation request in raw (not normalized) units, float32."""
+
+    session_id: str
+    history_poses: np.ndarray  # (T_h, P): the last history_frames poses
+    history_controls: np.ndarray  # (T_h, 3)
+    controls: np.ndarray  # (N, 3); for a stream, (0, 3) and controls arrive later
+    seed: int | None  # None: derive from session_id
+    sampler: SamplerChoice
+
+
+@dataclass(frozen=True)
+class ReconstructSpec:
+    """A validated reconstruction request: NaN marks a missing value in ``poses``."""
+
+    session_id: str
+    poses: np.ndarray  # (F, P), NaN where missing (a joint's three values all NaN)
+    controls: np.ndarray  # (F, 3)
+    method: str
+    seed: int | None
+    sampler: SamplerChoice
+
+
+# --------------------------------------------------------------------------- formatting
+
+
+def format_loc(loc: tuple) -> str:
+    """('history', 'poses', 3) -> 'history.poses[3]' (drops FastAPI's leading 'body')."""
+    out = ""
+    for i, part in enumerate(loc):
+        if i == 0 and part == "body":
+            continue
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif part in ("float", "int", "none", "str"):  # union branch tags
+            continue
+        else:
+            out += ("." if out else "") + str(part)
+    return out or "body"
+
+
+def _type_name(v: Any) -> str:
+    return {bool: "a boolean", str: "a string", dict: "an object", list: "a list", type(None): "null",
+            int: "an integer", float: "a number"}.get(type(v), type(v).__name__)
+
+
+_EXPECTED = {
+    "float_type": "a number", "float_parsing": "a number", "int_type": "an integer",
+    "int_parsing": "an integer", "int_from_float": "an integer", "string_type": "a string",
+    "list_type": "a list", "model_type": "an object", "dict_type": "an object",
+    "model_attributes_type": "an object", "bool_type": "a boolean",
+}
+
+
+def format_pydantic_errors(errors: list[dict]) -> list[str]:
+    """Turn pydantic/FastAPI error dicts into ``field: expected X, got Y`` lines (deduplicated)."""
+    lines: list[str] = []
+    for e in errors:
+        loc, kind = format_loc(tuple(e.get("loc", ()))), e.get("type", "")
+        if kind == "missing":
+            msg = f"{loc}: required field missing"
+        elif kind == "extra_forbidden":
+            msg = f"{loc}: unknown field"
+        elif kind in ("json_invalid", "json_type"):
+            msg = "body: expected a JSON object (the body is not valid JSON)"
+        elif kind in _EXPECTED:
+            msg = f"{loc}: expected {_EXPECTED[kind]}, got {_type_name(e.get('input'))}"
+        else:
+            msg = f"{loc}: {e.get('msg', 'invalid value')}"
+        if msg not in lines:
+            lines.append(msg)
+    return lines
+
+
+def parse_request(model: type[_Validated], data: Any, limits: "ModelLimits", prefix: str = "") -> _Validated:
+    """Validate a request dict against the model; InvalidRequest with formatted messages on failure.
+
+    Args:
+        model: GenerateRequest, ReconstructRequest or StreamStartIn.
+        data: the decoded JSON (or a dict built from a protobuf message).
+        limits: the loaded model's limits (checked in the model validator).
+        prefix: prepended to field paths of type errors (``start.`` for a stream's start).
+    Returns:
+        The validated request; ``.spec`` is the engine's numpy spec.
+    """
+    try:
+        return model.model_validate(data, context={"limits": limits})
+    except ValidationError as e:
+        lines = [prefix + line if not line.startswith("body") else line
+                 for line in format_pydantic_errors(e.errors(include_url=False))]
+        raise InvalidRequest(lines[0], lines) from None
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def _fail(msg: str) -> None:
+    raise InvalidRequest(msg)
+
+
+def check_session_id(session_id: str, field: str = "session_id") -> str:
+    """The session id, or InvalidRequest when it is not 1-128 of [A-Za-z0-9._:-]."""
+    if not SESSION_ID_RE.fullmatch(session_id):
+        shown = repr(session_id[:40] + ("..." if len(session_id) > 40 else ""))
+        _fail(f"{field}: expected 1-128 characters from [A-Za-z0-9._:-], got {shown} ({len(session_id)} characters)")
+    return session_id
+
+
+def check_seed(seed: int | None, field: str = "seed") -> int | None:
+    """The seed, or InvalidRequest when outside [0, 2^53)."""
+    if seed is not None and not 0 <= seed < SEED_LIMIT:
+        _fail(f"{field}: expected an integer in [0, 2^53), got {seed}")
+    return seed
+
+
+def check_sampler_name(sampler: SamplerIn | None, field: str = "sampler") -> None:
+    """InvalidRequest for a sampler name other than SAMPLER_NAMES."""
+    if sampler is not None and sampler.name not in SAMPLER_NAMES:
+        _fail(f"{field}.name: expected one of {list(SAMPLER_NAMES)}, got {sampler.name[:40]!r}")
+
+
+def check_sampler(sampler: SamplerIn | None, limits: ModelLimits, field: str = "sampler") -> SamplerChoice:
+    """The sampler choice (the model's default when absent), range-checked against the model."""
+    if sampler is None:
+        name, steps = limits.default_sampler
+        return SamplerChoice(name, int(steps))
+    check_sampler_name(sampler, field)
+    if not 1 <= sampler.steps <= limits.diffusion_steps:
+        _fail(f"{field}.steps: expected an integer in [1, {limits.diffusion_steps}], got {sampler.steps}")
+    return SamplerChoice(sampler.name, int(sampler.steps))
+
+
+def rows_to_array(rows: list, width: int, field: str, allow_missing: bool = False) -> np.ndarray:
+    """A list of rows of ``width`` numbers -> float32 (len, width) array, every value finite as float32.
+
+    With ``allow_missing``, ``None`` / NaN become NaN (missing); infinities and values beyond
+    float32 are still rejected. Raises InvalidRequest naming the first bad row or value.
+    """
+    for i, row in enumerate(rows):
+        if len(row) != width:
+            _fail(f"{field}[{i}]: expected {width} numbers, got {len(row)}")
+    if not rows:
+        return np.zeros((0, width), np.float32)
+    if allow_missing:
+        a = np.array([[np.nan if v is None else v for v in row] for row in rows], dtype=np.float64)
+        bad = ~np.isnan(a) & ~(np.abs(a) <= F32_MAX)
+    else:
+        a = np.asarray(rows, dtype=np.float64)
+        bad = ~(np.abs(a) <= F32_MAX)  # NaN compares False: caught too
+    if bad.any():
+        i, j = (int(k) for k in np.argwhere(bad)[0])
+        _fail(f"{field}[{i}][{j}]: expected a finite float32 number, got {float(a[i, j])!r}")
+    return a.astype(np.float32)
+
+
+def check_frame_count(n: int, field: str, limits: ModelLimits, minimum: int = 1) -> None:
+    """InvalidRequest unless minimum <= n <= limits.max_frames."""
+    if not minimum <= n <= limits.max_frames:
+        _fail(f"{field}: expected {minimum} to {limits.max_frames} frames, got {n}")
+
+
+def _history(history: HistoryIn, limits: ModelLimits, field: str = "history") -> tuple[np.ndarray, np.ndarray]:
+    T_h, P, C = limits.history_frames, limits.pose_dim, limits.control_dim
+    poses = rows_to_array(history.poses, P, f"{field}.poses")
+    if len(history.poses) < T_h:
+        _fail(f"{field}.poses: expected at least {T_h} frames (history_frames), got {len(history.poses)}")
+    controls = rows_to_array(history.controls, C, f"{field}.controls")
+    if len(history.controls) != len(history.poses):
+        _fail(f"{field}.controls: expected {len(history.poses)} controls (one per history pose), got {len(history.controls)}")
+    return poses[-T_h:], controls[-T_h:]

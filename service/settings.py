@@ -1,0 +1,81 @@
+"""Typed service settings (pydantic-settings), read from ``MODIFF_*`` environment variables.
+
+Every knob of the service lives here; ``modiff serve`` flags override the environment. Nothing
+else in ``service/`` reads the environment.
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+def default_bundle_path() -> Path:
+    """The bundle shipped as package data: ``modiff/bundles/default`` (it may not exist yet)."""
+    return Path(str(resources.files("modiff").joinpath("bundles", "default")))
+
+
+class Settings(BaseSettings):
+    """Service configuration; each field is the env var ``MODIFF_<FIELD>`` (case-insensitive)."""
+
+    model_config = SettingsConfigDict(env_prefix="MODIFF_", extra="ignore", frozen=True)
+
+    # Model
+    bundle: Path | None = Field(None, description="bundle directory; default: the shipped modiff/bundles/default")
+    warmup: bool = Field(True, description="run one short generation before reporting ready")
+
+    # Network
+    host: str = Field("127.0.0.1", description="bind address of both servers (0.0.0.0 in a container)")
+    http_port: int = Field(8000, ge=0, le=65535, description="HTTP port (0: any free port)")
+    grpc_port: int = Field(50051, ge=0, le=65535, description="gRPC port (0: any free port)")
+    tls_cert: Path | None = Field(None, description="PEM certificate; with tls_key, both servers use TLS")
+    tls_key: Path | None = Field(None, description="PEM private key for tls_cert")
+
+    # Limits
+    max_frames_per_request: int = Field(600, ge=1, description="frames per generate request or reconstruct clip")
+    max_active_jobs: int = Field(64, ge=1, description="generation jobs (streams included) in the batch at once")
+    max_streams: int = Field(32, ge=0, description="concurrent StreamGenerate calls")
+    max_queue: int = Field(64, ge=0, description="generation jobs waiting for a slot; beyond: 429 / RESOURCE_EXHAUSTED")
+    max_batch_rows: int = Field(64, ge=1, description="rows per encoder or decoder call")
+    max_reconstructions: int = Field(1, ge=1, description="reconstructions running at once")
+    max_reconstruct_queue: int = Field(8, ge=0, description="reconstructions waiting; beyond: 429")
+    max_stream_pending: int = Field(600, ge=1, description="controls a stream may have buffered, not yet generated")
+    request_timeout_s: float = Field(60.0, gt=0, description="deadline of a unary request (a shorter gRPC deadline wins)")
+    stream_idle_timeout_s: float = Field(120.0, gt=0, description="a stream with nothing to do for this long ends")
+    max_body_bytes: int = Field(8 << 20, ge=1024, description="largest HTTP body / gRPC message accepted (413 beyond)")
+    retry_after_s: int = Field(1, ge=0, description="Retry-After sent with 429 and 503")
+
+    # Compute
+    intra_op_threads: int = Field(0, ge=0, description="onnxruntime intra-op threads per session (0: one per core)")
+    inter_op_threads: int = Field(1, ge=1, description="onnxruntime inter-op threads per session")
+
+    # Operations
+    log_level: str = Field("INFO", description="logging level")
+    api_key: SecretStr | None = Field(None, description="when set, requests need 'Authorization: Bearer <key>'")
+    metrics_enabled: bool = Field(True, description="serve /metrics")
+    shutdown_grace_s: float = Field(10.0, ge=0, description="time in-flight work gets to finish on SIGTERM")
+
+    @field_validator("api_key", mode="before")
+    @classmethod
+    def _empty_key_is_none(cls, v):
+        return None if v in ("", None) else v
+
+    @field_validator("tls_cert", "tls_key", "bundle", mode="before")
+    @classmethod
+    def _empty_path_is_none(cls, v):
+        return None if v == "" else v
+
+    def bundle_path(self) -> Path:
+        """The bundle directory to load: ``bundle`` or the shipped default."""
+        return self.bundle if self.bundle is not None else default_bundle_path()
+
+    def tls_enabled(self) -> bool:
+        """True when both a certificate and a key are configured."""
+        return self.tls_cert is not None and self.tls_key is not None
+
+    def api_key_bytes(self) -> bytes | None:
+        """The configured API key as bytes, or None when auth is off."""
+        return None if self.api_key is None else self.api_key.get_secret_value().encode()
