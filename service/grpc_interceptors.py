@@ -1,0 +1,146 @@
+"""gRPC server interceptors: error-to-status mapping with metrics, and the API-key check.
+
+``ErrorInterceptor`` (outermost) wraps every handler: a ``ServiceError`` becomes its status code
+(INVALID_ARGUMENT, RESOURCE_EXHAUSTED, UNAVAILABLE, DEADLINE_EXCEEDED, UNAUTHENTICATED) with the
+error's message, anything else INTERNAL with a generic message (the details go to the log). It
+also counts each call by method and final code and times it.
+
+``AuthInterceptor`` checks the ``authorization: Bearer <key>`` metadata on MotionService calls
+when a key is configured; health and reflection stay open.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+
+import grpc
+
+from service.auth import bearer_ok
+from service.errors import CapacityExceeded, NotReady, ServiceError, Unauthenticated
+from service.metrics import Metrics
+
+log = logging.getLogger(__name__)
+
+SERVICE_PREFIX = "/modiff.v1.MotionService/"
+
+
+def _method_label(full_method: str) -> str:
+    """'/modiff.v1.MotionService/Generate' -> 'Generate'; other services by service name (bounded)."""
+    if full_method.startswith(SERVICE_PREFIX):
+        return full_method[len(SERVICE_PREFIX):]
+    return full_method.strip("/").split("/")[0] or "unknown"
+
+
+def _wrap(handler: grpc.RpcMethodHandler, unary_call, stream_call) -> grpc.RpcMethodHandler:
+    """A handler of the same kind whose behaviour is wrapped (only unary-unary and stream-stream here)."""
+    if handler.unary_unary:
+        return grpc.unary_unary_rpc_method_handler(
+            unary_call(handler.unary_unary), request_deserializer=handler.request_deserializer,
+            response_serializer=handler.response_serializer)
+    if handler.stream_stream:
+        return grpc.stream_stream_rpc_method_handler(
+            stream_call(handler.stream_stream), request_deserializer=handler.request_deserializer,
+            response_serializer=handler.response_serializer)
+    if handler.unary_stream:  # health Watch, reflection: passed through with their own handling
+        return handler
+    return handler
+
+
+class ErrorInterceptor(grpc.aio.ServerInterceptor):
+    """Map exceptions to status codes, and record requests and latency per method."""
+
+    def __init__(self, metrics: Metrics) -> None:
+        self.metrics = metrics
+
+    async def _abort(self, context, exc: BaseException) -> None:
+        if isinstance(exc, ServiceError):
+            code = getattr(grpc.StatusCode, exc.grpc_code)
+            if isinstance(exc, (CapacityExceeded, NotReady)):
+                context.set_trailing_metadata((("retry-after", str(exc.retry_after_s)),))
+            await context.abort(code, exc.message)
+        log.exception("unhandled error in a gRPC call", exc_info=exc)
+        await context.abort(grpc.StatusCode.INTERNAL, "internal error")
+
+    def _record(self, method: str, context, start: float, outcome: str | None) -> None:
+        if outcome is None:
+            code = context.code()
+            outcome = code.name if isinstance(code, grpc.StatusCode) else "OK"
+        self.metrics.requests.labels("grpc", method, outcome).inc()
+        self.metrics.request_latency.labels("grpc", method).observe(time.perf_counter() - start)
+
+    @staticmethod
+    def _cancel_outcome(context) -> str:
+        remaining = context.time_remaining()
+        return "DEADLINE_EXCEEDED" if remaining is not None and remaining <= 0 else "CANCELLED"
+
+    async def intercept_service(self, continuation, handler_call_details):
+        handler = await continuation(handler_call_details)
+        if handler is None:
+            return None
+        method = _method_label(handler_call_details.method)
+
+        def unary(behaviour):
+            async def call(request, context):
+                start, outcome = time.perf_counter(), None
+                try:
+                    return await behaviour(request, context)
+                except grpc.aio.AbortError:
+                    raise
+                except asyncio.CancelledError:
+                    outcome = self._cancel_outcome(context)
+                    raise
+                except Exception as exc:
+                    await self._abort(context, exc)
+                finally:
+                    self._record(method, context, start, outcome)
+            return call
+
+        def stream(behaviour):
+            async def call(request_iterator, context):
+                start, outcome = time.perf_counter(), None
+                try:
+                    async for response in behaviour(request_iterator, context):
+                        yield response
+                except grpc.aio.AbortError:
+                    raise
+                except asyncio.CancelledError:
+                    outcome = self._cancel_outcome(context)
+                    raise
+                except Exception as exc:
+                    await self._abort(context, exc)
+                finally:
+                    self._record(method, context, start, outcome)
+            return call
+
+        return _wrap(handler, unary, stream)
+
+
+class AuthInterceptor(grpc.aio.ServerInterceptor):
+    """Require ``authorization: Bearer <key>`` on MotionService calls (constant-time comparison)."""
+
+    def __init__(self, key: bytes | None) -> None:
+        self.key = key
+
+    async def intercept_service(self, continuation, handler_call_details):
+        handler = await continuation(handler_call_details)
+        if handler is None or self.key is None or not handler_call_details.method.startswith(SERVICE_PREFIX):
+            return handler
+        metadata = dict(handler_call_details.invocation_metadata or ())
+        if bearer_ok(metadata.get("authorization"), self.key):
+            return handler
+        error = Unauthenticated("authorization: expected metadata 'authorization: Bearer <API key>'")
+
+        def unary(_behaviour):
+            async def call(request, context):
+                raise error
+            return call
+
+        def stream(_behaviour):
+            async def call(request_iterator, context):
+                raise error
+                yield  # an async generator, like the handler it replaces
+            return call
+
+        return _wrap(handler, unary, stream)

@@ -1,0 +1,161 @@
+"""``modiff.v1.MotionService`` on grpcio asyncio: a thin adapter over the engine.
+
+Each RPC turns its protobuf request into the same dict the REST API takes, validates it with
+the same request models (so messages read the same on both transports), awaits the engine and
+builds the protobuf answer. Errors are ``ServiceError``s, mapped to status codes by
+``service.grpc_interceptors.ErrorInterceptor``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from typing import AsyncIterator
+
+import numpy as np
+
+from modiff.v1 import modiff_pb2 as pb
+from modiff.v1 import modiff_pb2_grpc as pb_grpc
+from service.engine import Engine, GenerationStream
+from service.errors import InvalidRequest, ServiceError
+from service.schemas import GenerateRequest, ReconstructRequest, StreamStartIn, parse_request, rows_to_array
+
+log = logging.getLogger(__name__)
+
+
+def _controls(controls) -> list[list[float]]:
+    return [[c.dx, c.dz, c.dr] for c in controls]
+
+
+def _history(h: pb.History) -> dict:
+    return {"poses": [list(p.values) for p in h.poses], "controls": _controls(h.controls)}
+
+
+def _sampler(message, field: str = "sampler") -> dict | None:
+    """A proto Sampler as the REST dict; absent or with an empty name: None (the model's default)."""
+    if not message.HasField(field):
+        return None
+    s = getattr(message, field)
+    return {"name": s.name, "steps": int(s.steps)} if s.name else None
+
+
+def _seed(message) -> int | None:
+    return int(message.seed) if message.HasField("seed") else None
+
+
+def _timeout(context) -> float | None:
+    remaining = context.time_remaining()
+    return None if remaining is None else max(float(remaining), 0.0)
+
+
+def _poses(frames: np.ndarray) -> list[pb.Pose]:
+    return [pb.Pose(values=row) for row in np.asarray(frames, np.float32).tolist()]
+
+
+def _sampler_pb(choice) -> pb.Sampler:
+    return pb.Sampler(name=choice.name, steps=choice.steps)
+
+
+class MotionServicer(pb_grpc.MotionServiceServicer):
+    """The gRPC data plane; every method delegates to ``engine``."""
+
+    def __init__(self, engine: Engine) -> None:
+        self.engine = engine
+
+    def _model_ref(self) -> pb.ModelRef:
+        return pb.ModelRef(**self.engine.model_ref())
+
+    async def Generate(self, request: pb.GenerateRequest, context) -> pb.GenerateResponse:
+        """Unary generation: one frame per control."""
+        engine = self.engine
+        engine.require_ready()
+        data = {
+            "session_id": request.session_id, "history": _history(request.history),
+            "controls": _controls(request.controls), "seed": _seed(request), "sampler": _sampler(request),
+        }
+        spec = parse_request(GenerateRequest, data, engine.limits).spec
+        result = await engine.generate(spec, _timeout(context))
+        return pb.GenerateResponse(
+            session_id=result.session_id, frames=_poses(result.frames),
+            trajectory=[pb.RootState(x=x, z=z, heading=h) for x, z, h in result.trajectory.tolist()],
+            seed=result.seed, sampler=_sampler_pb(result.sampler), model=self._model_ref(),
+        )
+
+    async def Reconstruct(self, request: pb.ReconstructRequest, context) -> pb.ReconstructResponse:
+        """Fill missing joints (NaN in any of a joint's three values) and frames."""
+        engine = self.engine
+        engine.require_ready()
+        data = {
+            "session_id": request.session_id,
+            "poses": [[None if v != v else v for v in p.values] for p in request.poses],  # NaN -> missing
+            "controls": _controls(request.controls), "method": request.method or "paper",
+            "seed": _seed(request), "sampler": _sampler(request),
+        }
+        spec = parse_request(ReconstructRequest, data, engine.limits).spec
+        result = await engine.reconstruct(spec, _timeout(context))
+        return pb.ReconstructResponse(
+            session_id=result.session_id, poses=_poses(result.poses),
+            filled=[pb.JointMask(joints=row) for row in result.filled.tolist()],
+            seed=result.seed, sampler=_sampler_pb(result.sampler), model=self._model_ref(),
+        )
+
+    async def GetModelInfo(self, request: pb.GetModelInfoRequest, context) -> pb.ModelInfo:
+        """The loaded model's description (same content as ``GET /model``)."""
+        info = self.engine.model_info()
+        sk = info["skeleton"]
+        return pb.ModelInfo(
+            name=info["name"], version=info["version"], joints=sk["joints"], parents=sk["parents"],
+            heels=sk["heels"], toes=sk["toes"], fps=info["fps"], history_frames=info["history_frames"],
+            horizon_frames=info["horizon_frames"], pose_dim=info["pose_dim"], control_dim=info["control_dim"],
+            diffusion_steps=info["diffusion_steps"], default_sampler=pb.Sampler(**info["default_sampler"]),
+        )
+
+    async def StreamGenerate(self, request_iterator, context) -> AsyncIterator[pb.StreamResponse]:
+        """Bidirectional stream: a start message, then control chunks; one frame per control, in order.
+
+        Frames are written as soon as the worker commits them, while controls keep arriving. After
+        the client half-closes, the remaining frames follow and the call ends with OK.
+        """
+        engine = self.engine
+        engine.require_ready()
+        messages = request_iterator.__aiter__()
+        try:
+            first = await messages.__anext__()
+        except StopAsyncIteration:
+            raise InvalidRequest("start: expected a start message first, got none") from None
+        if first.WhichOneof("kind") != "start":
+            raise InvalidRequest(f"start: expected the first message to be start, got {first.WhichOneof('kind') or 'an empty message'}")
+        st = first.start
+        data = {"session_id": st.session_id, "history": _history(st.history), "seed": _seed(st), "sampler": _sampler(st)}
+        spec = parse_request(StreamStartIn, data, engine.limits, prefix="start.").spec
+        async with engine.open_stream(spec, _timeout(context)) as stream:
+            reader = asyncio.create_task(self._read_controls(messages, stream))
+            try:
+                async for frame in stream.frames():
+                    x, z, h = frame.root.tolist()
+                    yield pb.StreamResponse(index=frame.index, pose=pb.Pose(values=frame.pose.tolist()),
+                                            root=pb.RootState(x=x, z=z, heading=h))
+                await reader  # re-raises a reading error
+            finally:
+                reader.cancel()
+                if reader.done() and not reader.cancelled():
+                    reader.exception()  # retrieved: the same error already ended frames()
+
+    @staticmethod
+    async def _read_controls(messages, stream: GenerationStream) -> None:
+        """Feed control chunks to the stream as they arrive; half-close ends its input."""
+        n = 0
+        try:
+            async for message in messages:
+                n += 1
+                kind = message.WhichOneof("kind")
+                if kind != "controls":
+                    raise InvalidRequest(f"message {n}: expected controls after start, got {kind or 'an empty message'}")
+                rows = _controls(message.controls.controls)
+                if not rows:
+                    raise InvalidRequest(f"message {n}: controls.controls: expected at least one control, got 0")
+                stream.push(rows_to_array(rows, 3, "controls.controls"))
+            stream.close_input()
+        except ServiceError as e:
+            stream.fail(e)
+            raise
