@@ -1,0 +1,99 @@
+"""Fixtures of the service tests: an analytic bundle, the HTTP app in process, an in-process gRPC server."""
+
+from __future__ import annotations
+
+import contextlib
+
+import grpc
+import httpx
+import pytest
+
+from service_support import build_settings
+
+
+@pytest.fixture(autouse=True)
+def _no_modiff_env(monkeypatch):
+    """Settings come from the tests alone, never from MODIFF_* variables of the environment."""
+    import os
+
+    for name in [n for n in os.environ if n.upper().startswith("MODIFF_")]:
+        monkeypatch.delenv(name)
+
+
+@pytest.fixture(scope="session")
+def service_bundle_dir(tmp_path_factory):
+    """An analytic bundle with an imperfect predictor (g = 0.3): frames depend on the noise, so
+    seed and batching tests mean something."""
+    from tests.fixtures.bundles import make_analytic_bundle
+
+    return make_analytic_bundle(tmp_path_factory.mktemp("service_bundle"), imperfection=0.3)
+
+
+@pytest.fixture(scope="session")
+def loaded_bundle(service_bundle_dir):
+    """The bundle loaded once (one intra-op thread: the test machine is shared)."""
+    from model.runtime.bundle import load_bundle
+
+    return load_bundle(service_bundle_dir, intra_threads=1, inter_threads=1)
+
+
+@pytest.fixture
+def make_settings(service_bundle_dir):
+    """Settings for the analytic bundle with test-friendly defaults; keyword arguments override."""
+
+    def make(**overrides):
+        return build_settings(service_bundle_dir, **overrides)
+
+    return make
+
+
+@pytest.fixture
+def http_app(make_settings, loaded_bundle):
+    """An async context manager factory: ``async with http_app(**settings) as (app, client)``."""
+    from service.app import create_app
+    from service.engine import Engine
+    from service.metrics import Metrics
+
+    @contextlib.asynccontextmanager
+    async def open_app(**overrides):
+        settings = make_settings(**overrides)
+        engine = Engine(settings, Metrics(), bundle=loaded_bundle)
+        app = create_app(settings, engine)
+        await engine.start()
+        transport = httpx.ASGITransport(app=app)
+        try:
+            async with app.router.lifespan_context(app):
+                async with httpx.AsyncClient(transport=transport, base_url="http://modiff.test", timeout=30) as client:
+                    yield app, client
+        finally:
+            engine.begin_drain()
+            await engine.stop()
+
+    return open_app
+
+
+@pytest.fixture
+def grpc_app(make_settings, loaded_bundle):
+    """``async with grpc_app(**settings) as (engine, channel)``: the gRPC server on a free loopback port."""
+    from service.engine import Engine
+    from service.grpc_server import create_grpc_server
+    from service.metrics import Metrics
+
+    @contextlib.asynccontextmanager
+    async def open_server(start_engine: bool = True, **overrides):
+        settings = make_settings(**overrides)
+        engine = Engine(settings, Metrics(), bundle=loaded_bundle)
+        server = create_grpc_server(engine, settings, host="127.0.0.1", port=0)
+        await server.start()
+        if start_engine:
+            await engine.start()
+        channel = grpc.aio.insecure_channel(f"127.0.0.1:{server.port}")
+        try:
+            yield engine, channel
+        finally:
+            await channel.close()
+            engine.begin_drain()
+            await server.stop(0)
+            await engine.stop()
+
+    return open_server

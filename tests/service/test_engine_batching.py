@@ -1,0 +1,130 @@
+"""Continuous batching: concurrent requests share model calls, and each gets the frames it would alone."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+
+from model.runtime.synthesis import generate as runtime_generate
+from service.engine import Engine
+from service.metrics import Metrics
+from service.schemas import GenerateRequest, parse_request
+from service_support import generate_body, sample_value, varied
+
+# onnxruntime's kernels are not batch-invariant to the last bit (a row's result may differ by an
+# ulp with the batch size: 2.4e-7 measured on the analytic encoder at batch 8 vs 1), so "the same
+# frames batched or alone" holds to float32 rounding. Alone (or with max_batch_rows = 1) it is
+# bit-exact, and equal to model.runtime.synthesis.generate.
+BATCH_ATOL = 1e-5
+
+
+def _spec(engine, body):
+    return parse_request(GenerateRequest, body, engine.limits).spec
+
+
+async def _engine(settings, bundle) -> Engine:
+    engine = Engine(settings, Metrics(), bundle=bundle)
+    await engine.start()
+    return engine
+
+
+async def test_concurrent_requests_are_batched_and_match_alone(make_settings, loaded_bundle):
+    engine = await _engine(make_settings(), loaded_bundle)
+    base = generate_body(engine, frames=12, sampler={"name": "ddpm", "steps": 10})
+    bodies = [varied(base, k) for k in range(6)]
+    bodies += [{**varied(base, 10 + k), "sampler": {"name": "ddim", "steps": 7}} for k in range(3)]  # mixed samplers
+    try:
+        together = await asyncio.gather(*(engine.generate(_spec(engine, b)) for b in bodies))
+        m = engine.metrics
+        for model in ("encoder", "decoder"):
+            calls = sample_value(m, "modiff_batch_size_count", {"model": model})
+            rows = sample_value(m, "modiff_batch_size_sum", {"model": model})
+            singles = sample_value(m, "modiff_batch_size_bucket", {"model": model, "le": "1.0"})
+            assert calls > 0 and rows / calls > 1.5 and singles < calls, (model, calls, rows, singles)
+        steps = sum(12 * b["sampler"]["steps"] for b in bodies)
+        assert sample_value(m, "modiff_diffusion_steps_total") == steps
+        assert sample_value(m, "modiff_frames_generated_total") == 12 * len(bodies)
+        alone = [await engine.generate(_spec(engine, b)) for b in bodies]  # one at a time
+        for t, a, b in zip(together, alone, bodies):
+            np.testing.assert_allclose(t.frames, a.frames, rtol=0, atol=BATCH_ATOL)
+            ref = runtime_generate(loaded_bundle, np.array(b["history"]["poses"]), np.array(b["history"]["controls"]),
+                                   np.array(b["controls"]), seed=b["seed"], sampler=b["sampler"])
+            np.testing.assert_array_equal(a.frames, ref.frames)  # alone: bit-exact with the runtime
+        again = [await engine.generate(_spec(engine, b)) for b in bodies]
+        for a, b in zip(alone, again):
+            np.testing.assert_array_equal(a.frames, b.frames)
+    finally:
+        await engine.stop()
+
+
+async def test_one_row_per_call_is_bit_exact_under_load(make_settings, loaded_bundle):
+    """max_batch_rows = 1 trades batching for bit-exact frames whatever else runs."""
+    engine = await _engine(make_settings(max_batch_rows=1), loaded_bundle)
+    base = generate_body(engine, frames=6, sampler={"name": "ddpm", "steps": 8})
+    bodies = [varied(base, k) for k in range(4)]
+    try:
+        together = await asyncio.gather(*(engine.generate(_spec(engine, b)) for b in bodies))
+        assert sample_value(engine.metrics, "modiff_batch_size_bucket", {"model": "decoder", "le": "1.0"}) == \
+            sample_value(engine.metrics, "modiff_batch_size_count", {"model": "decoder"})
+        for t, b in zip(together, bodies):
+            ref = runtime_generate(loaded_bundle, np.array(b["history"]["poses"]), np.array(b["history"]["controls"]),
+                                   np.array(b["controls"]), seed=b["seed"], sampler=b["sampler"])
+            np.testing.assert_array_equal(t.frames, ref.frames)
+    finally:
+        await engine.stop()
+
+
+async def test_rows_per_call_are_bounded(make_settings, loaded_bundle):
+    engine = await _engine(make_settings(max_batch_rows=2), loaded_bundle)
+    base = generate_body(engine, frames=4, sampler={"name": "ddim", "steps": 5})
+    try:
+        results = await asyncio.gather(*(engine.generate(_spec(engine, varied(base, k))) for k in range(7)))
+        assert all(r.frames.shape == (4, 45) for r in results)
+        for model in ("encoder", "decoder"):
+            calls = sample_value(engine.metrics, "modiff_batch_size_count", {"model": model})
+            at_most_2 = sample_value(engine.metrics, "modiff_batch_size_bucket", {"model": model, "le": "2.0"})
+            assert calls > 0 and at_most_2 == calls
+            assert sample_value(engine.metrics, "modiff_batch_size_bucket", {"model": model, "le": "1.0"}) < calls
+    finally:
+        await engine.stop()
+
+
+async def test_a_job_joins_a_running_batch_and_leaves_when_done(make_settings, loaded_bundle):
+    engine = await _engine(make_settings(), loaded_bundle)
+    long = generate_body(engine, frames=40, sampler={"name": "ddpm", "steps": 20})
+    short = generate_body(engine, frames=2, sampler={"name": "ddim", "steps": 3}, session_id="short")
+    try:
+        long_task = asyncio.create_task(engine.generate(_spec(engine, long)))
+        while sample_value(engine.metrics, "modiff_frames_generated_total") < 3:
+            await asyncio.sleep(0.002)
+        short_result = await engine.generate(_spec(engine, short))  # joins mid-rollout
+        assert not long_task.done()  # the short job left first
+        long_result = await long_task
+        assert short_result.frames.shape == (2, 45) and long_result.frames.shape == (40, 45)
+        # Rows at different diffusion steps shared decoder calls while both ran.
+        assert sample_value(engine.metrics, "modiff_batch_size_bucket", {"model": "decoder", "le": "1.0"}) < \
+            sample_value(engine.metrics, "modiff_batch_size_count", {"model": "decoder"})
+        alone = await engine.generate(_spec(engine, short))
+        np.testing.assert_allclose(short_result.frames, alone.frames, rtol=0, atol=BATCH_ATOL)
+    finally:
+        await engine.stop()
+
+
+async def test_gauges_return_to_zero(make_settings, loaded_bundle):
+    engine = await _engine(make_settings(max_active_jobs=2, max_queue=8), loaded_bundle)
+    base = generate_body(engine, frames=5, sampler={"name": "ddim", "steps": 4})
+    try:
+        tasks = [asyncio.create_task(engine.generate(_spec(engine, varied(base, k)))) for k in range(6)]
+        seen_queue = 0
+        while not all(t.done() for t in tasks):
+            seen_queue = max(seen_queue, sample_value(engine.metrics, "modiff_queue_depth"))
+            assert sample_value(engine.metrics, "modiff_active_jobs") <= 2
+            await asyncio.sleep(0.001)
+        await asyncio.gather(*tasks)
+        assert seen_queue >= 1
+        assert sample_value(engine.metrics, "modiff_queue_depth") == 0
+        assert sample_value(engine.metrics, "modiff_active_jobs") == 0
+        assert engine.inflight == 0
+    finally:
+        await engine.stop()
