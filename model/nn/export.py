@@ -70,18 +70,36 @@ def example_inputs(cfg: Config, batch: int, seed: int = 0) -> dict[str, torch.Te
     }
 
 
-def _onnx_export(module: nn.Module, args: tuple, path: Path, input_names: list[str], output_names: list[str]) -> None:
-    batch = torch.export.Dim("batch", min=1, max=65536)
-    dynamic = {name: {0: batch} for name in input_names}
+EXPORTERS = ("dynamo", "torchscript")
+
+
+def _onnx_export(module: nn.Module, args: tuple, path: Path, input_names: list[str], output_names: list[str],
+                 exporter: str = "dynamo") -> None:
+    """Export with a dynamic batch axis on every input and output.
+
+    ``dynamo`` (torch.export + onnxscript) is the default; ``torchscript`` (the legacy tracer) is
+    ~20x faster and works here because attention is written out by hand (no fused
+    TransformerEncoderLayer fast path), so tests use it for throwaway bundles.
+    """
+    if exporter not in EXPORTERS:
+        raise ValueError(f"exporter: expected one of {list(EXPORTERS)}, got {exporter!r}")
     # the exporter's passes log every rewrite at INFO; keep train/export logs readable
     for name in ("onnxscript", "onnx_ir", "torch.onnx", "torch.export"):
         logging.getLogger(name).setLevel(logging.WARNING)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        torch.onnx.export(
-            module, args, str(path), dynamo=True, input_names=input_names, output_names=output_names,
-            dynamic_shapes=dynamic, external_data=False, verbose=False,
-        )
+        if exporter == "dynamo":
+            batch = torch.export.Dim("batch", min=1, max=65536)
+            torch.onnx.export(
+                module, args, str(path), dynamo=True, input_names=input_names, output_names=output_names,
+                dynamic_shapes={name: {0: batch} for name in input_names}, external_data=False, verbose=False,
+            )
+        else:
+            with torch.no_grad():
+                torch.onnx.export(
+                    module, args, str(path), dynamo=False, input_names=input_names, output_names=output_names,
+                    dynamic_axes={name: {0: "batch"} for name in input_names + output_names}, opset_version=17,
+                )
 
 
 def _session(path: Path):
@@ -131,6 +149,7 @@ def export_model(
     name: str | None = None,
     version: str = "1.0.0",
     default_sampler: dict | None = None,
+    exporter: str = "dynamo",
 ):
     """Write encoder.onnx, decoder.onnx and manifest.json for ``model`` into ``out``.
 
@@ -142,6 +161,7 @@ def export_model(
         training: the manifest's ``training`` section (data, licence, steps, seconds, ...).
         name, version: model name (default ``modiff-{skeleton}-{preset}``) and version.
         default_sampler: overrides the config's default sampler ({name, steps, frames_per_step}).
+        exporter: "dynamo" (default) or "torchscript" (fast legacy tracer, see ``_onnx_export``).
     Returns:
         the parsed ``model.runtime.bundle.Manifest`` as written.
     """
@@ -154,9 +174,10 @@ def export_model(
     x = example_inputs(cfg, batch=3)
     with torch.no_grad():
         ctx = model.encode(x["motion"], x["control"])
-    _onnx_export(EncoderGraph(model), (x["motion"], x["control"]), out / ENCODER_FILE, ["motion", "control"], CONTEXT)
+    _onnx_export(EncoderGraph(model), (x["motion"], x["control"]), out / ENCODER_FILE, ["motion", "control"], CONTEXT,
+                 exporter)
     _onnx_export(DecoderGraph(model), (x["y_s"], x["step"], ctx["cross_k"], ctx["cross_v"]), out / DECODER_FILE,
-                 ["y_s", "step", *CONTEXT], ["eps"])
+                 ["y_s", "step", *CONTEXT], ["eps"], exporter)
     worst = check_parity(model, cfg, out)
     log.info("exported %s and %s; onnxruntime matches torch to %.2g (batch 1 and 5, mixed steps)",
              ENCODER_FILE, DECODER_FILE, worst)
@@ -176,7 +197,7 @@ def export_model(
         "default_sampler": sampler,
         "encoder": {"file": ENCODER_FILE, "inputs": ["motion", "control"], "outputs": CONTEXT},
         "decoder": {"file": DECODER_FILE, "context_inputs": CONTEXT, "output": "eps"},
-        "training": {**training, "parity_max_abs_error": worst},
+        "training": {**training, "parity_max_abs_error": worst, "exporter": exporter},
         "control_sign": CONTROL_SIGN,
     }
     return write_manifest(out, manifest)
@@ -195,7 +216,8 @@ def load_run(run_dir: str | Path, use_ema: bool = True) -> tuple[MoDiff, Config,
 
 
 def export_run(run_dir: str | Path, out: str | Path, name: str | None = None, version: str = "1.0.0",
-               use_ema: bool = True, licence: str | None = None, default_sampler: dict | None = None):
+               use_ema: bool = True, licence: str | None = None, default_sampler: dict | None = None,
+               exporter: str = "dynamo"):
     """Export a training run directory to a bundle; returns the written Manifest."""
     model, cfg, ck = load_run(run_dir, use_ema)
     data = ck.get("data", {})
@@ -215,6 +237,7 @@ def export_run(run_dir: str | Path, out: str | Path, name: str | None = None, ve
     return export_model(
         model, cfg, out, normalization=ck["normalization"], skeleton=Skeleton.from_dict(ck["skeleton"]),
         fps=float(ck["fps"]), training=training, name=name, version=version, default_sampler=default_sampler,
+        exporter=exporter,
     )
 
 
@@ -228,6 +251,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sampler", choices=("ddpm", "ddim"), default=None, help="default sampler override")
     parser.add_argument("--sampler-steps", type=int, default=None, help="default sampler steps override")
     parser.add_argument("--frames-per-step", type=int, default=None, help="default frames kept per step override")
+    parser.add_argument("--exporter", choices=EXPORTERS, default="dynamo", help="ONNX exporter (default dynamo)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
 
 
@@ -237,7 +261,7 @@ def run(args: argparse.Namespace) -> int:
     sampler = {k: v for k, v in (("name", args.sampler), ("steps", args.sampler_steps),
                                  ("frames_per_step", args.frames_per_step)) if v is not None}
     manifest = export_run(args.run_dir, args.out, name=args.name, version=args.version, use_ema=not args.raw_weights,
-                          licence=args.licence, default_sampler=sampler or None)
+                          licence=args.licence, default_sampler=sampler or None, exporter=args.exporter)
     log.info("bundle %s written to %s (%s, %d training steps)", manifest.model.get("name"), args.out,
              manifest.default_sampler.to_dict(), manifest.training.get("steps", 0))
     return 0
