@@ -19,6 +19,15 @@ from tests.model.test_train import real_data  # noqa: F401  (the prepared clips 
 ATOL = 1e-4
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny networks: one torch thread avoids OpenMP stalls on a shared CPU."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def torch_model(bundle_dir: Path) -> tuple[MoDiff, Config]:
     d = torch.load(bundle_dir / TINY_TORCH, weights_only=True)
     cfg = Config.from_dict(d["config"])
