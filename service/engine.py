@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import hashlib
 import logging
 import threading
 import time
@@ -27,7 +26,7 @@ import numpy as np
 
 from model.runtime.bundle import Bundle, load_bundle
 from model.runtime.reconstruction import reconstruct as runtime_reconstruct
-from model.runtime.rollout import GenerationJob, tick
+from model.runtime.rollout import GenerationJob, seed_for, tick
 from model.runtime.samplers import SamplerSpec
 from model.runtime.trajectory import generation_trajectory, integrate
 from service.batcher import Batcher, Ticket
@@ -37,14 +36,6 @@ from service.schemas import GenerateSpec, ModelLimits, ReconstructSpec, SamplerC
 from service.settings import Settings
 
 log = logging.getLogger(__name__)
-
-try:  # docs/CONTRACTS.md: the runtime owns seed_for; until it exports it, the contract's formula
-    from model.runtime.rollout import seed_for  # type: ignore[attr-defined]
-except ImportError:  # pragma: no cover - depends on the runtime version
-    def seed_for(session_id: str) -> int:
-        """sha256 of the id, first 8 bytes (big-endian), mod 2**53 (docs/CONTRACTS.md)."""
-        return int.from_bytes(hashlib.sha256(session_id.encode("utf-8")).digest()[:8], "big") % 2**53
-
 
 @dataclass(frozen=True)
 class Generation:

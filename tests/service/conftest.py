@@ -72,9 +72,19 @@ def http_app(make_settings, loaded_bundle):
     return open_app
 
 
+class _GrpcEnv(tuple):
+    """(engine, channel), plus ``.target`` ("127.0.0.1:PORT") for clients that dial themselves."""
+
+    def __new__(cls, engine, channel, target):
+        env = super().__new__(cls, (engine, channel))
+        env.target = target
+        return env
+
+
 @pytest.fixture
 def grpc_app(make_settings, loaded_bundle):
-    """``async with grpc_app(**settings) as (engine, channel)``: the gRPC server on a free loopback port."""
+    """``async with grpc_app(**settings) as (engine, channel)``: the gRPC server on a free loopback port
+    (the value also has ``.target``)."""
     from service.engine import Engine
     from service.grpc_server import create_grpc_server
     from service.metrics import Metrics
@@ -87,9 +97,10 @@ def grpc_app(make_settings, loaded_bundle):
         await server.start()
         if start_engine:
             await engine.start()
-        channel = grpc.aio.insecure_channel(f"127.0.0.1:{server.port}")
+        target = f"127.0.0.1:{server.port}"
+        channel = grpc.aio.insecure_channel(target)
         try:
-            yield engine, channel
+            yield _GrpcEnv(engine, channel, target)
         finally:
             await channel.close()
             engine.begin_drain()
