@@ -134,6 +134,88 @@ def dockerfile_stages() -> list[Stage]:
 
 
 # --------------------------------------------------------------------------------------------
+# Build context (.dockerignore) and the builder stage's wheel
+
+
+def _dockerignore_rules() -> list[tuple[bool, str, re.Pattern]]:
+    rules = []
+    for line in (REPO / ".dockerignore").read_text().splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        negate = line.startswith("!")
+        pattern = (line[1:] if negate else line).strip("/")
+        regex, i = "", 0
+        while i < len(pattern):
+            if pattern.startswith("**/", i):
+                regex, i = regex + "(?:.*/)?", i + 3
+            elif pattern.startswith("**", i):
+                regex, i = regex + ".*", i + 2
+            elif pattern[i] == "*":
+                regex, i = regex + "[^/]*", i + 1
+            elif pattern[i] == "?":
+                regex, i = regex + "[^/]", i + 1
+            elif pattern[i] == "[":
+                end = pattern.index("]", i)
+                regex, i = regex + pattern[i:end + 1], end + 1
+            else:
+                regex, i = regex + re.escape(pattern[i]), i + 1
+        rules.append((negate, pattern, re.compile(f"^{regex}$")))
+    return rules
+
+
+def _excluded(rel: str, rules) -> bool:
+    parents = ["/".join(rel.split("/")[: k + 1]) for k in range(rel.count("/") + 1)]
+    excluded = False
+    for negate, _, regex in rules:
+        if any(regex.match(p) for p in parents):
+            excluded = not negate
+    return excluded
+
+
+def build_context_files() -> list[str]:
+    """Files Docker would send as the build context (moby patternmatcher semantics: last match
+    wins; a pattern that matches a directory matches everything below it)."""
+    rules = _dockerignore_rules()
+    negations = [pattern for negate, pattern, _ in rules if negate]
+    files = []
+    for root, dirs, names in os.walk(REPO):
+        rel_root = Path(root).relative_to(REPO).as_posix()
+        rel_root = "" if rel_root == "." else rel_root + "/"
+        # Skip directories nothing can re-include (.git, .venv, ...): walking them is slow.
+        dirs[:] = sorted(
+            d for d in dirs
+            if not (_excluded(rel_root + d, rules)
+                    and not any(n.startswith(rel_root + d + "/") or n.startswith("*") for n in negations))
+        )
+        for name in sorted(names):
+            if not _excluded(rel_root + name, rules):
+                files.append(rel_root + name)
+    return files
+
+
+def build_serving_wheel(workdir: Path) -> Path:
+    """The builder stage without Docker: ``pip wheel --no-deps`` on a copy of the build context."""
+    context = workdir / "context"
+    for rel in build_context_files():
+        (context / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(REPO / rel, context / rel)
+    out = workdir / "wheels"
+    cmd = [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-cache-dir", "-q", "--wheel-dir", str(out)]
+    try:
+        import setuptools  # noqa: F401  (a local setuptools lets the build run offline)
+
+        cmd.append("--no-build-isolation")
+    except ImportError:
+        pass
+    proc = subprocess.run(cmd + [str(context)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, f"pip wheel of the build context failed:\n{proc.stdout[-3000:]}{proc.stderr[-3000:]}"
+    wheels = list(out.glob("modiff-*.whl"))
+    assert len(wheels) == 1, wheels
+    return wheels[0]
+
+
+# --------------------------------------------------------------------------------------------
 # Durations (compose "30s", "1m30s")
 
 
@@ -327,22 +409,23 @@ class Server:
             return None
 
 
-def serve_command(bundle: Path, http_port: int, grpc_port: int) -> list[str]:
+def serve_command(bundle: Path, http_port: int, grpc_port: int, python: str | None = None) -> list[str]:
     return [
-        sys.executable, "-m", "modiff.cli", "serve", "--bundle", str(bundle),
+        python or sys.executable, "-m", "modiff.cli", "serve", "--bundle", str(bundle),
         "--host", "127.0.0.1", "--port", str(http_port), "--grpc-port", str(grpc_port),
     ]
 
 
 @contextlib.contextmanager
 def running_server(bundle: Path, workdir: Path, env: dict[str, str] | None = None,
-                   wrapper: list[str] | None = None, cwd: Path | None = None):
-    """Start ``modiff serve`` (optionally under ``wrapper``), wait for /readyz, always stop it."""
+                   wrapper: list[str] | None = None, cwd: Path | None = None, python: str | None = None):
+    """Start ``modiff serve`` (optionally under ``wrapper``, with another interpreter), wait for
+    /readyz, always stop it."""
     http_port, grpc_port = free_port(), free_port()
     while grpc_port == http_port:
         grpc_port = free_port()
     log = workdir / f"modiff-serve-{http_port}.log"
-    cmd = (wrapper or []) + serve_command(bundle, http_port, grpc_port)
+    cmd = (wrapper or []) + serve_command(bundle, http_port, grpc_port, python)
     with open(log, "wb") as out:
         proc = subprocess.Popen(
             cmd, cwd=str(cwd or REPO), env=env or service_env(workdir), stdin=subprocess.DEVNULL,

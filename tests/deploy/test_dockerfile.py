@@ -5,9 +5,7 @@ against a live server, and the builder stage's wheel is built from the .dockerig
 from __future__ import annotations
 
 import json
-import os
 import re
-import shutil
 import subprocess
 import sys
 import zipfile
@@ -16,7 +14,8 @@ from pathlib import Path
 import pytest
 
 from tests.deploy.helpers import (
-    DOCKERFILE, DRAIN_S, GRPC_PORT, HTTP_PORT, REPO, dockerfile_stages, free_port, require_tool,
+    DOCKERFILE, DRAIN_S, GRPC_PORT, HTTP_PORT, build_context_files, build_serving_wheel, dockerfile_stages,
+    free_port, require_tool,
 )
 
 FORBIDDEN_IN_RUNTIME = ("torch", "build-essential", "gcc", "g++", "clang", "apt-get install", "[train", "[dev")
@@ -159,63 +158,6 @@ def test_env_settings_exist_in_service_settings():
 # ---- build context (.dockerignore) and the builder's wheel
 
 
-def _dockerignore_rules() -> list[tuple[bool, str, re.Pattern]]:
-    rules = []
-    for line in (REPO / ".dockerignore").read_text().splitlines():
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        negate = line.startswith("!")
-        pattern = (line[1:] if negate else line).strip("/")
-        regex, i = "", 0
-        while i < len(pattern):
-            if pattern.startswith("**/", i):
-                regex, i = regex + "(?:.*/)?", i + 3
-            elif pattern.startswith("**", i):
-                regex, i = regex + ".*", i + 2
-            elif pattern[i] == "*":
-                regex, i = regex + "[^/]*", i + 1
-            elif pattern[i] == "?":
-                regex, i = regex + "[^/]", i + 1
-            elif pattern[i] == "[":
-                end = pattern.index("]", i)
-                regex, i = regex + pattern[i:end + 1], end + 1
-            else:
-                regex, i = regex + re.escape(pattern[i]), i + 1
-        rules.append((negate, pattern, re.compile(f"^{regex}$")))
-    return rules
-
-
-def _excluded(rel: str, rules) -> bool:
-    parents = ["/".join(rel.split("/")[: k + 1]) for k in range(rel.count("/") + 1)]
-    excluded = False
-    for negate, _, regex in rules:
-        if any(regex.match(p) for p in parents):
-            excluded = not negate
-    return excluded
-
-
-def build_context_files() -> list[str]:
-    """Files Docker would send as the build context (moby patternmatcher semantics: last match
-    wins; a pattern that matches a directory matches everything below it)."""
-    rules = _dockerignore_rules()
-    negations = [pattern for negate, pattern, _ in rules if negate]
-    files = []
-    for root, dirs, names in os.walk(REPO):
-        rel_root = Path(root).relative_to(REPO).as_posix()
-        rel_root = "" if rel_root == "." else rel_root + "/"
-        # Skip directories nothing can re-include (.git, .venv, ...): walking them is slow.
-        dirs[:] = sorted(
-            d for d in dirs
-            if not (_excluded(rel_root + d, rules)
-                    and not any(n.startswith(rel_root + d + "/") or n.startswith("*") for n in negations))
-        )
-        for name in sorted(names):
-            if not _excluded(rel_root + name, rules):
-                files.append(rel_root + name)
-    return files
-
-
 def test_dockerignore_keeps_the_context_small():
     files = build_context_files()
     assert "pyproject.toml" in files and "modiff/cli.py" in files
@@ -230,29 +172,12 @@ def test_dockerignore_keeps_the_context_small():
 def test_builder_stage_wheel_from_the_build_context(tmp_path):
     """What the builder stage does: ``pip wheel --no-deps`` on the .dockerignore'd context. The
     wheel must hold the service and runtime, and require no torch outside the train extra."""
-    context = tmp_path / "context"
-    for rel in build_context_files():
-        (context / rel).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(REPO / rel, context / rel)
-    readme = "README.md"
-    if not (context / readme).exists() and readme in (REPO / "pyproject.toml").read_text():
-        pytest.fail(f"pyproject.toml names {readme}, which is not in the build context (missing in the repo?)")
-    cmd = [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-cache-dir", "-q", "--wheel-dir", str(tmp_path / "wheels")]
-    try:
-        import setuptools  # noqa: F401  (a local setuptools lets the build run offline)
-
-        cmd.append("--no-build-isolation")
-    except ImportError:
-        pass
-    proc = subprocess.run(cmd + [str(context)], capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    wheels = list((tmp_path / "wheels").glob("modiff-*.whl"))
-    assert len(wheels) == 1, wheels
-    with zipfile.ZipFile(wheels[0]) as wheel:
+    wheel_path = build_serving_wheel(tmp_path)
+    with zipfile.ZipFile(wheel_path) as wheel:
         names = wheel.namelist()
         metadata = wheel.read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
         entry_points = wheel.read(next(n for n in names if n.endswith(".dist-info/entry_points.txt"))).decode()
-    for module in ("modiff/cli.py", "service/settings.py", "model/runtime/bundle.py"):
+    for module in ("modiff/cli.py", "service/settings.py", "service/cli.py", "model/runtime/bundle.py"):
         assert module in names, f"{module} missing from the wheel"
     assert not [n for n in names if n.startswith("tests/")]
     assert re.search(r"^modiff\s*=\s*modiff\.cli:main", entry_points, re.M)
