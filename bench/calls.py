@@ -1,0 +1,198 @@
+"""Section 1: encoder and decoder latency per call, per batch size and execution variant.
+
+Variants (each on the same weights and inputs, timed in interleaved rounds):
+
+- ``torch eager``: ``MoDiff.encode`` / ``MoDiff.denoise`` under ``torch.inference_mode``.
+- ``torch eager, no K/V cache`` (decoder only): the memory's cross-attention keys and values
+  projected inside every decoder call, as a network written straight from the paper would do.
+- ``onnxruntime fp32``: the served path, ``model.runtime.bundle.Bundle.encode/denoise``.
+- ``onnxruntime fp32, 1 thread``: the same graphs with one intra-op thread.
+- ``onnxruntime fp32, IO binding``: inputs and outputs bound to preallocated buffers.
+- ``onnxruntime int8``: ``onnxruntime.quantization.quantize_dynamic`` (int8 weights, dynamic
+  uint8 activations) of both graphs; its largest output difference from fp32 is reported.
+
+GFLOP/s = the analytic FLOPs of the call (``bench.flops``) over its median time.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from bench import flops as F
+from bench.models import ModelUnderTest
+from bench.stats import median, time_calls
+
+log = logging.getLogger(__name__)
+
+CONTEXT = ("cross_k", "cross_v")
+
+
+def session_options(threads: int):
+    """onnxruntime options as the service uses them: sequential, full optimisation, no spinning."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = int(threads)
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    so.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    so.log_severity_level = 3
+    return so
+
+
+def session(path: Path, threads: int):
+    import onnxruntime as ort
+
+    return ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
+
+
+def quantized_graphs(bundle_dir: Path, work: Path) -> tuple[Path, Path]:
+    """int8 dynamic quantization of encoder.onnx and decoder.onnx (cached in ``work``)."""
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    out = Path(work) / f"{Path(bundle_dir).name}-int8"
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.WARNING)  # the quantizer logs every tensor at INFO on the root logger
+    try:
+        for name in ("encoder", "decoder"):
+            src, dst = Path(bundle_dir) / f"{name}.onnx", out / f"{name}.int8.onnx"
+            if not dst.is_file() or dst.stat().st_mtime < src.stat().st_mtime:
+                quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8)
+            paths.append(dst)
+    finally:
+        root.setLevel(level)
+    return paths[0], paths[1]
+
+
+class IOBound:
+    """One session with inputs and outputs bound to fixed numpy buffers (no per-call allocation)."""
+
+    def __init__(self, sess, feed: dict[str, np.ndarray], outputs: dict[str, np.ndarray]):
+        import onnxruntime as ort
+
+        self.sess = sess
+        self.binding = sess.io_binding()
+        self._keep = []
+        for name, arr in feed.items():
+            v = ort.OrtValue.ortvalue_from_numpy(np.ascontiguousarray(arr))
+            self._keep.append(v)
+            self.binding.bind_ortvalue_input(name, v)
+        for name, arr in outputs.items():
+            v = ort.OrtValue.ortvalue_from_numpy(arr)
+            self._keep.append(v)
+            self.binding.bind_ortvalue_output(name, v)
+
+    def __call__(self):
+        self.sess.run_with_iobinding(self.binding)
+
+
+def _inputs(mut: ModelUnderTest, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
+    d = mut.dims
+    rng = np.random.default_rng(seed)
+    return {
+        "motion": rng.standard_normal((batch, d.history_frames, d.pose_dim), dtype=np.float32),
+        "control": rng.standard_normal((batch, d.history_frames + d.horizon_frames, d.control_dim), dtype=np.float32),
+        "y_s": rng.standard_normal((batch, d.horizon_frames, d.pose_dim), dtype=np.float32),
+        "step": rng.integers(1, mut.diffusion_steps + 1, size=batch).astype(np.int64),
+    }
+
+
+def bench_model_calls(mut: ModelUnderTest, work: Path, batches=(1, 4, 16, 64), rounds: int = 3,
+                      seconds_per_case: float = 0.6, threads: int = 2, torch_rows: bool = True,
+                      int8: bool = True) -> list[dict]:
+    """Latency rows for one model: {model, graph, variant, batch, ms, ms_min, ms_max, gflops, ...}."""
+    import torch
+
+    from model.runtime.bundle import load_bundle
+
+    torch.set_num_threads(threads)
+    bundle = load_bundle(mut.bundle_dir, threads, 1)
+    enc1, dec1 = session(mut.bundle_dir / "encoder.onnx", 1), session(mut.bundle_dir / "decoder.onnx", 1)
+    encq = decq = None
+    if int8:
+        qe, qd = quantized_graphs(mut.bundle_dir, work)
+        encq, decq = session(qe, threads), session(qd, threads)
+    model = cfg = None
+    if torch_rows:
+        model, cfg = mut.torch_model()
+    d = mut.dims
+    flops = {"encoder": F.encoder_graph(d), "decoder": F.decoder_graph(d), "decoder_uncached": F.decoder_uncached(d)}
+    rows: list[dict] = []
+    for B in batches:
+        x = _inputs(mut, B, seed=B)
+        ctx = bundle.encode(x["motion"], x["control"])
+        enc_feed = {"motion": x["motion"], "control": x["control"]}
+        dec_feed = {"y_s": x["y_s"], "step": x["step"], **ctx}
+        eps_ref = bundle.denoise(x["y_s"], x["step"], ctx)
+        enc_cases = {
+            "onnxruntime fp32": lambda: bundle.encode(x["motion"], x["control"]),
+            "onnxruntime fp32, 1 thread": lambda: enc1.run(list(CONTEXT), enc_feed),
+            "onnxruntime fp32, IO binding": IOBound(bundle._enc, enc_feed, {n: np.empty_like(v) for n, v in ctx.items()}),
+        }
+        dec_cases = {
+            "onnxruntime fp32": lambda: bundle.denoise(x["y_s"], x["step"], ctx),
+            "onnxruntime fp32, 1 thread": lambda: dec1.run(["eps"], dec_feed),
+            "onnxruntime fp32, IO binding": IOBound(bundle._dec, dec_feed, {"eps": np.empty_like(eps_ref)}),
+        }
+        errors = {}
+        if int8:
+            enc_cases["onnxruntime int8"] = lambda: encq.run(list(CONTEXT), enc_feed)
+            dec_cases["onnxruntime int8"] = lambda: decq.run(["eps"], dec_feed)
+            q_ctx = dict(zip(CONTEXT, encq.run(list(CONTEXT), enc_feed)))
+            errors[("encoder", "onnxruntime int8")] = max(float(np.abs(q_ctx[n] - ctx[n]).max()) for n in CONTEXT)
+            q_eps = decq.run(["eps"], dec_feed)[0]
+            errors[("decoder", "onnxruntime int8")] = float(np.abs(q_eps - eps_ref).max())
+        if model is not None:
+            tm, tc = torch.from_numpy(x["motion"]), torch.from_numpy(x["control"])
+            ty, ts = torch.from_numpy(x["y_s"]), torch.from_numpy(x["step"])
+
+            def t_enc():
+                with torch.inference_mode():
+                    return model.encode(tm, tc)
+
+            t_ctx = t_enc()
+
+            def t_dec():
+                with torch.inference_mode():
+                    return model.denoise(ty, ts, t_ctx)
+
+            with torch.inference_mode():
+                memory = model.encoder(tm, tc)
+
+            def t_dec_nocache():
+                with torch.inference_mode():
+                    k, v = model.denoiser.project_memory(memory)
+                    return model.denoiser(ty, ts, k, v)
+
+            enc_cases = {"torch eager": t_enc, **enc_cases}
+            dec_cases = {"torch eager": t_dec, "torch eager, no K/V cache": t_dec_nocache, **dec_cases}
+            errors[("encoder", "torch eager")] = max(float(np.abs(t_ctx[n].numpy() - ctx[n]).max()) for n in CONTEXT)
+            errors[("decoder", "torch eager")] = float(np.abs(t_dec().numpy() - eps_ref).max())
+        for graph, cases in (("encoder", enc_cases), ("decoder", dec_cases)):
+            per_round: dict[str, list[float]] = {k: [] for k in cases}
+            for fn in cases.values():  # warm-up (first calls allocate)
+                fn()
+            for _ in range(rounds):
+                for name, fn in cases.items():
+                    per_round[name].append(median(time_calls(fn, repeats=3, min_seconds=seconds_per_case / rounds, warmup=0)))
+            for name, ts_ in per_round.items():
+                key = "decoder_uncached" if "no K/V cache" in name else graph
+                med = median(ts_)
+                rows.append({
+                    "model": mut.label, "graph": graph, "variant": name, "batch": B,
+                    "ms": med * 1e3, "ms_min": min(ts_) * 1e3, "ms_max": max(ts_) * 1e3,
+                    "flops_per_sample": flops[key], "gflops": F.gflops(flops[key] * B, med),
+                    "max_abs_diff_vs_fp32": errors.get((graph, name)),
+                })
+        log.info("%s batch %d: encoder %s | decoder %s", mut.label, B,
+                 {r["variant"]: round(r["ms"], 2) for r in rows if r["batch"] == B and r["graph"] == "encoder"},
+                 {r["variant"]: round(r["ms"], 2) for r in rows if r["batch"] == B and r["graph"] == "decoder"})
+    return rows

@@ -1,0 +1,332 @@
+"""Section 5: end to end against a live ``modiff serve`` on loopback.
+
+The server is a subprocess (``python -m modiff.cli serve --bundle DIR``, free ports, the stream
+and job caps raised above the load so that the model, not a limit, decides). The load runs in a
+second subprocess (``python -m bench.e2e client ...``) so that it does not share the server's
+interpreter; both share the machine's cores, as a sidecar client would.
+
+- **gRPC streams**: N concurrent ``StreamGenerate`` calls, each sending controls in real time
+  (20 per second, the data's frame rate) for a fixed time: pattern ``joystick`` sends one
+  control every 50 ms; pattern ``chunk4`` sends 4 controls every 200 ms (a client that plans
+  200 ms ahead). Stream phases are spread evenly over the period. Frame latency = time from
+  sending a control to receiving its frame. The first second of each stream is warm-up. A load
+  passes when no call fails, every frame arrives, every stream receives >= 19.5 frames/s and the
+  p99 frame latency over all streams is under 100 ms. The search climbs a ladder of N and
+  bisects between the last pass and the first failure.
+- **REST**: C concurrent clients, each posting ``POST /generate`` (20 frames, the model's default
+  sampler) back to back for a fixed time: requests/s, frames/s and latency percentiles.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.stats import median, percentile
+
+log = logging.getLogger(__name__)
+
+FPS = 20.0
+LATENCY_BUDGET_S = 0.100
+MIN_STREAM_FPS = 19.5
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _proc_cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of a live process (from /proc/PID/stat)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+class Server:
+    """``modiff serve`` in a subprocess on free loopback ports (a context manager)."""
+
+    def __init__(self, bundle_dir: Path, threads: int, max_streams: int = 256, ready_timeout_s: float = 180.0):
+        self.bundle_dir = Path(bundle_dir)
+        self.threads = threads
+        self.max_streams = max_streams
+        self.ready_timeout_s = ready_timeout_s
+        self.http_port = free_port()
+        self.grpc_port = free_port()
+        self.proc: subprocess.Popen | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.http_port}"
+
+    @property
+    def grpc_target(self) -> str:
+        return f"127.0.0.1:{self.grpc_port}"
+
+    def __enter__(self) -> "Server":
+        import httpx
+
+        env = dict(os.environ)
+        env.update({
+            "MODIFF_MAX_STREAMS": str(self.max_streams), "MODIFF_MAX_ACTIVE_JOBS": str(self.max_streams),
+            "MODIFF_MAX_QUEUE": str(self.max_streams), "MODIFF_INTRA_OP_THREADS": str(self.threads),
+            "MODIFF_INTER_OP_THREADS": "1", "MODIFF_LOG_LEVEL": "WARNING", "MODIFF_API_KEY": "",
+        })
+        cmd = [sys.executable, "-m", "modiff.cli", "serve", "--bundle", str(self.bundle_dir),
+               "--host", "127.0.0.1", "--port", str(self.http_port), "--grpc-port", str(self.grpc_port)]
+        root = Path(__file__).resolve().parent.parent
+        self._log = open(Path(os.environ.get("TMPDIR", "/tmp")) / f"bench-serve-{self.http_port}.log", "w")
+        self.proc = subprocess.Popen(cmd, cwd=str(root), env=env, stdout=self._log, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + self.ready_timeout_s
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"modiff serve exited with {self.proc.returncode} (log: {self._log.name})")
+            try:
+                if httpx.get(self.url + "/readyz", timeout=2.0).status_code == 200:
+                    log.info("modiff serve ready (HTTP %d, gRPC %d, pid %d)", self.http_port, self.grpc_port, self.proc.pid)
+                    return self
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.5)
+        self.__exit__(None, None, None)
+        raise RuntimeError(f"modiff serve not ready after {self.ready_timeout_s:.0f} s (log: {self._log.name})")
+
+    def cpu_s(self) -> float | None:
+        return _proc_cpu_s(self.proc.pid) if self.proc else None
+
+    def __exit__(self, *exc) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._log.close()
+
+
+# ---------------------------------------------------------------------------------------------- clients
+
+def _inputs(bundle_dir: Path, frames: int):
+    from bench.sampling import request_inputs
+    from model.runtime.bundle import read_manifest
+
+    return request_inputs(read_manifest(bundle_dir), frames)
+
+
+async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, chunk: int, warmup_s: float = 1.0) -> dict:
+    """N real-time StreamGenerate calls; latency per frame from its control's send time."""
+    import grpc
+
+    from modiff.v1 import modiff_pb2 as pb
+    from modiff.v1 import modiff_pb2_grpc as pb_grpc
+
+    total = int(round(seconds * FPS))
+    hp, hc, ctrl = _inputs(bundle_dir, total)
+    history = pb.History(poses=[pb.Pose(values=p.tolist()) for p in hp],
+                         controls=[pb.Control(dx=float(c[0]), dz=float(c[1]), dr=float(c[2])) for c in hc])
+    controls = [pb.Control(dx=float(c[0]), dz=float(c[1]), dr=float(c[2])) for c in ctrl]
+    period = chunk / FPS
+    channel = grpc.aio.insecure_channel(target, options=[("grpc.max_receive_message_length", 8 << 20)])
+    stub = pb_grpc.MotionServiceStub(channel)
+    await channel.channel_ready()
+    t_start = time.perf_counter() + 0.5
+
+    async def one(k: int) -> dict:
+        sent = [0.0] * total
+        recv = [0.0] * total
+        got = 0
+        phase = t_start + period * k / n
+
+        async def requests():
+            yield pb.StreamRequest(start=pb.StreamStart(session_id=f"bench-stream-{k}", history=history, seed=k))
+            for i in range(0, total, chunk):
+                delay = phase + (i // chunk) * period - time.perf_counter()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                now = time.perf_counter()
+                for j in range(i, min(i + chunk, total)):
+                    sent[j] = now
+                yield pb.StreamRequest(controls=pb.ControlChunk(controls=controls[i:i + chunk]))
+
+        try:
+            async for resp in stub.StreamGenerate(requests()):
+                recv[resp.index] = time.perf_counter()
+                got += 1
+            err = None
+        except grpc.aio.AioRpcError as e:
+            err = f"{e.code().name}: {e.details()}"
+        skip = int(warmup_s * FPS)
+        lat = [recv[i] - sent[i] for i in range(skip, total) if recv[i] > 0]
+        window = [i for i in range(skip, total) if recv[i] > 0]
+        fps = (len(window) / (max(recv[i] for i in window) - sent[window[0]])) if len(window) > 1 else 0.0
+        return {"frames": got, "expected": total, "error": err, "latencies": lat, "fps": fps}
+
+    results = await asyncio.gather(*(one(k) for k in range(n)))
+    await channel.close()
+    lat = [x for r in results for x in r["latencies"]]
+    errors = [r["error"] for r in results if r["error"]]
+    out = {
+        "streams": n, "pattern": "joystick" if chunk == 1 else f"chunk{chunk}", "seconds": seconds,
+        "frames": sum(r["frames"] for r in results), "expected": n * total, "errors": len(errors),
+        "first_error": errors[0] if errors else None,
+        "p50_ms": percentile(lat, 50) * 1e3 if lat else None, "p90_ms": percentile(lat, 90) * 1e3 if lat else None,
+        "p99_ms": percentile(lat, 99) * 1e3 if lat else None, "max_ms": max(lat) * 1e3 if lat else None,
+        "worst_stream_p99_ms": max(percentile(r["latencies"], 99) for r in results if r["latencies"]) * 1e3 if lat else None,
+        "min_stream_fps": min(r["fps"] for r in results), "median_stream_fps": median([r["fps"] for r in results]),
+    }
+    out["passed"] = bool(not errors and out["frames"] == out["expected"] and lat and out["p99_ms"] < LATENCY_BUDGET_S * 1e3
+                         and out["min_stream_fps"] >= MIN_STREAM_FPS)
+    return out
+
+
+async def rest_load(url: str, bundle_dir: Path, concurrency: int, seconds: float, frames: int) -> dict:
+    """C clients posting /generate back to back for ``seconds``; latency percentiles and throughput."""
+    import httpx
+
+    hp, hc, ctrl = _inputs(bundle_dir, frames)
+    body = {"history": {"poses": hp.tolist(), "controls": hc.tolist()}, "controls": ctrl.tolist()}
+    lat: list[float] = []
+    errors: list[str] = []
+    limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
+    async with httpx.AsyncClient(base_url=url, limits=limits, timeout=120.0) as client:
+        await client.post("/generate", json={**body, "session_id": "bench-warmup", "seed": 0})
+        t_end = time.perf_counter() + seconds
+        t0 = time.perf_counter()
+
+        async def worker(k: int):
+            i = 0
+            while time.perf_counter() < t_end:
+                t = time.perf_counter()
+                r = await client.post("/generate", json={**body, "session_id": f"bench-rest-{k}-{i}", "seed": i})
+                if r.status_code == 200:
+                    lat.append(time.perf_counter() - t)
+                else:
+                    errors.append(f"{r.status_code}: {r.text[:120]}")
+                i += 1
+
+        await asyncio.gather(*(worker(k) for k in range(concurrency)))
+        wall = time.perf_counter() - t0
+    return {
+        "concurrency": concurrency, "frames_per_request": frames, "seconds": wall, "requests": len(lat),
+        "errors": len(errors), "first_error": errors[0] if errors else None,
+        "requests_per_s": len(lat) / wall, "frames_per_s": len(lat) * frames / wall,
+        "p50_ms": percentile(lat, 50) * 1e3 if lat else None, "p90_ms": percentile(lat, 90) * 1e3 if lat else None,
+        "p99_ms": percentile(lat, 99) * 1e3 if lat else None,
+    }
+
+
+def _client(args: list[str], timeout_s: float) -> dict:
+    """Run one load in a client subprocess; returns its JSON result (with its CPU seconds)."""
+    cmd = [sys.executable, "-m", "bench.e2e", "client", *args]
+    root = Path(__file__).resolve().parent.parent
+    p = subprocess.run(cmd, cwd=str(root), capture_output=True, text=True, timeout=timeout_s)
+    if p.returncode != 0:
+        raise RuntimeError(f"load client failed: {p.stderr.strip().splitlines()[-3:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def stream_search(server: Server, bundle_dir: Path, chunk: int, seconds: float, ladder: tuple[int, ...],
+                  bisect: int = 2) -> dict:
+    """Climb ``ladder`` until a load fails, then bisect; the largest passing N and every trial."""
+    trials: list[dict] = []
+
+    def trial(n: int) -> dict:
+        cpu0 = server.cpu_s()
+        r = _client(["grpc", "--target", server.grpc_target, "--bundle", str(bundle_dir), "--streams", str(n),
+                     "--seconds", str(seconds), "--chunk", str(chunk)], timeout_s=seconds * 6 + 120)
+        cpu1 = server.cpu_s()
+        r["server_cpu_cores"] = (cpu1 - cpu0) / (r["seconds"] + 0.5) if cpu0 is not None and cpu1 is not None else None
+        trials.append(r)
+        log.info("gRPC %s x %d streams: p99 %.1f ms, min stream %.2f fps, %d errors: %s", r["pattern"], n,
+                 r["p99_ms"] or -1, r["min_stream_fps"], r["errors"], "pass" if r["passed"] else "FAIL")
+        return r
+
+    best, fail = 0, None
+    for n in ladder:
+        if trial(n)["passed"]:
+            best = n
+        else:
+            fail = n
+            break
+    for _ in range(bisect):
+        if fail is None or fail - best <= 1:
+            break
+        mid = (best + fail) // 2
+        if trial(mid)["passed"]:
+            best = mid
+        else:
+            fail = mid
+    return {"pattern": "joystick" if chunk == 1 else f"chunk{chunk}", "max_realtime_streams": best,
+            "first_failure": fail, "ladder_top_passed": fail is None, "trials": trials}
+
+
+def bench_e2e(bundle_dir: Path, threads: int, quick: bool = False) -> dict:
+    """The live-server section: stream capacity per client pattern, then REST load."""
+    seconds = 4.0 if quick else 8.0
+    ladder = (8, 32) if quick else (8, 16, 32, 48, 64, 96)
+    out: dict = {"bundle": Path(bundle_dir).name, "threads": threads, "stream_seconds": seconds,
+                 "latency_budget_ms": LATENCY_BUDGET_S * 1e3, "min_stream_fps": MIN_STREAM_FPS}
+    with Server(bundle_dir, threads) as server:
+        _client(["grpc", "--target", server.grpc_target, "--bundle", str(bundle_dir), "--streams", "2",
+                 "--seconds", "2", "--chunk", "1"], timeout_s=120)  # warm-up
+        out["streams"] = [stream_search(server, bundle_dir, chunk, seconds, ladder, bisect=1 if quick else 2)
+                          for chunk in (1, 4)]
+        out["rest"] = []
+        for c in ((1, 8) if quick else (1, 8, 32)):
+            cpu0 = server.cpu_s()
+            r = _client(["rest", "--url", server.url, "--bundle", str(bundle_dir), "--concurrency", str(c),
+                         "--seconds", str(3.0 if quick else 6.0), "--frames", "20"], timeout_s=300)
+            cpu1 = server.cpu_s()
+            r["server_cpu_cores"] = (cpu1 - cpu0) / r["seconds"] if cpu0 is not None and cpu1 is not None else None
+            out["rest"].append(r)
+            log.info("REST /generate x %d clients: %.1f req/s, p50 %.0f ms, p99 %.0f ms, %d errors", c,
+                     r["requests_per_s"], r["p50_ms"] or -1, r["p99_ms"] or -1, r["errors"])
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="load clients of the end-to-end benchmark (one JSON line on stdout)")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    cl = sub.add_parser("client")
+    kind = cl.add_subparsers(dest="kind", required=True)
+    g = kind.add_parser("grpc")
+    g.add_argument("--target", required=True)
+    g.add_argument("--bundle", required=True, type=Path)
+    g.add_argument("--streams", type=int, required=True)
+    g.add_argument("--seconds", type=float, default=8.0)
+    g.add_argument("--chunk", type=int, default=1)
+    r = kind.add_parser("rest")
+    r.add_argument("--url", required=True)
+    r.add_argument("--bundle", required=True, type=Path)
+    r.add_argument("--concurrency", type=int, required=True)
+    r.add_argument("--seconds", type=float, default=6.0)
+    r.add_argument("--frames", type=int, default=20)
+    args = ap.parse_args(argv)
+    t0 = time.process_time()
+    if args.kind == "grpc":
+        res = asyncio.run(grpc_streams(args.target, args.bundle, args.streams, args.seconds, args.chunk))
+    else:
+        res = asyncio.run(rest_load(args.url, args.bundle, args.concurrency, args.seconds, args.frames))
+    res["client_cpu_s"] = time.process_time() - t0
+    print(json.dumps(res))
+    return 0
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.WARNING)
+    sys.exit(main())

@@ -1,0 +1,181 @@
+"""The machine: its description, and its measured fp32 matmul limit on the benchmark's cores.
+
+``peak`` times square fp32 matrix products with the three matmul engines a request can end up in
+(numpy/OpenBLAS, torch, onnxruntime's MLAS) at a pinned thread count, each in a fresh
+subprocess so that the thread count is set before the library loads (OpenBLAS reads it once)
+and no idle thread pool of one engine competes with the next. The machine's fp32 limit is the
+best median over engines and sizes: no fp32 code on these cores does better than that.
+
+    python -m bench.machine --threads 2        # prints the peak measurement as JSON
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import logging
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+ENGINES = ("numpy", "torch", "onnxruntime")
+SIZES = (512, 1024, 2048)
+
+
+def cpu_model() -> str:
+    """The 'model name' line of /proc/cpuinfo (or the platform's processor string)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def cpu_flags() -> list[str]:
+    """The vector-unit flags that matter for matmul speed (AVX2/AVX-512/AMX/VNNI)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                flags = line.split(":", 1)[1].split()
+                keep = ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "avx512_fp16", "amx_bf16", "amx_int8")
+                return [f for f in keep if f in flags]
+    except OSError:
+        pass
+    return []
+
+
+def describe() -> dict:
+    """nproc, CPU model, memory, library versions and the date (UTC)."""
+    import numpy
+    import onnxruntime
+
+    d = {
+        "date_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "nproc": os.cpu_count(),
+        "cpu_model": cpu_model(),
+        "cpu_flags": cpu_flags(),
+        "python": platform.python_version(),
+        "numpy": numpy.__version__,
+        "onnxruntime": onnxruntime.__version__,
+    }
+    try:
+        import torch
+
+        d["torch"] = torch.__version__
+    except ImportError:
+        d["torch"] = None
+    try:
+        with open("/proc/meminfo") as f:
+            d["mem_gib"] = round(int(f.readline().split()[1]) / 2**20, 1)
+    except (OSError, ValueError, IndexError):
+        d["mem_gib"] = None
+    try:
+        d["load_avg_1m"] = round(os.getloadavg()[0], 2)
+    except OSError:
+        d["load_avg_1m"] = None
+    return d
+
+
+def thread_env(threads: int) -> dict:
+    """Environment that pins every BLAS/OpenMP pool to ``threads`` threads."""
+    env = dict(os.environ)
+    for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        env[k] = str(threads)
+    return env
+
+
+def _matmul_fn(engine: str, n: int, threads: int):
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((n, n), dtype=np.float32)
+    b = rng.standard_normal((n, n), dtype=np.float32)
+    if engine == "numpy":
+        return lambda: a @ b
+    if engine == "torch":
+        import torch
+
+        torch.set_num_threads(threads)
+        ta, tb = torch.from_numpy(a), torch.from_numpy(b)
+        return lambda: torch.mm(ta, tb)
+    if engine == "onnxruntime":
+        import onnxruntime as ort
+        from onnx import TensorProto, helper
+
+        g = helper.make_graph(
+            [helper.make_node("MatMul", ["A", "B"], ["C"])], "matmul",
+            [helper.make_tensor_value_info("A", TensorProto.FLOAT, [n, n]),
+             helper.make_tensor_value_info("B", TensorProto.FLOAT, [n, n])],
+            [helper.make_tensor_value_info("C", TensorProto.FLOAT, [n, n])],
+        )
+        m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+        m.ir_version = 8
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads
+        so.inter_op_num_threads = 1
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        so.log_severity_level = 3
+        s = ort.InferenceSession(m.SerializeToString(), so, providers=["CPUExecutionProvider"])
+        feed = {"A": a, "B": b}
+        return lambda: s.run(None, feed)
+    raise ValueError(f"unknown engine {engine!r}")
+
+
+def measure_engine(engine: str, sizes: tuple[int, ...], threads: int, seconds: float) -> dict:
+    """GFLOP/s per size (median, min and max over timed calls) of one engine, in this process."""
+    from bench.stats import spread, time_calls
+
+    out = {}
+    for n in sizes:
+        fn = _matmul_fn(engine, n, threads)
+        ts = time_calls(fn, repeats=5, min_seconds=seconds, warmup=2)
+        rates = [2.0 * n ** 3 / t / 1e9 for t in ts]
+        med, lo, hi = spread(rates)
+        out[str(n)] = {"median": med, "min": lo, "max": hi, "calls": len(ts)}
+    return out
+
+
+def peak(threads: int, sizes: tuple[int, ...] = SIZES, seconds: float = 1.0, engines: tuple[str, ...] = ENGINES) -> dict:
+    """Matmul GFLOP/s of each engine in its own subprocess; ``peak_gflops`` = the best median."""
+    results = {}
+    for engine in engines:
+        cmd = [sys.executable, "-m", "bench.machine", "--engine", engine, "--threads", str(threads),
+               "--seconds", str(seconds), "--sizes", ",".join(map(str, sizes))]
+        t0 = time.perf_counter()
+        p = subprocess.run(cmd, capture_output=True, text=True, env=thread_env(threads),
+                           cwd=str(Path(__file__).resolve().parent.parent), timeout=600)
+        if p.returncode != 0:
+            log.warning("matmul peak with %s failed: %s", engine, p.stderr.strip().splitlines()[-1:])
+            continue
+        results[engine] = json.loads(p.stdout.strip().splitlines()[-1])
+        log.info("matmul %s, %d thread(s): %s (%.1f s)", engine, threads,
+                 {n: round(v["median"], 1) for n, v in results[engine].items()}, time.perf_counter() - t0)
+    best = max(((v["median"], e, n) for e, r in results.items() for n, v in r.items()), default=(float("nan"), None, None))
+    return {"threads": threads, "engines": results, "peak_gflops": best[0], "peak_engine": best[1], "peak_size": best[2]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--threads", type=int, default=os.cpu_count())
+    ap.add_argument("--engine", choices=ENGINES, default=None, help="measure one engine in this process")
+    ap.add_argument("--seconds", type=float, default=1.0)
+    ap.add_argument("--sizes", default=",".join(map(str, SIZES)))
+    args = ap.parse_args(argv)
+    sizes = tuple(int(s) for s in args.sizes.split(","))
+    if args.engine:
+        print(json.dumps(measure_engine(args.engine, sizes, args.threads, args.seconds)))
+    else:
+        print(json.dumps(peak(args.threads, sizes, args.seconds), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

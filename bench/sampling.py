@@ -1,0 +1,366 @@
+"""Sections 3 and 4: sampling through the service engine against a naive PyTorch loop.
+
+- **Engine**: ``service.engine.Engine`` in this process (its Batcher worker thread, continuous
+  batching over diffusion steps, one ``model.runtime.rollout.tick`` per model call), fed by N
+  concurrent ``Engine.generate`` calls on an asyncio loop, each asking for F frames. Aggregate
+  frames/s = N F / wall time (first submit to last answer); per stream = F / that request's time.
+- **Naive baseline**: what a user would write from the paper: per request, the PyTorch
+  reference sampler (``model.nn.reference_sampler.sample``: paper Algorithm 2, encoder once per
+  autoregressive step, batch 1) in eager mode; N requests served one after another (a single
+  worker, no batching). Same weights, sampler, frames per step and frames per request as the
+  engine. Its torch thread count is the faster of 1 and ``threads`` (probed first), so the ratio
+  is not inflated by thread oversubscription.
+- **Plain Algorithm 2**: the paper's loop taken literally (the whole network, encoder included,
+  at every diffusion step), one request: shows what the reference sampler's once-per-step
+  encoding already saves.
+
+Engine and naive runs alternate (A B A B ...) at each concurrency; medians and min-max over the
+rounds are reported, and the ratio is the median of the per-round ratios.
+
+The model-time split (encoder calls, decoder calls, the rest) comes from timing every
+``encode``/``denoise`` call the engine makes; ``profile_tick_loop`` adds a cProfile of the same
+work driven by ``run_to_completion`` (the tick loop without the service around it).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import cProfile
+import logging
+import pstats
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from bench import flops as F
+from bench.models import ModelUnderTest, repo_root
+from bench.stats import median
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Setting:
+    """A sampler setting on a model: what section 3 rows are keyed by."""
+
+    key: str  # "paper-faithful", "default"
+    title: str
+    sampler: str  # ddpm / ddim
+    steps: int  # network calls per autoregressive step
+    frames_per_step: int
+    frames: dict = field(default_factory=dict)  # sessions -> frames per session
+
+    def flops_per_frame(self, dims: F.Dims) -> float:
+        return F.flops_per_frame(dims, self.steps, self.frames_per_step)
+
+    def label(self) -> str:
+        return f"{self.sampler.upper()} {self.steps} steps, {self.frames_per_step} frame(s) kept per step"
+
+
+class TimedBundle:
+    """A Bundle whose encode/denoise calls are timed (thread-safe accumulation)."""
+
+    def __init__(self, bundle) -> None:
+        self._bundle = bundle
+        self._lock = threading.Lock()
+        self.reset()
+
+    def __getattr__(self, name):
+        return getattr(self._bundle, name)
+
+    def reset(self) -> None:
+        self.enc_s = self.dec_s = 0.0
+        self.enc_calls = self.dec_calls = self.enc_rows = self.dec_rows = 0
+
+    def encode(self, motion_n, control_n):
+        t0 = time.perf_counter()
+        out = self._bundle.encode(motion_n, control_n)
+        dt = time.perf_counter() - t0
+        with self._lock:
+            self.enc_s += dt
+            self.enc_calls += 1
+            self.enc_rows += int(motion_n.shape[0])
+        return out
+
+    def denoise(self, y_s, step, context):
+        t0 = time.perf_counter()
+        out = self._bundle.denoise(y_s, step, context)
+        dt = time.perf_counter() - t0
+        with self._lock:
+            self.dec_s += dt
+            self.dec_calls += 1
+            self.dec_rows += int(y_s.shape[0])
+        return out
+
+
+def request_inputs(manifest, frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Raw history poses (T_h, P), history controls (T_h, 3) and controls (frames, 3).
+
+    From the first clip of the skeleton's prepared data when present (realistic values), else
+    the manifest's mean pose walking forward.
+    """
+    T_h, P = manifest.history_frames, manifest.pose_dim
+    path = repo_root() / "data" / "prepared" / f"{manifest.skeleton.name}.npz"
+    if path.is_file():
+        with np.load(path, allow_pickle=False) as z:
+            clip = z["clips"][0]
+        if clip.shape[-1] == P + 3:
+            poses, ctrl = clip[:, :P], clip[:, P:]
+            future = ctrl[T_h:]
+            reps = int(np.ceil(frames / len(future)))
+            return poses[:T_h].copy(), ctrl[:T_h].copy(), np.tile(future, (reps, 1))[:frames].copy()
+    pose = manifest.normalization.pose_mean
+    control = manifest.normalization.control_mean
+    return np.tile(pose, (T_h, 1)), np.tile(control, (T_h, 1)), np.tile(control, (frames, 1))
+
+
+# ---------------------------------------------------------------------------------------------- engine
+
+def _settings(n: int, frames: int, threads: int):
+    from service.settings import Settings
+
+    return Settings(
+        warmup=False, max_active_jobs=max(64, n), max_queue=max(64, n), max_batch_rows=max(64, n),
+        max_streams=max(32, n), max_frames_per_request=max(600, frames), request_timeout_s=3600.0,
+        intra_op_threads=threads, inter_op_threads=1, metrics_enabled=False,
+    )
+
+
+async def _engine_once(bundle: TimedBundle, setting: Setting, n: int, frames: int, threads: int) -> dict:
+    from service.engine import Engine
+    from service.schemas import GenerateSpec, SamplerChoice
+
+    engine = Engine(_settings(n, frames, threads), bundle=bundle)
+    await engine.start()
+    hp, hc, ctrl = request_inputs(bundle.manifest, frames)
+    specs = [GenerateSpec(f"bench-{i}", hp, hc, ctrl, i, SamplerChoice(setting.sampler, setting.steps)) for i in range(n)]
+    bundle.reset()
+
+    async def one(spec):
+        t = time.perf_counter()
+        r = await engine.generate(spec)
+        return time.perf_counter() - t, len(r.frames), bool(np.all(np.isfinite(r.frames)))
+
+    t0 = time.perf_counter()
+    results = await asyncio.gather(*(one(s) for s in specs))
+    wall = time.perf_counter() - t0
+    await engine.stop()
+    total = sum(r[1] for r in results)
+    if total != n * frames:
+        raise RuntimeError(f"engine returned {total} frames, expected {n * frames}")
+    return {
+        "wall_s": wall, "frames": total, "aggregate_fps": total / wall,
+        "per_stream_fps": median([r[1] / r[0] for r in results]),
+        "finite": all(r[2] for r in results),
+        "encoder_s": bundle.enc_s, "decoder_s": bundle.dec_s, "encoder_calls": bundle.enc_calls,
+        "decoder_calls": bundle.dec_calls, "encoder_rows": bundle.enc_rows, "decoder_rows": bundle.dec_rows,
+    }
+
+
+def engine_run(bundle: TimedBundle, setting: Setting, n: int, frames: int, threads: int) -> dict:
+    """One engine measurement: N concurrent requests of ``frames`` frames (a fresh engine)."""
+    return asyncio.run(_engine_once(bundle, setting, n, frames, threads))
+
+
+# ---------------------------------------------------------------------------------------------- naive
+
+class Naive:
+    """The per-request PyTorch eager loop (see the module docstring)."""
+
+    def __init__(self, mut: ModelUnderTest, setting: Setting, manifest) -> None:
+        import torch
+
+        from model.runtime.samplers import SamplerSpec
+
+        self.torch = torch
+        self.model, cfg = mut.torch_model()
+        self.manifest = manifest
+        self.schedule = manifest.schedule
+        self.sampler = SamplerSpec(setting.sampler, setting.steps)
+        self.setting = setting
+        self.threads = 1
+        self._inputs: dict[int, tuple] = {}
+
+    def _normalized(self, frames: int):
+        if frames not in self._inputs:
+            norm = self.manifest.normalization
+            hp, hc, ctrl = request_inputs(self.manifest, frames)
+            self._inputs[frames] = (norm.normalize_pose(hp), norm.normalize_control(hc), norm.normalize_control(ctrl))
+        return self._inputs[frames]
+
+    def request(self, seed: int, frames: int) -> np.ndarray:
+        from model.nn.reference_sampler import sample
+
+        hp, hc, ctrl = self._normalized(frames)
+        return sample(self.model, self.schedule, hp, hc, ctrl, np.random.default_rng(seed), self.sampler,
+                      self.setting.frames_per_step)
+
+    def plain_algorithm2(self, seed: int, frames: int) -> np.ndarray:
+        """Algorithm 2 literally: eps_theta(y_s, s, x, c) (encoder and decoder) at every step."""
+        from model.runtime.samplers import ddim_step, ddpm_step, next_steps
+
+        torch = self.torch
+        hp, hc, ctrl = self._normalized(frames)
+        rng = np.random.default_rng(seed)
+        Th, Tp, P = self.manifest.history_frames, self.manifest.horizon_frames, self.manifest.pose_dim
+        plan = self.sampler.timesteps(self.schedule)
+        plan_next = next_steps(plan)
+        motion, hist_ctrl, done, out = hp[-Th:], hc[-Th:], 0, []
+        with torch.inference_mode():
+            while done < frames:
+                idx = np.minimum(done + np.arange(Tp), len(ctrl) - 1)
+                window = np.concatenate([hist_ctrl, ctrl[idx]])[None]
+                y = rng.standard_normal((1, Tp, P), dtype=np.float32)
+                for s, sp in zip(plan, plan_next):
+                    s_row, p_row = np.array([s]), np.array([sp])
+                    eps = self.model(torch.from_numpy(motion[None]), torch.from_numpy(window), torch.from_numpy(y),
+                                     torch.from_numpy(s_row)).numpy()
+                    if self.sampler.name == "ddpm":
+                        z = rng.standard_normal((1, Tp, P), dtype=np.float32) if sp > 0 else np.zeros_like(y)
+                        y = ddpm_step(self.schedule, y, eps, s_row, p_row, z)
+                    else:
+                        y = ddim_step(self.schedule, y, eps, s_row, p_row)
+                k = min(self.setting.frames_per_step, frames - done)
+                out.append(y[0, :k])
+                motion = np.concatenate([motion, y[0, :k]])[-Th:]
+                hist_ctrl = np.concatenate([hist_ctrl, ctrl[done:done + k]])[-Th:]
+                done += k
+        return np.concatenate(out)
+
+    def probe_threads(self, candidates: tuple[int, ...], seconds: float = 1.0) -> dict[int, float]:
+        """Seconds per decoder call at batch 1 for each torch thread count (interleaved); sets the fastest."""
+        torch = self.torch
+        m = self.manifest
+        x = torch.randn(1, m.history_frames, m.pose_dim)
+        c = torch.randn(1, m.history_frames + m.horizon_frames, 3)
+        y = torch.randn(1, m.horizon_frames, m.pose_dim)
+        s = torch.tensor([m.schedule.steps // 2])
+        with torch.inference_mode():
+            ctx = self.model.encode(x, c)
+        times: dict[int, list[float]] = {t: [] for t in candidates}
+        for _ in range(3):
+            for t in candidates:
+                torch.set_num_threads(t)
+                with torch.inference_mode():
+                    self.model.denoise(y, s, ctx)
+                    n, t0 = 0, time.perf_counter()
+                    while time.perf_counter() - t0 < seconds / 3 / len(candidates) or n < 3:
+                        self.model.denoise(y, s, ctx)
+                        n += 1
+                times[t].append((time.perf_counter() - t0) / n)
+        per_call = {t: median(v) for t, v in times.items()}
+        self.threads = min(per_call, key=per_call.get)
+        torch.set_num_threads(self.threads)
+        return per_call
+
+    def run(self, n: int, frames: int) -> dict:
+        """N requests one after another; per-stream fps from each request's completion time."""
+        self.torch.set_num_threads(self.threads)
+        t0 = time.perf_counter()
+        done_at, total = [], 0
+        for i in range(n):
+            out = self.request(i, frames)
+            total += out.shape[0]
+            done_at.append(time.perf_counter() - t0)
+        wall = time.perf_counter() - t0
+        return {"wall_s": wall, "frames": total, "aggregate_fps": total / wall,
+                "per_stream_fps": median([frames / t for t in done_at])}
+
+
+# ---------------------------------------------------------------------------------------------- profile
+
+def profile_tick_loop(bundle, setting: Setting, n: int, frames: int, top: int = 12) -> dict:
+    """cProfile of ``run_to_completion`` over N jobs: where the time goes besides the model calls."""
+    from model.runtime.rollout import GenerationJob, run_to_completion
+    from model.runtime.samplers import SamplerSpec
+
+    m = bundle.manifest
+    hp, hc, ctrl = request_inputs(m, frames)
+    jobs = [GenerationJob(m, hp, hc, ctrl, seed=i, sampler=SamplerSpec(setting.sampler, setting.steps),
+                          frames_per_step=setting.frames_per_step) for i in range(n)]
+    prof = cProfile.Profile()
+    t0 = time.perf_counter()
+    prof.enable()
+    run_to_completion(bundle, jobs)
+    prof.disable()
+    wall = time.perf_counter() - t0
+    st = pstats.Stats(prof)
+    total = sum(v[2] for v in st.stats.values())  # tottime over all functions
+    rows = []
+    for (file, line, func), (cc, nc, tt, ct, callers) in sorted(st.stats.items(), key=lambda kv: -kv[1][2])[:top]:
+        where = Path(file).name if file != "~" else ""
+        rows.append({"function": f"{where}:{func}" if where else func, "calls": nc, "tottime_s": tt,
+                     "share": tt / total if total else float("nan")})
+    return {"wall_s": wall, "profiled_s": total, "frames": n * frames, "fps": n * frames / wall, "top": rows}
+
+
+# ---------------------------------------------------------------------------------------------- section
+
+def bench_setting(mut: ModelUnderTest, setting: Setting, sessions: tuple[int, ...], rounds: int, threads: int,
+                  naive: bool = True, plain_frames: int | None = None, profile_at: tuple[int, ...] = ()) -> dict:
+    """Engine and naive rows of one setting at each concurrency, interleaved."""
+    from model.runtime.bundle import load_bundle
+
+    bundle = TimedBundle(load_bundle(mut.bundle_dir, threads, 1))
+    out = {"model": mut.label, "setting": setting.key, "title": setting.title, "sampler": setting.label(),
+           "flops_per_frame": setting.flops_per_frame(mut.dims), "threads": threads, "width": mut.dims.width,
+           "rows": []}
+    nv = None
+    if naive:
+        nv = Naive(mut, setting, bundle.manifest)
+        probe = nv.probe_threads(tuple(sorted({1, threads})))
+        out["naive_thread_probe_ms"] = {str(k): v * 1e3 for k, v in probe.items()}
+        out["naive_threads"] = nv.threads
+        log.info("%s / %s: naive torch threads %d (decoder batch 1: %s ms)", mut.label, setting.key, nv.threads,
+                 {k: round(v * 1e3, 2) for k, v in probe.items()})
+        nv.request(0, setting.frames_per_step)  # warm-up
+    engine_run(bundle, setting, 1, setting.frames_per_step, threads)  # warm-up
+    for n in sessions:
+        frames = setting.frames[n]
+        eng_runs, nai_runs = [], []
+        for r in range(rounds):
+            eng_runs.append(engine_run(bundle, setting, n, frames, threads))
+            if nv is not None:
+                nai_runs.append(nv.run(n, frames))
+            log.info("%s / %s, %d sessions x %d frames, round %d: engine %.2f fps%s", mut.label, setting.key, n,
+                     frames, r + 1, eng_runs[-1]["aggregate_fps"],
+                     f", naive {nai_runs[-1]['aggregate_fps']:.2f} fps" if nai_runs else "")
+        row = {"sessions": n, "frames_per_session": frames, "engine": eng_runs, "naive": nai_runs}
+        agg = [e["aggregate_fps"] for e in eng_runs]
+        row["engine_aggregate_fps"] = median(agg)
+        row["engine_aggregate_min"], row["engine_aggregate_max"] = min(agg), max(agg)
+        row["engine_per_stream_fps"] = median([e["per_stream_fps"] for e in eng_runs])
+        best = max(eng_runs, key=lambda e: e["aggregate_fps"])
+        row["model_time_share"] = (best["encoder_s"] + best["decoder_s"]) / best["wall_s"]
+        row["encoder_time_share"] = best["encoder_s"] / best["wall_s"]
+        row["decoder_time_share"] = best["decoder_s"] / best["wall_s"]
+        row["mean_decoder_batch"] = best["decoder_rows"] / max(best["decoder_calls"], 1)
+        row["mean_encoder_batch"] = best["encoder_rows"] / max(best["encoder_calls"], 1)
+        row["finite"] = all(e["finite"] for e in eng_runs)
+        if nai_runs:
+            nagg = [x["aggregate_fps"] for x in nai_runs]
+            row["naive_aggregate_fps"] = median(nagg)
+            row["naive_aggregate_min"], row["naive_aggregate_max"] = min(nagg), max(nagg)
+            row["naive_per_stream_fps"] = median([x["per_stream_fps"] for x in nai_runs])
+            ratios = [e["aggregate_fps"] / x["aggregate_fps"] for e, x in zip(eng_runs, nai_runs)]
+            row["ratio"] = median(ratios)
+            row["ratio_min"], row["ratio_max"] = min(ratios), max(ratios)
+        out["rows"].append(row)
+    if nv is not None and plain_frames:
+        nv.torch.set_num_threads(nv.threads)
+        t0 = time.perf_counter()
+        nv.plain_algorithm2(0, plain_frames)
+        wall = time.perf_counter() - t0
+        out["plain_algorithm2"] = {"frames": plain_frames, "wall_s": wall, "fps": plain_frames / wall,
+                                   "flops_per_frame": F.flops_per_frame(mut.dims, setting.steps, setting.frames_per_step,
+                                                                        cached=False)}
+        log.info("%s / %s: plain Algorithm 2 loop %.3f fps", mut.label, setting.key, plain_frames / wall)
+    out["profiles"] = {}
+    for n in profile_at:
+        out["profiles"][str(n)] = profile_tick_loop(bundle._bundle, setting, n, setting.frames[n])
+        log.info("%s / %s: tick loop without the service at %d sessions: %.2f fps", mut.label, setting.key, n,
+                 out["profiles"][str(n)]["fps"])
+    return out
