@@ -9,12 +9,11 @@ import re
 import subprocess
 import sys
 import zipfile
-from pathlib import Path
 
 import pytest
 
 from tests.deploy.helpers import (
-    DOCKERFILE, DRAIN_S, GRPC_PORT, HTTP_PORT, build_context_files, build_serving_wheel, dockerfile_stages,
+    DOCKERFILE, DRAIN_S, GRPC_PORT, HTTP_PORT, REPO, build_context_files, build_serving_wheel, dockerfile_stages,
     free_port, require_tool,
 )
 
@@ -180,6 +179,11 @@ def test_builder_stage_wheel_from_the_build_context(tmp_path):
     for module in ("modiff/cli.py", "service/settings.py", "service/cli.py", "model/runtime/bundle.py"):
         assert module in names, f"{module} missing from the wheel"
     assert not [n for n in names if n.startswith("tests/")]
+    shipped = REPO / "modiff" / "bundles" / "default"
+    for path in shipped.rglob("*") if shipped.is_dir() else []:
+        rel = path.relative_to(REPO).as_posix()
+        if path.is_file() and "__pycache__" not in rel:
+            assert rel in names, f"the shipped bundle's {rel} is missing from the wheel (the image serves it)"
     assert re.search(r"^modiff\s*=\s*modiff\.cli:main", entry_points, re.M)
     for line in metadata.splitlines():
         if line.startswith("Requires-Dist:") and "torch" in line:

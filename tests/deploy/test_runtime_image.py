@@ -33,6 +33,7 @@ def runtime_venv(tmp_path_factory):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)  # the fixture downloads the runtime dependencies
 def test_runtime_environment_has_no_torch(runtime_venv):
     python, workdir = runtime_venv
     probe = subprocess.run(
@@ -47,6 +48,7 @@ def test_runtime_environment_has_no_torch(runtime_venv):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)
 def test_installed_wheel_serves(runtime_venv, deploy_bundle):
     python, workdir = runtime_venv
     env = service_env(workdir)
