@@ -91,6 +91,10 @@ def run(args: argparse.Namespace) -> int:
         if args.max_steps is not None or args.epochs is not None:  # a resumed run may be extended
             cfg = cfg.replace(train={"max_steps": args.max_steps} if args.max_steps is not None
                               else {"epochs": args.epochs, "max_steps": 0})
+        if args.no_dropout and cfg.dropout.enabled:
+            # Branch a no-dropout ablation from a checkpoint taken while the dropout rate was still
+            # 0 (the first half of the paper's schedule): until then both runs are the same run.
+            cfg = cfg.replace(dropout={"enabled": False})
     else:
         cfg = config_from_args(args)
     train(cfg, args.data, out, resume=args.resume, threads=args.threads, progress=not args.no_progress)
@@ -400,7 +404,7 @@ def train(cfg: Config, data_path: str | Path, out: str | Path, resume: bool = Fa
 
     Args:
         cfg: the full configuration (ignored in favour of the checkpoint's when resuming, except
-            the training length).
+            the training length and the dropout switch).
         data_path: prepared clip file.
         out: run directory, created if missing.
         resume: continue from ``out/checkpoint.pt``.
