@@ -28,6 +28,7 @@ services:
       MODIFF_GRPC_PORT: "50051"
       MODIFF_LOG_LEVEL: INFO
       MODIFF_SHUTDOWN_GRACE_S: "20"
+      MODIFF_INTRA_OP_THREADS: "2"
       # No value: taken from the shell that runs compose, and left unset when the shell has none.
       MODIFF_API_KEY:
       # Another bundle: mount it read-only and point MODIFF_BUNDLE at it, e.g.
@@ -45,12 +46,11 @@ services:
     # Longer than MODIFF_SHUTDOWN_GRACE_S (20 s), so the drain finishes before SIGKILL.
     stop_grace_period: 30s
     restart: unless-stopped
+    # The size the Kubernetes pods get too (deploy/README.md: sizing); MODIFF_INTRA_OP_THREADS
+    # matches the CPU limit.
     deploy:
       resources:
         limits:
-          cpus: "2"
-          memory: 1g
-        reservations:
           cpus: "2"
           memory: 1g
 

@@ -97,6 +97,8 @@ def test_restart_ports_and_environment(service):
     assert "MODIFF_API_KEY" in env and env["MODIFF_API_KEY"] is None, (
         "the API key is passed through from the shell, never written in the file"
     )
+    limits = service["deploy"]["resources"]["limits"]
+    assert env["MODIFF_INTRA_OP_THREADS"] == str(limits["cpus"]), "one onnxruntime thread per CPU of the limit"
     from service.settings import Settings
 
     fields = {f"MODIFF_{name.upper()}" for name in Settings.model_fields}
