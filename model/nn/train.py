@@ -36,6 +36,7 @@ from model.runtime.schedule import NoiseSchedule
 log = logging.getLogger(__name__)
 
 CHECKPOINT = "checkpoint.pt"
+BRANCH_CHECKPOINT = "checkpoint-dropout-start.pt"  # the last state trained with p_d = 0 (ablation branch point)
 LOG_FILE = "train.log"
 CHECKPOINT_FORMAT = 1
 VAL_SEED = 20240601  # fixed draws (windows, steps, noise) of the validation loss, identical for every run
@@ -260,13 +261,13 @@ class Trainer:
             "history": self.history,
         }
 
-    def save(self) -> None:
+    def save(self, name: str = CHECKPOINT) -> None:
         if not self.d.main:
             return
-        tmp = self.out / (CHECKPOINT + ".tmp")
+        tmp = self.out / (name + ".tmp")
         torch.save(self.state(), tmp)
-        os.replace(tmp, self.out / CHECKPOINT)
-        log.info("checkpoint: step %d, epoch %d -> %s", self.step, self.epoch, CHECKPOINT)
+        os.replace(tmp, self.out / name)
+        log.info("checkpoint: step %d, epoch %d -> %s", self.step, self.epoch, name)
 
     def load(self, ck: dict) -> None:
         self.model.load_state_dict(ck["model"])
@@ -384,6 +385,10 @@ class Trainer:
                     log.info("step %d validation loss %.5f%s", self.step, last_val, " (EMA weights)" if self.ema else "")
                 if self.step % t.checkpoint_every == 0 or self.step in (self.total_steps, stop):
                     self.save()
+                if rate == 0.0 and self.dropout.rate_at_step(self.step, self.total_steps) > 0.0:
+                    # every step so far ran with p_d = 0: a no-dropout ablation can branch from here
+                    # (copy to a new RUN_DIR as checkpoint.pt, then --resume --no-dropout)
+                    self.save(BRANCH_CHECKPOINT)
         if bar is not None:
             bar.close()
         return {"step": self.step, "epoch": self.epoch, "seconds": self.seconds, "history": self.history}

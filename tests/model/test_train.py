@@ -17,7 +17,7 @@ from model.data.dataset import load_prepared, save_prepared
 from model.data.normalization import Normalizer
 from model.nn.config import Config, get_preset
 from model.nn.data import Windows
-from model.nn.train import CHECKPOINT, LOG_FILE, Dist, Trainer, lr_at, train
+from model.nn.train import BRANCH_CHECKPOINT, CHECKPOINT, LOG_FILE, Dist, Trainer, lr_at, train
 from model.runtime.schedule import NoiseSchedule
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -129,6 +129,25 @@ def test_resume_continues_exactly(real_data, straight_run, tmp_path):
     for k in a["model"]:
         assert torch.equal(a["model"][k], b["model"][k]), k
     assert a["history"]["val"] == b["history"]["val"]
+
+
+def test_no_dropout_ablation_branches_from_the_dropout_start(real_data, straight_run, tmp_path):
+    """Until p_d first rises the two runs are one: the branch checkpoint resumed with --no-dropout
+    equals a no-dropout run from scratch."""
+    import shutil
+
+    from modiff.cli import main
+
+    branch = torch.load(straight_run / BRANCH_CHECKPOINT, weights_only=True)
+    assert branch["step"] == 15  # dropout starts at half of the 30 steps
+    (tmp_path / "branch").mkdir()
+    shutil.copy(straight_run / BRANCH_CHECKPOINT, tmp_path / "branch" / CHECKPOINT)
+    common = ["--data", str(real_data), "--threads", "1", "--no-progress", "--no-dropout"]
+    assert main(["train", "--out", str(tmp_path / "branch"), "--resume", *common]) == 0
+    assert main(["train", "--preset", "tiny", "--max-steps", "30", "--out", str(tmp_path / "scratch"), *common]) == 0
+    a, b = load(tmp_path / "branch"), load(tmp_path / "scratch")
+    assert Config.from_dict(a["config"]).dropout.enabled is False and a["step"] == b["step"] == 30
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
 
 
 def test_deterministic_with_a_seed(real_data, straight_run, tmp_path):
