@@ -257,6 +257,7 @@ class Trainer:
                 "torch": torch.get_rng_state(),
                 "noise": self.noise_gen.get_state(),
                 "window_epoch_start": self.epoch_rng_state,
+                "cuda": torch.cuda.get_rng_state(self.d.device) if self.d.device.type == "cuda" else None,
             },
             "history": self.history,
         }
@@ -279,6 +280,8 @@ class Trainer:
         torch.set_rng_state(ck["rng"]["torch"])
         if self.d.world == 1:  # per-process noise streams: only a same-size run restores them exactly
             self.noise_gen.set_state(ck["rng"]["noise"])
+            if self.d.device.type == "cuda" and ck["rng"].get("cuda") is not None:
+                torch.cuda.set_rng_state(ck["rng"]["cuda"], self.d.device)
         self.epoch_rng_state = ck["rng"]["window_epoch_start"]
         log.info("resumed from step %d (epoch %d, %.0f s trained)", self.step, self.epoch, self.seconds)
 

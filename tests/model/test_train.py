@@ -70,7 +70,7 @@ def test_tiny_cli_run_finishes_in_seconds_and_checkpoint_is_complete(real_data, 
     assert ck["data"]["file"] == real_data.name
     assert "humanoid3d_long_walk1.txt" in ck["data"]["sources"]
     assert all("/" not in s for s in ck["data"]["sources"])
-    assert ck["optimizer"]["state"] and set(ck["rng"]) == {"torch", "noise", "window_epoch_start"}
+    assert ck["optimizer"]["state"] and set(ck["rng"]) == {"torch", "noise", "window_epoch_start", "cuda"}
     assert ck["seconds"] > 0 and ck["history"]["val"]
     log = (tmp_path / "run" / LOG_FILE).read_text()
     assert "validation loss" in log and "checkpoint: step 40" in log
