@@ -37,6 +37,7 @@ from service.settings import Settings
 
 log = logging.getLogger(__name__)
 
+
 @dataclass(frozen=True)
 class Generation:
     """A finished generation: raw frames (N, P), trajectory (N, 3) rows (x, z, heading)."""

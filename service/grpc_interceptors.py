@@ -17,13 +17,16 @@ import time
 
 import grpc
 
+from modiff.v1 import modiff_pb2
 from service.auth import bearer_ok
 from service.errors import CapacityExceeded, NotReady, ServiceError, Unauthenticated
 from service.metrics import Metrics
 
 log = logging.getLogger(__name__)
 
-SERVICE_PREFIX = "/modiff.v1.MotionService/"
+_SERVICE = modiff_pb2.DESCRIPTOR.services_by_name["MotionService"]
+SERVICE_PREFIX = f"/{_SERVICE.full_name}/"
+MOTION_METHODS = frozenset(m.name for m in _SERVICE.methods)
 
 
 def _method_label(full_method: str) -> str:
@@ -34,7 +37,11 @@ def _method_label(full_method: str) -> str:
 
 
 def _wrap(handler: grpc.RpcMethodHandler, unary_call, stream_call) -> grpc.RpcMethodHandler:
-    """A handler of the same kind whose behaviour is wrapped (only unary-unary and stream-stream here)."""
+    """A handler of the same kind with its behaviour wrapped.
+
+    MotionService has unary-unary and stream-stream methods only; other kinds (health's
+    server-streaming Watch) pass through unchanged.
+    """
     if handler.unary_unary:
         return grpc.unary_unary_rpc_method_handler(
             unary_call(handler.unary_unary), request_deserializer=handler.request_deserializer,
@@ -43,8 +50,6 @@ def _wrap(handler: grpc.RpcMethodHandler, unary_call, stream_call) -> grpc.RpcMe
         return grpc.stream_stream_rpc_method_handler(
             stream_call(handler.stream_stream), request_deserializer=handler.request_deserializer,
             response_serializer=handler.response_serializer)
-    if handler.unary_stream:  # health Watch, reflection: passed through with their own handling
-        return handler
     return handler
 
 
@@ -67,8 +72,11 @@ class ErrorInterceptor(grpc.aio.ServerInterceptor):
         if outcome is None:
             code = context.code()
             outcome = code.name if isinstance(code, grpc.StatusCode) else "OK"
+        elapsed = time.perf_counter() - start
         self.metrics.requests.labels("grpc", method, outcome).inc()
-        self.metrics.request_latency.labels("grpc", method).observe(time.perf_counter() - start)
+        self.metrics.request_latency.labels("grpc", method).observe(elapsed)
+        # MotionService calls at INFO (like uvicorn's access log); health probes only at DEBUG.
+        log.log(logging.INFO if method in MOTION_METHODS else logging.DEBUG, "grpc %s %s %.3fs", method, outcome, elapsed)
 
     @staticmethod
     def _cancel_outcome(context) -> str:

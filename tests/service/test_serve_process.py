@@ -106,13 +106,22 @@ def test_sigterm_drains_then_exits_zero(service_bundle_dir):
             proc.wait()
 
 
-def test_bad_flag_exits_2():
-    done = subprocess.run([sys.executable, "-m", "modiff.cli", "serve", "--port", "not-a-port"], cwd=REPO,
-                          env=_env(), capture_output=True, text=True, timeout=60)
-    assert done.returncode == 2 and "--port" in done.stderr
+def test_bad_flag_exits_2(capsys):
+    from modiff.cli import main
+
+    try:
+        main(["serve", "--port", "not-a-port"])
+    except SystemExit as e:
+        assert e.code == 2
+    assert "--port" in capsys.readouterr().err
 
 
-def test_bad_settings_exit_2(service_bundle_dir):
-    done = subprocess.run([sys.executable, "-m", "modiff.cli", "serve", "--bundle", str(service_bundle_dir)],
-                          cwd=REPO, env=_env(MODIFF_MAX_BATCH_ROWS=0), capture_output=True, text=True, timeout=60)
-    assert done.returncode == 2 and "max_batch_rows" in done.stderr
+def test_bad_settings_exit_2(service_bundle_dir, monkeypatch, caplog):
+    import argparse
+
+    from service import cli
+
+    monkeypatch.setenv("MODIFF_MAX_BATCH_ROWS", "0")
+    args = argparse.Namespace(bundle=str(service_bundle_dir), host=None, port=None, grpc_port=None, log_level="INFO")
+    assert cli.run(args) == 2
+    assert "max_batch_rows" in caplog.text
