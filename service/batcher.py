@@ -22,7 +22,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from service.errors import CapacityExceeded, DeadlineExceeded, InternalError, ServiceError
+from service.errors import CapacityExceeded, DeadlineExceeded, InternalError, NotReady, ServiceError
 
 log = logging.getLogger(__name__)
 
@@ -107,11 +107,11 @@ class Batcher:
         self._thread.start()
 
     def stop(self, timeout: float = 5.0) -> None:
-        """Fail whatever is left, stop the worker thread and wait for it."""
+        """End whatever is left with NotReady (503 / UNAVAILABLE), stop the worker thread and wait for it."""
         with self._cond:
             self._stopping = True
             for t in list(self._active) + list(self._waiting):
-                self._finish(t, "error", InternalError("the service is shutting down"))
+                self._finish(t, "error", NotReady("the service is shutting down", self.retry_after_s))
             self._cond.notify_all()
         if self._thread is not None:
             self._thread.join(timeout)
@@ -123,7 +123,7 @@ class Batcher:
         """
         with self._cond:
             if self._stopping:
-                raise InternalError("the service is shutting down")
+                raise NotReady("the service is shutting down", self.retry_after_s)
             if len(self._active) + len(self._waiting) >= self.max_active + self.max_queue:
                 raise CapacityExceeded(
                     f"at capacity: {len(self._active)} jobs running and {len(self._waiting)} waiting",

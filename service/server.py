@@ -120,9 +120,13 @@ async def _shutdown(engine: Engine, http: uvicorn.Server, http_task: asyncio.Tas
     idle = await engine.wait_idle(settings.shutdown_grace_s)
     left = max(settings.shutdown_grace_s - (time.monotonic() - t0), 0.0)
     if not idle:
-        log.warning("grace period over with %d requests in flight: cancelling them", engine.inflight)
+        # End what is left through the engine, so every client still gets a whole answer (503 /
+        # UNAVAILABLE) instead of a connection cut mid-request (uvicorn's bare 500).
+        log.warning("grace period over with %d requests in flight: ending them with UNAVAILABLE", engine.inflight)
+        await engine.stop()
+        await engine.wait_idle(1.0)
     http.should_exit = True
-    await grpc_server.stop(left if idle else 0.0)
+    await grpc_server.stop(left if idle else 0.5)
     with contextlib.suppress(asyncio.CancelledError, Exception):
         await asyncio.wait_for(http_task, timeout=left + 2.0)
     await engine.stop()
