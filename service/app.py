@@ -19,7 +19,7 @@ from pydantic.json_schema import models_json_schema
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.engine import Engine
-from service.errors import CapacityExceeded, NotReady, ServiceError, Unauthenticated
+from service.errors import CapacityExceeded, NotReady, ServiceError, Unauthenticated, error_body
 from service.metrics import Metrics
 from service.middleware import BodyLimitMiddleware, MetricsMiddleware
 from service.routers import generate, model, ops, reconstruct
@@ -39,7 +39,7 @@ The same engine serves gRPC (`modiff.v1.MotionService`, with bidirectional strea
 
 
 def _error(status: int, code: str, message: str, errors: list[str] | None = None, headers: dict | None = None) -> JSONResponse:
-    return JSONResponse({"code": code, "message": message, "errors": errors or [message]}, status_code=status, headers=headers)
+    return JSONResponse(error_body(code, message, errors), status_code=status, headers=headers)
 
 
 def create_app(settings: Settings | None = None, engine: Engine | None = None) -> FastAPI:

@@ -32,10 +32,14 @@ from model.runtime.trajectory import generation_trajectory, integrate
 from service.batcher import Batcher, Ticket
 from service.errors import CapacityExceeded, Cancelled, DeadlineExceeded, InternalError, InvalidRequest, NotReady
 from service.metrics import Metrics
-from service.schemas import GenerateSpec, ModelLimits, ReconstructSpec, SamplerChoice
+from service.schemas import GenerateRequest, GenerateSpec, ModelLimits, ReconstructSpec, SamplerChoice, parse_request
 from service.settings import Settings
 
 log = logging.getLogger(__name__)
+
+# The settings a client may want to know, published under "limits" by GET /model.
+LIMITS = ("max_frames_per_request", "max_active_jobs", "max_streams", "max_queue", "max_batch_rows",
+          "max_stream_pending", "max_body_bytes", "request_timeout_s", "stream_idle_timeout_s")
 
 
 @dataclass(frozen=True)
@@ -190,7 +194,7 @@ class Engine:
             self._recon_sem = asyncio.Semaphore(s.max_reconstructions)
             if s.warmup:
                 t0 = time.perf_counter()
-                await self._run_generation(self._warmup_spec(), timeout_s=max(s.request_timeout_s, 60.0))
+                await self._run_generation(self._warmup_spec(), timeout_s=None)
                 log.info("warm-up generation took %.3f s", time.perf_counter() - t0)
             self._set_state("ready")
             log.info("engine ready: %s %s (T_h=%d, T_p=%d, P=%d)", self.model_name, self.model_version,
@@ -255,17 +259,7 @@ class Engine:
             "default_sampler": {"name": m.default_sampler.name, "steps": int(m.default_sampler.steps)},
             "frames_per_step": m.frames_per_step,
             "control_sign": m.control_sign,
-            "limits": {
-                "max_frames_per_request": s.max_frames_per_request,
-                "max_active_jobs": s.max_active_jobs,
-                "max_streams": s.max_streams,
-                "max_queue": s.max_queue,
-                "max_batch_rows": s.max_batch_rows,
-                "max_stream_pending": s.max_stream_pending,
-                "max_body_bytes": s.max_body_bytes,
-                "request_timeout_s": s.request_timeout_s,
-                "stream_idle_timeout_s": s.stream_idle_timeout_s,
-            },
+            "limits": {name: getattr(s, name) for name in LIMITS},
         }
 
     def example_generate_request(self, frames: int = 4) -> dict:
@@ -475,13 +469,8 @@ class Engine:
     # ------------------------------------------------------------------ warm-up
 
     def _warmup_spec(self) -> GenerateSpec:
-        m = self.bundle.manifest
-        pose = m.normalization.pose_mean.astype(np.float32)
-        control = m.normalization.control_mean.astype(np.float32)
-        T_h = m.history_frames
-        d = m.default_sampler
-        return GenerateSpec("warmup", np.tile(pose, (T_h, 1)), np.tile(control, (T_h, 1)),
-                            np.tile(control, (2, 1)), 0, SamplerChoice(d.name, int(d.steps)))
+        return parse_request(GenerateRequest, {**self.example_generate_request(frames=2), "session_id": "warmup"},
+                             self.limits).spec
 
 
 class GenerationStream:

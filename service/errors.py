@@ -8,6 +8,11 @@ Messages are meant for clients: they name the field and never carry paths or sta
 from __future__ import annotations
 
 
+def error_body(code: str, message: str, errors: list[str] | None = None) -> dict:
+    """The JSON body of every HTTP error: a stable ``code``, a ``message``, all ``errors``."""
+    return {"code": code, "message": message, "errors": errors or [message]}
+
+
 class ServiceError(Exception):
     """Base class: ``message`` is safe to show to a client."""
 

@@ -12,6 +12,7 @@ when a key is configured; health and reflection stay open.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import time
 
@@ -68,20 +69,30 @@ class ErrorInterceptor(grpc.aio.ServerInterceptor):
         log.exception("unhandled error in a gRPC call", exc_info=exc)
         await context.abort(grpc.StatusCode.INTERNAL, "internal error")
 
-    def _record(self, method: str, context, start: float, outcome: str | None) -> None:
-        if outcome is None:
-            code = context.code()
-            outcome = code.name if isinstance(code, grpc.StatusCode) else "OK"
-        elapsed = time.perf_counter() - start
-        self.metrics.requests.labels("grpc", method, outcome).inc()
-        self.metrics.request_latency.labels("grpc", method).observe(elapsed)
-        # MotionService calls at INFO (like uvicorn's access log); health probes only at DEBUG.
-        log.log(logging.INFO if method in MOTION_METHODS else logging.DEBUG, "grpc %s %s %.3fs", method, outcome, elapsed)
-
-    @staticmethod
-    def _cancel_outcome(context) -> str:
-        remaining = context.time_remaining()
-        return "DEADLINE_EXCEEDED" if remaining is not None and remaining <= 0 else "CANCELLED"
+    @contextlib.asynccontextmanager
+    async def _guard(self, method: str, context):
+        """Map what the handler raises to a status, then count and time the call."""
+        start, outcome = time.perf_counter(), None
+        try:
+            yield
+        except grpc.aio.AbortError:  # already a status (context.abort)
+            raise
+        except asyncio.CancelledError:  # the client cancelled, or its deadline passed
+            remaining = context.time_remaining()
+            outcome = "DEADLINE_EXCEEDED" if remaining is not None and remaining <= 0 else "CANCELLED"
+            raise
+        except Exception as exc:
+            await self._abort(context, exc)
+        finally:
+            if outcome is None:
+                code = context.code()
+                outcome = code.name if isinstance(code, grpc.StatusCode) else "OK"
+            elapsed = time.perf_counter() - start
+            self.metrics.requests.labels("grpc", method, outcome).inc()
+            self.metrics.request_latency.labels("grpc", method).observe(elapsed)
+            # MotionService calls at INFO (like uvicorn's access log); health probes at DEBUG.
+            level = logging.INFO if method in MOTION_METHODS else logging.DEBUG
+            log.log(level, "grpc %s %s %.3fs", method, outcome, elapsed)
 
     async def intercept_service(self, continuation, handler_call_details):
         handler = await continuation(handler_call_details)
@@ -91,35 +102,15 @@ class ErrorInterceptor(grpc.aio.ServerInterceptor):
 
         def unary(behaviour):
             async def call(request, context):
-                start, outcome = time.perf_counter(), None
-                try:
+                async with self._guard(method, context):
                     return await behaviour(request, context)
-                except grpc.aio.AbortError:
-                    raise
-                except asyncio.CancelledError:
-                    outcome = self._cancel_outcome(context)
-                    raise
-                except Exception as exc:
-                    await self._abort(context, exc)
-                finally:
-                    self._record(method, context, start, outcome)
             return call
 
         def stream(behaviour):
             async def call(request_iterator, context):
-                start, outcome = time.perf_counter(), None
-                try:
+                async with self._guard(method, context):
                     async for response in behaviour(request_iterator, context):
                         yield response
-                except grpc.aio.AbortError:
-                    raise
-                except asyncio.CancelledError:
-                    outcome = self._cancel_outcome(context)
-                    raise
-                except Exception as exc:
-                    await self._abort(context, exc)
-                finally:
-                    self._record(method, context, start, outcome)
             return call
 
         return _wrap(handler, unary, stream)

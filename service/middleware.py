@@ -11,6 +11,7 @@ import asyncio
 import json
 import time
 
+from service.errors import error_body
 from service.metrics import Metrics
 
 # Path -> endpoint label; anything else is "other" (bounded label set).
@@ -44,13 +45,13 @@ class BodyLimitMiddleware:
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http" or scope["method"] in ("GET", "HEAD", "OPTIONS"):
             return await self.app(scope, receive, send)
-        too_large = {"code": "payload_too_large", "message": f"body: expected at most {self.max_bytes} bytes", "errors": []}
+        too_large = error_body("payload_too_large", f"body: expected at most {self.max_bytes} bytes")
         for name, value in scope.get("headers", ()):
             if name == b"content-length":
                 try:
                     declared = int(value)
                 except ValueError:
-                    return await send_json(send, 400, {"code": "bad_request", "message": "Content-Length: expected an integer", "errors": []})
+                    return await send_json(send, 400, error_body("bad_request", "Content-Length: expected an integer"))
                 if declared > self.max_bytes:
                     return await send_json(send, 413, too_large, [(b"connection", b"close")])
         chunks, size = [], 0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import copy
 import json
+import socket
 import time
 
 import numpy as np
@@ -47,6 +48,13 @@ def varied(body: dict, k: int) -> dict:
     out = copy.deepcopy(body)
     out["controls"] = [[c[0] + 0.001 * k, c[1], c[2] + 0.01 * k] for c in out["controls"]]
     return out
+
+
+def free_port() -> int:
+    """A loopback TCP port that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def control_pb(c) -> pb.Control:

@@ -1,28 +1,22 @@
-"""``modiff serve`` as a process: both servers up, SIGTERM drains in-flight work then exits 0; a bad
-bundle fails fast with a message naming the file."""
+"""``modiff serve`` as a process: SIGTERM drains in-flight work then exits 0; a bad bundle fails fast
+with a message naming the file."""
 
 from __future__ import annotations
 
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import grpc
 import httpx
 
+from service_support import free_port
+
 REPO = Path(__file__).resolve().parents[2]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _env(**extra) -> dict:
@@ -56,7 +50,7 @@ def test_bad_bundle_fails_fast(service_bundle_dir, tmp_path):
     bad = tmp_path / "bad_bundle"
     shutil.copytree(service_bundle_dir, bad)
     (bad / "decoder.onnx").write_bytes(b"not an onnx graph")
-    proc = _serve(bad, _free_port(), _free_port())
+    proc = _serve(bad, free_port(), free_port())
     try:
         out, _ = proc.communicate(timeout=60)
     finally:
@@ -66,37 +60,48 @@ def test_bad_bundle_fails_fast(service_bundle_dir, tmp_path):
 
 
 def test_sigterm_drains_then_exits_zero(service_bundle_dir):
+    """An open stream is the in-flight work: it outlives SIGTERM, keeps taking controls while the
+    service reports not ready, and finishes with OK before the process exits 0."""
+    import queue
+
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-    http_port, grpc_port = _free_port(), _free_port()
+    from modiff.v1 import modiff_pb2 as pb
+    from modiff.v1 import modiff_pb2_grpc as pb_grpc
+
+    http_port, grpc_port = free_port(), free_port()
     proc = _serve(service_bundle_dir, http_port, grpc_port, MODIFF_SHUTDOWN_GRACE_S=30, MODIFF_INTRA_OP_THREADS=1)
     url = f"http://127.0.0.1:{http_port}"
     try:
         _wait_ready(url, proc)
         info = httpx.get(url + "/model").json()
-        pose = [0.0] * info["pose_dim"]
-        body = {"session_id": "drain-1", "history": {"poses": [pose] * info["history_frames"],
-                                                    "controls": [[0.0, 0.06, 0.0]] * info["history_frames"]},
-                "controls": [[0.0, 0.06, 0.0]] * 25, "seed": 3, "sampler": {"name": "ddpm", "steps": 100}}
-        result = {}
+        pose, walk = [0.0] * info["pose_dim"], [0.0, 0.06, 0.0]
+        history = pb.History(poses=[pb.Pose(values=pose)] * info["history_frames"],
+                             controls=[pb.Control(dx=walk[0], dz=walk[1], dr=walk[2])] * info["history_frames"])
+        outbox: queue.Queue = queue.Queue()
 
-        def slow_request():
-            result["response"] = httpx.post(url + "/generate", json=body, timeout=60)
+        def requests():
+            yield pb.StreamRequest(start=pb.StreamStart(session_id="drain-1", history=history, seed=3))
+            while (n := outbox.get()) is not None:
+                yield pb.StreamRequest(controls=pb.ControlChunk(controls=[pb.Control(dz=0.06)] * n))
 
-        worker = threading.Thread(target=slow_request)
-        worker.start()
-        time.sleep(0.5)  # the request is in flight
-        proc.send_signal(signal.SIGTERM)
-        time.sleep(0.3)
-        assert httpx.get(url + "/readyz", timeout=5).status_code == 503  # not ready first ...
-        refused = httpx.post(url + "/generate", json=body, timeout=5)
-        assert refused.status_code == 503 and "retry-after" in refused.headers
         with grpc.insecure_channel(f"127.0.0.1:{grpc_port}") as channel:
+            frames = pb_grpc.MotionServiceStub(channel).StreamGenerate(requests(), timeout=60)
+            outbox.put(3)
+            got = [next(frames) for _ in range(3)]  # the stream is live
+            proc.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + 10
+            while httpx.get(url + "/readyz", timeout=5).status_code != 503:  # not ready first ...
+                assert time.monotonic() < deadline
+                time.sleep(0.02)
+            refused = httpx.post(url + "/generate", json={"session_id": "late"}, timeout=5)
+            assert refused.status_code == 503 and "retry-after" in refused.headers
             status = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(), timeout=5).status
             assert status == health_pb2.HealthCheckResponse.NOT_SERVING
-        worker.join(60)
-        response = result["response"]
-        assert response.status_code == 200 and len(response.json()["frames"]) == 25  # ... in-flight work finishes
+            outbox.put(4)  # ... while the stream in flight goes on
+            outbox.put(None)  # half-close
+            got += list(frames)
+            assert [m.index for m in got] == list(range(7)) and frames.code() == grpc.StatusCode.OK
         out, _ = proc.communicate(timeout=30)
         assert proc.returncode == 0, out
         assert "received SIGTERM" in out and "Traceback" not in out

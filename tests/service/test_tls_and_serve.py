@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import shutil
-import socket
 import ssl
 import subprocess
 
@@ -14,12 +13,7 @@ import pytest
 
 from modiff.v1 import modiff_pb2 as pb
 from modiff.v1 import modiff_pb2_grpc as pb_grpc
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from service_support import free_port
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +32,7 @@ async def test_serve_forever_with_tls(make_settings, certificate):
     from service.server import serve_forever
 
     cert, key = certificate
-    http_port, grpc_port = _free_port(), _free_port()
+    http_port, grpc_port = free_port(), free_port()
     settings = make_settings(http_port=http_port, grpc_port=grpc_port, tls_cert=cert, tls_key=key, api_key="k")
     ready, stop = asyncio.Event(), asyncio.Event()
     served = asyncio.create_task(serve_forever(settings, ready_event=ready, stop_event=stop))
