@@ -212,8 +212,9 @@ class ModelInfoResponse(BaseModel):
     control_dim: int
     diffusion_steps: int
     default_sampler: SamplerOut
-    control_sign: str
-    limits: dict[str, float | int]
+    frames_per_step: int = Field(description="frames committed per autoregressive step by default")
+    control_sign: str = Field(description="the sign convention of dr, from the model card")
+    limits: dict[str, float | int] = Field(description="the service's limits (settings)")
 
 
 class ErrorBody(BaseModel):
@@ -386,8 +387,9 @@ def check_sampler(sampler: SamplerIn | None, limits: ModelLimits, field: str = "
 def rows_to_array(rows: list, width: int, field: str, allow_missing: bool = False) -> np.ndarray:
     """A list of rows of ``width`` numbers -> float32 (len, width) array, every value finite as float32.
 
-    With ``allow_missing``, ``None`` / NaN become NaN (missing); infinities and values beyond
-    float32 are still rejected. Raises InvalidRequest naming the first bad row or value.
+    With ``allow_missing``, ``None`` becomes NaN (missing); a NaN, an infinity or a value beyond
+    float32 given as a number is still rejected (JSON marks a missing value with ``null``; the gRPC
+    servicer turns its NaNs into ``None`` first). Raises InvalidRequest naming the first bad row or value.
     """
     for i, row in enumerate(rows):
         if len(row) != width:
@@ -396,7 +398,8 @@ def rows_to_array(rows: list, width: int, field: str, allow_missing: bool = Fals
         return np.zeros((0, width), np.float32)
     if allow_missing:
         a = np.array([[np.nan if v is None else v for v in row] for row in rows], dtype=np.float64)
-        bad = ~np.isnan(a) & ~(np.abs(a) <= F32_MAX)
+        missing = np.array([[v is None for v in row] for row in rows], dtype=bool)
+        bad = ~missing & ~(np.abs(a) <= F32_MAX)
     else:
         a = np.asarray(rows, dtype=np.float64)
         bad = ~(np.abs(a) <= F32_MAX)  # NaN compares False: caught too

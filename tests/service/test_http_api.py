@@ -64,6 +64,7 @@ async def test_model_info(http_app):
         assert len(info["skeleton"]["joints"]) * 3 == info["pose_dim"] == P
         assert info["history_frames"] == 10 and info["horizon_frames"] == 10 and info["diffusion_steps"] == 100
         assert info["limits"]["max_frames_per_request"] == 600
+        assert info["frames_per_step"] == 1 and info["control_sign"].startswith("dr > 0")
 
 
 async def test_reconstruct_keeps_observed_values(http_app):
