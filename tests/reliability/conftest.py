@@ -1,0 +1,54 @@
+"""Fixtures of the reliability tests: one live ``modiff serve`` (a subprocess on free loopback ports,
+started by ``bench.load.Server``) shared by the bad-input, fuzzing, misuse and limit tests, and the
+helpers of ``tests/service`` (``service_support``) on the path."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "service"))  # service_support: request builders of the service tests
+sys.path.insert(0, str(HERE))
+
+from reliability_support import LIVE_ENV, TRIED  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _no_modiff_env(monkeypatch):
+    """Settings come from the tests alone, never from MODIFF_* variables of the environment."""
+    for name in [n for n in os.environ if n.upper().startswith("MODIFF_")]:
+        monkeypatch.delenv(name)
+
+
+@pytest.fixture(scope="session")
+def rel_bundle_dir(tmp_path_factory):
+    """An analytic bundle with an imperfect predictor (frames depend on the noise)."""
+    from tests.fixtures.bundles import make_analytic_bundle
+
+    return make_analytic_bundle(tmp_path_factory.mktemp("reliability_bundle"), imperfection=0.3)
+
+
+@pytest.fixture(scope="session")
+def live(rel_bundle_dir, tmp_path_factory):
+    """A running ``modiff serve`` (limits in ``LIVE_ENV``); at the end it must drain and exit 0
+    with no traceback in its log."""
+    from bench.load import Server
+
+    server = Server(rel_bundle_dir, env=LIVE_ENV, log_path=tmp_path_factory.mktemp("live") / "serve.log").start()
+    yield server
+    code = server.stop()
+    text = server.log_text()
+    assert code == 0, text[-3000:]
+    assert "Traceback" not in text, text[-5000:]
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """With MODIFF_RELIABILITY_COUNTS=FILE, write how many bad inputs of each kind were tried."""
+    target = os.environ.get("MODIFF_RELIABILITY_COUNTS")
+    if target and TRIED:
+        Path(target).write_text(json.dumps(dict(sorted(TRIED.items())), indent=2) + "\n")
