@@ -115,7 +115,9 @@ def bench_model_calls(mut: ModelUnderTest, work: Path, batches=(1, 4, 16, 64), r
 
     torch.set_num_threads(threads)
     bundle = load_bundle(mut.bundle_dir, threads, 1)
-    enc1, dec1 = session(mut.bundle_dir / "encoder.onnx", 1), session(mut.bundle_dir / "decoder.onnx", 1)
+    enc1 = dec1 = None
+    if threads > 1:
+        enc1, dec1 = session(mut.bundle_dir / "encoder.onnx", 1), session(mut.bundle_dir / "decoder.onnx", 1)
     encq = decq = None
     if int8:
         qe, qd = quantized_graphs(mut.bundle_dir, work)
@@ -132,16 +134,13 @@ def bench_model_calls(mut: ModelUnderTest, work: Path, batches=(1, 4, 16, 64), r
         enc_feed = {"motion": x["motion"], "control": x["control"]}
         dec_feed = {"y_s": x["y_s"], "step": x["step"], **ctx}
         eps_ref = bundle.denoise(x["y_s"], x["step"], ctx)
-        enc_cases = {
-            "onnxruntime fp32": lambda: bundle.encode(x["motion"], x["control"]),
-            "onnxruntime fp32, 1 thread": lambda: enc1.run(list(CONTEXT), enc_feed),
-            "onnxruntime fp32, IO binding": IOBound(bundle._enc, enc_feed, {n: np.empty_like(v) for n, v in ctx.items()}),
-        }
-        dec_cases = {
-            "onnxruntime fp32": lambda: bundle.denoise(x["y_s"], x["step"], ctx),
-            "onnxruntime fp32, 1 thread": lambda: dec1.run(["eps"], dec_feed),
-            "onnxruntime fp32, IO binding": IOBound(bundle._dec, dec_feed, {"eps": np.empty_like(eps_ref)}),
-        }
+        enc_cases = {"onnxruntime fp32": lambda: bundle.encode(x["motion"], x["control"])}
+        dec_cases = {"onnxruntime fp32": lambda: bundle.denoise(x["y_s"], x["step"], ctx)}
+        if threads > 1:
+            enc_cases["onnxruntime fp32, 1 thread"] = lambda: enc1.run(list(CONTEXT), enc_feed)
+            dec_cases["onnxruntime fp32, 1 thread"] = lambda: dec1.run(["eps"], dec_feed)
+        enc_cases["onnxruntime fp32, IO binding"] = IOBound(bundle._enc, enc_feed, {n: np.empty_like(v) for n, v in ctx.items()})
+        dec_cases["onnxruntime fp32, IO binding"] = IOBound(bundle._dec, dec_feed, {"eps": np.empty_like(eps_ref)})
         errors = {}
         if int8:
             enc_cases["onnxruntime int8"] = lambda: encq.run(list(CONTEXT), enc_feed)
@@ -196,3 +195,42 @@ def bench_model_calls(mut: ModelUnderTest, work: Path, batches=(1, 4, 16, 64), r
                  {r["variant"]: round(r["ms"], 2) for r in rows if r["batch"] == B and r["graph"] == "encoder"},
                  {r["variant"]: round(r["ms"], 2) for r in rows if r["batch"] == B and r["graph"] == "decoder"})
     return rows
+
+
+def op_profile(mut: ModelUnderTest, graph: str, batch: int, threads: int, runs: int = 10) -> dict:
+    """onnxruntime's own profiler over ``runs`` calls: time per operator type (share of kernel time)."""
+    import json
+    import os
+    import tempfile
+
+    import onnxruntime as ort
+
+    so = session_options(threads)
+    so.enable_profiling = True
+    tmp = tempfile.mkdtemp(prefix="bench-ortprof-")
+    so.profile_file_prefix = os.path.join(tmp, "prof")
+    sess = ort.InferenceSession(str(mut.bundle_dir / f"{graph}.onnx"), so, providers=["CPUExecutionProvider"])
+    x = _inputs(mut, batch)
+    if graph == "encoder":
+        feed = {"motion": x["motion"], "control": x["control"]}
+    else:
+        enc = session(mut.bundle_dir / "encoder.onnx", threads)
+        ctx = dict(zip(CONTEXT, enc.run(list(CONTEXT), {"motion": x["motion"], "control": x["control"]})))
+        feed = {"y_s": x["y_s"], "step": x["step"], **ctx}
+    for _ in range(runs + 2):
+        sess.run(None, feed)
+    path = sess.end_profiling()
+    events = json.loads(open(path).read())
+    os.remove(path)
+    os.rmdir(tmp)
+    per_op: dict[str, float] = {}
+    model_runs = [e["dur"] for e in events if e.get("name") == "model_run"][2:]
+    total = 0.0
+    for e in events:
+        if e.get("cat") == "Node" and e.get("name", "").endswith("_kernel_time"):
+            op = e.get("args", {}).get("op_name", "?")
+            per_op[op] = per_op.get(op, 0.0) + e["dur"]
+            total += e["dur"]
+    ops = sorted(({"op": k, "share": v / total} for k, v in per_op.items()), key=lambda r: -r["share"])
+    return {"model": mut.label, "graph": graph, "batch": batch, "threads": threads,
+            "run_ms": median(model_runs) / 1e3 if model_runs else None, "ops": ops[:10]}

@@ -60,7 +60,9 @@ def _proc_cpu_s(pid: int) -> float | None:
 class Server:
     """``modiff serve`` in a subprocess on free loopback ports (a context manager)."""
 
-    def __init__(self, bundle_dir: Path, threads: int, max_streams: int = 256, ready_timeout_s: float = 180.0):
+    def __init__(self, bundle_dir: Path, threads: int, max_streams: int = 256, ready_timeout_s: float = 180.0,
+                 launcher: list[str] | None = None):
+        self.launcher = launcher or ["-m", "modiff.cli", "serve"]  # python arguments before the serve options
         self.bundle_dir = Path(bundle_dir)
         self.threads = threads
         self.max_streams = max_streams
@@ -86,7 +88,7 @@ class Server:
             "MODIFF_MAX_QUEUE": str(self.max_streams), "MODIFF_INTRA_OP_THREADS": str(self.threads),
             "MODIFF_INTER_OP_THREADS": "1", "MODIFF_LOG_LEVEL": "WARNING", "MODIFF_API_KEY": "",
         })
-        cmd = [sys.executable, "-m", "modiff.cli", "serve", "--bundle", str(self.bundle_dir),
+        cmd = [sys.executable, *self.launcher, "--bundle", str(self.bundle_dir),
                "--host", "127.0.0.1", "--port", str(self.http_port), "--grpc-port", str(self.grpc_port)]
         root = Path(__file__).resolve().parent.parent
         self._log = open(Path(os.environ.get("TMPDIR", "/tmp")) / f"bench-serve-{self.http_port}.log", "w")
@@ -275,17 +277,33 @@ def stream_search(server: Server, bundle_dir: Path, chunk: int, seconds: float, 
             "first_failure": fail, "ladder_top_passed": fail is None, "trials": trials}
 
 
-def bench_e2e(bundle_dir: Path, threads: int, quick: bool = False) -> dict:
-    """The live-server section: stream capacity per client pattern, then REST load."""
+def ladder_from(start: int | None, quick: bool) -> tuple[int, ...]:
+    """The loads to climb: a fixed ladder, or (after another variant's result) from that result up."""
+    if quick:
+        return (8, 32)
+    if start is None:
+        return (4, 8, 16, 32, 48, 64, 96)
+    base = max(start, 4)
+    return tuple(sorted({base, int(base * 1.5), base * 2, base * 3}))
+
+
+def bench_e2e(bundle_dir: Path, threads: int, quick: bool = False, start: dict | None = None) -> dict:
+    """The live-server section: stream capacity per client pattern, then REST load.
+
+    Args:
+        start: {pattern: streams} to start each ladder from (e.g. the fp32 result for a faster variant).
+    """
     seconds = 4.0 if quick else 8.0
-    ladder = (8, 32) if quick else (8, 16, 32, 48, 64, 96)
     out: dict = {"bundle": Path(bundle_dir).name, "threads": threads, "stream_seconds": seconds,
                  "latency_budget_ms": LATENCY_BUDGET_S * 1e3, "min_stream_fps": MIN_STREAM_FPS}
     with Server(bundle_dir, threads) as server:
         _client(["grpc", "--target", server.grpc_target, "--bundle", str(bundle_dir), "--streams", "2",
                  "--seconds", "2", "--chunk", "1"], timeout_s=120)  # warm-up
-        out["streams"] = [stream_search(server, bundle_dir, chunk, seconds, ladder, bisect=1 if quick else 2)
-                          for chunk in (1, 4)]
+        out["streams"] = []
+        for chunk in (1, 4):
+            pattern = "joystick" if chunk == 1 else f"chunk{chunk}"
+            ladder = ladder_from((start or {}).get(pattern), quick)
+            out["streams"].append(stream_search(server, bundle_dir, chunk, seconds, ladder, bisect=1 if quick else 3))
         out["rest"] = []
         for c in ((1, 8) if quick else (1, 8, 32)):
             cpu0 = server.cpu_s()

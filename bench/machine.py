@@ -81,7 +81,40 @@ def describe() -> dict:
         d["load_avg_1m"] = round(os.getloadavg()[0], 2)
     except OSError:
         d["load_avg_1m"] = None
+    try:
+        d["niceness"] = os.nice(0)
+    except OSError:
+        d["niceness"] = None
+    d["busy_processes"] = busy_processes()
     return d
+
+
+def busy_processes(seconds: float = 1.0, min_share: float = 0.2) -> list[dict]:
+    """Other processes using at least ``min_share`` of a core over ``seconds`` (name and nice only)."""
+    def snapshot():
+        out = {}
+        for p in Path("/proc").iterdir():
+            if not p.name.isdigit() or int(p.name) == os.getpid():
+                continue
+            try:
+                rest = (p / "stat").read_text().rsplit(")", 1)
+                f = rest[1].split()
+                out[int(p.name)] = (int(f[11]) + int(f[12]), int(f[16]), rest[0].split("(", 1)[1])
+            except (OSError, ValueError, IndexError):
+                continue
+        return out
+
+    tick = os.sysconf("SC_CLK_TCK")
+    a = snapshot()
+    time.sleep(seconds)
+    b = snapshot()
+    busy = []
+    for pid, (cpu, nice, name) in b.items():
+        if pid in a:
+            share = (cpu - a[pid][0]) / tick / seconds
+            if share >= min_share:
+                busy.append({"name": name, "nice": nice, "cores": round(share, 2)})
+    return sorted(busy, key=lambda x: -x["cores"])
 
 
 def thread_env(threads: int) -> dict:
@@ -160,6 +193,29 @@ def peak(threads: int, sizes: tuple[int, ...] = SIZES, seconds: float = 1.0, eng
                  {n: round(v["median"], 1) for n, v in results[engine].items()}, time.perf_counter() - t0)
     best = max(((v["median"], e, n) for e, r in results.items() for n, v in r.items()), default=(float("nan"), None, None))
     return {"threads": threads, "engines": results, "peak_gflops": best[0], "peak_engine": best[1], "peak_size": best[2]}
+
+
+def choose_threads(max_threads: int, seconds: float = 0.5, size: int = 512) -> dict:
+    """``--threads auto``: the onnxruntime thread count with the best matmul rate on this machine now.
+
+    On a quiet machine that is every core; when another process holds a core at a higher priority,
+    a parallel region waits for its slowest thread and fewer threads are faster (the report says
+    which was chosen and why).
+    """
+    probe = {}
+    for t in range(1, max(1, max_threads) + 1):
+        r = peak(t, (size,), seconds, engines=("onnxruntime",))
+        probe[t] = r["peak_gflops"]
+    best = max(probe, key=lambda t: (probe[t], -t)) if probe else 1
+    if probe and best != max_threads and probe.get(max_threads, 0) >= 0.9 * probe[best]:
+        best = max_threads  # within noise of the best: keep every core
+    return {"threads": best, "probe_gflops": {str(k): v for k, v in probe.items()}}
+
+
+def process_cpu_s() -> float:
+    """CPU seconds used so far by this process and its finished children."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
 
 
 def main(argv: list[str] | None = None) -> int:

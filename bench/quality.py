@@ -50,12 +50,12 @@ def read_rows(report_json: Path) -> dict:
     return out
 
 
-def bench_quality(bundle_dir: Path, data: Path, work: Path, settings: list[tuple[str, str, int, int]],
+def bench_quality(data: Path, work: Path, settings: list[tuple[str, Path, str, int, int]],
                   seeds: int, max_clips: int | None, threads: int, horizon: int | None = None) -> list[dict]:
-    """Run ``modiff eval`` once per (key, sampler, steps, frames_per_step); rows with the metrics."""
+    """Run ``modiff eval`` once per (key, bundle_dir, sampler, steps, frames_per_step); rows with the metrics."""
     rows = []
     root = Path(__file__).resolve().parent.parent
-    for key, sampler, steps, k in settings:
+    for key, bundle_dir, sampler, steps, k in settings:
         out = Path(work) / f"eval-{key}"
         cmd = eval_command(bundle_dir, data, out, sampler, steps, k, seeds, max_clips, threads, horizon)
         run = [sys.executable, "-m", "modiff.cli", *cmd[1:]]  # the same command, through this interpreter
@@ -68,7 +68,8 @@ def bench_quality(bundle_dir: Path, data: Path, work: Path, settings: list[tuple
             continue
         r = read_rows(out / "report.json")
         shown = eval_command(Path("BUNDLE"), data, Path("EVAL_DIR"), sampler, steps, k, seeds, max_clips, threads, horizon)
-        r.update({"setting": key, "sampler": f"{sampler}:{steps}", "frames_per_step": k, "seconds": wall,
+        r.update({"setting": key, "bundle": Path(bundle_dir).name, "sampler": f"{sampler}:{steps}", "frames_per_step": k,
+                  "seconds": wall,
                   "command": " ".join(shown)})
         rows.append(r)
         log.info("modiff eval %s (%s, k=%d): f_est %s, v_tol95 %s, bone RMSE %s cm (%.0f s)", key, r["sampler"], k,

@@ -68,14 +68,16 @@ def verdicts(results: dict) -> list[dict]:
                 "gap": None if ok else f"short by {TARGET_NAIVE_RATIO / r32['ratio']:.2f}x",
                 "value": r32["ratio"],
             })
-    e2e = results.get("e2e")
-    if e2e and e2e.get("streams"):
+    for key, what in (("e2e", "default"), ("e2e_int8", "default, int8 graphs")):
+        e2e = results.get(key)
+        if not (e2e and e2e.get("streams")):
+            continue
         for s in e2e["streams"]:
             n = s["max_realtime_streams"]
             ok = n >= TARGET_STREAMS
             note = "" if s["first_failure"] is not None else " (the top of the ladder passed: the true limit is higher)"
             out.append({
-                "target": f"default: >= {TARGET_STREAMS} real-time gRPC streams, p99 < 100 ms ({s['pattern']} client)",
+                "target": f"{what}: >= {TARGET_STREAMS} real-time gRPC streams, p99 < 100 ms ({s['pattern']} client)",
                 "measured": f"{n} streams{note}",
                 "met": ok,
                 "gap": None if ok else f"{TARGET_STREAMS - n} streams short ({n / TARGET_STREAMS:.0%} of the target)",
@@ -143,10 +145,30 @@ def _machine(results: dict) -> str:
         ("date", m["date_utc"]), ("nproc", str(m["nproc"])), ("CPU model (/proc/cpuinfo)", m["cpu_model"]),
         ("vector units", ", ".join(m.get("cpu_flags") or []) or "-"), ("memory", f"{m.get('mem_gib')} GiB"),
         ("Python", m["python"]), ("numpy", m["numpy"]), ("onnxruntime", m["onnxruntime"]), ("torch", m.get("torch") or "-"),
-        ("threads (onnxruntime intra-op, torch)", str(results["threads"])),
+        ("threads (onnxruntime intra-op; the naive loop probes its own)", _threads_text(results)),
         ("1-minute load average at start / end", f"{m.get('load_avg_1m')} / {results.get('machine_end', {}).get('load_avg_1m')}"),
+        ("other busy processes at start / end", f"{_busy(m)} / {_busy(results.get('machine_end', {}))}"),
+        ("niceness of the benchmark at end", str(results.get("machine_end", {}).get("niceness", "-"))),
+        ("CPU cores the benchmark (and its children) used on average",
+         fmt(results.get("cpu_cores_used")) if results.get("cpu_cores_used") is not None else "-"),
     ]
     return markdown_table(["", ""], rows, align="ll")
+
+
+def _busy(m: dict) -> str:
+    b = m.get("busy_processes")
+    if b is None:
+        return "-"
+    return ", ".join(f"{p['name']} (nice {p['nice']}, {fmt(p['cores'], 2)} cores)" for p in b) or "none"
+
+
+def _threads_text(results: dict) -> str:
+    t = str(results["threads"])
+    c = results.get("thread_choice")
+    if c:
+        probe = ", ".join(f"{k}: {fmt(v)}" for k, v in c["probe_gflops"].items())
+        t += f" (`--threads auto`: onnxruntime 512x512 matmul GFLOP/s by thread count {probe})"
+    return t
 
 
 def _models(results: dict) -> str:
@@ -187,6 +209,20 @@ def _calls(results: dict) -> str:
                   + ["max abs diff vs onnxruntime fp32"])
         parts.append(f"**{model}**\n\n" + markdown_table(header, table, align="ll" + "r" * (2 * len(batches) + 1)))
     return "\n\n".join(parts)
+
+
+def _op_profiles(results: dict) -> str:
+    profs = results.get("op_profiles") or []
+    if not profs:
+        return ""
+    ops = list(dict.fromkeys(o["op"] for p in profs for o in p["ops"][:6]))
+    rows = []
+    for p in profs:
+        share = {o["op"]: o["share"] for o in p["ops"]}
+        rows.append([f"{p['model']}, {p['graph']}", fmt(p["run_ms"])] + [f"{share[o]:.0%}" if o in share else "-" for o in ops])
+    return ("Where onnxruntime spends a call (its own profiler, share of kernel time per operator type, batch "
+            f"{profs[0]['batch']}; MatMul/FusedMatMul/Gemm are the counted FLOPs, the rest is layout, normalisation and "
+            "activation work):\n\n" + markdown_table(["graph", "ms per call"] + ops, rows))
 
 
 def _peak(results: dict) -> str:
@@ -264,8 +300,8 @@ def _profile(results: dict) -> str:
     return "\n\n".join(parts)
 
 
-def _e2e(results: dict) -> str:
-    e = results.get("e2e")
+def _e2e(results: dict, key: str = "e2e") -> str:
+    e = results.get(key)
     if not e:
         return "_not run_"
     if e.get("error"):
@@ -305,7 +341,7 @@ def _quality(results: dict) -> str:
         def pm(k):
             return f"{fmt(m[k])} ± {fmt(m[k + '_std'], 2)}" if m.get(k) is not None and m.get(k + "_std") else fmt(m.get(k))
 
-        rows.append((r["setting"], f"{r['sampler']}, k={r['frames_per_step']}", pm("f_est"), pm("v_tol95"), pm("mu"),
+        rows.append((r["setting"], f"{r.get('bundle', '-')}, {r['sampler']}, k={r['frames_per_step']}", pm("f_est"), pm("v_tol95"), pm("mu"),
                      pm("sigma"), pm("f_max"), pm("rmse"), pm("skate"), fmt(r["seconds"])))
     first = next((r for r in q if "model" in r), None)
     head = ""
@@ -313,7 +349,7 @@ def _quality(results: dict) -> str:
         head = (f"Model: {results['quality_model']}. Test clips: {first.get('clips')} of `{first.get('data_file')}`, "
                 f"{first.get('generated_frames')} frames generated per clip, {first.get('seeds')} seed(s) per clip "
                 f"(mean ± std over seeds). Command per row: `{first['command']}` (sampler and K per row).\n\n")
-    return head + markdown_table(["setting", "sampler", "f_est", "v_tol^95 cm/s", "μ s", "σ s", "f_max", "bone RMSE cm",
+    return head + markdown_table(["setting", "bundle, sampler", "f_est", "v_tol^95 cm/s", "μ s", "σ s", "f_max", "bone RMSE cm",
                                   "skate cm/s", "eval seconds"], rows)
 
 
@@ -391,6 +427,8 @@ def markdown(results: dict, command: str, plot_name: str | None) -> str:
         "",
         _calls(results) or "_not run_",
         "",
+        _op_profiles(results),
+        "",
         "## 2. The machine's limit",
         "",
         f"Command: `{command}` (section `peak`). fp32 square matmul on {results['threads']} threads, each engine in its own "
@@ -420,10 +458,34 @@ def markdown(results: dict, command: str, plot_name: str | None) -> str:
             f"Command: `{command}` (section `e2e`). Load clients in a separate process on the same cores "
             "(`bench/e2e.py`); frame latency = receive time of a frame minus the send time of its control; a load passes "
             "with no errors, every frame delivered, every stream >= 19.5 frames/s and p99 < 100 ms. `joystick` sends one "
-            "control per 50 ms, `chunk4` four controls per 200 ms.", "", _e2e(results), "",
+            "control per 50 ms, `chunk4` four controls per 200 ms.", "", _e2e(results), ""]
+    if results.get("e2e_int8"):
+        out += ["### The same with int8 graphs", "", _e2e(results, "e2e_int8"), ""]
+    out += [
             "## 6. Quality beside speed (`modiff eval`)", "",
             f"Command: `{command}` (section `quality`), which runs the `modiff eval` command shown below per setting.", "",
             _quality(results), ""]
+    if results.get("proposals") or results.get("proposal_streams"):
+        rows = [(p["proposal"], f"`{p['file']}` `{p['function']}`", p["bundle"], p["sampler"], str(p["sessions"]),
+                 fmt(p["original_ms"]), fmt(p["candidate_ms"]), f"{p['speedup']:.2f}x", fmt(p["identical_context"]))
+                for p in results.get("proposals") or []]
+        out += ["## Proposals for other owners' code, measured", "",
+                f"Command: `{command}` (section `proposals`; the candidate code is in `bench/proposals.py`, patched in "
+                "only for the measurement, original and candidate alternating tick by tick on the same requests).", "",
+                markdown_table(["proposal", "where", "bundle", "sampler", "sessions", "decoder tick ms, original",
+                                "candidate", "speedup", "same values"], rows), ""]
+    ps = results.get("proposal_streams")
+    if ps and not ps.get("error"):
+        rows = [(name, fmt(ps[f"{name}_p50_ms"]), fmt(ps[f"{name}_p99_ms"]), fmt(ps[f"{name}_min_stream_fps"]),
+                 fmt(ps[f"{name}_server_cpu_ms_per_frame"]), str(len(ps["trials"][name])))
+                for name in ("original", "candidate")]
+        out += [f"`stream_lookahead` (`{ps['file']}` `{ps['function']}`: streams opened with `lookahead={ps['lookahead']}`), "
+                f"{ps['streams']} joystick streams on `{ps['bundle']}`, servers alternating; server CPU per delivered frame "
+                f"{fmt(ps['cpu_per_frame_ratio'])}x lower with the candidate:", "",
+                markdown_table(["server", "p50 ms", "p99 ms", "slowest stream frames/s", "server CPU ms per frame", "runs"], rows),
+                ""]
+    elif ps:
+        out += [f"`stream_lookahead` A/B failed: {ps['error']}", ""]
     if results.get("notes"):
         out += ["## Notes", ""] + [f"- {n}" for n in results["notes"]] + [""]
     out += [f"Raw results: `{results.get('results_file', 'results.json')}`. Total run time: {fmt(results.get('seconds'))} s.", ""]

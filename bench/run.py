@@ -26,7 +26,7 @@ from pathlib import Path
 
 log = logging.getLogger("bench")
 
-SECTIONS = ("peak", "calls", "sampling", "e2e", "quality")
+SECTIONS = ("peak", "calls", "sampling", "e2e", "quality", "proposals")
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
@@ -39,7 +39,10 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--torch-weights", default=None, metavar="RUN_DIR",
                     help="training run whose checkpoint matches --bundle (for the torch rows; searched in runs/ otherwise)")
     ap.add_argument("--work", default="runs/bench", help="work directory: exports, quantized graphs, eval reports")
-    ap.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op and torch threads (default: nproc)")
+    ap.add_argument("--threads", default="auto",
+                    help="onnxruntime intra-op threads of every measurement, and of the matmul limit: a number, or "
+                         "'auto' (default): the count in 1..nproc with the best onnxruntime matmul rate right now "
+                         "(nproc on a quiet machine)")
     ap.add_argument("--sections", default=",".join(SECTIONS), help=f"comma-separated subset of {','.join(SECTIONS)}")
     ap.add_argument("--eval-data", default="data/prepared/humanoid3d.npz", help="prepared clips for modiff eval")
     ap.add_argument("--log-level", default="INFO")
@@ -73,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     root = Path(__file__).resolve().parent.parent
     os.chdir(root)
-    threads = args.threads or os.cpu_count() or 1
+    nproc = os.cpu_count() or 1
     sections = [s.strip() for s in args.sections.split(",") if s.strip()]
     unknown = sorted(set(sections) - set(SECTIONS))
     if unknown:
@@ -85,13 +88,23 @@ def run(args: argparse.Namespace) -> int:
     doc = Path(args.doc) if args.doc else (Path("docs/BENCHMARKS.md") if out_dir.resolve() == (root / "docs/bench").resolve()
                                            else out_dir / "BENCHMARKS.md")
     command = "python -m bench.run " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    results: dict = {"command": command, "quick": args.quick, "threads": threads, "sections": sections,
+    cpu0 = machine.process_cpu_s()
+    results: dict = {"command": command, "quick": args.quick, "sections": sections,
                      "machine": machine.describe(), "plan": {k: str(v) for k, v in plan.items()}, "notes": []}
     log.info("machine: %s", results["machine"])
+    if str(args.threads) == "auto":
+        results["thread_choice"] = machine.choose_threads(nproc, seconds=0.3 if args.quick else 0.6)
+        threads = results["thread_choice"]["threads"]
+        log.info("threads: %d (onnxruntime matmul GFLOP/s by thread count: %s)", threads,
+                 {k: round(v) for k, v in results["thread_choice"]["probe_gflops"].items()})
+    else:
+        threads = int(args.threads)
+    results["threads"] = threads
 
     paper = models.random_export("paper", work / "bundles")
     cpu = models.cpu_model(work / "bundles", args.bundle, args.torch_weights)
     results["models"] = [models.describe(paper), models.describe(cpu)]
+    cpu_int8 = models.int8_bundle(cpu, work)
     if not cpu.shipped and args.bundle is None:
         results["cpu_model_note"] = ("**The cpu model is a randomly initialised cpu-preset export**: the shipped bundle "
                                      "(`modiff/bundles/default`) did not exist when this ran. Its speed is the shipped "
@@ -120,6 +133,8 @@ def run(args: argparse.Namespace) -> int:
     if "calls" in sections:
         from bench.calls import bench_model_calls
 
+        from bench.calls import op_profile
+
         def calls():
             rows = []
             for m in (cpu, paper):
@@ -127,6 +142,9 @@ def run(args: argparse.Namespace) -> int:
             return rows
 
         results["calls"] = timed("calls", calls)
+        b = max(plan["call_batches"])
+        results["op_profiles"] = timed("op profiles", lambda: [op_profile(m, g, b, threads, runs=3 if args.quick else 10)
+                                                              for m in (paper, cpu) for g in ("decoder", "encoder")])
 
     if "sampling" in sections:
         from bench.sampling import Setting, bench_setting
@@ -141,6 +159,8 @@ def run(args: argparse.Namespace) -> int:
             (models.with_frames_per_step(cpu, work / "bundles", 1),
              Setting("paper-sampler-cpu", "Paper sampler on the cpu model", "ddpm", cpu.diffusion_steps, 1,
                      plan["paper_cpu_frames"]), False, ()),
+            (cpu_int8, Setting("default-int8", "Shipped default, int8 graphs", ds["name"], int(ds["steps"]),
+                               int(ds.get("frames_per_step", 1)), plan["default_frames"]), False, ()),
         ]
 
         def sampling():
@@ -155,27 +175,56 @@ def run(args: argparse.Namespace) -> int:
     if "e2e" in sections:
         from bench.e2e import bench_e2e
 
-        def e2e():
+        def e2e(m, start=None):
             try:
-                return bench_e2e(cpu.bundle_dir, threads, quick=args.quick)
+                return bench_e2e(m.bundle_dir, threads, quick=args.quick, start=start)
             except Exception as e:  # a server that does not start is a result to report, not a crash
                 log.exception("end-to-end section failed")
                 return {"error": str(e).splitlines()[0][:300]}
 
-        results["e2e"] = timed("e2e", e2e)
+        results["e2e"] = timed("e2e", lambda: e2e(cpu))
+        if not args.quick and "streams" in results["e2e"]:
+            start = {s["pattern"]: s["max_realtime_streams"] for s in results["e2e"]["streams"]}
+            results["e2e_int8"] = timed("e2e (int8)", lambda: e2e(cpu_int8, start))
 
     if "quality" in sections:
         from bench.quality import bench_quality
 
         ds = cpu.default_sampler
-        qsettings = [("paper-faithful", "ddpm", cpu.diffusion_steps, 1),
-                     ("default", ds["name"], int(ds["steps"]), int(ds.get("frames_per_step", 1)))]
+        k = int(ds.get("frames_per_step", 1))
+        qsettings = [("paper-faithful", cpu.bundle_dir, "ddpm", cpu.diffusion_steps, 1),
+                     ("default", cpu.bundle_dir, ds["name"], int(ds["steps"]), k),
+                     ("default-int8", cpu_int8.bundle_dir, ds["name"], int(ds["steps"]), k)]
         results["quality_model"] = cpu.label
         results["quality"] = timed("quality", lambda: bench_quality(
-            cpu.bundle_dir, Path(args.eval_data), work, qsettings, plan["eval_seeds"], plan["eval_clips"], 1, plan["eval_horizon"]))
+            Path(args.eval_data), work, qsettings, plan["eval_seeds"], plan["eval_clips"], 1, plan["eval_horizon"]))
         results["notes"].append(
             "Quality (section 6) is measured on the cpu model for both sampler settings: the paper-preset model is "
             "benchmarked with random weights (speed needs no training), so its motion says nothing.")
+
+    if "proposals" in sections:
+        from bench.proposals import ab_reuse_context, ab_stream_lookahead
+
+        target = cpu if args.quick else paper
+        n = 8 if args.quick else 64
+        results["proposals"] = timed("proposals", lambda: [
+            ab_reuse_context(target.bundle_dir, "ddpm", target.diffusion_steps, n, threads)])
+        for p_ in results["proposals"]:
+            log.info("proposal %s: decoder tick %.1f -> %.1f ms (%.2fx)", p_["proposal"], p_["original_ms"],
+                     p_["candidate_ms"], p_["speedup"])
+        best = max([s["max_realtime_streams"] for s in results.get("e2e", {}).get("streams", [])
+                    if s["pattern"] == "joystick"] or [8])
+        n_streams = 8 if args.quick else max(8, int(best * 1.5))
+
+        def lookahead_ab():
+            try:
+                return ab_stream_lookahead(cpu.bundle_dir, threads, n_streams, 4.0 if args.quick else 8.0,
+                                           1 if args.quick else 2)
+            except Exception as e:
+                log.exception("stream look-ahead A/B failed")
+                return {"proposal": "stream_lookahead", "error": str(e).splitlines()[0][:300]}
+
+        results["proposal_streams"] = timed("proposals (streams)", lookahead_ab)
 
     if "peak" in sections and ("sampling" in sections or "calls" in sections):
         end = timed("peak (again)", lambda: machine.peak(threads, plan["peak_sizes"], plan["peak_seconds"]))
@@ -184,6 +233,7 @@ def run(args: argparse.Namespace) -> int:
         results["peak"] = end if end["peak_gflops"] > start["peak_gflops"] else start
     results["machine_end"] = machine.describe()
     results["seconds"] = time.perf_counter() - t_start
+    results["cpu_cores_used"] = (machine.process_cpu_s() - cpu0) / results["seconds"]
     written = report.write_all(results, out_dir, doc, command)
     log.info("wrote %s in %.0f s", ", ".join(str(p) for p in written), results["seconds"])
     return 0
