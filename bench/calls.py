@@ -181,7 +181,7 @@ def bench_model_calls(mut: ModelUnderTest, work: Path, batches=(1, 4, 16, 64), r
                 fn()
             for _ in range(rounds):
                 for name, fn in cases.items():
-                    per_round[name].append(median(time_calls(fn, repeats=3, min_seconds=seconds_per_case / rounds, warmup=0)))
+                    per_round[name].append(median(time_calls(fn, repeats=1, min_seconds=seconds_per_case / rounds, warmup=0)))
             for name, ts_ in per_round.items():
                 key = "decoder_uncached" if "no K/V cache" in name else graph
                 med = median(ts_)

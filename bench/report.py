@@ -266,8 +266,9 @@ def _sampling(results: dict, s: dict) -> str:
                  f"{r['model_time_share']:.0%} ({r['encoder_time_share']:.0%} + {r['decoder_time_share']:.0%})",
                  fmt(r["mean_decoder_batch"])]
         if naive:
-            cells += [fmt_spread(r["naive_aggregate_fps"], r["naive_aggregate_min"], r["naive_aggregate_max"]),
-                      fmt(r["naive_per_stream_fps"]), fmt_spread(r["ratio"], r["ratio_min"], r["ratio_max"], 2) + "x"]
+            star = " †" if r.get("naive_requests_measured", r["sessions"]) < r["sessions"] else ""
+            cells += [fmt_spread(r["naive_aggregate_fps"], r["naive_aggregate_min"], r["naive_aggregate_max"]) + star,
+                      fmt(r["naive_per_stream_fps"]) + star, fmt_spread(r["ratio"], r["ratio_min"], r["ratio_max"], 2) + "x"]
         rows.append(cells)
     header = ["sessions", "frames each", "engine aggregate frames/s", "engine per stream", "of fp32 limit",
               "time in model calls (enc + dec)", "mean decoder batch"]
@@ -275,6 +276,11 @@ def _sampling(results: dict, s: dict) -> str:
         header += ["naive aggregate frames/s", "naive per stream", "engine / naive"]
     text = markdown_table(header, rows)
     notes = []
+    if any(r.get("naive_requests_measured", r["sessions"]) < r["sessions"] for r in s["rows"]):
+        notes.append("† The naive loop served requests one after another until its time budget "
+                     f"({fmt(s.get('naive_budget_s'))} s per round) ran out: the aggregate is measured over the requests "
+                     "served (it does not depend on N for a sequential server), the per-stream figure extrapolates the "
+                     "queue from the median request time.")
     if s.get("naive_threads") is not None:
         probe = ", ".join(f"{k} thread(s): {v:.2f} ms" for k, v in s["naive_thread_probe_ms"].items())
         notes.append(f"Naive loop: torch eager with {s['naive_threads']} thread(s), the faster in a probe "

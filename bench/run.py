@@ -55,7 +55,7 @@ def _plan(quick: bool) -> dict:
             "call_batches": (1, 16), "call_rounds": 2, "call_seconds": 0.3,
             "sessions": (1, 8), "rounds": 1,
             "paper_frames": {1: 1, 8: 1}, "default_frames": {1: 8, 8: 8}, "paper_cpu_frames": {1: 1, 8: 1},
-            "plain_frames": 1, "profile_paper": (), "profile_default": (8,),
+            "plain_frames": 1, "profile_paper": (), "profile_default": (8,), "naive_budget_s": 8.0,
             "eval_seeds": 1, "eval_clips": 2, "eval_horizon": 20,
         }
     return {
@@ -64,7 +64,7 @@ def _plan(quick: bool) -> dict:
         "sessions": (1, 8, 32, 64), "rounds": 2,
         "paper_frames": {1: 3, 8: 2, 32: 2, 64: 2}, "default_frames": {1: 40, 8: 40, 32: 40, 64: 40},
         "paper_cpu_frames": {1: 3, 8: 2, 32: 2, 64: 2},
-        "plain_frames": 2, "profile_paper": (64,), "profile_default": (32,),
+        "plain_frames": 2, "profile_paper": (64,), "profile_default": (32,), "naive_budget_s": 20.0,
         "eval_seeds": 3, "eval_clips": None, "eval_horizon": None,
     }
 
@@ -167,7 +167,8 @@ def run(args: argparse.Namespace) -> int:
             out = []
             for m, st, naive, prof in settings:
                 out.append(bench_setting(m, st, plan["sessions"], plan["rounds"], threads, naive=naive,
-                                         plain_frames=plan["plain_frames"] if naive else None, profile_at=prof))
+                                         plain_frames=plan["plain_frames"] if naive else None, profile_at=prof,
+                                         naive_budget_s=plan["naive_budget_s"]))
             return out
 
         results["sampling"] = timed("sampling", sampling)

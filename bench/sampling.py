@@ -256,18 +256,31 @@ class Naive:
         torch.set_num_threads(self.threads)
         return per_call
 
-    def run(self, n: int, frames: int) -> dict:
-        """N requests one after another; per-stream fps from each request's completion time."""
+    def run(self, n: int, frames: int, budget_s: float | None = None) -> dict:
+        """N requests one after another; per-stream fps = F / each request's completion time.
+
+        With ``budget_s``, stops after the request that crosses the budget (at least one): the
+        aggregate is then measured over the requests served, and the completion times of the
+        requests not served are extrapolated as i x the median request time (a sequential
+        server's queue), which the result says (``requests_measured`` < ``requests``).
+        """
         self.torch.set_num_threads(self.threads)
         t0 = time.perf_counter()
-        done_at, total = [], 0
+        done_at, durations, total = [], [], 0
         for i in range(n):
+            t1 = time.perf_counter()
             out = self.request(i, frames)
             total += out.shape[0]
+            durations.append(time.perf_counter() - t1)
             done_at.append(time.perf_counter() - t0)
+            if budget_s is not None and done_at[-1] >= budget_s:
+                break
         wall = time.perf_counter() - t0
-        return {"wall_s": wall, "frames": total, "aggregate_fps": total / wall,
-                "per_stream_fps": median([frames / t for t in done_at])}
+        measured = len(done_at)
+        per_req = median(durations)
+        done_at += [done_at[-1] + per_req * (k + 1) for k in range(n - measured)]
+        return {"wall_s": wall, "frames": total, "aggregate_fps": total / wall, "requests": n,
+                "requests_measured": measured, "per_stream_fps": median([frames / t for t in done_at])}
 
 
 # ---------------------------------------------------------------------------------------------- profile
@@ -300,13 +313,15 @@ def profile_tick_loop(bundle, setting: Setting, n: int, frames: int, top: int = 
 # ---------------------------------------------------------------------------------------------- section
 
 def bench_setting(mut: ModelUnderTest, setting: Setting, sessions: tuple[int, ...], rounds: int, threads: int,
-                  naive: bool = True, plain_frames: int | None = None, profile_at: tuple[int, ...] = ()) -> dict:
+                  naive: bool = True, plain_frames: int | None = None, profile_at: tuple[int, ...] = (),
+                  naive_budget_s: float | None = None) -> dict:
     """Engine and naive rows of one setting at each concurrency, interleaved."""
     from model.runtime.bundle import load_bundle
 
     bundle = TimedBundle(load_bundle(mut.bundle_dir, threads, 1))
     out = {"model": mut.label, "setting": setting.key, "title": setting.title, "sampler": setting.label(),
            "flops_per_frame": setting.flops_per_frame(mut.dims), "threads": threads, "width": mut.dims.width,
+           "naive_budget_s": naive_budget_s,
            "rows": []}
     nv = None
     if naive:
@@ -324,7 +339,7 @@ def bench_setting(mut: ModelUnderTest, setting: Setting, sessions: tuple[int, ..
         for r in range(rounds):
             eng_runs.append(engine_run(bundle, setting, n, frames, threads))
             if nv is not None:
-                nai_runs.append(nv.run(n, frames))
+                nai_runs.append(nv.run(n, frames, naive_budget_s))
             log.info("%s / %s, %d sessions x %d frames, round %d: engine %.2f fps%s", mut.label, setting.key, n,
                      frames, r + 1, eng_runs[-1]["aggregate_fps"],
                      f", naive {nai_runs[-1]['aggregate_fps']:.2f} fps" if nai_runs else "")
@@ -345,6 +360,7 @@ def bench_setting(mut: ModelUnderTest, setting: Setting, sessions: tuple[int, ..
             row["naive_aggregate_fps"] = median(nagg)
             row["naive_aggregate_min"], row["naive_aggregate_max"] = min(nagg), max(nagg)
             row["naive_per_stream_fps"] = median([x["per_stream_fps"] for x in nai_runs])
+            row["naive_requests_measured"] = min(x["requests_measured"] for x in nai_runs)
             ratios = [e["aggregate_fps"] / x["aggregate_fps"] for e, x in zip(eng_runs, nai_runs)]
             row["ratio"] = median(ratios)
             row["ratio_min"], row["ratio_max"] = min(ratios), max(ratios)
