@@ -490,12 +490,19 @@ class GenerationStream:
     def push(self, controls: np.ndarray) -> None:
         """Append raw controls (k, 3), each answered by one frame in order.
 
-        Raises CapacityExceeded when more than ``max_stream_pending`` would be waiting.
+        Raises CapacityExceeded when more than ``max_stream_pending`` would be waiting: to be
+        generated, or generated and not yet taken by the client (one that never reads cannot make
+        the server buffer its frames without bound).
         """
         controls = np.asarray(controls, np.float32).reshape(-1, 3)
         if len(controls) == 0:
             return
-        self._engine._batcher.push_controls(self._ticket, controls, self._engine.settings.max_stream_pending)
+        limit, s = self._engine.settings.max_stream_pending, self._engine.settings
+        if len(self._controls) - self._index + len(controls) > limit:
+            raise CapacityExceeded(
+                f"controls: more than {limit} control frames are waiting to be generated or read; "
+                "read frames before sending more", s.retry_after_s)
+        self._engine._batcher.push_controls(self._ticket, controls, limit)
         self._controls.extend(controls)
 
     def close_input(self) -> None:
