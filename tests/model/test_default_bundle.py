@@ -1,0 +1,82 @@
+"""The shipped default bundle: it loads, was trained on permissive data only, and walks where it is
+steered (through the torch-free runtime, as `modiff generate` and the service run it)."""
+
+from __future__ import annotations
+
+import json
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from model.data.dataset import load_prepared
+from model.runtime.bundle import load_bundle
+from model.runtime.cli import named_controls, typical_speeds
+from model.runtime.synthesis import generate
+from model.runtime.trajectory import to_world
+
+ROOT = Path(__file__).resolve().parents[2]
+BUNDLE = Path(str(resources.files("modiff").joinpath("bundles", "default")))
+DATA = ROOT / "data" / "prepared" / "humanoid3d.npz"
+
+
+@pytest.fixture(scope="module")
+def bundle():
+    return load_bundle(BUNDLE)
+
+
+def test_manifest_describes_a_permissive_humanoid3d_model(bundle):
+    m = json.loads((BUNDLE / "manifest.json").read_text())
+    assert m["skeleton"]["name"] == "humanoid3d"
+    sources = " ".join(m["training"]["data"] if isinstance(m["training"]["data"], list) else [str(m["training"]["data"])])
+    assert "sie_" not in sources and "noncommercial" not in sources
+    assert (BUNDLE / "MODEL_CARD.md").is_file()
+    assert bundle.manifest.history_frames == 10
+
+
+def _facing(world: np.ndarray, skel) -> np.ndarray:
+    """World yaw of the body per frame from the hips-and-shoulders across vector (CONTRACTS)."""
+    (lh, rh), (ls, rs) = skel.hips, skel.shoulders
+    across = (world[:, lh] - world[:, rh]) + (world[:, ls] - world[:, rs])  # (F, 3)
+    fwd = np.cross(across, np.array([0.0, 1.0, 0.0]))
+    return np.unwrap(np.arctan2(fwd[:, 0], fwd[:, 2]))
+
+
+def _steer(bundle, name: str, frames: int, seed: int):
+    data = load_prepared(DATA)
+    clip = data.clips[0]
+    P = bundle.manifest.pose_dim
+    T_h = bundle.manifest.history_frames
+    controls = named_controls(name, frames, *typical_speeds(bundle.manifest))
+    res = generate(bundle, clip[:T_h, :P], clip[:T_h, P:], controls, seed=seed)
+    return res, to_world(res.frames, res.trajectory)
+
+
+@pytest.mark.parametrize("name,sign", [("turn-left", 1.0), ("turn-right", -1.0)])
+def test_generated_body_turns_the_way_it_is_steered(bundle, name, sign):
+    frames = 40  # 2 s: at the default 90 degrees/s the command turns by pi
+    res, world = _steer(bundle, name, frames, seed=3)
+    skel = bundle.manifest.skeleton
+    assert np.isfinite(res.frames).all()
+    facing = _facing(world.reshape(frames, skel.num_joints, 3), skel)
+    turned = facing[-5:].mean() - facing[:5].mean()
+    commanded = res.trajectory[-1, 2] - res.trajectory[0, 2]
+    assert sign * commanded > 2.5  # the command itself turns the right way
+    # the generated body follows it: it turns the same way, by at least half of the command
+    assert sign * turned > 0.5 * abs(commanded)
+
+
+def test_generated_walk_steps_instead_of_sliding(bundle):
+    frames = 60
+    res, world = _steer(bundle, "walk", frames, seed=5)
+    skel = bundle.manifest.skeleton
+    fps = bundle.manifest.fps
+    w = world.reshape(frames, skel.num_joints, 3)
+    body_speed = np.linalg.norm(np.diff(res.trajectory[:, :2], axis=0), axis=1).mean() * fps
+    assert body_speed > 0.3  # m/s: the walk command moves the root
+    for heel in skel.heels:
+        v = np.linalg.norm(np.diff(w[:, heel, [0, 2]], axis=0), axis=1) * fps  # (F-1,) m/s
+        # a stepping foot alternates stance (near rest) and swing (faster than the body)
+        assert np.percentile(v, 10) < 0.35 * body_speed
+        assert np.percentile(v, 90) > 1.3 * body_speed
