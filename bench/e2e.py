@@ -253,6 +253,8 @@ def stream_search(server: Server, bundle_dir: Path, chunk: int, seconds: float, 
                      "--seconds", str(seconds), "--chunk", str(chunk)], timeout_s=seconds * 6 + 120)
         cpu1 = server.cpu_s()
         r["server_cpu_cores"] = (cpu1 - cpu0) / (r["seconds"] + 0.5) if cpu0 is not None and cpu1 is not None else None
+        r["server_cpu_ms_per_frame"] = ((cpu1 - cpu0) * 1e3 / r["frames"]
+                                        if cpu0 is not None and cpu1 is not None and r["frames"] else None)
         trials.append(r)
         log.info("gRPC %s x %d streams: p99 %.1f ms, min stream %.2f fps, %d errors: %s", r["pattern"], n,
                  r["p99_ms"] or -1, r["min_stream_fps"], r["errors"], "pass" if r["passed"] else "FAIL")

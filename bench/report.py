@@ -20,6 +20,17 @@ log = logging.getLogger(__name__)
 TARGET_LIMIT_FRACTION = 0.75
 TARGET_NAIVE_RATIO = 8.0
 TARGET_STREAMS = 32
+QUALITY_TOLERANCE = 0.20  # "close": f_est, v_tol^95 and bone RMSE each within 20% of the reference setting's
+
+
+def quality_close(a: dict, b: dict, tol: float = QUALITY_TOLERANCE) -> tuple[bool, dict]:
+    """Whether setting ``b``'s footstep and bone-length numbers are within ``tol`` of ``a``'s (relative)."""
+    diffs = {}
+    for k in ("f_est", "v_tol95", "rmse"):
+        x, y = a.get(k), b.get(k)
+        diffs[k] = None if x is None or y is None or x == 0 else (y - x) / abs(x)
+    ok = all(d is not None and abs(d) <= tol for d in diffs.values())
+    return ok, diffs
 
 
 # ---------------------------------------------------------------------------------------------- targets
@@ -84,16 +95,21 @@ def verdicts(results: dict) -> list[dict]:
                 "value": n,
             })
     q = {r["setting"]: r for r in results.get("quality", []) if "model" in r}
-    if "paper-faithful" in q and "default" in q:
-        a, b = q["paper-faithful"]["model"], q["default"]["model"]
-        out.append({
-            "target": "default: footstep and bone-length metrics close to the paper-faithful setting",
-            "measured": (f"f_est {fmt(b['f_est'])} vs {fmt(a['f_est'])}, v_tol95 {fmt(b['v_tol95'])} vs {fmt(a['v_tol95'])} cm/s, "
-                         f"bone RMSE {fmt(b['rmse'])} vs {fmt(a['rmse'])} cm"),
-            "met": None,
-            "gap": "judged from the quality table (section 6); no numeric threshold was set",
-            "value": None,
-        })
+    for key, ref in (("default", "paper-faithful"), ("default-int8", "default")):
+        if key in q and ref in q:
+            a, b = q[ref]["model"], q[key]["model"]
+            ok, d = quality_close(a, b)
+            pct = ", ".join(f"{n} {v:+.0%}" if v is not None else f"{n} -" for n, v in
+                            (("f_est", d["f_est"]), ("v_tol95", d["v_tol95"]), ("bone RMSE", d["rmse"])))
+            out.append({
+                "target": f"{key}: footstep and bone-length metrics close to the {ref} setting "
+                          f"(each within {QUALITY_TOLERANCE:.0%})",
+                "measured": (f"f_est {fmt(b['f_est'])} vs {fmt(a['f_est'])}, v_tol95 {fmt(b['v_tol95'])} vs "
+                             f"{fmt(a['v_tol95'])} cm/s, bone RMSE {fmt(b['rmse'])} vs {fmt(a['rmse'])} cm ({pct})"),
+                "met": ok,
+                "gap": None if ok else f"outside {QUALITY_TOLERANCE:.0%}: {pct}",
+                "value": None,
+            })
     return out
 
 
@@ -153,6 +169,24 @@ def _machine(results: dict) -> str:
          fmt(results.get("cpu_cores_used")) if results.get("cpu_cores_used") is not None else "-"),
     ]
     return markdown_table(["", ""], rows, align="ll")
+
+
+def contention_banner(results: dict) -> str:
+    """A warning when other processes held cores during the run (computed from the machine probes)."""
+    m, e = results.get("machine", {}), results.get("machine_end", {})
+    others = max(sum(p["cores"] for p in (m.get("busy_processes") or [])),
+                 sum(p["cores"] for p in (e.get("busy_processes") or [])))
+    nproc = m.get("nproc") or 1
+    used = results.get("cpu_cores_used")
+    if others < 0.3 and (used is None or used >= 0.5 * results.get("threads", 1)):
+        return ""
+    names = sorted({f"{p['name']} (nice {p['nice']})" for p in (m.get("busy_processes") or []) + (e.get("busy_processes") or [])})
+    return (f"> **This run shared the machine.** Other processes used up to {fmt(others, 2)} of the {nproc} cores "
+            f"({', '.join(names) or 'see the machine table'}); the benchmark ran at niceness "
+            f"{e.get('niceness', m.get('niceness'))} and got {fmt(used, 2) if used is not None else '?'} cores on average; "
+            f"`--threads auto` chose {results.get('threads')} onnxruntime thread(s). Every absolute figure (latency, "
+            "frames/s, stream capacity) is therefore lower than on a quiet machine; the ratios measured side by side "
+            "(engine against naive, fraction of the limit measured in the same run) are the robust numbers.")
 
 
 def _busy(m: dict) -> str:
@@ -315,13 +349,14 @@ def _e2e(results: dict, key: str = "e2e") -> str:
     parts = []
     for s in e["streams"]:
         rows = [(str(t["streams"]), fmt(t["p50_ms"]), fmt(t["p90_ms"]), fmt(t["p99_ms"]), fmt(t["worst_stream_p99_ms"]),
-                 fmt(t["min_stream_fps"]), str(t["errors"]), fmt(t.get("server_cpu_cores")), "pass" if t["passed"] else "fail")
+                 fmt(t["min_stream_fps"]), str(t["errors"]), fmt(t.get("server_cpu_cores")),
+                 fmt(t.get("server_cpu_ms_per_frame")), "pass" if t["passed"] else "fail")
                 for t in s["trials"]]
         parts.append(f"**gRPC `StreamGenerate`, {s['pattern']} client** — largest passing load: "
                      f"**{s['max_realtime_streams']} streams**" + ("" if s["first_failure"] is not None else
                                                                     " (every load of the ladder passed)") + "\n\n"
                      + markdown_table(["streams", "p50 ms", "p90 ms", "p99 ms", "worst stream p99 ms", "slowest stream frames/s",
-                                       "errors", "server CPU cores", "verdict"], rows))
+                                       "errors", "server CPU cores", "server CPU ms per frame", "verdict"], rows))
     rows = [(str(r["concurrency"]), str(r["frames_per_request"]), fmt(r["requests_per_s"]), fmt(r["frames_per_s"]),
              fmt(r["p50_ms"]), fmt(r["p90_ms"]), fmt(r["p99_ms"]), str(r["errors"]), fmt(r.get("server_cpu_cores"))) for r in e["rest"]]
     parts.append("**REST `POST /generate`** (the model's default sampler)\n\n" + markdown_table(
@@ -395,6 +430,7 @@ def markdown(results: dict, command: str, plot_name: str | None) -> str:
     target_rows = [(x["target"], x["measured"], "met" if x["met"] else ("missed" if x["met"] is False else "see table"),
                     x["gap"] or "-") for x in v]
     quick = " (**--quick smoke run: short measurements, not the reference numbers**)" if results.get("quick") else ""
+    banner = contention_banner(results)
     cpu_note = results.get("cpu_model_note", "")
     out = [
         "# Benchmarks",
@@ -407,6 +443,8 @@ def markdown(results: dict, command: str, plot_name: str | None) -> str:
         "The machine is shared with other work, so read every figure as ±25% and compare only within one run: the engine and "
         "the naive baseline are measured alternately, round after round, and ratios are medians of per-round ratios; cells "
         "read `median (min-max)` over rounds.",
+        "",
+        banner,
         "",
         "## Machine",
         "",
@@ -486,8 +524,8 @@ def markdown(results: dict, command: str, plot_name: str | None) -> str:
                  fmt(ps[f"{name}_server_cpu_ms_per_frame"]), str(len(ps["trials"][name])))
                 for name in ("original", "candidate")]
         out += [f"`stream_lookahead` (`{ps['file']}` `{ps['function']}`: streams opened with `lookahead={ps['lookahead']}`), "
-                f"{ps['streams']} joystick streams on `{ps['bundle']}`, servers alternating; server CPU per delivered frame "
-                f"{fmt(ps['cpu_per_frame_ratio'])}x lower with the candidate:", "",
+                f"{ps['streams']} joystick streams on `{ps['bundle']}`, servers alternating; server CPU per delivered frame, "
+                f"original / candidate = {fmt(ps['cpu_per_frame_ratio'])}:", "",
                 markdown_table(["server", "p50 ms", "p99 ms", "slowest stream frames/s", "server CPU ms per frame", "runs"], rows),
                 ""]
     elif ps:

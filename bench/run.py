@@ -196,6 +196,8 @@ def run(args: argparse.Namespace) -> int:
         qsettings = [("paper-faithful", cpu.bundle_dir, "ddpm", cpu.diffusion_steps, 1),
                      ("default", cpu.bundle_dir, ds["name"], int(ds["steps"]), k),
                      ("default-int8", cpu_int8.bundle_dir, ds["name"], int(ds["steps"]), k)]
+        if k != 1:  # which half of the default's shortcut (fewer steps, more frames kept) costs the quality
+            qsettings.append(("default-sampler-k1", cpu.bundle_dir, ds["name"], int(ds["steps"]), 1))
         results["quality_model"] = cpu.label
         results["quality"] = timed("quality", lambda: bench_quality(
             Path(args.eval_data), work, qsettings, plan["eval_seeds"], plan["eval_clips"], 1, plan["eval_horizon"]))

@@ -174,6 +174,14 @@ def test_verdicts():
     assert streams[0]["met"] is True
 
 
+def test_quality_close():
+    ok, d = report.quality_close({"f_est": 100.0, "v_tol95": 5.0, "rmse": 1.0}, {"f_est": 110.0, "v_tol95": 5.0, "rmse": 1.1})
+    assert ok and d["f_est"] == pytest.approx(0.1)
+    ok, d = report.quality_close({"f_est": 100.0, "v_tol95": 5.0, "rmse": 1.0}, {"f_est": 100.0, "v_tol95": 5.0, "rmse": 3.0})
+    assert not ok and d["rmse"] == pytest.approx(2.0)
+    assert report.quality_close({"f_est": 1.0, "v_tol95": None, "rmse": 1.0}, {"f_est": 1.0, "v_tol95": 5.0, "rmse": 1.0})[0] is False
+
+
 def test_report_writes_every_section(tmp_path):
     res = _results()
     written = report.write_all(res, tmp_path / "bench", tmp_path / "BENCHMARKS.md", res["command"])
