@@ -195,21 +195,27 @@ def peak(threads: int, sizes: tuple[int, ...] = SIZES, seconds: float = 1.0, eng
     return {"threads": threads, "engines": results, "peak_gflops": best[0], "peak_engine": best[1], "peak_size": best[2]}
 
 
-def choose_threads(max_threads: int, seconds: float = 0.5, size: int = 512) -> dict:
+def choose_threads(max_threads: int, seconds: float = 0.5, size: int = 512, rounds: int = 3) -> dict:
     """``--threads auto``: the onnxruntime thread count with the best matmul rate on this machine now.
 
     On a quiet machine that is every core; when another process holds a core at a higher priority,
     a parallel region waits for its slowest thread and fewer threads are faster (the report says
-    which was chosen and why).
+    which was chosen and why). Thread counts alternate over ``rounds``; the fewest threads whose
+    median is within 15% of the best median win.
     """
-    probe = {}
-    for t in range(1, max(1, max_threads) + 1):
-        r = peak(t, (size,), seconds, engines=("onnxruntime",))
-        probe[t] = r["peak_gflops"]
-    best = max(probe, key=lambda t: (probe[t], -t)) if probe else 1
-    if probe and best != max_threads and probe.get(max_threads, 0) >= 0.9 * probe[best]:
-        best = max_threads  # within noise of the best: keep every core
-    return {"threads": best, "probe_gflops": {str(k): v for k, v in probe.items()}}
+    from bench.stats import median
+
+    counts = list(range(1, max(1, max_threads) + 1))
+    runs: dict[int, list[float]] = {t: [] for t in counts}
+    for _ in range(rounds):
+        for t in counts:
+            runs[t].append(peak(t, (size,), seconds, engines=("onnxruntime",))["peak_gflops"])
+    probe = {t: median(v) for t, v in runs.items()}
+    top = max(probe.values()) if probe else 0.0
+    # the fewest threads within 15% of the best: an extra thread that adds nothing to a large matmul
+    # (its core is busy elsewhere) costs far more in the small operators of these graphs
+    best = min((t for t in counts if probe[t] >= 0.85 * top), default=1)
+    return {"threads": best, "probe_gflops": {str(k): v for k, v in probe.items()}, "rounds": rounds}
 
 
 def process_cpu_s() -> float:

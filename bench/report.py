@@ -201,7 +201,8 @@ def _threads_text(results: dict) -> str:
     c = results.get("thread_choice")
     if c:
         probe = ", ".join(f"{k}: {fmt(v)}" for k, v in c["probe_gflops"].items())
-        t += f" (`--threads auto`: onnxruntime 512x512 matmul GFLOP/s by thread count {probe})"
+        t += (f" (`--threads auto`: onnxruntime 512x512 matmul GFLOP/s by thread count {probe}, medians of "
+              f"{c.get('rounds', 1)} alternating rounds; the fewest threads within 15% of the best)")
     return t
 
 

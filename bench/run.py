@@ -41,8 +41,8 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--work", default="runs/bench", help="work directory: exports, quantized graphs, eval reports")
     ap.add_argument("--threads", default="auto",
                     help="onnxruntime intra-op threads of every measurement, and of the matmul limit: a number, or "
-                         "'auto' (default): the count in 1..nproc with the best onnxruntime matmul rate right now "
-                         "(nproc on a quiet machine)")
+                         "'auto' (default): the fewest threads in 1..nproc whose onnxruntime matmul rate right now is "
+                         "within 15%% of the best (nproc on a quiet machine)")
     ap.add_argument("--sections", default=",".join(SECTIONS), help=f"comma-separated subset of {','.join(SECTIONS)}")
     ap.add_argument("--eval-data", default="data/prepared/humanoid3d.npz", help="prepared clips for modiff eval")
     ap.add_argument("--log-level", default="INFO")
