@@ -116,7 +116,9 @@ def test_parity_on_real_clips_from_an_exported_run(real_data, trained_run, tmp_p
     assert m["training"]["data"] == ck["data"]["sources"] and m["training"]["licence"]
     assert m["model"] == {"name": "modiff-humanoid3d-tiny", "version": "1.0.0", "preset": "tiny", "encoder": "transformer"}
     assert m["default_sampler"]["frames_per_step"] == 3
-    assert m["normalization"] == pytest.approx(ck["normalization"])
+    assert m["normalization"].keys() == ck["normalization"].keys()
+    for key, value in ck["normalization"].items():
+        np.testing.assert_allclose(m["normalization"][key], value, rtol=1e-6)
     bundle = load_bundle(out)
     model, cfg, _ = load_run(trained_run)
     data = load_prepared(real_data)
