@@ -79,10 +79,11 @@ def verdicts(results: dict) -> list[dict]:
                 "gap": None if ok else f"short by {TARGET_NAIVE_RATIO / r32['ratio']:.2f}x",
                 "value": r32["ratio"],
             })
-    for key, what in (("e2e", "default"), ("e2e_int8", "default, int8 graphs")):
+    for key, what in (("e2e", "default"), ("e2e_1thread", "default"), ("e2e_int8", "default, int8 graphs")):
         e2e = results.get(key)
         if not (e2e and e2e.get("streams")):
             continue
+        what = f"{what} ({e2e.get('threads')} onnxruntime thread{'s' if e2e.get('threads') != 1 else ''})"
         for s in e2e["streams"]:
             n = s["max_realtime_streams"]
             ok = n >= TARGET_STREAMS
@@ -503,9 +504,15 @@ def markdown(results: dict, command: str, plot_name: str | None) -> str:
             f"Command: `{command}` (section `e2e`). Load clients in a separate process on the same cores "
             "(`bench/e2e.py`); frame latency = receive time of a frame minus the send time of its control; a load passes "
             "with no errors, every frame delivered, every stream >= 19.5 frames/s and p99 < 100 ms. `joystick` sends one "
-            "control per 50 ms, `chunk4` four controls per 200 ms.", "", _e2e(results), ""]
+            "control per 50 ms, `chunk4` four controls per 200 ms.", "",
+            f"### fp32, {results.get('e2e', {}).get('threads')} onnxruntime thread(s) (`MODIFF_INTRA_OP_THREADS`)", "",
+            _e2e(results), ""]
+    if results.get("e2e_1thread"):
+        out += ["### fp32, 1 onnxruntime thread (the other core left to the event loop, gRPC and the client)", "",
+                _e2e(results, "e2e_1thread"), ""]
     if results.get("e2e_int8"):
-        out += ["### The same with int8 graphs", "", _e2e(results, "e2e_int8"), ""]
+        out += [f"### int8 graphs, {results['e2e_int8'].get('threads')} onnxruntime thread(s)", "",
+                _e2e(results, "e2e_int8"), ""]
     out += [
             "## 6. Quality beside speed (`modiff eval`)", "",
             f"Command: `{command}` (section `quality`), which runs the `modiff eval` command shown below per setting.", "",

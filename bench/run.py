@@ -176,17 +176,28 @@ def run(args: argparse.Namespace) -> int:
     if "e2e" in sections:
         from bench.e2e import bench_e2e
 
-        def e2e(m, start=None):
+        def e2e(m, t, start=None):
             try:
-                return bench_e2e(m.bundle_dir, threads, quick=args.quick, start=start)
+                return bench_e2e(m.bundle_dir, t, quick=args.quick, start=start)
             except Exception as e:  # a server that does not start is a result to report, not a crash
                 log.exception("end-to-end section failed")
-                return {"error": str(e).splitlines()[0][:300]}
+                return {"error": str(e).splitlines()[0][:300], "threads": t}
 
-        results["e2e"] = timed("e2e", lambda: e2e(cpu))
-        if not args.quick and "streams" in results["e2e"]:
+        def capacity(r):
+            return tuple(sorted((s["max_realtime_streams"] for s in r.get("streams", [])), reverse=True))
+
+        results["e2e"] = timed("e2e", lambda: e2e(cpu, threads))
+        best_threads, best = threads, results["e2e"]
+        if not args.quick and threads != 1 and "streams" in results["e2e"]:
+            # the server's event loop, gRPC and the load client need a core too: one model thread fewer
             start = {s["pattern"]: s["max_realtime_streams"] for s in results["e2e"]["streams"]}
-            results["e2e_int8"] = timed("e2e (int8)", lambda: e2e(cpu_int8, start))
+            results["e2e_1thread"] = timed("e2e (1 thread)", lambda: e2e(cpu, 1, start))
+            if capacity(results["e2e_1thread"]) > capacity(results["e2e"]):
+                best_threads, best = 1, results["e2e_1thread"]
+        results["e2e_best_threads"] = best_threads
+        if not args.quick and "streams" in best:
+            start = {s["pattern"]: s["max_realtime_streams"] for s in best["streams"]}
+            results["e2e_int8"] = timed("e2e (int8)", lambda: e2e(cpu_int8, best_threads, start))
 
     if "quality" in sections:
         from bench.quality import bench_quality
@@ -215,13 +226,14 @@ def run(args: argparse.Namespace) -> int:
         for p_ in results["proposals"]:
             log.info("proposal %s: decoder tick %.1f -> %.1f ms (%.2fx)", p_["proposal"], p_["original_ms"],
                      p_["candidate_ms"], p_["speedup"])
-        best = max([s["max_realtime_streams"] for s in results.get("e2e", {}).get("streams", [])
-                    if s["pattern"] == "joystick"] or [8])
+        e2e_threads = results.get("e2e_best_threads", threads)
+        e2e_best = results.get("e2e_1thread") if e2e_threads == 1 and results.get("e2e_1thread") else results.get("e2e", {})
+        best = max([s["max_realtime_streams"] for s in e2e_best.get("streams", []) if s["pattern"] == "joystick"] or [8])
         n_streams = 8 if args.quick else max(8, int(best * 1.5))
 
         def lookahead_ab():
             try:
-                return ab_stream_lookahead(cpu.bundle_dir, threads, n_streams, 4.0 if args.quick else 8.0,
+                return ab_stream_lookahead(cpu.bundle_dir, e2e_threads, n_streams, 4.0 if args.quick else 8.0,
                                            1 if args.quick else 2)
             except Exception as e:
                 log.exception("stream look-ahead A/B failed")
