@@ -100,6 +100,30 @@ def _onnx_export(module: nn.Module, args: tuple, path: Path, input_names: list[s
                     module, args, str(path), dynamo=False, input_names=input_names, output_names=output_names,
                     dynamic_axes={name: {0: "batch"} for name in input_names + output_names}, opset_version=17,
                 )
+    _strip_debug_info(path)
+
+
+def _strip_debug_info(path: Path) -> None:
+    """Drop the exporter's per-node stack traces and doc strings: they hold the build machine's
+    file paths, and a shipped bundle must not carry them (the graph itself is unchanged)."""
+    import onnx
+
+    proto = onnx.load(str(path))
+
+    def clean(graph) -> None:
+        graph.doc_string = ""
+        for node in graph.node:
+            node.doc_string = ""
+            del node.metadata_props[:]
+            for attr in node.attribute:
+                if attr.g is not None and attr.HasField("g"):
+                    clean(attr.g)
+                for g in attr.graphs:
+                    clean(g)
+
+    clean(proto.graph)
+    proto.doc_string = ""
+    onnx.save(proto, str(path))
 
 
 def _session(path: Path):
