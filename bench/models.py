@@ -210,12 +210,13 @@ def cpu_model(work: Path, bundle: str | None, torch_weights: str | None) -> Mode
 
 
 def with_frames_per_step(mut: ModelUnderTest, work: Path, frames_per_step: int) -> ModelUnderTest:
-    """The same graphs with another default ``frames_per_step`` in the manifest (links, not copies).
+    """The same graphs with another default ``frames_per_step`` in the manifest (a copy).
 
     The service takes frames per step from the manifest only; this is how the engine runs a
-    bundle under another setting without touching the bundle itself.
+    bundle under another setting without touching the bundle itself. Copied, not linked, so a
+    bundle re-exported during a run cannot invalidate the copy's checksums.
     """
-    import os
+    import shutil
 
     from model.runtime.bundle import write_manifest
 
@@ -226,10 +227,10 @@ def with_frames_per_step(mut: ModelUnderTest, work: Path, frames_per_step: int) 
     manifest = json.loads((Path(mut.bundle_dir) / "manifest.json").read_text())
     for part in ("encoder", "decoder"):
         f = manifest[part]["file"]
-        link = out / f
-        if link.is_symlink() or link.exists():
-            link.unlink()
-        os.symlink(Path(mut.bundle_dir).resolve() / f, link)
+        dst = out / f
+        if dst.is_symlink() or dst.exists():
+            dst.unlink()
+        shutil.copyfile(Path(mut.bundle_dir) / f, dst)
     manifest["default_sampler"] = {**manifest["default_sampler"], "frames_per_step": frames_per_step}
     write_manifest(out, manifest)
     return dataclasses.replace(mut, bundle_dir=out, default_sampler=dict(manifest["default_sampler"]),

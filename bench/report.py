@@ -427,6 +427,37 @@ def _analysis(results: dict) -> str:
     return "\n".join(lines)
 
 
+def _analysis_e2e(results: dict) -> str:
+    """What bounds the stream capacity: server CPU per frame at the largest passing load."""
+    lines = []
+    nproc = results.get("machine", {}).get("nproc") or 1
+    for key in ("e2e", "e2e_1thread", "e2e_int8"):
+        e = results.get(key)
+        if not e or not e.get("streams"):
+            continue
+        for s in e["streams"]:
+            passed = [t for t in s["trials"] if t["passed"] and t.get("server_cpu_ms_per_frame")]
+            failed = [t for t in s["trials"] if not t["passed"] and t.get("server_cpu_cores") is not None]
+            if not passed:
+                continue
+            t = max(passed, key=lambda x: x["streams"])
+            bound = nproc * 1e3 / (t["server_cpu_ms_per_frame"] * 20.0)
+            txt = (f"- {key.replace('_', ' ')} ({e.get('threads')} thread(s)), {s['pattern']}: at {t['streams']} streams the "
+                   f"server spends {fmt(t['server_cpu_ms_per_frame'])} ms of CPU per delivered frame "
+                   f"({fmt(t['server_cpu_cores'])} cores); at that cost all {nproc} cores would carry about "
+                   f"{fmt(bound)} streams at 20 frames/s")
+            if failed:
+                f = min(failed, key=lambda x: x["streams"])
+                txt += (f". The first failing load ({f['streams']} streams) used {fmt(f['server_cpu_cores'])} cores with "
+                        f"p99 {fmt(f['p99_ms'])} ms")
+            lines.append(txt + ".")
+    if lines:
+        lines.insert(0, "Stream capacity: a joystick client sends one control per frame, so each frame is one "
+                        "autoregressive step (an encoder call and every diffusion step) whatever `frames_per_step` says; "
+                        "`chunk4` lets a step keep 4 frames. The load client shares the cores.")
+    return "\n".join(lines)
+
+
 def markdown(results: dict, command: str, plot_name: str | None) -> str:
     v = verdicts(results)
     target_rows = [(x["target"], x["measured"], "met" if x["met"] else ("missed" if x["met"] is False else "see table"),
@@ -513,11 +544,14 @@ def markdown(results: dict, command: str, plot_name: str | None) -> str:
     if results.get("e2e_int8"):
         out += [f"### int8 graphs, {results['e2e_int8'].get('threads')} onnxruntime thread(s)", "",
                 _e2e(results, "e2e_int8"), ""]
+    ana = _analysis_e2e(results)
+    if ana:
+        out += ["### What bounds the streams", "", ana, ""]
     out += [
             "## 6. Quality beside speed (`modiff eval`)", "",
             f"Command: `{command}` (section `quality`), which runs the `modiff eval` command shown below per setting.", "",
             _quality(results), ""]
-    if results.get("proposals") or results.get("proposal_streams"):
+    if results.get("proposals") or results.get("proposal_streams") or results.get("proposal_batchers"):
         rows = [(p["proposal"], f"`{p['file']}` `{p['function']}`", p["bundle"], p["sampler"], str(p["sessions"]),
                  fmt(p["original_ms"]), fmt(p["candidate_ms"]), f"{p['speedup']:.2f}x", fmt(p["identical_context"]))
                 for p in results.get("proposals") or []]
@@ -538,6 +572,25 @@ def markdown(results: dict, command: str, plot_name: str | None) -> str:
                 ""]
     elif ps:
         out += [f"`stream_lookahead` A/B failed: {ps['error']}", ""]
+    pb = results.get("proposal_batchers")
+    if pb and not pb.get("error"):
+        base = results.get("e2e_1thread") or results.get("e2e") or {}
+        cap0 = {s["pattern"]: s["max_realtime_streams"] for s in base.get("streams", [])}
+        rows = [(s["pattern"], str(cap0.get(s["pattern"], "-")), str(s["max_realtime_streams"]),
+                 fmt(max((t for t in s["trials"] if t["passed"]), key=lambda t: t["streams"], default={}).get("server_cpu_cores")))
+                for s in pb["streams"]]
+        out += [f"`batchers` (`{pb['file']}`: {pb['workers']} batcher workers, each running model calls with "
+                f"{pb['threads']} onnxruntime thread, instead of one), largest real-time stream load on `{pb['bundle']}` "
+                "(same search as section 5; the original is the 1-thread fp32 server of section 5):", "",
+                markdown_table(["client", "original, streams", "candidate, streams", "candidate server CPU cores at its largest pass"],
+                               rows), ""]
+        for s in pb["streams"]:
+            trials = [(str(t["streams"]), fmt(t["p50_ms"]), fmt(t["p99_ms"]), fmt(t["min_stream_fps"]),
+                       fmt(t.get("server_cpu_cores")), "pass" if t["passed"] else "fail") for t in s["trials"]]
+            out += [f"Candidate, {s['pattern']} trials:", "",
+                    markdown_table(["streams", "p50 ms", "p99 ms", "slowest stream frames/s", "server CPU cores", "verdict"], trials), ""]
+    elif pb:
+        out += [f"`batchers` failed: {pb['error']}", ""]
     if results.get("notes"):
         out += ["## Notes", ""] + [f"- {n}" for n in results["notes"]] + [""]
     out += [f"Raw results: `{results.get('results_file', 'results.json')}`. Total run time: {fmt(results.get('seconds'))} s.", ""]

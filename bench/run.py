@@ -104,7 +104,12 @@ def run(args: argparse.Namespace) -> int:
     paper = models.random_export("paper", work / "bundles")
     cpu = models.cpu_model(work / "bundles", args.bundle, args.torch_weights)
     results["models"] = [models.describe(paper), models.describe(cpu)]
-    cpu_int8 = models.int8_bundle(cpu, work)
+    _int8 = {}
+
+    def cpu_int8():  # built when first needed (from the bundle as it is then)
+        if "m" not in _int8:
+            _int8["m"] = models.int8_bundle(cpu, work)
+        return _int8["m"]
     if not cpu.shipped and args.bundle is None:
         results["cpu_model_note"] = ("**The cpu model is a randomly initialised cpu-preset export**: the shipped bundle "
                                      "(`modiff/bundles/default`) did not exist when this ran. Its speed is the shipped "
@@ -156,7 +161,7 @@ def run(args: argparse.Namespace) -> int:
              plan["profile_paper"]),
             (cpu, Setting("default", "Shipped default", ds["name"], int(ds["steps"]), int(ds.get("frames_per_step", 1)),
                           plan["default_frames"]), True, plan["profile_default"]),
-            (models.with_frames_per_step(cpu, work / "bundles", 1),
+            (lambda: models.with_frames_per_step(cpu, work / "bundles", 1),
              Setting("paper-sampler-cpu", "Paper sampler on the cpu model", "ddpm", cpu.diffusion_steps, 1,
                      plan["paper_cpu_frames"]), False, ()),
             (cpu_int8, Setting("default-int8", "Shipped default, int8 graphs", ds["name"], int(ds["steps"]),
@@ -166,6 +171,7 @@ def run(args: argparse.Namespace) -> int:
         def sampling():
             out = []
             for m, st, naive, prof in settings:
+                m = m() if callable(m) else m
                 out.append(bench_setting(m, st, plan["sessions"], plan["rounds"], threads, naive=naive,
                                          plain_frames=plan["plain_frames"] if naive else None, profile_at=prof,
                                          naive_budget_s=plan["naive_budget_s"]))
@@ -197,7 +203,7 @@ def run(args: argparse.Namespace) -> int:
         results["e2e_best_threads"] = best_threads
         if not args.quick and "streams" in best:
             start = {s["pattern"]: s["max_realtime_streams"] for s in best["streams"]}
-            results["e2e_int8"] = timed("e2e (int8)", lambda: e2e(cpu_int8, best_threads, start))
+            results["e2e_int8"] = timed("e2e (int8)", lambda: e2e(cpu_int8(), best_threads, start))
 
     if "quality" in sections:
         from bench.quality import bench_quality
@@ -206,7 +212,7 @@ def run(args: argparse.Namespace) -> int:
         k = int(ds.get("frames_per_step", 1))
         qsettings = [("paper-faithful", cpu.bundle_dir, "ddpm", cpu.diffusion_steps, 1),
                      ("default", cpu.bundle_dir, ds["name"], int(ds["steps"]), k),
-                     ("default-int8", cpu_int8.bundle_dir, ds["name"], int(ds["steps"]), k)]
+                     ("default-int8", cpu_int8().bundle_dir, ds["name"], int(ds["steps"]), k)]
         if k != 1:  # which half of the default's shortcut (fewer steps, more frames kept) costs the quality
             qsettings.append(("default-sampler-k1", cpu.bundle_dir, ds["name"], int(ds["steps"]), 1))
         results["quality_model"] = cpu.label
