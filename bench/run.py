@@ -192,10 +192,11 @@ def run(args: argparse.Namespace) -> int:
         def capacity(r):
             return tuple(sorted((s["max_realtime_streams"] for s in r.get("streams", [])), reverse=True))
 
-        results["e2e"] = timed("e2e", lambda: e2e(cpu, threads))
-        best_threads, best = threads, results["e2e"]
-        if not args.quick and threads != 1 and "streams" in results["e2e"]:
-            # the server's event loop, gRPC and the load client need a core too: one model thread fewer
+        # both thread counts, whatever --threads says: on a small machine the server's event loop, gRPC and
+        # the load client need a core too, so one model thread fewer can serve more streams
+        results["e2e"] = timed("e2e", lambda: e2e(cpu, nproc))
+        best_threads, best = nproc, results["e2e"]
+        if not args.quick and nproc != 1 and "streams" in results["e2e"]:
             start = {s["pattern"]: s["max_realtime_streams"] for s in results["e2e"]["streams"]}
             results["e2e_1thread"] = timed("e2e (1 thread)", lambda: e2e(cpu, 1, start))
             if capacity(results["e2e_1thread"]) > capacity(results["e2e"]):
