@@ -89,6 +89,90 @@ def describe() -> dict:
     return d
 
 
+def _proc_table() -> dict[int, tuple[int, int, int, str]]:
+    """pid -> (cpu ticks, nice, ppid, name) for every readable process."""
+    out = {}
+    for p in Path("/proc").iterdir():
+        if not p.name.isdigit():
+            continue
+        try:
+            rest = (p / "stat").read_text().rsplit(")", 1)
+            f = rest[1].split()
+            out[int(p.name)] = (int(f[11]) + int(f[12]), int(f[16]), int(f[1]), rest[0].split("(", 1)[1])
+        except (OSError, ValueError, IndexError):
+            continue
+    return out
+
+
+class ContentionMonitor:
+    """A background thread that samples, every ``interval`` seconds, the CPU used by processes that are
+    not this one or its descendants: the other work sharing the machine during the run."""
+
+    def __init__(self, interval: float = 5.0) -> None:
+        import threading
+
+        self.interval = interval
+        self.samples: list[float] = []  # cores used by other processes, per interval
+        self.times: list[float] = []  # time.monotonic() at the end of each interval
+        self.names: dict[str, float] = {}  # name (nice) -> core-seconds
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="bench-contention", daemon=True)
+
+    def _ours(self, table) -> set[int]:
+        me = os.getpid()
+        ours = {me}
+        changed = True
+        while changed:
+            changed = False
+            for pid, (_, _, ppid, _) in table.items():
+                if ppid in ours and pid not in ours:
+                    ours.add(pid)
+                    changed = True
+        return ours
+
+    def _run(self) -> None:
+        tick = os.sysconf("SC_CLK_TCK")
+        prev, t_prev = _proc_table(), time.monotonic()
+        while not self._stop.wait(self.interval):
+            cur, now = _proc_table(), time.monotonic()
+            ours = self._ours(cur)
+            total = 0.0
+            for pid, (cpu, nice, _, name) in cur.items():
+                if pid in ours or pid not in prev:
+                    continue
+                used = (cpu - prev[pid][0]) / tick
+                if used > 0:
+                    total += used
+                    key = f"{name} (nice {nice})"
+                    self.names[key] = self.names.get(key, 0.0) + used
+            self.samples.append(total / max(now - t_prev, 1e-6))
+            self.times.append(now)
+            prev, t_prev = cur, now
+
+    def start(self) -> "ContentionMonitor":
+        self._thread.start()
+        return self
+
+    def between(self, t0: float, t1: float) -> float | None:
+        """Mean cores used by other processes over the intervals that ended in [t0, t1] (monotonic)."""
+        xs = [x for x, t in zip(self.samples, self.times) if t0 <= t <= t1 + self.interval]
+        return sum(xs) / len(xs) if xs else None
+
+    def stop(self) -> dict:
+        self._stop.set()
+        self._thread.join(timeout=self.interval + 2)
+        from bench.stats import median
+
+        top = sorted(self.names.items(), key=lambda kv: -kv[1])[:4]
+        span = self.interval * max(len(self.samples), 1)
+        return {"interval_s": self.interval, "samples": len(self.samples),
+                "mean_other_cores": sum(self.samples) / len(self.samples) if self.samples else None,
+                "median_other_cores": median(self.samples) if self.samples else None,
+                "max_other_cores": max(self.samples) if self.samples else None,
+                "busy_fraction": (sum(1 for x in self.samples if x >= 0.3) / len(self.samples)) if self.samples else None,
+                "top": [{"name": k, "mean_cores": v / span} for k, v in top]}
+
+
 def busy_processes(seconds: float = 1.0, min_share: float = 0.2) -> list[dict]:
     """Other processes using at least ``min_share`` of a core over ``seconds`` (name and nice only)."""
     def snapshot():

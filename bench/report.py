@@ -165,6 +165,7 @@ def _machine(results: dict) -> str:
         ("threads (onnxruntime intra-op; the naive loop probes its own)", _threads_text(results)),
         ("1-minute load average at start / end", f"{m.get('load_avg_1m')} / {results.get('machine_end', {}).get('load_avg_1m')}"),
         ("other busy processes at start / end", f"{_busy(m)} / {_busy(results.get('machine_end', {}))}"),
+        ("cores used by other processes during each section (mean)", _per_section(results)),
         ("niceness of the benchmark at end", str(results.get("machine_end", {}).get("niceness", "-"))),
         ("CPU cores the benchmark (and its children) used on average",
          fmt(results.get("cpu_cores_used")) if results.get("cpu_cores_used") is not None else "-"),
@@ -173,21 +174,30 @@ def _machine(results: dict) -> str:
 
 
 def contention_banner(results: dict) -> str:
-    """A warning when other processes held cores during the run (computed from the machine probes)."""
+    """A warning when other processes used the cores during the run (from the run's contention monitor)."""
+    c = results.get("contention") or {}
     m, e = results.get("machine", {}), results.get("machine_end", {})
-    others = max(sum(p["cores"] for p in (m.get("busy_processes") or [])),
-                 sum(p["cores"] for p in (e.get("busy_processes") or [])))
     nproc = m.get("nproc") or 1
-    used = results.get("cpu_cores_used")
-    if others < 0.3 and (used is None or used >= 0.5 * results.get("threads", 1)):
-        return ""
-    names = sorted({f"{p['name']} (nice {p['nice']})" for p in (m.get("busy_processes") or []) + (e.get("busy_processes") or [])})
-    return (f"> **This run shared the machine.** Other processes used up to {fmt(others, 2)} of the {nproc} cores "
-            f"({', '.join(names) or 'see the machine table'}); the benchmark ran at niceness "
-            f"{e.get('niceness', m.get('niceness'))} and got {fmt(used, 2) if used is not None else '?'} cores on average; "
-            f"`--threads auto` chose {results.get('threads')} onnxruntime thread(s). Every absolute figure (latency, "
-            "frames/s, stream capacity) is therefore lower than on a quiet machine; the ratios measured side by side "
-            "(engine against naive, fraction of the limit measured in the same run) are the robust numbers.")
+    mean, peak_, frac = c.get("mean_other_cores"), c.get("max_other_cores"), c.get("busy_fraction")
+    if mean is None:  # older results: the start/end probes only
+        mean = max(sum(p["cores"] for p in (m.get("busy_processes") or [])),
+                   sum(p["cores"] for p in (e.get("busy_processes") or [])))
+    if (mean or 0) < 0.1 and (peak_ or 0) < 0.5:
+        return (f"Other work on the machine during the run (sampled every {fmt(c.get('interval_s'))} s): "
+                f"{fmt(mean, 2)} cores on average, at most {fmt(peak_, 2)}: a quiet run.") if c else ""
+    names = ", ".join(f"{t['name']} {fmt(t['mean_cores'], 2)}" for t in c.get("top", [])) or "see the machine table"
+    return (f"> **This run shared the machine.** Other processes used {fmt(mean, 2)} of the {nproc} cores on average "
+            f"(at most {fmt(peak_, 2)}; at least 0.3 cores during {frac:.0%} of the run; by mean cores: {names}). "
+            f"`--threads auto` chose {results.get('threads')} onnxruntime thread(s). Absolute figures (latency, frames/s, "
+            "stream capacity) are lower than on a quiet machine, and sections measured while the others ran are hit "
+            "hardest; the ratios measured side by side (engine against naive, variants of one call) are the robust "
+            "numbers." if frac is not None else
+            f"> **This run shared the machine** (other processes: {names}).")
+
+
+def _per_section(results: dict) -> str:
+    per = (results.get("contention") or {}).get("per_section_other_cores") or {}
+    return ", ".join(f"{k} {fmt(v, 2)}" for k, v in per.items() if v is not None) or "-"
 
 
 def _busy(m: dict) -> str:

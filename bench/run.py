@@ -89,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
                                            else out_dir / "BENCHMARKS.md")
     command = "python -m bench.run " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     cpu0 = machine.process_cpu_s()
+    monitor = machine.ContentionMonitor(interval=2.0 if args.quick else 5.0).start()
     results: dict = {"command": command, "quick": args.quick, "sections": sections,
                      "machine": machine.describe(), "plan": {k: str(v) for k, v in plan.items()}, "notes": []}
     log.info("machine: %s", results["machine"])
@@ -123,12 +124,15 @@ def run(args: argparse.Namespace) -> int:
     log.info("models: %s (%.0f / %.1f MFLOP), %s (%.0f / %.1f MFLOP)", paper.label, encoder_graph(paper.dims) / 1e6,
              decoder_graph(paper.dims) / 1e6, cpu.label, encoder_graph(cpu.dims) / 1e6, decoder_graph(cpu.dims) / 1e6)
 
+    spans: dict[str, tuple[float, float]] = {}
+
     def timed(name, fn):
-        t0 = time.perf_counter()
+        t0, m0 = time.perf_counter(), time.monotonic()
         log.info("=== %s", name)
         try:
             return fn()
         finally:
+            spans[name] = (m0, time.monotonic())
             results.setdefault("section_seconds", {})[name] = round(time.perf_counter() - t0, 1)
             log.info("=== %s done in %.0f s", name, time.perf_counter() - t0)
 
@@ -253,6 +257,8 @@ def run(args: argparse.Namespace) -> int:
         start = results["peak"]
         results["peak_start"], results["peak_end"] = start, end
         results["peak"] = end if end["peak_gflops"] > start["peak_gflops"] else start
+    results["contention"] = monitor.stop()
+    results["contention"]["per_section_other_cores"] = {k: monitor.between(*v) for k, v in spans.items()}
     results["machine_end"] = machine.describe()
     results["seconds"] = time.perf_counter() - t_start
     results["cpu_cores_used"] = (machine.process_cpu_s() - cpu0) / results["seconds"]
