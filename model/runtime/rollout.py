@@ -169,6 +169,7 @@ class GenerationJob:
         self._y: np.ndarray | None = None  # (T_p, P) current sample
         self._k = 0  # index into plan
         self.context: dict[str, np.ndarray] | None = None  # encoder outputs, each (1, ...)
+        self._context_rows: tuple[dict[str, np.ndarray], int] | None = None  # (batch of contexts, this job's row)
         self._commit_n = 0
         self.phase = Phase.ENCODE
         self._update_ready()
@@ -253,9 +254,14 @@ class GenerationJob:
         self._commit_n = max(1, min(self.frames_per_step, remaining))
         return self._hist, control
 
-    def start_step(self, context: dict[str, np.ndarray]) -> None:
-        """After encoding: keep the context rows (each (1, ...)) and draw y_S (T_p, P)."""
+    def start_step(self, context: dict[str, np.ndarray], rows: tuple[dict[str, np.ndarray], int] | None = None) -> None:
+        """After encoding: keep the context rows (each (1, ...)) and draw y_S (T_p, P).
+
+        ``rows``: (the encoder's whole batch output, this job's row in it), so that a decoder call
+        over the same jobs in the same order can take that batch as it is (``_batch_context``).
+        """
         self.context = context
+        self._context_rows = rows
         self._y = self.rng.standard_normal((self.T_p, self.P), dtype=np.float32)
         self._k = 0
         self.phase = Phase.DENOISE
@@ -316,6 +322,7 @@ class GenerationJob:
         self._hist = np.concatenate([self._hist, new])[-self.T_h:]
         self.frames_done += n
         self.context = None
+        self._context_rows = None
         self._y = None
         with self._lock:
             self.phase = Phase.ENCODE
@@ -340,10 +347,28 @@ class TickResult(dict):
         return self.decoder_batch
 
 
-def _concat_context(contexts: list[dict[str, np.ndarray]], names: tuple[str, ...]) -> dict[str, np.ndarray]:
-    if len(contexts) == 1:
-        return contexts[0]
-    return {n: np.concatenate([c[n] for c in contexts], axis=0) for n in names}
+def _batch_context(jobs: list[GenerationJob], names: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The decoder's context inputs for ``jobs``, in order: each (B, ...) with row i from ``jobs[i]``.
+
+    A reverse diffusion makes S' decoder calls over one encoding, and under steady load the same
+    jobs are denoised together call after call. The batch built for them (or the encoder's own
+    batch output, when they were encoded together) is kept on each job with its row, and taken as
+    it is when the jobs and their order are unchanged: no copy of every job's cross-attention K/V
+    per call. Otherwise the rows are concatenated once and that batch is kept for the next call.
+    """
+    if len(jobs) == 1:
+        return jobs[0].context
+    held = jobs[0]._context_rows
+    if held is not None:
+        batch = held[0]
+        if (batch[names[0]].shape[0] == len(jobs)
+                and all(j._context_rows is not None and j._context_rows[0] is batch and j._context_rows[1] == i
+                        for i, j in enumerate(jobs))):
+            return batch
+    batch = {n: np.concatenate([j.context[n] for j in jobs], axis=0) for n in names}
+    for i, job in enumerate(jobs):
+        job._context_rows = (batch, i)
+    return batch
 
 
 def tick(bundle: Bundle, jobs) -> TickResult:
@@ -367,8 +392,9 @@ def tick(bundle: Bundle, jobs) -> TickResult:
         motion = np.stack([w[0] for w in windows])  # (B, T_h, P)
         control = np.stack([w[1] for w in windows])  # (B, T_h + T_p, 3)
         ctx = bundle.encode(motion, control)
+        batch = {n: ctx[n] for n in bundle.context_inputs}
         for i, job in enumerate(enc):
-            job.start_step({n: v[i:i + 1] for n, v in ctx.items()})
+            job.start_step({n: v[i:i + 1] for n, v in ctx.items()}, (batch, i))
         result.encoder_batch = len(enc)
 
     den = [j for j in jobs if j.phase is Phase.DENOISE]
@@ -377,7 +403,7 @@ def tick(bundle: Bundle, jobs) -> TickResult:
     y = np.stack([j.sample_for_network() for j in den])  # (B, T_p, P)
     s = np.array([j.step for j in den], dtype=np.int64)  # (B,)
     s_prev = np.array([j.step_prev for j in den], dtype=np.int64)  # (B,)
-    eps = bundle.denoise(y, s, _concat_context([j.context for j in den], bundle.context_inputs))
+    eps = bundle.denoise(y, s, _batch_context(den, bundle.context_inputs))
     y_prev = np.empty_like(y)
     kinds = np.array([j.sampler.name for j in den])
     ddpm = np.flatnonzero(kinds == "ddpm")

@@ -263,3 +263,58 @@ def test_seed_for_session_ids():
     digest = hashlib.sha256(b"player-7").digest()
     assert seed_for("player-7") == int.from_bytes(digest[:8], "big") % 2**53
     assert 0 <= seed_for("x") < 2**53 and seed_for("a") != seed_for("b")
+
+
+class _RecordingBundle:
+    """The bundle, recording the encoder's outputs and checking each decoder call's context rows."""
+
+    def __init__(self, bundle):
+        self._b = bundle
+        self.jobs: list[GenerationJob] = []
+        self.encoded: list[dict] = []
+        self.contexts: list[dict] = []
+
+    def __getattr__(self, name):
+        return getattr(self._b, name)
+
+    def encode(self, motion, control):
+        out = self._b.encode(motion, control)
+        self.encoded.append(out)
+        return out
+
+    def denoise(self, y, s, context):
+        den = [j for j in self.jobs if j.phase is Phase.DENOISE]  # phases change only after this call
+        for n in self._b.context_inputs:  # row i is job i's own encoding
+            np.testing.assert_array_equal(context[n], np.concatenate([j.context[n] for j in den]))
+        self.contexts.append(context)
+        return self._b.denoise(y, s, context)
+
+
+def test_decoder_context_rows_follow_the_jobs_and_are_not_rebuilt_per_call(imperfect):
+    bundle, _ = imperfect
+    names = bundle.context_inputs
+    rec = _RecordingBundle(bundle)
+    sampler = SamplerSpec("ddim", 6)
+
+    def job(seed, n):
+        return GenerationJob(bundle.manifest, *_request(bundle, seed=seed, n=n), seed=seed, sampler=sampler,
+                             frames_per_step=2)
+
+    # Three jobs encoded together, the shortest finishing first; a fourth joins at tick ``join``.
+    join = 4
+    specs = [(0, 6), (1, 2), (2, 4), (9, 4)]
+    jobs = [job(*sp) for sp in specs]
+    ticks = 0
+    while not all(j.done for j in jobs):
+        rec.jobs = [j for j in jobs[: 3 if ticks < join else 4] if not j.done]
+        tick(rec, rec.jobs)
+        ticks += 1
+    for j, sp in zip(jobs, specs):  # the same frames as each job ticked alone
+        alone = job(*sp)
+        run_to_completion(bundle, [alone])
+        np.testing.assert_allclose(j.frames, alone.frames, atol=1e-5)
+    # While the three first jobs were denoised together, their calls took the encoder's batch
+    # output itself (no copy); later, one rebuilt batch served calls until the set changed.
+    first = rec.encoded[0]
+    assert sum(all(c[n] is first[n] for n in names) for c in rec.contexts) == join
+    assert len({id(c[names[0]]) for c in rec.contexts}) <= len(rec.contexts) / 2
