@@ -39,6 +39,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--turn-rate", type=float, default=0.05, help="yaw per frame while turning, radians (> 0: left)")
     p.add_argument("--rate", type=float, default=20.0, help="controls per second (0: all at once)")
     p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--lookahead", type=int, default=0,
+                   help="future controls the server waits for before each frame (less work per frame, more latency)")
     p.add_argument("--sampler", default=None, help="NAME:STEPS, e.g. ddim:10 (default: the model's)")
     p.add_argument("--api-key", default=os.environ.get("MODIFF_API_KEY"), help="default: $MODIFF_API_KEY")
     p.add_argument("--ca-cert", type=Path, help="PEM file: connect with TLS, trusting this certificate")
@@ -47,8 +49,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def start_message(body: dict, seed: int, sampler: str | None) -> pb.StreamRequest:
-    """The first message: session, history (poses and their controls), seed and sampler."""
+def start_message(body: dict, seed: int, sampler: str | None, lookahead: int = 0) -> pb.StreamRequest:
+    """The first message: session, history (poses and their controls), seed, sampler, look-ahead."""
     history = pb.History(
         poses=[pb.Pose(values=p) for p in body["history"]["poses"]],
         controls=[pb.Control(dx=c[0], dz=c[1], dr=c[2]) for c in body["history"]["controls"]],
@@ -57,6 +59,8 @@ def start_message(body: dict, seed: int, sampler: str | None) -> pb.StreamReques
     if sampler:
         name, steps = sampler.split(":")
         start.sampler.CopyFrom(pb.Sampler(name=name, steps=int(steps)))
+    if lookahead:
+        start.lookahead = lookahead
     return pb.StreamRequest(start=start)
 
 
@@ -101,7 +105,7 @@ async def run(args: argparse.Namespace) -> int:
         sent_at: list[float] = []
 
         async def requests():
-            yield start_message(body, args.seed, args.sampler)
+            yield start_message(body, args.seed, args.sampler, args.lookahead)
             for control in controls:
                 sent_at.append(time.perf_counter())
                 yield pb.StreamRequest(controls=pb.ControlChunk(controls=[control]))

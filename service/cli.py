@@ -13,7 +13,8 @@ log = logging.getLogger(__name__)
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``serve`` flags; every other setting comes from its ``MODIFF_*`` variable."""
-    parser.add_argument("--bundle", metavar="DIR", help="bundle directory (env MODIFF_BUNDLE; default: the shipped bundle)")
+    parser.add_argument("--bundle", metavar="DIR", help="bundle directory or shipped bundle name (default, default-int8; "
+                        "env MODIFF_BUNDLE; default: the shipped default)")
     parser.add_argument("--host", help="bind address of both servers (env MODIFF_HOST; default 127.0.0.1)")
     parser.add_argument("--port", type=int, metavar="HTTP_PORT", help="HTTP port (env MODIFF_HTTP_PORT; default 8000)")
     parser.add_argument("--grpc-port", type=int, metavar="GRPC_PORT", help="gRPC port (env MODIFF_GRPC_PORT; default 50051)")

@@ -175,10 +175,11 @@ class Engine:
             s = self.settings
             if self.bundle is None:
                 path = s.bundle_path()
-                self.bundle = await asyncio.to_thread(load_bundle, path, s.intra_op_threads, s.inter_op_threads)
+                self.bundle = await asyncio.to_thread(load_bundle, path, s.intra_op_threads, s.inter_op_threads, s.row_split)
             m = self.bundle.manifest
             self.limits = ModelLimits(
                 pose_dim=m.pose_dim, control_dim=m.control_dim, history_frames=m.history_frames,
+                horizon_frames=m.horizon_frames,
                 diffusion_steps=m.schedule.steps, default_sampler=(m.default_sampler.name, int(m.default_sampler.steps)),
                 max_frames=s.max_frames_per_request,
             )
@@ -328,6 +329,7 @@ class Engine:
             return GenerationJob(
                 self.bundle.manifest, spec.history_poses, spec.history_controls, spec.controls,
                 seed=seed, sampler=SamplerSpec(spec.sampler.name, spec.sampler.steps), streaming=streaming,
+                lookahead=spec.lookahead if streaming else 0,
             )
         except ValueError as e:  # schemas check first; this is the runtime's own guard
             raise InvalidRequest(str(e)) from None

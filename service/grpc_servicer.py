@@ -126,7 +126,8 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
         if first.WhichOneof("kind") != "start":
             raise InvalidRequest(f"start: expected the first message to be start, got {first.WhichOneof('kind') or 'an empty message'}")
         st = first.start
-        data = {"session_id": st.session_id, "history": _history(st.history), "seed": _seed(st), "sampler": _sampler(st)}
+        data = {"session_id": st.session_id, "history": _history(st.history), "seed": _seed(st), "sampler": _sampler(st),
+                "lookahead": int(st.lookahead) if st.HasField("lookahead") else None}
         spec = parse_request(StreamStartIn, data, engine.limits, prefix="start.").spec
         async with engine.open_stream(spec, _timeout(context)) as stream:
             reader = asyncio.create_task(self._read_controls(messages, stream))

@@ -109,6 +109,7 @@ class StreamStartIn(_Validated):
     history: HistoryIn
     seed: Optional[StrictInt] = None
     sampler: Optional[SamplerIn] = None
+    lookahead: Optional[StrictInt] = None
 
     def _context_free_checks(self) -> None:
         check_session_id(self.session_id, "start.session_id")
@@ -118,7 +119,8 @@ class StreamStartIn(_Validated):
     def _build_spec(self, limits: "ModelLimits") -> "GenerateSpec":
         poses, hist_controls = _history(self.history, limits, "start.history")
         return GenerateSpec(self.session_id, poses, hist_controls, np.zeros((0, limits.control_dim), np.float32),
-                            self.seed, check_sampler(self.sampler, limits, "start.sampler"))
+                            self.seed, check_sampler(self.sampler, limits, "start.sampler"),
+                            check_lookahead(self.lookahead, limits, "start.lookahead"))
 
 
 class ReconstructRequest(_Validated):
@@ -238,6 +240,7 @@ class ModelLimits:
     diffusion_steps: int
     default_sampler: tuple[str, int]
     max_frames: int
+    horizon_frames: int = 10  # T_p: a stream's lookahead is at most T_p - 1
 
 
 @dataclass(frozen=True)
@@ -261,6 +264,7 @@ class GenerateSpec:
     controls: np.ndarray  # (N, 3); for a stream, (0, 3) and controls arrive later
     seed: int | None  # None: derive from session_id
     sampler: SamplerChoice
+    lookahead: int = 0  # streams only: future controls awaited before a frame is generated
 
 
 @dataclass(frozen=True)
@@ -350,6 +354,16 @@ def parse_request(model: type[_Validated], data: Any, limits: "ModelLimits", pre
 
 def _fail(msg: str) -> None:
     raise InvalidRequest(msg)
+
+
+def check_lookahead(lookahead: int | None, limits: "ModelLimits", field: str = "lookahead") -> int:
+    """A stream's lookahead (absent: 0), or InvalidRequest outside [0, T_p - 1]."""
+    if lookahead is None:
+        return 0
+    if not 0 <= lookahead < limits.horizon_frames:
+        _fail(f"{field}: expected an integer in [0, {limits.horizon_frames - 1}] (future controls awaited "
+              f"before each frame, below the model's horizon of {limits.horizon_frames} frames), got {lookahead}")
+    return int(lookahead)
 
 
 def check_session_id(session_id: str, field: str = "session_id") -> str:

@@ -13,9 +13,12 @@ from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
-def default_bundle_path() -> Path:
-    """The bundle shipped as package data: ``modiff/bundles/default`` (it may not exist yet)."""
-    return Path(str(resources.files("modiff").joinpath("bundles", "default")))
+def default_bundle_path(name: str = "default") -> Path:
+    """A bundle shipped as package data: ``modiff/bundles/NAME`` (it may not exist yet)."""
+    return Path(str(resources.files("modiff").joinpath("bundles", name)))
+
+
+SHIPPED_BUNDLES = ("default", "default-int8")  # names MODIFF_BUNDLE may give instead of a path
 
 
 class Settings(BaseSettings):
@@ -24,7 +27,8 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="MODIFF_", extra="ignore", frozen=True)
 
     # Model
-    bundle: Path | None = Field(None, description="bundle directory; default: the shipped modiff/bundles/default")
+    bundle: Path | None = Field(None, description="bundle directory, or the name of a shipped bundle "
+                                "(default, default-int8); default: the shipped modiff/bundles/default")
     warmup: bool = Field(True, description="run one short generation before reporting ready")
 
     # Network
@@ -51,6 +55,8 @@ class Settings(BaseSettings):
     # Compute
     intra_op_threads: int = Field(0, ge=0, description="onnxruntime intra-op threads per session (0: one per core)")
     inter_op_threads: int = Field(1, ge=1, description="onnxruntime inter-op threads per session")
+    row_split: int = Field(1, ge=1, description="threads across which the rows of one model call are split "
+                           "(each runs onnxruntime with intra_op_threads)")
 
     # Operations
     log_level: str = Field("INFO", description="logging level")
@@ -79,8 +85,12 @@ class Settings(BaseSettings):
         return self
 
     def bundle_path(self) -> Path:
-        """The bundle directory to load: ``bundle`` or the shipped default."""
-        return self.bundle if self.bundle is not None else default_bundle_path()
+        """The bundle directory to load: ``bundle`` (a directory, or a shipped bundle's name) or the default."""
+        if self.bundle is None:
+            return default_bundle_path()
+        if str(self.bundle) in SHIPPED_BUNDLES and not self.bundle.is_dir():
+            return default_bundle_path(str(self.bundle))
+        return self.bundle
 
     def tls_enabled(self) -> bool:
         """True when both a certificate and a key are configured."""

@@ -329,14 +329,28 @@ def _check_io(file: str, kind: str, args: dict, expected: dict[str, tuple[Any, t
                 raise BundleError(f"{file}: {kind} {name!r} axis {i} is {got}, expected {want} (shape {shape})")
 
 
+MIN_SPLIT_ROWS = 4  # rows per part below which a call is not split (thread hand-off would cost more)
+
+
 class Bundle:
     """A loaded bundle: the manifest and one onnxruntime session per graph (created once).
 
     Sessions are safe to call from several threads; ``encode`` and ``denoise`` take and return
     normalized, batch-first arrays.
+
+    ``row_split = K > 1``: a call with at least ``2 * MIN_SPLIT_ROWS`` rows is cut into up to K
+    parts run at once on K threads (the caller's and K - 1 of the bundle's), and the outputs are
+    joined in order. Rows are independent, so the result is the unsplit call's. On this model's
+    small matrices (10-30 tokens per row) K calls on one onnxruntime thread each use K cores
+    better than one call on K intra-op threads, whose parallel regions are too short
+    (``docs/BENCHMARKS.md``).
     """
 
-    def __init__(self, path: Path, manifest: Manifest, encoder_session, decoder_session) -> None:
+    def __init__(self, path: Path, manifest: Manifest, encoder_session, decoder_session, row_split: int = 1) -> None:
+        if int(row_split) < 1:
+            raise ValueError(f"row_split: expected an integer >= 1, got {row_split}")
+        self.row_split = int(row_split)
+        self._pool = None  # ThreadPoolExecutor of row_split - 1 threads, made at the first split call
         self.path = path
         self.manifest = manifest
         self.schedule = manifest.schedule
@@ -382,7 +396,7 @@ class Bundle:
                 f"control: expected ({motion_n.shape[0]}, {m.history_frames + m.horizon_frames}, "
                 f"{m.control_dim}), got {control_n.shape}"
             )
-        outs = self._enc.run(self._ctx, {"motion": motion_n, "control": control_n})
+        outs = self._run(self._enc, self._ctx, {"motion": motion_n, "control": control_n})
         return dict(zip(self._ctx, outs))
 
     def denoise(self, y_s: np.ndarray, step: np.ndarray, context: dict[str, np.ndarray]) -> np.ndarray:
@@ -403,10 +417,26 @@ class Bundle:
         feed = {"y_s": y_s, "step": step}
         for name in self._ctx:
             feed[name] = np.ascontiguousarray(context[name])
-        return self._dec.run([self._eps], feed)[0]
+        return self._run(self._dec, [self._eps], feed)[0]
+
+    def _run(self, session, outputs: list[str], feed: dict[str, np.ndarray]) -> list[np.ndarray]:
+        """``session.run``, with the rows split across ``row_split`` threads when there are enough."""
+        rows = next(iter(feed.values())).shape[0]
+        parts = min(self.row_split, rows // MIN_SPLIT_ROWS)
+        if parts < 2:
+            return session.run(outputs, feed)
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(self.row_split - 1, thread_name_prefix="modiff-rows")
+        bounds = [rows * i // parts for i in range(parts + 1)]
+        feeds = [{n: v[a:b] for n, v in feed.items()} for a, b in zip(bounds, bounds[1:])]
+        futures = [self._pool.submit(session.run, outputs, f) for f in feeds[1:]]
+        results = [session.run(outputs, feeds[0])] + [f.result() for f in futures]
+        return [np.concatenate([r[i] for r in results], axis=0) for i in range(len(outputs))]
 
 
-def load_bundle(path: str | os.PathLike, intra_threads: int = 1, inter_threads: int = 1) -> Bundle:
+def load_bundle(path: str | os.PathLike, intra_threads: int = 1, inter_threads: int = 1, row_split: int = 1) -> Bundle:
     """Load and check a bundle directory.
 
     Checks, each failure a BundleError naming the file: manifest present, valid and not newer than
@@ -417,6 +447,7 @@ def load_bundle(path: str | os.PathLike, intra_threads: int = 1, inter_threads: 
     Args:
         path: the bundle directory.
         intra_threads, inter_threads: onnxruntime thread counts per session (spinning is off).
+        row_split: threads across which the rows of one call are split (``Bundle``).
     """
     import onnxruntime as ort
 
@@ -461,4 +492,4 @@ def load_bundle(path: str | os.PathLike, intra_threads: int = 1, inter_threads: 
         raise BundleError(f"{df}: input(s) {extra} not listed in the manifest's decoder.context_inputs")
     _check_io(df, "output", dec_out, {manifest.decoder_output: (f32, (None, T_p, P))})
     log.info("loaded bundle %s (%s %s)", root.name, manifest.model.get("name"), manifest.model.get("version"))
-    return Bundle(root, manifest, enc, dec)
+    return Bundle(root, manifest, enc, dec, row_split)

@@ -125,16 +125,18 @@ class ReconstructResponse(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., poses: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., filled: _Optional[_Iterable[_Union[JointMask, _Mapping]]] = ..., seed: _Optional[int] = ..., model: _Optional[_Union[ModelRef, _Mapping]] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ...) -> None: ...
 
 class StreamStart(_message.Message):
-    __slots__ = ("session_id", "history", "seed", "sampler")
+    __slots__ = ("session_id", "history", "seed", "sampler", "lookahead")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     HISTORY_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     SAMPLER_FIELD_NUMBER: _ClassVar[int]
+    LOOKAHEAD_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     history: History
     seed: int
     sampler: Sampler
-    def __init__(self, session_id: _Optional[str] = ..., history: _Optional[_Union[History, _Mapping]] = ..., seed: _Optional[int] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ...) -> None: ...
+    lookahead: int
+    def __init__(self, session_id: _Optional[str] = ..., history: _Optional[_Union[History, _Mapping]] = ..., seed: _Optional[int] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ..., lookahead: _Optional[int] = ...) -> None: ...
 
 class ControlChunk(_message.Message):
     __slots__ = ("controls",)

@@ -183,3 +183,50 @@ def test_context_not_produced_by_encoder(bundle_copy):
     (bundle_copy / "manifest.json").write_text(json.dumps(d))
     with pytest.raises(BundleError, match=r"manifest\.json: decoder\.context_inputs"):
         load_bundle(bundle_copy)
+
+
+def test_row_split_gives_the_unsplit_call_and_splits_only_large_batches():
+    """``row_split``: a call's rows cut into parts run on several threads, joined in order."""
+    import threading
+    from importlib import resources
+    from pathlib import Path
+
+    shipped = Path(str(resources.files("modiff").joinpath("bundles", "default")))
+    whole, split = load_bundle(shipped), load_bundle(shipped, row_split=3)
+    m = whole.manifest
+    rng = np.random.default_rng(0)
+
+    def inputs(B):
+        return (rng.standard_normal((B, m.history_frames, m.pose_dim), dtype=np.float32),
+                rng.standard_normal((B, m.history_frames + m.horizon_frames, m.control_dim), dtype=np.float32),
+                rng.standard_normal((B, m.horizon_frames, m.pose_dim), dtype=np.float32),
+                rng.integers(1, m.schedule.steps + 1, size=B).astype(np.int64))
+
+    seen: list[tuple[str, int]] = []  # (thread name, rows) of every session call of the split bundle
+    for attr in ("_enc", "_dec"):
+        sess = getattr(split, attr)
+
+        class Recording:
+            def __init__(self, s):
+                self._s = s
+
+            def run(self, outputs, feed):
+                seen.append((threading.current_thread().name, next(iter(feed.values())).shape[0]))
+                return self._s.run(outputs, feed)
+
+        setattr(split, attr, Recording(sess))
+
+    motion, control, y, s = inputs(7)  # 7 rows: below two parts of MIN_SPLIT_ROWS, one call
+    np.testing.assert_allclose(split.denoise(y, s, split.encode(motion, control)),
+                               whole.denoise(y, s, whole.encode(motion, control)), atol=1e-5)
+    assert [r for _, r in seen] == [7, 7] and split._pool is None
+    seen.clear()
+    motion, control, y, s = inputs(13)  # 13 rows: three parts, 4 + 4 + 5, run at once
+    ca, cb = whole.encode(motion, control), split.encode(motion, control)
+    for n in whole.context_inputs:
+        np.testing.assert_allclose(cb[n], ca[n], atol=1e-5)
+    np.testing.assert_allclose(split.denoise(y, s, cb), whole.denoise(y, s, ca), atol=1e-5)
+    assert sorted(r for _, r in seen) == [4, 4, 4, 4, 5, 5]
+    assert len({name for name, _ in seen}) >= 2  # the caller and the bundle's threads
+    with pytest.raises(ValueError, match="row_split"):
+        load_bundle(shipped, row_split=0)

@@ -175,6 +175,52 @@ async def test_stream_one_at_a_time_and_in_chunks(grpc_app):
         np.testing.assert_array_equal(frames_of(m.pose for m in a), frames_of(m.pose for m in b))
 
 
+async def test_stream_lookahead_holds_frames_until_their_future_controls(grpc_app):
+    """``start.lookahead = 1``: frame j waits for control j + 1; the frames are the runtime's own."""
+    from model.runtime.rollout import GenerationJob, run_to_completion
+    from model.runtime.samplers import SamplerSpec
+
+    async with grpc_app() as (engine, channel):
+        stub = pb_grpc.MotionServiceStub(channel)
+        body = generate_body(engine, frames=6, sampler={"name": "ddim", "steps": 4}, turn=0.1)
+        controls = body["controls"]
+        ref = GenerationJob(engine.bundle.manifest, np.array(body["history"]["poses"], np.float32),
+                            np.array(body["history"]["controls"], np.float32), np.zeros((0, 3), np.float32),
+                            seed=body["seed"], sampler=SamplerSpec("ddim", 4), streaming=True, lookahead=1)
+        call = stub.StreamGenerate()
+        start = stream_start(body)
+        start.start.lookahead = 1
+        await call.write(start)
+        got: list = []
+        read = asyncio.ensure_future(call.read())  # one read in flight at a time
+        held = 0
+        for c in controls:
+            await call.write(chunk([c]))
+            ref.push_controls(np.array([c], np.float32))
+            run_to_completion(engine.bundle, [ref])
+            if ref.frames_done == len(got):  # the reference holds the next frame: so must the service
+                done, _ = await asyncio.wait({read}, timeout=0.3)
+                assert not done, f"frame {len(got)} came before control {len(got) + 1}"
+                held += 1
+            while len(got) < ref.frames_done:
+                got.append(await asyncio.wait_for(read, 30))
+                read = asyncio.ensure_future(call.read())
+        assert held >= 1 and len(got) == 5  # frame 5 waits for a control that never comes ...
+        await call.done_writing()  # ... until the half-close
+        got.append(await asyncio.wait_for(read, 30))
+        assert await call.read() == grpc.aio.EOF
+        ref.close()
+        run_to_completion(engine.bundle, [ref])
+        assert [m.index for m in got] == list(range(6))
+        np.testing.assert_allclose(frames_of(m.pose for m in got), ref.frames, rtol=1e-6, atol=1e-6)
+        # Without a look-ahead, frame 0 comes as soon as control 0 is in.
+        call = stub.StreamGenerate()
+        await call.write(stream_start(body))
+        await call.write(chunk(controls[:1]))
+        assert (await asyncio.wait_for(call.read(), 30)).index == 0
+        await call.done_writing()
+
+
 async def test_stream_controls_change_mid_stream(grpc_app):
     async with grpc_app() as (engine, channel):
         stub = pb_grpc.MotionServiceStub(channel)
@@ -232,6 +278,11 @@ async def test_stream_invalid_messages(grpc_app):
             yield stream_start(body)
             yield pb.StreamRequest(controls=pb.ControlChunk())
 
+        async def bad_lookahead():
+            start = stream_start(body)
+            start.start.lookahead = 10  # T_p = 10
+            yield start
+
         expected = {
             no_start: "start: expected the first message to be start, got controls",
             empty: "start: expected a start message first, got none",
@@ -239,6 +290,8 @@ async def test_stream_invalid_messages(grpc_app):
             bad_control: "controls.controls[0][1]: expected a finite float32 number, got nan",
             bad_history: f"start.history.poses[2]: expected {P} numbers, got {P + 1}",
             empty_chunk: "message 1: controls.controls: expected at least one control, got 0",
+            bad_lookahead: ("start.lookahead: expected an integer in [0, 9] (future controls awaited before each "
+                            "frame, below the model's horizon of 10 frames), got 10"),
         }
         for gen, message in expected.items():
             code, details, _ = await _stream_code(stub.StreamGenerate(gen()))
