@@ -13,6 +13,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "prepare": ("model.data.prepare", "convert BVH / DeepMimic / MoGlow files into a 20 fps clip file"),
     "train": ("model.nn.train", "train MoDiff (or the LSTM variant) on a prepared clip file"),
     "export": ("model.nn.export", "export a training run to an ONNX bundle"),
+    "quantize": ("model.runtime.quantize", "write the int8 variant of a bundle (faster, same interface)"),
     "eval": ("model.eval.cli", "footstep, bone-length and reconstruction evaluation with report"),
     "generate": ("model.runtime.cli", "generate motion from a bundle, without the service"),
     "reconstruct": ("model.runtime.cli", "fill missing joints and frames with a bundle"),

@@ -17,13 +17,15 @@ from model.runtime.synthesis import generate
 from model.runtime.trajectory import to_world
 
 ROOT = Path(__file__).resolve().parents[2]
-BUNDLE = Path(str(resources.files("modiff").joinpath("bundles", "default")))
+SHIPPED = Path(str(resources.files("modiff").joinpath("bundles")))
+BUNDLE = SHIPPED / "default"
 DATA = ROOT / "data" / "prepared" / "humanoid3d.npz"
 
 
-@pytest.fixture(scope="module")
-def bundle():
-    return load_bundle(BUNDLE)
+@pytest.fixture(scope="module", params=["default", "default-int8"])
+def bundle(request):
+    """Both shipped bundles must meet every property here (the int8 variant is a serving option)."""
+    return load_bundle(SHIPPED / request.param)
 
 
 def test_manifest_describes_a_permissive_humanoid3d_model(bundle):

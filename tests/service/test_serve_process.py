@@ -130,3 +130,30 @@ def test_bad_settings_exit_2(service_bundle_dir, monkeypatch, caplog):
     args = argparse.Namespace(bundle=str(service_bundle_dir), host=None, port=None, grpc_port=None, log_level="INFO")
     assert cli.run(args) == 2
     assert "max_batch_rows" in caplog.text
+
+
+def test_serve_a_shipped_bundle_by_name(monkeypatch, tmp_path):
+    """``--bundle default-int8`` serves the shipped int8 variant; a directory of that name wins."""
+    from service.settings import Settings, default_bundle_path
+
+    assert Settings(bundle="default-int8").bundle_path() == default_bundle_path("default-int8")
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "default-int8").mkdir()
+    assert Settings(bundle="default-int8").bundle_path() == Path("default-int8")
+
+    http_port = free_port()
+    proc = _serve("default-int8", http_port, free_port(), MODIFF_INTRA_OP_THREADS=1)
+    url = f"http://127.0.0.1:{http_port}"
+    try:
+        _wait_ready(url, proc)
+        info = httpx.get(url + "/model").json()
+        assert info["name"] == "modiff-humanoid3d-cpu-int8"
+        frames = info["history_frames"]
+        body = {"session_id": "int8-1", "history": {"poses": [[0.0] * info["pose_dim"]] * frames,
+                                                    "controls": [[0.0, 0.05, 0.0]] * frames},
+                "controls": [[0.0, 0.05, 0.0]] * 8, "seed": 1}
+        r = httpx.post(url + "/generate", json=body, timeout=60)
+        assert r.status_code == 200 and len(r.json()["frames"]) == 8 and r.json()["model"]["name"].endswith("-int8")
+    finally:
+        proc.terminate()
+        proc.communicate(timeout=30)
