@@ -16,6 +16,7 @@ GFLOP/s = the analytic FLOPs of the call (``bench.flops``) over its median time.
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 
@@ -52,24 +53,26 @@ def session(path: Path, threads: int):
 
 
 def quantized_graphs(bundle_dir: Path, work: Path) -> tuple[Path, Path]:
-    """int8 dynamic quantization of encoder.onnx and decoder.onnx (cached in ``work``)."""
-    from onnxruntime.quantization import QuantType, quantize_dynamic
+    """The encoder and decoder of the bundle's int8 variant (``model.runtime.quantize``), cached in ``work``."""
+    d = int8_variant(bundle_dir, work)
+    m = json.loads((d / "manifest.json").read_text())
+    return d / m["encoder"]["file"], d / m["decoder"]["file"]
 
-    out = Path(work) / f"{Path(bundle_dir).name}-int8"
-    out.mkdir(parents=True, exist_ok=True)
-    paths = []
-    root = logging.getLogger()
-    level = root.level
-    root.setLevel(logging.WARNING)  # the quantizer logs every tensor at INFO on the root logger
+
+def int8_variant(bundle_dir: Path, work: Path) -> Path:
+    """``modiff quantize`` of the bundle into ``work/NAME-int8-bundle``, redone when the source changed."""
+    from model.runtime.quantize import quantize_bundle
+
+    src = json.loads((Path(bundle_dir) / "manifest.json").read_text())
+    out = Path(work) / f"{Path(bundle_dir).name}-int8-bundle"
     try:
-        for name in ("encoder", "decoder"):
-            src, dst = Path(bundle_dir) / f"{name}.onnx", out / f"{name}.int8.onnx"
-            if not dst.is_file() or dst.stat().st_mtime < src.stat().st_mtime:
-                quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8)
-            paths.append(dst)
-    finally:
-        root.setLevel(level)
-    return paths[0], paths[1]
+        have = json.loads((out / "manifest.json").read_text())["model"]["quantized_from"]
+        fresh = all(have.get(f"{p}_sha256") == src[p]["sha256"] for p in ("encoder", "decoder"))
+    except (OSError, ValueError, KeyError):
+        fresh = False
+    if not fresh:
+        quantize_bundle(bundle_dir, out)
+    return out
 
 
 class IOBound:
@@ -115,9 +118,10 @@ def bench_model_calls(mut: ModelUnderTest, work: Path, batches=(1, 4, 16, 64), r
 
     torch.set_num_threads(threads)
     bundle = load_bundle(mut.bundle_dir, threads, 1)
-    enc1 = dec1 = None
+    enc1 = dec1 = split = None
     if threads > 1:
         enc1, dec1 = session(mut.bundle_dir / "encoder.onnx", 1), session(mut.bundle_dir / "decoder.onnx", 1)
+        split = load_bundle(mut.bundle_dir, 1, 1, row_split=threads)  # rows across threads, 1 onnxruntime thread each
     encq = decq = None
     if int8:
         qe, qd = quantized_graphs(mut.bundle_dir, work)
@@ -139,6 +143,8 @@ def bench_model_calls(mut: ModelUnderTest, work: Path, batches=(1, 4, 16, 64), r
         if threads > 1:
             enc_cases["onnxruntime fp32, 1 thread"] = lambda: enc1.run(list(CONTEXT), enc_feed)
             dec_cases["onnxruntime fp32, 1 thread"] = lambda: dec1.run(["eps"], dec_feed)
+            enc_cases[f"onnxruntime fp32, rows split across {threads} threads"] = lambda: split.encode(x["motion"], x["control"])
+            dec_cases[f"onnxruntime fp32, rows split across {threads} threads"] = lambda: split.denoise(x["y_s"], x["step"], ctx)
         enc_cases["onnxruntime fp32, IO binding"] = IOBound(bundle._enc, enc_feed, {n: np.empty_like(v) for n, v in ctx.items()})
         dec_cases["onnxruntime fp32, IO binding"] = IOBound(bundle._dec, dec_feed, {"eps": np.empty_like(eps_ref)})
         errors = {}

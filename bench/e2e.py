@@ -8,7 +8,9 @@ interpreter; both share the machine's cores, as a sidecar client would.
 - **gRPC streams**: N concurrent ``StreamGenerate`` calls, each sending controls in real time
   (20 per second, the data's frame rate) for a fixed time: pattern ``joystick`` sends one
   control every 50 ms; pattern ``chunk4`` sends 4 controls every 200 ms (a client that plans
-  200 ms ahead). Stream phases are spread evenly over the period. Frame latency = time from
+  200 ms ahead); pattern ``joystick-lookahead1`` is the joystick with ``StreamStart.lookahead = 1``
+  (the server waits for control j+1 before frame j: two frames per autoregressive step, every
+  other frame up to 50 ms later). Stream phases are spread evenly over the period. Frame latency = time from
   sending a control to receiving its frame. The first second of each stream is warm-up. A load
   passes when no call fails, every frame arrives, every stream receives >= 19.5 frames/s and the
   p99 frame latency over all streams is under 100 ms. The search climbs a ladder of N and
@@ -61,10 +63,11 @@ class Server:
     """``modiff serve`` in a subprocess on free loopback ports (a context manager)."""
 
     def __init__(self, bundle_dir: Path, threads: int, max_streams: int = 256, ready_timeout_s: float = 180.0,
-                 launcher: list[str] | None = None):
+                 launcher: list[str] | None = None, row_split: int = 1):
         self.launcher = launcher or ["-m", "modiff.cli", "serve"]  # python arguments before the serve options
         self.bundle_dir = Path(bundle_dir)
         self.threads = threads
+        self.row_split = row_split
         self.max_streams = max_streams
         self.ready_timeout_s = ready_timeout_s
         self.http_port = free_port()
@@ -86,7 +89,7 @@ class Server:
         env.update({
             "MODIFF_MAX_STREAMS": str(self.max_streams), "MODIFF_MAX_ACTIVE_JOBS": str(self.max_streams),
             "MODIFF_MAX_QUEUE": str(self.max_streams), "MODIFF_INTRA_OP_THREADS": str(self.threads),
-            "MODIFF_INTER_OP_THREADS": "1", "MODIFF_LOG_LEVEL": "WARNING", "MODIFF_API_KEY": "",
+            "MODIFF_INTER_OP_THREADS": "1", "MODIFF_ROW_SPLIT": str(self.row_split), "MODIFF_LOG_LEVEL": "WARNING", "MODIFF_API_KEY": "",
         })
         cmd = [sys.executable, *self.launcher, "--bundle", str(self.bundle_dir),
                "--host", "127.0.0.1", "--port", str(self.http_port), "--grpc-port", str(self.grpc_port)]
@@ -130,7 +133,16 @@ def _inputs(bundle_dir: Path, frames: int):
     return request_inputs(read_manifest(bundle_dir), frames)
 
 
-async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, chunk: int, warmup_s: float = 1.0) -> dict:
+PATTERNS = ((1, 0), (1, 1), (4, 0))  # (controls per message, StreamStart.lookahead) of each client pattern
+
+
+def pattern_name(chunk: int, lookahead: int = 0) -> str:
+    name = "joystick" if chunk == 1 else f"chunk{chunk}"
+    return f"{name}-lookahead{lookahead}" if lookahead else name
+
+
+async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, chunk: int, warmup_s: float = 1.0,
+                       lookahead: int = 0) -> dict:
     """N real-time StreamGenerate calls; latency per frame from its control's send time."""
     import grpc
 
@@ -155,7 +167,10 @@ async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, ch
         phase = t_start + period * k / n
 
         async def requests():
-            yield pb.StreamRequest(start=pb.StreamStart(session_id=f"bench-stream-{k}", history=history, seed=k))
+            start = pb.StreamStart(session_id=f"bench-stream-{k}", history=history, seed=k)
+            if lookahead:
+                start.lookahead = lookahead
+            yield pb.StreamRequest(start=start)
             for i in range(0, total, chunk):
                 delay = phase + (i // chunk) * period - time.perf_counter()
                 if delay > 0:
@@ -183,7 +198,7 @@ async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, ch
     lat = [x for r in results for x in r["latencies"]]
     errors = [r["error"] for r in results if r["error"]]
     out = {
-        "streams": n, "pattern": "joystick" if chunk == 1 else f"chunk{chunk}", "seconds": seconds,
+        "streams": n, "pattern": pattern_name(chunk, lookahead), "lookahead": lookahead, "seconds": seconds,
         "frames": sum(r["frames"] for r in results), "expected": n * total, "errors": len(errors),
         "first_error": errors[0] if errors else None,
         "p50_ms": percentile(lat, 50) * 1e3 if lat else None, "p90_ms": percentile(lat, 90) * 1e3 if lat else None,
@@ -243,14 +258,15 @@ def _client(args: list[str], timeout_s: float) -> dict:
 
 
 def stream_search(server: Server, bundle_dir: Path, chunk: int, seconds: float, ladder: tuple[int, ...],
-                  bisect: int = 2) -> dict:
+                  bisect: int = 2, lookahead: int = 0) -> dict:
     """Climb ``ladder`` until a load fails, then bisect; the largest passing N and every trial."""
     trials: list[dict] = []
 
     def trial(n: int) -> dict:
         cpu0 = server.cpu_s()
         r = _client(["grpc", "--target", server.grpc_target, "--bundle", str(bundle_dir), "--streams", str(n),
-                     "--seconds", str(seconds), "--chunk", str(chunk)], timeout_s=seconds * 6 + 120)
+                     "--seconds", str(seconds), "--chunk", str(chunk), "--lookahead", str(lookahead)],
+                    timeout_s=seconds * 6 + 120)
         cpu1 = server.cpu_s()
         r["server_cpu_cores"] = (cpu1 - cpu0) / (r["seconds"] + 0.5) if cpu0 is not None and cpu1 is not None else None
         r["server_cpu_ms_per_frame"] = ((cpu1 - cpu0) * 1e3 / r["frames"]
@@ -275,7 +291,7 @@ def stream_search(server: Server, bundle_dir: Path, chunk: int, seconds: float, 
             best = mid
         else:
             fail = mid
-    return {"pattern": "joystick" if chunk == 1 else f"chunk{chunk}", "max_realtime_streams": best,
+    return {"pattern": pattern_name(chunk, lookahead), "max_realtime_streams": best,
             "first_failure": fail, "ladder_top_passed": fail is None, "trials": trials}
 
 
@@ -289,23 +305,23 @@ def ladder_from(start: int | None, quick: bool) -> tuple[int, ...]:
     return tuple(sorted({base, int(base * 1.5), base * 2, base * 3}))
 
 
-def bench_e2e(bundle_dir: Path, threads: int, quick: bool = False, start: dict | None = None) -> dict:
+def bench_e2e(bundle_dir: Path, threads: int, quick: bool = False, start: dict | None = None, row_split: int = 1) -> dict:
     """The live-server section: stream capacity per client pattern, then REST load.
 
     Args:
         start: {pattern: streams} to start each ladder from (e.g. the fp32 result for a faster variant).
     """
     seconds = 4.0 if quick else 8.0
-    out: dict = {"bundle": Path(bundle_dir).name, "threads": threads, "stream_seconds": seconds,
+    out: dict = {"bundle": Path(bundle_dir).name, "threads": threads, "row_split": row_split, "stream_seconds": seconds,
                  "latency_budget_ms": LATENCY_BUDGET_S * 1e3, "min_stream_fps": MIN_STREAM_FPS}
-    with Server(bundle_dir, threads) as server:
+    with Server(bundle_dir, threads, row_split=row_split) as server:
         _client(["grpc", "--target", server.grpc_target, "--bundle", str(bundle_dir), "--streams", "2",
                  "--seconds", "2", "--chunk", "1"], timeout_s=120)  # warm-up
         out["streams"] = []
-        for chunk in (1, 4):
-            pattern = "joystick" if chunk == 1 else f"chunk{chunk}"
-            ladder = ladder_from((start or {}).get(pattern), quick)
-            out["streams"].append(stream_search(server, bundle_dir, chunk, seconds, ladder, bisect=1 if quick else 3))
+        for chunk, lookahead in PATTERNS:
+            ladder = ladder_from((start or {}).get(pattern_name(chunk, lookahead)), quick)
+            out["streams"].append(stream_search(server, bundle_dir, chunk, seconds, ladder, bisect=1 if quick else 3,
+                                                lookahead=lookahead))
         out["rest"] = []
         for c in ((1, 8) if quick else (1, 8, 32)):
             cpu0 = server.cpu_s()
@@ -330,6 +346,7 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--streams", type=int, required=True)
     g.add_argument("--seconds", type=float, default=8.0)
     g.add_argument("--chunk", type=int, default=1)
+    g.add_argument("--lookahead", type=int, default=0, help="StreamStart.lookahead of every stream")
     r = kind.add_parser("rest")
     r.add_argument("--url", required=True)
     r.add_argument("--bundle", required=True, type=Path)
@@ -339,7 +356,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     t0 = time.process_time()
     if args.kind == "grpc":
-        res = asyncio.run(grpc_streams(args.target, args.bundle, args.streams, args.seconds, args.chunk))
+        res = asyncio.run(grpc_streams(args.target, args.bundle, args.streams, args.seconds, args.chunk,
+                                       lookahead=args.lookahead))
     else:
         res = asyncio.run(rest_load(args.url, args.bundle, args.concurrency, args.seconds, args.frames))
     res["client_cpu_s"] = time.process_time() - t0

@@ -325,3 +325,38 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def choose_engine_config(bundle_dir, nproc: int, batch: int = 64, rounds: int = 3, seconds: float = 0.5) -> dict:
+    """How the engine should use the cores: the fastest of (nproc onnxruntime threads), (1 thread,
+    rows split across nproc threads) and (1 thread), by one autoregressive step's model calls
+    (an encoder call and ten decoder calls at ``batch`` rows), alternating rounds."""
+    import numpy as np
+
+    from bench.stats import median, time_calls
+    from model.runtime.bundle import load_bundle
+
+    configs = {(nproc, 1), (1, nproc), (1, 1)} if nproc > 1 else {(1, 1)}
+    bundles = {c: load_bundle(bundle_dir, c[0], 1, row_split=c[1]) for c in sorted(configs)}
+    m = next(iter(bundles.values())).manifest
+    rng = np.random.default_rng(0)
+    motion = rng.standard_normal((batch, m.history_frames, m.pose_dim), dtype=np.float32)
+    control = rng.standard_normal((batch, m.history_frames + m.horizon_frames, m.control_dim), dtype=np.float32)
+    y = rng.standard_normal((batch, m.horizon_frames, m.pose_dim), dtype=np.float32)
+    s = rng.integers(1, m.schedule.steps + 1, size=batch).astype(np.int64)
+
+    def step(b):
+        ctx = b.encode(motion, control)
+        for _ in range(10):
+            b.denoise(y, s, ctx)
+
+    runs: dict = {c: [] for c in bundles}
+    for b in bundles.values():
+        step(b)  # warm-up
+    for _ in range(rounds):
+        for c, b in bundles.items():
+            runs[c].append(median(time_calls(lambda: step(b), repeats=1, min_seconds=seconds, warmup=0)))
+    probe = {c: median(v) for c, v in runs.items()}
+    best = min(probe, key=probe.get)
+    return {"intra_threads": best[0], "row_split": best[1], "batch": batch,
+            "probe_ms": {f"{t} thread(s), rows split {k}": v * 1e3 for (t, k), v in probe.items()}}

@@ -249,24 +249,12 @@ def describe(mut: ModelUnderTest) -> dict:
 
 
 def int8_bundle(mut: ModelUnderTest, work: Path) -> ModelUnderTest:
-    """The same bundle with both graphs int8-quantized (onnxruntime dynamic quantization).
+    """The same bundle with both graphs int8-quantized (``modiff quantize``).
 
-    A candidate serving variant: the runtime loads it like any bundle (same input and output
-    names); the report puts its speed beside its ``modiff eval`` numbers.
+    A serving variant: the runtime loads it like any bundle (same input and output names); the
+    report puts its speed beside its ``modiff eval`` numbers.
     """
-    import shutil
+    from bench.calls import int8_variant
 
-    from bench.calls import quantized_graphs
-    from model.runtime.bundle import write_manifest
-
-    qe, qd = quantized_graphs(mut.bundle_dir, work)
-    out = Path(work) / f"{Path(mut.bundle_dir).name}-int8-bundle"
-    out.mkdir(parents=True, exist_ok=True)
-    manifest = json.loads((Path(mut.bundle_dir) / "manifest.json").read_text())
-    for part, src in (("encoder", qe), ("decoder", qd)):
-        dst = out / manifest[part]["file"]
-        if not dst.is_file() or dst.stat().st_mtime < src.stat().st_mtime:
-            shutil.copyfile(src, dst)
-    manifest["model"] = {**manifest["model"], "name": f"{manifest['model'].get('name', 'model')}-int8"}
-    write_manifest(out, manifest)
+    out = int8_variant(mut.bundle_dir, work)
     return dataclasses.replace(mut, bundle_dir=out, label=f"{mut.label}, int8")

@@ -53,14 +53,16 @@ def verdicts(results: dict) -> list[dict]:
     """One entry per target: what, measured, met (bool or None), by how much."""
     out = []
     sampling = {s["setting"]: s for s in results.get("sampling", [])}
-    pf = sampling.get("paper-faithful")
-    if pf:
+    for key, what in (("paper-faithful", "paper-faithful"), ("paper-faithful-int8", "paper-faithful, int8 graphs")):
+        pf = sampling.get(key)
+        if not pf:
+            continue
         r64 = _row(pf, max(r["sessions"] for r in pf["rows"]))
         lim = limit_fps(results, pf)
         if r64 and lim:
             frac = r64["engine_aggregate_fps"] / lim
             out.append({
-                "target": f"paper-faithful: aggregate at {r64['sessions']} sessions >= {TARGET_LIMIT_FRACTION:.0%} of the fp32 limit",
+                "target": f"{what}: aggregate at {r64['sessions']} sessions >= {TARGET_LIMIT_FRACTION:.0%} of the fp32 limit",
                 "measured": f"{fmt(r64['engine_aggregate_fps'])} frames/s = {frac:.0%} of {fmt(lim)} frames/s",
                 "met": frac >= TARGET_LIMIT_FRACTION,
                 "gap": None if frac >= TARGET_LIMIT_FRACTION else f"short by {TARGET_LIMIT_FRACTION - frac:.0%} of the limit "
@@ -79,11 +81,11 @@ def verdicts(results: dict) -> list[dict]:
                 "gap": None if ok else f"short by {TARGET_NAIVE_RATIO / r32['ratio']:.2f}x",
                 "value": r32["ratio"],
             })
-    for key, what in (("e2e", "default"), ("e2e_1thread", "default"), ("e2e_int8", "default, int8 graphs")):
+    for key in E2E_RUNS:
         e2e = results.get(key)
         if not (e2e and e2e.get("streams")):
             continue
-        what = f"{what} ({e2e.get('threads')} onnxruntime thread{'s' if e2e.get('threads') != 1 else ''})"
+        what = f"{'default, int8 graphs' if key == 'e2e_int8' else 'default'} ({cores_label(e2e)})"
         for s in e2e["streams"]:
             n = s["max_realtime_streams"]
             ok = n >= TARGET_STREAMS
@@ -162,7 +164,8 @@ def _machine(results: dict) -> str:
         ("date", m["date_utc"]), ("nproc", str(m["nproc"])), ("CPU model (/proc/cpuinfo)", m["cpu_model"]),
         ("vector units", ", ".join(m.get("cpu_flags") or []) or "-"), ("memory", f"{m.get('mem_gib')} GiB"),
         ("Python", m["python"]), ("numpy", m["numpy"]), ("onnxruntime", m["onnxruntime"]), ("torch", m.get("torch") or "-"),
-        ("threads (onnxruntime intra-op; the naive loop probes its own)", _threads_text(results)),
+        ("threads (onnxruntime intra-op, sections 1-2; the naive loop probes its own)", _threads_text(results)),
+        ("engine configuration (sections 3-4)", _engine_text(results)),
         ("1-minute load average at start / end", f"{m.get('load_avg_1m')} / {results.get('machine_end', {}).get('load_avg_1m')}"),
         ("other busy processes at start / end", f"{_busy(m)} / {_busy(results.get('machine_end', {}))}"),
         ("cores used by other processes during each section (mean)", _per_section(results)),
@@ -215,6 +218,15 @@ def _threads_text(results: dict) -> str:
         t += (f" (`--threads auto`: onnxruntime 512x512 matmul GFLOP/s by thread count {probe}, medians of "
               f"{c.get('rounds', 1)} alternating rounds; the fewest threads within 15% of the best)")
     return t
+
+
+def _engine_text(results: dict) -> str:
+    e = results.get("engine_config")
+    if not e:
+        return "-"
+    probe = ", ".join(f"{k}: {fmt(v)} ms" for k, v in e["probe_ms"].items())
+    return (f"{cores_label({'threads': e['intra_threads'], 'row_split': e['row_split']})}: the fastest for one "
+            f"autoregressive step of the cpu model at batch {e['batch']} (an encoder call and 10 decoder calls; {probe})")
 
 
 def _models(results: dict) -> str:
@@ -352,6 +364,16 @@ def _profile(results: dict) -> str:
     return "\n\n".join(parts)
 
 
+E2E_RUNS = ("e2e", "e2e_1thread", "e2e_split", "e2e_int8")
+
+
+def cores_label(e: dict) -> str:
+    """How a server used the cores: its onnxruntime threads and row split."""
+    t, k = e.get("threads"), e.get("row_split") or 1
+    txt = f"{t} onnxruntime thread{'s' if t != 1 else ''}"
+    return txt + (f", rows split across {k} threads" if k > 1 else "")
+
+
 def _e2e(results: dict, key: str = "e2e") -> str:
     e = results.get(key)
     if not e:
@@ -441,7 +463,7 @@ def _analysis_e2e(results: dict) -> str:
     """What bounds the stream capacity: server CPU per frame at the largest passing load."""
     lines = []
     nproc = results.get("machine", {}).get("nproc") or 1
-    for key in ("e2e", "e2e_1thread", "e2e_int8"):
+    for key in E2E_RUNS:
         e = results.get(key)
         if not e or not e.get("streams"):
             continue
@@ -452,7 +474,7 @@ def _analysis_e2e(results: dict) -> str:
                 continue
             t = max(passed, key=lambda x: x["streams"])
             bound = nproc * 1e3 / (t["server_cpu_ms_per_frame"] * 20.0)
-            txt = (f"- {key.replace('_', ' ')} ({e.get('threads')} thread(s)), {s['pattern']}: at {t['streams']} streams the "
+            txt = (f"- {'int8' if key == 'e2e_int8' else 'fp32'} ({cores_label(e)}), {s['pattern']}: at {t['streams']} streams the "
                    f"server spends {fmt(t['server_cpu_ms_per_frame'])} ms of CPU per delivered frame "
                    f"({fmt(t['server_cpu_cores'])} cores); at that cost all {nproc} cores would carry about "
                    f"{fmt(bound)} streams at 20 frames/s")
@@ -464,7 +486,8 @@ def _analysis_e2e(results: dict) -> str:
     if lines:
         lines.insert(0, "Stream capacity: a joystick client sends one control per frame, so each frame is one "
                         "autoregressive step (an encoder call and every diffusion step) whatever `frames_per_step` says; "
-                        "`chunk4` lets a step keep 4 frames. The load client shares the cores.")
+                        "`joystick-lookahead1` (`StreamStart.lookahead = 1`) lets a step keep 2 frames, and `chunk4` 4 frames. "
+                        "The load client shares the cores.")
     return "\n".join(lines)
 
 
@@ -545,14 +568,18 @@ def markdown(results: dict, command: str, plot_name: str | None) -> str:
             f"Command: `{command}` (section `e2e`). Load clients in a separate process on the same cores "
             "(`bench/e2e.py`); frame latency = receive time of a frame minus the send time of its control; a load passes "
             "with no errors, every frame delivered, every stream >= 19.5 frames/s and p99 < 100 ms. `joystick` sends one "
-            "control per 50 ms, `chunk4` four controls per 200 ms.", "",
-            f"### fp32, {results.get('e2e', {}).get('threads')} onnxruntime thread(s) (`MODIFF_INTRA_OP_THREADS`)", "",
+            "control per 50 ms, `joystick-lookahead1` the same with `StreamStart.lookahead = 1`, `chunk4` four controls "
+            "per 200 ms.", "",
+            f"### fp32, {cores_label(results.get('e2e', {}))} (`MODIFF_INTRA_OP_THREADS`)", "",
             _e2e(results), ""]
     if results.get("e2e_1thread"):
         out += ["### fp32, 1 onnxruntime thread (the other core left to the event loop, gRPC and the client)", "",
                 _e2e(results, "e2e_1thread"), ""]
+    if results.get("e2e_split"):
+        out += [f"### fp32, {cores_label(results['e2e_split'])} (`MODIFF_INTRA_OP_THREADS=1 MODIFF_ROW_SPLIT="
+                f"{results['e2e_split'].get('row_split')}`)", "", _e2e(results, "e2e_split"), ""]
     if results.get("e2e_int8"):
-        out += [f"### int8 graphs, {results['e2e_int8'].get('threads')} onnxruntime thread(s)", "",
+        out += [f"### int8 graphs, {cores_label(results['e2e_int8'])} (the best fp32 configuration above)", "",
                 _e2e(results, "e2e_int8"), ""]
     ana = _analysis_e2e(results)
     if ana:
@@ -561,28 +588,11 @@ def markdown(results: dict, command: str, plot_name: str | None) -> str:
             "## 6. Quality beside speed (`modiff eval`)", "",
             f"Command: `{command}` (section `quality`), which runs the `modiff eval` command shown below per setting.", "",
             _quality(results), ""]
-    if results.get("proposals") or results.get("proposal_streams") or results.get("proposal_batchers"):
-        rows = [(p["proposal"], f"`{p['file']}` `{p['function']}`", p["bundle"], p["sampler"], str(p["sessions"]),
-                 fmt(p["original_ms"]), fmt(p["candidate_ms"]), f"{p['speedup']:.2f}x", fmt(p["identical_context"]))
-                for p in results.get("proposals") or []]
+    pb = results.get("proposal_batchers")
+    if pb:
         out += ["## Proposals for other owners' code, measured", "",
                 f"Command: `{command}` (section `proposals`; the candidate code is in `bench/proposals.py`, patched in "
-                "only for the measurement, original and candidate alternating tick by tick on the same requests).", "",
-                markdown_table(["proposal", "where", "bundle", "sampler", "sessions", "decoder tick ms, original",
-                                "candidate", "speedup", "same values"], rows), ""]
-    ps = results.get("proposal_streams")
-    if ps and not ps.get("error"):
-        rows = [(name, fmt(ps[f"{name}_p50_ms"]), fmt(ps[f"{name}_p99_ms"]), fmt(ps[f"{name}_min_stream_fps"]),
-                 fmt(ps[f"{name}_server_cpu_ms_per_frame"]), str(len(ps["trials"][name])))
-                for name in ("original", "candidate")]
-        out += [f"`stream_lookahead` (`{ps['file']}` `{ps['function']}`: streams opened with `lookahead={ps['lookahead']}`), "
-                f"{ps['streams']} joystick streams on `{ps['bundle']}`, servers alternating; server CPU per delivered frame, "
-                f"original / candidate = {fmt(ps['cpu_per_frame_ratio'])}:", "",
-                markdown_table(["server", "p50 ms", "p99 ms", "slowest stream frames/s", "server CPU ms per frame", "runs"], rows),
-                ""]
-    elif ps:
-        out += [f"`stream_lookahead` A/B failed: {ps['error']}", ""]
-    pb = results.get("proposal_batchers")
+                "only for the measurement).", ""]
     if pb and not pb.get("error"):
         base = results.get("e2e_1thread") or results.get("e2e") or {}
         cap0 = {s["pattern"]: s["max_realtime_streams"] for s in base.get("streams", [])}

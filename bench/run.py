@@ -170,15 +170,23 @@ def run(args: argparse.Namespace) -> int:
                      plan["paper_cpu_frames"]), False, ()),
             (cpu_int8, Setting("default-int8", "Shipped default, int8 graphs", ds["name"], int(ds["steps"]),
                                int(ds.get("frames_per_step", 1)), plan["default_frames"]), False, ()),
+            (lambda: models.int8_bundle(paper, work), Setting("paper-faithful-int8", "Paper-faithful, int8 graphs",
+                                                              "ddpm", S_paper, 1, plan["paper_frames"]), False, ()),
         ]
+
+        eng = results["engine_config"] = timed("engine config", lambda: machine.choose_engine_config(
+            cpu.bundle_dir, nproc, rounds=2 if args.quick else 3, seconds=0.2 if args.quick else 0.5))
+        log.info("engine: %d onnxruntime thread(s), rows split across %d (%s)", eng["intra_threads"], eng["row_split"],
+                 {k: round(v, 1) for k, v in eng["probe_ms"].items()})
 
         def sampling():
             out = []
             for m, st, naive, prof in settings:
                 m = m() if callable(m) else m
-                out.append(bench_setting(m, st, plan["sessions"], plan["rounds"], threads, naive=naive,
+                out.append(bench_setting(m, st, plan["sessions"], plan["rounds"], eng["intra_threads"], naive=naive,
                                          plain_frames=plan["plain_frames"] if naive else None, profile_at=prof,
-                                         naive_budget_s=plan["naive_budget_s"]))
+                                         naive_budget_s=plan["naive_budget_s"], row_split=eng["row_split"],
+                                         naive_max_threads=nproc))
             return out
 
         results["sampling"] = timed("sampling", sampling)
@@ -186,29 +194,30 @@ def run(args: argparse.Namespace) -> int:
     if "e2e" in sections:
         from bench.e2e import bench_e2e
 
-        def e2e(m, t, start=None):
+        def e2e(m, t, start=None, split=1):
             try:
-                return bench_e2e(m.bundle_dir, t, quick=args.quick, start=start)
+                return bench_e2e(m.bundle_dir, t, quick=args.quick, start=start, row_split=split)
             except Exception as e:  # a server that does not start is a result to report, not a crash
                 log.exception("end-to-end section failed")
-                return {"error": str(e).splitlines()[0][:300], "threads": t}
+                return {"error": str(e).splitlines()[0][:300], "threads": t, "row_split": split}
 
         def capacity(r):
             return tuple(sorted((s["max_realtime_streams"] for s in r.get("streams", [])), reverse=True))
 
-        # both thread counts, whatever --threads says: on a small machine the server's event loop, gRPC and
-        # the load client need a core too, so one model thread fewer can serve more streams
+        # every way of using the cores, whatever --threads says: on a small machine the server's event loop,
+        # gRPC and the load client need a core too, so one model thread fewer can serve more streams
         results["e2e"] = timed("e2e", lambda: e2e(cpu, nproc))
-        best_threads, best = nproc, results["e2e"]
+        best_cfg, best = (nproc, 1), results["e2e"]
         if not args.quick and nproc != 1 and "streams" in results["e2e"]:
             start = {s["pattern"]: s["max_realtime_streams"] for s in results["e2e"]["streams"]}
-            results["e2e_1thread"] = timed("e2e (1 thread)", lambda: e2e(cpu, 1, start))
-            if capacity(results["e2e_1thread"]) > capacity(results["e2e"]):
-                best_threads, best = 1, results["e2e_1thread"]
-        results["e2e_best_threads"] = best_threads
+            for key, cfg in (("e2e_1thread", (1, 1)), ("e2e_split", (1, nproc))):
+                results[key] = timed(f"e2e ({cfg[0]} thread, rows split {cfg[1]})", lambda: e2e(cpu, cfg[0], start, cfg[1]))
+                if capacity(results[key]) > capacity(best):
+                    best_cfg, best = cfg, results[key]
+        results["e2e_best_threads"], results["e2e_best_row_split"] = best_cfg
         if not args.quick and "streams" in best:
             start = {s["pattern"]: s["max_realtime_streams"] for s in best["streams"]}
-            results["e2e_int8"] = timed("e2e (int8)", lambda: e2e(cpu_int8(), best_threads, start))
+            results["e2e_int8"] = timed("e2e (int8)", lambda: e2e(cpu_int8(), best_cfg[0], start, best_cfg[1]))
 
     if "quality" in sections:
         from bench.quality import bench_quality
@@ -228,29 +237,19 @@ def run(args: argparse.Namespace) -> int:
             "benchmarked with random weights (speed needs no training), so its motion says nothing.")
 
     if "proposals" in sections:
-        from bench.proposals import ab_reuse_context, ab_stream_lookahead
+        from bench.proposals import batchers_capacity
 
-        target = cpu if args.quick else paper
-        n = 8 if args.quick else 64
-        results["proposals"] = timed("proposals", lambda: [
-            ab_reuse_context(target.bundle_dir, "ddpm", target.diffusion_steps, n, threads)])
-        for p_ in results["proposals"]:
-            log.info("proposal %s: decoder tick %.1f -> %.1f ms (%.2fx)", p_["proposal"], p_["original_ms"],
-                     p_["candidate_ms"], p_["speedup"])
-        e2e_threads = results.get("e2e_best_threads", threads)
-        e2e_best = results.get("e2e_1thread") if e2e_threads == 1 and results.get("e2e_1thread") else results.get("e2e", {})
-        best = max([s["max_realtime_streams"] for s in e2e_best.get("streams", []) if s["pattern"] == "joystick"] or [8])
-        n_streams = 8 if args.quick else max(8, int(best * 1.5))
+        base = results.get("e2e_1thread") or results.get("e2e") or {}
+        start = {st["pattern"]: st["max_realtime_streams"] for st in base.get("streams", [])}
 
-        def lookahead_ab():
+        def batchers():
             try:
-                return ab_stream_lookahead(cpu.bundle_dir, e2e_threads, n_streams, 4.0 if args.quick else 8.0,
-                                           1 if args.quick else 2)
+                return batchers_capacity(cpu.bundle_dir, 1, 2, start, 4.0 if args.quick else 8.0, quick=args.quick)
             except Exception as e:
-                log.exception("stream look-ahead A/B failed")
-                return {"proposal": "stream_lookahead", "error": str(e).splitlines()[0][:300]}
+                log.exception("batchers proposal failed")
+                return {"proposal": "batchers", "error": str(e).splitlines()[0][:300]}
 
-        results["proposal_streams"] = timed("proposals (streams)", lookahead_ab)
+        results["proposal_batchers"] = timed("proposals (batchers)", batchers)
 
     if "peak" in sections and ("sampling" in sections or "calls" in sections):
         end = timed("peak (again)", lambda: machine.peak(threads, plan["peak_sizes"], plan["peak_seconds"]))

@@ -319,19 +319,24 @@ def profile_tick_loop(bundle, setting: Setting, n: int, frames: int, top: int = 
 
 def bench_setting(mut: ModelUnderTest, setting: Setting, sessions: tuple[int, ...], rounds: int, threads: int,
                   naive: bool = True, plain_frames: int | None = None, profile_at: tuple[int, ...] = (),
-                  naive_budget_s: float | None = None) -> dict:
-    """Engine and naive rows of one setting at each concurrency, interleaved."""
+                  naive_budget_s: float | None = None, row_split: int = 1, naive_max_threads: int | None = None) -> dict:
+    """Engine and naive rows of one setting at each concurrency, interleaved.
+
+    ``threads``, ``row_split``: the engine's onnxruntime threads and row split; the naive loop
+    probes 1 .. ``naive_max_threads`` (default ``threads``) torch threads and keeps the fastest.
+    """
     from model.runtime.bundle import load_bundle
 
-    bundle = TimedBundle(load_bundle(mut.bundle_dir, threads, 1))
+    bundle = TimedBundle(load_bundle(mut.bundle_dir, threads, 1, row_split=row_split))
     out = {"model": mut.label, "setting": setting.key, "title": setting.title, "sampler": setting.label(),
-           "flops_per_frame": setting.flops_per_frame(mut.dims), "threads": threads, "width": mut.dims.width,
+           "flops_per_frame": setting.flops_per_frame(mut.dims), "threads": threads, "row_split": row_split,
+           "width": mut.dims.width,
            "naive_budget_s": naive_budget_s,
            "rows": []}
     nv = None
     if naive:
         nv = Naive(mut, setting, bundle.manifest)
-        probe = nv.probe_threads(tuple(sorted({1, threads})))
+        probe = nv.probe_threads(tuple(sorted({1, threads, naive_max_threads or threads})))
         out["naive_thread_probe_ms"] = {str(k): v * 1e3 for k, v in probe.items()}
         out["naive_threads"] = nv.threads
         log.info("%s / %s: naive torch threads %d (decoder batch 1: %s ms)", mut.label, setting.key, nv.threads,
