@@ -28,7 +28,7 @@ services:
       MODIFF_GRPC_PORT: "50051"
       MODIFF_LOG_LEVEL: INFO
       MODIFF_SHUTDOWN_GRACE_S: "20"
-      MODIFF_INTRA_OP_THREADS: "2"
+      MODIFF_INTRA_OP_THREADS: "1"
       # No value: taken from the shell that runs compose, and left unset when the shell has none.
       MODIFF_API_KEY:
       # Another bundle: mount it read-only and point MODIFF_BUNDLE at it, e.g.
@@ -46,8 +46,9 @@ services:
     # Longer than MODIFF_SHUTDOWN_GRACE_S (20 s), so the drain finishes before SIGKILL.
     stop_grace_period: 30s
     restart: unless-stopped
-    # The size the Kubernetes pods get too (deploy/README.md: sizing); MODIFF_INTRA_OP_THREADS
-    # matches the CPU limit.
+    # The size the Kubernetes pods get too (deploy/README.md: sizing). One onnxruntime thread
+    # (MODIFF_INTRA_OP_THREADS) leaves the other CPU to the event loop and gRPC: twice the
+    # real-time streams of two threads on 2 CPUs (docs/BENCHMARKS.md, section 5).
     deploy:
       resources:
         limits:

@@ -53,7 +53,8 @@ class Settings(BaseSettings):
     retry_after_s: int = Field(1, ge=0, description="Retry-After sent with 429 and 503")
 
     # Compute
-    intra_op_threads: int = Field(0, ge=0, description="onnxruntime intra-op threads per session (0: one per core)")
+    intra_op_threads: int = Field(1, ge=0, description="onnxruntime intra-op threads per session (0: one per core); "
+                                  "1 leaves the other cores to the event loop, gRPC and row_split")
     inter_op_threads: int = Field(1, ge=1, description="onnxruntime inter-op threads per session")
     row_split: int = Field(1, ge=1, description="threads across which the rows of one model call are split "
                            "(each runs onnxruntime with intra_op_threads)")

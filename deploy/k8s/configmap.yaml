@@ -13,8 +13,9 @@ data:
   MODIFF_LOG_LEVEL: "INFO"
   # The drain on SIGTERM; terminationGracePeriodSeconds (30) = preStop sleep (5) + this (20) + 5.
   MODIFF_SHUTDOWN_GRACE_S: "20"
-  # One onnxruntime thread per CPU of the pod's limit (the default, one per node core,
-  # oversubscribes a 2-CPU pod on a large node).
-  MODIFF_INTRA_OP_THREADS: "2"
+  # One onnxruntime thread: the pod's other CPU serves the event loop, gRPC and TLS. Measured on
+  # 2 CPUs, it carries twice the real-time streams of two threads (docs/BENCHMARKS.md, section 5).
+  # For batch throughput (REST at high concurrency) add MODIFF_ROW_SPLIT: "2".
+  MODIFF_INTRA_OP_THREADS: "1"
   MODIFF_INTER_OP_THREADS: "1"
   MODIFF_WARMUP: "true"

@@ -98,7 +98,8 @@ def test_restart_ports_and_environment(service):
         "the API key is passed through from the shell, never written in the file"
     )
     limits = service["deploy"]["resources"]["limits"]
-    assert env["MODIFF_INTRA_OP_THREADS"] == str(limits["cpus"]), "one onnxruntime thread per CPU of the limit"
+    threads = int(env["MODIFF_INTRA_OP_THREADS"]) * int(env.get("MODIFF_ROW_SPLIT", "1"))
+    assert 1 <= threads < int(limits["cpus"]), "model threads leave a CPU of the limit to the event loop and gRPC"
     from service.settings import Settings
 
     fields = {f"MODIFF_{name.upper()}" for name in Settings.model_fields}

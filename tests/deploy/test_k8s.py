@@ -152,8 +152,10 @@ def test_resources_and_threads(container, configmap):
     for kind in ("requests", "limits"):
         assert {"cpu", "memory"} <= set(res[kind]), kind
     assert str(res["limits"]["cpu"]) == "2" and res["limits"]["memory"] == "1Gi"
-    assert configmap["data"]["MODIFF_INTRA_OP_THREADS"] == str(res["limits"]["cpu"]), (
-        "one onnxruntime thread per CPU of the limit"
+    data = configmap["data"]
+    threads = int(data["MODIFF_INTRA_OP_THREADS"]) * int(data.get("MODIFF_ROW_SPLIT", "1"))
+    assert 1 <= threads < int(res["limits"]["cpu"]), (
+        "model threads leave a CPU of the limit to the event loop and gRPC (docs/BENCHMARKS.md, section 5)"
     )
 
 
