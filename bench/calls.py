@@ -31,23 +31,11 @@ log = logging.getLogger(__name__)
 CONTEXT = ("cross_k", "cross_v")
 
 
-def session_options(threads: int):
-    """onnxruntime options as the service uses them: sequential, full optimisation, no spinning."""
-    import onnxruntime as ort
-
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = int(threads)
-    so.inter_op_num_threads = 1
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    so.add_session_config_entry("session.inter_op.allow_spinning", "0")
-    so.log_severity_level = 3
-    return so
-
-
 def session(path: Path, threads: int):
+    """An onnxruntime session with the service's options (``model.runtime.bundle.session_options``)."""
     import onnxruntime as ort
+
+    from model.runtime.bundle import session_options
 
     return ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
 
@@ -210,6 +198,8 @@ def op_profile(mut: ModelUnderTest, graph: str, batch: int, threads: int, runs: 
     import tempfile
 
     import onnxruntime as ort
+
+    from model.runtime.bundle import session_options
 
     so = session_options(threads)
     so.enable_profiling = True

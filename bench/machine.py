@@ -104,9 +104,20 @@ def _proc_table() -> dict[int, tuple[int, int, int, str]]:
     return out
 
 
+def _cpu_steal() -> tuple[int, int] | None:
+    """(steal, total) jiffies over all CPUs from /proc/stat, or None where it cannot be read."""
+    try:
+        f = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    except (OSError, ValueError, IndexError):
+        return None
+    return (f[7] if len(f) > 7 else 0), sum(f[:8])
+
+
 class ContentionMonitor:
     """A background thread that samples, every ``interval`` seconds, the CPU used by processes that are
-    not this one or its descendants: the other work sharing the machine during the run."""
+    not this one or its descendants (the other work sharing the machine during the run), and the
+    CPU time the hypervisor gave to other guests (``steal`` in /proc/stat): on a virtual machine
+    this takes cores away from the run without showing up as any process."""
 
     def __init__(self, interval: float = 5.0) -> None:
         import threading
@@ -115,6 +126,7 @@ class ContentionMonitor:
         self.samples: list[float] = []  # cores used by other processes, per interval
         self.times: list[float] = []  # time.monotonic() at the end of each interval
         self.names: dict[str, float] = {}  # name (nice) -> core-seconds
+        self.steal: list[float] = []  # cores stolen by the hypervisor, per interval
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="bench-contention", daemon=True)
 
@@ -133,8 +145,14 @@ class ContentionMonitor:
     def _run(self) -> None:
         tick = os.sysconf("SC_CLK_TCK")
         prev, t_prev = _proc_table(), time.monotonic()
+        st_prev = _cpu_steal()
+        ncpu = os.cpu_count() or 1
         while not self._stop.wait(self.interval):
             cur, now = _proc_table(), time.monotonic()
+            st = _cpu_steal()
+            if st and st_prev and st[1] > st_prev[1]:
+                self.steal.append(ncpu * (st[0] - st_prev[0]) / (st[1] - st_prev[1]))
+            st_prev = st
             ours = self._ours(cur)
             total = 0.0
             for pid, (cpu, nice, _, name) in cur.items():
@@ -153,9 +171,11 @@ class ContentionMonitor:
         self._thread.start()
         return self
 
-    def between(self, t0: float, t1: float) -> float | None:
-        """Mean cores used by other processes over the intervals that ended in [t0, t1] (monotonic)."""
-        xs = [x for x, t in zip(self.samples, self.times) if t0 <= t <= t1 + self.interval]
+    def between(self, t0: float, t1: float, steal: bool = False) -> float | None:
+        """Mean cores used by other processes (``steal``: taken by the hypervisor) over the intervals
+        that ended in [t0, t1] (monotonic)."""
+        series = self.steal if steal else self.samples
+        xs = [x for x, t in zip(series, self.times) if t0 <= t <= t1 + self.interval]
         return sum(xs) / len(xs) if xs else None
 
     def stop(self) -> dict:
@@ -170,6 +190,8 @@ class ContentionMonitor:
                 "median_other_cores": median(self.samples) if self.samples else None,
                 "max_other_cores": max(self.samples) if self.samples else None,
                 "busy_fraction": (sum(1 for x in self.samples if x >= 0.3) / len(self.samples)) if self.samples else None,
+                "mean_steal_cores": sum(self.steal) / len(self.steal) if self.steal else None,
+                "max_steal_cores": max(self.steal) if self.steal else None,
                 "top": [{"name": k, "mean_cores": v / span} for k, v in top]}
 
 

@@ -169,6 +169,8 @@ def _machine(results: dict) -> str:
         ("1-minute load average at start / end", f"{m.get('load_avg_1m')} / {results.get('machine_end', {}).get('load_avg_1m')}"),
         ("other busy processes at start / end", f"{_busy(m)} / {_busy(results.get('machine_end', {}))}"),
         ("cores used by other processes during each section (mean)", _per_section(results)),
+        ("cores taken by the hypervisor (`steal` in /proc/stat) during each section (mean)",
+         _per_section(results, "per_section_steal_cores")),
         ("niceness of the benchmark at end", str(results.get("machine_end", {}).get("niceness", "-"))),
         ("CPU cores the benchmark (and its children) used on average",
          fmt(results.get("cpu_cores_used")) if results.get("cpu_cores_used") is not None else "-"),
@@ -185,21 +187,26 @@ def contention_banner(results: dict) -> str:
     if mean is None:  # older results: the start/end probes only
         mean = max(sum(p["cores"] for p in (m.get("busy_processes") or [])),
                    sum(p["cores"] for p in (e.get("busy_processes") or [])))
+    steal = c.get("mean_steal_cores")
+    stolen = ("" if steal is None else
+              f" The hypervisor, though, took {fmt(steal, 2)} of the {nproc} cores on average (at most "
+              f"{fmt(c.get('max_steal_cores'), 2)}; `steal` in /proc/stat, time given to other guests of this virtual "
+              "machine): no process shows it, and every figure below was measured on what was left.")
     if (mean or 0) < 0.1 and (peak_ or 0) < 0.5:
         return (f"Other work on the machine during the run (sampled every {fmt(c.get('interval_s'))} s): "
-                f"{fmt(mean, 2)} cores on average, at most {fmt(peak_, 2)}: a quiet run.") if c else ""
+                f"other processes used {fmt(mean, 2)} cores on average, at most {fmt(peak_, 2)}: no other work." + stolen) if c else ""
     names = ", ".join(f"{t['name']} {fmt(t['mean_cores'], 2)}" for t in c.get("top", [])) or "see the machine table"
     return (f"> **This run shared the machine.** Other processes used {fmt(mean, 2)} of the {nproc} cores on average "
             f"(at most {fmt(peak_, 2)}; at least 0.3 cores during {frac:.0%} of the run; by mean cores: {names}). "
             f"`--threads auto` chose {results.get('threads')} onnxruntime thread(s). Absolute figures (latency, frames/s, "
             "stream capacity) are lower than on a quiet machine, and sections measured while the others ran are hit "
             "hardest; the ratios measured side by side (engine against naive, variants of one call) are the robust "
-            "numbers." if frac is not None else
+            "numbers." + stolen if frac is not None else
             f"> **This run shared the machine** (other processes: {names}).")
 
 
-def _per_section(results: dict) -> str:
-    per = (results.get("contention") or {}).get("per_section_other_cores") or {}
+def _per_section(results: dict, key: str = "per_section_other_cores") -> str:
+    per = (results.get("contention") or {}).get(key) or {}
     return ", ".join(f"{k} {fmt(v, 2)}" for k, v in per.items() if v is not None) or "-"
 
 
@@ -433,14 +440,28 @@ def _analysis(results: dict) -> str:
     lines = []
     calls = {(r["model"], r["graph"], r["variant"], r["batch"]): r for r in results.get("calls", [])}
     peak = results.get("peak", {}).get("peak_gflops")
+    c = results.get("contention") or {}
+    steal = (c.get("per_section_steal_cores") or {}).get("sampling")
+    nproc = results.get("machine", {}).get("nproc") or 1
+    if steal is not None and peak:
+        lines.append(f"During this section the hypervisor took {fmt(steal, 2)} of the {nproc} cores on average "
+                     "(machine table), while the limit divides by the matmul peak measured in a burst: the fractions "
+                     f"below are of a machine the engine only partly had (about {fmt(nproc - steal, 2)} cores).")
     for s in results.get("sampling", []):
         if not s["rows"]:
             continue
         top = s["rows"][-1]
         lim = limit_fps(results, s)
         share = top["model_time_share"]
-        dec = calls.get((s["model"], "decoder", "onnxruntime fp32", 64))
-        enc = calls.get((s["model"], "encoder", "onnxruntime fp32", 64))
+        model, variant = s["model"], "onnxruntime fp32"
+        if model.endswith(", int8"):
+            model, variant = model[: -len(", int8")], "onnxruntime int8"
+        elif (s.get("row_split") or 1) > 1:
+            variant = f"onnxruntime fp32, rows split across {s['row_split']} threads"
+        elif s.get("threads") == 1 and nproc > 1:
+            variant = "onnxruntime fp32, 1 thread"
+        dec = calls.get((model, "decoder", variant, 64))
+        enc = calls.get((model, "encoder", variant, 64))
         txt = (f"- **{s['title']}** ({s['model']}, {s['sampler']}) at {top['sessions']} sessions: "
                f"{fmt(top['engine_aggregate_fps'])} frames/s"
                + (f" = {top['engine_aggregate_fps'] / lim:.0%} of the {fmt(lim)} frames/s fp32 limit" if lim else "")
@@ -448,7 +469,7 @@ def _analysis(results: dict) -> str:
                f"{top['decoder_time_share']:.0%} decoder), the remaining {1 - share:.0%} is the engine's Python "
                f"(batcher, tick, sampler updates, asyncio)")
         if dec and peak:
-            txt += (f". The decoder call itself runs at {fmt(dec['gflops'])} GFLOP/s at batch 64 "
+            txt += (f". The decoder call itself (`{variant}`) runs at {fmt(dec['gflops'])} GFLOP/s at batch 64 "
                     f"({dec['gflops'] / peak:.0%} of the {fmt(peak)} GFLOP/s matmul peak)")
         if enc and peak:
             txt += f", the encoder at {fmt(enc['gflops'])} GFLOP/s ({enc['gflops'] / peak:.0%})"

@@ -258,6 +258,7 @@ def run(args: argparse.Namespace) -> int:
         results["peak"] = end if end["peak_gflops"] > start["peak_gflops"] else start
     results["contention"] = monitor.stop()
     results["contention"]["per_section_other_cores"] = {k: monitor.between(*v) for k, v in spans.items()}
+    results["contention"]["per_section_steal_cores"] = {k: monitor.between(*v, steal=True) for k, v in spans.items()}
     results["machine_end"] = machine.describe()
     results["seconds"] = time.perf_counter() - t_start
     results["cpu_cores_used"] = (machine.process_cpu_s() - cpu0) / results["seconds"]

@@ -292,7 +292,8 @@ def write_manifest(directory: str | os.PathLike, manifest_dict: dict) -> Manifes
     return manifest
 
 
-def _session_options(intra_threads: int, inter_threads: int):
+def session_options(intra_threads: int, inter_threads: int = 1):
+    """onnxruntime options of every bundle session: sequential, full optimisation, no spinning."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -456,7 +457,7 @@ def load_bundle(path: str | os.PathLike, intra_threads: int = 1, inter_threads: 
         raise BundleError(f"{root.name or root}: bundle directory not found")
     manifest = read_manifest(root)
     T_h, T_p, P, C = manifest.history_frames, manifest.horizon_frames, manifest.pose_dim, manifest.control_dim
-    so = _session_options(intra_threads, inter_threads)
+    so = session_options(intra_threads, inter_threads)
     sessions = []
     for spec in (manifest.encoder, manifest.decoder):
         f = root / spec.file
