@@ -87,11 +87,14 @@ def create_grpc_server(engine: Engine, settings: Settings, host: str | None = No
     engine.on_serving_change(serving_changed)
 
     address = f"{host if host is not None else settings.host}:{settings.grpc_port if port is None else port}"
-    if settings.tls_enabled():
-        creds = grpc.ssl_server_credentials([(settings.tls_key.read_bytes(), settings.tls_cert.read_bytes())])
-        bound = server.add_secure_port(address, creds)
-    else:
-        bound = server.add_insecure_port(address)
+    try:
+        if settings.tls_enabled():
+            creds = grpc.ssl_server_credentials([(settings.tls_key.read_bytes(), settings.tls_cert.read_bytes())])
+            bound = server.add_secure_port(address, creds)
+        else:
+            bound = server.add_insecure_port(address)
+    except RuntimeError:  # grpcio >= 1.6x raises where older releases returned 0
+        bound = 0
     if bound == 0:
-        raise OSError(f"gRPC: cannot bind {address}")
+        raise OSError(f"gRPC: cannot bind {address} (in use? set --grpc-port or MODIFF_GRPC_PORT)")
     return GrpcServer(server, bound, health_servicer)

@@ -35,6 +35,14 @@ class _UvicornServer(uvicorn.Server):
     def capture_signals(self):
         yield
 
+    async def startup(self, sockets=None) -> None:
+        # uvicorn ends a failed bind (a port in use) with sys.exit(3), which asyncio would let out of
+        # the event loop as a traceback; turn it into an error of this task (serve_forever logs it).
+        try:
+            await super().startup(sockets)
+        except SystemExit:
+            raise OSError("the HTTP server could not bind its address") from None
+
 
 async def serve_forever(settings: Settings, ready_event: asyncio.Event | None = None,
                         stop_event: asyncio.Event | None = None) -> int:
@@ -45,7 +53,7 @@ async def serve_forever(settings: Settings, ready_event: asyncio.Event | None = 
         ready_event: set once both servers listen and the model is warm (tests).
         stop_event: setting it starts the graceful shutdown, like SIGTERM (tests).
     Returns:
-        0 after a graceful stop, 2 when the bundle cannot be loaded.
+        0 after a graceful stop, 2 when the bundle cannot be loaded, 1 when a port cannot be bound.
     """
     loop = asyncio.get_running_loop()
     stop = stop_event or asyncio.Event()
@@ -61,7 +69,11 @@ async def serve_forever(settings: Settings, ready_event: asyncio.Event | None = 
 
     engine = Engine(settings)
     app = create_app(settings, engine)
-    grpc_server = create_grpc_server(engine, settings)
+    try:
+        grpc_server = create_grpc_server(engine, settings)
+    except OSError as e:
+        log.error("%s", e)
+        return 1
     config = uvicorn.Config(
         app, host=settings.host, port=settings.http_port, lifespan="on", log_config=None,
         ssl_certfile=str(settings.tls_cert) if settings.tls_enabled() else None,

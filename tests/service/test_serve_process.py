@@ -157,3 +157,22 @@ def test_serve_a_shipped_bundle_by_name(monkeypatch, tmp_path):
     finally:
         proc.terminate()
         proc.communicate(timeout=30)
+
+
+def test_a_port_in_use_exits_1_with_a_message(service_bundle_dir):
+    """Both ports: a clear log line naming the address, exit code 1, no traceback."""
+    import socket
+
+    for which in ("grpc", "http"):
+        with socket.socket() as taken:
+            taken.bind(("127.0.0.1", 0))
+            taken.listen()
+            port = taken.getsockname()[1]
+            http_port, grpc_port = (free_port(), port) if which == "grpc" else (port, free_port())
+            proc = _serve(service_bundle_dir, http_port, grpc_port)
+            try:
+                out, _ = proc.communicate(timeout=60)
+            finally:
+                proc.kill()
+        assert proc.returncode == 1, (which, out)
+        assert f"127.0.0.1:{port}" in out and "Traceback" not in out, (which, out)
