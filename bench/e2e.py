@@ -25,15 +25,11 @@ import argparse
 import asyncio
 import json
 import logging
-import os
-import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
 from bench.stats import median, percentile
 
@@ -44,87 +40,22 @@ LATENCY_BUDGET_S = 0.100
 MIN_STREAM_FPS = 19.5
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def Server(bundle_dir: Path, threads: int, max_streams: int = 256, ready_timeout_s: float = 180.0,
+           launcher: list[str] | None = None, row_split: int = 1):
+    """A started ``bench.load.Server`` (use it as a context manager) sized for a benchmark: stream
+    and job caps raised to ``max_streams`` so that the model, not a limit, decides; ``threads``
+    onnxruntime threads and ``row_split``; no API key."""
+    from bench.load import Server as Serve
 
+    env = {"MODIFF_MAX_STREAMS": max_streams, "MODIFF_MAX_ACTIVE_JOBS": max_streams, "MODIFF_MAX_QUEUE": max_streams,
+           "MODIFF_INTRA_OP_THREADS": threads, "MODIFF_INTER_OP_THREADS": 1, "MODIFF_ROW_SPLIT": row_split,
+           "MODIFF_LOG_LEVEL": "WARNING", "MODIFF_API_KEY": ""}
+    server = Serve(Path(bundle_dir), env={k: str(v) for k, v in env.items()},
+                   **({"launcher": tuple(launcher)} if launcher else {}))
+    server.start(timeout=ready_timeout_s)
+    log.info("modiff serve ready (HTTP %d, gRPC %d, pid %d)", server.http_port, server.grpc_port, server.proc.pid)
+    return server
 
-def _proc_cpu_s(pid: int) -> float | None:
-    """User + system CPU seconds of a live process (from /proc/PID/stat)."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError):
-        return None
-
-
-class Server:
-    """``modiff serve`` in a subprocess on free loopback ports (a context manager)."""
-
-    def __init__(self, bundle_dir: Path, threads: int, max_streams: int = 256, ready_timeout_s: float = 180.0,
-                 launcher: list[str] | None = None, row_split: int = 1):
-        self.launcher = launcher or ["-m", "modiff.cli", "serve"]  # python arguments before the serve options
-        self.bundle_dir = Path(bundle_dir)
-        self.threads = threads
-        self.row_split = row_split
-        self.max_streams = max_streams
-        self.ready_timeout_s = ready_timeout_s
-        self.http_port = free_port()
-        self.grpc_port = free_port()
-        self.proc: subprocess.Popen | None = None
-
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.http_port}"
-
-    @property
-    def grpc_target(self) -> str:
-        return f"127.0.0.1:{self.grpc_port}"
-
-    def __enter__(self) -> "Server":
-        import httpx
-
-        env = dict(os.environ)
-        env.update({
-            "MODIFF_MAX_STREAMS": str(self.max_streams), "MODIFF_MAX_ACTIVE_JOBS": str(self.max_streams),
-            "MODIFF_MAX_QUEUE": str(self.max_streams), "MODIFF_INTRA_OP_THREADS": str(self.threads),
-            "MODIFF_INTER_OP_THREADS": "1", "MODIFF_ROW_SPLIT": str(self.row_split), "MODIFF_LOG_LEVEL": "WARNING", "MODIFF_API_KEY": "",
-        })
-        cmd = [sys.executable, *self.launcher, "--bundle", str(self.bundle_dir),
-               "--host", "127.0.0.1", "--port", str(self.http_port), "--grpc-port", str(self.grpc_port)]
-        root = Path(__file__).resolve().parent.parent
-        self._log = open(Path(os.environ.get("TMPDIR", "/tmp")) / f"bench-serve-{self.http_port}.log", "w")
-        self.proc = subprocess.Popen(cmd, cwd=str(root), env=env, stdout=self._log, stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + self.ready_timeout_s
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"modiff serve exited with {self.proc.returncode} (log: {self._log.name})")
-            try:
-                if httpx.get(self.url + "/readyz", timeout=2.0).status_code == 200:
-                    log.info("modiff serve ready (HTTP %d, gRPC %d, pid %d)", self.http_port, self.grpc_port, self.proc.pid)
-                    return self
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.5)
-        self.__exit__(None, None, None)
-        raise RuntimeError(f"modiff serve not ready after {self.ready_timeout_s:.0f} s (log: {self._log.name})")
-
-    def cpu_s(self) -> float | None:
-        return _proc_cpu_s(self.proc.pid) if self.proc else None
-
-    def __exit__(self, *exc) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._log.close()
-
-
-# ---------------------------------------------------------------------------------------------- clients
 
 def _inputs(bundle_dir: Path, frames: int):
     from bench.sampling import request_inputs
@@ -257,7 +188,7 @@ def _client(args: list[str], timeout_s: float) -> dict:
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
-def stream_search(server: Server, bundle_dir: Path, chunk: int, seconds: float, ladder: tuple[int, ...],
+def stream_search(server: "bench.load.Server", bundle_dir: Path, chunk: int, seconds: float, ladder: tuple[int, ...],
                   bisect: int = 2, lookahead: int = 0) -> dict:
     """Climb ``ladder`` until a load fails, then bisect; the largest passing N and every trial."""
     trials: list[dict] = []
@@ -305,6 +236,17 @@ def ladder_from(start: int | None, quick: bool) -> tuple[int, ...]:
     return tuple(sorted({base, int(base * 1.5), base * 2, base * 3}))
 
 
+def stream_capacities(server, bundle_dir: Path, seconds: float, start: dict | None, quick: bool) -> list[dict]:
+    """A warm-up, then the largest real-time load per client pattern (``PATTERNS``), each ladder
+    starting from ``start[pattern]`` when given (another server's result)."""
+    _client(["grpc", "--target", server.grpc_target, "--bundle", str(bundle_dir), "--streams", "2",
+             "--seconds", "2", "--chunk", "1"], timeout_s=120)  # warm-up
+    return [stream_search(server, bundle_dir, chunk, seconds,
+                          ladder_from((start or {}).get(pattern_name(chunk, lookahead)), quick),
+                          bisect=1 if quick else 3, lookahead=lookahead)
+            for chunk, lookahead in PATTERNS]
+
+
 def bench_e2e(bundle_dir: Path, threads: int, quick: bool = False, start: dict | None = None, row_split: int = 1) -> dict:
     """The live-server section: stream capacity per client pattern, then REST load.
 
@@ -315,13 +257,7 @@ def bench_e2e(bundle_dir: Path, threads: int, quick: bool = False, start: dict |
     out: dict = {"bundle": Path(bundle_dir).name, "threads": threads, "row_split": row_split, "stream_seconds": seconds,
                  "latency_budget_ms": LATENCY_BUDGET_S * 1e3, "min_stream_fps": MIN_STREAM_FPS}
     with Server(bundle_dir, threads, row_split=row_split) as server:
-        _client(["grpc", "--target", server.grpc_target, "--bundle", str(bundle_dir), "--streams", "2",
-                 "--seconds", "2", "--chunk", "1"], timeout_s=120)  # warm-up
-        out["streams"] = []
-        for chunk, lookahead in PATTERNS:
-            ladder = ladder_from((start or {}).get(pattern_name(chunk, lookahead)), quick)
-            out["streams"].append(stream_search(server, bundle_dir, chunk, seconds, ladder, bisect=1 if quick else 3,
-                                                lookahead=lookahead))
+        out["streams"] = stream_capacities(server, bundle_dir, seconds, start, quick)
         out["rest"] = []
         for c in ((1, 8) if quick else (1, 8, 32)):
             cpu0 = server.cpu_s()

@@ -88,6 +88,7 @@ class Server:
     bundle: Path
     env: dict[str, str] = field(default_factory=dict)
     log_path: Path | None = None
+    launcher: tuple[str, ...] = ("-m", "modiff.cli", "serve")  # python arguments before the serve options
     proc: subprocess.Popen | None = None
     http_port: int = 0
     grpc_port: int = 0
@@ -112,7 +113,7 @@ class Server:
             self.log_path = Path(name)
         self._log = open(self.log_path, "w")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "modiff.cli", "serve", "--bundle", str(self.bundle), "--host", "127.0.0.1",
+            [sys.executable, *self.launcher, "--bundle", str(self.bundle), "--host", "127.0.0.1",
              "--port", str(self.http_port), "--grpc-port", str(self.grpc_port)],
             cwd=REPO, env=env, stdout=self._log, stderr=subprocess.STDOUT)
         if wait_ready:
@@ -131,6 +132,14 @@ class Server:
                     return
             time.sleep(0.1)
         raise RuntimeError("modiff serve did not become ready in time")
+
+    def cpu_s(self) -> float | None:
+        """User + system CPU seconds of the server process so far (from /proc/PID/stat)."""
+        try:
+            fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (AttributeError, OSError, ValueError, IndexError):
+            return None
 
     def log_text(self) -> str:
         return self.log_path.read_text(errors="replace") if self.log_path else ""

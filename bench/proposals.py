@@ -99,19 +99,14 @@ def patched_serve(argv: list[str], batchers: int = 1) -> int:
 
 
 def batchers_capacity(bundle_dir, threads: int, workers: int, start: dict, seconds: float, quick: bool = False) -> dict:
-    """Stream capacity (both client patterns) of a server with ``workers`` batcher threads."""
-    from bench.e2e import PATTERNS, Server, _client, ladder_from, pattern_name, stream_search
+    """Stream capacity (every client pattern of section 5) of a server with ``workers`` batcher threads."""
+    from bench.e2e import Server, stream_capacities
 
     out = {"proposal": "batchers", "file": "service/engine.py, service/batcher.py", "function": "Engine.start / Batcher",
-           "bundle": str(getattr(bundle_dir, "name", bundle_dir)), "threads": threads, "workers": workers, "streams": []}
+           "bundle": str(getattr(bundle_dir, "name", bundle_dir)), "threads": threads, "workers": workers}
     launcher = ["-m", "bench.proposals", "serve", "--batchers", str(workers)]
     with Server(bundle_dir, threads, launcher=launcher) as server:
-        _client(["grpc", "--target", server.grpc_target, "--bundle", str(bundle_dir), "--streams", "2",
-                 "--seconds", "2", "--chunk", "1"], timeout_s=120)  # warm-up
-        for chunk, lookahead in PATTERNS:
-            ladder = ladder_from(start.get(pattern_name(chunk, lookahead)), quick)
-            out["streams"].append(stream_search(server, bundle_dir, chunk, seconds, ladder, bisect=1 if quick else 3,
-                                                lookahead=lookahead))
+        out["streams"] = stream_capacities(server, bundle_dir, seconds, start, quick)
     return out
 
 
