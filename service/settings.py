@@ -18,9 +18,6 @@ def default_bundle_path(name: str = "default") -> Path:
     return Path(str(resources.files("modiff").joinpath("bundles", name)))
 
 
-SHIPPED_BUNDLES = ("default", "default-int8")  # names MODIFF_BUNDLE may give instead of a path
-
-
 class Settings(BaseSettings):
     """Service configuration; each field is the env var ``MODIFF_<FIELD>`` (case-insensitive)."""
 
@@ -89,8 +86,10 @@ class Settings(BaseSettings):
         """The bundle directory to load: ``bundle`` (a directory, or a shipped bundle's name) or the default."""
         if self.bundle is None:
             return default_bundle_path()
-        if str(self.bundle) in SHIPPED_BUNDLES and not self.bundle.is_dir():
-            return default_bundle_path(str(self.bundle))
+        name = str(self.bundle)
+        if (name == self.bundle.name and name not in (".", "..") and not self.bundle.is_dir()
+                and default_bundle_path(name).is_dir()):  # a bare name: the shipped bundle of that name
+            return default_bundle_path(name)
         return self.bundle
 
     def tls_enabled(self) -> bool:

@@ -137,6 +137,7 @@ def test_serve_a_shipped_bundle_by_name(monkeypatch, tmp_path):
     from service.settings import Settings, default_bundle_path
 
     assert Settings(bundle="default-int8").bundle_path() == default_bundle_path("default-int8")
+    assert Settings(bundle="no-such-bundle").bundle_path() == Path("no-such-bundle")  # left for the loader to refuse
     monkeypatch.chdir(tmp_path)
     (tmp_path / "default-int8").mkdir()
     assert Settings(bundle="default-int8").bundle_path() == Path("default-int8")
