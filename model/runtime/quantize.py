@@ -52,8 +52,9 @@ def quantize_bundle(src: str | Path, dst: str | Path) -> Path:
             quantize_dynamic(str(src / name), str(dst / name), weight_type=QuantType.QInt8, per_channel=True)
     finally:
         root.setLevel(level)
+    written = {manifest[p]["file"] for p in GRAPHS} | {MANIFEST_NAME, CARD}
     for f in src.iterdir():
-        if f.is_file() and f.name not in {manifest[p]["file"] for p in GRAPHS} | {MANIFEST_NAME, CARD}:
+        if f.is_file() and f.name not in written:
             shutil.copyfile(f, dst / f.name)
     if (src / CARD).is_file():
         note = (f"> **int8 variant** of `{model.get('name')}` {model.get('version')}, written by `modiff quantize` "
