@@ -6,7 +6,10 @@ import collections
 import copy
 import json
 import math
+import os
+import sys
 import time
+from pathlib import Path
 
 import httpx
 from hypothesis import strategies as st
@@ -195,7 +198,12 @@ def assert_healthy(url: str, timeout: float = 10.0) -> None:
         time.sleep(0.05)
 
 
+# The folder holding this checkout, and the interpreter's prefix, wherever they are: neither may
+# show in an error.
+MACHINE_PATHS = (os.path.join(Path(__file__).resolve().parents[2].parent, ""), sys.prefix)
+
+
 def assert_clean_error(text: str) -> None:
     """No stack trace, no source file, no machine path in an error message."""
-    for marker in ("Traceback", ".py", "/work/", "/tmp/", "/home/", "File \""):
+    for marker in ("Traceback", ".py", *MACHINE_PATHS, "/tmp/", "/home/", "File \""):
         assert marker not in text, (marker, text[:500])
