@@ -57,22 +57,16 @@ def _check_http(r: httpx.Response, field: str, status: int) -> None:
     assert_clean_error(r.text)
 
 
-@pytest.mark.parametrize("kind", GENERATE_KINDS)
-@SETTINGS
-@given(data=st.data())
-def test_generate_rest(live, http, valid, kind, data):
-    body, field, status = mutate(data, valid["generate"], "generate", kind)
-    TRIED[f"rest/generate/{kind}"] += 1
-    _check_http(http.post("/generate", content=dumps(body), headers={"content-type": "application/json"}), field, status)
+REST_CASES = [("generate", k) for k in GENERATE_KINDS] + [("reconstruct", k) for k in RECONSTRUCT_KINDS]
 
 
-@pytest.mark.parametrize("kind", RECONSTRUCT_KINDS)
+@pytest.mark.parametrize("endpoint,kind", REST_CASES)
 @SETTINGS
 @given(data=st.data())
-def test_reconstruct_rest(live, http, valid, kind, data):
-    body, field, status = mutate(data, valid["reconstruct"], "reconstruct", kind)
-    TRIED[f"rest/reconstruct/{kind}"] += 1
-    _check_http(http.post("/reconstruct", content=dumps(body), headers={"content-type": "application/json"}), field, status)
+def test_rest(live, http, valid, endpoint, kind, data):
+    body, field, status = mutate(data, valid[endpoint], endpoint, kind)
+    TRIED[f"rest/{endpoint}/{kind}"] += 1
+    _check_http(http.post(f"/{endpoint}", content=dumps(body), headers={"content-type": "application/json"}), field, status)
 
 
 # ---------------------------------------------------------------------------- gRPC
