@@ -201,33 +201,27 @@ class Naive:
 
         hp, hc, ctrl = self._normalized(frames)
         return sample(self.model, self.schedule, hp, hc, ctrl, np.random.default_rng(seed), self.sampler,
-                      self.setting.frames_per_step)
+                      self.setting.frames_per_step, self.manifest.prediction)
 
     def plain_algorithm2(self, seed: int, frames: int) -> np.ndarray:
         """Algorithm 2 literally: eps_theta(y_s, s, x, c) (encoder and decoder) at every step."""
-        from model.runtime.samplers import ddim_step, ddpm_step, next_steps
-
         torch = self.torch
         hp, hc, ctrl = self._normalized(frames)
         rng = np.random.default_rng(seed)
         Th, Tp, P = self.manifest.history_frames, self.manifest.horizon_frames, self.manifest.pose_dim
-        plan = self.sampler.timesteps(self.schedule)
-        plan_next = next_steps(plan)
+        sampler = self.sampler.build(self.schedule, self.manifest.prediction)
         motion, hist_ctrl, done, out = hp[-Th:], hc[-Th:], 0, []
         with torch.inference_mode():
             while done < frames:
                 idx = np.minimum(done + np.arange(Tp), len(ctrl) - 1)
                 window = np.concatenate([hist_ctrl, ctrl[idx]])[None]
                 y = rng.standard_normal((1, Tp, P), dtype=np.float32)
-                for s, sp in zip(plan, plan_next):
+                for s, sp in zip(sampler.timesteps(), sampler.next_steps()):
                     s_row, p_row = np.array([s]), np.array([sp])
-                    eps = self.model(torch.from_numpy(motion[None]), torch.from_numpy(window), torch.from_numpy(y),
-                                     torch.from_numpy(s_row)).numpy()
-                    if self.sampler.name == "ddpm":
-                        z = rng.standard_normal((1, Tp, P), dtype=np.float32) if sp > 0 else np.zeros_like(y)
-                        y = ddpm_step(self.schedule, y, eps, s_row, p_row, z)
-                    else:
-                        y = ddim_step(self.schedule, y, eps, s_row, p_row)
+                    pred = self.model(torch.from_numpy(motion[None]), torch.from_numpy(window), torch.from_numpy(y),
+                                      torch.from_numpy(s_row)).numpy()
+                    z = rng.standard_normal((1, Tp, P), dtype=np.float32) if sampler.needs_noise(sp) else None
+                    y = sampler.step(y, pred, s_row, p_row, z)
                 k = min(self.setting.frames_per_step, frames - done)
                 out.append(y[0, :k])
                 motion = np.concatenate([motion, y[0, :k]])[-Th:]

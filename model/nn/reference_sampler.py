@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from model.runtime.samplers import SamplerSpec, ddim_step, ddpm_step, next_steps
+from model.runtime.samplers import SamplerSpec
 from model.runtime.schedule import NoiseSchedule
 
 
@@ -36,31 +36,25 @@ def denoise_window(
     sampler: SamplerSpec,
     rngs: list[np.random.Generator],
     shape: tuple[int, int],
+    prediction: str = "eps",
 ) -> np.ndarray:
     """One reverse diffusion (Algorithm 2, or DDIM over the sampler's plan) for B windows.
 
     Args:
-        model: anything with ``denoise(y_s, step, context) -> eps`` (e.g. ``MoDiff``).
+        model: anything with ``denoise(y_s, step, context)`` (e.g. ``MoDiff``) predicting ``prediction``.
         context: the encoder's outputs for the B windows.
         rngs: one generator per row; shape: (T_p, P).
     Returns:
         y_0, float32 (B, T_p, P).
     """
-    plan = sampler.timesteps(schedule)
-    plan_next = next_steps(plan)
+    impl = sampler.build(schedule, prediction)
     y = np.stack([r.standard_normal(shape, dtype=np.float32) for r in rngs])  # y_S, (B, T_p, P)
     B = len(rngs)
-    for s, s_prev in zip(plan, plan_next):
+    for s, s_prev in zip(impl.timesteps(), impl.next_steps()):
         s_row, prev_row = np.full(B, s, np.int64), np.full(B, s_prev, np.int64)
-        eps = model.denoise(torch.from_numpy(y), torch.from_numpy(s_row), context).numpy()  # (B, T_p, P)
-        if sampler.name == "ddpm":
-            if s_prev > 0:
-                z = np.stack([r.standard_normal(shape, dtype=np.float32) for r in rngs])
-            else:
-                z = np.zeros_like(y)
-            y = ddpm_step(schedule, y, eps, s_row, prev_row, z)
-        else:
-            y = ddim_step(schedule, y, eps, s_row, prev_row)
+        out = model.denoise(torch.from_numpy(y), torch.from_numpy(s_row), context).numpy()  # (B, T_p, P)
+        z = np.stack([r.standard_normal(shape, dtype=np.float32) for r in rngs]) if impl.needs_noise(s_prev) else None
+        y = impl.step(y, out, s_row, prev_row, z)
     return y
 
 
@@ -74,6 +68,7 @@ def sample(
     rngs: np.random.Generator | list[np.random.Generator],
     sampler: SamplerSpec | None = None,
     frames_per_step: int = 1,
+    prediction: str = "eps",
 ) -> np.ndarray:
     """Generate len(controls) frames autoregressively (paper Sec. III-C, Algorithm 2).
 
@@ -91,6 +86,7 @@ def sample(
         rngs: one ``np.random.Generator`` per request (a single one for unbatched inputs).
         sampler: ``SamplerSpec`` (default: the paper's DDPM over all S steps).
         frames_per_step: frames committed per autoregressive step, 1..T_p.
+        prediction: what the model's decoder predicts ("eps" or "x0", ``DiffusionConfig.prediction``).
     Returns:
         float32 (N, P) or (B, N, P): the generated normalized poses.
     """
@@ -115,7 +111,7 @@ def sample(
     while done < N:
         window = np.stack([control_window(hist_ctrl[b], ctrl[b], done, Tp) for b in range(B)])  # (B, T_h+T_p, 3)
         context = model.encode(torch.from_numpy(motion), torch.from_numpy(window))
-        y0 = denoise_window(model, schedule, context, sampler, rngs, (Tp, P))  # (B, T_p, P)
+        y0 = denoise_window(model, schedule, context, sampler, rngs, (Tp, P), prediction)  # (B, T_p, P)
         k = min(frames_per_step, N - done)
         out[:, done : done + k] = y0[:, :k]
         motion = np.concatenate([motion, y0[:, :k]], axis=1)[:, -Th:]

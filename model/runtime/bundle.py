@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from model.runtime.samplers import SamplerSpec
-from model.runtime.schedule import NoiseSchedule
+from model.runtime.schedule import PREDICTIONS, NoiseSchedule
 from model.skeleton import Skeleton
 
 log = logging.getLogger(__name__)
@@ -136,6 +136,11 @@ class Manifest:
     def decoder_output(self) -> str:
         return self.decoder.outputs[0]
 
+    @property
+    def prediction(self) -> str:
+        """What the decoder predicts, named by its output: "eps" (the noise) or "x0" (the clean sample)."""
+        return self.decoder_output
+
     @classmethod
     def from_dict(cls, d: dict) -> "Manifest":
         """Parse and validate a manifest dict; raises ValueError naming the field on a problem."""
@@ -204,6 +209,8 @@ class Manifest:
             )
         except (KeyError, TypeError) as e:
             raise ValueError(f"encoder/decoder: missing or malformed field {e}") from None
+        if decoder.outputs[0] not in PREDICTIONS:
+            raise ValueError(f"decoder.output: expected one of {list(PREDICTIONS)}, got {decoder.outputs[0]!r}")
         if tuple(encoder.inputs) != ENCODER_INPUTS:
             raise ValueError(f"encoder.inputs: expected {list(ENCODER_INPUTS)}, got {list(encoder.inputs)}")
         if not encoder.outputs:

@@ -40,7 +40,7 @@ from enum import Enum
 import numpy as np
 
 from model.runtime.bundle import Bundle, Manifest
-from model.runtime.samplers import SamplerSpec, ddim_step, ddpm_step, next_steps
+from model.runtime.samplers import SamplerSpec
 
 
 class Phase(str, Enum):
@@ -114,8 +114,9 @@ class GenerationJob:
         self.schedule = m.schedule
         norm = m.normalization
         self.sampler = sampler if sampler is not None else m.default_sampler
-        self.plan = self.sampler.timesteps(self.schedule)  # (K,) decreasing, validates the spec
-        self.plan_next = next_steps(self.plan)  # (K,)
+        self.sampler_impl = self.sampler.build(self.schedule, m.prediction)  # validates the spec
+        self.plan = self.sampler_impl.timesteps()  # (K,) decreasing
+        self.plan_next = self.sampler_impl.next_steps()  # (K,)
         self.frames_per_step = int(frames_per_step if frames_per_step is not None else m.frames_per_step)
         if not 1 <= self.frames_per_step <= self.T_p:
             raise ValueError(f"frames_per_step: expected an integer in [1, {self.T_p}], got {frames_per_step}")
@@ -300,8 +301,8 @@ class GenerationJob:
         return self._y
 
     def draw_z(self) -> np.ndarray:
-        """DDPM noise for the coming update: drawn only when s_prev > 0 (zeros otherwise)."""
-        if self.step_prev > 0:
+        """Noise for the coming update: drawn only when the sampler needs it (zeros otherwise)."""
+        if self.sampler_impl.needs_noise(self.step_prev):
             return self.rng.standard_normal((self.T_p, self.P), dtype=np.float32)
         return np.zeros((self.T_p, self.P), np.float32)
 
@@ -376,7 +377,7 @@ def tick(bundle: Bundle, jobs) -> TickResult:
 
     Jobs in ``encode`` are encoded together (one encoder call) and take their first denoising
     step in this tick; all jobs in ``denoise`` share one decoder call (rows at any steps), then one
-    ``ddpm_step`` and one ``ddim_step`` over the rows of each kind. Jobs in ``starved`` or
+    ``Sampler.step`` over the rows of each sampler kind. Jobs in ``starved`` or
     ``done`` are skipped. All jobs must belong to ``bundle``.
     """
     result = TickResult()
@@ -403,16 +404,16 @@ def tick(bundle: Bundle, jobs) -> TickResult:
     y = np.stack([j.sample_for_network() for j in den])  # (B, T_p, P)
     s = np.array([j.step for j in den], dtype=np.int64)  # (B,)
     s_prev = np.array([j.step_prev for j in den], dtype=np.int64)  # (B,)
-    eps = bundle.denoise(y, s, _batch_context(den, bundle.context_inputs))
+    out = bundle.denoise(y, s, _batch_context(den, bundle.context_inputs))
     y_prev = np.empty_like(y)
-    kinds = np.array([j.sampler.name for j in den])
-    ddpm = np.flatnonzero(kinds == "ddpm")
-    if ddpm.size:
-        z = np.stack([den[i].draw_z() for i in ddpm])  # (b, T_p, P)
-        y_prev[ddpm] = ddpm_step(bundle.schedule, y[ddpm], eps[ddpm], s[ddpm], s_prev[ddpm], z)
-    ddim = np.flatnonzero(kinds == "ddim")
-    if ddim.size:
-        y_prev[ddim] = ddim_step(bundle.schedule, y[ddim], eps[ddim], s[ddim], s_prev[ddim])
+    kinds: dict[type, list[int]] = {}
+    for i, job in enumerate(den):  # one vectorized update per sampler kind
+        kinds.setdefault(type(job.sampler_impl), []).append(i)
+    for rows in kinds.values():
+        r = np.asarray(rows)
+        sampler = den[rows[0]].sampler_impl
+        z = np.stack([den[i].draw_z() for i in rows]) if sampler.stochastic else None  # (b, T_p, P)
+        y_prev[r] = sampler.step(y[r], out[r], s[r], s_prev[r], z)
     result.decoder_batch = len(den)
     for i, job in enumerate(den):
         out = job.finish_step(y_prev[i])

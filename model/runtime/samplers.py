@@ -1,4 +1,12 @@
-"""DDPM and DDIM updates over a noise schedule, vectorized over rows at different steps.
+"""Samplers over a noise schedule, as objects (diffusers' schedulers), vectorized over rows.
+
+``SamplerSpec`` is a request's setting (a name and a number of network calls); ``spec.build(
+schedule, prediction)`` gives the ``Sampler`` that runs it: ``timesteps()`` (the plan),
+``needs_noise(s_prev)`` and ``step(sample, output, s, s_prev, z)``. ``output`` is what the
+decoder predicts, the noise (``prediction = "eps"``, the paper) or the clean sample (``"x0"``);
+``split`` turns it into both. Every sampler kind lives in ``SAMPLERS`` and nowhere else: the
+runtime rollout, the PyTorch reference sampler, the service's validation and the benchmarks all
+go through it.
 
 Each row of a batch carries its own current step ``s`` and the step it moves to, ``s_prev``
 (``s - 1`` for the paper's DDPM; the next entry of its strided plan otherwise), so requests at
@@ -12,10 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.runtime.schedule import NoiseSchedule
-
-SAMPLER_NAMES = ("ddpm", "ddim")
-
+from model.runtime.schedule import PREDICTIONS, NoiseSchedule
 
 @dataclass(frozen=True)
 class SamplerSpec:
@@ -25,8 +30,8 @@ class SamplerSpec:
     steps: int = 100
 
     def validate(self, schedule: NoiseSchedule) -> None:
-        if self.name not in SAMPLER_NAMES:
-            raise ValueError(f"sampler.name: expected one of {list(SAMPLER_NAMES)}, got {self.name!r}")
+        if self.name not in SAMPLERS:
+            raise ValueError(f"sampler.name: expected one of {list(SAMPLERS)}, got {self.name!r}")
         if not 1 <= int(self.steps) <= schedule.steps:
             raise ValueError(f"sampler.steps: expected an integer in [1, {schedule.steps}], got {self.steps}")
 
@@ -49,6 +54,11 @@ class SamplerSpec:
     def to_dict(self) -> dict:
         return {"name": self.name, "steps": int(self.steps)}
 
+    def build(self, schedule: NoiseSchedule, prediction: str = "eps") -> "Sampler":
+        """The sampler object for this setting (validates it)."""
+        self.validate(schedule)
+        return SAMPLERS[self.name](schedule, int(self.steps), prediction)
+
 
 def as_sampler(sampler) -> "SamplerSpec | None":
     """A SamplerSpec from a SamplerSpec, a {"name", "steps"} dict, or None (kept: the default)."""
@@ -66,8 +76,14 @@ def next_steps(plan: np.ndarray) -> np.ndarray:
 
 def predict_x0(schedule: NoiseSchedule, sample: np.ndarray, eps: np.ndarray, s: np.ndarray) -> np.ndarray:
     """x0 implied by a noise prediction: (y_s - sqrt(1 - a_bar_s) eps) / sqrt(a_bar_s)."""
-    ab = schedule._per_row(schedule.alpha_bar(s), sample)
+    ab = schedule.alpha_bar_rows(s, sample)
     return (sample - np.sqrt(1.0 - ab) * eps) / np.sqrt(ab)
+
+
+def predict_eps(schedule: NoiseSchedule, sample: np.ndarray, x0: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """eps implied by a clean-sample prediction: (y_s - sqrt(a_bar_s) x0) / sqrt(1 - a_bar_s)."""
+    ab = schedule.alpha_bar_rows(s, sample)
+    return (sample - np.sqrt(ab) * x0) / np.sqrt(1.0 - ab)
 
 
 def ddpm_step(
@@ -91,13 +107,40 @@ def ddpm_step(
         y_{s_prev}, float32.
     """
     s, s_prev = np.asarray(s), np.asarray(s_prev)
-    ab = schedule._per_row(schedule.alpha_bar(s), sample)
-    ab_prev = schedule._per_row(schedule.alpha_bar(s_prev), sample)
+    ab = schedule.alpha_bar_rows(s, sample)
+    ab_prev = schedule.alpha_bar_rows(s_prev, sample)
     a = ab / ab_prev
     b = 1.0 - a
     mean = (sample - b / np.sqrt(1.0 - ab) * eps) / np.sqrt(a)
-    keep_noise = schedule._per_row((s_prev > 0).astype(np.float64), sample)
-    return (mean + keep_noise * np.sqrt(b) * z).astype(np.float32)
+    return (mean + _keep_noise(s_prev, sample) * np.sqrt(b) * z).astype(np.float32)
+
+
+def _keep_noise(s_prev: np.ndarray, like: np.ndarray) -> np.ndarray:
+    return (np.asarray(s_prev) > 0).astype(np.float64).reshape(np.shape(s_prev) + (1,) * (like.ndim - np.ndim(s_prev)))
+
+
+def ddpm_step_x0(
+    schedule: NoiseSchedule,
+    sample: np.ndarray,
+    x0: np.ndarray,
+    s: np.ndarray,
+    s_prev: np.ndarray,
+    z: np.ndarray,
+) -> np.ndarray:
+    """The same ancestral step written with the clean-sample estimate (no division by sqrt(a_s)):
+
+        y_prev = sqrt(a_bar_prev) b_s / (1 - a_bar_s) x0 + sqrt(a_s) (1 - a_bar_prev) / (1 - a_bar_s) y_s
+                 + sqrt(b_s) z,
+    the posterior mean of q(y_prev | y_s, x0) (paper eq. 8) plus the paper's variance beta_s.
+    Algebraically equal to ``ddpm_step`` with eps = predict_eps(x0); stable where a_s -> 0.
+    """
+    s, s_prev = np.asarray(s), np.asarray(s_prev)
+    ab = schedule.alpha_bar_rows(s, sample)
+    ab_prev = schedule.alpha_bar_rows(s_prev, sample)
+    a = ab / ab_prev
+    b = 1.0 - a
+    mean = np.sqrt(ab_prev) * b / (1.0 - ab) * x0 + np.sqrt(a) * (1.0 - ab_prev) / (1.0 - ab) * sample
+    return (mean + _keep_noise(s_prev, sample) * np.sqrt(b) * z).astype(np.float32)
 
 
 def ddim_step(
@@ -113,7 +156,81 @@ def ddim_step(
         y_prev = sqrt(a_bar_prev) x0_hat + sqrt(1 - a_bar_prev) eps
     With a perfect noise predictor this lands on x0 exactly, for any plan.
     """
-    s_prev = np.asarray(s_prev)
-    ab_prev = schedule._per_row(schedule.alpha_bar(s_prev), sample)
-    x0 = predict_x0(schedule, sample, eps, s)
+    return ddim_update(schedule, sample, predict_x0(schedule, sample, eps, s), eps, s_prev)
+
+
+def ddim_update(schedule: NoiseSchedule, sample: np.ndarray, x0: np.ndarray, eps: np.ndarray, s_prev: np.ndarray) -> np.ndarray:
+    """y_prev = sqrt(a_bar_prev) x0 + sqrt(1 - a_bar_prev) eps (DDIM, eta = 0), from both estimates."""
+    ab_prev = schedule.alpha_bar_rows(s_prev, sample)
     return (np.sqrt(ab_prev) * x0 + np.sqrt(1.0 - ab_prev) * eps).astype(np.float32)
+
+
+# ------------------------------------------------------------------------------ sampler objects
+
+
+class Sampler:
+    """A reverse-diffusion sampler over a schedule for a decoder that predicts ``prediction``.
+
+    Rows of one ``step`` call may be at different steps (and come from samplers with different
+    plans of the same kind): the update depends only on each row's (s, s_prev).
+    """
+
+    name = ""
+    stochastic = False  # draws fresh noise z before updates with s_prev > 0
+
+    def __init__(self, schedule: NoiseSchedule, steps: int, prediction: str = "eps"):
+        if prediction not in PREDICTIONS:
+            raise ValueError(f"prediction: expected one of {list(PREDICTIONS)}, got {prediction!r}")
+        self.schedule, self.prediction = schedule, prediction
+        self.spec = SamplerSpec(self.name, int(steps))
+        self._plan = self.spec.timesteps(schedule)
+
+    def timesteps(self) -> np.ndarray:
+        """The decreasing steps visited (int64 (K,)); entry i moves to entry i + 1 (0 after the last)."""
+        return self._plan
+
+    def next_steps(self) -> np.ndarray:
+        return next_steps(self._plan)
+
+    def needs_noise(self, s_prev: int) -> bool:
+        """Whether the update to ``s_prev`` takes a noise draw z (the caller draws it from its rng)."""
+        return self.stochastic and s_prev > 0
+
+    def split(self, sample: np.ndarray, output: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(x0, eps) estimates from the decoder's output at steps s."""
+        if self.prediction == "eps":
+            return predict_x0(self.schedule, sample, output, s), output
+        return output, predict_eps(self.schedule, sample, output, s)
+
+    def step(self, sample: np.ndarray, output: np.ndarray, s: np.ndarray, s_prev: np.ndarray,
+             z: np.ndarray | None = None) -> np.ndarray:
+        """y_{s_prev} (float32) from y_s and the decoder's output; ``z`` only for a stochastic sampler."""
+        raise NotImplementedError
+
+
+class DDPMSampler(Sampler):
+    """Ancestral sampling (paper Algorithm 2), over every step or a strided plan."""
+
+    name = "ddpm"
+    stochastic = True
+
+    def step(self, sample, output, s, s_prev, z=None):
+        if z is None:
+            z = np.zeros_like(sample)
+        if self.prediction == "eps":
+            return ddpm_step(self.schedule, sample, output, s, s_prev, z)
+        return ddpm_step_x0(self.schedule, sample, output, s, s_prev, z)
+
+
+class DDIMSampler(Sampler):
+    """Deterministic DDIM (eta = 0)."""
+
+    name = "ddim"
+
+    def step(self, sample, output, s, s_prev, z=None):
+        x0, eps = self.split(sample, output, s)
+        return ddim_update(self.schedule, sample, x0, eps, s_prev)
+
+
+SAMPLERS: dict[str, type[Sampler]] = {c.name: c for c in (DDPMSampler, DDIMSampler)}
+SAMPLER_NAMES = tuple(SAMPLERS)

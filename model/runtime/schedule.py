@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+PREDICTIONS = ("eps", "x0")  # what a decoder may predict: the noise (the paper) or the clean sample
+
 
 @dataclass(frozen=True)
 class ScheduleConfig:
@@ -79,8 +81,12 @@ class NoiseSchedule:
         Returns:
             x_s with the dtype of x0.
         """
-        ab = self._per_row(self.alpha_bar(s), x0)
+        ab = self.alpha_bar_rows(s, x0)
         return (np.sqrt(ab) * x0 + np.sqrt(1.0 - ab) * noise).astype(x0.dtype, copy=False)
+
+    def alpha_bar_rows(self, s: np.ndarray | int, like: np.ndarray) -> np.ndarray:
+        """alpha_bar_s (float64) shaped to broadcast against ``like`` (B, ...): one value per row."""
+        return self._per_row(self.alpha_bar(s), like)
 
     def _check(self, s: np.ndarray, lo: int = 1) -> None:
         if s.size and (s.min() < lo or s.max() > self.steps):

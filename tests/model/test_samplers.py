@@ -131,3 +131,64 @@ def test_predict_x0_inverts_add_noise():
     x0, noise = rng.normal(size=(3, 5)), rng.normal(size=(3, 5))
     s = np.array([3, 50, 100])
     np.testing.assert_allclose(predict_x0(SCHED, SCHED.add_noise(x0, noise, s), noise, s), x0, atol=1e-9)
+
+
+# ----------------------------------------------------------------------------- sampler objects
+from model.runtime.samplers import SAMPLERS, DDIMSampler, DDPMSampler, ddpm_step_x0, predict_eps  # noqa: E402
+
+NATIVE8 = NoiseSchedule(ScheduleConfig(steps=8, kind="cosine"))
+
+
+def test_registry_names_every_sampler_once():
+    assert set(SAMPLERS) == {"ddpm", "ddim"}
+    assert isinstance(SamplerSpec("ddpm", 8).build(NATIVE8, "x0"), DDPMSampler)
+    assert isinstance(SamplerSpec("ddim", 4).build(NATIVE8, "eps"), DDIMSampler)
+    with pytest.raises(ValueError, match="sampler.name"):
+        SamplerSpec("euler", 4).build(NATIVE8)
+    with pytest.raises(ValueError, match="prediction"):
+        SamplerSpec("ddim", 4).build(NATIVE8, "v")
+
+
+@pytest.mark.parametrize("schedule", [SCHED, COSINE, NATIVE8])
+def test_x0_form_of_the_ancestral_step_equals_the_eps_form(schedule):
+    rng = np.random.default_rng(3)
+    B = 6
+    s = rng.integers(1, schedule.steps + 1, size=B)
+    s_prev = np.maximum(0, s - rng.integers(1, 3, size=B))
+    y = rng.standard_normal((B, 4, 5))
+    x0 = rng.standard_normal((B, 4, 5))
+    z = rng.standard_normal((B, 4, 5))
+    eps = predict_eps(schedule, y, x0, s)
+    np.testing.assert_allclose(ddpm_step_x0(schedule, y, x0, s, s_prev, z), ddpm_step(schedule, y, eps, s, s_prev, z),
+                               rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("name", ["ddpm", "ddim"])
+def test_perfect_x0_predictor_lands_on_x0_without_noise(name):
+    """With the clean sample predicted exactly and z = 0, both samplers end on x0 over the native
+    8-step cosine plan, which starts at a_bar_S ~ 4e-5 (an eps-model would divide by its root)."""
+    sampler = SamplerSpec(name, 8).build(NATIVE8, "x0")
+    rng = np.random.default_rng(4)
+    x0 = rng.standard_normal((2, 3, 4))
+    y = rng.standard_normal(x0.shape).astype(np.float32)
+    for s, sp in zip(sampler.timesteps(), sampler.next_steps()):
+        ss, spp = np.full(2, s), np.full(2, sp)
+        y = sampler.step(y, x0, ss, spp, np.zeros_like(y) if sampler.needs_noise(sp) else None)
+    np.testing.assert_allclose(y, x0, atol=1e-5)
+
+
+def test_split_returns_consistent_estimates():
+    rng = np.random.default_rng(5)
+    y = rng.standard_normal((3, 2, 2))
+    s = np.array([1, 4, 8])
+    for prediction in ("eps", "x0"):
+        out = rng.standard_normal(y.shape)
+        x0, eps = SamplerSpec("ddim", 8).build(NATIVE8, prediction).split(y, out, s)
+        ab = NATIVE8.alpha_bar_rows(s, y)
+        np.testing.assert_allclose(np.sqrt(ab) * x0 + np.sqrt(1 - ab) * eps, y, atol=1e-9)
+
+
+def test_only_the_ancestral_sampler_draws_noise():
+    ddpm, ddim = SamplerSpec("ddpm", 8).build(NATIVE8, "x0"), SamplerSpec("ddim", 8).build(NATIVE8, "x0")
+    assert [ddpm.needs_noise(sp) for sp in ddpm.next_steps()] == [True] * 7 + [False]
+    assert not any(ddim.needs_noise(sp) for sp in ddim.next_steps())
