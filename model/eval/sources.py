@@ -197,7 +197,7 @@ class RunSource(Source):
         out = sample(
             self.network, self.bundle.schedule, norm.normalize_pose(history), norm.normalize_control(controls[:, :t_h]),
             norm.normalize_control(controls[:, t_h:]), [make_rng(int(s)) for s in seeds],
-            sampler=SamplerSpec(name, steps), frames_per_step=k,
+            sampler=SamplerSpec(name, steps), frames_per_step=k, prediction=self.bundle.manifest.prediction,
         )
         return norm.denormalize_pose(out)
 
@@ -225,7 +225,7 @@ class TorchBundle:
             "control_dim": m.control_dim, "schedule": cfg.diffusion.schedule.to_dict(),
             "normalization": checkpoint["normalization"], "default_sampler": cfg.diffusion.default_sampler.to_dict(),
             "encoder": {"file": "checkpoint.pt", "outputs": names},
-            "decoder": {"file": "checkpoint.pt", "context_inputs": names, "output": "eps"},
+            "decoder": {"file": "checkpoint.pt", "context_inputs": names, "output": cfg.diffusion.prediction},
             "training": {"steps": int(checkpoint.get("step", 0)), "seconds": float(checkpoint.get("seconds", 0.0)),
                          "diffusion_dropout": bool(cfg.dropout.enabled),
                          "data_file": (checkpoint.get("data") or {}).get("file", "")},

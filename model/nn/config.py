@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from model.runtime.schedule import ScheduleConfig
+from model.runtime.schedule import PREDICTIONS, ScheduleConfig  # noqa: F401 (PREDICTIONS re-exported)
 
 ENCODERS = ("transformer", "lstm")
 
@@ -25,7 +25,7 @@ class ModelConfig:
     control_dim: int = 3  # [dx, dz, dr] per frame
     width: int = 256  # D, token width of every transformer (paper: 256)
     heads: int = 4  # attention heads (paper: 4); width must divide by heads
-    ff_width: int = 1024  # hidden width of each feed-forward block
+    ff_width: int = 2048  # hidden width of each feed-forward block (nn.TransformerEncoderLayer's default)
     motion_layers: int = 2  # self-attention layers over the motion context (paper: 2)
     control_layers: int = 2  # self-attention layers over the control context (paper: 2)
     cross_layers: int = 6  # cross-modal layers over [motion; control] tokens (paper: 6)
@@ -36,6 +36,8 @@ class ModelConfig:
     rel_max_distance: int = 64  # distance (frames) beyond which T5 buckets saturate
     cross_attention_bias: bool = True  # relative bias in decoder cross-attention too (time-aligned tokens)
     step_embed_dim: int = 128  # sinusoidal diffusion-step embedding width, concatenated to each y_s token
+    norm_first: bool = False  # False: post-norm layers, nn.TransformerEncoderLayer's default (the paper's)
+    activation: str = "relu"  # feed-forward activation: "relu" (PyTorch's default, the paper's) or "gelu"
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -44,6 +46,8 @@ class ModelConfig:
             raise ValueError(f"model.width ({self.width}) must be divisible by model.heads ({self.heads})")
         if self.history_frames < 1 or self.horizon_frames < 1:
             raise ValueError("model.history_frames and model.horizon_frames must be >= 1")
+        if self.activation not in ("relu", "gelu"):
+            raise ValueError(f"model.activation: expected 'relu' or 'gelu', got {self.activation!r}")
         if self.step_embed_dim % 2:
             raise ValueError("model.step_embed_dim must be even (sin and cos halves)")
 
@@ -62,6 +66,11 @@ class DefaultSampler:
 class DiffusionConfig:
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)  # S = 100, linear betas (paper)
     default_sampler: DefaultSampler = field(default_factory=DefaultSampler)  # manifest default
+    prediction: str = "eps"  # decoder output: "eps" (paper eq. 13) or "x0" (the clean future)
+
+    def __post_init__(self) -> None:
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"diffusion.prediction: expected one of {list(PREDICTIONS)}, got {self.prediction!r}")
 
 
 @dataclass(frozen=True)
@@ -79,13 +88,29 @@ class DropoutConfig:
 
 
 @dataclass(frozen=True)
+class LossConfig:
+    noise_levels: int = 1  # K draws (s, eps) per encoded window (1: Algorithm 1 as written)
+    bone: float = 0.0  # weight of the bone-length term, cm^2 (x0 prediction only)
+    velocity: float = 0.0  # weight of the joint-velocity term, (cm/frame)^2 (x0 prediction only)
+    foot: float = 0.0  # weight of the planted-foot velocity term, (cm/frame)^2 (x0 prediction only)
+
+    def __post_init__(self) -> None:
+        if self.noise_levels < 1:
+            raise ValueError(f"loss.noise_levels must be >= 1, got {self.noise_levels}")
+
+    @property
+    def geometric(self) -> bool:
+        return self.bone > 0 or self.velocity > 0 or self.foot > 0
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     batch_size: int = 64  # windows per optimiser step, summed over processes (paper: 64)
     lr: float = 5e-5  # Adam learning rate (paper: 5e-5)
     warmup_steps: int = 0  # linear warm-up from 0 to lr (paper: none)
     min_lr_ratio: float = 1.0  # cosine decay to lr * this at the end (1.0 = constant, the paper's)
     weight_decay: float = 0.0  # Adam L2 (paper: none)
-    grad_clip: float = 1.0  # max global grad norm (0 = off)
+    grad_clip: float = 0.0  # max global grad norm (0 = off, the paper's)
     ema_decay: float = 0.0  # > 0: keep an exponential moving average of the weights (exported when present)
     epochs: int = 1000  # passes over the training windows (paper: 1000); max_steps overrides
     max_steps: int = 0  # > 0: train for this many optimiser steps instead of epochs
@@ -98,6 +123,7 @@ class TrainConfig:
     log_every: int = 50  # steps between log lines in train.log
     augment: bool = True  # mirror + time-reverse the training clips (model.data.augment)
     seed: int = 0  # seeds torch, numpy and the window sampler
+    autocast: str = ""  # "bf16": bfloat16 autocast of the forward pass (GPU; CPUs with AVX-512 BF16)
 
 
 @dataclass(frozen=True)
@@ -107,6 +133,7 @@ class Config:
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     dropout: DropoutConfig = field(default_factory=DropoutConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -116,13 +143,15 @@ class Config:
         diff = d.get("diffusion", {})
         return cls(
             preset=d.get("preset", "paper"),
-            model=ModelConfig(**d.get("model", {})),
+            model=ModelConfig(**_model_fields(d.get("model", {}))),
             diffusion=DiffusionConfig(
                 schedule=ScheduleConfig(**diff.get("schedule", {})),
                 default_sampler=DefaultSampler(**diff.get("default_sampler", {})),
+                prediction=diff.get("prediction", "eps"),
             ),
             dropout=DropoutConfig(**d.get("dropout", {})),
             train=TrainConfig(**d.get("train", {})),
+            loss=LossConfig(**d.get("loss", {})),
         )
 
     def replace(self, **sections) -> "Config":
@@ -134,27 +163,59 @@ class Config:
         return dataclasses.replace(self, **out)
 
 
+def _model_fields(d: dict) -> dict:
+    """A stored model section; one written before ``norm_first`` existed had pre-norm GELU layers."""
+    d = dict(d)
+    if "norm_first" not in d:
+        d.setdefault("norm_first", True)
+        d.setdefault("activation", "gelu")
+    return d
+
+
+def schedule_for(kind: str, steps: int) -> ScheduleConfig:
+    """The noise schedule of a kind and length: ``linear`` keeps the paper's beta range (scaled so
+    that S steps destroy the signal as the paper's 100 do), ``cosine`` is Nichol & Dhariwal's."""
+    if kind == "linear":
+        base = ScheduleConfig()
+        scale = base.steps / steps
+        return ScheduleConfig(steps=steps, beta_start=min(0.5, base.beta_start * scale),
+                              beta_end=min(0.999, base.beta_end * scale), kind="linear")
+    if kind == "cosine":
+        return ScheduleConfig(steps=steps, kind="cosine")
+    raise ValueError(f"schedule: expected linear:STEPS or cosine:STEPS, got {kind!r}")
+
+
 def _paper() -> Config:
     return Config(preset="paper")
 
 
 def _cpu() -> Config:
-    # Same 2+2+6+3 structure at half width (128, FF 512): 2.0 M encoder + 0.8 M decoder parameters.
-    # Measured on the 2-core dev machine (model/nn/README.md): a batch-64 step takes 0.35 s on two
-    # idle cores but 3.5 s on two threads when another process holds a core, against 0.74-0.82 s
-    # on one thread either way; ``--threads 1`` and 4000 steps make a ~50 min run on a shared
-    # machine. Bernoulli dropout is off: on this CPU it nearly doubled the step time, and the
-    # diffusion noise and data dropout already regularise. A higher lr than the paper's (with
-    # warm-up and cosine decay) because the run has ~100x fewer optimiser steps; EMA weights
-    # smooth the short, high-lr run.
+    # The shipped default. Same 2+2+6+3 structure as the paper at half width (128, FF 512): 2.0 M
+    # encoder + 0.8 M decoder parameters. Where it departs from the paper, each choice measured
+    # against the paper's setting in docs/EVALUATION.md ("Beyond the paper"):
+    # - the decoder predicts the clean future (x0), not the noise, on a cosine schedule of 8 steps
+    #   (zero terminal SNR) served natively by the ancestral sampler: no DDIM shortcut and no
+    #   1/sqrt(a_bar) amplification of the prediction error (the exploding-bone failure of the
+    #   eps-model under DDIM, docs/EVALUATION.md "Why DDIM broke bones");
+    # - x0 allows geometric loss terms: bone lengths, joint velocities, planted-foot velocity;
+    # - K = 2 noise levels per encoded window (one encoder pass, two decoder passes);
+    # - batch 256 with bf16 autocast: 2-3x the fp32 throughput on 2 AVX-512-BF16 cores
+    #   (bench/train_throughput.py); lr 1e-3 with warm-up and cosine decay; EMA weights exported;
+    # - Bernoulli dropout off (the diffusion noise and data dropout regularise).
     return Config(
         preset="cpu",
-        model=ModelConfig(width=128, heads=4, ff_width=512, step_embed_dim=64, dropout=0.0),
-        diffusion=DiffusionConfig(default_sampler=DefaultSampler(name="ddim", steps=10, frames_per_step=4)),
-        train=TrainConfig(
-            batch_size=64, lr=1e-3, warmup_steps=200, min_lr_ratio=0.05, max_steps=4000, ema_decay=0.999,
-            eval_every=500, checkpoint_every=500, val_windows=1024,
+        model=ModelConfig(width=128, heads=4, ff_width=512, step_embed_dim=64, dropout=0.0, norm_first=True,
+                          activation="gelu"),
+        diffusion=DiffusionConfig(
+            schedule=ScheduleConfig(steps=8, kind="cosine"),
+            default_sampler=DefaultSampler(name="ddpm", steps=8, frames_per_step=4),
+            prediction="x0",
         ),
+        train=TrainConfig(
+            batch_size=256, lr=1e-3, warmup_steps=200, min_lr_ratio=0.05, epochs=100, max_steps=0, ema_decay=0.999,
+            eval_every=250, checkpoint_every=250, val_windows=1024, autocast="bf16", grad_clip=1.0,
+        ),
+        loss=LossConfig(noise_levels=2, bone=0.02, velocity=0.01, foot=0.02),
     )
 
 
@@ -164,6 +225,7 @@ def _tiny() -> Config:
         model=ModelConfig(
             width=16, heads=2, ff_width=32, motion_layers=1, control_layers=1, cross_layers=1,
             decoder_layers=1, lstm_layers=1, dropout=0.0, step_embed_dim=8, rel_buckets=8, rel_max_distance=16,
+            norm_first=True, activation="gelu",
         ),
         diffusion=DiffusionConfig(
             schedule=ScheduleConfig(steps=20, beta_start=1e-3, beta_end=0.3),

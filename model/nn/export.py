@@ -47,7 +47,8 @@ class EncoderGraph(nn.Module):
 
 
 class DecoderGraph(nn.Module):
-    """What decoder.onnx computes: one noise prediction from y_s, per-row steps and the context."""
+    """What decoder.onnx computes: one prediction (the noise, or the clean sample for an x0 model) from
+    y_s, per-row steps and the context; its output is named after the prediction ("eps" / "x0")."""
 
     def __init__(self, model: MoDiff):
         super().__init__()
@@ -152,7 +153,7 @@ def check_parity(model: MoDiff, cfg: Config, out: Path, batches: tuple[int, ...]
             ctx = model.encode(x["motion"], x["control"])
             eps = model.denoise(x["y_s"], x["step"], ctx)
         got_ctx = dict(zip(CONTEXT, enc.run(CONTEXT, {"motion": x["motion"].numpy(), "control": x["control"].numpy()})))
-        got_eps = dec.run(["eps"], {"y_s": x["y_s"].numpy(), "step": x["step"].numpy(), **got_ctx})[0]
+        got_eps = dec.run(None, {"y_s": x["y_s"].numpy(), "step": x["step"].numpy(), **got_ctx})[0]
         for name in CONTEXT:
             worst = max(worst, float(np.abs(got_ctx[name] - ctx[name].numpy()).max()))
         worst = max(worst, float(np.abs(got_eps - eps.numpy()).max()))
@@ -201,7 +202,7 @@ def export_model(
     _onnx_export(EncoderGraph(model), (x["motion"], x["control"]), out / ENCODER_FILE, ["motion", "control"], CONTEXT,
                  exporter)
     _onnx_export(DecoderGraph(model), (x["y_s"], x["step"], ctx["cross_k"], ctx["cross_v"]), out / DECODER_FILE,
-                 ["y_s", "step", *CONTEXT], ["eps"], exporter)
+                 ["y_s", "step", *CONTEXT], [cfg.diffusion.prediction], exporter)
     worst = check_parity(model, cfg, out)
     log.info("exported %s and %s; onnxruntime matches torch to %.2g (batch 1 and 5, mixed steps)",
              ENCODER_FILE, DECODER_FILE, worst)
@@ -220,7 +221,7 @@ def export_model(
         "normalization": {k: [float(v) for v in normalization[k]] for k in ("pose_mean", "pose_std", "control_mean", "control_std")},
         "default_sampler": sampler,
         "encoder": {"file": ENCODER_FILE, "inputs": ["motion", "control"], "outputs": CONTEXT},
-        "decoder": {"file": DECODER_FILE, "context_inputs": CONTEXT, "output": "eps"},
+        "decoder": {"file": DECODER_FILE, "context_inputs": CONTEXT, "output": cfg.diffusion.prediction},
         "training": {**training, "parity_max_abs_error": worst, "exporter": exporter},
         "control_sign": CONTROL_SIGN,
     }

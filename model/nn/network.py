@@ -32,7 +32,8 @@ class TransformerEncoder(nn.Module):
         motion_pos = torch.arange(Th)
         control_pos = torch.arange(Th + Tp)
         stack = dict(width=D, heads=cfg.heads, ff_width=cfg.ff_width, dropout=cfg.dropout,
-                     num_buckets=cfg.rel_buckets, max_distance=cfg.rel_max_distance)
+                     num_buckets=cfg.rel_buckets, max_distance=cfg.rel_max_distance, norm_first=cfg.norm_first,
+                     activation=cfg.activation)
         self.motion_in = nn.Linear(cfg.pose_dim, D)
         self.control_in = nn.Linear(cfg.control_dim, D)
         self.motion = TransformerStack(cfg.motion_layers, positions=motion_pos, **stack)
@@ -93,8 +94,9 @@ class Denoiser(nn.Module):
             RelativePositionBias(cfg.heads, future_pos, memory_positions, cfg.rel_buckets, cfg.rel_max_distance)
             if cfg.cross_attention_bias else None
         )
-        self.layers = nn.ModuleList(DecoderLayer(D, cfg.heads, cfg.ff_width, cfg.dropout) for _ in range(cfg.decoder_layers))
-        self.norm = nn.LayerNorm(D)
+        self.layers = nn.ModuleList(DecoderLayer(D, cfg.heads, cfg.ff_width, cfg.dropout, cfg.norm_first, cfg.activation)
+                                    for _ in range(cfg.decoder_layers))
+        self.norm = nn.LayerNorm(D) if cfg.norm_first else nn.Identity()
         self.head = nn.Sequential(nn.Linear(D, D), nn.GELU(), nn.Linear(D, cfg.pose_dim))
 
     def project_memory(self, memory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -137,8 +139,14 @@ class MoDiff(nn.Module):
         """y_s (B, T_p, P), step (B,) int64 in [1, S], context from ``encode`` -> eps (B, T_p, P)."""
         return self.denoiser(y_s, step, context["cross_k"], context["cross_v"])
 
-    def forward(self, motion: torch.Tensor, control: torch.Tensor, y_s: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
-        return self.denoise(y_s, step, self.encode(motion, control))
+    def forward(self, motion: torch.Tensor, control: torch.Tensor, y_s: torch.Tensor, step: torch.Tensor,
+                repeat: int = 1) -> torch.Tensor:
+        """Encode B windows once and denoise ``repeat`` samples of each: y_s and step have B * repeat
+        rows, window i's samples at rows i * repeat .. (i + 1) * repeat - 1 (training)."""
+        context = self.encode(motion, control)
+        if repeat > 1:
+            context = {k: v.repeat_interleave(repeat, dim=0) for k, v in context.items()}
+        return self.denoise(y_s, step, context)
 
 
 def count_parameters(module: nn.Module) -> int:

@@ -24,12 +24,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
-from model.nn.config import ENCODERS, PRESETS, Config, get_preset
+from model.nn.config import ENCODERS, PREDICTIONS, PRESETS, Config, LossConfig, get_preset, schedule_for
 from model.data.dataset import PreparedData, load_prepared
 from model.nn.data import Splits, Windows, make_splits
-from model.nn.dropout import DropoutScheduler, diffusion_dropout
+from model.nn.dropout import DropoutScheduler
+from model.nn.losses import Geometry, diffusion_loss
 from model.nn.network import MoDiff, count_parameters
 from model.runtime.schedule import NoiseSchedule
 
@@ -57,6 +57,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, default=None, help="global batch size (default from preset)")
     parser.add_argument("--lr", type=float, default=None, help="learning rate (default from preset)")
     parser.add_argument("--seed", type=int, default=None, help="random seed (default from preset)")
+    parser.add_argument("--prediction", choices=PREDICTIONS, default=None, help="decoder target: eps (paper) or x0")
+    parser.add_argument("--schedule", default=None, metavar="KIND:STEPS",
+                        help="noise schedule, e.g. linear:100 (paper) or cosine:8 (native few-step)")
+    parser.add_argument("--noise-levels", type=int, default=None, help="K (s, eps) draws per encoded window")
+    parser.add_argument("--bone-loss", type=float, default=None, help="weight of the bone-length term (x0 only)")
+    parser.add_argument("--velocity-loss", type=float, default=None, help="weight of the joint-velocity term (x0 only)")
+    parser.add_argument("--foot-loss", type=float, default=None, help="weight of the planted-foot term (x0 only)")
+    parser.add_argument("--autocast", choices=("fp32", "bf16"), default=None, help="forward precision")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads per process (default: cores / processes)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -79,7 +87,21 @@ def config_from_args(args: argparse.Namespace) -> Config:
             train[key] = getattr(args, key)
     if args.no_dropout:
         dropout["enabled"] = False
-    return cfg.replace(model=model, train=train, dropout=dropout)
+    if args.autocast is not None:
+        train["autocast"] = "" if args.autocast == "fp32" else args.autocast
+    diffusion, loss = {}, {}
+    if args.prediction:
+        diffusion["prediction"] = args.prediction
+    if args.schedule:
+        kind, _, steps = args.schedule.partition(":")
+        diffusion["schedule"] = schedule_for(kind, int(steps))
+    for key, name in (("noise_levels", "noise_levels"), ("bone_loss", "bone"), ("velocity_loss", "velocity"),
+                      ("foot_loss", "foot")):
+        if getattr(args, key) is not None:
+            loss[name] = getattr(args, key)
+    if diffusion.get("prediction") == "eps" and not any(k in loss for k in ("bone", "velocity", "foot")):
+        loss.update(bone=0.0, velocity=0.0, foot=0.0)  # geometric terms need x0: an eps run drops them
+    return cfg.replace(model=model, train=train, dropout=dropout, diffusion=diffusion, loss=loss)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -150,38 +172,6 @@ def lr_at(cfg: Config, step: int, total: int) -> float:
     return t.lr * (t.min_lr_ratio + (1.0 - t.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * frac)))
 
 
-def diffusion_loss(
-    model: torch.nn.Module,
-    motion: torch.Tensor,
-    control: torch.Tensor,
-    y0: torch.Tensor,
-    alpha_bars: torch.Tensor,
-    rate: float,
-    generator: torch.Generator | None,
-    s: torch.Tensor | None = None,
-    noise: torch.Tensor | None = None,
-) -> torch.Tensor:
-    """Algorithm 1's loss || eps - eps_theta(sqrt(a_bar_s) y0 + sqrt(1 - a_bar_s) eps, s, x_d, c) ||^2.
-
-    Args:
-        motion (B, T_h, P), control (B, T_h+T_p, 3), y0 (B, T_p, P): a normalized batch.
-        alpha_bars: (S,) float32 tensor of a_bar_1..a_bar_S.
-        rate: diffusion data dropout rate p_d.
-        generator: draws s, eps and the dropout (unless s and noise are given).
-    Returns:
-        the mean squared error (a scalar tensor).
-    """
-    B, S = y0.shape[0], alpha_bars.shape[0]
-    if s is None:
-        s = torch.randint(1, S + 1, (B,), generator=generator, device=y0.device)  # (B,)
-    if noise is None:
-        noise = torch.randn(y0.shape, generator=generator, device=y0.device)  # (B, T_p, P)
-    ab = alpha_bars[s - 1].view(B, 1, 1)
-    y_s = ab.sqrt() * y0 + (1.0 - ab).sqrt() * noise  # eq. 2
-    x_d, _ = diffusion_dropout(motion, s, rate, alpha_bars, generator=generator)
-    return F.mse_loss(model(x_d, control, y_s, s), noise)
-
-
 class Trainer:
     """State of one training run; ``fit`` trains to the configured length, checkpointing as it goes."""
 
@@ -207,7 +197,8 @@ class Trainer:
         self.schedule = NoiseSchedule(cfg.diffusion.schedule)
         self.alpha_bars = torch.from_numpy(self.schedule.alpha_bars).to(torch.float32).to(d.device)  # (S,)
         self.dropout = DropoutScheduler(cfg.dropout)
-
+        self.geometry = Geometry.from_data(splits.normalization, data.skeleton).to(d.device)
+        
         torch.manual_seed(t.seed)
         self.model = MoDiff(cfg.model).to(d.device)
         self.ema = copy.deepcopy(self.model).requires_grad_(False) if t.ema_decay > 0 else None
@@ -295,20 +286,56 @@ class Trainer:
         noise = torch.from_numpy(g.standard_normal(y0.shape, dtype=np.float32))
         return tuple(x.to(self.d.device) for x in (motion, control, y0, s, noise))
 
+    def loss(self, model, motion, control, y0, rate, generator, s=None, noise=None, loss_cfg=None):
+        """``losses.diffusion_loss`` with this run's prediction, loss terms, geometry and autocast."""
+        with torch.autocast(self.d.device.type, dtype=torch.bfloat16, enabled=self.cfg.train.autocast == "bf16"):
+            return diffusion_loss(
+                model, motion, control, y0, self.alpha_bars, rate, generator, s, noise,
+                prediction=self.cfg.diffusion.prediction, loss=loss_cfg or self.cfg.loss, geometry=self.geometry,
+            )
+
     @torch.no_grad()
-    def validate(self, model: torch.nn.Module | None = None) -> float:
-        """MSE on the fixed validation windows (clean motion context, fixed steps and noise)."""
+    def validate(self, model: torch.nn.Module | None = None) -> dict[str, float]:
+        """Losses on the fixed validation windows (clean motion context, fixed steps and noise).
+
+        ``loss``: the MSE of the run's own target (eps or x0); ``x0``: the MSE of the clean future
+        the prediction implies, comparable between eps and x0 runs; ``bone``/``velocity``/``foot``:
+        the geometric terms of that clean future (cm^2, (cm/frame)^2).
+        """
+        from model.nn.losses import geometric_terms
+
         model = model or self.model
         was = model.training
         model.eval()
         motion, control, y0, s, noise = self.val_batch
-        total = 0.0
+        sums: dict[str, float] = {}
+        one = LossConfig(noise_levels=1)
         for i in range(0, len(y0), 256):
             sl = slice(i, i + 256)
-            loss = diffusion_loss(model, motion[sl], control[sl], y0[sl], self.alpha_bars, 0.0, None, s[sl], noise[sl])
-            total += float(loss) * len(y0[sl])
+            n = len(y0[sl])
+            _, parts = self.loss(model, motion[sl], control[sl], y0[sl], 0.0, None, s[sl], noise[sl], loss_cfg=one)
+            ab = self.alpha_bars[s[sl] - 1].view(-1, 1, 1)
+            y_s = ab.sqrt() * y0[sl] + (1.0 - ab).sqrt() * noise[sl]
+            out = model(motion[sl], control[sl], y_s, s[sl]).float()
+            x0 = out if self.cfg.diffusion.prediction == "x0" else (y_s - (1.0 - ab).sqrt() * out) / ab.sqrt()
+            g = geometric_terms(self.geometry, x0, y0[sl], motion[sl][:, -1])
+            vals = {"loss": parts["mse"], "x0": float(((x0 - y0[sl]) ** 2).mean()), **{k: float(v) for k, v in g.items()}}
+            for k, v in vals.items():
+                sums[k] = sums.get(k, 0.0) + v * n
         model.train(was)
-        return total / max(1, len(y0))
+        return {k: v / max(1, len(y0)) for k, v in sums.items()}
+
+    def optimizer_step(self, motion, control, y0, rate: float):
+        """One gradient step on a batch (loss, backward, clipping, Adam, EMA); returns (loss, parts)."""
+        loss, parts = self.loss(self.net, motion, control, y0, rate, self.noise_gen)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.cfg.train.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.train.grad_clip)
+        self.opt.step()
+        if self.ema is not None:
+            self._ema_update()
+        return loss, parts
 
     def _ema_update(self) -> None:
         decay = min(self.cfg.train.ema_decay, (1 + self.step) / (10 + self.step))  # short warm-up
@@ -356,14 +383,7 @@ class Trainer:
                 lr = lr_at(self.cfg, self.step, self.total_steps)
                 for g in self.opt.param_groups:
                     g["lr"] = lr
-                loss = diffusion_loss(self.net, motion, control, y0, self.alpha_bars, rate, self.noise_gen)
-                self.opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if t.grad_clip > 0:
-                    torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.grad_clip)
-                self.opt.step()
-                if self.ema is not None:
-                    self._ema_update()
+                loss, parts = self.optimizer_step(motion, control, y0, rate)
                 self.step += 1
                 self.seconds += time.perf_counter() - t0
                 if k == self.steps_per_epoch - 1:  # epoch done: the next permutation starts from here
@@ -383,9 +403,13 @@ class Trainer:
                              self.step, self.total_steps, self.epoch, window_loss / window_n, lr, rate, sps)
                     window_loss, window_n, t_last, step_last = 0.0, 0, now, self.step
                 if d.main and (self.step % t.eval_every == 0 or self.step == self.total_steps):
-                    last_val = self.validate(self.ema if self.ema is not None else self.model)
+                    val = self.validate(self.ema if self.ema is not None else self.model)
+                    last_val = val["loss"]
                     self.history["val"].append([self.step, last_val])
-                    log.info("step %d validation loss %.5f%s", self.step, last_val, " (EMA weights)" if self.ema else "")
+                    self.history.setdefault("val_parts", []).append([self.step, val])
+                    log.info("step %d validation loss %.5f (x0 mse %.4f, bone %.2f cm^2, velocity %.2f, foot %.2f)%s",
+                             self.step, last_val, val["x0"], val["bone"], val["velocity"], val["foot"],
+                             " (EMA weights)" if self.ema else "")
                 if self.step % t.checkpoint_every == 0 or self.step in (self.total_steps, stop):
                     self.save()
                 if rate == 0.0 and self.dropout.rate_at_step(self.step, self.total_steps) > 0.0:

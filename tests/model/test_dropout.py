@@ -60,7 +60,7 @@ def test_training_loss_feeds_the_dropped_context_to_the_network():
     seen = {}
 
     class Spy(torch.nn.Module):
-        def forward(self, motion, control, y_s, step):
+        def forward(self, motion, control, y_s, step, repeat=1):
             seen.update(motion=motion, y_s=y_s, step=step)
             return torch.zeros_like(y_s)
 

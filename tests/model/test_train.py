@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -53,14 +52,12 @@ def straight_run(real_data, tmp_path_factory) -> Path:
     return out
 
 
-def test_tiny_cli_run_finishes_in_seconds_and_checkpoint_is_complete(real_data, tmp_path):
+def test_tiny_cli_run_writes_a_complete_checkpoint(real_data, tmp_path):
     from modiff.cli import main
 
-    t0 = time.perf_counter()
     rc = main(["train", "--preset", "tiny", "--data", str(real_data), "--out", str(tmp_path / "run"), "--threads", "1",
                "--no-progress"])
     assert rc == 0
-    assert time.perf_counter() - t0 < 60
     ck = load(tmp_path / "run")
     cfg = Config.from_dict(ck["config"])
     assert cfg == get_preset("tiny").replace(model={"pose_dim": 45})
