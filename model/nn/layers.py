@@ -104,11 +104,14 @@ class CrossAttention(nn.Module):
         return self.out(y.transpose(1, 2).reshape(B, L, D))  # (B, L, D)
 
 
+ACTIVATIONS = {"gelu": nn.GELU, "relu": nn.ReLU}
+
+
 class FeedForward(nn.Module):
-    def __init__(self, width: int, ff_width: int, dropout: float):
+    def __init__(self, width: int, ff_width: int, dropout: float, activation: str = "gelu"):
         super().__init__()
         self.net = nn.Sequential(
-            nn.Linear(width, ff_width), nn.GELU(), nn.Dropout(dropout), nn.Linear(ff_width, width)
+            nn.Linear(width, ff_width), ACTIVATIONS[activation](), nn.Dropout(dropout), nn.Linear(ff_width, width)
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -116,51 +119,65 @@ class FeedForward(nn.Module):
 
 
 class EncoderLayer(nn.Module):
-    """Pre-norm self-attention + feed-forward block (pre-norm trains stably at the cpu preset's lr)."""
+    """Self-attention + feed-forward block, pre-norm (``norm_first``, trains stably at the cpu
+    preset's lr) or post-norm (``nn.TransformerEncoderLayer``'s default, the paper's)."""
 
-    def __init__(self, width: int, heads: int, ff_width: int, dropout: float):
+    def __init__(self, width: int, heads: int, ff_width: int, dropout: float, norm_first: bool = True,
+                 activation: str = "gelu"):
         super().__init__()
+        self.norm_first = norm_first
         self.norm1 = nn.LayerNorm(width)
         self.attn = SelfAttention(width, heads, dropout)
         self.norm2 = nn.LayerNorm(width)
-        self.ff = FeedForward(width, ff_width, dropout)
+        self.ff = FeedForward(width, ff_width, dropout, activation)
         self.drop = nn.Dropout(dropout)
 
     def forward(self, x: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
-        x = x + self.drop(self.attn(self.norm1(x), bias))  # (B, L, D)
-        return x + self.drop(self.ff(self.norm2(x)))
+        if self.norm_first:
+            x = x + self.drop(self.attn(self.norm1(x), bias))  # (B, L, D)
+            return x + self.drop(self.ff(self.norm2(x)))
+        x = self.norm1(x + self.drop(self.attn(x, bias)))
+        return self.norm2(x + self.drop(self.ff(x)))
 
 
 class DecoderLayer(nn.Module):
-    """Pre-norm self-attention over y_s tokens, cross-attention to the memory, feed-forward."""
+    """Self-attention over y_s tokens, cross-attention to the memory, feed-forward; pre- or post-norm."""
 
-    def __init__(self, width: int, heads: int, ff_width: int, dropout: float):
+    def __init__(self, width: int, heads: int, ff_width: int, dropout: float, norm_first: bool = True,
+                 activation: str = "gelu"):
         super().__init__()
+        self.norm_first = norm_first
         self.norm1 = nn.LayerNorm(width)
         self.self_attn = SelfAttention(width, heads, dropout)
         self.norm2 = nn.LayerNorm(width)
         self.cross_attn = CrossAttention(width, heads, dropout)
         self.norm3 = nn.LayerNorm(width)
-        self.ff = FeedForward(width, ff_width, dropout)
+        self.ff = FeedForward(width, ff_width, dropout, activation)
         self.drop = nn.Dropout(dropout)
 
     def forward(
         self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor, self_bias: torch.Tensor | None, cross_bias: torch.Tensor | None
     ) -> torch.Tensor:
-        x = x + self.drop(self.self_attn(self.norm1(x), self_bias))  # (B, T_p, D)
-        x = x + self.drop(self.cross_attn(self.norm2(x), k, v, cross_bias))
-        return x + self.drop(self.ff(self.norm3(x)))
+        if self.norm_first:
+            x = x + self.drop(self.self_attn(self.norm1(x), self_bias))  # (B, T_p, D)
+            x = x + self.drop(self.cross_attn(self.norm2(x), k, v, cross_bias))
+            return x + self.drop(self.ff(self.norm3(x)))
+        x = self.norm1(x + self.drop(self.self_attn(x, self_bias)))
+        x = self.norm2(x + self.drop(self.cross_attn(x, k, v, cross_bias)))
+        return self.norm3(x + self.drop(self.ff(x)))
 
 
 class TransformerStack(nn.Module):
     """``layers`` encoder layers at fixed token positions, one relative bias shared by all of them."""
 
     def __init__(self, layers: int, width: int, heads: int, ff_width: int, dropout: float, positions: torch.Tensor,
-                 num_buckets: int, max_distance: int):
+                 num_buckets: int, max_distance: int, norm_first: bool = True, activation: str = "gelu"):
         super().__init__()
         self.bias = RelativePositionBias(heads, positions, positions, num_buckets, max_distance)
-        self.layers = nn.ModuleList(EncoderLayer(width, heads, ff_width, dropout) for _ in range(layers))
-        self.norm = nn.LayerNorm(width)
+        self.layers = nn.ModuleList(EncoderLayer(width, heads, ff_width, dropout, norm_first, activation)
+                                    for _ in range(layers))
+        # a pre-norm stack ends with a layer norm; a post-norm one is normalized already (as nn.TransformerEncoder)
+        self.norm = nn.LayerNorm(width) if norm_first else nn.Identity()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         bias = self.bias()  # (H, L, L), computed once for the whole stack

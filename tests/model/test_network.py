@@ -79,16 +79,21 @@ def test_network_shapes(horizon):
 
 
 def test_paper_preset_sizes():
-    """The paper's widths: 256 wide, 4 heads, FF 1024, 2 + 2 + 6 encoder and 3 decoder layers."""
+    """The paper's widths: 256 wide, 4 heads, 2 + 2 + 6 encoder and 3 decoder layers, PyTorch's
+    standard encoder layer (FF 2048, post-norm: no final layer norm on a stack)."""
     cfg = get_preset("paper").model
-    assert (cfg.width, cfg.heads, cfg.ff_width) == (256, 4, 1024)
+    assert (cfg.width, cfg.heads, cfg.ff_width) == (256, 4, 2048)
     assert (cfg.motion_layers, cfg.control_layers, cfg.cross_layers, cfg.decoder_layers) == (2, 2, 6, 3)
     assert cfg.history_frames == 10
     model = MoDiff(dataclasses.replace(cfg, pose_dim=63))
     assert len(model.encoder.motion.layers) == 2 and len(model.encoder.control.layers) == 2
     assert len(model.encoder.cross.layers) == 6 and len(model.denoiser.layers) == 3
     n_enc = sum(p.numel() for p in model.encoder.parameters())
-    assert 7.0e6 < n_enc < 8.5e6  # PERF-NOTES: 7.9 M for the paper's encoder
+    D, F = 256, 2048
+    per_layer = (4 * D * D + 4 * D) + (2 * D * F + F + D) + 4 * D  # attention, feed-forward, two norms
+    inputs = (63 * D + D) + (3 * D + D) + 2 * D  # motion and control projections, modality embedding
+    t5 = 3 * 32 * 4  # one relative-bias table (32 buckets x 4 heads) per stack
+    assert n_enc == 10 * per_layer + inputs + t5  # 13.2 M
 
 
 def test_config_validation():
@@ -222,3 +227,31 @@ def test_sinusoidal_embedding_values():
     e = sinusoidal_embedding(torch.tensor([0, 3]), 4)
     torch.testing.assert_close(e[0], torch.tensor([0.0, 0.0, 1.0, 1.0]))
     torch.testing.assert_close(e[1], torch.tensor([math.sin(3), math.sin(3 / 100), math.cos(3), math.cos(3 / 100)]))
+
+
+def test_paper_preset_layers_are_pytorchs_standard_encoder_layer():
+    """The paper: "the standard Transformer encoder in PyTorch" (post-norm, ReLU, FF 2048) with the
+    T5 bias added to the attention logits. Without the bias our layer is nn.TransformerEncoderLayer."""
+    from model.nn.config import get_preset
+    from model.nn.layers import EncoderLayer
+
+    cfg = get_preset("paper")
+    m, t = cfg.model, cfg.train
+    assert (m.norm_first, m.activation, m.ff_width, m.width, m.heads) == (False, "relu", 2048, 256, 4)
+    assert t.grad_clip == 0.0 and t.lr == 5e-5 and t.batch_size == 64 and t.epochs == 1000
+    assert cfg.diffusion.prediction == "eps" and cfg.diffusion.schedule.steps == 100
+    torch.manual_seed(0)
+    ours = EncoderLayer(m.width, m.heads, m.ff_width, 0.0, norm_first=False, activation="relu").eval()
+    ref = torch.nn.TransformerEncoderLayer(m.width, m.heads, dropout=0.0, batch_first=True).eval()
+    assert ref.linear1.out_features == m.ff_width and not ref.norm_first  # PyTorch's defaults
+    with torch.no_grad():
+        ref.self_attn.in_proj_weight.copy_(ours.attn.qkv.weight)
+        ref.self_attn.in_proj_bias.copy_(ours.attn.qkv.bias)
+        ref.self_attn.out_proj.weight.copy_(ours.attn.out.weight)
+        ref.self_attn.out_proj.bias.copy_(ours.attn.out.bias)
+        for a, b in ((ref.linear1, ours.ff.net[0]), (ref.linear2, ours.ff.net[3]), (ref.norm1, ours.norm1),
+                     (ref.norm2, ours.norm2)):
+            a.weight.copy_(b.weight)
+            a.bias.copy_(b.bias)
+        x = torch.randn(3, 7, m.width)
+        torch.testing.assert_close(ours(x, None), ref(x), atol=1e-5, rtol=1e-5)
