@@ -89,3 +89,37 @@ def test_generated_walk_moves_forward_on_the_floor_with_rigid_bones(bundle):
     ref_len = np.linalg.norm(clip[:, bones[:, 1]] - clip[:, bones[:, 0]], axis=-1).mean(0)  # (B,)
     rmse_cm = np.sqrt(((gen_len - ref_len) ** 2).mean()) * skel.unit_cm
     assert rmse_cm < 6.0
+
+
+def test_no_generated_frame_stretches_a_bone_on_the_test_split(bundle):
+    """Issue 12's frame-level bar, at the default sampler: over 12 held-back clips x 3 seeds, no
+    generated frame has a bone more than 15% off its recorded length (worst frames, not means).
+
+    The eps-model under deterministic DDIM failed this on particular noise draws at any step
+    count (40% of frames off, worst 2.8x; docs/EVALUATION.md, "Why DDIM broke bones")."""
+    from model.eval.metrics import reference_bone_lengths
+    from model.eval.protocol import row_seeds, test_indices
+    from model.runtime.synthesis import generate_many
+
+    data = load_prepared(DATA)
+    idx = test_indices(data.segment)
+    assert len(idx) >= 12
+    idx = idx[:12]
+    m = bundle.manifest
+    P, T_h = m.pose_dim, m.history_frames
+    clips = data.clips[idx]  # (12, T, P + 3)
+    seeds = row_seeds(idx, 3)  # (3, 12), the evaluation's seeds
+    hist = [c[:T_h, :P] for c in clips] * 3
+    hctl = [c[:T_h, P:] for c in clips] * 3
+    ctl = [c[T_h:, P:] for c in clips] * 3
+    out = generate_many(bundle, hist, hctl, ctl, seeds=[int(s) for s in seeds.reshape(-1)])
+    gen = np.stack([r.frames for r in out])  # (36, F, P)
+    skel = m.skeleton
+    ref = np.tile(reference_bone_lengths(clips[:, :, :P], skel), (3, 1))  # (36, B) cm
+    j = gen.reshape(gen.shape[0], gen.shape[1], -1, 3) * skel.unit_cm
+    bones = np.asarray(skel.bones())
+    lengths = np.linalg.norm(j[:, :, bones[:, 0]] - j[:, :, bones[:, 1]], axis=-1)  # (36, F, B)
+    rel = np.abs(lengths / ref[:, None, :] - 1.0)
+    worst = np.unravel_index(np.argmax(rel), rel.shape)
+    assert rel.max() <= 0.15, (f"{(rel.max(axis=2) > 0.15).mean():.1%} of frames have a bone > 15% off; worst "
+                               f"{rel.max():.2f} at row {worst[0]} frame {worst[1]} bone {worst[2]}")
