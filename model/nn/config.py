@@ -124,6 +124,7 @@ class TrainConfig:
     augment: bool = True  # mirror + time-reverse the training clips (model.data.augment)
     seed: int = 0  # seeds torch, numpy and the window sampler
     autocast: str = ""  # "bf16": bfloat16 autocast of the forward pass (GPU; CPUs with AVX-512 BF16)
+    time_limit_minutes: float = 0.0  # > 0: the run's length is fixed after 30 steps to fit this box
 
 
 @dataclass(frozen=True)

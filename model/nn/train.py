@@ -65,6 +65,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--velocity-loss", type=float, default=None, help="weight of the joint-velocity term (x0 only)")
     parser.add_argument("--foot-loss", type=float, default=None, help="weight of the planted-foot term (x0 only)")
     parser.add_argument("--autocast", choices=("fp32", "bf16"), default=None, help="forward precision")
+    parser.add_argument("--minutes", type=float, default=None,
+                        help="time box: after 30 steps, fix the run's length to what fits in MINUTES (GPU runs)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads per process (default: cores / processes)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -87,6 +89,8 @@ def config_from_args(args: argparse.Namespace) -> Config:
             train[key] = getattr(args, key)
     if args.no_dropout:
         dropout["enabled"] = False
+    if args.minutes is not None:
+        train["time_limit_minutes"] = args.minutes
     if args.autocast is not None:
         train["autocast"] = "" if args.autocast == "fp32" else args.autocast
     diffusion, loss = {}, {}
@@ -170,6 +174,17 @@ def lr_at(cfg: Config, step: int, total: int) -> float:
         return t.lr
     frac = min(1.0, (step - t.warmup_steps) / max(1, total - t.warmup_steps))
     return t.lr * (t.min_lr_ratio + (1.0 - t.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * frac)))
+
+
+TIME_PROBE_STEPS = 30  # a time-boxed run measures its speed over this many steps, then fixes its length
+
+
+def steps_within(limit_s: float, elapsed_s: float, steps_done_in_fit: int, step: int, total: int) -> int:
+    """Total steps of a run that must end ``limit_s`` after its start, from the speed so far:
+    the current step plus what fits in the remaining time (at least one more), at most ``total``."""
+    per = elapsed_s / max(1, steps_done_in_fit)
+    remaining = max(0.0, limit_s - elapsed_s)
+    return int(min(total, step + max(1, math.floor(remaining / max(per, 1e-9)))))
 
 
 class Trainer:
@@ -350,6 +365,8 @@ class Trainer:
         """
         t, d = self.cfg.train, self.d
         stop = min(self.total_steps, until) if until is not None else self.total_steps
+        limit_s = 60.0 * t.time_limit_minutes
+        fit_t0, fit_step0 = time.perf_counter(), self.step
         B_local = t.batch_size // d.world
         log.info(
             "training %s (%s encoder, %d parameters) on %s: %d training windows from %d clips, %d validation "
@@ -410,6 +427,15 @@ class Trainer:
                     log.info("step %d validation loss %.5f (x0 mse %.4f, bone %.2f cm^2, velocity %.2f, foot %.2f)%s",
                              self.step, last_val, val["x0"], val["bone"], val["velocity"], val["foot"],
                              " (EMA weights)" if self.ema else "")
+                if limit_s > 0 and self.step - fit_step0 == TIME_PROBE_STEPS:
+                    # a time-boxed run: fix its length from the measured speed, so that the lr and
+                    # dropout schedules run their whole course inside the box
+                    elapsed = time.perf_counter() - fit_t0
+                    self.total_steps = min(self.total_steps, steps_within(limit_s, elapsed, self.step - fit_step0,
+                                                                          self.step, self.total_steps))
+                    stop = min(stop, self.total_steps)
+                    log.info("time limit %.1f min: %.3f s/step -> %d steps in all", t.time_limit_minutes,
+                             elapsed / (self.step - fit_step0), self.total_steps)
                 if self.step % t.checkpoint_every == 0 or self.step in (self.total_steps, stop):
                     self.save()
                 if rate == 0.0 and self.dropout.rate_at_step(self.step, self.total_steps) > 0.0:
