@@ -72,6 +72,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+LOSS_ARGS = (("noise_levels", "noise_levels"), ("bone_loss", "bone"), ("velocity_loss", "velocity"), ("foot_loss", "foot"))
+
+
 def config_from_args(args: argparse.Namespace) -> Config:
     """The preset with the command line's overrides applied."""
     cfg = get_preset(args.preset)
@@ -99,8 +102,7 @@ def config_from_args(args: argparse.Namespace) -> Config:
     if args.schedule:
         kind, _, steps = args.schedule.partition(":")
         diffusion["schedule"] = schedule_for(kind, int(steps))
-    for key, name in (("noise_levels", "noise_levels"), ("bone_loss", "bone"), ("velocity_loss", "velocity"),
-                      ("foot_loss", "foot")):
+    for key, name in LOSS_ARGS:
         if getattr(args, key) is not None:
             loss[name] = getattr(args, key)
     if diffusion.get("prediction") == "eps" and not any(k in loss for k in ("bone", "velocity", "foot")):
@@ -118,6 +120,9 @@ def run(args: argparse.Namespace) -> int:
         if args.max_steps is not None or args.epochs is not None:  # a resumed run may be extended
             cfg = cfg.replace(train={"max_steps": args.max_steps} if args.max_steps is not None
                               else {"epochs": args.epochs, "max_steps": 0})
+        loss = {name: getattr(args, key) for key, name in LOSS_ARGS if getattr(args, key, None) is not None}
+        if loss:  # a resumed run may be fine-tuned with other loss weights (recorded in its config)
+            cfg = cfg.replace(loss=loss)
         if args.no_dropout and cfg.dropout.enabled:
             # Branch a no-dropout ablation from a checkpoint taken while the dropout rate was still
             # 0 (the first half of the paper's schedule): until then both runs are the same run.
@@ -370,10 +375,12 @@ class Trainer:
         B_local = t.batch_size // d.world
         log.info(
             "training %s (%s encoder, %d parameters) on %s: %d training windows from %d clips, %d validation "
-            "windows; batch %d, %d steps/epoch, %d steps; dropout %s",
+            "windows; batch %d, %d steps/epoch, %d steps; dropout %s; predicts %s on %s:%d; loss %s; %s",
             self.cfg.preset, self.cfg.model.encoder, count_parameters(self.model), self.data_file, len(self.windows),
             len(self.splits.train), len(self.val_windows), t.batch_size, self.steps_per_epoch, self.total_steps,
-            "on" if self.cfg.dropout.enabled else "off",
+            "on" if self.cfg.dropout.enabled else "off", self.cfg.diffusion.prediction,
+            self.cfg.diffusion.schedule.kind, self.cfg.diffusion.schedule.steps, self.cfg.loss,
+            self.cfg.train.autocast or "fp32",
         )
         bar = None
         if self.progress and d.main:
