@@ -58,6 +58,19 @@ def time_steps(trainer, steps: int, seed: int = 0) -> float:
     return median(times)
 
 
+def bf16_peak(threads: int, n: int = 1024, seconds: float = 0.5) -> float:
+    """torch's bf16 matmul GFLOP/s at ``threads`` threads (median of timed products)."""
+    import torch
+
+    from bench.stats import time_calls
+
+    torch.set_num_threads(threads)
+    a = torch.randn(n, n, dtype=torch.bfloat16)
+    b = torch.randn(n, n, dtype=torch.bfloat16)
+    ts = time_calls(lambda: torch.mm(a, b), repeats=5, min_seconds=seconds, warmup=2)
+    return 2.0 * n ** 3 / median(ts) / 1e9
+
+
 def run(args) -> dict:
     import torch
 
@@ -72,6 +85,7 @@ def run(args) -> dict:
     for t, b, k, a in settings:
         trainers[(t, b, k, a)] = _trainer(args.preset, args.data, b, k, a, t, args.prediction)
     peaks = {t: peak(t, sizes=(512, 1024), seconds=0.5, engines=("torch",))["peak_gflops"] for t in args.threads}
+    peaks_bf16 = {t: bf16_peak(t) for t in args.threads}
     per = {s: [] for s in settings}
     for r in range(args.rounds):
         for s in settings:
@@ -88,6 +102,8 @@ def run(args) -> dict:
         rows.append({"threads": t, "batch": b, "noise_levels": k, "autocast": a or "fp32", "s_per_step": sec,
                      "windows_per_s": b / sec, "terms_per_s": b * k / sec, "gflops": g,
                      "peak_gflops": peaks[t], "fraction_of_peak": g / peaks[t],
+                     "peak_gflops_same_precision": peaks_bf16[t] if a == "bf16" else peaks[t],
+                     "fraction_of_same_precision_peak": g / (peaks_bf16[t] if a == "bf16" else peaks[t]),
                      "epoch_minutes": len(trainers[(t, b, k, a)].windows) / (b / sec) / 60})
     return {"preset": args.preset, "prediction": args.prediction, "data": args.data, "cpu_count": os.cpu_count(),
             "forward_mflop_per_window": {"encoder": enc / 1e6, "decoder": dec / 1e6},
@@ -95,12 +111,14 @@ def run(args) -> dict:
 
 
 def table(res: dict) -> str:
-    lines = ["| threads | batch | K | precision | s/step | windows/s | terms/s | GFLOP/s | peak | of peak | min/epoch |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| threads | batch | K | precision | s/step | windows/s | terms/s | GFLOP/s | fp32 peak | of fp32 peak "
+             "| same-precision peak | of it | min/epoch |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in res["rows"]:
         lines.append(f"| {r['threads']} | {r['batch']} | {r['noise_levels']} | {r['autocast']} | {r['s_per_step']:.3f} | "
                      f"{r['windows_per_s']:.0f} | {r['terms_per_s']:.0f} | {r['gflops']:.1f} | {r['peak_gflops']:.0f} | "
-                     f"{100 * r['fraction_of_peak']:.0f}% | {r['epoch_minutes']:.1f} |")
+                     f"{100 * r['fraction_of_peak']:.0f}% | {r['peak_gflops_same_precision']:.0f} | "
+                     f"{100 * r['fraction_of_same_precision_peak']:.0f}% | {r['epoch_minutes']:.1f} |")
     return "\n".join(lines)
 
 
