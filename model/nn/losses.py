@@ -13,9 +13,8 @@ Two additions, each off by default (``LossConfig``):
 - ``prediction = "x0"`` (``DiffusionConfig.prediction``): the network regresses the clean future
   y0 instead of the noise (as CAMDM and MDM do), which allows geometric losses on its output in
   centimetres: bone lengths (against the recorded window's bones), joint velocities (frame to
-  frame, including the step from the last history frame) and foot velocity while the recorded
-  foot is planted. Poses are root-relative and the root motion is given by the controls, so a
-  foot whose local velocity matches the recording's also matches it in the world.
+  frame, including the step from the last history frame) and the feet's world displacement while
+  the recorded foot is planted (poses are root-relative; the controls place them in the world).
 """
 
 from __future__ import annotations
@@ -33,10 +32,13 @@ CONTACT_SPEED_CM = 1.5  # cm per frame (30 cm/s at 20 fps): a recorded foot slow
 class Geometry(torch.nn.Module):
     """Normalized poses -> joint positions in cm, and the skeleton's bones and feet."""
 
-    def __init__(self, pose_mean: np.ndarray, pose_std: np.ndarray, bones, feet, unit_cm: float):
+    def __init__(self, pose_mean: np.ndarray, pose_std: np.ndarray, bones, feet, unit_cm: float,
+                 control_mean: np.ndarray = (0.0, 0.0, 0.0), control_std: np.ndarray = (1.0, 1.0, 1.0)):
         super().__init__()
         self.register_buffer("mean", torch.as_tensor(np.asarray(pose_mean), dtype=torch.float32))
         self.register_buffer("std", torch.as_tensor(np.asarray(pose_std), dtype=torch.float32))
+        self.register_buffer("c_mean", torch.as_tensor(np.asarray(control_mean), dtype=torch.float32))
+        self.register_buffer("c_std", torch.as_tensor(np.asarray(control_std), dtype=torch.float32))
         b = np.asarray(bones, dtype=np.int64).reshape(-1, 2)
         self.register_buffer("bone_a", torch.from_numpy(b[:, 0]))
         self.register_buffer("bone_b", torch.from_numpy(b[:, 1]))
@@ -46,26 +48,54 @@ class Geometry(torch.nn.Module):
     @classmethod
     def from_data(cls, normalization, skeleton) -> "Geometry":
         feet = tuple(skeleton.heels) + tuple(skeleton.toes)
-        return cls(normalization.pose_mean, normalization.pose_std, skeleton.bones(), feet, skeleton.unit_cm)
+        return cls(normalization.pose_mean, normalization.pose_std, skeleton.bones(), feet, skeleton.unit_cm,
+                   normalization.control_mean, normalization.control_std)
 
     def cm(self, x_n: torch.Tensor) -> torch.Tensor:
         """(..., P) normalized -> (..., J, 3) centimetres."""
         x = (x_n * self.std + self.mean) * self.unit_cm
         return x.reshape(*x.shape[:-1], -1, 3)
 
+    def world_steps(self, joints: torch.Tensor, prev: torch.Tensor, controls_n: torch.Tensor) -> torch.Tensor:
+        """Horizontal world displacement (cm) of every joint into each frame, in the previous frame's heading.
+
+        Control t moves the root from frame t to t + 1: (X, Z) += R(h_t)(dx, dz), h += dr
+        (``model.runtime.trajectory``), so with local positions p,
+        R(h_t)^-1 (W_{t+1} - W_t) = R(dr_t) p_{t+1} + (dx_t, dz_t) - p_t.
+
+        Args:
+            joints: (N, T, J, 3) cm, frames 1..T; prev: (N, 1, J, 3) cm, frame 0.
+            controls_n: (N, T, 3) normalized controls of frames 0..T-1.
+        Returns:
+            (N, T, J, 2) (lateral, forward) cm.
+        """
+        c = controls_n * self.c_std + self.c_mean  # (N, T, 3): metres, metres, radians
+        dx, dz, dr = (c[..., k, None] for k in range(3))  # (N, T, 1)
+        cos, sin = torch.cos(dr), torch.sin(dr)
+        a, b = joints[..., 0], joints[..., 2]  # (N, T, J)
+        rx, rz = a * cos + b * sin, -a * sin + b * cos  # R(dr) p_{t+1}
+        before = torch.cat([prev, joints[:, :-1]], dim=1)
+        return torch.stack([rx + dx * self.unit_cm - before[..., 0], rz + dz * self.unit_cm - before[..., 2]], dim=-1)
+
     def bone_lengths(self, joints: torch.Tensor) -> torch.Tensor:
         """(..., J, 3) -> (..., bones)."""
         return (joints[..., self.bone_a, :] - joints[..., self.bone_b, :]).norm(dim=-1)
 
 
-def geometric_terms(geo: Geometry, x0_hat: torch.Tensor, y0: torch.Tensor, last_hist: torch.Tensor) -> dict[str, torch.Tensor]:
+def geometric_terms(geo: Geometry, x0_hat: torch.Tensor, y0: torch.Tensor, last_hist: torch.Tensor,
+                    controls: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Bone, velocity and planted-foot errors of predicted clean futures.
 
     Args:
         x0_hat, y0: (N, T_p, P) normalized prediction and recording.
         last_hist: (N, P) normalized last history frame (the clean one).
+        controls: (N, T_p, 3) normalized controls of the frames before each future frame (the
+            last history frame's, then the futures' but the last): they place the feet in the
+            world. Without them the foot term is the local velocity where it is small.
     Returns:
-        {"bone": cm^2, "velocity": (cm/frame)^2, "foot": (cm/frame)^2}, scalar tensors.
+        {"bone": cm^2, "velocity": (cm/frame)^2, "foot": (cm/frame)^2}, scalar tensors. ``foot``
+        is the predicted horizontal world displacement of the feet in the frames where the
+        recorded foot is planted (world speed below CONTACT_SPEED_CM per frame): skating.
     """
     jp, jt = geo.cm(x0_hat), geo.cm(y0)  # (N, T_p, J, 3)
     h = geo.cm(last_hist)[:, None]  # (N, 1, J, 3)
@@ -73,9 +103,13 @@ def geometric_terms(geo: Geometry, x0_hat: torch.Tensor, y0: torch.Tensor, last_
     vp = torch.diff(torch.cat([h, jp], dim=1), dim=1)  # (N, T_p, J, 3)
     vt = torch.diff(torch.cat([h, jt], dim=1), dim=1)
     velocity = (vp - vt).square().sum(-1).mean()
-    fp, ft = vp[:, :, geo.feet], vt[:, :, geo.feet]  # (N, T_p, F, 3)
-    planted = (ft[..., [0, 2]].norm(dim=-1) < CONTACT_SPEED_CM).to(fp.dtype)  # horizontal speed
-    foot = (fp.square().sum(-1) * planted).sum() / planted.sum().clamp(min=1.0)
+    if controls is not None:
+        wp = geo.world_steps(jp[:, :, geo.feet], h[:, :, geo.feet], controls)  # (N, T_p, F, 2)
+        wt = geo.world_steps(jt[:, :, geo.feet], h[:, :, geo.feet], controls)
+    else:
+        wp, wt = vp[:, :, geo.feet][..., [0, 2]], vt[:, :, geo.feet][..., [0, 2]]
+    planted = (wt.norm(dim=-1) < CONTACT_SPEED_CM).to(wp.dtype)  # (N, T_p, F)
+    foot = (wp.square().sum(-1) * planted).sum() / planted.sum().clamp(min=1.0)
     return {"bone": bone, "velocity": velocity, "foot": foot}
 
 
@@ -137,7 +171,9 @@ def diffusion_loss(
     parts = {"mse": float(mse.detach())}
     if loss.geometric:
         last = motion[:, -1][:, None].expand(B, K, P).reshape(B * K, P)
-        g = geometric_terms(geometry, out, y0k, last)
+        Th = motion.shape[1]
+        steps = control[:, Th - 1:Th - 1 + Tp][:, None].expand(B, K, Tp, control.shape[-1]).reshape(B * K, Tp, -1)
+        g = geometric_terms(geometry, out, y0k, last, steps)
         for name in ("bone", "velocity", "foot"):
             w = getattr(loss, name)
             if w > 0:

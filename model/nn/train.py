@@ -338,7 +338,8 @@ class Trainer:
             y_s = ab.sqrt() * y0[sl] + (1.0 - ab).sqrt() * noise[sl]
             out = model(motion[sl], control[sl], y_s, s[sl]).float()
             x0 = out if self.cfg.diffusion.prediction == "x0" else (y_s - (1.0 - ab).sqrt() * out) / ab.sqrt()
-            g = geometric_terms(self.geometry, x0, y0[sl], motion[sl][:, -1])
+            Th, Tp = motion.shape[1], y0.shape[1]
+            g = geometric_terms(self.geometry, x0, y0[sl], motion[sl][:, -1], control[sl][:, Th - 1:Th - 1 + Tp])
             vals = {"loss": parts["mse"], "x0": float(((x0 - y0[sl]) ** 2).mean()), **{k: float(v) for k, v in g.items()}}
             for k, v in vals.items():
                 sums[k] = sums.get(k, 0.0) + v * n
