@@ -218,10 +218,15 @@ def local_rotations(bvh: Bvh) -> tuple[np.ndarray, np.ndarray]:
 
 
 def detect_scale(bvh: Bvh, index: list[int], skeleton: Skeleton = CMU21) -> tuple[str, float]:
-    """(unit name, metres per file unit) making the leg length closest to TYPICAL_LEG_M."""
-    names = list(skeleton.joints)
-    knee, ankle = index[names.index("LeftLeg")], index[names.index("LeftFoot")]
-    leg = np.linalg.norm(bvh.offsets[knee]) + np.linalg.norm(bvh.offsets[ankle])
+    """(unit name, metres per file unit) making the leg length closest to TYPICAL_LEG_M.
+
+    The leg is the skeleton's left knee and ankle offsets (the hip joint's child and grandchild).
+    """
+    knee = next((j for j, p in enumerate(skeleton.parents) if p == skeleton.hips[0]), None)
+    ankle = next((j for j, p in enumerate(skeleton.parents) if knee is not None and p == knee), None)
+    if ankle is None:
+        raise BvhError(f"{bvh.path}: skeleton {skeleton.name} has no hip-knee-ankle chain, cannot detect units (pass units=...)")
+    leg = np.linalg.norm(bvh.offsets[index[knee]]) + np.linalg.norm(bvh.offsets[index[ankle]])
     if leg <= 0:
         raise BvhError(f"{bvh.path}: zero leg length, cannot detect units (pass units=...)")
     unit = min(UNITS, key=lambda u: abs(np.log(leg * UNITS[u] / TYPICAL_LEG_M)))
@@ -233,7 +238,7 @@ def read_bvh(path: str | Path, skeleton: Skeleton = CMU21, fps: float = 20.0, un
 
     Args:
         path: the .bvh file.
-        skeleton: target skeleton (joints matched through ALIASES); cmu21.
+        skeleton: target skeleton (joints matched through ALIASES, or by their own names); cmu21.
         fps: output frame rate (rotations slerp-resampled before forward kinematics).
         units: "auto", a key of UNITS, or metres per file unit.
     Raises:

@@ -4,15 +4,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from model.data.bvh import read_bvh
+from model.data.bvh import BvhError, read_bvh
 from model.data.deepmimic import DEFAULT_LOOP_SECONDS, HUMANOID3D_CHARACTER, Character, read_deepmimic
 from model.data.motion import Take
 from model.skeleton import Skeleton
 
 # file extension -> reader kind; MoGlow .npz files hold finished clips, not takes
 KINDS = {".bvh": "bvh", ".txt": "deepmimic", ".json": "deepmimic", ".npz": "moglow"}
-# the skeleton each kind of take file yields
-KIND_SKELETON = {"bvh": "cmu21", "deepmimic": "humanoid3d"}
+# the skeleton each kind of take file yields (None: any skeleton whose joints the file names;
+# BVH files are CMU takes (cmu21) or modiff's own exports, which name the exported skeleton's joints)
+KIND_SKELETON = {"bvh": None, "deepmimic": "humanoid3d"}
+CMU_BVH_SKELETON = "cmu21"
 
 
 class ReaderError(ValueError):
@@ -36,21 +38,27 @@ def read_take(
     loop_seconds: float = DEFAULT_LOOP_SECONDS,
     character: Character = HUMANOID3D_CHARACTER,
 ) -> Take:
-    """Read a BVH (cmu21) or DeepMimic (humanoid3d) file as a Take of `skeleton` positions at `fps`.
+    """Read a BVH (cmu21, or any skeleton it names) or DeepMimic (humanoid3d) file as a Take at `fps`.
 
     Args:
         units: BVH length unit (see model.data.bvh). loop_seconds: tiling of looped DeepMimic cycles.
         character: DeepMimic character (joint offsets).
     Raises:
         ReaderError when the file type does not give `skeleton` (or is a MoGlow clip file), and the
-        readers' BvhError / DeepMimicError (all ValueError, naming the file) when reading fails.
+        readers' BvhError / DeepMimicError (all ValueError, naming the file) when reading fails
+        (a BVH file without the skeleton's joints names the first one missing).
     """
     kind = file_kind(path)
-    wanted = KIND_SKELETON.get(kind)
-    if wanted is None:
+    if kind not in KIND_SKELETON:
         raise ReaderError(f"{path}: a MoGlow .npz holds prepared clips, not a take (use model.data.moglow.read_moglow)")
-    if wanted != skeleton.name:
+    wanted = KIND_SKELETON[kind]
+    if wanted is not None and wanted != skeleton.name:
         raise ReaderError(f"{path}: a {kind} file gives {wanted} joints, not {skeleton.name} (use --skeleton {wanted})")
     if kind == "bvh":
-        return read_bvh(path, skeleton, fps, units)
+        try:
+            return read_bvh(path, skeleton, fps, units)
+        except BvhError as e:
+            if skeleton.name == CMU_BVH_SKELETON:
+                raise
+            raise BvhError(f"{e} (a CMU BVH file gives {CMU_BVH_SKELETON} joints: use --skeleton {CMU_BVH_SKELETON})") from None
     return read_deepmimic(path, fps, character, loop_seconds)

@@ -1,4 +1,4 @@
-"""Unit quaternions (w, x, y, z), slerp resampling and forward kinematics, in numpy.
+"""Slerp resampling of rotational motion, in numpy; the quaternion algebra is `model.runtime.quaternions`.
 
 Rotations are interpolated as quaternions *before* forward kinematics, so a resampled motion
 keeps every bone length exactly (interpolating joint positions would shorten bones mid-stride).
@@ -8,68 +8,16 @@ from __future__ import annotations
 
 import numpy as np
 
-_AXES = {"x": 0, "y": 1, "z": 2}
-
-
-def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a*b of quaternions (..., 4); broadcasts."""
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=-1,
-    )
-
-
-def qconj(q: np.ndarray) -> np.ndarray:
-    """Conjugate (= inverse of a unit quaternion), (..., 4)."""
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
-
-
-def qnormalize(q: np.ndarray) -> np.ndarray:
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
-
-
-def qrot(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors v (..., 3) by unit quaternions q (..., 4); broadcasts."""
-    w = q[..., :1]
-    u = q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
-
-
-def qaxis(axis: str, angle: np.ndarray) -> np.ndarray:
-    """Rotation by `angle` (radians, any shape S) about the named axis 'x', 'y' or 'z' -> (*S, 4)."""
-    angle = np.asarray(angle, dtype=np.float64)
-    q = np.zeros(angle.shape + (4,))
-    q[..., 0] = np.cos(angle / 2)
-    q[..., 1 + _AXES[axis.lower()]] = np.sin(angle / 2)
-    return q
-
-
-def qslerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Shortest-arc spherical interpolation between unit quaternions a, b (..., 4) at t (...)."""
-    t = np.asarray(t, dtype=np.float64)[..., None]
-    dot = np.sum(a * b, axis=-1, keepdims=True)
-    b = np.where(dot < 0, -b, b)  # q and -q are the same rotation: take the short way
-    dot = np.abs(dot)
-    theta = np.arccos(np.clip(dot, -1.0, 1.0))
-    sin = np.sin(theta)
-    small = sin < 1e-8
-    safe = np.where(small, 1.0, sin)
-    wa = np.where(small, 1.0 - t, np.sin((1.0 - t) * theta) / safe)
-    wb = np.where(small, t, np.sin(t * theta) / safe)
-    return qnormalize(wa * a + wb * b)
-
-
-def yaw_quat(angle: np.ndarray) -> np.ndarray:
-    """Rotation about +y by `angle` radians (any shape S) -> (*S, 4)."""
-    return qaxis("y", angle)
+from model.runtime.quaternions import (  # noqa: F401  (re-exported for the readers)
+    forward_kinematics,
+    qaxis,
+    qconj,
+    qmul,
+    qnormalize,
+    qrot,
+    qslerp,
+    yaw_quat,
+)
 
 
 def snap_frame_time(dt: np.ndarray) -> np.ndarray:
@@ -110,29 +58,3 @@ def resample(
     pos = root_pos[i] * (1.0 - w)[:, None] + root_pos[i + 1] * w[:, None]  # (T, 3)
     q = qslerp(quats[i], quats[i + 1], np.broadcast_to(w[:, None], quats[i].shape[:2]))  # (T, J, 4)
     return pos, q
-
-
-def forward_kinematics(
-    parents: list[int], offsets: np.ndarray, quats: np.ndarray, root_pos: np.ndarray
-) -> np.ndarray:
-    """World joint positions from local rotations.
-
-    Args:
-        parents: parent index per joint (-1 for joint 0; every parent comes before its child).
-        offsets: (J, 3) joint position in its parent's frame (ignored for the root).
-        quats: (T, J, 4) local rotations (joint frame relative to its parent's frame).
-        root_pos: (T, 3) world position of the root.
-    Returns:
-        (T, J, 3) world positions.
-    """
-    n_frames, n_joints = quats.shape[:2]
-    world_q = np.empty_like(quats)  # (T, J, 4)
-    world_p = np.empty((n_frames, n_joints, 3))  # (T, J, 3)
-    for j, p in enumerate(parents):
-        if p < 0:
-            world_q[:, j] = quats[:, j]
-            world_p[:, j] = root_pos
-        else:
-            world_q[:, j] = qmul(world_q[:, p], quats[:, j])
-            world_p[:, j] = world_p[:, p] + qrot(world_q[:, p], offsets[j])
-    return world_p

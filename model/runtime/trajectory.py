@@ -49,6 +49,29 @@ def generation_trajectory(last_history_control: np.ndarray, controls: np.ndarray
     return integrate(steps).astype(np.float32)
 
 
+def clip_trajectory(controls: np.ndarray) -> np.ndarray:
+    """Root state (X, Z, h) of every frame of a clip, frame 0 at (0, 0, 0), float64 (T, 3).
+
+    Control t moves the root from frame t to t + 1 (``integrate``); the last control is not used.
+    """
+    c = np.asarray(controls, dtype=np.float64).reshape(-1, 3)
+    return np.concatenate([np.zeros((1, 3)), integrate(c[:-1])]) if len(c) > 1 else np.zeros((len(c), 3))
+
+
+def history_trajectory(history_controls: np.ndarray) -> np.ndarray:
+    """Root state (X, Z, h) of every history frame, the last at (0, 0, 0), float32 (H, 3).
+
+    The frame ``generation_trajectory`` starts from, so history then generated frames form one
+    path: the clip's trajectory moved rigidly until its last frame sits at the origin facing +z.
+    """
+    st = clip_trajectory(history_controls)
+    if len(st) == 0:
+        return np.zeros((0, 3), np.float32)
+    X, Z, h = st[-1]
+    x, z = rotate(-h, st[:, 0] - X, st[:, 1] - Z)
+    return np.stack([x, z, st[:, 2] - h], axis=1).astype(np.float32)
+
+
 def controls_from_states(states: np.ndarray) -> np.ndarray:
     """Inverse of ``integrate``: states (N + 1, 3) (X, Z, h) -> controls (N, 3) [dx, dz, dr]."""
     st = np.asarray(states, dtype=np.float64)
