@@ -16,6 +16,7 @@ import numpy as np
 
 from modiff.v1 import modiff_pb2 as pb
 from modiff.v1 import modiff_pb2_grpc as pb_grpc
+from service.bvh_export import generation_bvh, reconstruction_bvh
 from service.engine import Engine, GenerationStream
 from service.errors import InvalidRequest, ServiceError
 from service.schemas import GenerateRequest, ReconstructRequest, StreamStartIn, parse_request, rows_to_array
@@ -72,13 +73,19 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
         data = {
             "session_id": request.session_id, "history": _history(request.history),
             "controls": _controls(request.controls), "seed": _seed(request), "sampler": _sampler(request),
+            "format": request.format or "json",
         }
-        spec = parse_request(GenerateRequest, data, engine.limits).spec
+        req = parse_request(GenerateRequest, data, engine.limits)
+        spec = req.spec
         result = await engine.generate(spec, _timeout(context))
+        bvh = ""
+        if req.format == "bvh":
+            bvh = await asyncio.to_thread(generation_bvh, engine.bundle.manifest, spec.history_poses,
+                                          spec.history_controls, result.frames, result.trajectory)
         return pb.GenerateResponse(
             session_id=result.session_id, frames=_poses(result.frames),
             trajectory=[pb.RootState(x=x, z=z, heading=h) for x, z, h in result.trajectory.tolist()],
-            seed=result.seed, sampler=_sampler_pb(result.sampler), model=self._model_ref(),
+            seed=result.seed, sampler=_sampler_pb(result.sampler), model=self._model_ref(), bvh=bvh,
         )
 
     async def Reconstruct(self, request: pb.ReconstructRequest, context) -> pb.ReconstructResponse:
@@ -89,14 +96,18 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
             "session_id": request.session_id,
             "poses": [[None if v != v else v for v in p.values] for p in request.poses],  # NaN -> missing
             "controls": _controls(request.controls), "method": request.method or "paper",
-            "seed": _seed(request), "sampler": _sampler(request),
+            "seed": _seed(request), "sampler": _sampler(request), "format": request.format or "json",
         }
-        spec = parse_request(ReconstructRequest, data, engine.limits).spec
-        result = await engine.reconstruct(spec, _timeout(context))
+        req = parse_request(ReconstructRequest, data, engine.limits)
+        result = await engine.reconstruct(req.spec, _timeout(context))
+        bvh = ""
+        if req.format == "bvh":
+            bvh = await asyncio.to_thread(reconstruction_bvh, engine.bundle.manifest, result.poses, req.spec.controls,
+                                          result.filled)
         return pb.ReconstructResponse(
             session_id=result.session_id, poses=_poses(result.poses),
             filled=[pb.JointMask(joints=row) for row in result.filled.tolist()],
-            seed=result.seed, sampler=_sampler_pb(result.sampler), model=self._model_ref(),
+            seed=result.seed, sampler=_sampler_pb(result.sampler), model=self._model_ref(), bvh=bvh,
         )
 
     async def GetModelInfo(self, request: pb.GetModelInfoRequest, context) -> pb.ModelInfo:

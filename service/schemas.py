@@ -28,6 +28,7 @@ from service.errors import InvalidRequest
 
 SAMPLER_NAMES = ("ddpm", "ddim")
 METHODS = ("paper", "inpaint")
+FORMATS = ("json", "bvh")  # response formats of POST /generate and /reconstruct (and gRPC `format`)
 SESSION_ID_RE = re.compile(r"[A-Za-z0-9._:-]{1,128}")
 SEED_LIMIT = 2**53
 F32_MAX = float(np.finfo(np.float32).max)
@@ -87,11 +88,14 @@ class GenerateRequest(_Validated):
     controls: list[list[StrictFloat]] = Field(description="[dx, dz, dr] per frame to generate")
     seed: Optional[StrictInt] = Field(None, description="integer in [0, 2^53); absent: derived from session_id")
     sampler: Optional[SamplerIn] = Field(None, description="absent: the model's default sampler")
+    format: str = Field("json", json_schema_extra={"enum": list(FORMATS)},
+                        description="'json' (default) or 'bvh': the history and generated frames as a BVH file (text/plain)")
 
     def _context_free_checks(self) -> None:
         check_session_id(self.session_id)
         check_seed(self.seed)
         check_sampler_name(self.sampler)
+        check_format(self.format)
 
     def _build_spec(self, limits: "ModelLimits") -> "GenerateSpec":
         poses, hist_controls = _history(self.history, limits)
@@ -134,11 +138,14 @@ class ReconstructRequest(_Validated):
                         description="'paper' (generate forward, reverse time, fill) or 'inpaint'")
     seed: Optional[StrictInt] = Field(None, description="integer in [0, 2^53); absent: derived from session_id")
     sampler: Optional[SamplerIn] = None
+    format: str = Field("json", json_schema_extra={"enum": list(FORMATS)},
+                        description="'json' (default) or 'bvh': the reconstructed clip as a BVH file (text/plain)")
 
     def _context_free_checks(self) -> None:
         check_session_id(self.session_id)
         check_seed(self.seed)
         check_sampler_name(self.sampler)
+        check_format(self.format)
         if self.method not in METHODS:
             _fail(f"method: expected one of {list(METHODS)}, got {self.method[:40]!r}")
 
@@ -379,6 +386,13 @@ def check_seed(seed: int | None, field: str = "seed") -> int | None:
     if seed is not None and not 0 <= seed < SEED_LIMIT:
         _fail(f"{field}: expected an integer in [0, 2^53), got {seed}")
     return seed
+
+
+def check_format(fmt: str, field: str = "format") -> str:
+    """The response format, or InvalidRequest for anything but FORMATS."""
+    if fmt not in FORMATS:
+        _fail(f"{field}: expected one of {list(FORMATS)}, got {fmt[:40]!r}")
+    return fmt
 
 
 def check_sampler_name(sampler: SamplerIn | None, field: str = "sampler") -> None:

@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x16modiff/v1/modiff.proto\x12\tmodiff.v1\"\x16\n\x04Pose\x12\x0e\n\x06values\x18\x01 \x03(\x02\"-\n\x07\x43ontrol\x12\n\n\x02\x64x\x18\x01 \x01(\x02\x12\n\n\x02\x64z\x18\x02 \x01(\x02\x12\n\n\x02\x64r\x18\x03 \x01(\x02\"2\n\tRootState\x12\t\n\x01x\x18\x01 \x01(\x02\x12\t\n\x01z\x18\x02 \x01(\x02\x12\x0f\n\x07heading\x18\x03 \x01(\x02\"O\n\x07History\x12\x1e\n\x05poses\x18\x01 \x03(\x0b\x32\x0f.modiff.v1.Pose\x12$\n\x08\x63ontrols\x18\x02 \x03(\x0b\x32\x12.modiff.v1.Control\"&\n\x07Sampler\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05steps\x18\x02 \x01(\r\")\n\x08ModelRef\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\"\xb1\x01\n\x0fGenerateRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12#\n\x07history\x18\x02 \x01(\x0b\x32\x12.modiff.v1.History\x12$\n\x08\x63ontrols\x18\x03 \x03(\x0b\x32\x12.modiff.v1.Control\x12\x11\n\x04seed\x18\x04 \x01(\x04H\x00\x88\x01\x01\x12#\n\x07sampler\x18\x05 \x01(\x0b\x32\x12.modiff.v1.SamplerB\x07\n\x05_seed\"\xc8\x01\n\x10GenerateResponse\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x1f\n\x06\x66rames\x18\x02 \x03(\x0b\x32\x0f.modiff.v1.Pose\x12(\n\ntrajectory\x18\x03 \x03(\x0b\x32\x14.modiff.v1.RootState\x12\x0c\n\x04seed\x18\x04 \x01(\x04\x12#\n\x07sampler\x18\x05 \x01(\x0b\x32\x12.modiff.v1.Sampler\x12\"\n\x05model\x18\x06 \x01(\x0b\x32\x13.modiff.v1.ModelRef\"\xbf\x01\n\x12ReconstructRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x1e\n\x05poses\x18\x02 \x03(\x0b\x32\x0f.modiff.v1.Pose\x12$\n\x08\x63ontrols\x18\x03 \x03(\x0b\x32\x12.modiff.v1.Control\x12\x0e\n\x06method\x18\x04 \x01(\t\x12\x11\n\x04seed\x18\x05 \x01(\x04H\x00\x88\x01\x01\x12#\n\x07sampler\x18\x06 \x01(\x0b\x32\x12.modiff.v1.SamplerB\x07\n\x05_seed\"\x1b\n\tJointMask\x12\x0e\n\x06joints\x18\x01 \x03(\x08\"\xc6\x01\n\x13ReconstructResponse\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x1e\n\x05poses\x18\x02 \x03(\x0b\x32\x0f.modiff.v1.Pose\x12$\n\x06\x66illed\x18\x03 \x03(\x0b\x32\x14.modiff.v1.JointMask\x12\x0c\n\x04seed\x18\x04 \x01(\x04\x12\"\n\x05model\x18\x05 \x01(\x0b\x32\x13.modiff.v1.ModelRef\x12#\n\x07sampler\x18\x06 \x01(\x0b\x32\x12.modiff.v1.Sampler\"\xad\x01\n\x0bStreamStart\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12#\n\x07history\x18\x02 \x01(\x0b\x32\x12.modiff.v1.History\x12\x11\n\x04seed\x18\x03 \x01(\x04H\x00\x88\x01\x01\x12#\n\x07sampler\x18\x04 \x01(\x0b\x32\x12.modiff.v1.Sampler\x12\x16\n\tlookahead\x18\x05 \x01(\rH\x01\x88\x01\x01\x42\x07\n\x05_seedB\x0c\n\n_lookahead\"4\n\x0c\x43ontrolChunk\x12$\n\x08\x63ontrols\x18\x01 \x03(\x0b\x32\x12.modiff.v1.Control\"m\n\rStreamRequest\x12\'\n\x05start\x18\x01 \x01(\x0b\x32\x16.modiff.v1.StreamStartH\x00\x12+\n\x08\x63ontrols\x18\x02 \x01(\x0b\x32\x17.modiff.v1.ControlChunkH\x00\x42\x06\n\x04kind\"b\n\x0eStreamResponse\x12\r\n\x05index\x18\x01 \x01(\x04\x12\x1d\n\x04pose\x18\x02 \x01(\x0b\x32\x0f.modiff.v1.Pose\x12\"\n\x04root\x18\x03 \x01(\x0b\x32\x14.modiff.v1.RootState\"\x15\n\x13GetModelInfoRequest\"\x92\x02\n\tModelInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\x0e\n\x06joints\x18\x03 \x03(\t\x12\x0f\n\x07parents\x18\x04 \x03(\x05\x12\r\n\x05heels\x18\x05 \x03(\r\x12\x0c\n\x04toes\x18\x06 \x03(\r\x12\x0b\n\x03\x66ps\x18\x07 \x01(\x02\x12\x16\n\x0ehistory_frames\x18\x08 \x01(\r\x12\x16\n\x0ehorizon_frames\x18\t \x01(\r\x12\x10\n\x08pose_dim\x18\n \x01(\r\x12\x13\n\x0b\x63ontrol_dim\x18\x0b \x01(\r\x12\x17\n\x0f\x64iffusion_steps\x18\x0c \x01(\r\x12+\n\x0f\x64\x65\x66\x61ult_sampler\x18\r \x01(\x0b\x32\x12.modiff.v1.Sampler2\xb3\x02\n\rMotionService\x12\x43\n\x08Generate\x12\x1a.modiff.v1.GenerateRequest\x1a\x1b.modiff.v1.GenerateResponse\x12L\n\x0bReconstruct\x12\x1d.modiff.v1.ReconstructRequest\x1a\x1e.modiff.v1.ReconstructResponse\x12I\n\x0eStreamGenerate\x12\x18.modiff.v1.StreamRequest\x1a\x19.modiff.v1.StreamResponse(\x01\x30\x01\x12\x44\n\x0cGetModelInfo\x12\x1e.modiff.v1.GetModelInfoRequest\x1a\x14.modiff.v1.ModelInfoB%\n\rdev.modiff.v1P\x01Z\x12modiff/v1;modiffv1b\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x16modiff/v1/modiff.proto\x12\tmodiff.v1\"\x16\n\x04Pose\x12\x0e\n\x06values\x18\x01 \x03(\x02\"-\n\x07\x43ontrol\x12\n\n\x02\x64x\x18\x01 \x01(\x02\x12\n\n\x02\x64z\x18\x02 \x01(\x02\x12\n\n\x02\x64r\x18\x03 \x01(\x02\"2\n\tRootState\x12\t\n\x01x\x18\x01 \x01(\x02\x12\t\n\x01z\x18\x02 \x01(\x02\x12\x0f\n\x07heading\x18\x03 \x01(\x02\"O\n\x07History\x12\x1e\n\x05poses\x18\x01 \x03(\x0b\x32\x0f.modiff.v1.Pose\x12$\n\x08\x63ontrols\x18\x02 \x03(\x0b\x32\x12.modiff.v1.Control\"&\n\x07Sampler\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05steps\x18\x02 \x01(\r\")\n\x08ModelRef\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\"\xc1\x01\n\x0fGenerateRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12#\n\x07history\x18\x02 \x01(\x0b\x32\x12.modiff.v1.History\x12$\n\x08\x63ontrols\x18\x03 \x03(\x0b\x32\x12.modiff.v1.Control\x12\x11\n\x04seed\x18\x04 \x01(\x04H\x00\x88\x01\x01\x12#\n\x07sampler\x18\x05 \x01(\x0b\x32\x12.modiff.v1.Sampler\x12\x0e\n\x06\x66ormat\x18\x06 \x01(\tB\x07\n\x05_seed\"\xd5\x01\n\x10GenerateResponse\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x1f\n\x06\x66rames\x18\x02 \x03(\x0b\x32\x0f.modiff.v1.Pose\x12(\n\ntrajectory\x18\x03 \x03(\x0b\x32\x14.modiff.v1.RootState\x12\x0c\n\x04seed\x18\x04 \x01(\x04\x12#\n\x07sampler\x18\x05 \x01(\x0b\x32\x12.modiff.v1.Sampler\x12\"\n\x05model\x18\x06 \x01(\x0b\x32\x13.modiff.v1.ModelRef\x12\x0b\n\x03\x62vh\x18\x07 \x01(\t\"\xcf\x01\n\x12ReconstructRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x1e\n\x05poses\x18\x02 \x03(\x0b\x32\x0f.modiff.v1.Pose\x12$\n\x08\x63ontrols\x18\x03 \x03(\x0b\x32\x12.modiff.v1.Control\x12\x0e\n\x06method\x18\x04 \x01(\t\x12\x11\n\x04seed\x18\x05 \x01(\x04H\x00\x88\x01\x01\x12#\n\x07sampler\x18\x06 \x01(\x0b\x32\x12.modiff.v1.Sampler\x12\x0e\n\x06\x66ormat\x18\x07 \x01(\tB\x07\n\x05_seed\"\x1b\n\tJointMask\x12\x0e\n\x06joints\x18\x01 \x03(\x08\"\xd3\x01\n\x13ReconstructResponse\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x1e\n\x05poses\x18\x02 \x03(\x0b\x32\x0f.modiff.v1.Pose\x12$\n\x06\x66illed\x18\x03 \x03(\x0b\x32\x14.modiff.v1.JointMask\x12\x0c\n\x04seed\x18\x04 \x01(\x04\x12\"\n\x05model\x18\x05 \x01(\x0b\x32\x13.modiff.v1.ModelRef\x12#\n\x07sampler\x18\x06 \x01(\x0b\x32\x12.modiff.v1.Sampler\x12\x0b\n\x03\x62vh\x18\x07 \x01(\t\"\xad\x01\n\x0bStreamStart\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12#\n\x07history\x18\x02 \x01(\x0b\x32\x12.modiff.v1.History\x12\x11\n\x04seed\x18\x03 \x01(\x04H\x00\x88\x01\x01\x12#\n\x07sampler\x18\x04 \x01(\x0b\x32\x12.modiff.v1.Sampler\x12\x16\n\tlookahead\x18\x05 \x01(\rH\x01\x88\x01\x01\x42\x07\n\x05_seedB\x0c\n\n_lookahead\"4\n\x0c\x43ontrolChunk\x12$\n\x08\x63ontrols\x18\x01 \x03(\x0b\x32\x12.modiff.v1.Control\"m\n\rStreamRequest\x12\'\n\x05start\x18\x01 \x01(\x0b\x32\x16.modiff.v1.StreamStartH\x00\x12+\n\x08\x63ontrols\x18\x02 \x01(\x0b\x32\x17.modiff.v1.ControlChunkH\x00\x42\x06\n\x04kind\"b\n\x0eStreamResponse\x12\r\n\x05index\x18\x01 \x01(\x04\x12\x1d\n\x04pose\x18\x02 \x01(\x0b\x32\x0f.modiff.v1.Pose\x12\"\n\x04root\x18\x03 \x01(\x0b\x32\x14.modiff.v1.RootState\"\x15\n\x13GetModelInfoRequest\"\x92\x02\n\tModelInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\x0e\n\x06joints\x18\x03 \x03(\t\x12\x0f\n\x07parents\x18\x04 \x03(\x05\x12\r\n\x05heels\x18\x05 \x03(\r\x12\x0c\n\x04toes\x18\x06 \x03(\r\x12\x0b\n\x03\x66ps\x18\x07 \x01(\x02\x12\x16\n\x0ehistory_frames\x18\x08 \x01(\r\x12\x16\n\x0ehorizon_frames\x18\t \x01(\r\x12\x10\n\x08pose_dim\x18\n \x01(\r\x12\x13\n\x0b\x63ontrol_dim\x18\x0b \x01(\r\x12\x17\n\x0f\x64iffusion_steps\x18\x0c \x01(\r\x12+\n\x0f\x64\x65\x66\x61ult_sampler\x18\r \x01(\x0b\x32\x12.modiff.v1.Sampler2\xb3\x02\n\rMotionService\x12\x43\n\x08Generate\x12\x1a.modiff.v1.GenerateRequest\x1a\x1b.modiff.v1.GenerateResponse\x12L\n\x0bReconstruct\x12\x1d.modiff.v1.ReconstructRequest\x1a\x1e.modiff.v1.ReconstructResponse\x12I\n\x0eStreamGenerate\x12\x18.modiff.v1.StreamRequest\x1a\x19.modiff.v1.StreamResponse(\x01\x30\x01\x12\x44\n\x0cGetModelInfo\x12\x1e.modiff.v1.GetModelInfoRequest\x1a\x14.modiff.v1.ModelInfoB%\n\rdev.modiff.v1P\x01Z\x12modiff/v1;modiffv1b\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -45,27 +45,27 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_MODELREF']._serialized_start=281
   _globals['_MODELREF']._serialized_end=322
   _globals['_GENERATEREQUEST']._serialized_start=325
-  _globals['_GENERATEREQUEST']._serialized_end=502
-  _globals['_GENERATERESPONSE']._serialized_start=505
-  _globals['_GENERATERESPONSE']._serialized_end=705
-  _globals['_RECONSTRUCTREQUEST']._serialized_start=708
-  _globals['_RECONSTRUCTREQUEST']._serialized_end=899
-  _globals['_JOINTMASK']._serialized_start=901
-  _globals['_JOINTMASK']._serialized_end=928
-  _globals['_RECONSTRUCTRESPONSE']._serialized_start=931
-  _globals['_RECONSTRUCTRESPONSE']._serialized_end=1129
-  _globals['_STREAMSTART']._serialized_start=1132
-  _globals['_STREAMSTART']._serialized_end=1305
-  _globals['_CONTROLCHUNK']._serialized_start=1307
-  _globals['_CONTROLCHUNK']._serialized_end=1359
-  _globals['_STREAMREQUEST']._serialized_start=1361
-  _globals['_STREAMREQUEST']._serialized_end=1470
-  _globals['_STREAMRESPONSE']._serialized_start=1472
-  _globals['_STREAMRESPONSE']._serialized_end=1570
-  _globals['_GETMODELINFOREQUEST']._serialized_start=1572
-  _globals['_GETMODELINFOREQUEST']._serialized_end=1593
-  _globals['_MODELINFO']._serialized_start=1596
-  _globals['_MODELINFO']._serialized_end=1870
-  _globals['_MOTIONSERVICE']._serialized_start=1873
-  _globals['_MOTIONSERVICE']._serialized_end=2180
+  _globals['_GENERATEREQUEST']._serialized_end=518
+  _globals['_GENERATERESPONSE']._serialized_start=521
+  _globals['_GENERATERESPONSE']._serialized_end=734
+  _globals['_RECONSTRUCTREQUEST']._serialized_start=737
+  _globals['_RECONSTRUCTREQUEST']._serialized_end=944
+  _globals['_JOINTMASK']._serialized_start=946
+  _globals['_JOINTMASK']._serialized_end=973
+  _globals['_RECONSTRUCTRESPONSE']._serialized_start=976
+  _globals['_RECONSTRUCTRESPONSE']._serialized_end=1187
+  _globals['_STREAMSTART']._serialized_start=1190
+  _globals['_STREAMSTART']._serialized_end=1363
+  _globals['_CONTROLCHUNK']._serialized_start=1365
+  _globals['_CONTROLCHUNK']._serialized_end=1417
+  _globals['_STREAMREQUEST']._serialized_start=1419
+  _globals['_STREAMREQUEST']._serialized_end=1528
+  _globals['_STREAMRESPONSE']._serialized_start=1530
+  _globals['_STREAMRESPONSE']._serialized_end=1628
+  _globals['_GETMODELINFOREQUEST']._serialized_start=1630
+  _globals['_GETMODELINFOREQUEST']._serialized_end=1651
+  _globals['_MODELINFO']._serialized_start=1654
+  _globals['_MODELINFO']._serialized_end=1928
+  _globals['_MOTIONSERVICE']._serialized_start=1931
+  _globals['_MOTIONSERVICE']._serialized_end=2238
 # @@protoc_insertion_point(module_scope)

@@ -57,50 +57,56 @@ class ModelRef(_message.Message):
     def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ...) -> None: ...
 
 class GenerateRequest(_message.Message):
-    __slots__ = ("session_id", "history", "controls", "seed", "sampler")
+    __slots__ = ("session_id", "history", "controls", "seed", "sampler", "format")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     HISTORY_FIELD_NUMBER: _ClassVar[int]
     CONTROLS_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     SAMPLER_FIELD_NUMBER: _ClassVar[int]
+    FORMAT_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     history: History
     controls: _containers.RepeatedCompositeFieldContainer[Control]
     seed: int
     sampler: Sampler
-    def __init__(self, session_id: _Optional[str] = ..., history: _Optional[_Union[History, _Mapping]] = ..., controls: _Optional[_Iterable[_Union[Control, _Mapping]]] = ..., seed: _Optional[int] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ...) -> None: ...
+    format: str
+    def __init__(self, session_id: _Optional[str] = ..., history: _Optional[_Union[History, _Mapping]] = ..., controls: _Optional[_Iterable[_Union[Control, _Mapping]]] = ..., seed: _Optional[int] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ..., format: _Optional[str] = ...) -> None: ...
 
 class GenerateResponse(_message.Message):
-    __slots__ = ("session_id", "frames", "trajectory", "seed", "sampler", "model")
+    __slots__ = ("session_id", "frames", "trajectory", "seed", "sampler", "model", "bvh")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     FRAMES_FIELD_NUMBER: _ClassVar[int]
     TRAJECTORY_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     SAMPLER_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
+    BVH_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     frames: _containers.RepeatedCompositeFieldContainer[Pose]
     trajectory: _containers.RepeatedCompositeFieldContainer[RootState]
     seed: int
     sampler: Sampler
     model: ModelRef
-    def __init__(self, session_id: _Optional[str] = ..., frames: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., trajectory: _Optional[_Iterable[_Union[RootState, _Mapping]]] = ..., seed: _Optional[int] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ..., model: _Optional[_Union[ModelRef, _Mapping]] = ...) -> None: ...
+    bvh: str
+    def __init__(self, session_id: _Optional[str] = ..., frames: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., trajectory: _Optional[_Iterable[_Union[RootState, _Mapping]]] = ..., seed: _Optional[int] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ..., model: _Optional[_Union[ModelRef, _Mapping]] = ..., bvh: _Optional[str] = ...) -> None: ...
 
 class ReconstructRequest(_message.Message):
-    __slots__ = ("session_id", "poses", "controls", "method", "seed", "sampler")
+    __slots__ = ("session_id", "poses", "controls", "method", "seed", "sampler", "format")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     POSES_FIELD_NUMBER: _ClassVar[int]
     CONTROLS_FIELD_NUMBER: _ClassVar[int]
     METHOD_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     SAMPLER_FIELD_NUMBER: _ClassVar[int]
+    FORMAT_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     poses: _containers.RepeatedCompositeFieldContainer[Pose]
     controls: _containers.RepeatedCompositeFieldContainer[Control]
     method: str
     seed: int
     sampler: Sampler
-    def __init__(self, session_id: _Optional[str] = ..., poses: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., controls: _Optional[_Iterable[_Union[Control, _Mapping]]] = ..., method: _Optional[str] = ..., seed: _Optional[int] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ...) -> None: ...
+    format: str
+    def __init__(self, session_id: _Optional[str] = ..., poses: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., controls: _Optional[_Iterable[_Union[Control, _Mapping]]] = ..., method: _Optional[str] = ..., seed: _Optional[int] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ..., format: _Optional[str] = ...) -> None: ...
 
 class JointMask(_message.Message):
     __slots__ = ("joints",)
@@ -109,20 +115,22 @@ class JointMask(_message.Message):
     def __init__(self, joints: _Optional[_Iterable[bool]] = ...) -> None: ...
 
 class ReconstructResponse(_message.Message):
-    __slots__ = ("session_id", "poses", "filled", "seed", "model", "sampler")
+    __slots__ = ("session_id", "poses", "filled", "seed", "model", "sampler", "bvh")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     POSES_FIELD_NUMBER: _ClassVar[int]
     FILLED_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
     SAMPLER_FIELD_NUMBER: _ClassVar[int]
+    BVH_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     poses: _containers.RepeatedCompositeFieldContainer[Pose]
     filled: _containers.RepeatedCompositeFieldContainer[JointMask]
     seed: int
     model: ModelRef
     sampler: Sampler
-    def __init__(self, session_id: _Optional[str] = ..., poses: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., filled: _Optional[_Iterable[_Union[JointMask, _Mapping]]] = ..., seed: _Optional[int] = ..., model: _Optional[_Union[ModelRef, _Mapping]] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ...) -> None: ...
+    bvh: str
+    def __init__(self, session_id: _Optional[str] = ..., poses: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., filled: _Optional[_Iterable[_Union[JointMask, _Mapping]]] = ..., seed: _Optional[int] = ..., model: _Optional[_Union[ModelRef, _Mapping]] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ..., bvh: _Optional[str] = ...) -> None: ...
 
 class StreamStart(_message.Message):
     __slots__ = ("session_id", "history", "seed", "sampler", "lookahead")

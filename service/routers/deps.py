@@ -23,6 +23,11 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     503: {"description": "loading or draining; retry after `Retry-After` seconds"},
     504: {"description": "the request's deadline passed"},
 }
+# OpenAPI for the 200 answer of a request with "format": "bvh" (beside the JSON response model).
+BVH_RESPONSE: dict[int | str, dict[str, Any]] = {
+    200: {"description": "JSON by default; with \"format\": \"bvh\", the motion as a BVH file",
+          "content": {"text/plain": {"schema": {"type": "string", "description": "a BVH file (centimetres, y up)"}}}},
+}
 
 
 def get_engine(request: Request) -> Engine:
