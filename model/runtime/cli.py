@@ -55,7 +55,8 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                         help="network calls per frame: 1..S (default: the bundle's; with --sampler alone, S for ddpm)")
     parser.add_argument("--frames-per-step", type=int, default=None, help="frames kept per denoising loop (1..T_p)")
     parser.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (default 1)")
-    parser.add_argument("--out", type=Path, required=True, help="output .npz")
+    parser.add_argument("--out", type=Path, required=True,
+                        help="output .npz, or .bvh for a BVH take (centimetres, y up; see docs/SERVICE.md)")
     if name == "generate":
         parser.add_argument("--history", required=True, help="FILE.npz[:clip]: the history is the clip's first T_h frames")
         parser.add_argument("--history-start", type=int, default=0, help="first history frame inside the clip")
@@ -219,10 +220,26 @@ def _write(path: Path, **arrays) -> None:
     log.info("wrote %s", path)
 
 
+def _write_bvh(path: Path, manifest, poses: np.ndarray, trajectory: np.ndarray, observed: np.ndarray) -> None:
+    """A BVH take of local poses on their trajectory; bone offsets measured on the ``observed`` (N, J) values."""
+    from model.runtime.bvh_writer import export_bvh
+
+    ex = export_bvh(manifest.skeleton, manifest.fps, poses, trajectory, observed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(ex.text)
+    err = ex.position_error() * manifest.skeleton.unit_cm
+    log.info("wrote %s: %d frames; joint position error of the rigid skeleton: mean %.2f cm, max %.2f cm",
+             path, len(poses), float(err.mean()), float(err.max()))
+
+
+def _is_bvh(path: Path) -> bool:
+    return path.suffix.lower() == ".bvh"
+
+
 # ----- commands -------------------------------------------------------------------------------
 def _generate(args, bundle) -> int:
     from model.runtime.synthesis import generate
-    from model.runtime.trajectory import to_world
+    from model.runtime.trajectory import history_trajectory, to_world
 
     m = bundle.manifest
     T_h = m.history_frames
@@ -254,6 +271,12 @@ def _generate(args, bundle) -> int:
         controls = np.concatenate([controls, np.repeat(controls[-1:], frames - controls.shape[0], axis=0)])
     log.info("generated %d frames (%s, %d steps, %d frames per step, seed %d)", frames, res.sampler.name,
              res.sampler.steps, res.frames_per_step, args.seed)
+    if _is_bvh(args.out):  # the history, then the generated frames, on one world path
+        poses = np.concatenate([hist_p, res.frames])
+        observed = np.zeros((len(poses), m.skeleton.num_joints), bool)
+        observed[:T_h] = True
+        _write_bvh(args.out, m, poses, np.concatenate([history_trajectory(hist_c), res.trajectory]), observed)
+        return 0
     _write(args.out, frames=res.frames, trajectory=res.trajectory, world=to_world(res.frames, res.trajectory),
            controls=controls.astype(np.float32), history_poses=hist_p, history_controls=hist_c,
            seed=np.int64(args.seed), sampler=json.dumps(res.sampler.to_dict()),
@@ -277,6 +300,11 @@ def _reconstruct(args, bundle) -> int:
     err = np.linalg.norm((res.poses - truth).reshape(F, J, 3), axis=-1)[res.filled]  # (n_filled,)
     log.info("reconstructed %d missing joints (%s): mean position error %.2f cm", int(res.filled.sum()),
              args.method, float(err.mean() * m.skeleton.unit_cm) if err.size else 0.0)
+    if _is_bvh(args.out):
+        from model.runtime.trajectory import clip_trajectory
+
+        _write_bvh(args.out, m, res.poses, clip_trajectory(ctl), ~res.filled)
+        return 0
     _write(args.out, poses=res.poses, filled=res.filled, input=damaged, truth=truth, controls=ctl,
            method=args.method, seed=np.int64(args.seed), sampler=json.dumps(sampler.to_dict()),
            skeleton=json.dumps(m.skeleton.to_dict()), fps=np.float64(m.fps), model=json.dumps(m.model))
