@@ -172,8 +172,9 @@ def export_bvh(
         fps: the bundle's frame rate.
         poses: (N, 3J) local poses (API convention: metres, y up, root-relative, facing +z).
         trajectory: (N, 3) root states [X, Z, heading] (``model.runtime.trajectory``).
-        observed: optional (N, J) bool, the recorded values to measure bone offsets on (for a
-            generation, the history frames); absent: every frame.
+        observed: optional (N, J) bool, the recorded values (for a generation, the history
+            frames): bone offsets are measured on them, and a group's rotation favours them over
+            filled values; absent: every value counts as recorded.
     Returns:
         A ``BvhExport`` (the text, offsets and the positions before and after the round trip).
     Raises:
@@ -189,7 +190,7 @@ def export_bvh(
         raise ValueError("export_bvh: poses and trajectory must be finite")
     world = to_world(p, t).astype(np.float64).reshape(len(p), J, 3)
     offsets = fit_offsets(skeleton, world, observed)
-    root, quats = solve_rotations(skeleton, offsets, world)
+    root, quats = solve_rotations(skeleton, offsets, world, observed)
     posed = forward_kinematics(list(skeleton.parents), offsets, quats, root)
     orders = rotation_orders(skeleton)
     euler = np.zeros_like(quats[..., :3])

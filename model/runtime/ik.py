@@ -26,6 +26,7 @@ LEG_BEND = BACKWARD  # rest direction a knee bends the shin towards
 ARM_BEND = FORWARD  # rest direction an elbow bends the forearm towards
 STRAIGHT_SIN2 = np.sin(np.radians(15.0)) ** 2  # a limb bent by 15 degrees: its bend plane and the fallback weigh the same
 TWIST_EPS = 1e-2  # weight of the carried reference against a clear twist reference
+FILLED_WEIGHT = 0.01  # weight of a filled child against an observed one in a group's least squares
 _EPS = 1e-9
 
 
@@ -168,7 +169,8 @@ def fit_offsets(skeleton: Skeleton, world: np.ndarray, observed: np.ndarray | No
     return off
 
 
-def solve_rotations(skeleton: Skeleton, offsets: np.ndarray, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def solve_rotations(skeleton: Skeleton, offsets: np.ndarray, world: np.ndarray,
+                    observed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Local joint rotations that pose ``offsets`` as close to ``world`` as rigid bones allow.
 
     Each bone is aimed from its parent's posed position at the observed child (the closest
@@ -179,6 +181,8 @@ def solve_rotations(skeleton: Skeleton, offsets: np.ndarray, world: np.ndarray) 
     Args:
         skeleton: the skeleton. offsets: (J, 3) rest offsets (``fit_offsets``).
         world: (N, J, 3) joint positions, finite.
+        observed: optional (N, J) bool; a group's least squares weighs a filled (not observed)
+            child by ``FILLED_WEIGHT``, so the error of a filled joint stays off observed ones.
     Returns:
         root (N, 3): the root joint's positions; quats (N, J, 4): unit quaternions (w, x, y, z)
         of each joint's frame relative to its parent's (the root's relative to the world).
@@ -193,6 +197,7 @@ def solve_rotations(skeleton: Skeleton, offsets: np.ndarray, world: np.ndarray) 
     hinge: dict[int, np.ndarray] = {}  # limb upper joint -> (N, 3) world hinge axis
     ident = np.broadcast_to(np.array([1.0, 0, 0, 0]), (N, 4))
     rest_len = np.linalg.norm(off, axis=-1)
+    weight = np.ones((N, J)) if observed is None else np.where(np.asarray(observed, bool), 1.0, FILLED_WEIGHT)
     for j in range(J):
         Gp = G[:, par[j]] if j else ident
         P[:, j] = w[:, 0] if j == 0 else P[:, par[j]] + qrot(Gp, off[j])
@@ -201,7 +206,7 @@ def solve_rotations(skeleton: Skeleton, offsets: np.ndarray, world: np.ndarray) 
             G[:, j] = Gp  # a leaf turns with its parent
         elif top.group[j]:
             v = w[:, kids] - P[:, j, None]  # (N, K, 3) observed children from the posed joint
-            H = np.einsum("ki,nkj->nij", off[kids], v)  # (N, 3, 3)
+            H = np.einsum("nk,ki,nkj->nij", weight[:, kids], off[kids], v)  # (N, 3, 3)
             U, _, Vt = np.linalg.svd(H)
             V = np.swapaxes(Vt, -1, -2)
             D = np.ones((N, 3))
