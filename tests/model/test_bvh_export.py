@@ -315,3 +315,33 @@ def test_export_rejects_shapes_that_do_not_fit_the_skeleton_and_non_finite_value
     bad[1, 4] = np.nan
     with pytest.raises(ValueError, match="finite"):
         export_bvh(CMU21, 20.0, bad, np.zeros((4, 3)))
+
+
+# --------------------------------------------------------------------------- the CLI
+
+
+def test_cli_writes_bvh_when_out_ends_in_bvh(tmp_path):
+    from modiff.cli import main
+
+    sk, clips, fps = load_clips("humanoid3d")
+    P, T_h = sk.pose_dim, 10
+    clip = str(PREPARED["humanoid3d"]) + ":2"
+    out = tmp_path / "turn.bvh"
+    assert main(["generate", "--history", clip, "--controls", "walk:6,turn-left", "--frames", "12",
+                 "--sampler", "ddim", "--steps", "2", "--out", str(out)]) == 0
+    take = read_take(out, sk, fps)
+    assert take.num_frames == T_h + 12
+    history = clip_world(clips[2][:T_h], P, sk)  # placed from frame 0; the file ends its history at the origin
+    got = take.positions[:T_h]
+    # the same motion up to a rigid move on the ground: all pairwise joint distances agree
+    d = lambda w: np.linalg.norm(w[:, :, None] - w[:, None], axis=-1)  # noqa: E731
+    assert np.abs(d(got) - d(history)).max() < 1e-4
+    assert np.abs(got[-1, 0, [0, 2]]).max() < 1e-6  # the last history frame's root is at the origin
+    rec = tmp_path / "rec.bvh"
+    assert main(["reconstruct", "--input", clip, "--missing", "right-arm@0-20", "--sampler", "ddim", "--steps", "2",
+                 "--out", str(rec)]) == 0
+    take = read_take(rec, sk, fps)
+    assert take.num_frames == 80
+    observed = [j for j in range(sk.num_joints) if j not in (6, 7, 8)]  # right shoulder, elbow, wrist
+    truth = clip_world(clips[2], P, sk)
+    assert np.abs(take.positions[:, observed] - truth[:, observed]).max() < 0.01
