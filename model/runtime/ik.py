@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.runtime.quaternions import qconj, qcontinuous, qfrom_matrix, qmatrix, qmul, qrot
+from model.runtime.quaternions import qconj, qcontinuous, qfrom_matrix, qmul, qrot
 from model.skeleton import Skeleton
 
 UP, DOWN, FORWARD, BACKWARD, LEFT = (np.array(v, np.float64) for v in
@@ -222,7 +222,7 @@ def solve_rotations(skeleton: Skeleton, offsets: np.ndarray, world: np.ndarray,
             if limb is not None:
                 if limb.upper == j or limb.upper not in hinge:
                     hinge[limb.upper] = _hinge(top, limb, w, Gp if limb.upper == j else G[:, par[limb.upper]])
-                ref, ref0 = hinge[limb.upper], np.cross(top.rest_dir[limb.mid] if limb.mid else a, limb.bend)
+                ref, ref0 = hinge[limb.upper], np.cross(a if limb.mid is None else top.rest_dir[limb.mid], limb.bend)
             else:
                 t = top.spine_t[j]
                 hips, _ = _unit(w[:, skeleton.hips[0]] - w[:, skeleton.hips[1]])
