@@ -72,14 +72,14 @@ def shipped_bundle_dir() -> Path | None:
 
 def _normalization(preset: str, pose_dim: int) -> dict:
     """Statistics of the preset's prepared data when present (realistic value ranges), else unit."""
-    from model.data.normalization import Normalizer
+    from model.runtime.normalization import Normalization
 
     path = repo_root() / PRESET_DATA[preset][1]
     if path.is_file():
         with np.load(path, allow_pickle=False) as z:
             clips = z["clips"]
         if clips.shape[-1] == pose_dim + 3:
-            n = Normalizer.fit(clips, pose_dim)
+            n = Normalization.fit(clips, pose_dim)
             return {k: [float(v) for v in getattr(n, k)] for k in ("pose_mean", "pose_std", "control_mean", "control_std")}
     return {"pose_mean": [0.0] * pose_dim, "pose_std": [1.0] * pose_dim, "control_mean": [0.0] * 3, "control_std": [1.0] * 3}
 

@@ -24,10 +24,10 @@ from pydantic import (
     model_validator,
 )
 
+from model.runtime.reconstruction import MODEL_METHODS as METHODS
 from service.errors import InvalidRequest
 
 SAMPLER_NAMES = ("ddpm", "ddim")
-METHODS = ("paper", "inpaint")
 SESSION_ID_RE = re.compile(r"[A-Za-z0-9._:-]{1,128}")
 SEED_LIMIT = 2**53
 F32_MAX = float(np.finfo(np.float32).max)
@@ -240,7 +240,7 @@ class ModelLimits:
     diffusion_steps: int
     default_sampler: tuple[str, int]
     max_frames: int
-    horizon_frames: int = 10  # T_p: a stream's lookahead is at most T_p - 1
+    horizon_frames: int  # T_p: a stream's lookahead is at most T_p - 1
 
 
 @dataclass(frozen=True)

@@ -6,16 +6,12 @@ else in ``service/`` reads the environment.
 
 from __future__ import annotations
 
-from importlib import resources
 from pathlib import Path
 
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-
-def default_bundle_path(name: str = "default") -> Path:
-    """A bundle shipped as package data: ``modiff/bundles/NAME`` (it may not exist yet)."""
-    return Path(str(resources.files("modiff").joinpath("bundles", name)))
+from model.runtime.bundle import resolve_bundle
 
 
 class Settings(BaseSettings):
@@ -84,13 +80,7 @@ class Settings(BaseSettings):
 
     def bundle_path(self) -> Path:
         """The bundle directory to load: ``bundle`` (a directory, or a shipped bundle's name) or the default."""
-        if self.bundle is None:
-            return default_bundle_path()
-        name = str(self.bundle)
-        if (name == self.bundle.name and name not in (".", "..") and not self.bundle.is_dir()
-                and default_bundle_path(name).is_dir()):  # a bare name: the shipped bundle of that name
-            return default_bundle_path(name)
-        return self.bundle
+        return resolve_bundle(self.bundle)
 
     def tls_enabled(self) -> bool:
         """True when both a certificate and a key are configured."""

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from model.data.representation import rotate
+from model.runtime.trajectory import reverse_controls
 from model.skeleton import Skeleton
 
 CLIP_SECONDS = 4.0
@@ -59,19 +59,11 @@ def mirror_clips(clips: np.ndarray, skeleton: Skeleton) -> np.ndarray:
 def reverse_clips(clips: np.ndarray, pose_dim: int) -> np.ndarray:
     """Time reversal of clips (..., F, P + 3): frames reversed, controls recomputed for the reversed path.
 
-    The reversed take visits the same root positions and headings backwards: frame t of the
-    reversal is frame s = F-1-t. Its control must take it to frame s-1, which is the inverse of
-    the original control c_{s-1} = (d, dr) seen from frame s: dr' = -dr and
-    d' = -R(-dr)·d (the displacement is negated and re-expressed in frame s's heading, which is
-    dr further turned than frame s-1's). The last frame repeats its previous control.
+    The reversed take visits the same root positions and headings backwards
+    (``model.runtime.trajectory.reverse_controls``); the last frame repeats its previous control.
     """
     out = np.array(clips[..., ::-1, :], copy=True)
-    c = np.asarray(clips)[..., :-1, pose_dim:][..., ::-1, :]  # (..., F-1, 3): c_{s-1} for t = 0..F-2
-    dx, dz = rotate(-c[..., 2], c[..., 0], c[..., 1])  # R(-dr)·d
-    out[..., :-1, pose_dim] = -dx
-    out[..., :-1, pose_dim + 1] = -dz
-    out[..., :-1, pose_dim + 2] = -c[..., 2]
-    out[..., -1, pose_dim:] = out[..., -2, pose_dim:]
+    out[..., pose_dim:] = reverse_controls(np.asarray(clips)[..., pose_dim:])
     return out
 
 

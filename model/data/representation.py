@@ -11,7 +11,8 @@ The heading comes from the across vector (left hip - right hip) + (left shoulder
 shoulder): forward = cross(across, up), smoothed over time with a Gaussian (sigma = 1/3 s, the
 20-frames-at-60-fps filter of Holden et al. that MoGlow's data uses) so that the sway of hips and
 shoulders within a stride does not show up as turning. Positions and controls are computed from
-the same heading, so integrating the controls reproduces the root path exactly.
+the same heading, so integrating the controls (``model.runtime.trajectory.frame_states``)
+reproduces the root path exactly, and ``model.runtime.trajectory.to_world`` the positions.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from model.runtime.trajectory import controls_from_states, rotate
 from model.skeleton import Skeleton
 
 FACING_SIGMA_S = 1.0 / 3.0  # seconds; Holden's sigma of 20 frames at 60 fps
@@ -41,17 +43,6 @@ class Representation:
     root_xz: np.ndarray
     heading: np.ndarray
     floor: float
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Angles wrapped to [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
-
-
-def rotate(h: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """R(h)·(a, b) = (a cos h + b sin h, -a sin h + b cos h): local (lateral, forward) -> world (X, Z)."""
-    c, s = np.cos(h), np.sin(h)
-    return a * c + b * s, -a * s + b * c
 
 
 def gaussian_filter1d(x: np.ndarray, sigma: float, axis: int = 0) -> np.ndarray:
@@ -86,40 +77,14 @@ def facing_heading(positions: np.ndarray, skeleton: Skeleton, fps: float, sigma_
 
 
 def controls_from_path(root_xz: np.ndarray, heading: np.ndarray) -> np.ndarray:
-    """Per-frame controls (T, 3) from a root path (T, 2) and headings (T,), CONTRACTS definition."""
+    """Per-frame controls (T, 3) from a root path (T, 2) and headings (T,); the last repeats."""
     n = len(heading)
     controls = np.zeros((n, 3))
     if n < 2:
         return controls
-    step = root_xz[1:] - root_xz[:-1]  # (T-1, 2) world displacement
-    dx, dz = rotate(-heading[:-1], step[:, 0], step[:, 1])  # into frame t's local frame
-    controls[:-1, 0] = dx
-    controls[:-1, 1] = dz
-    controls[:-1, 2] = wrap_angle(heading[1:] - heading[:-1])
+    controls[:-1] = controls_from_states(np.column_stack([root_xz, heading]))
     controls[-1] = controls[-2]
     return controls
-
-
-def integrate_controls(controls: np.ndarray, origin=(0.0, 0.0), heading0: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Root path from controls: (X, Z) += R(h)·(dx, dz); h += dr.
-
-    Args:
-        controls: (T, 3) [dx, dz, dr]; the last row is not needed (it moves past the last frame).
-        origin: world (X, Z) of frame 0. heading0: world heading of frame 0.
-    Returns:
-        root_xz (T, 2) and heading (T,) of every frame.
-    """
-    controls = np.asarray(controls, dtype=np.float64)
-    n = len(controls)
-    heading = np.empty(n)
-    heading[0] = heading0
-    heading[1:] = heading0 + np.cumsum(controls[:-1, 2])
-    dX, dZ = rotate(heading[:-1], controls[:-1, 0], controls[:-1, 1])  # (T-1,)
-    root = np.zeros((n, 2))
-    root[0] = origin
-    root[1:, 0] = origin[0] + np.cumsum(dX)
-    root[1:, 1] = origin[1] + np.cumsum(dZ)
-    return root, heading
 
 
 def to_representation(positions: np.ndarray, skeleton: Skeleton, fps: float, sigma_s: float = FACING_SIGMA_S) -> Representation:
@@ -134,11 +99,3 @@ def to_representation(positions: np.ndarray, skeleton: Skeleton, fps: float, sig
     local = np.stack([lx, positions[:, :, 1] - floor, lz], axis=-1)  # (T, J, 3)
     poses = local.reshape(len(positions), -1)  # (T, 3J)
     return Representation(poses, controls_from_path(root_xz, heading), root_xz, heading, floor)
-
-
-def to_world(poses: np.ndarray, controls: np.ndarray, origin=(0.0, 0.0), heading0: float = 0.0) -> np.ndarray:
-    """World positions (T, J, 3) from poses (T, 3J) and controls (T, 3) by integrating the controls."""
-    root, heading = integrate_controls(controls, origin, heading0)
-    local = np.asarray(poses, dtype=np.float64).reshape(len(poses), -1, 3)  # (T, J, 3)
-    X, Z = rotate(heading[:, None], local[..., 0], local[..., 2])  # (T, J)
-    return np.stack([X + root[:, None, 0], local[..., 1], Z + root[:, None, 1]], axis=-1)

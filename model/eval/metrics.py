@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from model.runtime.trajectory import integrate, to_world
+from model.runtime.trajectory import frame_states, to_world
 from model.skeleton import Skeleton
 
 # Default tolerance sweep (cm/s): integers, like the paper's v_tol values (Table I: 5 and 6).
@@ -29,21 +29,6 @@ DEFAULT_SKATE_HEIGHT_CM = 2.5
 # World placement
 
 
-def clip_trajectory(controls: np.ndarray) -> np.ndarray:
-    """Root ground trajectory of a clip from its per-frame controls (docs/CONTRACTS.md).
-
-    Frame 0 is at (X, Z, h) = (0, 0, 0); control t moves the root from frame t to t + 1 with
-    ``model.runtime.trajectory.integrate`` (``(X, Z) += R(h)·(dx, dz); h += dr``).
-
-    Args:
-        controls: ``(T, 3)`` ``[dx, dz, dr]``; the last frame's control is not used.
-    Returns:
-        ``(T, 3)`` float64 ``[X, Z, h]`` per frame.
-    """
-    c = np.asarray(controls, dtype=np.float64).reshape(-1, 3)
-    return np.concatenate([np.zeros((1, 3)), integrate(c[:-1])]) if len(c) > 1 else np.zeros((len(c), 3))
-
-
 def world_positions(poses: np.ndarray, controls: np.ndarray) -> np.ndarray:
     """World positions of local poses moved along their controls' trajectory.
 
@@ -56,7 +41,7 @@ def world_positions(poses: np.ndarray, controls: np.ndarray) -> np.ndarray:
     c = np.asarray(controls, dtype=np.float64)
     lead, (T, P) = p.shape[:-2], p.shape[-2:]
     flat_p, flat_c = p.reshape(-1, T, P), c.reshape(-1, T, 3)
-    out = np.stack([to_world(q, clip_trajectory(u)) for q, u in zip(flat_p, flat_c)]).astype(np.float64)
+    out = np.stack([to_world(q, frame_states(u), np.float64) for q, u in zip(flat_p, flat_c)])
     return out.reshape(lead + (T, P // 3, 3))
 
 

@@ -212,13 +212,13 @@ class TorchBundle:
     PyTorch network, so the runtime's rollout and reconstruction can drive a training run."""
 
     def __init__(self, network, cfg, checkpoint: dict) -> None:
-        from model.runtime.bundle import Manifest
+        from model.runtime.bundle import FORMAT_VERSION, Manifest
 
         names = list(type(network).CONTEXT_NAMES)
         m = cfg.model
         self.network = network.eval()
         self.manifest = Manifest.from_dict({
-            "format_version": 1,
+            "format_version": FORMAT_VERSION,
             "model": {"name": f"run-{cfg.preset}", "version": "run", "preset": cfg.preset, "encoder": m.encoder},
             "skeleton": checkpoint["skeleton"], "fps": float(checkpoint["fps"]),
             "history_frames": m.history_frames, "horizon_frames": m.horizon_frames, "pose_dim": m.pose_dim,

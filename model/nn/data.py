@@ -2,7 +2,7 @@
 
 Clips come from ``modiff prepare`` (``model.data.dataset.load_prepared``). Splits are made by
 segment (``model.data.clips.split``), training clips are mirrored and time-reversed
-(``model.data.clips.augment``), the ``Normalizer`` is fitted on the augmented training clips, and
+(``model.data.clips.augment``), the ``Normalization`` is fitted on the augmented training clips, and
 windows (CONTRACTS, "Windows") are cut from normalized clips on the fly.
 """
 
@@ -15,14 +15,14 @@ import torch
 
 from model.data.clips import augment, split
 from model.data.dataset import PreparedData
-from model.data.normalization import Normalizer
+from model.runtime.normalization import Normalization
 
 
 @dataclass
 class Splits:
     train: np.ndarray  # (N_train * k, F, P + 3) normalized, augmented
     val: np.ndarray  # (N_val, F, P + 3) normalized, not augmented
-    normalization: Normalizer
+    normalization: Normalization
     indices: dict  # {"train": [...], "val": [...], "test": [...]} clip indices into the file
 
 
@@ -32,7 +32,7 @@ def make_splits(data: PreparedData, fractions: tuple[float, float, float], split
     train = data.clips[tr]
     if do_augment:
         train = augment(train, data.skeleton)
-    norm = Normalizer.fit(train, data.skeleton.pose_dim)
+    norm = Normalization.fit(train, data.skeleton.pose_dim)
     val = data.clips[va] if len(va) else data.clips[tr[:1]]  # a degenerate file: validate on one training clip
     return Splits(
         train=norm.normalize_clips(train), val=norm.normalize_clips(val), normalization=norm,

@@ -31,7 +31,6 @@ ENCODER_FILE = "encoder.onnx"
 DECODER_FILE = "decoder.onnx"
 CONTEXT = list(MoDiff.CONTEXT_NAMES)  # ["cross_k", "cross_v"]
 PARITY_ATOL = 1e-4
-CONTROL_SIGN = "dr > 0 turns left (towards +x)"
 
 
 class EncoderGraph(nn.Module):
@@ -189,7 +188,9 @@ def export_model(
     Returns:
         the parsed ``model.runtime.bundle.Manifest`` as written.
     """
-    from model.runtime.bundle import write_manifest
+    from model.runtime.bundle import ENCODER_INPUTS, FORMAT_VERSION, write_manifest
+    from model.runtime.normalization import Normalization
+    from model.runtime.trajectory import CONTROL_SIGN
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -207,7 +208,7 @@ def export_model(
              ENCODER_FILE, DECODER_FILE, worst)
     sampler = {**cfg.diffusion.default_sampler.to_dict(), **(default_sampler or {})}
     manifest = {
-        "format_version": 1,
+        "format_version": FORMAT_VERSION,
         "model": {"name": name or f"modiff-{skeleton.name}-{cfg.preset}", "version": version, "preset": cfg.preset,
                   "encoder": m.encoder},
         "skeleton": skeleton.to_dict(),
@@ -217,9 +218,9 @@ def export_model(
         "pose_dim": m.pose_dim,
         "control_dim": m.control_dim,
         "schedule": cfg.diffusion.schedule.to_dict(),
-        "normalization": {k: [float(v) for v in normalization[k]] for k in ("pose_mean", "pose_std", "control_mean", "control_std")},
+        "normalization": Normalization.from_dict(normalization).to_dict(),
         "default_sampler": sampler,
-        "encoder": {"file": ENCODER_FILE, "inputs": ["motion", "control"], "outputs": CONTEXT},
+        "encoder": {"file": ENCODER_FILE, "inputs": list(ENCODER_INPUTS), "outputs": CONTEXT},
         "decoder": {"file": DECODER_FILE, "context_inputs": CONTEXT, "output": "eps"},
         "training": {**training, "parity_max_abs_error": worst, "exporter": exporter},
         "control_sign": CONTROL_SIGN,

@@ -21,8 +21,10 @@ from typing import Any
 
 import numpy as np
 
+from model.runtime.normalization import Normalization
 from model.runtime.samplers import SamplerSpec
 from model.runtime.schedule import NoiseSchedule
+from model.runtime.trajectory import CONTROL_DIM, CONTROL_SIGN
 from model.skeleton import Skeleton
 
 log = logging.getLogger(__name__)
@@ -31,11 +33,32 @@ FORMAT_VERSION = 1  # newest manifest format this runtime reads
 MANIFEST_NAME = "manifest.json"
 ENCODER_INPUTS = ("motion", "control")
 DECODER_INPUTS = ("y_s", "step")
-STD_FLOOR = 1e-3  # the same floor as model.data.normalization
 
 
 class BundleError(Exception):
     """A bundle that cannot be used; the message names the file and the problem."""
+
+
+def shipped_bundle(name: str = "default") -> Path:
+    """A bundle shipped as package data: ``modiff/bundles/NAME`` (it may not exist)."""
+    from importlib import resources
+
+    return Path(str(resources.files("modiff").joinpath("bundles", name)))
+
+
+def resolve_bundle(arg: str | os.PathLike | None) -> Path:
+    """The bundle directory meant by a ``--bundle`` / ``MODIFF_BUNDLE`` value, for every command.
+
+    None is the shipped default; a bare name that is not a directory here but names a shipped
+    bundle (``default``, ``default-int8``) is that shipped bundle; anything else is a path.
+    """
+    if arg is None:
+        return shipped_bundle()
+    path = Path(arg)
+    name = str(arg)
+    if name == path.name and name not in (".", "..") and not path.is_dir() and shipped_bundle(name).is_dir():
+        return shipped_bundle(name)
+    return path
 
 
 def file_sha256(path: str | os.PathLike) -> str:
@@ -45,54 +68,6 @@ def file_sha256(path: str | os.PathLike) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
-
-
-@dataclass(frozen=True)
-class Normalization:
-    """Per-feature mean and std (float32) of poses (P,) and controls (C,); z = (x - mean) / std."""
-
-    pose_mean: np.ndarray
-    pose_std: np.ndarray
-    control_mean: np.ndarray
-    control_std: np.ndarray
-
-    def __post_init__(self) -> None:
-        for name in ("pose_mean", "pose_std", "control_mean", "control_std"):
-            v = np.asarray(getattr(self, name), dtype=np.float32)
-            if v.ndim != 1 or not np.all(np.isfinite(v)):
-                raise ValueError(f"normalization.{name}: expected a finite 1-d list, got shape {v.shape}")
-            if name.endswith("std"):
-                if np.any(v <= 0):
-                    raise ValueError(f"normalization.{name}: every std must be > 0")
-                v = np.maximum(v, np.float32(STD_FLOOR))
-            object.__setattr__(self, name, v)
-        if self.pose_mean.shape != self.pose_std.shape:
-            raise ValueError("normalization: pose_mean and pose_std differ in length")
-        if self.control_mean.shape != self.control_std.shape:
-            raise ValueError("normalization: control_mean and control_std differ in length")
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "Normalization":
-        return cls(*(np.asarray(d[k], dtype=np.float32) for k in ("pose_mean", "pose_std", "control_mean", "control_std")))
-
-    def to_dict(self) -> dict:
-        return {k: getattr(self, k).astype(float).tolist() for k in ("pose_mean", "pose_std", "control_mean", "control_std")}
-
-    def normalize_pose(self, x: np.ndarray) -> np.ndarray:
-        """(..., P) raw -> normalized float32 (NaN stays NaN)."""
-        return ((np.asarray(x, np.float32) - self.pose_mean) / self.pose_std).astype(np.float32)
-
-    def denormalize_pose(self, z: np.ndarray) -> np.ndarray:
-        """(..., P) normalized -> raw float32."""
-        return (np.asarray(z, np.float32) * self.pose_std + self.pose_mean).astype(np.float32)
-
-    def normalize_control(self, a: np.ndarray) -> np.ndarray:
-        """(..., C) raw -> normalized float32."""
-        return ((np.asarray(a, np.float32) - self.control_mean) / self.control_std).astype(np.float32)
-
-    def denormalize_control(self, z: np.ndarray) -> np.ndarray:
-        """(..., C) normalized -> raw float32."""
-        return (np.asarray(z, np.float32) * self.control_std + self.control_mean).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -116,7 +91,7 @@ class Manifest:
     history_frames: int  # T_h
     horizon_frames: int  # T_p
     pose_dim: int  # P = 3 J
-    control_dim: int  # 3: dx, dz, dr
+    control_dim: int  # CONTROL_DIM: dx, dz, dr
     schedule: NoiseSchedule
     normalization: Normalization
     default_sampler: SamplerSpec
@@ -124,7 +99,7 @@ class Manifest:
     encoder: GraphSpec
     decoder: GraphSpec
     training: dict = field(default_factory=dict)
-    control_sign: str = "dr > 0 turns left (towards +x)"
+    control_sign: str = CONTROL_SIGN
     extra: dict = field(default_factory=dict)  # unknown top-level keys, kept on a round trip
 
     @property
@@ -168,8 +143,8 @@ class Manifest:
             ints[k] = v
         if ints["pose_dim"] != skeleton.pose_dim:
             raise ValueError(f"pose_dim: {ints['pose_dim']} but skeleton {skeleton.name} has {skeleton.pose_dim}")
-        if ints["control_dim"] != 3:
-            raise ValueError(f"control_dim: expected 3 ([dx, dz, dr]), got {ints['control_dim']}")
+        if ints["control_dim"] != CONTROL_DIM:
+            raise ValueError(f"control_dim: expected {CONTROL_DIM} ([dx, dz, dr]), got {ints['control_dim']}")
         try:
             schedule = NoiseSchedule.from_dict(d["schedule"])
         except (TypeError, ValueError) as e:
@@ -218,7 +193,7 @@ class Manifest:
             pose_dim=ints["pose_dim"], control_dim=ints["control_dim"], schedule=schedule,
             normalization=norm, default_sampler=sampler, frames_per_step=fps_, encoder=encoder,
             decoder=decoder, training=dict(d.get("training", {})),
-            control_sign=str(d.get("control_sign", "dr > 0 turns left (towards +x)")),
+            control_sign=str(d.get("control_sign", CONTROL_SIGN)),
             extra={k: v for k, v in d.items() if k not in known},
         )
 

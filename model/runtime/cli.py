@@ -33,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from model.runtime.reconstruction import METHODS
+
 COMMAND_TAKES_NAME = True
 log = logging.getLogger(__name__)
 
@@ -47,8 +49,8 @@ DEFAULT_YAW_DEG_PER_S = 90.0
 
 def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     """Options of ``modiff generate`` or ``modiff reconstruct`` (``name``)."""
-    parser.add_argument("--bundle", type=Path, default=None,
-                        help="bundle directory (default: the bundle shipped with modiff)")
+    parser.add_argument("--bundle", default=None,
+                        help="bundle directory or shipped bundle name (default, default-int8; default: the shipped default)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--sampler", choices=("ddpm", "ddim"), default=None, help="sampler (default: the bundle's)")
     parser.add_argument("--steps", type=int, default=None,
@@ -69,7 +71,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
         parser.add_argument("--input", required=True, help="FILE.npz[:clip]: the motion to damage and reconstruct")
         parser.add_argument("--missing", action="append", required=True,
                             help="right-arm, left-leg, joints:NAME+NAME, each with optional @A-B; frames:A-B")
-        parser.add_argument("--method", choices=("paper", "inpaint", "naive"), default="paper",
+        parser.add_argument("--method", choices=METHODS, default="paper",
                             help="paper (Sec. III-E, default), inpaint (masked diffusion) or naive (interpolation)")
     else:
         raise ValueError(f"model.runtime.cli: unknown command {name!r}")
@@ -185,14 +187,6 @@ def missing_mask(specs: list[str], skeleton, F: int) -> np.ndarray:
     return mask
 
 
-def _bundle_path(arg: Path | None) -> Path:
-    if arg is not None:
-        return arg
-    import modiff
-
-    return Path(modiff.__file__).parent / "bundles" / "default"
-
-
 def _sampler(args, manifest):
     from model.runtime.samplers import SamplerSpec
 
@@ -285,10 +279,10 @@ def _reconstruct(args, bundle) -> int:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``args.command`` ("generate" or "reconstruct"); returns the exit status."""
-    from model.runtime.bundle import BundleError, load_bundle
+    from model.runtime.bundle import BundleError, load_bundle, resolve_bundle
 
     try:
-        bundle = load_bundle(_bundle_path(args.bundle), intra_threads=args.threads)
+        bundle = load_bundle(resolve_bundle(args.bundle), intra_threads=args.threads)
     except BundleError as e:
         log.error("%s", e)
         return 1

@@ -10,7 +10,7 @@ first frame with a missing joint; take the history window of T_h frames that sta
 ``T_h // 2`` frames before A (clipped to the motion), so it holds the observed frames just before
 the hole; (1) generate T_h frames forward from that window, its missing values fed as 0 in
 normalized space (the mean pose, as the model saw under diffusion data dropout); (2) reverse the
-generated frames and the controls in time (``reverse_controls``: the augmentation's time
+generated frames and the controls in time (``trajectory.reverse_controls``: the augmentation's time
 reversal) and, with that reversed context, generate backwards from the window's last frame down
 to A; (3) fill the holes of frames A .. window end with the backward frames. Every committed frame
 (forward or backward) takes the observed values where the motion has them before it is fed back
@@ -41,9 +41,10 @@ import numpy as np
 from model.runtime.bundle import Bundle
 from model.runtime.rollout import GenerationJob, make_rng, tick
 from model.runtime.samplers import SamplerSpec, as_sampler
-from model.runtime.trajectory import rotate
+from model.runtime.trajectory import step_back
 
-METHODS = ("paper", "inpaint", "naive")
+MODEL_METHODS = ("paper", "inpaint")  # the methods that run the model (the service offers these)
+METHODS = MODEL_METHODS + ("naive",)
 
 
 class Reconstruction(NamedTuple):
@@ -55,26 +56,6 @@ def missing_joints(poses: np.ndarray) -> np.ndarray:
     """(F, 3J) with NaN -> (F, J) bool: a joint is missing when any of its values is NaN."""
     p = np.asarray(poses)
     return np.isnan(p.reshape(p.shape[0], -1, 3)).any(axis=-1)
-
-
-def reverse_controls(controls: np.ndarray) -> np.ndarray:
-    """Controls of the time-reversed motion: (n, 3) -> (n, 3), raw units.
-
-    Reversed frame k is frame n-1-k; its control is the step back from frame n-1-k to n-2-k,
-    in frame n-1-k's local frame: ``(dx', dz') = -R(-dr)·(dx, dz)``, ``dr' = -dr`` of control
-    n-2-k (to first order simply the negated control, shifted by one). The last reversed frame
-    has no successor: its control repeats the previous one (the clip convention).
-    """
-    c = np.asarray(controls, dtype=np.float64).reshape(-1, 3)
-    n = c.shape[0]
-    if n == 0:
-        return c.astype(np.float32)
-    src = c[np.arange(n - 2, -1, -1)] if n > 1 else c[:1]  # controls n-2 .. 0
-    dx, dz = rotate(-src[:, 2], src[:, 0], src[:, 1])  # R(-dr)·(dx, dz)
-    rev = np.stack([-dx, -dz, -src[:, 2]], axis=1)
-    if n > 1:
-        rev = np.concatenate([rev, rev[-1:]])
-    return rev.astype(np.float32)
 
 
 def _rows(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -92,9 +73,7 @@ def _ctrl(c: np.ndarray, idx: np.ndarray) -> np.ndarray:
 
 def _step_controls_back(c: np.ndarray, frames: np.ndarray) -> np.ndarray:
     """Reversed-time controls of original frames ``frames``: the step from frame i back to i-1."""
-    back = _ctrl(c, frames - 1)  # control of frame i-1 moves i-1 -> i
-    dx, dz = rotate(-back[:, 2].astype(np.float64), back[:, 0], back[:, 1])
-    return np.stack([-dx, -dz, -back[:, 2]], axis=1).astype(np.float32)
+    return step_back(_ctrl(c, frames - 1)).astype(np.float32)  # control of frame i-1 moves i-1 -> i
 
 
 def _fill(cur: np.ndarray, idx: np.ndarray, values: np.ndarray) -> None:

@@ -1,13 +1,17 @@
 """Root trajectory from controls, and world placement of local poses (docs/CONTRACTS.md, API.md).
 
-Heading h: the character faces (X, Z) = (sin h, cos h). ``R(h)·(a, b) = (a cos h + b sin h,
--a sin h + b cos h)`` maps local (lateral, forward) to world (X, Z). A control ``[dx, dz, dr]``
-advances the root: ``(X, Z) += R(h)·(dx, dz); h += dr``; dr > 0 turns left (towards +x).
+The one home of the control convention, for the data pipeline, the runtime, evaluation and the
+service. Heading h: the character faces (X, Z) = (sin h, cos h). ``R(h)·(a, b) = (a cos h +
+b sin h, -a sin h + b cos h)`` maps local (lateral, forward) to world (X, Z). A control
+``[dx, dz, dr]`` advances the root: ``(X, Z) += R(h)·(dx, dz); h += dr``; dr > 0 turns left.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+CONTROL_DIM = 3  # a control is [dx, dz, dr]
+CONTROL_SIGN = "dr > 0 turns left (towards +x)"  # the convention, as the manifest states it
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:
@@ -26,14 +30,24 @@ def integrate(controls: np.ndarray, start: tuple[float, float, float] = (0.0, 0.
 
     Row i is the state after applying controls[0..i] from ``start``.
     """
-    u = np.asarray(controls, dtype=np.float64).reshape(-1, 3)
+    u = np.asarray(controls, dtype=np.float64).reshape(-1, CONTROL_DIM)
     x, z, h = (float(v) for v in start)
-    out = np.empty((u.shape[0], 3), np.float64)
-    for i, (dx, dz, dr) in enumerate(u):
-        wx, wz = rotate(h, dx, dz)
-        x, z, h = x + wx, z + wz, h + dr
-        out[i] = (x, z, h)
-    return out
+    heading = h + np.cumsum(u[:, 2])  # (N,) after each control
+    before = np.concatenate([[h], heading[:-1]])  # (N,) heading each control is applied in
+    wx, wz = rotate(before, u[:, 0], u[:, 1])
+    return np.stack([x + np.cumsum(wx), z + np.cumsum(wz), heading], axis=1)
+
+
+def frame_states(controls: np.ndarray, start: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> np.ndarray:
+    """Root state (X, Z, h) of every frame of a clip: controls (T, 3) -> (T, 3) float64.
+
+    Frame 0 is at ``start``; control t moves the root from frame t to t + 1, so the last one is
+    not used (docs/CONTRACTS.md).
+    """
+    u = np.asarray(controls, dtype=np.float64).reshape(-1, CONTROL_DIM)
+    if len(u) == 0:
+        return np.zeros((0, 3))
+    return np.concatenate([np.asarray(start, np.float64).reshape(1, 3), integrate(u[:-1], start)])
 
 
 def generation_trajectory(last_history_control: np.ndarray, controls: np.ndarray) -> np.ndarray:
@@ -42,7 +56,7 @@ def generation_trajectory(last_history_control: np.ndarray, controls: np.ndarray
     Integration starts from (0, 0, 0) at the last history frame; its control moves the root into
     frame 0, and control i moves it from frame i to i + 1 (so the last control is not used).
     """
-    c = np.asarray(controls, dtype=np.float64).reshape(-1, 3)
+    c = np.asarray(controls, dtype=np.float64).reshape(-1, CONTROL_DIM)
     if c.shape[0] == 0:
         return np.empty((0, 3), np.float32)
     steps = np.concatenate([np.asarray(last_history_control, np.float64).reshape(1, 3), c[:-1]])
@@ -58,14 +72,41 @@ def controls_from_states(states: np.ndarray) -> np.ndarray:
     return np.stack([dx, dz, wrap_angle(np.diff(st[:, 2]))], axis=1)
 
 
-def to_world(poses: np.ndarray, trajectory: np.ndarray) -> np.ndarray:
+def step_back(controls: np.ndarray) -> np.ndarray:
+    """The controls that undo ``controls`` (..., 3), each seen from the frame it leads to.
+
+    A control (d, dr) takes frame s-1 to frame s; the step back from s to s-1 is
+    ``(-R(-dr)·d, -dr)``: the displacement negated and re-expressed in frame s's heading, which is
+    dr further turned than frame s-1's.
+    """
+    c = np.asarray(controls, dtype=np.float64)
+    dx, dz = rotate(-c[..., 2], c[..., 0], c[..., 1])
+    return np.stack([-dx, -dz, -c[..., 2]], axis=-1)
+
+
+def reverse_controls(controls: np.ndarray) -> np.ndarray:
+    """Controls of the time-reversed motion: (..., n, 3) -> (..., n, 3) float64, raw units.
+
+    Reversed frame k is frame n-1-k; its control is the step back to frame n-2-k
+    (``step_back`` of control n-2-k). The last reversed frame has no successor: its control
+    repeats the previous one (the clip convention). One control reverses to its own step back.
+    """
+    c = np.asarray(controls, dtype=np.float64)
+    if c.shape[-2] < 2:
+        return step_back(c)
+    rev = step_back(c[..., -2::-1, :])  # controls n-2 .. 0
+    return np.concatenate([rev, rev[..., -1:, :]], axis=-2)
+
+
+def to_world(poses: np.ndarray, trajectory: np.ndarray, dtype=np.float32) -> np.ndarray:
     """Place local poses in the world: rotate each joint by h about +y, add (X, 0, Z).
 
     Args:
         poses: (N, 3J) local poses, joint-major (x, y, z).
-        trajectory: (N, 3) rows (X, Z, h).
+        trajectory: (N, 3) rows (X, Z, h) (``frame_states`` of a clip's controls).
+        dtype: of the result (computed in float64).
     Returns:
-        (N, 3J) world positions, float32.
+        (N, 3J) world positions.
     """
     p = np.asarray(poses, dtype=np.float64)
     t = np.asarray(trajectory, dtype=np.float64)
@@ -75,4 +116,4 @@ def to_world(poses: np.ndarray, trajectory: np.ndarray) -> np.ndarray:
     h = t[:, 2:3]  # (N, 1)
     wx, wz = rotate(h, j[..., 0], j[..., 2])  # (N, J)
     out = np.stack([wx + t[:, 0:1], j[..., 1], wz + t[:, 1:2]], axis=-1)
-    return out.reshape(p.shape).astype(np.float32)
+    return out.reshape(p.shape).astype(dtype)

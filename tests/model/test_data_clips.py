@@ -11,8 +11,9 @@ import pytest
 from model.data.bvh import read_bvh
 from model.data.clips import augment, clip_starts, mirror_clips, reverse_clips, slice_clips, split, split_segments
 from model.data.deepmimic import read_deepmimic
-from model.data.normalization import Normalizer
-from model.data.representation import integrate_controls, to_representation, wrap_angle
+from model.runtime.normalization import Normalization
+from model.data.representation import to_representation
+from model.runtime.trajectory import frame_states, wrap_angle
 from model.skeleton import CMU21, HUMANOID3D
 
 MOCAP = Path(__file__).resolve().parents[2] / "data" / "mocap"
@@ -28,6 +29,12 @@ def take(request):
     path, skeleton = TAKES[request.param]
     t = read_bvh(path) if path.suffix == ".bvh" else read_deepmimic(path)
     return t, skeleton, to_representation(t.positions, skeleton, t.fps)
+
+
+def integrate_controls(controls, origin, heading0):
+    """Root path (T, 2) and headings (T,) of a clip's frames from its controls."""
+    states = frame_states(controls, (origin[0], origin[1], heading0))
+    return states[:, :2], states[:, 2]
 
 
 def as_clip(rep) -> np.ndarray:
@@ -180,12 +187,12 @@ def test_split_segments_holds_back_the_same_segments_as_split():
 # --- normalization ---------------------------------------------------------------------------
 
 
-def test_normalizer_round_trip_and_statistics(take):
+def test_normalization_round_trip_and_statistics(take):
     t, skeleton, rep = take
     clips, _ = slice_clips(rep.poses, rep.controls)
     data = augment(clips, skeleton)
     P = skeleton.pose_dim
-    norm = Normalizer.fit(data, P)
+    norm = Normalization.fit(data, P)
     assert norm.pose_mean.shape == (P,) and norm.control_std.shape == (3,)
     assert all(getattr(norm, k).dtype == np.float32 for k in ("pose_mean", "pose_std", "control_mean", "control_std"))
     z = norm.normalize_clips(data)
@@ -195,15 +202,15 @@ def test_normalizer_round_trip_and_statistics(take):
     np.testing.assert_allclose(flat.std(0)[varying], 1.0, atol=1e-3)
     np.testing.assert_allclose(norm.denormalize_clips(z), data, atol=1e-4)
     np.testing.assert_allclose(norm.denormalize_pose(norm.normalize_pose(data[..., :P])), data[..., :P], atol=1e-4)
-    back = Normalizer.from_dict(json.loads(json.dumps(norm.to_dict())))
+    back = Normalization.from_dict(json.loads(json.dumps(norm.to_dict())))
     for k in ("pose_mean", "pose_std", "control_mean", "control_std"):
         np.testing.assert_array_equal(getattr(back, k), getattr(norm, k))
 
 
-def test_normalizer_floors_std():
+def test_normalization_floors_std():
     clips = np.zeros((2, 10, 9), np.float32)
     clips[..., 0] = 5.0  # constant pose dimension
-    norm = Normalizer.fit(clips, 6)
+    norm = Normalization.fit(clips, 6)
     assert np.all(norm.pose_std == np.float32(1e-3)) and np.all(norm.control_std == np.float32(1e-3))
     assert np.isfinite(norm.normalize_clips(clips)).all()
     assert norm.pose_mean[0] == 5.0

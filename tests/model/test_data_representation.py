@@ -9,16 +9,8 @@ import pytest
 
 from model.data.bvh import read_bvh
 from model.data.deepmimic import read_deepmimic
-from model.data.representation import (
-    controls_from_path,
-    facing_heading,
-    gaussian_filter1d,
-    integrate_controls,
-    rotate,
-    to_representation,
-    to_world,
-    wrap_angle,
-)
+from model.data.representation import controls_from_path, facing_heading, gaussian_filter1d, to_representation
+from model.runtime.trajectory import frame_states, rotate, to_world, wrap_angle
 from model.skeleton import CMU21, HUMANOID3D
 
 MOCAP = Path(__file__).resolve().parents[2] / "data" / "mocap"
@@ -62,7 +54,8 @@ def test_pose_is_root_relative_and_faces_plus_z(take):
 
 def test_controls_integrate_to_the_root_path(take):
     t, skeleton, rep = take
-    root, heading = integrate_controls(rep.controls, rep.root_xz[0], rep.heading[0])
+    states = frame_states(rep.controls, (*rep.root_xz[0], rep.heading[0]))
+    root, heading = states[:, :2], states[:, 2]
     np.testing.assert_allclose(root, t.positions[:, 0, [0, 2]], atol=1e-9)
     np.testing.assert_allclose(wrap_angle(heading - rep.heading), 0.0, atol=1e-9)
     np.testing.assert_array_equal(rep.controls[-1], rep.controls[-2])  # the last frame repeats
@@ -70,7 +63,8 @@ def test_controls_integrate_to_the_root_path(take):
 
 def test_poses_and_controls_rebuild_the_world_positions(take):
     t, skeleton, rep = take
-    world = to_world(rep.poses, rep.controls, rep.root_xz[0], rep.heading[0])
+    states = frame_states(rep.controls, (*rep.root_xz[0], rep.heading[0]))
+    world = to_world(rep.poses, states, dtype=np.float64).reshape(t.positions.shape)
     expected = t.positions - np.array([0.0, rep.floor, 0.0])
     np.testing.assert_allclose(world, expected, atol=1e-9)
 
@@ -125,7 +119,7 @@ def test_controls_wrap_heading_across_pi():
     path = np.cumsum(np.stack([np.sin(heading), np.cos(heading)], 1) * 0.05, axis=0)
     c = controls_from_path(path, heading)
     np.testing.assert_allclose(c[:-1, 2], 0.4 / 19, atol=1e-12)
-    root, _ = integrate_controls(c, path[0], heading[0])
+    root = frame_states(c, (*path[0], heading[0]))[:, :2]
     np.testing.assert_allclose(root, path, atol=1e-12)
 
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from model.eval import metrics as M
+from model.runtime.trajectory import frame_states
 from model.skeleton import CMU21, HUMANOID3D
 
 FPS = 20.0
@@ -40,7 +41,7 @@ def flat(pos: np.ndarray) -> np.ndarray:
 def test_world_placement_follows_the_contract():
     # Turn left by 90 degrees at frame 1, then walk forward: forward is now +X in the world.
     controls = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, np.pi / 2], [0.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
-    tr = M.clip_trajectory(controls)
+    tr = frame_states(controls)
     np.testing.assert_allclose(tr[:, :2], [[0, 0], [0, 1], [0, 1], [1, 1]], atol=1e-12)
     np.testing.assert_allclose(tr[:, 2], [0, 0, np.pi / 2, np.pi / 2])
     # Local +x (the character's left) maps to world (cos h, -sin h): at frame 3, (0, -1) + root.
@@ -57,7 +58,7 @@ def test_world_speed_of_a_static_pose_is_the_root_speed():
     speeds = M.heel_speeds(M.world_positions(poses, controls), SK, FPS)
     # A heel off the root's axis moves on a circle: speed = |R(h)(dx, dz) + rotation of offset|,
     # constant over time; for a heel at the root's ground point it is exactly 40 cm/s.
-    assert np.ptp(speeds, axis=0).max() < 1e-3  # cm/s; to_world returns float32
+    assert np.ptp(speeds, axis=0).max() < 1e-3  # cm/s
     centred = sequence(t)
     centred[:, SK.heels, 0] = 0.0
     centred[:, SK.heels, 2] = 0.0

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from model.runtime.bundle import load_bundle
-from model.runtime.reconstruction import missing_joints, naive_fill, reconstruct, reconstruct_many, reverse_controls
+from model.runtime.reconstruction import missing_joints, naive_fill, reconstruct, reconstruct_many
 from model.runtime.rollout import GenerationJob
 from model.runtime.samplers import SamplerSpec
 from model.runtime.synthesis import generate
@@ -140,17 +140,6 @@ def test_inpaint_replaces_known_entries_with_diffused_observations(bundle):
     known = ~np.isnan(observed[:10])
     np.testing.assert_allclose(y[known], (np.sqrt(ab) * observed[:10] + np.sqrt(1 - ab) * n)[known], atol=1e-6)
     np.testing.assert_array_equal(y[~known], y_S[~known])
-
-
-def test_reverse_controls_matches_the_augmentation():
-    from model.data.clips import reverse_clips
-
-    rng = np.random.default_rng(2)
-    controls = rng.normal(0, [0.02, 0.06, 0.1], size=(30, 3)).astype(np.float32)
-    clips = np.concatenate([np.zeros((30, P), np.float32), controls], axis=1)[None]
-    np.testing.assert_allclose(reverse_controls(controls), reverse_clips(clips, P)[0, :, P:], atol=1e-6)
-    # Reversing twice restores every control but the last (which the clip convention repeats).
-    np.testing.assert_allclose(reverse_controls(reverse_controls(controls))[:-1], controls[:-1], atol=1e-6)
 
 
 def test_naive_fill_is_linear_interpolation():

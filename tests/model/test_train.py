@@ -14,7 +14,7 @@ import torch
 
 from model.data.clips import augment
 from model.data.dataset import load_prepared, save_prepared
-from model.data.normalization import Normalizer
+from model.runtime.normalization import Normalization
 from model.nn.config import Config, get_preset
 from model.nn.data import Windows
 from model.nn.train import BRANCH_CHECKPOINT, CHECKPOINT, LOG_FILE, Dist, Trainer, lr_at, train
@@ -91,7 +91,7 @@ def test_split_by_segment_and_normalizer_on_augmented_training_clips(real_data, 
     segs = {k: set(data.segment[v].tolist()) for k, v in idx.items()}
     assert segs["train"] and segs["val"] and segs["test"]
     assert not (segs["train"] & segs["val"]) and not (segs["train"] & segs["test"]) and not (segs["val"] & segs["test"])
-    want = Normalizer.fit(augment(data.clips[idx["train"]], data.skeleton), data.skeleton.pose_dim)
+    want = Normalization.fit(augment(data.clips[idx["train"]], data.skeleton), data.skeleton.pose_dim)
     np.testing.assert_allclose(tr.splits.normalization.pose_std, want.pose_std)
     assert len(tr.splits.train) == 4 * len(idx["train"])  # originals, mirrored, reversed, both
 

@@ -5,7 +5,16 @@ import math
 import numpy as np
 import pytest
 
-from model.runtime.trajectory import controls_from_states, generation_trajectory, integrate, to_world, wrap_angle
+from model.runtime.trajectory import (
+    controls_from_states,
+    frame_states,
+    generation_trajectory,
+    integrate,
+    reverse_controls,
+    step_back,
+    to_world,
+    wrap_angle,
+)
 
 
 def test_straight_walk_goes_along_plus_z():
@@ -68,7 +77,6 @@ def test_to_world_rotates_and_translates():
 def test_agrees_with_the_data_representation():
     """The data pipeline derives controls from world motion; integrating them must retrace it."""
     from model.data.representation import controls_from_path
-    from model.data.representation import to_world as data_to_world
 
     rng = np.random.default_rng(1)
     heading = np.cumsum(rng.normal(0, 0.05, 40))
@@ -79,9 +87,39 @@ def test_agrees_with_the_data_representation():
     st = integrate(ctl[:-1])  # frames 1..39
     np.testing.assert_allclose(st[:, :2], root[1:], atol=1e-12)
     np.testing.assert_allclose(st[:, 2], heading[1:], atol=1e-12)
-    poses = rng.normal(size=(40, 45))
-    traj = np.concatenate([[[0.0, 0.0, 0.0]], st])
-    np.testing.assert_allclose(to_world(poses, traj).reshape(40, 15, 3), data_to_world(poses, ctl), atol=1e-5)
+    np.testing.assert_allclose(frame_states(ctl), np.concatenate([[[0.0, 0.0, 0.0]], st]), atol=1e-15)
+
+
+def test_frame_states_start_where_told_and_ignore_the_last_control():
+    ctl = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, math.pi / 2], [5.0, 5.0, 5.0]])
+    st = frame_states(ctl, (1.0, 2.0, 0.0))
+    np.testing.assert_allclose(st, [[1.0, 2.0, 0.0], [1.0, 3.0, 0.0], [1.0, 3.0, math.pi / 2]], atol=1e-12)
+    assert frame_states(np.zeros((0, 3))).shape == (0, 3)
+
+
+def test_step_back_undoes_a_step():
+    rng = np.random.default_rng(3)
+    c = rng.normal(0, [0.05, 0.1, 0.3], size=(20, 3))
+    for u in c:
+        there = integrate(u[None], (0.4, -0.2, 0.7))[-1]
+        back = integrate(step_back(u)[None], tuple(there))[-1]
+        np.testing.assert_allclose(back, [0.4, -0.2, 0.7], atol=1e-12)
+
+
+def test_reversed_controls_retrace_the_path_backwards():
+    rng = np.random.default_rng(2)
+    controls = rng.normal(0, [0.02, 0.06, 0.1], size=(30, 3))
+    path = frame_states(controls)  # (30, 3)
+    rev = reverse_controls(controls)
+    assert rev.shape == (30, 3)
+    np.testing.assert_array_equal(rev[-1], rev[-2])  # the clip convention: the last repeats
+    back = frame_states(rev, tuple(path[-1]))
+    np.testing.assert_allclose(back[:, :2], path[::-1, :2], atol=1e-12)
+    np.testing.assert_allclose(wrap_angle(back[:, 2] - path[::-1, 2]), 0.0, atol=1e-12)
+    # Reversing twice restores every control but the last (which the clip convention repeats).
+    np.testing.assert_allclose(reverse_controls(reverse_controls(controls))[:-1], controls[:-1], atol=1e-12)
+    batched = reverse_controls(np.stack([controls, 2 * controls]))  # (..., n, 3) too
+    np.testing.assert_allclose(batched[0], rev)
 
 
 def test_wrap_angle():

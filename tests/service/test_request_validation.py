@@ -160,8 +160,11 @@ def test_schema_messages_without_a_server(loaded_bundle):
     from service.errors import InvalidRequest
     from service.schemas import GenerateRequest, ModelLimits, StreamStartIn, parse_request
 
-    limits = ModelLimits(pose_dim=P, control_dim=3, history_frames=T_H, diffusion_steps=100,
-                         default_sampler=("ddim", 20), max_frames=50)
+    m = loaded_bundle.manifest  # the model's facts come from its manifest
+    limits = ModelLimits(pose_dim=m.pose_dim, control_dim=m.control_dim, history_frames=m.history_frames,
+                         diffusion_steps=m.schedule.steps, default_sampler=("ddim", 20), max_frames=50,
+                         horizon_frames=m.horizon_frames)
+    assert (m.pose_dim, m.history_frames) == (P, T_H)
     hist = {"poses": [[0.0] * P] * T_H, "controls": [[0.0, 0.05, 0.0]] * T_H}
     ok = parse_request(GenerateRequest, {"session_id": "a", "history": hist, "controls": [[0, 0.05, 0]]}, limits)
     assert ok.spec.history_poses.shape == (T_H, P) and ok.spec.sampler.to_dict() == {"name": "ddim", "steps": 20}

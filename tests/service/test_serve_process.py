@@ -134,9 +134,10 @@ def test_bad_settings_exit_2(service_bundle_dir, monkeypatch, caplog):
 
 def test_serve_a_shipped_bundle_by_name(monkeypatch, tmp_path):
     """``--bundle default-int8`` serves the shipped int8 variant; a directory of that name wins."""
-    from service.settings import Settings, default_bundle_path
+    from model.runtime.bundle import shipped_bundle
+    from service.settings import Settings
 
-    assert Settings(bundle="default-int8").bundle_path() == default_bundle_path("default-int8")
+    assert Settings(bundle="default-int8").bundle_path() == shipped_bundle("default-int8")
     assert Settings(bundle="no-such-bundle").bundle_path() == Path("no-such-bundle")  # left for the loader to refuse
     monkeypatch.chdir(tmp_path)
     (tmp_path / "default-int8").mkdir()
