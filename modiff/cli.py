@@ -20,6 +20,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("service.cli", "run the HTTP and gRPC service"),
 }
 
+# the extra that provides what a command imports beyond the serving install
+TRAIN_ONLY = {"torch", "onnx", "onnxscript"}
+EXTRA = {"train": "train", "export": "train", "eval": "eval"}
+OUR_PACKAGES = {"model", "service", "modiff"}
+
 
 def _usage() -> str:
     lines = ["usage: modiff COMMAND [options]", "", "commands:"]
@@ -37,7 +42,10 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         print(f"modiff: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
-    module = importlib.import_module(COMMANDS[name][0])
+    try:
+        module = importlib.import_module(COMMANDS[name][0])
+    except ModuleNotFoundError as e:
+        return _missing_extra(name, e)
     parser = argparse.ArgumentParser(prog=f"modiff {name}", description=COMMANDS[name][1])
     parser.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
     if getattr(module, "COMMAND_TAKES_NAME", False):
@@ -47,7 +55,21 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv[1:])
     args.command = name
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    return int(module.run(args) or 0)
+    try:
+        return int(module.run(args) or 0)
+    except ModuleNotFoundError as e:  # a lazy import (``modiff eval --run`` needs torch)
+        return _missing_extra(name, e)
+
+
+def _missing_extra(command: str, error: ModuleNotFoundError) -> int:
+    """Say which extra to install when a command needs a package the install lacks (exit 2)."""
+    missing = (error.name or "").split(".")[0]
+    if not missing or missing in OUR_PACKAGES:
+        raise error
+    extra = "train" if missing in TRAIN_ONLY else EXTRA.get(command, "train")
+    print(f"modiff {command}: needs the Python package {missing!r}, which this install does not have; "
+          f"install the {extra} extra: pip install 'modiff[{extra}]'", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":
