@@ -365,13 +365,10 @@ class Bundle:
         m = self.manifest
         motion_n = np.ascontiguousarray(motion_n, dtype=np.float32)
         control_n = np.ascontiguousarray(control_n, dtype=np.float32)
-        if motion_n.ndim != 3 or motion_n.shape[1:] != (m.history_frames, m.pose_dim):
-            raise ValueError(f"motion: expected (B, {m.history_frames}, {m.pose_dim}), got {motion_n.shape}")
-        if control_n.shape != (motion_n.shape[0], m.history_frames + m.horizon_frames, m.control_dim):
-            raise ValueError(
-                f"control: expected ({motion_n.shape[0]}, {m.history_frames + m.horizon_frames}, "
-                f"{m.control_dim}), got {control_n.shape}"
-            )
+        # callers pass validated input (docs/ARCHITECTURE.md); these catch a wiring mistake only
+        assert motion_n.shape[1:] == (m.history_frames, m.pose_dim), f"motion {motion_n.shape}"
+        assert control_n.shape == (len(motion_n), m.history_frames + m.horizon_frames, m.control_dim), \
+            f"control {control_n.shape}"
         outs = self._run(self._enc, self._ctx, {"motion": motion_n, "control": control_n})
         return dict(zip(self._ctx, outs))
 
@@ -388,8 +385,8 @@ class Bundle:
         m = self.manifest
         y_s = np.ascontiguousarray(y_s, dtype=np.float32)
         step = np.ascontiguousarray(step, dtype=np.int64).reshape(-1)
-        if y_s.ndim != 3 or y_s.shape[1:] != (m.horizon_frames, m.pose_dim) or step.shape[0] != y_s.shape[0]:
-            raise ValueError(f"y_s/step: expected (B, {m.horizon_frames}, {m.pose_dim}) and (B,), got {y_s.shape}, {step.shape}")
+        assert y_s.shape[1:] == (m.horizon_frames, m.pose_dim) and step.shape == y_s.shape[:1], \
+            f"y_s {y_s.shape}, step {step.shape}"
         feed = {"y_s": y_s, "step": step}
         for name in self._ctx:
             feed[name] = np.ascontiguousarray(context[name])

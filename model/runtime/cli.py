@@ -102,6 +102,9 @@ def load_clip(text: str, pose_dim: int) -> tuple[np.ndarray, np.ndarray]:
         raise SystemExit(f"{path.name}: clips have {clips.shape[-1] - 3} pose values (skeleton {name}), "
                          f"the bundle expects {pose_dim}")
     clip = clips[idx].astype(np.float32)
+    bad = np.argwhere(~np.isfinite(clip))
+    if len(bad):
+        raise SystemExit(f"{path.name}: clip {idx} frame {bad[0][0]} has a value that is not a finite float32 number")
     return clip[:, :pose_dim], clip[:, pose_dim:]
 
 
@@ -188,7 +191,12 @@ def missing_mask(specs: list[str], skeleton, F: int) -> np.ndarray:
 
 
 def _sampler(args, manifest):
+    """The sampler the flags ask for, checked against the bundle (the CLI is the runtime's boundary)."""
     from model.runtime.samplers import SamplerSpec
+
+    k = args.frames_per_step
+    if k is not None and not 1 <= k <= manifest.horizon_frames:
+        raise SystemExit(f"--frames-per-step: expected 1..{manifest.horizon_frames} (the model's horizon), got {k}")
 
     if args.sampler is None and args.steps is None:
         return manifest.default_sampler
@@ -265,6 +273,8 @@ def _reconstruct(args, bundle) -> int:
     removed = missing_mask(args.missing, m.skeleton, F)  # (F, J)
     damaged = truth.copy()
     damaged.reshape(F, J, 3)[removed] = np.nan
+    if removed.all():
+        raise SystemExit("--missing: removes every joint of every frame; nothing is left to reconstruct from")
     sampler = _sampler(args, m)
     res = reconstruct(bundle, damaged, ctl, method=args.method, seed=args.seed, sampler=sampler,
                       frames_per_step=args.frames_per_step)
@@ -281,6 +291,8 @@ def run(args: argparse.Namespace) -> int:
     """Run ``args.command`` ("generate" or "reconstruct"); returns the exit status."""
     from model.runtime.bundle import BundleError, load_bundle, resolve_bundle
 
+    if args.threads < 0:
+        raise SystemExit(f"--threads: expected an integer >= 0 (0: one per core), got {args.threads}")
     try:
         bundle = load_bundle(resolve_bundle(args.bundle), intra_threads=args.threads)
     except BundleError as e:

@@ -171,20 +171,13 @@ class _Task:
         _fill(cur, back, self._result(job, obs))
 
 
-def _validate(m, poses: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _prepare(m, poses: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Float32 copies and the missing mask; the caller validated the motion (service, CLI)."""
     p = np.array(poses, dtype=np.float32)
     c = np.asarray(controls, dtype=np.float32)
-    if p.ndim != 2 or p.shape[1] != m.pose_dim or p.shape[0] < 1:
-        raise ValueError(f"poses: expected (F >= 1, {m.pose_dim}), got {p.shape}")
-    if c.shape != (p.shape[0], 3):
-        raise ValueError(f"controls: expected ({p.shape[0]}, 3), got {c.shape}")
-    if not np.all(np.isfinite(c)):
-        raise ValueError("controls: every value must be finite")
-    if np.isinf(p).any():
-        raise ValueError("poses: values must be finite or NaN (missing)")
+    assert p.ndim == 2 and p.shape[1] == m.pose_dim and c.shape == (len(p), m.control_dim), (p.shape, c.shape)
     missing = missing_joints(p)  # (F, J)
-    if missing.all():
-        raise ValueError("poses: nothing is observed")
+    assert not missing.all(), "nothing is observed"
     p.reshape(p.shape[0], -1, 3)[missing] = np.nan  # a joint with any NaN is missing as a whole
     return p, c, missing
 
@@ -223,7 +216,7 @@ def reconstruct_many(
     sampler = as_sampler(sampler)
     if sampler is not None:
         sampler.validate(m.schedule)
-    checked = [_validate(m, p, c) for p, c in zip(poses, controls)]
+    checked = [_prepare(m, p, c) for p, c in zip(poses, controls)]
     originals = [np.array(p, dtype=np.float32) for p in poses]
     if method == "naive":
         mean = m.normalization.pose_mean
@@ -263,8 +256,9 @@ def reconstruct(
 
     Args:
         bundle: a loaded bundle.
-        poses: raw poses (F, P), NaN where missing (a joint with any NaN is missing as a whole).
-        controls: raw controls (F, 3), complete.
+        poses: raw poses (F, P), finite or NaN where missing (a joint with any NaN is missing as a
+            whole), at least one joint observed.
+        controls: raw controls (F, 3), finite.
         method: "paper" (III-E, default), "inpaint" (masked diffusion) or "naive" (baseline).
         seed, rng: the request's randomness (one is required except for "naive").
         sampler: SamplerSpec or {"name", "steps"} (default: the bundle's).
@@ -272,7 +266,8 @@ def reconstruct(
     Returns:
         Reconstruction(poses (F, P) with observed joints unchanged, filled (F, J) bool).
     Raises:
-        ValueError for inconsistent shapes, non-finite controls or nothing observed.
+        ValueError for an unknown method or neither seed nor rng; the motion itself is checked by
+        the caller (the service's request models, the CLI).
     """
     rngs = None if rng is None else [rng]
     seeds = None if seed is None else [seed]

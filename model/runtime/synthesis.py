@@ -28,10 +28,7 @@ class GenerationResult:
 def _job(bundle: Bundle, history_poses, history_controls, controls, seed, rng, sampler, frames_per_step, frames):
     m = bundle.manifest
     hp = np.asarray(history_poses, np.float32)
-    if hp.ndim != 2 or hp.shape[0] < m.history_frames:
-        raise ValueError(f"history.poses: expected at least {m.history_frames} frames, got shape {hp.shape}")
-    if not np.all(np.isfinite(hp)):
-        raise ValueError("history.poses: every value must be finite")
+    assert hp.ndim == 2 and hp.shape[0] >= m.history_frames, f"history {hp.shape}"  # validated by the caller
     return GenerationJob(
         m, hp, history_controls, controls, seed=seed, rng=rng, sampler=sampler,
         frames_per_step=frames_per_step, frames=frames,
@@ -95,7 +92,7 @@ def generate(
 
     Args:
         bundle: a loaded bundle.
-        history_poses: raw poses (H, P), H >= T_h; only the last T_h frames are used.
+        history_poses: raw finite poses (H, P), H >= T_h; only the last T_h frames are used.
         history_controls: raw controls (H, 3), one per history pose.
         controls: raw controls (N, 3), control i for generated frame i.
         seed, rng: randomness (``rng`` wins; one of them is required).

@@ -60,11 +60,14 @@ def test_encode_and_denoise_match_the_analytic_model(analytic_bundle_dir):
     np.testing.assert_allclose(eps, am.eps(y, step, x0), rtol=1e-4, atol=1e-4)
 
 
-def test_bad_call_shapes_raise(analytic_bundle_dir):
+def test_bad_call_shapes_are_caught_by_assertions(analytic_bundle_dir):
+    """Input is validated at the boundary; a wrongly wired call still fails loudly, not in onnxruntime."""
     b = load_bundle(analytic_bundle_dir)
-    with pytest.raises(ValueError, match="motion"):
+    with pytest.raises(AssertionError, match="motion"):
         b.encode(np.zeros((1, 9, 45), np.float32), np.zeros((1, 19, 3), np.float32))
-    with pytest.raises(ValueError, match="control"):
+    with pytest.raises(AssertionError, match="y_s"):
+        b.denoise(np.zeros((2, 10, 45), np.float32), np.array([1]), {})
+    with pytest.raises(AssertionError, match="control"):
         b.encode(np.zeros((1, 10, 45), np.float32), np.zeros((1, 19, 3), np.float32))
 
 

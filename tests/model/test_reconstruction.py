@@ -164,13 +164,12 @@ def test_naive_method_uses_the_bundle_mean_pose(bundle):
 
 
 def test_errors(bundle):
+    """Programming errors; bad motion is refused at the boundary (tests/model/test_runtime_cli.py)."""
     poses, controls = _motion(bundle, F=10)
-    with pytest.raises(ValueError, match="nothing is observed"):
+    with pytest.raises(AssertionError, match="nothing is observed"):
         reconstruct(bundle, np.full_like(poses, np.nan), controls, seed=0)
-    with pytest.raises(ValueError, match="controls"):
+    with pytest.raises(AssertionError):
         reconstruct(bundle, poses, controls[:-1], seed=0)
-    with pytest.raises(ValueError, match="poses"):
-        reconstruct(bundle, poses[:, :-3], controls, seed=0)
     with pytest.raises(ValueError, match="method"):
         reconstruct(bundle, poses, controls, method="magic", seed=0)
     with pytest.raises(ValueError, match="seed"):

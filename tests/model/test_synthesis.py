@@ -72,13 +72,10 @@ def test_frames_beyond_controls(bundle):
 
 
 def test_errors(bundle):
+    """Programming errors; bad motion is refused at the boundary (tests/model/test_runtime_cli.py)."""
     hist, hctl, ctl = _req(bundle, 0)
-    with pytest.raises(ValueError, match="history.poses"):
+    with pytest.raises(AssertionError, match="history"):
         generate(bundle, hist[:9], hctl[:9], ctl, seed=0)
-    bad = hist.copy()
-    bad[0, 0] = np.nan
-    with pytest.raises(ValueError, match="history.poses"):
-        generate(bundle, bad, hctl, ctl, seed=0)
     with pytest.raises(ValueError, match="seed"):
         generate(bundle, hist, hctl, ctl)
     with pytest.raises(ValueError, match="sampler"):
