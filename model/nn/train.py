@@ -338,7 +338,7 @@ class Trainer:
             bar = tqdm(total=self.total_steps, initial=self.step, unit="step", dynamic_ncols=True, mininterval=1.0)
         self.model.train()
         window_loss, window_n, t_last, step_last = 0.0, 0, time.perf_counter(), self.step
-        last_val = float("nan")
+        last_val = self.history["val"][-1][1] if self.history["val"] else float("nan")  # the bar's val
         while self.step < stop:
             # windows of this epoch: the permutation is redrawn from the epoch's saved RNG state,
             # so a resumed run continues the same order mid-epoch
@@ -372,9 +372,6 @@ class Trainer:
                 lv = loss.item()
                 window_loss += lv
                 window_n += 1
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix(loss=f"{lv:.4f}", p_d=f"{rate:.2f}", val=f"{last_val:.4f}", refresh=False)
                 if self.step % t.log_every == 0 or self.step == self.total_steps:
                     now = time.perf_counter()
                     sps = (now - t_last) / max(1, self.step - step_last)
@@ -386,6 +383,9 @@ class Trainer:
                     last_val = self.validate(self.ema if self.ema is not None else self.model)
                     self.history["val"].append([self.step, last_val])
                     log.info("step %d validation loss %.5f%s", self.step, last_val, " (EMA weights)" if self.ema else "")
+                if bar is not None:  # after validation, so the bar shows this step's validation loss
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{lv:.4f}", p_d=f"{rate:.2f}", val=f"{last_val:.4f}", refresh=False)
                 if self.step % t.checkpoint_every == 0 or self.step in (self.total_steps, stop):
                     self.save()
                 if rate == 0.0 and self.dropout.rate_at_step(self.step, self.total_steps) > 0.0:

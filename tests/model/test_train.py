@@ -76,6 +76,14 @@ def test_tiny_cli_run_finishes_in_seconds_and_checkpoint_is_complete(real_data, 
     assert "validation loss" in log and "checkpoint: step 40" in log
 
 
+def test_progress_bar_shows_the_latest_validation_loss(real_data, tmp_path, capsys):
+    summary = train(tiny(steps=20), real_data, tmp_path, threads=1, progress=True)
+    vals = summary["history"]["val"]
+    assert [v[0] for v in vals] == [10, 20] and vals[0][1] != vals[1][1]
+    shown = capsys.readouterr().err.rsplit("val=", 1)[1][:6]  # the bar's last line, as it stays on screen
+    assert shown == f"{vals[-1][1]:.4f}"
+
+
 def test_training_uses_the_numpy_schedule(real_data, tmp_path):
     cfg = tiny()
     tr = Trainer(cfg, load_prepared(real_data), real_data.name, tmp_path, Dist(), progress=False)
