@@ -85,6 +85,9 @@ def _onnx_export(module: nn.Module, args: tuple, path: Path, input_names: list[s
     # the exporter's passes log every rewrite at INFO; keep train/export logs readable
     for name in ("onnxscript", "onnx_ir", "torch.onnx", "torch.export"):
         logging.getLogger(name).setLevel(logging.WARNING)
+    # it also warns, per graph, that torchvision's four detection ops cannot be registered:
+    # this model uses none of them and torchvision is not a dependency
+    logging.getLogger("torch.onnx._internal.exporter._registration").setLevel(logging.ERROR)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         if exporter == "dynamo":

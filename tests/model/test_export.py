@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +18,8 @@ from model.nn.network import MoDiff
 from model.runtime.bundle import file_sha256, load_bundle
 from tests.fixtures.bundles import TINY_TORCH, make_tiny_bundle
 from tests.model.test_train import real_data  # noqa: F401  (the prepared clips fixture)
+
+REPO = Path(__file__).resolve().parents[2]
 
 ATOL = 1e-4
 
@@ -149,9 +154,12 @@ def test_export_uses_ema_weights_when_present(trained_run):
 @pytest.mark.slow
 def test_cli_export_with_dynamo(trained_run, tmp_path):
     """``modiff export`` with its default exporter (torch.export + onnxscript): loads and matches torch."""
-    from modiff.cli import main
-
-    assert main(["export", str(trained_run), "--out", str(tmp_path)]) == 0
+    run = subprocess.run([sys.executable, "-m", "modiff.cli", "export", str(trained_run), "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=300, cwd=REPO,
+                         env=dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])))
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "torchvision" not in run.stderr  # no warnings about ops this model does not use
+    assert "WARNING" not in run.stderr and "\nW" not in run.stderr, run.stderr[-3000:]
     assert json.loads((tmp_path / "manifest.json").read_text())["training"]["exporter"] == "dynamo"
     bundle = load_bundle(tmp_path)
     model, _, _ = load_run(trained_run)
