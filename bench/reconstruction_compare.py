@@ -30,19 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
+from model.runtime.cli import limb_joints as limb
+from model.runtime.reconstruction import METHODS
+
 log = logging.getLogger("bench.reconstruction_compare")
-
-METHODS = ("paper", "inpaint", "naive")
-
-
-def limb(skeleton, root: int) -> list[int]:
-    """``root`` and every joint below it."""
-    joints = [root]
-    for j, parent in enumerate(skeleton.parents):
-        if parent in joints and j not in joints:
-            joints.append(j)
-    return joints
-
 
 def scenarios(skeleton, F: int, T_h: int, gap: int) -> dict[str, np.ndarray]:
     """Named (F, J) bool masks of the joints to remove."""
