@@ -609,29 +609,6 @@ def markdown(results: dict, command: str, plot_name: str | None) -> str:
             "## 6. Quality beside speed (`modiff eval`)", "",
             f"Command: `{command}` (section `quality`), which runs the `modiff eval` command shown below per setting.", "",
             _quality(results), ""]
-    pb = results.get("proposal_batchers")
-    if pb:
-        out += ["## Proposals for other owners' code, measured", "",
-                f"Command: `{command}` (section `proposals`; the candidate code is in `bench/proposals.py`, patched in "
-                "only for the measurement).", ""]
-    if pb and not pb.get("error"):
-        base = results.get("e2e_1thread") or results.get("e2e") or {}
-        cap0 = {s["pattern"]: s["max_realtime_streams"] for s in base.get("streams", [])}
-        rows = [(s["pattern"], str(cap0.get(s["pattern"], "-")), str(s["max_realtime_streams"]),
-                 fmt(max((t for t in s["trials"] if t["passed"]), key=lambda t: t["streams"], default={}).get("server_cpu_cores")))
-                for s in pb["streams"]]
-        out += [f"`batchers` (`{pb['file']}`: {pb['workers']} batcher workers, each running model calls with "
-                f"{pb['threads']} onnxruntime thread, instead of one), largest real-time stream load on `{pb['bundle']}` "
-                "(same search as section 5; the original is the 1-thread fp32 server of section 5):", "",
-                markdown_table(["client", "original, streams", "candidate, streams", "candidate server CPU cores at its largest pass"],
-                               rows), ""]
-        for s in pb["streams"]:
-            trials = [(str(t["streams"]), fmt(t["p50_ms"]), fmt(t["p99_ms"]), fmt(t["min_stream_fps"]),
-                       fmt(t.get("server_cpu_cores")), "pass" if t["passed"] else "fail") for t in s["trials"]]
-            out += [f"Candidate, {s['pattern']} trials:", "",
-                    markdown_table(["streams", "p50 ms", "p99 ms", "slowest stream frames/s", "server CPU cores", "verdict"], trials), ""]
-    elif pb:
-        out += [f"`batchers` failed: {pb['error']}", ""]
     if results.get("notes"):
         out += ["## Notes", ""] + [f"- {n}" for n in results["notes"]] + [""]
     out += [f"Raw results: `{results.get('results_file', 'results.json')}`. Total run time: {fmt(results.get('seconds'))} s.", ""]

@@ -26,7 +26,7 @@ from pathlib import Path
 
 log = logging.getLogger("bench")
 
-SECTIONS = ("peak", "calls", "sampling", "e2e", "quality", "proposals")
+SECTIONS = ("peak", "calls", "sampling", "e2e", "quality")
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
@@ -69,21 +69,189 @@ def _plan(quick: bool) -> dict:
     }
 
 
+class Context:
+    """What every section needs: the arguments, the plan, the models, the results and the timer."""
+
+    def __init__(self, args: argparse.Namespace, plan: dict, threads: int, results: dict) -> None:
+        from bench import models
+
+        self.args, self.plan, self.threads, self.results = args, plan, threads, results
+        self.nproc = os.cpu_count() or 1
+        self.work = Path(args.work).resolve()
+        self.paper = models.random_export("paper", self.work / "bundles")
+        self.cpu = models.cpu_model(self.work / "bundles", args.bundle, args.torch_weights)
+        self._int8 = None
+        self.spans: dict[str, tuple[float, float]] = {}
+
+    def cpu_int8(self):
+        """The int8 variant of the cpu model, built when first needed."""
+        from bench import models
+
+        if self._int8 is None:
+            self._int8 = models.int8_bundle(self.cpu, self.work)
+        return self._int8
+
+    def timed(self, name: str, fn):
+        """Run one measurement, logging and recording its wall time and span (for contention)."""
+        t0, m0 = time.perf_counter(), time.monotonic()
+        log.info("=== %s", name)
+        try:
+            return fn()
+        finally:
+            self.spans[name] = (m0, time.monotonic())
+            self.results.setdefault("section_seconds", {})[name] = round(time.perf_counter() - t0, 1)
+            log.info("=== %s done in %.0f s", name, time.perf_counter() - t0)
+
+
+def _cpu_model_note(ctx: Context) -> str:
+    if not ctx.cpu.shipped and ctx.args.bundle is None:
+        return ("**The cpu model is a randomly initialised cpu-preset export**: the shipped bundle "
+                "(`modiff/bundles/default`) did not exist when this ran. Its speed is the shipped "
+                "model's (same graphs, same sizes); its quality numbers (section 6) are those of an "
+                "untrained network and say nothing about the trained model. Rerun the command once "
+                "the bundle is there: the harness picks it up.")
+    if ctx.cpu.shipped:
+        return "The cpu model is the shipped bundle (`modiff/bundles/default`)."
+    return f"The cpu model is the bundle given with `--bundle` ({Path(ctx.args.bundle).name})."
+
+
+def section_peak(ctx: Context) -> None:
+    from bench import machine
+
+    p = ctx.plan
+    ctx.results["peak"] = ctx.timed("peak", lambda: machine.peak(ctx.threads, p["peak_sizes"], p["peak_seconds"]))
+
+
+def section_calls(ctx: Context) -> None:
+    from bench.calls import bench_model_calls, op_profile
+
+    p = ctx.plan
+    ctx.results["calls"] = ctx.timed("calls", lambda: [
+        row for m in (ctx.cpu, ctx.paper)
+        for row in bench_model_calls(m, ctx.work, p["call_batches"], p["call_rounds"], p["call_seconds"], ctx.threads)])
+    b, runs = max(p["call_batches"]), 3 if ctx.args.quick else 10
+    ctx.results["op_profiles"] = ctx.timed("op profiles", lambda: [
+        op_profile(m, g, b, ctx.threads, runs=runs) for m in (ctx.paper, ctx.cpu) for g in ("decoder", "encoder")])
+
+
+def section_sampling(ctx: Context) -> None:
+    from bench import machine, models
+    from bench.sampling import Setting, bench_setting
+
+    p, cpu, paper, quick = ctx.plan, ctx.cpu, ctx.paper, ctx.args.quick
+    S_paper, ds = paper.diffusion_steps, cpu.default_sampler
+    name, steps, k = ds["name"], int(ds["steps"]), int(ds.get("frames_per_step", 1))
+    settings = [  # (model or a function that builds it, setting, against the naive loop, sessions to profile at)
+        (paper, Setting("paper-faithful", "Paper-faithful", "ddpm", S_paper, 1, p["paper_frames"]), True,
+         p["profile_paper"]),
+        (cpu, Setting("default", "Shipped default", name, steps, k, p["default_frames"]), True, p["profile_default"]),
+        (lambda: models.with_frames_per_step(cpu, ctx.work / "bundles", 1),
+         Setting("paper-sampler-cpu", "Paper sampler on the cpu model", "ddpm", cpu.diffusion_steps, 1,
+                 p["paper_cpu_frames"]), False, ()),
+        (ctx.cpu_int8, Setting("default-int8", "Shipped default, int8 graphs", name, steps, k, p["default_frames"]),
+         False, ()),
+        (lambda: models.int8_bundle(paper, ctx.work),
+         Setting("paper-faithful-int8", "Paper-faithful, int8 graphs", "ddpm", S_paper, 1, p["paper_frames"]), False, ()),
+    ]
+    eng = ctx.results["engine_config"] = ctx.timed("engine config", lambda: machine.choose_engine_config(
+        cpu.bundle_dir, ctx.nproc, rounds=2 if quick else 3, seconds=0.2 if quick else 0.5))
+    log.info("engine: %d onnxruntime thread(s), rows split across %d (%s)", eng["intra_threads"], eng["row_split"],
+             {key: round(v, 1) for key, v in eng["probe_ms"].items()})
+
+    def sampling():
+        return [bench_setting(m() if callable(m) else m, st, p["sessions"], p["rounds"], eng["intra_threads"],
+                              naive=naive, plain_frames=p["plain_frames"] if naive else None, profile_at=prof,
+                              naive_budget_s=p["naive_budget_s"], row_split=eng["row_split"],
+                              naive_max_threads=ctx.nproc)
+                for m, st, naive, prof in settings]
+
+    ctx.results["sampling"] = ctx.timed("sampling", sampling)
+
+
+def _capacity(e2e: dict) -> tuple:
+    return tuple(sorted((s["max_realtime_streams"] for s in e2e.get("streams", [])), reverse=True))
+
+
+def _stream_start(e2e: dict) -> dict:
+    """Where a later stream-capacity search starts: the capacities found by an earlier one."""
+    return {s["pattern"]: s["max_realtime_streams"] for s in e2e.get("streams", [])}
+
+
+def section_e2e(ctx: Context) -> None:
+    from bench.e2e import bench_e2e
+
+    res, quick, nproc = ctx.results, ctx.args.quick, ctx.nproc
+
+    def e2e(m, t, start=None, split=1):
+        try:
+            return bench_e2e(m.bundle_dir, t, quick=quick, start=start, row_split=split)
+        except Exception as e:  # a server that does not start is a result to report, not a crash
+            log.exception("end-to-end section failed")
+            return {"error": str(e).splitlines()[0][:300], "threads": t, "row_split": split}
+
+    # every way of using the cores, whatever --threads says: on a small machine the server's event loop,
+    # gRPC and the load client need a core too, so one model thread fewer can serve more streams
+    res["e2e"] = ctx.timed("e2e", lambda: e2e(ctx.cpu, nproc))
+    best_cfg, best = (nproc, 1), res["e2e"]
+    if not quick and nproc != 1 and "streams" in res["e2e"]:
+        start = _stream_start(res["e2e"])
+        for key, cfg in (("e2e_1thread", (1, 1)), ("e2e_split", (1, nproc))):
+            res[key] = ctx.timed(f"e2e ({cfg[0]} thread, rows split {cfg[1]})", lambda: e2e(ctx.cpu, cfg[0], start, cfg[1]))
+            if _capacity(res[key]) > _capacity(best):
+                best_cfg, best = cfg, res[key]
+    res["e2e_best_threads"], res["e2e_best_row_split"] = best_cfg
+    if not quick and "streams" in best:
+        start = _stream_start(best)
+        res["e2e_int8"] = ctx.timed("e2e (int8)", lambda: e2e(ctx.cpu_int8(), best_cfg[0], start, best_cfg[1]))
+
+
+def section_quality(ctx: Context) -> None:
+    from bench.quality import bench_quality
+
+    p, cpu, ds = ctx.plan, ctx.cpu, ctx.cpu.default_sampler
+    name, steps, k = ds["name"], int(ds["steps"]), int(ds.get("frames_per_step", 1))
+    qsettings = [("paper-faithful", cpu.bundle_dir, "ddpm", cpu.diffusion_steps, 1),
+                 ("default", cpu.bundle_dir, name, steps, k),
+                 ("default-int8", ctx.cpu_int8().bundle_dir, name, steps, k)]
+    if k != 1:  # which half of the default's shortcut (fewer steps, more frames kept) costs the quality
+        qsettings.append(("default-sampler-k1", cpu.bundle_dir, name, steps, 1))
+    ctx.results["quality_model"] = cpu.label
+    ctx.results["quality"] = ctx.timed("quality", lambda: bench_quality(
+        Path(ctx.args.eval_data), ctx.work, qsettings, p["eval_seeds"], p["eval_clips"], 1, p["eval_horizon"]))
+    ctx.results["notes"].append(
+        "Quality (section 6) is measured on the cpu model for both sampler settings: the paper-preset model is "
+        "benchmarked with random weights (speed needs no training), so its motion says nothing.")
+
+
+def peak_again(ctx: Context) -> None:
+    """The matmul peak once more at the end; the higher of the two is the limit (the machine drifts)."""
+    from bench import machine
+
+    p, res = ctx.plan, ctx.results
+    end = ctx.timed("peak (again)", lambda: machine.peak(ctx.threads, p["peak_sizes"], p["peak_seconds"]))
+    start = res["peak"]
+    res["peak_start"], res["peak_end"] = start, end
+    res["peak"] = end if end["peak_gflops"] > start["peak_gflops"] else start
+
+
+SECTION_RUNNERS = {"peak": section_peak, "calls": section_calls, "sampling": section_sampling, "e2e": section_e2e,
+                   "quality": section_quality}
+
+
 def run(args: argparse.Namespace) -> int:
-    from bench import machine, models, report
+    """Run the chosen sections in order and write results, tables, plot and report."""
+    from bench import machine, report
     from bench.flops import decoder_graph, encoder_graph
 
     t_start = time.perf_counter()
     root = Path(__file__).resolve().parent.parent
     os.chdir(root)
-    nproc = os.cpu_count() or 1
     sections = [s.strip() for s in args.sections.split(",") if s.strip()]
     unknown = sorted(set(sections) - set(SECTIONS))
     if unknown:
         log.error("--sections: unknown %s (expected %s)", unknown, ",".join(SECTIONS))
         return 2
     plan = _plan(args.quick)
-    work = Path(args.work).resolve()
     out_dir = Path(args.out)
     doc = Path(args.doc) if args.doc else (Path("docs/BENCHMARKS.md") if out_dir.resolve() == (root / "docs/bench").resolve()
                                            else out_dir / "BENCHMARKS.md")
@@ -93,6 +261,7 @@ def run(args: argparse.Namespace) -> int:
     results: dict = {"command": command, "quick": args.quick, "sections": sections,
                      "machine": machine.describe(), "plan": {k: str(v) for k, v in plan.items()}, "notes": []}
     log.info("machine: %s", results["machine"])
+    nproc = os.cpu_count() or 1
     if str(args.threads) == "auto":
         results["thread_choice"] = machine.choose_threads(nproc, seconds=0.3 if args.quick else 0.6)
         threads = results["thread_choice"]["threads"]
@@ -101,164 +270,21 @@ def run(args: argparse.Namespace) -> int:
     else:
         threads = int(args.threads)
     results["threads"] = threads
+    ctx = Context(args, plan, threads, results)
+    from bench import models
 
-    paper = models.random_export("paper", work / "bundles")
-    cpu = models.cpu_model(work / "bundles", args.bundle, args.torch_weights)
-    results["models"] = [models.describe(paper), models.describe(cpu)]
-    _int8 = {}
-
-    def cpu_int8():  # built when first needed (from the bundle as it is then)
-        if "m" not in _int8:
-            _int8["m"] = models.int8_bundle(cpu, work)
-        return _int8["m"]
-    if not cpu.shipped and args.bundle is None:
-        results["cpu_model_note"] = ("**The cpu model is a randomly initialised cpu-preset export**: the shipped bundle "
-                                     "(`modiff/bundles/default`) did not exist when this ran. Its speed is the shipped "
-                                     "model's (same graphs, same sizes); its quality numbers (section 6) are those of an "
-                                     "untrained network and say nothing about the trained model. Rerun the command once "
-                                     "the bundle is there: the harness picks it up.")
-    elif cpu.shipped:
-        results["cpu_model_note"] = "The cpu model is the shipped bundle (`modiff/bundles/default`)."
-    else:
-        results["cpu_model_note"] = f"The cpu model is the bundle given with `--bundle` ({Path(args.bundle).name})."
-    log.info("models: %s (%.0f / %.1f MFLOP), %s (%.0f / %.1f MFLOP)", paper.label, encoder_graph(paper.dims) / 1e6,
-             decoder_graph(paper.dims) / 1e6, cpu.label, encoder_graph(cpu.dims) / 1e6, decoder_graph(cpu.dims) / 1e6)
-
-    spans: dict[str, tuple[float, float]] = {}
-
-    def timed(name, fn):
-        t0, m0 = time.perf_counter(), time.monotonic()
-        log.info("=== %s", name)
-        try:
-            return fn()
-        finally:
-            spans[name] = (m0, time.monotonic())
-            results.setdefault("section_seconds", {})[name] = round(time.perf_counter() - t0, 1)
-            log.info("=== %s done in %.0f s", name, time.perf_counter() - t0)
-
-    if "peak" in sections:
-        results["peak"] = timed("peak", lambda: machine.peak(threads, plan["peak_sizes"], plan["peak_seconds"]))
-
-    if "calls" in sections:
-        from bench.calls import bench_model_calls
-
-        from bench.calls import op_profile
-
-        def calls():
-            rows = []
-            for m in (cpu, paper):
-                rows += bench_model_calls(m, work, plan["call_batches"], plan["call_rounds"], plan["call_seconds"], threads)
-            return rows
-
-        results["calls"] = timed("calls", calls)
-        b = max(plan["call_batches"])
-        results["op_profiles"] = timed("op profiles", lambda: [op_profile(m, g, b, threads, runs=3 if args.quick else 10)
-                                                              for m in (paper, cpu) for g in ("decoder", "encoder")])
-
-    if "sampling" in sections:
-        from bench.sampling import Setting, bench_setting
-
-        S_paper = paper.diffusion_steps
-        ds = cpu.default_sampler
-        settings = [
-            (paper, Setting("paper-faithful", "Paper-faithful", "ddpm", S_paper, 1, plan["paper_frames"]), True,
-             plan["profile_paper"]),
-            (cpu, Setting("default", "Shipped default", ds["name"], int(ds["steps"]), int(ds.get("frames_per_step", 1)),
-                          plan["default_frames"]), True, plan["profile_default"]),
-            (lambda: models.with_frames_per_step(cpu, work / "bundles", 1),
-             Setting("paper-sampler-cpu", "Paper sampler on the cpu model", "ddpm", cpu.diffusion_steps, 1,
-                     plan["paper_cpu_frames"]), False, ()),
-            (cpu_int8, Setting("default-int8", "Shipped default, int8 graphs", ds["name"], int(ds["steps"]),
-                               int(ds.get("frames_per_step", 1)), plan["default_frames"]), False, ()),
-            (lambda: models.int8_bundle(paper, work), Setting("paper-faithful-int8", "Paper-faithful, int8 graphs",
-                                                              "ddpm", S_paper, 1, plan["paper_frames"]), False, ()),
-        ]
-
-        eng = results["engine_config"] = timed("engine config", lambda: machine.choose_engine_config(
-            cpu.bundle_dir, nproc, rounds=2 if args.quick else 3, seconds=0.2 if args.quick else 0.5))
-        log.info("engine: %d onnxruntime thread(s), rows split across %d (%s)", eng["intra_threads"], eng["row_split"],
-                 {k: round(v, 1) for k, v in eng["probe_ms"].items()})
-
-        def sampling():
-            out = []
-            for m, st, naive, prof in settings:
-                m = m() if callable(m) else m
-                out.append(bench_setting(m, st, plan["sessions"], plan["rounds"], eng["intra_threads"], naive=naive,
-                                         plain_frames=plan["plain_frames"] if naive else None, profile_at=prof,
-                                         naive_budget_s=plan["naive_budget_s"], row_split=eng["row_split"],
-                                         naive_max_threads=nproc))
-            return out
-
-        results["sampling"] = timed("sampling", sampling)
-
-    if "e2e" in sections:
-        from bench.e2e import bench_e2e
-
-        def e2e(m, t, start=None, split=1):
-            try:
-                return bench_e2e(m.bundle_dir, t, quick=args.quick, start=start, row_split=split)
-            except Exception as e:  # a server that does not start is a result to report, not a crash
-                log.exception("end-to-end section failed")
-                return {"error": str(e).splitlines()[0][:300], "threads": t, "row_split": split}
-
-        def capacity(r):
-            return tuple(sorted((s["max_realtime_streams"] for s in r.get("streams", [])), reverse=True))
-
-        # every way of using the cores, whatever --threads says: on a small machine the server's event loop,
-        # gRPC and the load client need a core too, so one model thread fewer can serve more streams
-        results["e2e"] = timed("e2e", lambda: e2e(cpu, nproc))
-        best_cfg, best = (nproc, 1), results["e2e"]
-        if not args.quick and nproc != 1 and "streams" in results["e2e"]:
-            start = {s["pattern"]: s["max_realtime_streams"] for s in results["e2e"]["streams"]}
-            for key, cfg in (("e2e_1thread", (1, 1)), ("e2e_split", (1, nproc))):
-                results[key] = timed(f"e2e ({cfg[0]} thread, rows split {cfg[1]})", lambda: e2e(cpu, cfg[0], start, cfg[1]))
-                if capacity(results[key]) > capacity(best):
-                    best_cfg, best = cfg, results[key]
-        results["e2e_best_threads"], results["e2e_best_row_split"] = best_cfg
-        if not args.quick and "streams" in best:
-            start = {s["pattern"]: s["max_realtime_streams"] for s in best["streams"]}
-            results["e2e_int8"] = timed("e2e (int8)", lambda: e2e(cpu_int8(), best_cfg[0], start, best_cfg[1]))
-
-    if "quality" in sections:
-        from bench.quality import bench_quality
-
-        ds = cpu.default_sampler
-        k = int(ds.get("frames_per_step", 1))
-        qsettings = [("paper-faithful", cpu.bundle_dir, "ddpm", cpu.diffusion_steps, 1),
-                     ("default", cpu.bundle_dir, ds["name"], int(ds["steps"]), k),
-                     ("default-int8", cpu_int8().bundle_dir, ds["name"], int(ds["steps"]), k)]
-        if k != 1:  # which half of the default's shortcut (fewer steps, more frames kept) costs the quality
-            qsettings.append(("default-sampler-k1", cpu.bundle_dir, ds["name"], int(ds["steps"]), 1))
-        results["quality_model"] = cpu.label
-        results["quality"] = timed("quality", lambda: bench_quality(
-            Path(args.eval_data), work, qsettings, plan["eval_seeds"], plan["eval_clips"], 1, plan["eval_horizon"]))
-        results["notes"].append(
-            "Quality (section 6) is measured on the cpu model for both sampler settings: the paper-preset model is "
-            "benchmarked with random weights (speed needs no training), so its motion says nothing.")
-
-    if "proposals" in sections:
-        from bench.proposals import batchers_capacity
-
-        base = results.get("e2e_1thread") or results.get("e2e") or {}
-        start = {st["pattern"]: st["max_realtime_streams"] for st in base.get("streams", [])}
-
-        def batchers():
-            try:
-                return batchers_capacity(cpu.bundle_dir, 1, 2, start, 4.0 if args.quick else 8.0, quick=args.quick)
-            except Exception as e:
-                log.exception("batchers proposal failed")
-                return {"proposal": "batchers", "error": str(e).splitlines()[0][:300]}
-
-        results["proposal_batchers"] = timed("proposals (batchers)", batchers)
-
+    results["models"] = [models.describe(ctx.paper), models.describe(ctx.cpu)]
+    results["cpu_model_note"] = _cpu_model_note(ctx)
+    for m in (ctx.paper, ctx.cpu):
+        log.info("model %s: %.0f / %.1f MFLOP", m.label, encoder_graph(m.dims) / 1e6, decoder_graph(m.dims) / 1e6)
+    for name in SECTIONS:
+        if name in sections:
+            SECTION_RUNNERS[name](ctx)
     if "peak" in sections and ("sampling" in sections or "calls" in sections):
-        end = timed("peak (again)", lambda: machine.peak(threads, plan["peak_sizes"], plan["peak_seconds"]))
-        start = results["peak"]
-        results["peak_start"], results["peak_end"] = start, end
-        results["peak"] = end if end["peak_gflops"] > start["peak_gflops"] else start
+        peak_again(ctx)
     results["contention"] = monitor.stop()
-    results["contention"]["per_section_other_cores"] = {k: monitor.between(*v) for k, v in spans.items()}
-    results["contention"]["per_section_steal_cores"] = {k: monitor.between(*v, steal=True) for k, v in spans.items()}
+    results["contention"]["per_section_other_cores"] = {k: monitor.between(*v) for k, v in ctx.spans.items()}
+    results["contention"]["per_section_steal_cores"] = {k: monitor.between(*v, steal=True) for k, v in ctx.spans.items()}
     results["machine_end"] = machine.describe()
     results["seconds"] = time.perf_counter() - t_start
     results["cpu_cores_used"] = (machine.process_cpu_s() - cpu0) / results["seconds"]
