@@ -16,30 +16,16 @@ sys.path.insert(0, str(HERE.parent / "service"))  # service_support: request bui
 sys.path.insert(0, str(HERE))
 
 from reliability_support import LIVE_ENV, TRIED  # noqa: E402
-
-
-@pytest.fixture(autouse=True)
-def _no_modiff_env(monkeypatch):
-    """Settings come from the tests alone, never from MODIFF_* variables of the environment."""
-    for name in [n for n in os.environ if n.upper().startswith("MODIFF_")]:
-        monkeypatch.delenv(name)
+from tests.fixtures.service import _no_modiff_env, service_bundle_dir  # noqa: E402, F401  (shared fixtures)
 
 
 @pytest.fixture(scope="session")
-def rel_bundle_dir(tmp_path_factory):
-    """An analytic bundle with an imperfect predictor (frames depend on the noise)."""
-    from tests.fixtures.bundles import make_analytic_bundle
-
-    return make_analytic_bundle(tmp_path_factory.mktemp("reliability_bundle"), imperfection=0.3)
-
-
-@pytest.fixture(scope="session")
-def live(rel_bundle_dir, tmp_path_factory):
+def live(service_bundle_dir, tmp_path_factory):
     """A running ``modiff serve`` (limits in ``LIVE_ENV``); at the end it must drain and exit 0
     with no traceback in its log."""
     from bench.load import Server
 
-    server = Server(rel_bundle_dir, env=LIVE_ENV, log_path=tmp_path_factory.mktemp("live") / "serve.log").start()
+    server = Server(service_bundle_dir, env=LIVE_ENV, log_path=tmp_path_factory.mktemp("live") / "serve.log").start()
     yield server
     code = server.stop()
     text = server.log_text()

@@ -48,7 +48,7 @@ CASES = {
 
 
 @pytest.mark.parametrize("case", list(CASES))
-def test_bad_bundle_fails_fast_naming_the_file(rel_bundle_dir, tmp_path, case, caplog):
+def test_bad_bundle_fails_fast_naming_the_file(service_bundle_dir, tmp_path, case, caplog):
     """``modiff serve`` (its CLI entry, in process: both servers bind, then the load fails) returns 2."""
     import argparse
     import logging
@@ -56,7 +56,7 @@ def test_bad_bundle_fails_fast_naming_the_file(rel_bundle_dir, tmp_path, case, c
     from service import cli
 
     breaker, words = CASES[case]
-    bundle = _copy(rel_bundle_dir, tmp_path / "bundle")
+    bundle = _copy(service_bundle_dir, tmp_path / "bundle")
     breaker(bundle)
     args = argparse.Namespace(bundle=str(bundle), host="127.0.0.1", port=0, grpc_port=0, log_level="INFO")
     caplog.set_level(logging.INFO)
@@ -72,9 +72,9 @@ def test_bad_bundle_fails_fast_naming_the_file(rel_bundle_dir, tmp_path, case, c
     assert "Traceback" not in caplog.text
 
 
-def test_bad_bundle_process_exits_non_zero(rel_bundle_dir, tmp_path):
+def test_bad_bundle_process_exits_non_zero(service_bundle_dir, tmp_path):
     """The real process: a manifest from a newer format, exit code 2 within seconds, no traceback."""
-    bundle = _copy(rel_bundle_dir, tmp_path / "bundle")
+    bundle = _copy(service_bundle_dir, tmp_path / "bundle")
     CASES["newer_format"][0](bundle)
     server = Server(bundle, log_path=tmp_path / "serve.log")
     t0 = time.monotonic()

@@ -153,7 +153,7 @@ async def test_client_that_never_reads(live, body):
     assert_healthy(live.url)
 
 
-async def test_unread_frames_are_bounded_in_the_engine(rel_bundle_dir):
+async def test_unread_frames_are_bounded_in_the_engine(service_bundle_dir):
     """Regression: max_stream_pending counted only controls not yet generated, so a client that
     never read could make the server buffer every frame it asked for. Frames generated but not
     taken count now too."""
@@ -163,7 +163,7 @@ async def test_unread_frames_are_bounded_in_the_engine(rel_bundle_dir):
     from service.schemas import StreamStartIn, parse_request
     from service_support import build_settings, wait_until
 
-    engine = Engine(build_settings(rel_bundle_dir, max_stream_pending=10), Metrics())
+    engine = Engine(build_settings(service_bundle_dir, max_stream_pending=10), Metrics())
     await engine.start()
     try:
         example = engine.example_generate_request()

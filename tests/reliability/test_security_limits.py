@@ -55,7 +55,7 @@ async def in_process(bundle_dir, **overrides):
         await engine.stop()
 
 
-async def test_key_is_compared_in_constant_time_on_both_transports(rel_bundle_dir, monkeypatch):
+async def test_key_is_compared_in_constant_time_on_both_transports(service_bundle_dir, monkeypatch):
     import hmac
 
     import service.auth
@@ -68,7 +68,7 @@ async def test_key_is_compared_in_constant_time_on_both_transports(rel_bundle_di
         return real(a, b)
 
     monkeypatch.setattr(service.auth.hmac, "compare_digest", spy)
-    async with in_process(rel_bundle_dir, api_key=KEY) as (engine, client, channel):
+    async with in_process(service_bundle_dir, api_key=KEY) as (engine, client, channel):
         stub = pb_grpc.MotionServiceStub(channel)
         for token in ("wrong", KEY[:-1], KEY + "x", KEY):
             calls.clear()
@@ -86,8 +86,8 @@ async def test_key_is_compared_in_constant_time_on_both_transports(rel_bundle_di
             TRIED["security/key_checks"] += 2
 
 
-async def test_with_a_key_only_health_is_open(rel_bundle_dir):
-    async with in_process(rel_bundle_dir, api_key=KEY) as (engine, client, channel):
+async def test_with_a_key_only_health_is_open(service_bundle_dir):
+    async with in_process(service_bundle_dir, api_key=KEY) as (engine, client, channel):
         gen = engine.example_generate_request()
         rec = engine.example_reconstruct_request()
         for method, path, body in (("POST", "/generate", gen), ("POST", "/reconstruct", rec), ("GET", "/model", None)):
@@ -187,7 +187,7 @@ def _cert(d, cn):
     return cert, key
 
 
-async def test_tls_refuses_plaintext_and_unknown_authorities(rel_bundle_dir, tmp_path):
+async def test_tls_refuses_plaintext_and_unknown_authorities(service_bundle_dir, tmp_path):
     if shutil.which("openssl") is None:
         pytest.skip("openssl is needed to make a test certificate")
     from service.server import serve_forever
@@ -195,7 +195,7 @@ async def test_tls_refuses_plaintext_and_unknown_authorities(rel_bundle_dir, tmp
     cert, key = _cert(tmp_path, "localhost")
     other, _ = _cert(tmp_path, "someone-else")
     http_port, grpc_port = _free_port(), _free_port()
-    settings = build_settings(rel_bundle_dir, http_port=http_port, grpc_port=grpc_port, tls_cert=cert, tls_key=key)
+    settings = build_settings(service_bundle_dir, http_port=http_port, grpc_port=grpc_port, tls_cert=cert, tls_key=key)
     ready, stop = asyncio.Event(), asyncio.Event()
     served = asyncio.create_task(serve_forever(settings, ready_event=ready, stop_event=stop))
     try:

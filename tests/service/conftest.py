@@ -9,24 +9,7 @@ import httpx
 import pytest
 
 from service_support import build_settings
-
-
-@pytest.fixture(autouse=True)
-def _no_modiff_env(monkeypatch):
-    """Settings come from the tests alone, never from MODIFF_* variables of the environment."""
-    import os
-
-    for name in [n for n in os.environ if n.upper().startswith("MODIFF_")]:
-        monkeypatch.delenv(name)
-
-
-@pytest.fixture(scope="session")
-def service_bundle_dir(tmp_path_factory):
-    """An analytic bundle with an imperfect predictor (g = 0.3): frames depend on the noise, so
-    seed and batching tests mean something."""
-    from tests.fixtures.bundles import make_analytic_bundle
-
-    return make_analytic_bundle(tmp_path_factory.mktemp("service_bundle"), imperfection=0.3)
+from tests.fixtures.service import _no_modiff_env, service_bundle_dir  # noqa: F401  (shared fixtures)
 
 
 @pytest.fixture(scope="session")

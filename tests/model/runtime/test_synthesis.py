@@ -72,7 +72,7 @@ def test_frames_beyond_controls(bundle):
 
 
 def test_errors(bundle):
-    """Programming errors; bad motion is refused at the boundary (tests/model/test_runtime_cli.py)."""
+    """Programming errors; bad motion is refused at the boundary (tests/model/runtime/test_runtime_cli.py)."""
     hist, hctl, ctl = _req(bundle, 0)
     with pytest.raises(AssertionError, match="history"):
         generate(bundle, hist[:9], hctl[:9], ctl, seed=0)

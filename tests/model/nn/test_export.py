@@ -17,20 +17,10 @@ from model.nn.export import CONTEXT, load_run
 from model.nn.network import MoDiff
 from model.runtime.bundle import file_sha256, load_bundle
 from tests.fixtures.bundles import TINY_TORCH, make_tiny_bundle
-from tests.model.test_train import real_data  # noqa: F401  (the prepared clips fixture)
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 
 ATOL = 1e-4
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny networks: one torch thread avoids OpenMP stalls on a shared CPU."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def torch_model(bundle_dir: Path) -> tuple[MoDiff, Config]:

@@ -12,7 +12,7 @@ import pytest
 
 from modiff.cli import main
 
-DATA = Path(__file__).resolve().parents[2] / "data" / "prepared" / "humanoid3d.npz"
+DATA = Path(__file__).resolve().parents[3] / "data" / "prepared" / "humanoid3d.npz"
 
 
 def _generate(bundle_dir, out, *extra, history=f"{DATA}:0"):

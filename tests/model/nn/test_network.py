@@ -18,15 +18,6 @@ from model.nn.network import Denoiser, LSTMEncoder, MoDiff, TransformerEncoder
 P = 45
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny networks: one torch thread avoids OpenMP stalls on a shared CPU."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def tiny(**changes) -> ModelConfig:
     return dataclasses.replace(get_preset("tiny").model, pose_dim=P, **changes)
 

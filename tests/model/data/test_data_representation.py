@@ -7,25 +7,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.data.bvh import read_bvh
-from model.data.deepmimic import read_deepmimic
 from model.data.representation import controls_from_path, facing_heading, gaussian_filter1d, to_representation
 from model.runtime.trajectory import frame_states, rotate, to_world, wrap_angle
 from model.skeleton import CMU21, HUMANOID3D
 
-MOCAP = Path(__file__).resolve().parents[2] / "data" / "mocap"
+MOCAP = Path(__file__).resolve().parents[3] / "data" / "mocap"
 TAKES = {
     "long_walk1": (MOCAP / "deepmimic" / "humanoid3d_long_walk1.txt", HUMANOID3D),
     "turn_right0": (MOCAP / "pybullet_walker" / "turn_right0.txt", HUMANOID3D),
     "131_01": (MOCAP / "cmu_bvh" / "131_01.bvh", CMU21),
 }
-
-
-@pytest.fixture(scope="module", params=sorted(TAKES))
-def take(request):
-    path, skeleton = TAKES[request.param]
-    t = read_bvh(path) if path.suffix == ".bvh" else read_deepmimic(path)
-    return t, skeleton, to_representation(t.positions, skeleton, t.fps)
 
 
 def test_feet_touch_the_floor(take):

@@ -164,7 +164,7 @@ def test_naive_method_uses_the_bundle_mean_pose(bundle):
 
 
 def test_errors(bundle):
-    """Programming errors; bad motion is refused at the boundary (tests/model/test_runtime_cli.py)."""
+    """Programming errors; bad motion is refused at the boundary (tests/model/runtime/test_runtime_cli.py)."""
     poses, controls = _motion(bundle, F=10)
     with pytest.raises(AssertionError, match="nothing is observed"):
         reconstruct(bundle, np.full_like(poses, np.nan), controls, seed=0)

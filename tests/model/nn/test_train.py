@@ -20,22 +20,7 @@ from model.nn.data import Windows
 from model.nn.train import BRANCH_CHECKPOINT, CHECKPOINT, LOG_FILE, Dist, Trainer, lr_at, train
 from model.runtime.schedule import NoiseSchedule
 
-ROOT = Path(__file__).resolve().parents[2]
-PREPARED = ROOT / "data" / "prepared" / "humanoid3d.npz"
-
-
-@pytest.fixture(scope="session")
-def real_data(tmp_path_factory) -> Path:
-    """The prepared humanoid3d clips (built from data/mocap with model.data when the file is absent)."""
-    if PREPARED.is_file():
-        return PREPARED
-    from model.data.prepare import find_sources, prepare
-    from model.skeleton import HUMANOID3D
-
-    sources = find_sources([ROOT / "data" / "mocap" / "deepmimic", ROOT / "data" / "mocap" / "pybullet_walker"])
-    path = tmp_path_factory.mktemp("prepared") / "humanoid3d.npz"
-    save_prepared(path, prepare(sources, HUMANOID3D))
-    return path
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def tiny(steps: int = 30, **train) -> Config:

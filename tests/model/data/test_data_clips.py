@@ -8,27 +8,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.data.bvh import read_bvh
 from model.data.clips import augment, clip_starts, mirror_clips, reverse_clips, slice_clips, split, split_segments
-from model.data.deepmimic import read_deepmimic
 from model.runtime.normalization import Normalization
 from model.data.representation import to_representation
 from model.runtime.trajectory import frame_states, wrap_angle
 from model.skeleton import CMU21, HUMANOID3D
 
-MOCAP = Path(__file__).resolve().parents[2] / "data" / "mocap"
+MOCAP = Path(__file__).resolve().parents[3] / "data" / "mocap"
 TAKES = {
     "turn_left0": (MOCAP / "pybullet_walker" / "turn_left0.txt", HUMANOID3D),
     "long_walk2": (MOCAP / "deepmimic" / "humanoid3d_long_walk2.txt", HUMANOID3D),
     "131_01": (MOCAP / "cmu_bvh" / "131_01.bvh", CMU21),
 }
-
-
-@pytest.fixture(scope="module", params=sorted(TAKES))
-def take(request):
-    path, skeleton = TAKES[request.param]
-    t = read_bvh(path) if path.suffix == ".bvh" else read_deepmimic(path)
-    return t, skeleton, to_representation(t.positions, skeleton, t.fps)
 
 
 def integrate_controls(controls, origin, heading0):

@@ -16,7 +16,7 @@ from model.runtime.cli import named_controls, typical_speeds
 from model.runtime.synthesis import generate
 from model.runtime.trajectory import to_world
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 SHIPPED = Path(str(resources.files("modiff").joinpath("bundles")))
 BUNDLE = SHIPPED / "default"
 DATA = ROOT / "data" / "prepared" / "humanoid3d.npz"

@@ -26,7 +26,7 @@ from model.data.representation import to_representation
 from model.data.rotations import forward_kinematics
 from model.skeleton import CMU21, HUMANOID3D
 
-MOCAP = Path(__file__).resolve().parents[2] / "data" / "mocap"
+MOCAP = Path(__file__).resolve().parents[3] / "data" / "mocap"
 BVH_131 = MOCAP / "cmu_bvh" / "131_01.bvh"
 BVH_08 = MOCAP / "cmu_bvh" / "08_01_trimmed.bvh"
 WALK = MOCAP / "deepmimic" / "humanoid3d_long_walk1.txt"

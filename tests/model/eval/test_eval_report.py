@@ -321,7 +321,7 @@ def test_the_evaluation_never_imports_torch():
     code = ("import sys, model.eval.cli, model.eval.protocol, model.eval.report, model.eval.sources, "
             "model.eval.metrics; "
             "sys.exit('torch' in sys.modules or 'matplotlib' in sys.modules)")
-    assert subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[2]).returncode == 0
+    assert subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[3]).returncode == 0
 
 
 def test_a_training_run_through_the_reference_sampler(tmp_path):

@@ -12,18 +12,9 @@ from model.nn.reference_sampler import control_window, sample
 from model.runtime.samplers import SamplerSpec
 from model.runtime.schedule import NoiseSchedule, ScheduleConfig
 from tests.fixtures.bundles import make_tiny_bundle
-from tests.model.test_export import torch_model
+from tests.model.nn.test_export import torch_model
 
 SCHEDULE = NoiseSchedule(ScheduleConfig(steps=20, beta_start=1e-3, beta_end=0.3))
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Hundreds of tiny network calls: one torch thread avoids OpenMP stalls on a shared CPU."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 class _Cfg:
