@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from model.runtime.bvh_writer import export_bvh
-from model.runtime.trajectory import clip_trajectory, history_trajectory
+from model.runtime.trajectory import frame_states, history_trajectory
 from model.skeleton import Skeleton
 
 REPO = Path(__file__).resolve().parents[1]
@@ -41,7 +41,7 @@ def recorded(name: str) -> str:
         sk = Skeleton.from_dict(json.loads(str(z["skeleton"])))
         clips, fps = z["clips"].astype(np.float64), float(z["fps"])
     P = sk.pose_dim
-    exports = [export_bvh(sk, fps, c[:, :P], clip_trajectory(c[:, P:])) for c in clips]
+    exports = [export_bvh(sk, fps, c[:, :P], frame_states(c[:, P:])) for c in clips]
     err = np.concatenate([ex.position_error() for ex in exports]) * sk.unit_cm
     bone = np.concatenate([_bone_errors(ex, sk) for ex in exports]) * sk.unit_cm
     return f"| recorded {name} ({len(clips)} clips) | {_stats(err)} | {_stats(bone)} | |"

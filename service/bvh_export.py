@@ -13,7 +13,7 @@ import numpy as np
 
 from model.runtime.bundle import Manifest
 from model.runtime.bvh_writer import poses_to_bvh
-from model.runtime.trajectory import clip_trajectory, history_trajectory
+from model.runtime.trajectory import frame_states, history_trajectory
 
 MEDIA_TYPE = "text/plain"
 
@@ -30,7 +30,7 @@ def generation_bvh(manifest: Manifest, history_poses: np.ndarray, history_contro
 
 def reconstruction_bvh(manifest: Manifest, poses: np.ndarray, controls: np.ndarray, filled: np.ndarray) -> str:
     """BVH text of a reconstructed clip (F, P), placed along its controls (F, 3), frame 0 at the origin."""
-    return poses_to_bvh(manifest.skeleton, manifest.fps, poses, clip_trajectory(controls), ~np.asarray(filled, bool))
+    return poses_to_bvh(manifest.skeleton, manifest.fps, poses, frame_states(controls), ~np.asarray(filled, bool))
 
 
 def attachment_headers(session_id: str, seed: int) -> dict[str, str]:

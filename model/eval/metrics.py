@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from model.runtime.trajectory import clip_trajectory, to_world
+from model.runtime.trajectory import frame_states, to_world
 from model.skeleton import Skeleton
 
 # Default tolerance sweep (cm/s): integers, like the paper's v_tol values (Table I: 5 and 6).
@@ -41,7 +41,7 @@ def world_positions(poses: np.ndarray, controls: np.ndarray) -> np.ndarray:
     c = np.asarray(controls, dtype=np.float64)
     lead, (T, P) = p.shape[:-2], p.shape[-2:]
     flat_p, flat_c = p.reshape(-1, T, P), c.reshape(-1, T, 3)
-    out = np.stack([to_world(q, clip_trajectory(u)) for q, u in zip(flat_p, flat_c)]).astype(np.float64)
+    out = np.stack([to_world(q, frame_states(u), np.float64) for q, u in zip(flat_p, flat_c)])
     return out.reshape(lead + (T, P // 3, 3))
 
 

@@ -390,7 +390,7 @@ class Trainer:
             bar = tqdm(total=self.total_steps, initial=self.step, unit="step", dynamic_ncols=True, mininterval=1.0)
         self.model.train()
         window_loss, window_n, t_last, step_last = 0.0, 0, time.perf_counter(), self.step
-        last_val = float("nan")
+        last_val = self.history["val"][-1][1] if self.history["val"] else float("nan")  # the bar's val
         while self.step < stop:
             # windows of this epoch: the permutation is redrawn from the epoch's saved RNG state,
             # so a resumed run continues the same order mid-epoch
@@ -417,9 +417,6 @@ class Trainer:
                 lv = loss.item()
                 window_loss += lv
                 window_n += 1
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix(loss=f"{lv:.4f}", p_d=f"{rate:.2f}", val=f"{last_val:.4f}", refresh=False)
                 if self.step % t.log_every == 0 or self.step == self.total_steps:
                     now = time.perf_counter()
                     sps = (now - t_last) / max(1, self.step - step_last)
@@ -444,6 +441,9 @@ class Trainer:
                     stop = min(stop, self.total_steps)
                     log.info("time limit %.1f min: %.3f s/step -> %d steps in all", t.time_limit_minutes,
                              elapsed / (self.step - fit_step0), self.total_steps)
+                if bar is not None:  # after validation, so the bar shows this step's validation loss
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{lv:.4f}", p_d=f"{rate:.2f}", val=f"{last_val:.4f}", refresh=False)
                 if self.step % t.checkpoint_every == 0 or self.step in (self.total_steps, stop):
                     self.save()
                 if rate == 0.0 and self.dropout.rate_at_step(self.step, self.total_steps) > 0.0:

@@ -33,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from model.runtime.reconstruction import METHODS
+
 COMMAND_TAKES_NAME = True
 log = logging.getLogger(__name__)
 
@@ -47,8 +49,8 @@ DEFAULT_YAW_DEG_PER_S = 90.0
 
 def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     """Options of ``modiff generate`` or ``modiff reconstruct`` (``name``)."""
-    parser.add_argument("--bundle", type=Path, default=None,
-                        help="bundle directory (default: the bundle shipped with modiff)")
+    parser.add_argument("--bundle", default=None,
+                        help="bundle directory or shipped bundle name (default, default-int8; default: the shipped default)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--sampler", choices=("ddpm", "ddim"), default=None, help="sampler (default: the bundle's)")
     parser.add_argument("--steps", type=int, default=None,
@@ -70,7 +72,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
         parser.add_argument("--input", required=True, help="FILE.npz[:clip]: the motion to damage and reconstruct")
         parser.add_argument("--missing", action="append", required=True,
                             help="right-arm, left-leg, joints:NAME+NAME, each with optional @A-B; frames:A-B")
-        parser.add_argument("--method", choices=("paper", "inpaint", "naive"), default="paper",
+        parser.add_argument("--method", choices=METHODS, default="paper",
                             help="paper (Sec. III-E, default), inpaint (masked diffusion) or naive (interpolation)")
     else:
         raise ValueError(f"model.runtime.cli: unknown command {name!r}")
@@ -101,6 +103,9 @@ def load_clip(text: str, pose_dim: int) -> tuple[np.ndarray, np.ndarray]:
         raise SystemExit(f"{path.name}: clips have {clips.shape[-1] - 3} pose values (skeleton {name}), "
                          f"the bundle expects {pose_dim}")
     clip = clips[idx].astype(np.float32)
+    bad = np.argwhere(~np.isfinite(clip))
+    if len(bad):
+        raise SystemExit(f"{path.name}: clip {idx} frame {bad[0][0]} has a value that is not a finite float32 number")
     return clip[:, :pose_dim], clip[:, pose_dim:]
 
 
@@ -186,16 +191,13 @@ def missing_mask(specs: list[str], skeleton, F: int) -> np.ndarray:
     return mask
 
 
-def _bundle_path(arg: Path | None) -> Path:
-    if arg is not None:
-        return arg
-    import modiff
-
-    return Path(modiff.__file__).parent / "bundles" / "default"
-
-
 def _sampler(args, manifest):
+    """The sampler the flags ask for, checked against the bundle (the CLI is the runtime's boundary)."""
     from model.runtime.samplers import SamplerSpec
+
+    k = args.frames_per_step
+    if k is not None and not 1 <= k <= manifest.horizon_frames:
+        raise SystemExit(f"--frames-per-step: expected 1..{manifest.horizon_frames} (the model's horizon), got {k}")
 
     if args.sampler is None and args.steps is None:
         return manifest.default_sampler
@@ -294,6 +296,8 @@ def _reconstruct(args, bundle) -> int:
     removed = missing_mask(args.missing, m.skeleton, F)  # (F, J)
     damaged = truth.copy()
     damaged.reshape(F, J, 3)[removed] = np.nan
+    if removed.all():
+        raise SystemExit("--missing: removes every joint of every frame; nothing is left to reconstruct from")
     sampler = _sampler(args, m)
     res = reconstruct(bundle, damaged, ctl, method=args.method, seed=args.seed, sampler=sampler,
                       frames_per_step=args.frames_per_step)
@@ -301,9 +305,9 @@ def _reconstruct(args, bundle) -> int:
     log.info("reconstructed %d missing joints (%s): mean position error %.2f cm", int(res.filled.sum()),
              args.method, float(err.mean() * m.skeleton.unit_cm) if err.size else 0.0)
     if _is_bvh(args.out):
-        from model.runtime.trajectory import clip_trajectory
+        from model.runtime.trajectory import frame_states
 
-        _write_bvh(args.out, m, res.poses, clip_trajectory(ctl), ~res.filled)
+        _write_bvh(args.out, m, res.poses, frame_states(ctl), ~res.filled)
         return 0
     _write(args.out, poses=res.poses, filled=res.filled, input=damaged, truth=truth, controls=ctl,
            method=args.method, seed=np.int64(args.seed), sampler=json.dumps(sampler.to_dict()),
@@ -313,10 +317,12 @@ def _reconstruct(args, bundle) -> int:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``args.command`` ("generate" or "reconstruct"); returns the exit status."""
-    from model.runtime.bundle import BundleError, load_bundle
+    from model.runtime.bundle import BundleError, load_bundle, resolve_bundle
 
+    if args.threads < 0:
+        raise SystemExit(f"--threads: expected an integer >= 0 (0: one per core), got {args.threads}")
     try:
-        bundle = load_bundle(_bundle_path(args.bundle), intra_threads=args.threads)
+        bundle = load_bundle(resolve_bundle(args.bundle), intra_threads=args.threads)
     except BundleError as e:
         log.error("%s", e)
         return 1

@@ -9,7 +9,7 @@ import grpc
 import numpy as np
 import pytest
 
-from model.runtime.trajectory import clip_trajectory, history_trajectory, to_world
+from model.runtime.trajectory import frame_states, history_trajectory, to_world
 from modiff.v1 import modiff_pb2 as pb
 from modiff.v1 import modiff_pb2_grpc as pb_grpc
 from service.bvh_export import generation_bvh
@@ -94,7 +94,7 @@ async def test_reconstruct_bvh_keeps_the_observed_joints(http_app, tmp_path):
         assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
         assert r.headers["content-disposition"] == 'attachment; filename="clip-9.bvh"'
     got, _ = bvh_positions(r.text, sk.joints, tmp_path)
-    truth = to_world(clip[:, :P], clip_trajectory(clip[:, P:])).reshape(30, -1, 3)
+    truth = to_world(clip[:, :P], frame_states(clip[:, P:])).reshape(30, -1, 3)
     observed = np.ones((30, sk.num_joints), bool)
     observed[10:20, arm] = False
     assert got.shape == truth.shape and np.isfinite(got).all()

@@ -13,28 +13,13 @@ import torch
 
 from model.data.clips import augment
 from model.data.dataset import load_prepared, save_prepared
-from model.data.normalization import Normalizer
+from model.runtime.normalization import Normalization
 from model.nn.config import Config, get_preset
 from model.nn.data import Windows
 from model.nn.train import BRANCH_CHECKPOINT, CHECKPOINT, LOG_FILE, Dist, Trainer, lr_at, train
 from model.runtime.schedule import NoiseSchedule
 
-ROOT = Path(__file__).resolve().parents[2]
-PREPARED = ROOT / "data" / "prepared" / "humanoid3d.npz"
-
-
-@pytest.fixture(scope="session")
-def real_data(tmp_path_factory) -> Path:
-    """The prepared humanoid3d clips (built from data/mocap with model.data when the file is absent)."""
-    if PREPARED.is_file():
-        return PREPARED
-    from model.data.prepare import find_sources, prepare
-    from model.skeleton import HUMANOID3D
-
-    sources = find_sources([ROOT / "data" / "mocap" / "deepmimic", ROOT / "data" / "mocap" / "pybullet_walker"])
-    path = tmp_path_factory.mktemp("prepared") / "humanoid3d.npz"
-    save_prepared(path, prepare(sources, HUMANOID3D))
-    return path
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def tiny(steps: int = 30, **train) -> Config:
@@ -73,6 +58,14 @@ def test_tiny_cli_run_writes_a_complete_checkpoint(real_data, tmp_path):
     assert "validation loss" in log and "checkpoint: step 40" in log
 
 
+def test_progress_bar_shows_the_latest_validation_loss(real_data, tmp_path, capsys):
+    summary = train(tiny(steps=20), real_data, tmp_path, threads=1, progress=True)
+    vals = summary["history"]["val"]
+    assert [v[0] for v in vals] == [10, 20] and vals[0][1] != vals[1][1]
+    shown = capsys.readouterr().err.rsplit("val=", 1)[1][:6]  # the bar's last line, as it stays on screen
+    assert shown == f"{vals[-1][1]:.4f}"
+
+
 def test_training_uses_the_numpy_schedule(real_data, tmp_path):
     cfg = tiny()
     tr = Trainer(cfg, load_prepared(real_data), real_data.name, tmp_path, Dist(), progress=False)
@@ -88,7 +81,7 @@ def test_split_by_segment_and_normalizer_on_augmented_training_clips(real_data, 
     segs = {k: set(data.segment[v].tolist()) for k, v in idx.items()}
     assert segs["train"] and segs["val"] and segs["test"]
     assert not (segs["train"] & segs["val"]) and not (segs["train"] & segs["test"]) and not (segs["val"] & segs["test"])
-    want = Normalizer.fit(augment(data.clips[idx["train"]], data.skeleton), data.skeleton.pose_dim)
+    want = Normalization.fit(augment(data.clips[idx["train"]], data.skeleton), data.skeleton.pose_dim)
     np.testing.assert_allclose(tr.splits.normalization.pose_std, want.pose_std)
     assert len(tr.splits.train) == 4 * len(idx["train"])  # originals, mirrored, reversed, both
 

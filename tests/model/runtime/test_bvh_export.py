@@ -14,12 +14,12 @@ from model.data.readers import read_take
 from model.runtime.bvh_writer import LEG_ORDER, EULER_ORDER, euler_angles, export_bvh, rotation_orders
 from model.runtime.ik import fit_offsets, solve_rotations
 from model.runtime.quaternions import forward_kinematics, qangle, qaxis, qmul, qnormalize
-from model.runtime.trajectory import clip_trajectory, generation_trajectory, history_trajectory, integrate
+from model.runtime.trajectory import frame_states, generation_trajectory, history_trajectory, integrate
 from model.skeleton import CMU21, HUMANOID3D, Skeleton
 
 bvhio = pytest.importorskip("bvhio")
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 PREPARED = {"humanoid3d": REPO / "data/prepared/humanoid3d.npz", "cmu21": REPO / "data/prepared/cmu21.npz"}
 
 
@@ -112,7 +112,7 @@ def test_rest_pose_is_a_t_pose_facing_forward_with_the_measured_bone_lengths(nam
 def clip_world(clip: np.ndarray, P: int, sk: Skeleton) -> np.ndarray:
     from model.runtime.trajectory import to_world
 
-    return to_world(clip[:, :P], clip_trajectory(clip[:, P:])).astype(np.float64).reshape(len(clip), -1, 3)
+    return to_world(clip[:, :P], frame_states(clip[:, P:])).astype(np.float64).reshape(len(clip), -1, 3)
 
 
 # --------------------------------------------------------------------------- recorded clips, read back by bvhio
@@ -124,7 +124,7 @@ def test_recorded_humanoid3d_clips_come_back_within_1_cm_through_bvhio(tmp_path)
     worst = 0.0
     for i in range(0, len(clips), 8):  # 16 clips of every source and speed
         clip = clips[i]
-        ex = export_bvh(sk, fps, clip[:, :P], clip_trajectory(clip[:, P:]))
+        ex = export_bvh(sk, fps, clip[:, :P], frame_states(clip[:, P:]))
         got, frame_time = bvhio_positions(write(tmp_path, f"c{i}.bvh", ex.text), sk.joints)
         assert frame_time == pytest.approx(1.0 / fps)
         assert got.shape == ex.world.shape
@@ -143,7 +143,7 @@ def test_recorded_cmu21_clips_come_back_within_the_data_rigidity_through_bvhio(t
     errors, flex = [], 0.0
     group = [11, 12, 13, 17]  # Neck1, Head, LeftArm, RightArm
     for i, clip in enumerate(clips):
-        ex = export_bvh(sk, fps, clip[:, :P], clip_trajectory(clip[:, P:]))
+        ex = export_bvh(sk, fps, clip[:, :P], frame_states(clip[:, P:]))
         got, _ = bvhio_positions(write(tmp_path, f"c{i}.bvh", ex.text), sk.joints)
         assert np.abs(got / sk.unit_cm - ex.posed).max() < 1e-5  # bvhio's kinematics agree with ours
         errors.append(np.linalg.norm(got / sk.unit_cm - ex.world, axis=-1) * sk.unit_cm)
@@ -163,7 +163,7 @@ def test_the_file_round_trips_through_our_reader(tmp_path, name):
     sk, clips, fps = load_clips(name)
     P = sk.pose_dim
     clip = clips[1]
-    ex = export_bvh(sk, fps, clip[:, :P], clip_trajectory(clip[:, P:]))
+    ex = export_bvh(sk, fps, clip[:, :P], frame_states(clip[:, P:]))
     take = read_take(write(tmp_path, "take.bvh", ex.text), sk, fps, units="auto")
     assert "units cm" in take.notes[0]
     assert take.positions.shape == ex.posed.shape
@@ -176,7 +176,7 @@ def test_modiff_prepare_reads_an_exported_humanoid3d_take(tmp_path):
     sk, clips, fps = load_clips("humanoid3d")
     P = sk.pose_dim
     long = np.concatenate([clips[0], clips[1]])  # 160 frames: enough for one 80-frame clip
-    ex = export_bvh(sk, fps, long[:, :P], clip_trajectory(long[:, P:]))
+    ex = export_bvh(sk, fps, long[:, :P], frame_states(long[:, P:]))
     src = write(tmp_path, "walk.bvh", ex.text)
     parser = argparse.ArgumentParser()
     add_arguments(parser)
@@ -199,7 +199,7 @@ def test_rotations_of_every_recorded_humanoid3d_clip_are_finite_and_continuous()
     P = sk.pose_dim
     worst_q = worst_e = 0.0
     for clip in clips:
-        ex = export_bvh(sk, fps, clip[:, :P], clip_trajectory(clip[:, P:]))
+        ex = export_bvh(sk, fps, clip[:, :P], frame_states(clip[:, P:]))
         _, q = solve_rotations(sk, ex.offsets, ex.world)
         assert np.isfinite(q).all() and np.isfinite(ex.euler).all()
         worst_q = max(worst_q, float(np.degrees(qangle(q[1:], q[:-1])).max()))
@@ -214,7 +214,7 @@ def test_cmu21_rotations_turn_no_faster_than_the_data():
     sk, clips, fps = load_clips("cmu21")
     P = sk.pose_dim
     for clip in clips:
-        ex = export_bvh(sk, fps, clip[:, :P], clip_trajectory(clip[:, P:]))
+        ex = export_bvh(sk, fps, clip[:, :P], frame_states(clip[:, P:]))
         _, q = solve_rotations(sk, ex.offsets, ex.world)
         steps = np.degrees(qangle(q[1:], q[:-1])).max(axis=1)
         assert np.isfinite(ex.euler).all()

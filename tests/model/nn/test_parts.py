@@ -13,7 +13,7 @@ from model.nn.export import load_run
 from model.nn.parts import INDEX, join, split
 from model.nn.train import steps_within, train
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 DATA = ROOT / "data" / "prepared" / "humanoid3d.npz"
 
 

@@ -11,7 +11,7 @@ from model.data.dataset import load_prepared
 from model.nn.losses import Geometry, geometric_terms
 from model.runtime.trajectory import integrate, rotate, to_world
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 DATA = ROOT / "data" / "prepared" / "humanoid3d.npz"
 
 
