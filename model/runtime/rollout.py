@@ -34,7 +34,6 @@ gives exactly the frames of the equivalent non-streaming request.
 from __future__ import annotations
 
 import hashlib
-import threading
 from enum import Enum
 
 import numpy as np
@@ -70,6 +69,9 @@ def make_rng(seed: int | None = None, rng: np.random.Generator | None = None) ->
 class GenerationJob:
     """One request's autoregressive state (normalized space), driven by ``tick``.
 
+    Input is validated where it enters (the service's request models, ``synthesis``,
+    ``reconstruction``); the job only asserts the shapes its callers promise.
+
     Args:
         manifest: the bundle's manifest (window sizes, schedule, normalization, defaults).
         history_poses: raw poses (H, P), H >= 1; the last T_h are used (fewer: padded at the front
@@ -89,6 +91,13 @@ class GenerationJob:
             committed frames take these values where known (reconstruction).
         inpaint: with ``observed``, replace the known entries of the sample by their forward-
             diffused values before every network call (RePaint-style masked diffusion).
+        keep_frames: keep the committed frames for ``frames`` / ``frames_n`` (default). A caller
+            that takes each tick's frames as they come (the service) passes False, so that a
+            stream of any length holds only the windows the model needs.
+
+    Memory: the job holds the last T_h poses and the controls from frame ``frames_done - T_h``
+    on (a buffer that grows by doubling and drops what no window needs when it fills), so a
+    push costs O(k) amortized and a stream of hours holds as much as one of seconds.
     """
 
     def __init__(
@@ -107,33 +116,28 @@ class GenerationJob:
         lookahead: int = 0,
         observed: np.ndarray | None = None,
         inpaint: bool = False,
+        keep_frames: bool = True,
     ) -> None:
         m = manifest
         self.manifest = m
         self.T_h, self.T_p, self.P = m.history_frames, m.horizon_frames, m.pose_dim
+        self.C = m.control_dim
         self.schedule = m.schedule
         norm = m.normalization
         self.sampler = sampler if sampler is not None else m.default_sampler
         self.plan = self.sampler.timesteps(self.schedule)  # (K,) decreasing, validates the spec
         self.plan_next = next_steps(self.plan)  # (K,)
         self.frames_per_step = int(frames_per_step if frames_per_step is not None else m.frames_per_step)
-        if not 1 <= self.frames_per_step <= self.T_p:
-            raise ValueError(f"frames_per_step: expected an integer in [1, {self.T_p}], got {frames_per_step}")
-        if not 0 <= int(lookahead) < self.T_p:
-            raise ValueError(f"lookahead: expected an integer in [0, {self.T_p - 1}], got {lookahead}")
+        assert 1 <= self.frames_per_step <= self.T_p, f"frames_per_step {self.frames_per_step} not in [1, {self.T_p}]"
+        assert 0 <= int(lookahead) < self.T_p, f"lookahead {lookahead} not in [0, {self.T_p - 1}]"
         self.lookahead = int(lookahead)
         self.rng = make_rng(seed, rng)
         self.seed = seed
 
-        hp = np.asarray(history_poses, dtype=np.float32)
-        hc = np.asarray(history_controls, dtype=np.float32)
-        if hp.ndim != 2 or hp.shape[1] != self.P or hp.shape[0] < 1:
-            raise ValueError(f"history.poses: expected (H >= 1, {self.P}), got {hp.shape}")
-        if hc.shape != (hp.shape[0], 3):
-            raise ValueError(f"history.controls: expected ({hp.shape[0]}, 3), got {hc.shape}")
-        if not np.all(np.isfinite(hc)):
-            raise ValueError("history.controls: every value must be finite")
-        hp, hc = hp[-self.T_h:], hc[-self.T_h:]
+        hp = np.asarray(history_poses, dtype=np.float32)[-self.T_h:]
+        hc = np.asarray(history_controls, dtype=np.float32)[-self.T_h:]
+        assert hp.ndim == 2 and hp.shape[1] == self.P and hp.shape[0] >= 1, f"history poses {hp.shape}"
+        assert hc.shape == (hp.shape[0], self.C), f"history controls {hc.shape} for poses {hp.shape}"
         pad = self.T_h - hp.shape[0]
         hist = np.nan_to_num(norm.normalize_pose(hp), nan=0.0)  # (<=T_h, P)
         hctl = norm.normalize_control(hc)
@@ -141,9 +145,14 @@ class GenerationJob:
             hist = np.concatenate([np.zeros((pad, self.P), np.float32), hist])
             hctl = np.concatenate([np.repeat(hctl[:1], pad, axis=0), hctl])
         self._hist = hist.astype(np.float32)  # (T_h, P): poses of frames j-T_h .. j-1
-        # Controls of history frames then future frames: index T_h + j is frame j's control.
-        self._ctrl = np.concatenate([hctl.astype(np.float32), self._check_controls(controls, "controls")])
-        self._lock = threading.Lock()
+        # Controls, numbered from the first history frame: number T_h + j is frame j's control.
+        # The buffer's row r holds number self._c_first + r; rows past self._c_len are free.
+        self._cbuf = np.empty((self.T_h + self.T_p, self.C), np.float32)
+        self._c_first, self._c_len = 0, 0
+        self.frames_done = 0
+        self._append(hctl.astype(np.float32))
+        if controls is not None and np.size(controls):
+            self._append(norm.normalize_control(np.asarray(controls, np.float32).reshape(-1, self.C)))
         self.streaming = bool(streaming)
         self.closed = not self.streaming
         n_given = self.controls_received
@@ -151,21 +160,16 @@ class GenerationJob:
             self.total: int | None = None
         else:
             self.total = int(frames) if frames is not None else n_given
-            if self.total < 0:
-                raise ValueError(f"frames: expected >= 0, got {frames}")
-            if self.total > 0 and n_given == 0:
-                raise ValueError("controls: at least one control is required")
+            assert self.total >= 0 and (self.total == 0 or n_given > 0), f"{self.total} frames from {n_given} controls"
         if observed is not None:
             observed = np.asarray(observed, np.float32)
-            if observed.ndim != 2 or observed.shape[1] != self.P:
-                raise ValueError(f"observed: expected (N, {self.P}), got {observed.shape}")
-        elif inpaint:
-            raise ValueError("inpaint requires observed values")
+            assert observed.ndim == 2 and observed.shape[1] == self.P, f"observed {observed.shape}"
+        assert observed is not None or not inpaint, "inpaint requires observed values"
         self._observed = observed  # (N_obs, P) normalized, NaN = unknown
         self.inpaint = bool(inpaint)
 
-        self.frames_done = 0
-        self._frames_n: list[np.ndarray] = []  # committed normalized frames, each (P,)
+        self._keep_frames = bool(keep_frames)
+        self._frames_n: list[np.ndarray] = []  # committed normalized frames, each (P,), if kept
         self._y: np.ndarray | None = None  # (T_p, P) current sample
         self._k = 0  # index into plan
         self.context: dict[str, np.ndarray] | None = None  # encoder outputs, each (1, ...)
@@ -175,41 +179,43 @@ class GenerationJob:
         self._update_ready()
 
     # ----- controls and lifecycle ---------------------------------------------------------
-    def _check_controls(self, controls, field: str) -> np.ndarray:
-        if controls is None or np.size(controls) == 0:
-            return np.empty((0, 3), np.float32)
-        c = np.asarray(controls, dtype=np.float32)
-        if c.shape == (3,):
-            c = c[None]
-        if c.ndim != 2 or c.shape[1] != 3:
-            raise ValueError(f"{field}: expected (N, 3) controls, got shape {c.shape}")
-        if not np.all(np.isfinite(c)):
-            raise ValueError(f"{field}: every value must be finite")
-        return self.manifest.normalization.normalize_control(c)
+    def _append(self, c: np.ndarray) -> None:
+        """Append normalized controls (k, C): amortized O(k), dropping rows no window needs."""
+        k = c.shape[0]
+        if self._c_len + k > self._cbuf.shape[0]:
+            # The next window starts at number frames_done; keep the last row (it repeats).
+            drop = max(0, min(self.frames_done - self._c_first, self._c_len - 1)) if self._c_len else 0
+            live = self._cbuf[drop:self._c_len]
+            buf = np.empty((max(2 * (live.shape[0] + k), self.T_h + self.T_p), self.C), np.float32)
+            buf[:live.shape[0]] = live
+            self._cbuf, self._c_first, self._c_len = buf, self._c_first + drop, live.shape[0]
+        self._cbuf[self._c_len:self._c_len + k] = c
+        self._c_len += k
 
     @property
     def controls_received(self) -> int:
         """Future controls known so far (frames that may be generated)."""
-        return self._ctrl.shape[0] - self.T_h
+        return self._c_first + self._c_len - self.T_h
+
+    @property
+    def controls_held(self) -> int:
+        """Control rows the job holds now (history window included): bounded for a stream."""
+        return self._cbuf.shape[0]
 
     def push_controls(self, controls: np.ndarray) -> None:
-        """Streaming: append raw controls (k, 3); a starved job becomes ready."""
-        if not self.streaming:
-            raise RuntimeError("push_controls: not a streaming job")
-        c = self._check_controls(controls, "controls")
-        with self._lock:
-            if self.closed:
-                raise RuntimeError("push_controls: the stream is closed")
-            self._ctrl = np.concatenate([self._ctrl, c])
-            self._update_ready()
+        """Streaming: append raw controls (k, C); a starved job becomes ready."""
+        if not self.streaming or self.closed:
+            raise RuntimeError("push_controls: not an open streaming job")
+        c = np.asarray(controls, np.float32).reshape(-1, self.C)
+        self._append(self.manifest.normalization.normalize_control(c))
+        self._update_ready()
 
     def close(self) -> None:
         """Streaming: no more controls; the job ends after the frames it has controls for."""
-        with self._lock:
-            if not self.closed:
-                self.closed = True
-                self.total = self.controls_received
-            self._update_ready()
+        if not self.closed:
+            self.closed = True
+            self.total = self.controls_received
+        self._update_ready()
 
     def _update_ready(self) -> None:
         """encode <-> starved <-> done transitions between autoregressive steps."""
@@ -231,24 +237,30 @@ class GenerationJob:
         return self.phase is Phase.DONE
 
     @property
+    def runnable(self) -> bool:
+        """True when the next tick has work for this job (encode or denoise)."""
+        return self.phase is Phase.ENCODE or self.phase is Phase.DENOISE
+
+    @property
     def frames_n(self) -> np.ndarray:
-        """Committed frames in normalized space, (n, P)."""
+        """Committed frames in normalized space, (n, P) (a job made with ``keep_frames``)."""
+        if not self._keep_frames:
+            raise RuntimeError("frames: this job was made with keep_frames=False")
         return np.stack(self._frames_n) if self._frames_n else np.empty((0, self.P), np.float32)
 
     @property
     def frames(self) -> np.ndarray:
-        """Committed frames in raw units, (n, P)."""
+        """Committed frames in raw units, (n, P) (a job made with ``keep_frames``)."""
         return self.manifest.normalization.denormalize_pose(self.frames_n)
 
     # ----- the steps tick drives ----------------------------------------------------------
     def window(self) -> tuple[np.ndarray, np.ndarray]:
-        """Encoder inputs for the next frame: motion (T_h, P), control (T_h + T_p, 3), normalized."""
+        """Encoder inputs for the next frame: motion (T_h, P), control (T_h + T_p, C), normalized."""
         j = self.frames_done
-        with self._lock:
-            ctrl = self._ctrl
-            idx = np.minimum(np.arange(j, j + self.T_h + self.T_p), ctrl.shape[0] - 1)  # repeat the last
-            control = ctrl[idx]
-            n_known = ctrl.shape[0] - self.T_h - j  # frames from j on with their own control
+        lo = j - self._c_first  # buffer row of number j, the window's first control
+        idx = np.minimum(np.arange(lo, lo + self.T_h + self.T_p), self._c_len - 1)  # repeat the last
+        control = self._cbuf[idx]  # (T_h + T_p, C), a copy
+        n_known = self.controls_received - j  # frames from j on with their own control
         # Streaming commits only frames whose own control was known at encode time.
         remaining = n_known if self.streaming else self.total - j
         self._commit_n = max(1, min(self.frames_per_step, remaining))
@@ -318,15 +330,15 @@ class GenerationJob:
             y0 = np.where(mask, vals, y0).astype(np.float32)
         n = self._commit_n
         new = y0[:n]  # (n, P)
-        self._frames_n.extend(new)
+        if self._keep_frames:
+            self._frames_n.extend(new)
         self._hist = np.concatenate([self._hist, new])[-self.T_h:]
         self.frames_done += n
         self.context = None
         self._context_rows = None
         self._y = None
-        with self._lock:
-            self.phase = Phase.ENCODE
-            self._update_ready()
+        self.phase = Phase.ENCODE
+        self._update_ready()
         return self.manifest.normalization.denormalize_pose(new)
 
 
@@ -383,8 +395,7 @@ def tick(bundle: Bundle, jobs) -> TickResult:
     jobs = list(jobs)
     for job in jobs:
         if job.phase is Phase.STARVED:
-            with job._lock:
-                job._update_ready()
+            job._update_ready()
 
     enc = [j for j in jobs if j.phase is Phase.ENCODE]
     if enc:

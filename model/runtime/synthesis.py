@@ -28,10 +28,16 @@ class GenerationResult:
 def _job(bundle: Bundle, history_poses, history_controls, controls, seed, rng, sampler, frames_per_step, frames):
     m = bundle.manifest
     hp = np.asarray(history_poses, np.float32)
-    if hp.ndim != 2 or hp.shape[0] < m.history_frames:
-        raise ValueError(f"history.poses: expected at least {m.history_frames} frames, got shape {hp.shape}")
+    if hp.ndim != 2 or hp.shape[0] < m.history_frames or hp.shape[1] != m.pose_dim:
+        raise ValueError(f"history.poses: expected at least {m.history_frames} frames of {m.pose_dim} numbers, "
+                         f"got shape {hp.shape}")
     if not np.all(np.isfinite(hp)):
         raise ValueError("history.poses: every value must be finite")
+    hc, c = np.asarray(history_controls, np.float32), np.asarray(controls, np.float32)
+    if hc.shape != (hp.shape[0], m.control_dim):
+        raise ValueError(f"history.controls: expected ({hp.shape[0]}, {m.control_dim}), got shape {hc.shape}")
+    if not (np.all(np.isfinite(hc)) and np.all(np.isfinite(c))):
+        raise ValueError("controls: every value must be finite")
     return GenerationJob(
         m, hp, history_controls, controls, seed=seed, rng=rng, sampler=sampler,
         frames_per_step=frames_per_step, frames=frames,

@@ -166,20 +166,23 @@ def test_frames_beyond_controls_repeat_the_last(perfect):
     np.testing.assert_allclose(a.frames, b.frames, atol=1e-6)
 
 
-def test_job_validation(perfect):
+def test_job_asserts_its_contract(perfect):
+    """The job asserts what its callers promise (input is validated at the boundary: the
+    service's request models, ``synthesis``, ``reconstruction``); the sampler and the seed it
+    cannot run without are still ValueErrors."""
     bundle, _ = perfect
     m = bundle.manifest
     hist, hctl, ctl = _request(bundle, n=3)
-    with pytest.raises(ValueError, match="frames_per_step"):
+    with pytest.raises(AssertionError, match="frames_per_step"):
         GenerationJob(m, hist, hctl, ctl, seed=0, frames_per_step=11)
+    with pytest.raises(AssertionError, match="lookahead"):
+        GenerationJob(m, hist, hctl, streaming=True, seed=0, lookahead=T_P)
     with pytest.raises(ValueError, match="sampler.steps"):
         GenerationJob(m, hist, hctl, ctl, seed=0, sampler=SamplerSpec("ddim", 101))
     with pytest.raises(ValueError, match="seed"):
         GenerationJob(m, hist, hctl, ctl)
-    with pytest.raises(ValueError, match="history.controls"):
+    with pytest.raises(AssertionError, match="history controls"):
         GenerationJob(m, hist, hctl[:-1], ctl, seed=0)
-    with pytest.raises(ValueError, match="controls"):
-        GenerationJob(m, hist, hctl, np.full((2, 3), np.nan), seed=0)
 
 
 # ----- streaming -------------------------------------------------------------------------------
@@ -318,3 +321,31 @@ def test_decoder_context_rows_follow_the_jobs_and_are_not_rebuilt_per_call(imper
     first = rec.encoded[0]
     assert sum(all(c[n] is first[n] for n in names) for c in rec.contexts) == join
     assert len({id(c[names[0]]) for c in rec.contexts}) <= len(rec.contexts) / 2
+
+
+def test_long_stream_holds_a_bounded_window_and_matches_the_full_request(imperfect):
+    """Pushing controls one at a time for many frames keeps a bounded control buffer (no
+    re-copy of everything received) and no committed frames, and gives the frames of the same
+    request made at once (a stream that has every control before each encode)."""
+    bundle, _ = imperfect
+    n = 300
+    hist, hctl, ctl = _request(bundle, seed=3, n=n)
+    sampler = SamplerSpec("ddim", 2)
+    full = GenerationJob(bundle.manifest, hist, hctl, ctl, seed=4, sampler=sampler)
+    run_to_completion(bundle, [full])
+    stream = GenerationJob(bundle.manifest, hist, hctl, streaming=True, lookahead=T_P - 1, seed=4, sampler=sampler,
+                           keep_frames=False)
+    got, held = [], set()
+    for i in range(n):
+        stream.push_controls(ctl[i:i + 1])
+        held.add(stream.controls_held)
+        while stream.runnable:
+            got.extend(tick(bundle, [stream]).get(stream, []))
+    stream.close()
+    while stream.runnable:
+        got.extend(tick(bundle, [stream]).get(stream, []))
+    assert stream.done and len(got) == n
+    assert max(held) <= 4 * (T_H + T_P)  # the window the model reads, not the 310 controls received
+    np.testing.assert_allclose(np.array(got), full.frames, atol=1e-6)
+    with pytest.raises(RuntimeError, match="keep_frames"):
+        stream.frames

@@ -83,6 +83,10 @@ def test_errors(bundle):
         generate(bundle, hist, hctl, ctl)
     with pytest.raises(ValueError, match="sampler"):
         generate(bundle, hist, hctl, ctl, seed=0, sampler={"name": "ddim", "steps": 0})
+    with pytest.raises(ValueError, match="history.controls"):
+        generate(bundle, hist, hctl[:-1], ctl, seed=0)
+    with pytest.raises(ValueError, match="controls"):
+        generate(bundle, hist, hctl, np.full((2, 3), np.nan), seed=0)
 
 
 def test_named_controls_for_the_cli(bundle):
