@@ -1,9 +1,11 @@
 """The HTTP app: ``create_app(settings)`` builds it; its lifespan loads and warms the model.
 
 Nothing happens at import. The app's routes are thin adapters over ``service.engine.Engine``:
-they parse and validate (``service.schemas``), await the engine, and shape the answer. Errors
-from anywhere become ``{"code", "message", "errors"}`` JSON bodies with the right status; bad
-input never gives a 500, and no error body carries a stack trace or a path.
+FastAPI validates the typed body (``service.schemas``), the route turns it into a spec, awaits
+the engine and returns a response model. Errors from anywhere become ``{"code", "message",
+"errors"}`` JSON bodies with the right status; bad input never gives a 500, and no error body
+carries a stack trace or a path. ``/docs`` serves Swagger UI from the installed
+``fastapi-offline`` package, never from a CDN.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
-from pydantic.json_schema import models_json_schema
+from fastapi_offline import FastAPIOffline
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.engine import Engine
@@ -23,7 +25,7 @@ from service.errors import CapacityExceeded, NotReady, ServiceError, Unauthentic
 from service.metrics import Metrics
 from service.middleware import BodyLimitMiddleware, MetricsMiddleware
 from service.routers import generate, model, ops, reconstruct
-from service.schemas import GenerateRequest, ReconstructRequest, format_pydantic_errors
+from service.schemas import format_pydantic_errors
 from service.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -69,9 +71,9 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
             await engine.wait_idle(settings.shutdown_grace_s)
             await engine.stop()
 
-    app = FastAPI(
+    app = FastAPIOffline(
         title="modiff", version=API_VERSION, description=DESCRIPTION, lifespan=lifespan,
-        docs_url="/docs", redoc_url=None,
+        docs_url="/docs", redoc_url=None, static_url="/docs/static",
     )
     app.state.settings = settings
     app.state.engine = engine
@@ -105,7 +107,7 @@ def _install_error_handlers(app: FastAPI, settings: Settings) -> None:
         if exc.http_status >= 500 and not isinstance(exc, NotReady):
             log.warning("%s %s: %s", request.method, request.url.path, exc.message)
         errors = getattr(exc, "errors", None)
-        return _error(exc.http_status, exc.grpc_code.lower(), exc.message, errors, headers)
+        return _error(exc.http_status, exc.code, exc.message, errors, headers)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -124,21 +126,17 @@ def _install_error_handlers(app: FastAPI, settings: Settings) -> None:
 
 
 def _openapi(app: FastAPI, engine: Engine) -> dict:
-    """The OpenAPI document, with the request schemas and, once loaded, examples for this model."""
-    if app.openapi_schema is not None and engine.limits is not None:
+    """FastAPI's generated document, plus (once the model is loaded) an example request body for
+    this model on each POST route, so that "Try it out" in /docs works as shown."""
+    if app.openapi_schema is not None:
         return app.openapi_schema
     doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
-    _, defs = models_json_schema(
-        [(GenerateRequest, "validation"), (ReconstructRequest, "validation")],
-        ref_template="#/components/schemas/{model}",
-    )
-    schemas = doc.setdefault("components", {}).setdefault("schemas", {})
-    schemas.update(defs["$defs"])
-    if engine.limits is not None:  # examples that validate against the loaded model
-        schemas["GenerateRequest"]["examples"] = [engine.example_generate_request()]
-        schemas["ReconstructRequest"]["examples"] = [engine.example_reconstruct_request()]
-        for path, name in (("/generate", "GenerateRequest"), ("/reconstruct", "ReconstructRequest")):
-            content = doc["paths"][path]["post"]["requestBody"]["content"]["application/json"]
-            content["example"] = schemas[name]["examples"][0]
-        app.openapi_schema = doc
+    if engine.limits is None:
+        return doc  # not cached: the examples come with the model
+    schemas = doc["components"]["schemas"]
+    for path, name, example in (("/generate", "GenerateRequest", engine.example_generate_request()),
+                                ("/reconstruct", "ReconstructRequest", engine.example_reconstruct_request())):
+        schemas[name]["examples"] = [example]
+        doc["paths"][path]["post"]["requestBody"]["content"]["application/json"]["example"] = example
+    app.openapi_schema = doc
     return doc

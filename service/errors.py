@@ -14,10 +14,14 @@ def error_body(code: str, message: str, errors: list[str] | None = None) -> dict
 
 
 class ServiceError(Exception):
-    """Base class: ``message`` is safe to show to a client."""
+    """Base class: ``message`` is safe to show to a client; ``code`` is the error body's code."""
 
     http_status = 500
     grpc_code = "INTERNAL"
+
+    @property
+    def code(self) -> str:
+        return self.grpc_code.lower()
 
     def __init__(self, message: str) -> None:
         super().__init__(message)
@@ -33,6 +37,16 @@ class InvalidRequest(ServiceError):
     def __init__(self, message: str, errors: list[str] | None = None) -> None:
         super().__init__(message)
         self.errors = errors or [message]
+
+
+class UnsupportedMediaType(InvalidRequest):
+    """A body sent with a content type other than JSON (HTTP 415; INVALID_ARGUMENT on gRPC)."""
+
+    http_status = 415
+
+    @property
+    def code(self) -> str:
+        return "unsupported_media_type"
 
 
 class CapacityExceeded(ServiceError):

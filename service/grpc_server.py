@@ -62,8 +62,7 @@ def create_grpc_server(engine: Engine, settings: Settings, host: str | None = No
     server = grpc.aio.server(
         interceptors=[ErrorInterceptor(engine.metrics), AuthInterceptor(settings.api_key_bytes())],
         options=options,
-        maximum_concurrent_rpcs=settings.max_active_jobs + settings.max_queue + settings.max_streams
-        + settings.max_reconstructions + settings.max_reconstruct_queue + 16,
+        maximum_concurrent_rpcs=settings.max_active_jobs + settings.max_queue + settings.max_streams + 16,
     )
     modiff_pb2_grpc.add_MotionServiceServicer_to_server(MotionServicer(engine), server)
     health_servicer = health.aio.HealthServicer()

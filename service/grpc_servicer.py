@@ -73,7 +73,7 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
             "session_id": request.session_id, "history": _history(request.history),
             "controls": _controls(request.controls), "seed": _seed(request), "sampler": _sampler(request),
         }
-        spec = parse_request(GenerateRequest, data, engine.limits).spec
+        spec = parse_request(GenerateRequest, data, engine.limits)
         result = await engine.generate(spec, _timeout(context))
         return pb.GenerateResponse(
             session_id=result.session_id, frames=_poses(result.frames),
@@ -91,7 +91,7 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
             "controls": _controls(request.controls), "method": request.method or "paper",
             "seed": _seed(request), "sampler": _sampler(request),
         }
-        spec = parse_request(ReconstructRequest, data, engine.limits).spec
+        spec = parse_request(ReconstructRequest, data, engine.limits)
         result = await engine.reconstruct(spec, _timeout(context))
         return pb.ReconstructResponse(
             session_id=result.session_id, poses=_poses(result.poses),
@@ -128,7 +128,7 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
         st = first.start
         data = {"session_id": st.session_id, "history": _history(st.history), "seed": _seed(st), "sampler": _sampler(st),
                 "lookahead": int(st.lookahead) if st.HasField("lookahead") else None}
-        spec = parse_request(StreamStartIn, data, engine.limits, prefix="start.").spec
+        spec = parse_request(StreamStartIn, data, engine.limits, prefix="start.")
         async with engine.open_stream(spec, _timeout(context)) as stream:
             reader = asyncio.create_task(self._read_controls(messages, stream))
             try:
@@ -142,8 +142,7 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
                 if reader.done() and not reader.cancelled():
                     reader.exception()  # retrieved: the same error already ended frames()
 
-    @staticmethod
-    async def _read_controls(messages, stream: GenerationStream) -> None:
+    async def _read_controls(self, messages, stream: GenerationStream) -> None:
         """Feed control chunks to the stream as they arrive; half-close ends its input."""
         n = 0
         try:
@@ -155,7 +154,7 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
                 rows = _controls(message.controls.controls)
                 if not rows:
                     raise InvalidRequest(f"message {n}: controls.controls: expected at least one control, got 0")
-                stream.push(rows_to_array(rows, 3, "controls.controls"))
+                stream.push(rows_to_array(rows, self.engine.limits.control_dim, "controls.controls"))
             stream.close_input()
         except ServiceError as e:
             stream.fail(e)

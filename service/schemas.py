@@ -1,12 +1,11 @@
 """Request and response models of the public API, validated against the loaded model.
 
-The request models check everything a client can get wrong, in one place for both transports:
-JSON types (pydantic), then, in each model's ``model_validator``, session ids, seeds, sampler
-names and step ranges, finiteness as float32 (so ``1e308`` is rejected), pose and control
-lengths, history length, frame limits, and that a reconstruction observes something. The checks
-that depend on the model read a ``ModelLimits`` from the validation context
-(``model_validate(data, context={"limits": limits})``); the validated request then carries a
-numpy ``*Spec`` for the engine (``req.spec``).
+The request models check everything a client can get wrong, once, for both transports: JSON
+types (pydantic; FastAPI runs it on the body), session ids, seeds and names (each model's
+validator), then, in ``to_spec(limits)``, what depends on the loaded model: sampler steps,
+finiteness as float32 (so ``1e308`` is rejected), pose and control lengths, history length,
+frame limits, and that a reconstruction observes something. ``to_spec`` returns the numpy
+``*Spec`` the engine takes; nothing downstream checks the same things again.
 
 Every failure is an ``InvalidRequest`` whose messages read ``field.path[i]: expected ..., got ...``,
 for example ``history.poses[3]: expected 63 numbers, got 60``.
@@ -20,8 +19,7 @@ from typing import Any, Optional
 
 import numpy as np
 from pydantic import (
-    BaseModel, ConfigDict, Field, PrivateAttr, StrictFloat, StrictInt, ValidationError, ValidationInfo,
-    model_validator,
+    BaseModel, ConfigDict, Field, StrictFloat, StrictInt, ValidationError, model_validator,
 )
 
 from service.errors import InvalidRequest
@@ -51,34 +49,25 @@ class HistoryIn(BaseModel):
     controls: list[list[StrictFloat]] = Field(description="one [dx, dz, dr] per history pose")
 
 
-class _Validated(BaseModel):
-    """A request model whose model-aware checks run when the context carries ``limits``."""
-
-    _spec: Any = PrivateAttr(None)
-
-    @property
-    def spec(self):
-        """The engine's numpy spec (set when validated with a ``limits`` context)."""
-        if self._spec is None:
-            raise RuntimeError("validate with context={'limits': ModelLimits} to get a spec")
-        return self._spec
+class _Request(BaseModel):
+    """A request model: JSON types by pydantic, then the checks that need no model (session id,
+    seed, names) in its validator; ``to_spec(limits)`` adds the checks against the loaded model
+    and returns the engine's numpy spec. Each check runs once, here."""
 
     @model_validator(mode="after")
-    def _against_model(self, info: ValidationInfo):
-        limits = (info.context or {}).get("limits")
+    def _checked(self):
         self._context_free_checks()
-        if limits is not None:
-            self._spec = self._build_spec(limits)
         return self
 
     def _context_free_checks(self) -> None:
         raise NotImplementedError
 
-    def _build_spec(self, limits: "ModelLimits"):
+    def to_spec(self, limits: "ModelLimits"):
+        """The engine's spec, or InvalidRequest naming the field (lengths, finiteness, limits)."""
         raise NotImplementedError
 
 
-class GenerateRequest(_Validated):
+class GenerateRequest(_Request):
     """``POST /generate``: frames that follow ``history`` under ``controls`` (one per frame)."""
 
     model_config = ConfigDict(extra="forbid")
@@ -93,7 +82,7 @@ class GenerateRequest(_Validated):
         check_seed(self.seed)
         check_sampler_name(self.sampler)
 
-    def _build_spec(self, limits: "ModelLimits") -> "GenerateSpec":
+    def to_spec(self, limits: "ModelLimits") -> "GenerateSpec":
         poses, hist_controls = _history(self.history, limits)
         check_frame_count(len(self.controls), "controls", limits)
         controls = rows_to_array(self.controls, limits.control_dim, "controls")
@@ -101,7 +90,7 @@ class GenerateRequest(_Validated):
                             check_sampler(self.sampler, limits))
 
 
-class StreamStartIn(_Validated):
+class StreamStartIn(_Request):
     """The first message of a stream (gRPC ``StreamStart``); messages name fields ``start.*``."""
 
     model_config = ConfigDict(extra="forbid")
@@ -116,14 +105,14 @@ class StreamStartIn(_Validated):
         check_seed(self.seed, "start.seed")
         check_sampler_name(self.sampler, "start.sampler")
 
-    def _build_spec(self, limits: "ModelLimits") -> "GenerateSpec":
+    def to_spec(self, limits: "ModelLimits") -> "GenerateSpec":
         poses, hist_controls = _history(self.history, limits, "start.history")
         return GenerateSpec(self.session_id, poses, hist_controls, np.zeros((0, limits.control_dim), np.float32),
                             self.seed, check_sampler(self.sampler, limits, "start.sampler"),
                             check_lookahead(self.lookahead, limits, "start.lookahead"))
 
 
-class ReconstructRequest(_Validated):
+class ReconstructRequest(_Request):
     """``POST /reconstruct``: fill the missing joints (any ``null`` of its three values) and frames."""
 
     model_config = ConfigDict(extra="forbid")
@@ -142,7 +131,7 @@ class ReconstructRequest(_Validated):
         if self.method not in METHODS:
             _fail(f"method: expected one of {list(METHODS)}, got {self.method[:40]!r}")
 
-    def _build_spec(self, limits: "ModelLimits") -> "ReconstructSpec":
+    def to_spec(self, limits: "ModelLimits") -> "ReconstructSpec":
         check_frame_count(len(self.poses), "poses", limits)
         poses = rows_to_array(self.poses, limits.pose_dim, "poses", allow_missing=True)
         if len(self.controls) != len(self.poses):
@@ -219,6 +208,19 @@ class ModelInfoResponse(BaseModel):
     limits: dict[str, float | int] = Field(description="the service's limits (settings)")
 
 
+class HealthResponse(BaseModel):
+    """``GET /healthz``: the process serves."""
+
+    status: str = Field(description="always 'ok'")
+
+
+class ReadyResponse(BaseModel):
+    """``GET /readyz``: 'ready' with the model (200), or the engine's state (503)."""
+
+    status: str = Field(description="ready, or created / loading / draining / stopped")
+    model: Optional[ModelRef] = None
+
+
 class ErrorBody(BaseModel):
     """Every error response: a stable ``code``, a human ``message`` and, for 422, all ``errors``."""
 
@@ -240,7 +242,7 @@ class ModelLimits:
     diffusion_steps: int
     default_sampler: tuple[str, int]
     max_frames: int
-    horizon_frames: int = 10  # T_p: a stream's lookahead is at most T_p - 1
+    horizon_frames: int  # T_p: a stream's lookahead is at most T_p - 1
 
 
 @dataclass(frozen=True)
@@ -315,7 +317,9 @@ def format_pydantic_errors(errors: list[dict]) -> list[str]:
     lines: list[str] = []
     for e in errors:
         loc, kind = format_loc(tuple(e.get("loc", ()))), e.get("type", "")
-        if kind == "missing":
+        if kind == "missing" and loc == "body":  # FastAPI: an empty body
+            msg = "body: expected a JSON object (the body is not valid JSON)"
+        elif kind == "missing":
             msg = f"{loc}: required field missing"
         elif kind == "extra_forbidden":
             msg = f"{loc}: unknown field"
@@ -330,23 +334,26 @@ def format_pydantic_errors(errors: list[dict]) -> list[str]:
     return lines
 
 
-def parse_request(model: type[_Validated], data: Any, limits: "ModelLimits", prefix: str = "") -> _Validated:
-    """Validate a request dict against the model; InvalidRequest with formatted messages on failure.
+def parse_request(model: type[_Request], data: Any, limits: "ModelLimits", prefix: str = ""):
+    """Validate a request dict (the gRPC servicer's, built from a protobuf message) into its spec.
 
     Args:
         model: GenerateRequest, ReconstructRequest or StreamStartIn.
-        data: the decoded JSON (or a dict built from a protobuf message).
-        limits: the loaded model's limits (checked in the model validator).
+        data: the request as a dict of JSON values.
+        limits: the loaded model's limits.
         prefix: prepended to field paths of type errors (``start.`` for a stream's start).
     Returns:
-        The validated request; ``.spec`` is the engine's numpy spec.
+        The engine's numpy spec (``model.to_spec``).
+    Raises:
+        InvalidRequest with messages formatted as the HTTP API's.
     """
     try:
-        return model.model_validate(data, context={"limits": limits})
+        req = model.model_validate(data)
     except ValidationError as e:
         lines = [prefix + line if not line.startswith("body") else line
                  for line in format_pydantic_errors(e.errors(include_url=False))]
         raise InvalidRequest(lines[0], lines) from None
+    return req.to_spec(limits)
 
 
 # --------------------------------------------------------------------------- checks

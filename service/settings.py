@@ -37,12 +37,10 @@ class Settings(BaseSettings):
 
     # Limits
     max_frames_per_request: int = Field(600, ge=1, description="frames per generate request or reconstruct clip")
-    max_active_jobs: int = Field(64, ge=1, description="generation jobs (streams included) in the batch at once")
+    max_active_jobs: int = Field(64, ge=1, description="requests in the batch at once: generations, streams, reconstructions")
     max_streams: int = Field(32, ge=0, description="concurrent StreamGenerate calls")
-    max_queue: int = Field(64, ge=0, description="generation jobs waiting for a slot; beyond: 429 / RESOURCE_EXHAUSTED")
+    max_queue: int = Field(64, ge=0, description="requests waiting for a slot in the batch; beyond: 429 / RESOURCE_EXHAUSTED")
     max_batch_rows: int = Field(64, ge=1, description="rows per encoder or decoder call")
-    max_reconstructions: int = Field(1, ge=1, description="reconstructions running at once")
-    max_reconstruct_queue: int = Field(8, ge=0, description="reconstructions waiting; beyond: 429")
     max_stream_pending: int = Field(600, ge=1, description="controls a stream may have buffered, not yet generated")
     request_timeout_s: float = Field(60.0, gt=0, description="deadline of a unary request (a shorter gRPC deadline wins)")
     stream_idle_timeout_s: float = Field(120.0, gt=0, description="a stream with nothing to do for this long ends")

@@ -104,13 +104,18 @@ def _fill(cur: np.ndarray, idx: np.ndarray, values: np.ndarray) -> None:
     cur[idx[ok]] = np.where(np.isnan(rows), values[ok], rows)
 
 
-class _Task:
-    """One reconstruction request: a generator of job rounds over the working copy ``cur``."""
+class ReconstructionTask:
+    """One reconstruction request as rounds of ``GenerationJob``s over the working copy ``cur``.
+
+    Tick every job of ``jobs`` until done, then ``advance()``; after the last round ``finished``
+    is True and ``result()`` the answer. ``poses`` must be checked (``_validate``): whole joints NaN.
+    """
 
     def __init__(self, bundle: Bundle, poses: np.ndarray, controls: np.ndarray, method: str,
                  rng: np.random.Generator, sampler: SamplerSpec | None, frames_per_step: int | None) -> None:
         self.bundle, self.m = bundle, bundle.manifest
         self.cur = poses  # (F, P) raw, NaN = missing (whole joints)
+        self.missing = missing_joints(poses)  # (F, J) what the result marks as filled
         self.ctrl = controls  # (F, 3) raw
         self.rng, self.sampler, self.fps = rng, sampler, frames_per_step
         self._rounds = self._paper() if method == "paper" else self._inpaint()
@@ -123,6 +128,10 @@ class _Task:
             self.jobs = next(self._rounds)
         except StopIteration:
             self.jobs, self.finished = [], True
+
+    def result(self) -> Reconstruction:
+        """The filled motion (F, P) (observed joints as given) and the mask of what was filled."""
+        return Reconstruction(self.cur.astype(np.float32), self.missing)
 
     def _job(self, hist_poses, hist_ctrl, controls, observed, inpaint=False) -> GenerationJob:
         norm = self.m.normalization
@@ -245,7 +254,6 @@ def reconstruct_many(
     if sampler is not None:
         sampler.validate(m.schedule)
     checked = [_validate(m, p, c) for p, c in zip(poses, controls)]
-    originals = [np.array(p, dtype=np.float32) for p in poses]
     if method == "naive":
         mean = m.normalization.pose_mean
         return [Reconstruction(np.where(np.isnan(p), naive_fill(p, mean), p).astype(np.float32), miss)
@@ -254,7 +262,7 @@ def reconstruct_many(
         if seeds is None:
             raise ValueError("seed: either seeds or rngs is required")
         rngs = [make_rng(s) for s in seeds]
-    tasks = [_Task(bundle, p, c, method, r, sampler, frames_per_step) for (p, c, _), r in zip(checked, rngs)]
+    tasks = [ReconstructionTask(bundle, p, c, method, r, sampler, frames_per_step) for (p, c, _), r in zip(checked, rngs)]
     while True:
         active = [t for t in tasks if not t.finished]
         if not active:
@@ -263,11 +271,7 @@ def reconstruct_many(
         for t in active:
             if all(j.done for j in t.jobs):
                 t.advance()
-    out = []
-    for t, orig, (_, _, miss) in zip(tasks, originals, checked):
-        keep = ~np.repeat(miss, 3, axis=1)  # (F, P) observed values
-        out.append(Reconstruction(np.where(keep, orig, t.cur).astype(np.float32), miss))
-    return out
+    return [t.result() for t in tasks]
 
 
 def reconstruct(

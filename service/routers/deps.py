@@ -1,27 +1,30 @@
-"""What the HTTP routes share: the engine, the API-key check, JSON body parsing, disconnects."""
+"""What the HTTP routes share: the engine, the API-key check, error responses, disconnects."""
 
 from __future__ import annotations
 
 import asyncio
-import json
 from typing import Any, Awaitable, TypeVar
 
 from fastapi import Request
 
 from service.auth import bearer_ok
 from service.engine import Engine
-from service.errors import Cancelled, InvalidRequest, Unauthenticated
+from service.errors import Cancelled, Unauthenticated
+from service.schemas import ErrorBody
 
 T = TypeVar("T")
 
-# OpenAPI for the error responses every POST route may give.
+# OpenAPI for the error responses every POST route may give (all with an ErrorBody).
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
-    401: {"description": "API key missing or wrong (when MODIFF_API_KEY is set)"},
-    413: {"description": "body over max_body_bytes"},
-    422: {"description": "malformed or inconsistent request; `message` names the field"},
-    429: {"description": "at capacity; retry after `Retry-After` seconds"},
-    503: {"description": "loading or draining; retry after `Retry-After` seconds"},
-    504: {"description": "the request's deadline passed"},
+    status: {"model": ErrorBody, "description": text} for status, text in (
+        (401, "API key missing or wrong (when MODIFF_API_KEY is set)"),
+        (413, "body over max_body_bytes"),
+        (415, "content type other than application/json"),
+        (422, "malformed or inconsistent request; `message` names the field"),
+        (429, "at capacity; retry after `Retry-After` seconds"),
+        (503, "loading or draining; retry after `Retry-After` seconds"),
+        (504, "the request's deadline passed"),
+    )
 }
 
 
@@ -34,15 +37,6 @@ def require_api_key(request: Request) -> None:
     """FastAPI dependency: 401 unless auth is off or ``Authorization: Bearer <key>`` matches."""
     if not bearer_ok(request.headers.get("authorization"), request.app.state.api_key):
         raise Unauthenticated("authorization: expected 'Bearer <API key>'")
-
-
-async def read_json(request: Request) -> Any:
-    """The request body decoded as JSON (size already checked by BodyLimitMiddleware)."""
-    body = await request.body()
-    try:
-        return json.loads(body)
-    except (ValueError, RecursionError):  # JSONDecodeError and UnicodeDecodeError are ValueErrors
-        raise InvalidRequest("body: expected a JSON object (the body is not valid JSON)") from None
 
 
 async def cancel_on_disconnect(request: Request, work: Awaitable[T]) -> T:

@@ -2,35 +2,22 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Request
-from fastapi.responses import JSONResponse
+from fastapi import APIRouter, Request
 
-from service.routers.deps import ERROR_RESPONSES, cancel_on_disconnect, get_engine, read_json, require_api_key
-from service.schemas import GenerateRequest, GenerateResponse, parse_request
+from service.routers.deps import ERROR_RESPONSES, cancel_on_disconnect, get_engine
+from service.routers.route import WorkRoute
+from service.schemas import GenerateRequest, GenerateResponse, ModelRef, SamplerOut
 
-router = APIRouter(tags=["generation"], dependencies=[Depends(require_api_key)])
+router = APIRouter(tags=["generation"], route_class=WorkRoute, strict_content_type=False)
 
 
-@router.post(
-    "/generate",
-    response_model=GenerateResponse,
-    responses=ERROR_RESPONSES,
-    summary="Synthesize frames that follow the history under the given controls",
-    openapi_extra={"requestBody": {"required": True, "content": {"application/json": {
-        "schema": {"$ref": "#/components/schemas/GenerateRequest"}}}}},
-)
-async def generate(request: Request) -> JSONResponse:
+@router.post("/generate", response_model=GenerateResponse, responses=ERROR_RESPONSES,
+             summary="Synthesize frames that follow the history under the given controls")
+async def generate(body: GenerateRequest, request: Request) -> GenerateResponse:
     """One frame per control; only the last ``history_frames`` history frames are used."""
     engine = get_engine(request)
-    engine.require_ready()
-    req = parse_request(GenerateRequest, await read_json(request), engine.limits)
-    result = await cancel_on_disconnect(request, engine.generate(req.spec))
-    return JSONResponse({
-        "session_id": result.session_id,
-        "frames": result.frames.tolist(),
-        "trajectory": result.trajectory.tolist(),
-        "seed": result.seed,
-        "sampler": result.sampler.to_dict(),
-        "model": engine.model_ref(),
-    })
-
+    result = await cancel_on_disconnect(request, engine.generate(body.to_spec(engine.limits)))
+    return GenerateResponse(
+        session_id=result.session_id, frames=result.frames.tolist(), trajectory=result.trajectory.tolist(),
+        seed=result.seed, sampler=SamplerOut(**result.sampler.to_dict()), model=ModelRef(**engine.model_ref()),
+    )

@@ -11,6 +11,6 @@ router = APIRouter(tags=["model"], dependencies=[Depends(require_api_key)])
 
 
 @router.get("/model", response_model=ModelInfoResponse, summary="The loaded model: skeleton, windows, sampler, limits")
-async def model_info(request: Request) -> dict:
+async def model_info(request: Request) -> ModelInfoResponse:
     """Everything a client needs to build requests: joint names and parents, T_h, T_p, pose_dim, limits."""
-    return get_engine(request).model_info()
+    return ModelInfoResponse(**get_engine(request).model_info())

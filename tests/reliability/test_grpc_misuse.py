@@ -168,7 +168,7 @@ async def test_unread_frames_are_bounded_in_the_engine(rel_bundle_dir):
     try:
         example = engine.example_generate_request()
         start = {k: example[k] for k in ("session_id", "history", "seed", "sampler")}
-        spec = parse_request(StreamStartIn, start, engine.limits).spec
+        spec = parse_request(StreamStartIn, start, engine.limits)
         control = np.asarray(example["controls"][:1], np.float32)
         async with engine.open_stream(spec) as stream:
             stream.push(np.repeat(control, 8, axis=0))
@@ -181,7 +181,7 @@ async def test_unread_frames_are_bounded_in_the_engine(rel_bundle_dir):
             stream.push(np.repeat(control, 3, axis=0))  # read: room again
             stream.close_input()
             assert len([f async for f in frames]) == 3
-        await wait_until(lambda: engine._batcher.counts() == (0, 0) and engine._streams == 0)
+        await wait_until(lambda: engine.stats().batch == (0, 0) and engine.stats().streams == 0)
     finally:
         engine.begin_drain()
         await engine.stop()

@@ -9,8 +9,8 @@ import numpy as np
 from model.runtime.synthesis import generate as runtime_generate
 from service.engine import Engine
 from service.metrics import Metrics
-from service.schemas import GenerateRequest, parse_request
-from service_support import generate_body, sample_value, varied
+from service.schemas import GenerateRequest, StreamStartIn, parse_request
+from service_support import generate_body, sample_value, varied, wait_until
 
 # onnxruntime's kernels are not batch-invariant to the last bit (a row's result may differ by an
 # ulp with the batch size: 2.4e-7 measured on the analytic encoder at batch 8 vs 1), so "the same
@@ -20,7 +20,7 @@ BATCH_ATOL = 1e-5
 
 
 def _spec(engine, body):
-    return parse_request(GenerateRequest, body, engine.limits).spec
+    return parse_request(GenerateRequest, body, engine.limits)
 
 
 async def _engine(settings, bundle) -> Engine:
@@ -111,20 +111,27 @@ async def test_a_job_joins_a_running_batch_and_leaves_when_done(make_settings, l
         await engine.stop()
 
 
-async def test_gauges_return_to_zero(make_settings, loaded_bundle):
+async def test_gauges_follow_the_queue_and_return_to_zero(make_settings, loaded_bundle):
+    """Deterministic: two streams without controls hold both slots (a starved stream keeps its
+    slot and runs nothing), so four generations must wait; the gauges read exactly that, and
+    zero once the streams close and the generations are done."""
     engine = await _engine(make_settings(max_active_jobs=2, max_queue=8), loaded_bundle)
     base = generate_body(engine, frames=5, sampler={"name": "ddim", "steps": 4})
+    start = parse_request(StreamStartIn, {k: base[k] for k in ("session_id", "history", "seed")}, engine.limits)
+    m = engine.metrics
     try:
-        tasks = [asyncio.create_task(engine.generate(_spec(engine, varied(base, k)))) for k in range(6)]
-        seen_queue = 0
-        while not all(t.done() for t in tasks):
-            seen_queue = max(seen_queue, sample_value(engine.metrics, "modiff_queue_depth"))
-            assert sample_value(engine.metrics, "modiff_active_jobs") <= 2
-            await asyncio.sleep(0.001)
-        await asyncio.gather(*tasks)
-        assert seen_queue >= 1
-        assert sample_value(engine.metrics, "modiff_queue_depth") == 0
-        assert sample_value(engine.metrics, "modiff_active_jobs") == 0
+        async with engine.open_stream(start), engine.open_stream(start):
+            await wait_until(lambda: engine.stats().batch == (2, 0))
+            tasks = [asyncio.create_task(engine.generate(_spec(engine, varied(base, k)))) for k in range(4)]
+            await wait_until(lambda: engine.stats().batch == (2, 4))
+            assert sample_value(m, "modiff_active_jobs") == 2 and sample_value(m, "modiff_queue_depth") == 4
+            assert sample_value(m, "modiff_active_streams") == 2
+            assert not any(t.done() for t in tasks)
+        results = await asyncio.gather(*tasks)
+        assert all(r.frames.shape == (5, 45) for r in results)
+        assert engine.stats().batch == (0, 0) and engine.stats().streams == 0
+        for gauge in ("modiff_queue_depth", "modiff_active_jobs", "modiff_active_streams"):
+            assert sample_value(m, gauge) == 0, gauge
         assert engine.inflight == 0
     finally:
         await engine.stop()

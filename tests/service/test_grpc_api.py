@@ -296,7 +296,7 @@ async def test_stream_invalid_messages(grpc_app):
         for gen, message in expected.items():
             code, details, _ = await _stream_code(stub.StreamGenerate(gen()))
             assert (code, details) == (grpc.StatusCode.INVALID_ARGUMENT, message), gen.__name__
-        await wait_until(lambda: engine._batcher.counts() == (0, 0) and engine._streams == 0)
+        await wait_until(lambda: engine.stats().batch == (0, 0) and engine.stats().streams == 0)
 
 
 async def test_capacity_resource_exhausted(grpc_app):
@@ -305,7 +305,7 @@ async def test_capacity_resource_exhausted(grpc_app):
         body = generate_body(engine, frames=2)
         first = stub.StreamGenerate()
         await first.write(stream_start(body))
-        await wait_until(lambda: engine._streams == 1)
+        await wait_until(lambda: engine.stats().streams == 1)
         code, details, _ = await _stream_code(stub.StreamGenerate(iter([stream_start(body)])))
         assert code == grpc.StatusCode.RESOURCE_EXHAUSTED and "streams" in details
         call = stub.Generate(generate_pb(body))
@@ -313,7 +313,7 @@ async def test_capacity_resource_exhausted(grpc_app):
         assert code == grpc.StatusCode.RESOURCE_EXHAUSTED  # the stream holds the only slot
         assert ("retry-after", "2") in tuple(await call.trailing_metadata())
         first.cancel()
-        await wait_until(lambda: engine._streams == 0 and engine._batcher.counts() == (0, 0))
+        await wait_until(lambda: engine.stats().streams == 0 and engine.stats().batch == (0, 0))
         assert len((await stub.Generate(generate_pb(body))).frames) == 2
 
 
@@ -335,11 +335,11 @@ async def test_deadline_and_cancel_free_the_slot(grpc_app):
         slow = generate_pb(generate_body(engine, frames=300, sampler=SLOW_SAMPLER))
         code, _ = await _code(stub.Generate(slow, timeout=0.3))
         assert code == grpc.StatusCode.DEADLINE_EXCEEDED
-        await wait_until(lambda: engine._batcher.counts() == (0, 0) and engine.inflight == 0, timeout=2)
+        await wait_until(lambda: engine.stats().batch == (0, 0) and engine.inflight == 0, timeout=2)
         call = stub.Generate(slow)
-        await wait_until(lambda: engine._batcher.counts() == (1, 0))
+        await wait_until(lambda: engine.stats().batch == (1, 0))
         call.cancel()
-        await wait_until(lambda: engine._batcher.counts() == (0, 0) and engine.inflight == 0, timeout=2)
+        await wait_until(lambda: engine.stats().batch == (0, 0) and engine.inflight == 0, timeout=2)
         # A stream with a deadline ends with DEADLINE_EXCEEDED too, and frees its slot.
         body = generate_body(engine, frames=300, sampler=SLOW_SAMPLER)
 
@@ -349,7 +349,7 @@ async def test_deadline_and_cancel_free_the_slot(grpc_app):
             await asyncio.sleep(10)
         code, _, got = await _stream_code(stub.StreamGenerate(requests(), timeout=0.3))
         assert code == grpc.StatusCode.DEADLINE_EXCEEDED and len(got) < 300
-        await wait_until(lambda: engine._streams == 0 and engine._batcher.counts() == (0, 0), timeout=2)
+        await wait_until(lambda: engine.stats().streams == 0 and engine.stats().batch == (0, 0), timeout=2)
 
 
 async def test_idle_stream_times_out(grpc_app):
@@ -363,7 +363,7 @@ async def test_idle_stream_times_out(grpc_app):
             await asyncio.sleep(5)  # then nothing more
         code, details, got = await _stream_code(stub.StreamGenerate(requests()))
         assert code == grpc.StatusCode.DEADLINE_EXCEEDED and "idle" in details and len(got) == 2
-        await wait_until(lambda: engine._streams == 0)
+        await wait_until(lambda: engine.stats().streams == 0)
 
 
 @pytest.mark.parametrize("key_on", [True, False])

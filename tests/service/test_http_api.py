@@ -181,14 +181,14 @@ async def test_capacity_429_with_retry_after(http_app):
         slow = generate_body(engine, frames=200, sampler=SLOW_SAMPLER)
         first = asyncio.create_task(client.post("/generate", json=slow))
         second = asyncio.create_task(client.post("/generate", json=slow))  # waits in the queue
-        await wait_until(lambda: engine._batcher.counts() == (1, 1))
+        await wait_until(lambda: engine.stats().batch == (1, 1))
         r = await client.post("/generate", json=generate_body(engine, frames=1))
         assert r.status_code == 429 and r.headers["retry-after"] == "3" and r.json()["code"] == "resource_exhausted"
         assert sample_value(engine.metrics, "modiff_rejected_total", {"reason": "capacity"}) == 1
         for task in (first, second):
             task.cancel()
         await asyncio.gather(first, second, return_exceptions=True)
-        await wait_until(lambda: engine._batcher.counts() == (0, 0))
+        await wait_until(lambda: engine.stats().batch == (0, 0))
         assert (await client.post("/generate", json=generate_body(engine, frames=1))).status_code == 200
 
 
@@ -197,17 +197,17 @@ async def test_deadline_504_frees_the_slot(http_app):
         engine = app.state.engine
         r = await client.post("/generate", json=generate_body(engine, frames=300, sampler=SLOW_SAMPLER))
         assert r.status_code == 504 and r.json()["code"] == "deadline_exceeded"
-        assert engine._batcher.counts() == (0, 0) and engine.inflight == 0
+        assert engine.stats().batch == (0, 0) and engine.inflight == 0
 
 
 async def test_cancelled_request_frees_its_slot(http_app):
     async with http_app(max_active_jobs=1, max_queue=0) as (app, client):
         engine = app.state.engine
         task = asyncio.create_task(client.post("/generate", json=generate_body(engine, frames=300, sampler=SLOW_SAMPLER)))
-        await wait_until(lambda: engine._batcher.counts() == (1, 0))
+        await wait_until(lambda: engine.stats().batch == (1, 0))
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
-        await wait_until(lambda: engine._batcher.counts() == (0, 0), timeout=1.0)
+        await wait_until(lambda: engine.stats().batch == (0, 0), timeout=1.0)
         assert (await client.post("/generate", json=generate_body(engine, frames=1))).status_code == 200
 
 
@@ -235,10 +235,10 @@ async def test_client_disconnect_cancels_the_job(http_app):
                                               (b"content-length", str(len(body)).encode())],
                  "client": ("127.0.0.1", 1234), "server": ("modiff.test", 80)}
         call = asyncio.create_task(app(scope, receive, send))
-        await wait_until(lambda: engine._batcher.counts() == (1, 0))
+        await wait_until(lambda: engine.stats().batch == (1, 0))
         gone.set()
         await asyncio.wait_for(call, 5)
-        assert engine._batcher.counts() == (0, 0) and engine.inflight == 0
+        assert engine.stats().batch == (0, 0) and engine.inflight == 0
         assert sample_value(engine.metrics, "modiff_requests_total",
                             {"transport": "http", "endpoint": "generate", "outcome": "499"}) == 1
 

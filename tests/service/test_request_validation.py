@@ -161,12 +161,12 @@ def test_schema_messages_without_a_server(loaded_bundle):
     from service.schemas import GenerateRequest, ModelLimits, StreamStartIn, parse_request
 
     limits = ModelLimits(pose_dim=P, control_dim=3, history_frames=T_H, diffusion_steps=100,
-                         default_sampler=("ddim", 20), max_frames=50)
+                         default_sampler=("ddim", 20), max_frames=50, horizon_frames=10)
     hist = {"poses": [[0.0] * P] * T_H, "controls": [[0.0, 0.05, 0.0]] * T_H}
     ok = parse_request(GenerateRequest, {"session_id": "a", "history": hist, "controls": [[0, 0.05, 0]]}, limits)
-    assert ok.spec.history_poses.shape == (T_H, P) and ok.spec.sampler.to_dict() == {"name": "ddim", "steps": 20}
+    assert ok.history_poses.shape == (T_H, P) and ok.sampler.to_dict() == {"name": "ddim", "steps": 20}
     long_hist = {"poses": [[float(i)] * P for i in range(15)], "controls": [[0.0, 0.05, 0.0]] * 15}
-    spec = parse_request(GenerateRequest, {"session_id": "a", "history": long_hist, "controls": [[0, 0, 0]]}, limits).spec
+    spec = parse_request(GenerateRequest, {"session_id": "a", "history": long_hist, "controls": [[0, 0, 0]]}, limits)
     assert spec.history_poses[0, 0] == 5.0  # only the last history_frames are used
     with pytest.raises(InvalidRequest) as e:
         parse_request(StreamStartIn, {"session_id": "a", "history": {"poses": [], "controls": []}}, limits, prefix="start.")

@@ -1,0 +1,86 @@
+"""What the service says about its loaded model: ``GET /model`` / ``GetModelInfo``, the limits
+request validation checks against, and example requests for the OpenAPI document."""
+
+from __future__ import annotations
+
+from model.runtime.bundle import Manifest
+from service.schemas import ModelLimits
+from service.settings import Settings
+
+# The settings a client may want to know, published under "limits" by GET /model.
+LIMITS = ("max_frames_per_request", "max_active_jobs", "max_streams", "max_queue", "max_batch_rows",
+          "max_stream_pending", "max_body_bytes", "request_timeout_s", "stream_idle_timeout_s")
+
+
+class ModelDescription:
+    """The loaded model's facts (all from its manifest) and the service's limits."""
+
+    def __init__(self, manifest: Manifest, settings: Settings) -> None:
+        self.manifest = manifest
+        self.settings = settings
+        m = manifest
+        self.name = str(m.model.get("name", "modiff"))
+        self.version = str(m.model.get("version", "0"))
+        self.limits = ModelLimits(
+            pose_dim=m.pose_dim, control_dim=m.control_dim, history_frames=m.history_frames,
+            horizon_frames=m.horizon_frames, diffusion_steps=m.schedule.steps,
+            default_sampler=(m.default_sampler.name, int(m.default_sampler.steps)),
+            max_frames=settings.max_frames_per_request,
+        )
+
+    def ref(self) -> dict:
+        """{"name", "version"} of the loaded model."""
+        return {"name": self.name, "version": self.version}
+
+    def info(self) -> dict:
+        """What ``GET /model`` and ``GetModelInfo`` return (API.md), plus the service's limits."""
+        m, sk = self.manifest, self.manifest.skeleton
+        return {
+            **self.ref(),
+            "skeleton": {"name": sk.name, "joints": list(sk.joints), "parents": list(sk.parents),
+                         "heels": list(sk.heels), "toes": list(sk.toes)},
+            "fps": float(m.fps),
+            "history_frames": m.history_frames,
+            "horizon_frames": m.horizon_frames,
+            "pose_dim": m.pose_dim,
+            "control_dim": m.control_dim,
+            "diffusion_steps": m.schedule.steps,
+            "default_sampler": {"name": m.default_sampler.name, "steps": int(m.default_sampler.steps)},
+            "frames_per_step": m.frames_per_step,
+            "control_sign": m.control_sign,
+            "limits": {name: getattr(self.settings, name) for name in LIMITS},
+        }
+
+    def _mean_pose_and_control(self) -> tuple[list[float], list[float]]:
+        norm = self.manifest.normalization
+        return ([round(float(v), 4) for v in norm.pose_mean], [round(float(v), 4) for v in norm.control_mean])
+
+    def example_generate_request(self, frames: int = 4) -> dict:
+        """A valid ``POST /generate`` body for the loaded model (its mean pose, walking forward)."""
+        m = self.manifest
+        pose, control = self._mean_pose_and_control()
+        d = m.default_sampler
+        return {
+            "session_id": "player-7",
+            "history": {"poses": [pose] * m.history_frames, "controls": [control] * m.history_frames},
+            "controls": [control] * frames,
+            "seed": 42,
+            "sampler": {"name": d.name, "steps": int(d.steps)},
+        }
+
+    def example_reconstruct_request(self, frames: int | None = None) -> dict:
+        """A valid ``POST /reconstruct`` body: the mean pose with the second half of the joints missing."""
+        m = self.manifest
+        F = frames or 2 * m.history_frames
+        pose, control = self._mean_pose_and_control()
+        kept = m.pose_dim // 2 // 3 * 3  # whole joints
+        holed = pose[:kept] + [None] * (m.pose_dim - kept)
+        d = m.default_sampler
+        return {
+            "session_id": "clip-3",
+            "poses": [pose if i % 2 == 0 else holed for i in range(F)],
+            "controls": [control] * F,
+            "method": "paper",
+            "seed": 1,
+            "sampler": {"name": d.name, "steps": int(d.steps)},
+        }

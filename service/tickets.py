@@ -1,0 +1,181 @@
+"""The typed work items of the batcher, and the events they send back to the event loop.
+
+A ``Ticket`` is one request inside the batcher: which ``GenerationJob``s it has for the next tick
+(``jobs``), what its turn between ticks does (``poll``: feed stream controls, expire an idle
+stream) and what it makes of a tick's committed frames (``collect``). Three kinds: a unary
+generation, a stream, and a reconstruction (rounds of jobs from
+``model.runtime.reconstruction.ReconstructionTask``). Only the batcher's worker thread touches
+the jobs; the event loop reads ``Event``s from the ticket's queue.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from dataclasses import dataclass
+from typing import Mapping, Union
+
+import numpy as np
+
+from model.runtime.reconstruction import ReconstructionTask
+from model.runtime.rollout import GenerationJob, Phase
+from service.errors import DeadlineExceeded, InternalError, ServiceError
+
+
+@dataclass(frozen=True)
+class Frames:
+    """Committed frames, raw units (k, P)."""
+
+    frames: np.ndarray
+
+
+@dataclass(frozen=True)
+class Done:
+    """The ticket finished; ``result`` is a reconstruction's (poses (F, P), filled (F, J)) or None."""
+
+    result: tuple[np.ndarray, np.ndarray] | None = None
+
+
+@dataclass(frozen=True)
+class Failed:
+    """The ticket ended with ``error`` (deadline, shutdown, model failure, invalid stream input)."""
+
+    error: ServiceError
+
+
+Event = Union[Frames, Done, Failed]
+log = logging.getLogger(__name__)
+Committed = Mapping[GenerationJob, np.ndarray]
+
+
+class Ticket:
+    """One request in the batcher, and the queue its events reach the event loop by.
+
+    Create it on the event loop (its ``asyncio.Queue`` belongs to that loop). Subclasses say
+    what runs; the batcher calls ``jobs``, ``poll`` and ``collect`` with its lock held.
+    """
+
+    def __init__(self, *, deadline: float | None = None, label: str = "") -> None:
+        self.deadline = deadline  # time.monotonic() by which the work must be finished
+        self.label = label  # for logs only
+        self.loop = asyncio.get_running_loop()
+        self.events: asyncio.Queue[Event] = asyncio.Queue()
+        self.finished = False  # done, failed or cancelled: out of the batcher
+
+    def emit(self, event: Event) -> None:
+        """Send an event to the event loop (from any thread)."""
+        try:
+            self.loop.call_soon_threadsafe(self.events.put_nowait, event)
+        except RuntimeError:  # the loop is closed: nobody is listening any more
+            pass
+
+    async def next_event(self) -> Event:
+        """The next event from the worker (awaits on the event loop)."""
+        return await self.events.get()
+
+    def jobs(self) -> list[GenerationJob]:
+        """The jobs the next tick should advance (none: nothing to do now)."""
+        raise NotImplementedError
+
+    def poll(self, now: float) -> tuple[Event | None, float | None]:
+        """Between ticks: (the event that ends the ticket or None, the next time it must be polled)."""
+        return None, None
+
+    def collect(self, committed: Committed) -> list[Event]:
+        """After a tick over some of ``jobs()``: the events it gives, an ending one (Done, Failed) last."""
+        raise NotImplementedError
+
+
+def _non_finite(label: str, values: np.ndarray) -> Failed | None:
+    if np.all(np.isfinite(values)):
+        return None
+    log.error("non-finite values from the model (%s)", label)
+    return Failed(InternalError("the model produced non-finite values"))
+
+
+class GenerationTicket(Ticket):
+    """A unary generation: one job; its frames go out as each tick commits them."""
+
+    def __init__(self, job: GenerationJob, **kw) -> None:
+        super().__init__(**kw)
+        self.job = job
+
+    def jobs(self) -> list[GenerationJob]:
+        return [self.job] if self.job.runnable else []
+
+    def poll(self, now: float) -> tuple[Event | None, float | None]:
+        return (Done() if self.job.done else None), None
+
+    def collect(self, committed: Committed) -> list[Event]:
+        frames = committed.get(self.job)
+        events: list[Event] = []
+        if frames is not None and len(frames):
+            bad = _non_finite(self.label, frames)
+            if bad is not None:
+                return [bad]
+            events.append(Frames(frames))
+        if self.job.done:
+            events.append(Done())
+        return events
+
+
+class StreamTicket(GenerationTicket):
+    """A stream: controls arrive from the event loop (``pending``), handed to the job between ticks.
+
+    ``idle_timeout``: a stream starved of controls for this long ends with DeadlineExceeded.
+    """
+
+    def __init__(self, job: GenerationJob, *, idle_timeout: float | None = None, **kw) -> None:
+        super().__init__(job, **kw)
+        self.idle_timeout = idle_timeout
+        self.pending: list[np.ndarray] = []  # raw controls (k, C) not yet handed to the job
+        self.close_requested = False
+        self.starved_since: float | None = None
+
+    def poll(self, now: float) -> tuple[Event | None, float | None]:
+        job = self.job
+        if self.pending:
+            self.starved_since = None
+            for controls in self.pending:
+                job.push_controls(controls)
+            self.pending.clear()
+        if self.close_requested and not job.closed:
+            job.close()
+        if job.done:
+            return Done(), None
+        if job.phase is Phase.STARVED and self.idle_timeout is not None:
+            self.starved_since = self.starved_since or now
+            due = self.starved_since + self.idle_timeout
+            if now >= due:
+                return Failed(DeadlineExceeded(f"stream idle for {self.idle_timeout:g} s without controls")), None
+            return None, due
+        return None, None
+
+
+class ReconstructionTicket(Ticket):
+    """A reconstruction: rounds of jobs (``ReconstructionTask``), batched with everything else;
+    it ends with ``Done((poses, filled))`` after its last round."""
+
+    def __init__(self, task: ReconstructionTask, **kw) -> None:
+        super().__init__(**kw)
+        self.task = task
+
+    def jobs(self) -> list[GenerationJob]:
+        return [j for j in self.task.jobs if j.runnable]
+
+    def poll(self, now: float) -> tuple[Event | None, float | None]:
+        return self._settle(), None
+
+    def collect(self, committed: Committed) -> list[Event]:
+        end = self._settle()
+        return [] if end is None else [end]
+
+    def _settle(self) -> Event | None:
+        task = self.task
+        while not task.finished and all(j.done for j in task.jobs):
+            task.advance()
+        if not task.finished:
+            return None
+        r = task.result()
+        bad = _non_finite(self.label, r.poses)
+        return bad if bad is not None else Done((r.poses, r.filled))
