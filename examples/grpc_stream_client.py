@@ -5,7 +5,7 @@ one control frame every 1/``--rate`` seconds like a game pad, and half-closes af
 the server answers every control with one frame, in order, then ends the call with OK.
 
     modiff serve &                                  # HTTP :8000, gRPC :50051
-    python examples/grpc_stream_client.py --frames 60 --turn-at 30
+    .venv/bin/python examples/grpc_stream_client.py --frames 60 --turn-at 30   # the service's venv: it needs grpc
 
 Built only from the generated stubs (``modiff.v1``); ``MODIFF_API_KEY`` (or ``--api-key``) is
 sent as ``authorization: Bearer <key>`` when set.

@@ -5,7 +5,7 @@ The clip is a natural walk with gentle turns (DeepMimic ``humanoid3d_long_walk1`
 ``history_frames`` of them) and the controls of the next 40 frames steer the generation, so the
 request asks for 40 frames. Run from the repository root:
 
-    python examples/make_generate_request.py [--data data/prepared/humanoid3d.npz] [--clip 6]
+    .venv/bin/python examples/make_generate_request.py [--data data/prepared/humanoid3d.npz] [--clip 6]
 """
 
 from __future__ import annotations
