@@ -13,6 +13,9 @@ dir), then runs, each bounded in count and time:
 - **soak**: a sustained mixed load (REST generate and reconstruct, unary gRPC, streams that start,
   change their controls, half-close or cancel) for ``--soak-s`` seconds; RSS is sampled from
   ``/proc/PID/status`` and the gauges from ``/metrics``: RSS flat, gauges back to zero, no errors.
+- **long_stream**: one gRPC stream that runs for ``--stream-s`` seconds (30 minutes in full, a
+  joystick at 20 Hz; closed loop in quick), its control turning slowly: server RSS and CPU per
+  frame are sampled per window and must stay flat (no state that grows with the stream's length).
 - **shutdown**: SIGTERM while streams and long unary requests run: readiness flips first, new
   work is refused (503 / UNAVAILABLE), admitted work finishes or ends with 503 / UNAVAILABLE,
   every answer is whole, and the process exits 0 within the grace period.
@@ -29,6 +32,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import math
 import os
 import random
 import re
@@ -45,6 +49,7 @@ log = logging.getLogger(__name__)
 
 REPO = Path(__file__).resolve().parents[1]
 GAUGES = ("modiff_active_jobs", "modiff_queue_depth", "modiff_active_streams", "modiff_active_reconstructions")
+SECTIONS = ("overload", "soak", "long_stream", "shutdown")
 
 
 # ----------------------------------------------------------------------------------- the server
@@ -535,14 +540,19 @@ class Sizes:
     soak_workers: dict
     max_requests: int
     service_env: dict
+    stream_s: float = 20.0  # the long stream's duration
+    stream_hz: float = 0.0  # its control rate; 0: closed loop (the next control once a frame is back)
+    stream_window_s: float = 2.0  # RSS / CPU sampling window
+    stream_sampler: dict | None = None  # the long stream's sampler (None: the model's default)
 
 
 QUICK = Sizes(frames=4, capacity_s=4.0, overload_s=5.0, soak_s=15.0,
               soak_workers={"rest": 2, "grpc": 2, "stream": 2, "reconstruct": 1}, max_requests=4000,
-              service_env={"MODIFF_MAX_ACTIVE_JOBS": 8, "MODIFF_MAX_QUEUE": 8, "MODIFF_MAX_STREAMS": 8})
+              service_env={"MODIFF_MAX_ACTIVE_JOBS": 8, "MODIFF_MAX_QUEUE": 8, "MODIFF_MAX_STREAMS": 8},
+              stream_sampler={"name": "ddim", "steps": 2})  # cheap frames: many of them in CI's 20 s
 FULL = Sizes(frames=8, capacity_s=20.0, overload_s=30.0, soak_s=180.0,
              soak_workers={"rest": 4, "grpc": 4, "stream": 4, "reconstruct": 1}, max_requests=200000,
-             service_env={})
+             service_env={}, stream_s=1800.0, stream_hz=20.0, stream_window_s=60.0)
 
 
 def run_overload(server: Server, base: dict, sizes: Sizes, factor: float) -> dict:
@@ -594,6 +604,98 @@ def run_soak(server: Server, base: dict, sizes: Sizes) -> dict:
     return {"soak": soak, "rss_start_kb": rss_start, "rss_settled_kb": settled, "rss_end_kb": rss_end,
             "rss_growth_kb": growth_kb, "rss_allowed_growth_kb": allowed_kb, "errors": errors,
             "gauges_after": gauges_after, "checks": checks}
+
+
+async def long_stream(server: Server, base: dict, seconds: float, rate_hz: float, window_s: float,
+                      sampler: dict | None = None) -> dict:
+    """One stream for ``seconds``: a control per frame (at ``rate_hz``, or closed loop when 0),
+    frames read as they come; samples (t, RSS kB, server CPU s, frames) every ``window_s``.
+    ``sampler``: the stream's (default: the model's)."""
+    import grpc
+
+    _, pb_grpc = _pb()
+    body = generate_body(base["generate"], 1, k=1, sampler=sampler)
+    c = body["controls"][0]
+    state = {"sent": 0, "got": 0, "out_of_order": 0}
+    caught_up = asyncio.Event()
+    t0 = time.monotonic()
+    end = t0 + seconds
+
+    async def requests():
+        yield stream_start_pb(body)
+        while time.monotonic() < end:
+            i = state["sent"]
+            yield controls_pb([[c[0], c[1], c[2] + 0.03 * math.sin(i / 200.0)]])
+            state["sent"] += 1
+            if rate_hz > 0:
+                await asyncio.sleep(max(0.0, t0 + state["sent"] / rate_hz - time.monotonic()))
+            else:
+                caught_up.clear()
+                if state["got"] < state["sent"]:
+                    await caught_up.wait()
+
+    samples: list[dict] = []
+
+    def sample() -> None:
+        samples.append({"t": round(time.monotonic() - t0, 2), "rss_kb": server.rss_kb(), "cpu_s": server.cpu_s(),
+                        "frames": state["got"]})
+
+    async def sampler() -> None:
+        while True:
+            sample()
+            await asyncio.sleep(window_s)
+
+    code = "OK"
+    async with grpc.aio.insecure_channel(server.grpc_target) as channel:
+        stub = pb_grpc.MotionServiceStub(channel)
+        sampling = asyncio.create_task(sampler())
+        try:
+            call = stub.StreamGenerate(requests(), metadata=_grpc_metadata())
+            async for frame in call:
+                state["out_of_order"] += frame.index != state["got"]
+                state["got"] += 1
+                if state["got"] >= state["sent"]:
+                    caught_up.set()
+            code = (await call.code()).name
+        except grpc.aio.AioRpcError as e:
+            code = e.code().name
+        finally:
+            sampling.cancel()
+    sample()
+    return {"seconds": round(time.monotonic() - t0, 1), "rate_hz": rate_hz, "window_s": window_s, "code": code,
+            **state, "samples": samples}
+
+
+def run_long_stream(server: Server, base: dict, sizes: Sizes) -> dict:
+    """The long stream, and whether RSS and CPU per frame stayed flat over it."""
+    r = asyncio.run(long_stream(server, base, sizes.stream_s, sizes.stream_hz, sizes.stream_window_s, sizes.stream_sampler))
+    s = [x for x in r["samples"] if x["cpu_s"] is not None]
+    per_frame = [(b["cpu_s"] - a["cpu_s"]) / (b["frames"] - a["frames"]) * 1e3
+                 for a, b in zip(s, s[1:]) if b["frames"] - a["frames"] > 0]  # ms of server CPU per frame
+
+    def at(fraction: float) -> dict:  # the first sample with at least this fraction of the frames
+        return next(x for x in s if x["frames"] >= fraction * s[-1]["frames"])
+
+    # Flat: server CPU per frame over the second half of the frames against the stretch from a
+    # tenth (after warm-up) to the half; whole stretches, so that few frames per window do not
+    # make the ratio noisy. Growth with the stream's length (a re-copied history) shows here.
+    cpu_ratio = float("nan")
+    if len(s) >= 3 and s[-1]["frames"] >= 10:
+        a, m, b = at(0.1), at(0.5), s[-1]
+        if m["frames"] > a["frames"] and b["frames"] > m["frames"]:
+            early = (m["cpu_s"] - a["cpu_s"]) / (m["frames"] - a["frames"])
+            late = (b["cpu_s"] - m["cpu_s"]) / (b["frames"] - m["frames"])
+            cpu_ratio = late / early if early > 0 else float("nan")
+    settled = s[max(1, len(s) // 10)]["rss_kb"] if len(s) > 2 else (s[0]["rss_kb"] if s else 0)
+    growth_kb = (s[-1]["rss_kb"] - settled) if s else 0
+    allowed_kb = max(8 * 1024, int(0.03 * settled))
+    checks = {
+        "stream_ok": r["code"] == "OK" and r["got"] == r["sent"] and r["out_of_order"] == 0,
+        "rss_flat": growth_kb <= allowed_kb,
+        "cpu_per_frame_flat": cpu_ratio <= 1.3,  # NaN (too few frames to judge) fails
+    }
+    return {"stream": r, "cpu_ms_per_frame": [round(v, 3) for v in per_frame], "cpu_ratio_late_to_early": round(cpu_ratio, 3),
+            "rss_settled_kb": settled, "rss_growth_kb": growth_kb, "rss_allowed_growth_kb": allowed_kb, "checks": checks}
 
 
 async def _shutdown_scenario(server: Server, base: dict, streams: int, unary: int, grace_s: float) -> dict:
@@ -723,6 +825,17 @@ def write_report(out: Path, result: dict) -> None:
                   f"- RSS start {s['rss_start_kb']} kB, settled {s['rss_settled_kb']} kB, end {s['rss_end_kb']} kB "
                   f"(growth {s['rss_growth_kb']} kB, allowed {s['rss_allowed_growth_kb']} kB)",
                   f"- gauges at the end: {s['gauges_after']}", ""]
+    if "long_stream" in result:
+        ls = result["long_stream"]
+        st = ls["stream"]
+        lines += ["## Long stream", "",
+                  f"- {st['seconds']} s, {st['got']} frames for {st['sent']} controls "
+                  f"({'closed loop' if not st['rate_hz'] else str(st['rate_hz']) + ' Hz'}), ended {st['code']}",
+                  f"- server CPU per frame by {st['window_s']} s window (ms): first {ls['cpu_ms_per_frame'][:3]}, "
+                  f"last {ls['cpu_ms_per_frame'][-3:]}; second half of the frames / a tenth to half: "
+                  f"{ls['cpu_ratio_late_to_early']}",
+                  f"- RSS settled {ls['rss_settled_kb']} kB, growth {ls['rss_growth_kb']} kB "
+                  f"(allowed {ls['rss_allowed_growth_kb']} kB)", ""]
     if "shutdown" in result:
         d = result["shutdown"]
         codes: dict[str, int] = {}
@@ -737,7 +850,7 @@ def write_report(out: Path, result: dict) -> None:
                   f"{d['new_rest_retry_after']}), new gRPC {d['new_grpc_code']}",
                   f"- streams ended {codes}; REST answers {statuses}; exit {d['exit_code']} after {d['exit_s']} s", ""]
     lines += ["## Checks", ""]
-    for section in ("overload", "soak", "shutdown"):
+    for section in SECTIONS:
         for name, ok in result.get(section, {}).get("checks", {}).items():
             lines.append(f"- {'PASS' if ok else 'FAIL'} {section}.{name}")
     (out / "load.md").write_text("\n".join(lines) + "\n")
@@ -748,9 +861,10 @@ def run(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("load-out"), help="where load.json and load.md go")
     p.add_argument("--bundle", type=Path, help="bundle directory (default: the shipped bundle, else an analytic one)")
     p.add_argument("--quick", action="store_true", help="the CI-sized run (small limits, seconds)")
-    p.add_argument("--only", choices=["overload", "soak", "shutdown"], action="append", help="run only these parts")
+    p.add_argument("--only", choices=SECTIONS, action="append", help="run only these parts")
     p.add_argument("--overload-factor", type=float, default=2.0)
     p.add_argument("--soak-s", type=float, help="soak duration (default: 15 quick, 180 full)")
+    p.add_argument("--stream-s", type=float, help="long stream duration (default: 20 quick, 1800 full)")
     p.add_argument("--grace-s", type=float, default=3.0, help="MODIFF_SHUTDOWN_GRACE_S of the shutdown run")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -758,13 +872,15 @@ def run(argv: list[str] | None = None) -> int:
     sizes = QUICK if args.quick else FULL
     if args.soak_s:
         sizes = Sizes(**{**sizes.__dict__, "soak_s": args.soak_s})
-    parts = args.only or ["overload", "soak", "shutdown"]
+    if args.stream_s:
+        sizes = Sizes(**{**sizes.__dict__, "stream_s": args.stream_s})
+    parts = args.only or list(SECTIONS)
     command = "python -m bench.load " + " ".join(argv if argv is not None else sys.argv[1:])
     result: dict = {"size": "quick" if args.quick else "full", "command": command, "frames": sizes.frames}
     with tempfile.TemporaryDirectory(prefix="modiff-load-") as tmp:
         bundle = args.bundle or default_bundle(Path(tmp))
         result["bundle"] = "shipped" if bundle == REPO / "modiff" / "bundles" / "default" else "analytic" if args.bundle is None else "given"
-        if "overload" in parts or "soak" in parts:
+        if {"overload", "soak", "long_stream"} & set(parts):
             server = Server(bundle, env=sizes.service_env).start()
             try:
                 base = bodies(server.url)
@@ -775,6 +891,9 @@ def run(argv: list[str] | None = None) -> int:
                 if "soak" in parts:
                     log.info("soak run (%.0f s)", sizes.soak_s)
                     result["soak"] = run_soak(server, base, sizes)
+                if "long_stream" in parts:
+                    log.info("long stream (%.0f s)", sizes.stream_s)
+                    result["long_stream"] = run_long_stream(server, base, sizes)
             finally:
                 result["exit_code"] = server.stop()
                 result["server_log_has_traceback"] = "Traceback" in server.log_text()
@@ -783,7 +902,7 @@ def run(argv: list[str] | None = None) -> int:
             result["shutdown"] = run_shutdown(bundle, sizes, streams=4 if args.quick else 16,
                                               unary=4 if args.quick else 16, grace_s=args.grace_s)
     write_report(args.out, result)
-    failed = [f"{s}.{n}" for s in ("overload", "soak", "shutdown") for n, ok in result.get(s, {}).get("checks", {}).items() if not ok]
+    failed = [f"{s}.{n}" for s in SECTIONS for n, ok in result.get(s, {}).get("checks", {}).items() if not ok]
     result["failed"] = failed
     (args.out / "load.json").write_text(json.dumps(result, indent=2) + "\n")
     for name in failed:

@@ -12,7 +12,7 @@ from bench import load
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("part", ["overload", "soak", "shutdown"])
+@pytest.mark.parametrize("part", ["overload", "soak", "long_stream", "shutdown"])
 def test_quick_load_run(tmp_path, part):
     code = load.run(["--quick", "--only", part, "--out", str(tmp_path)])
     result = json.loads((tmp_path / "load.json").read_text())
