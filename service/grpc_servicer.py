@@ -19,7 +19,7 @@ from modiff.v1 import modiff_pb2_grpc as pb_grpc
 from service.bvh_export import generation_bvh, reconstruction_bvh
 from service.engine import Engine, GenerationStream
 from service.errors import InvalidRequest, ServiceError
-from service.schemas import GenerateRequest, ReconstructRequest, StreamStartIn, parse_request, rows_to_array
+from service.schemas import GenerateRequest, ReconstructRequest, StreamStartIn, parse_model, parse_request, rows_to_array
 
 log = logging.getLogger(__name__)
 
@@ -75,8 +75,8 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
             "controls": _controls(request.controls), "seed": _seed(request), "sampler": _sampler(request),
             "format": request.format or "json",
         }
-        req = parse_request(GenerateRequest, data, engine.limits)
-        spec = req.spec
+        req = parse_model(GenerateRequest, data)
+        spec = req.to_spec(engine.limits)
         result = await engine.generate(spec, _timeout(context))
         bvh = ""
         if req.format == "bvh":
@@ -98,11 +98,12 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
             "controls": _controls(request.controls), "method": request.method or "paper",
             "seed": _seed(request), "sampler": _sampler(request), "format": request.format or "json",
         }
-        req = parse_request(ReconstructRequest, data, engine.limits)
-        result = await engine.reconstruct(req.spec, _timeout(context))
+        req = parse_model(ReconstructRequest, data)
+        spec = req.to_spec(engine.limits)
+        result = await engine.reconstruct(spec, _timeout(context))
         bvh = ""
         if req.format == "bvh":
-            bvh = await asyncio.to_thread(reconstruction_bvh, engine.bundle.manifest, result.poses, req.spec.controls,
+            bvh = await asyncio.to_thread(reconstruction_bvh, engine.bundle.manifest, result.poses, spec.controls,
                                           result.filled)
         return pb.ReconstructResponse(
             session_id=result.session_id, poses=_poses(result.poses),
@@ -139,7 +140,7 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
         st = first.start
         data = {"session_id": st.session_id, "history": _history(st.history), "seed": _seed(st), "sampler": _sampler(st),
                 "lookahead": int(st.lookahead) if st.HasField("lookahead") else None}
-        spec = parse_request(StreamStartIn, data, engine.limits, prefix="start.").spec
+        spec = parse_request(StreamStartIn, data, engine.limits, prefix="start.")
         async with engine.open_stream(spec, _timeout(context)) as stream:
             reader = asyncio.create_task(self._read_controls(messages, stream))
             try:
@@ -153,8 +154,7 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
                 if reader.done() and not reader.cancelled():
                     reader.exception()  # retrieved: the same error already ended frames()
 
-    @staticmethod
-    async def _read_controls(messages, stream: GenerationStream) -> None:
+    async def _read_controls(self, messages, stream: GenerationStream) -> None:
         """Feed control chunks to the stream as they arrive; half-close ends its input."""
         n = 0
         try:
@@ -166,7 +166,7 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
                 rows = _controls(message.controls.controls)
                 if not rows:
                     raise InvalidRequest(f"message {n}: controls.controls: expected at least one control, got 0")
-                stream.push(rows_to_array(rows, 3, "controls.controls"))
+                stream.push(rows_to_array(rows, self.engine.limits.control_dim, "controls.controls"))
             stream.close_input()
         except ServiceError as e:
             stream.fail(e)

@@ -167,9 +167,9 @@ def test_schema_messages_without_a_server(loaded_bundle):
     assert (m.pose_dim, m.history_frames) == (P, T_H)
     hist = {"poses": [[0.0] * P] * T_H, "controls": [[0.0, 0.05, 0.0]] * T_H}
     ok = parse_request(GenerateRequest, {"session_id": "a", "history": hist, "controls": [[0, 0.05, 0]]}, limits)
-    assert ok.spec.history_poses.shape == (T_H, P) and ok.spec.sampler.to_dict() == {"name": "ddim", "steps": 20}
+    assert ok.history_poses.shape == (T_H, P) and ok.sampler.to_dict() == {"name": "ddim", "steps": 20}
     long_hist = {"poses": [[float(i)] * P for i in range(15)], "controls": [[0.0, 0.05, 0.0]] * 15}
-    spec = parse_request(GenerateRequest, {"session_id": "a", "history": long_hist, "controls": [[0, 0, 0]]}, limits).spec
+    spec = parse_request(GenerateRequest, {"session_id": "a", "history": long_hist, "controls": [[0, 0, 0]]}, limits)
     assert spec.history_poses[0, 0] == 5.0  # only the last history_frames are used
     with pytest.raises(InvalidRequest) as e:
         parse_request(StreamStartIn, {"session_id": "a", "history": {"poses": [], "controls": []}}, limits, prefix="start.")
