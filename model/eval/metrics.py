@@ -166,6 +166,28 @@ def v_tol_at_fraction(v_tols: np.ndarray, totals: np.ndarray, fraction: float = 
     return float(np.asarray(v_tols)[np.argmax(totals >= fraction * peak)])
 
 
+# A curve "has not peaked" when its maximum is first reached in this last fraction of the sweep
+# (from 37 cm/s on the default 1..40 sweep) and it never comes down after it.
+NOT_PEAKED_TAIL = 0.1
+
+
+def curve_peaked(totals: np.ndarray, tail: float = NOT_PEAKED_TAIL) -> bool:
+    """Whether a footstep curve (totals over the sweep) peaked inside the sweep.
+
+    Not peaked: the maximum is first reached within the last ``tail`` of the sweep (at least its
+    last tolerance) and the curve stays at it to the end: the count was still rising when the
+    sweep stopped, so f_max, v_tol^95 and f_est depend on where it stops. A curve flat from the
+    start (heels exactly still, as in forward-kinematics test data) has peaked. An all-zero curve
+    (no footstep) counts as not peaked.
+    """
+    t = np.asarray(totals, dtype=np.float64)
+    if t.size == 0 or t.max() <= 0:
+        return False
+    first = int(np.argmax(t >= t.max()))
+    tail_start = t.size - max(1, int(np.ceil(tail * t.size)))
+    return not (first >= tail_start and bool(np.all(t[first:] >= t.max())))
+
+
 @dataclass
 class FootstepSummary:
     """The paper's footstep columns for one set of clips: f_est, v_tol^95, mu, sigma."""
@@ -179,6 +201,12 @@ class FootstepSummary:
     curve: np.ndarray  # (V,) totals over the sweep
     v_tols: np.ndarray  # (V,)
 
+    @property
+    def peaked(self) -> bool:
+        """False when the curve has not peaked by the sweep's end (``curve_peaked``): f_max,
+        v_tol^95 and f_est are then set by where the sweep stops."""
+        return curve_peaked(self.curve)
+
     def to_dict(self) -> dict:
         return {
             "f_est": int(self.f_est),
@@ -187,6 +215,7 @@ class FootstepSummary:
             "sigma": _num(self.sigma),
             "f_max": int(self.f_max),
             "f_est_per_clip": [int(c) for c in self.per_clip],
+            "peaked": self.peaked,
             "curve": [int(c) for c in self.curve],
             "v_tols": [float(v) for v in self.v_tols],
         }
@@ -276,6 +305,43 @@ def bone_length_errors(
     return float(np.sqrt(sq[..., mask].mean())), per_bone
 
 
+BONE_OFF = 0.15  # a frame is "off" when some bone is more than 15% off its recorded length
+
+
+def frame_bone_errors(poses: np.ndarray, reference: np.ndarray, skeleton: Skeleton) -> tuple[np.ndarray, np.ndarray]:
+    """Worst relative bone error of every frame, and which bone it is.
+
+    Args:
+        poses: ``(N, T, 3J)`` frames to measure. reference: ``(N, B)`` (or ``(B,)``) recorded
+            lengths in cm (``reference_bone_lengths``).
+    Returns:
+        ``(err, bone)``, both ``(N, T)``: ``err = max_b |L_b - L_ref,b| / L_ref,b`` (0.15 = 15% off)
+        and the index (``skeleton.bones()`` order) of the bone that gives it.
+    """
+    lengths = bone_lengths(positions(poses), skeleton)  # (N, T, B)
+    ref = np.asarray(reference, dtype=np.float64)
+    ref = ref[:, None, :] if ref.ndim == 2 else ref
+    rel = np.abs(lengths - ref) / np.maximum(ref, 1e-9)  # (N, T, B)
+    return rel.max(axis=-1), rel.argmax(axis=-1)
+
+
+def bone_frame_summary(frame_err: np.ndarray, threshold: float = BONE_OFF) -> dict[str, float]:
+    """``bones_off_15``: the fraction of frames whose worst bone is more than ``threshold`` off;
+    ``bone_worst``: the largest relative bone error of any frame. ``frame_err`` from
+    ``frame_bone_errors`` (any shape)."""
+    e = np.asarray(frame_err, dtype=np.float64)
+    if e.size == 0:
+        return {"bones_off_15": float("nan"), "bone_worst": float("nan")}
+    return {"bones_off_15": float((e > threshold).mean()), "bone_worst": float(e.max())}
+
+
+def worst_frames(frame_err: np.ndarray, n: int = 4) -> list[tuple[int, ...]]:
+    """Index tuples of the ``n`` largest entries of ``frame_err`` (any shape), largest first."""
+    e = np.asarray(frame_err, dtype=np.float64)
+    order = np.argsort(-e, axis=None, kind="stable")[: max(0, n)]
+    return [tuple(int(i) for i in np.unravel_index(o, e.shape)) for o in order]
+
+
 # ---------------------------------------------------------------------------------------------
 # Reconstruction, skating, diversity
 
@@ -317,6 +383,146 @@ def foot_skate(
     if not low.any():
         return float("nan")
     return float(speed[low].mean())
+
+
+# Foot skating as the field defines it (docs/EVALUATION.md, "Foot skating"). Each takes world
+# positions ``(..., T, J, 3)`` in skeleton units (y up, the data's floor at y = 0) and uses the
+# skeleton's toe joints (``Skeleton.toes``; the ankles for humanoid3d, which has no toes).
+CAMDM_CONTACT_CM = 1.0  # a toe touches the ground below 1 cm (after grounding on the lowest toe)
+GMD_HEIGHT_CM = 5.0  # a foot is low below 5 cm, in both frames of a speed sample
+GMD_SPEED_CM_S = 50.0  # ... and skates above 0.5 m/s, instantaneous and 5-frame average
+GMD_WINDOW = 5
+DART_HEIGHT_CM = 3.0  # height scale of DART's weight 2 - 2^clamp(h / 3 cm, 0, 1)
+
+
+def _toes(world: np.ndarray, skeleton: Skeleton) -> np.ndarray:
+    """(M, T, F, 3) toe positions in cm, every leading axis folded into M."""
+    w = np.asarray(world, dtype=np.float64)
+    toes = w[..., list(skeleton.toes), :] * skeleton.unit_cm
+    return toes.reshape((-1,) + toes.shape[-3:])
+
+
+def skate_camdm(world: np.ndarray, skeleton: Skeleton, contact_cm: float = CAMDM_CONTACT_CM) -> float:
+    """CAMDM's foot sliding: horizontal toe displacement while in contact over root displacement.
+
+    Per motion, heights are taken above the lowest toe of the whole motion; a toe is in contact
+    at frame t when its height there is below ``contact_cm``; its displacement is the horizontal
+    distance from frame t to t + 1. Score = mean displacement of contacting toes / mean per-frame
+    horizontal displacement of the root (joint 0) over all frames. Dimensionless; NaN when no toe
+    ever touches or the root never moves.
+    """
+    w = np.asarray(world, dtype=np.float64)
+    toes = _toes(w, skeleton)  # (M, T, F, 3) cm
+    root = (w[..., 0, :] * skeleton.unit_cm).reshape((-1,) + w.shape[-3:-2] + (3,))  # (M, T, 3)
+    h = toes[..., 1] - toes[..., 1].min(axis=(1, 2), keepdims=True)  # (M, T, F) above the lowest toe
+    disp = np.linalg.norm(np.diff(toes[..., [0, 2]], axis=1), axis=-1)  # (M, T-1, F)
+    contact = h[:, :-1] < contact_cm
+    root_disp = np.linalg.norm(np.diff(root[..., [0, 2]], axis=1), axis=-1)  # (M, T-1)
+    if not contact.any() or root_disp.size == 0 or root_disp.mean() <= 0:
+        return float("nan")
+    return float(disp[contact].mean() / root_disp.mean())
+
+
+def _centred_mean(x: np.ndarray, size: int) -> np.ndarray:
+    """Mean over a centred window of ``size`` samples along axis 1, zeros beyond the ends (as
+    ``scipy.ndimage.uniform_filter1d(mode="constant")``, which GMD uses)."""
+    pad = [(0, 0)] * x.ndim
+    pad[1] = (size // 2, size - 1 - size // 2)
+    c = np.cumsum(np.pad(x, pad), axis=1)
+    c = np.concatenate([np.zeros_like(c[:, :1]), c], axis=1)
+    return (c[:, size:] - c[:, :-size]) / size
+
+
+def skate_gmd(world: np.ndarray, skeleton: Skeleton, fps: float, height_cm: float = GMD_HEIGHT_CM,
+              speed_cm_s: float = GMD_SPEED_CM_S, window: int = GMD_WINDOW) -> float:
+    """GMD's skating ratio: the fraction of speed samples in which either foot skates.
+
+    A foot skates at sample t (frames t, t + 1) when it is below ``height_cm`` (y above the
+    data's floor) in both frames and its horizontal speed is above ``speed_cm_s`` both at t and
+    averaged over a centred ``window``-sample window. GMD's feet are its toes at 20 fps.
+    """
+    toes = _toes(world, skeleton)  # (M, T, F, 3)
+    if toes.shape[1] < 2:
+        return float("nan")
+    speed = np.linalg.norm(np.diff(toes[..., [0, 2]], axis=1), axis=-1) * fps  # (M, T-1, F) cm/s
+    avg = _centred_mean(speed, window)
+    y = toes[..., 1]
+    low = (y[:, :-1] < height_cm) & (y[:, 1:] < height_cm)
+    skating = low & (speed > speed_cm_s) & (avg > speed_cm_s)
+    return float(skating.any(axis=-1).mean())
+
+
+def skate_dart(world: np.ndarray, skeleton: Skeleton, fps: float, height_cm: float = DART_HEIGHT_CM) -> float:
+    """DART's foot skating (m/s): per toe and speed sample, the horizontal displacement times
+    ``2 - 2^clamp(h / height_cm, 0, 1)`` (h: the height in the later frame above the data's floor;
+    weight 1 on the floor, 0 from ``height_cm`` up), averaged over samples and toes, times fps."""
+    toes = _toes(world, skeleton)  # (M, T, F, 3) cm
+    if toes.shape[1] < 2:
+        return float("nan")
+    disp = np.linalg.norm(np.diff(toes[..., [0, 2]], axis=1), axis=-1)  # (M, T-1, F) cm
+    weight = 2.0 - 2.0 ** np.clip(toes[:, 1:, :, 1] / height_cm, 0.0, 1.0)
+    return float((disp * weight).mean() * fps / 100.0)
+
+
+def jerk(world: np.ndarray, unit_cm: float, fps: float) -> float:
+    """DART's jerk (m/s^3): the mean norm of the third finite difference of every joint's
+    position, times fps^3. ``world``: ``(..., T, J, 3)``; NaN with fewer than 4 frames."""
+    w = np.asarray(world, dtype=np.float64)
+    if w.shape[-3] < 4:
+        return float("nan")
+    d3 = np.diff(w, n=3, axis=-3)
+    return float(np.linalg.norm(d3, axis=-1).mean() * unit_cm / 100.0 * fps**3)
+
+
+# ---------------------------------------------------------------------------------------------
+# Footstep rate over time (the long-rollout check)
+
+
+def footstep_onsets(speeds: np.ndarray, v_tol: float, min_frames: int = 1) -> np.ndarray:
+    """Where footsteps start: ``(N, T', H)`` bool, True at the first sample of every footstep.
+
+    A footstep is what ``footstep_sweep`` counts at ``v_tol`` (a run of at least ``min_frames``
+    samples below it; a run that touches the window's start starts there), so the onsets of a
+    window sum to its footstep count.
+    """
+    s = np.asarray(speeds, dtype=np.float64)
+    if s.ndim != 3:
+        raise ValueError(f"speeds: expected (clips, samples, heels), got shape {s.shape}")
+    n, length, h = s.shape
+    below = np.moveaxis(s < v_tol, 2, 1).reshape(n * h, length)
+    rows, start, end = _runs(below)
+    keep = (end - start) >= min_frames
+    out = np.zeros((n * h, length), bool)
+    out[rows[keep], start[keep]] = True
+    return np.moveaxis(out.reshape(n, h, length), 1, 2)
+
+
+def footstep_rate(onsets: np.ndarray, fps: float) -> float:
+    """Footsteps per second (both heels) over ``(N, T', H)`` onsets: total / (N * T' / fps)."""
+    o = np.asarray(onsets, bool)
+    if o.shape[1] == 0:
+        return float("nan")
+    return float(o.sum() / (o.shape[0] * o.shape[1] / fps))
+
+
+def windowed_footstep_rate(onsets: np.ndarray, fps: float, window_s: float = 4.0,
+                           step_s: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Footstep rate in sliding windows: ``(starts, rates)``.
+
+    Window w covers samples ``[round(w * step_s * fps), + round(window_s * fps))``; windows that
+    would run past the end are left out. ``starts`` (W,) in seconds; ``rates`` (N, W) footsteps per
+    second per row (both heels).
+    """
+    o = np.asarray(onsets, bool)
+    n, length, _ = o.shape
+    width, stride = int(round(window_s * fps)), int(round(step_s * fps))
+    if width < 1 or stride < 1:
+        raise ValueError(f"window {window_s} s / step {step_s} s: both must be at least one frame at {fps:g} fps")
+    begins = np.arange(0, length - width + 1, stride)
+    per = o.sum(axis=2)  # (N, T')
+    c = np.concatenate([np.zeros((n, 1)), np.cumsum(per, axis=1)], axis=1)
+    counts = c[:, begins + width] - c[:, begins]  # (N, W)
+    return begins / fps, counts / (width / fps)
 
 
 def diversity(samples: np.ndarray, unit_cm: float) -> float:

@@ -7,9 +7,9 @@ row.
 
 - Table I ("complete"): the history is complete.
 - Table II ("incomplete"): the right-arm joints of the T_h history frames are missing. The model
-  generates the continuation from that incomplete context (the missing values set to 0, as the
-  paper does, or filled by reconstruction first) and reconstructs the missing joints with the
-  runtime's reconstruct.
+  generates the continuation from that incomplete context (``INCOMPLETE_CONTEXTS``: the raw
+  coordinates set to 0, the paper's wording; the training mean pose; or filled by reconstruction
+  first) and reconstructs the missing joints with the runtime's reconstruct.
 
 Every clip is sampled with ``seeds`` seeds; one model call takes all clips and seeds together.
 Metrics are computed per seed over all test clips, then reported as mean and spread over seeds.
@@ -32,7 +32,15 @@ from model.skeleton import Skeleton
 log = logging.getLogger(__name__)
 
 METRICS = ("f_est", "v_tol95", "mu", "sigma", "f_max", "rmse", "skate", "diversity",
-           "rmse_ge", "rmse_re", "pos_rmse_re")
+           "rmse_ge", "rmse_re", "pos_rmse_re", "f_est_rel", "bones_off_15", "bone_worst",
+           "skate_camdm", "skate_gmd", "skate_dart", "jerk")
+# Table II's generation context: what the missing right-arm values of the history become.
+INCOMPLETE_CONTEXTS = {
+    "zero": "missing joints set to zero (raw coordinates 0, the paper's wording)",
+    "mean": "missing joints replaced by the training mean pose (0 after normalization)",
+    "reconstructed": "missing joints filled by reconstruction first",
+}
+WORST_FRAMES = 8  # worst frames listed per row in report.json (the figure draws the first 4)
 SEED_STRIDE = 1_000_003  # row seed = (seed0 + k) * SEED_STRIDE + clip index in the file
 # The training's split (model.nn.config.TrainConfig: val_fraction, test_fraction, split_seed).
 DEFAULT_VAL_FRACTION = 0.1
@@ -125,19 +133,33 @@ class Protocol:
     min_frames: int = 1  # shortest footstep, in speed samples
     skate_height_cm: float = M.DEFAULT_SKATE_HEIGHT_CM
     incomplete: bool = True  # also run Table II
-    # Table II generation context: "zero" (the paper: missing values 0 in the network's normalized
-    # space, i.e. the training mean pose) or "reconstructed" (filled by reconstruct first).
+    # Table II generation context (INCOMPLETE_CONTEXTS): "zero" (the paper's "set to zero": raw
+    # coordinates 0), "mean" (the training mean pose, 0 after normalization; milder) or
+    # "reconstructed" (filled by reconstruct first). ``extra_contexts``: further Table II variants,
+    # reported beside it under "incomplete_<context>".
     incomplete_context: str = "zero"
+    extra_contexts: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.seeds < 1:
             raise ValueError(f"seeds: expected >= 1, got {self.seeds}")
-        if self.incomplete_context not in ("zero", "reconstructed"):
-            raise ValueError(f"incomplete_context: expected 'zero' or 'reconstructed', got {self.incomplete_context!r}")
+        for c in (self.incomplete_context, *self.extra_contexts):
+            if c not in INCOMPLETE_CONTEXTS:
+                raise ValueError(f"incomplete_context: expected one of {list(INCOMPLETE_CONTEXTS)}, got {c!r}")
+        if len({self.incomplete_context, *self.extra_contexts}) != 1 + len(self.extra_contexts):
+            raise ValueError("incomplete_context: each context at most once")
+
+    @property
+    def conditions(self) -> list[tuple[str, str]]:
+        """(report key, context) of every Table II variant: "incomplete" first."""
+        if not self.incomplete:
+            return []
+        return [("incomplete", self.incomplete_context)] + [(f"incomplete_{c}", c) for c in self.extra_contexts]
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["v_tols"] = list(self.v_tols)
+        d["extra_contexts"] = list(self.extra_contexts)
         return d
 
 
@@ -151,7 +173,14 @@ class Measurement:
     curves: list[np.ndarray] = field(default_factory=list)  # per seed: footsteps over the sweep
     per_bone: list[np.ndarray] = field(default_factory=list)  # per seed: (B,) bone RMSE
     f_est_per_clip: list[list[int]] = field(default_factory=list)
+    peaked: list[bool] = field(default_factory=list)  # per seed: did the footstep curve peak in the sweep
     extra: dict = field(default_factory=dict)
+
+    def add_footsteps(self, steps: M.FootstepSummary, per_bone: np.ndarray) -> None:
+        self.curves.append(steps.curve)
+        self.per_bone.append(per_bone)
+        self.f_est_per_clip.append(steps.per_clip.tolist())
+        self.peaked.append(steps.peaked)
 
     def add(self, values: dict) -> None:
         for k, v in values.items():
@@ -173,6 +202,12 @@ class Measurement:
             out["per_bone_rmse"] = np.asarray(self.per_bone).mean(0).tolist()
         if self.f_est_per_clip:
             out["f_est_per_clip"] = self.f_est_per_clip
+        if self.peaked:
+            mean_curve = np.asarray(self.curves, np.float64).mean(0)
+            out["footstep_curve"] = {
+                "peaked_per_seed": [bool(x) for x in self.peaked], "mean_curve_peaked": M.curve_peaked(mean_curve),
+                "not_peaked_seeds": int(sum(not x for x in self.peaked)),
+            }
         out.update(self.extra)
         return out
 
@@ -185,7 +220,7 @@ def measure_motion(
     skeleton: Skeleton,
     fps: float,
     protocol: Protocol,
-) -> tuple[dict, M.FootstepSummary, np.ndarray]:
+) -> tuple[dict, M.FootstepSummary, np.ndarray, tuple[np.ndarray, np.ndarray]]:
     """Footstep, bone-length and skating metrics of frames ``start ..`` of full clips.
 
     Args:
@@ -194,16 +229,21 @@ def measure_motion(
             between history and generation is measured too.
         reference: ``(N, B)`` recorded bone lengths (cm).
     Returns:
-        (metrics, footstep summary, per-bone RMSE).
+        (metrics, footstep summary, per-bone RMSE, (frame error, bone) ``(N, T - start)`` each:
+        the worst relative bone error of every measured frame and its bone).
     """
     world = M.world_positions(poses, controls)  # (N, T, J, 3)
+    seam = world[:, max(start - 1, 0):]  # the measured frames and the last history frame
     speeds = M.heel_speeds(world, skeleton, fps)[:, max(start - 1, 0):]  # (N, F, H)
     steps = M.footstep_analysis(speeds, fps, np.asarray(protocol.v_tols), protocol.fraction, protocol.min_frames)
     rmse, per_bone = M.bone_length_errors(poses[:, start:], reference, skeleton)
-    skate = M.foot_skate(world[:, max(start - 1, 0):], skeleton, fps, protocol.skate_height_cm)
+    frame_err = M.frame_bone_errors(poses[:, start:], reference, skeleton)
+    skate = M.foot_skate(seam, skeleton, fps, protocol.skate_height_cm)
     values = {"f_est": steps.f_est, "v_tol95": steps.v_tol95, "mu": steps.mu, "sigma": steps.sigma,
-              "f_max": steps.f_max, "rmse": rmse, "skate": skate}
-    return values, steps, per_bone
+              "f_max": steps.f_max, "rmse": rmse, "skate": skate, **M.bone_frame_summary(frame_err[0]),
+              "skate_camdm": M.skate_camdm(seam, skeleton), "skate_gmd": M.skate_gmd(seam, skeleton, fps),
+              "skate_dart": M.skate_dart(seam, skeleton, fps), "jerk": M.jerk(seam, skeleton.unit_cm, fps)}
+    return values, steps, per_bone, frame_err
 
 
 @dataclass
@@ -213,6 +253,8 @@ class EvalResult:
     report: dict
     examples: dict = field(default_factory=dict)  # (setting slug, condition) -> {label: (T, P) poses}
     controls: np.ndarray | None = None  # (T, 3) controls of the example clip
+    # (setting slug, condition) -> {label: [(recorded (P,), generated (P,), caption)]}, worst first
+    worst: dict = field(default_factory=dict)
 
 
 def row_seeds(indices: np.ndarray, seeds: int, seed0: int = 0) -> np.ndarray:
@@ -283,33 +325,38 @@ def evaluate(
 
     # The recorded data: the same code on the same frames.
     recorded = Measurement("Recorded data", recorded=True)
-    values, steps, per_bone = measure_motion(poses, controls, T_h, reference, sk, fps, protocol)
+    values, steps, per_bone, (frame_err, frame_bone) = measure_motion(poses, controls, T_h, reference, sk, fps,
+                                                                      protocol)
+    recorded_peak = steps.f_max  # the recorded data's peak count: f_est_rel = f_est / this
+    values["f_est_rel"] = _ratio(steps.f_est, recorded_peak)
     recorded.add(values)
-    recorded.curves.append(steps.curve)
-    recorded.per_bone.append(per_bone)
-    recorded.f_est_per_clip.append(steps.per_clip.tolist())
+    recorded.add_footsteps(steps, per_bone)
+    recorded.extra["worst_frames"] = _worst_list(frame_err[None], frame_bone[None], None, test.indices, T_h, sk)
+    bone_names = [f"{sk.joints[p]}-{sk.joints[c]}" for p, c in sk.bones()]
 
+    conditions = ["complete"] + [key for key, _ in protocol.conditions]
     calls_per = 2 if protocol.incomplete else 1  # (reconstruct and) one generate per model and setting
     bar = _progress(len(settings) * len(sources) * calls_per, progress)
-    results, examples = [], {}
+    results, examples, worst = [], {}, {}
     try:
         for setting in settings:
-            complete_rows, incomplete_rows = [recorded], [recorded]
-            examples[(setting.slug, "complete")] = {"Recorded data": poses[0]}
-            examples[(setting.slug, "incomplete")] = {"Recorded data": poses[0]}
+            rows_of = {c: [recorded] for c in conditions}
+            for c in conditions:
+                examples[(setting.slug, c)] = {"Recorded data": poses[0]}
+                worst[(setting.slug, c)] = {}
             for src in sources:
                 rows = _evaluate_source(src, setting, protocol, poses, controls, T_h, F, reference, seeds,
-                                        arm_cols, arm_bones, sk, fps, bar, examples)
-                complete_rows.append(rows[0])
-                if rows[1] is not None:
-                    incomplete_rows.append(rows[1])
+                                        arm_cols, arm_bones, sk, fps, bar, examples, worst, test.indices,
+                                        recorded_peak)
+                for c in conditions:
+                    rows_of[c].append(rows[c])
             entry = {"setting": setting.to_dict(), "label": setting.label, "slug": setting.slug,
-                     "complete": {"rows": [r.summary() for r in complete_rows]}}
-            if protocol.incomplete:
-                inc = [r.summary() for r in incomplete_rows]
+                     "complete": {"rows": [r.summary() for r in rows_of["complete"]]}}
+            for key, context in protocol.conditions:
+                inc = [r.summary() for r in rows_of[key]]
                 for metric in ("rmse_ge", "rmse_re", "pos_rmse_re"):
                     inc[0]["metrics"][metric] = {"mean": None, "std": None, "per_seed": []}
-                entry["incomplete"] = {"rows": inc}
+                entry[key] = {"context": context, "description": INCOMPLETE_CONTEXTS[context], "rows": inc}
             results.append(entry)
     finally:
         if bar is not None:
@@ -318,27 +365,29 @@ def evaluate(
         "data": {"file": test.file, "clips": int(N), "clip_indices": test.indices.tolist(),
                  "sources": sorted(set(test.sources)),
                  "frames": int(T_h + F), "history_frames": int(T_h), "generated_frames": int(F), "fps": fps,
-                 "skeleton": sk.name, "unit_cm": sk.unit_cm, "missing_joints": [sk.joints[j] for j in arm]},
+                 "skeleton": sk.name, "unit_cm": sk.unit_cm, "missing_joints": [sk.joints[j] for j in arm],
+                 "heel_joints": [sk.joints[j] for j in sk.heels], "toe_joints": [sk.joints[j] for j in sk.toes]},
         "protocol": protocol.to_dict(),
-        "bones": [f"{sk.joints[p]}-{sk.joints[c]}" for p, c in sk.bones()],
+        "bones": bone_names,
         "models": [s.describe() for s in sources],
         "settings": results,
     }
-    return EvalResult(report, examples, controls[0])
+    return EvalResult(report, examples, controls[0], worst)
 
 
 def _evaluate_source(src, setting, protocol, poses, controls, T_h, F, reference, seeds, arm_cols, arm_bones,
-                     sk, fps, bar, examples):
-    """Table I (and II) rows of one model under one setting."""
+                     sk, fps, bar, examples, worst, clip_indices, recorded_peak):
+    """Table I (and II) rows of one model under one setting: {condition key: Measurement}."""
     K, N = seeds.shape
     P = poses.shape[-1]
+    run_as = setting.concrete(src)  # "default" -> this model's own sampler
     hist = np.broadcast_to(poses[None, :, :T_h], (K, N, T_h, P)).reshape(K * N, T_h, P)
     ctl = np.broadcast_to(controls[None], (K,) + controls.shape).reshape(K * N, T_h + F, 3)
     flat_seeds = seeds.reshape(-1)
-    incomplete = protocol.incomplete
+    conditions = [("complete", None)] + protocol.conditions
 
     filled = None
-    if incomplete:
+    if protocol.incomplete:
         # Reconstruction window: the T_h past frames with the right arm missing, then T_h frames
         # to come (all missing) under their recorded controls: the paper generates those forward,
         # reverses time and fills the holes (Sec. III-E).
@@ -347,54 +396,83 @@ def _evaluate_source(src, setting, protocol, poses, controls, T_h, F, reference,
         window[:, :T_h, arm_cols] = np.nan
         window[:, T_h:] = np.nan
         t0 = time.perf_counter()
-        out = src.reconstruct(window, ctl[:, :W].astype(np.float32), flat_seeds, setting)
+        out = src.reconstruct(window, ctl[:, :W].astype(np.float32), flat_seeds, run_as)
         _tick(bar, f"{src.label}: reconstruct", t0)
         filled = np.asarray(out, np.float64)[:, :T_h]  # (K*N, T_h, P)
 
     # One generate call for every clip and seed, complete and incomplete contexts together.
     contexts = [hist]
-    if incomplete:
-        if protocol.incomplete_context == "zero":
-            zeroed = hist.copy()
-            zeroed[:, :, arm_cols] = src.pose_mean[arm_cols]  # normalized 0
-            contexts.append(zeroed)
-        else:
+    for _, context in conditions[1:]:
+        if context == "reconstructed":
             contexts.append(filled)
+            continue
+        damaged = hist.copy()
+        # "zero": the paper's "set to zero" (raw coordinates 0). "mean": the training mean pose,
+        # which the network sees as 0 after normalization: milder, and not what diffusion data
+        # dropout trains on (dropout feeds the forward-diffused context x_s, Sec. III-D).
+        damaged[:, :, arm_cols] = 0.0 if context == "zero" else src.pose_mean[arm_cols]
+        contexts.append(damaged)
     batch_hist = np.concatenate(contexts).astype(np.float32)
     batch_ctl = np.concatenate([ctl] * len(contexts)).astype(np.float32)
     batch_seeds = np.concatenate([flat_seeds] * len(contexts))
     t0 = time.perf_counter()
-    generated = np.asarray(src.generate(batch_hist, batch_ctl, batch_seeds, setting), np.float64)
+    generated = np.asarray(src.generate(batch_hist, batch_ctl, batch_seeds, run_as), np.float64)
     _tick(bar, f"{src.label}: generate {len(batch_seeds)} x {F} frames", t0)
     if generated.shape != (len(batch_seeds), F, P):
         raise ValueError(f"{src.label}: generate returned {generated.shape}, expected {(len(batch_seeds), F, P)}")
     generated = generated.reshape(len(contexts), K, N, F, P)
 
-    rows = []
-    for c, condition in enumerate(["complete", "incomplete"][: len(contexts)]):
+    rows = {}
+    for c, (condition, _) in enumerate(conditions):
         row = Measurement(src.label)
         gen = generated[c]  # (K, N, F, P)
+        errs, which = [], []
         for k in range(K):
             full = np.concatenate([poses[:, :T_h], gen[k]], axis=1)  # recorded history + generation
-            values, steps, per_bone = measure_motion(full, controls, T_h, reference, sk, fps, protocol)
-            if condition == "incomplete":
+            values, steps, per_bone, (err, bone) = measure_motion(full, controls, T_h, reference, sk, fps, protocol)
+            values["f_est_rel"] = _ratio(steps.f_est, recorded_peak)
+            if condition != "complete":
                 values["rmse_ge"] = values["rmse"]
                 past = filled.reshape(K, N, T_h, P)[k]
                 values["rmse_re"] = M.bone_length_errors(past, reference, sk, bones=arm_bones)[0]
                 mask = np.broadcast_to(arm_cols, past.shape)
                 values["pos_rmse_re"] = M.masked_rmse(past, poses[:, :T_h], mask, sk.unit_cm)
             row.add(values)
-            row.curves.append(steps.curve)
-            row.per_bone.append(per_bone)
-            row.f_est_per_clip.append(steps.per_clip.tolist())
+            row.add_footsteps(steps, per_bone)
+            errs.append(err)
+            which.append(bone)
         div = M.diversity(gen, sk.unit_cm)
         row.per_seed["diversity"] = [div]
+        errs, which = np.stack(errs), np.stack(which)  # (K, N, F)
+        row.extra["sampler"] = {**run_as.to_dict(), "label": run_as.label}
+        row.extra["worst_frames"] = _worst_list(errs, which, seeds, clip_indices, T_h, sk)
+        worst[(setting.slug, condition)][src.label] = [
+            (poses[n, T_h + f], gen[k, n, f], f"clip {clip_indices[n]}, seed {seeds[k, n]}, frame {T_h + f}: "
+                                             f"{errs[k, n, f]:.0%} off")
+            for k, n, f in M.worst_frames(errs, 4)]
         example = np.concatenate([poses[0, :T_h], gen[0, 0]], axis=0)
-        if condition == "incomplete":
-            example[:T_h] = filled[0]
+        if condition != "complete":
+            example[:T_h] = filled[0]  # the reconstructed history (its arm drawn in green)
         examples[(setting.slug, condition)][src.label] = example
-        rows.append(row)
-    return rows[0], (rows[1] if len(rows) > 1 else None)
+        rows[condition] = row
+    return rows
+
+
+def _worst_list(errs, which, seeds, clip_indices, T_h, sk) -> list[dict]:
+    """report.json entries of the worst frames of ``errs`` ``(K, N, F)``, largest first."""
+    bones = sk.bones()
+    out = []
+    for k, n, f in M.worst_frames(errs, WORST_FRAMES):
+        p, c = bones[int(which[k, n, f])]
+        out.append({"clip": int(clip_indices[n]), "seed": None if seeds is None else int(seeds[k, n]),
+                    "seed_index": None if seeds is None else int(k), "generated_frame": int(f),
+                    "clip_frame": int(T_h + f), "bone": f"{sk.joints[p]}-{sk.joints[c]}",
+                    "rel_error": float(errs[k, n, f])})
+    return out
+
+
+def _ratio(a, b) -> float:
+    return float(a) / float(b) if b else float("nan")
 
 
 def _tick(bar, what: str, t0: float) -> None:

@@ -28,24 +28,39 @@ class Setting:
     """One sampler setting to evaluate: sampler name, network calls per frame window, frames kept.
 
     ``steps = 0`` means the full schedule (the paper's DDPM); ``frames_per_step = 0`` means the
-    model's own default.
+    model's own default. A named setting (``name``) is one of ``NAMED_SETTINGS``: ``default`` is
+    each model's own manifest sampler and frames per step (``concrete`` resolves it per model),
+    ``paper`` is DDPM over the full schedule keeping one frame per step.
     """
 
     sampler: str = "ddpm"
     steps: int = 0
     frames_per_step: int = 1
+    name: str = ""  # "default" or "paper" for a named setting; "" for NAME[:STEPS] x K
 
     @property
     def label(self) -> str:
+        if self.name:
+            return NAMED_SETTINGS[self.name]
         steps = "S" if self.steps == 0 else str(self.steps)
         k = "default" if self.frames_per_step == 0 else str(self.frames_per_step)
         return f"{self.sampler}:{steps}, {k} frame(s) per step"
 
     @property
     def slug(self) -> str:
+        if self.name:
+            return self.name
         steps = "S" if self.steps == 0 else str(self.steps)
         k = "d" if self.frames_per_step == 0 else str(self.frames_per_step)
         return f"{self.sampler}{steps}_k{k}"
+
+    def concrete(self, source: "Source") -> "Setting":
+        """The sampler that runs for ``source``: ``default`` becomes the model's manifest sampler
+        and frames per step; any other setting is returned as it is."""
+        if self.name != "default":
+            return self
+        name, steps = getattr(source, "default_sampler", ("ddpm", 0))
+        return Setting(name, 0 if steps >= source.schedule_steps else int(steps), source.default_frames_per_step)
 
     def resolve(self, schedule_steps: int, default_frames_per_step: int) -> tuple[str, int, int]:
         """(name, steps, frames_per_step) for a model with ``schedule_steps`` diffusion steps."""
@@ -56,7 +71,24 @@ class Setting:
         )
 
     def to_dict(self) -> dict:
-        return {"sampler": self.sampler, "steps": self.steps or None, "frames_per_step": self.frames_per_step or None}
+        d = {"sampler": self.sampler, "steps": self.steps or None, "frames_per_step": self.frames_per_step or None}
+        return {**d, "name": self.name} if self.name else d
+
+
+# Named settings of ``--sampler`` (not crossed with ``--frames-per-step``).
+NAMED_SETTINGS = {
+    "default": "default (each model's manifest sampler and frames per step)",
+    "paper": "paper (DDPM over the full schedule, 1 frame per step)",
+}
+
+
+def named_setting(name: str) -> Setting:
+    """``Setting`` of a named sampler setting (``NAMED_SETTINGS``)."""
+    if name == "paper":
+        return Setting("ddpm", 0, 1, name="paper")
+    if name == "default":
+        return Setting("default", 0, 0, name="default")
+    raise ValueError(f"--sampler {name!r}: expected one of {sorted(NAMED_SETTINGS)} or ddpm[:STEPS] / ddim[:STEPS]")
 
 
 def parse_sampler(text: str) -> tuple[str, int]:
@@ -64,7 +96,7 @@ def parse_sampler(text: str) -> tuple[str, int]:
     name, _, steps = text.strip().partition(":")
     name = name.strip().lower()
     if name not in ("ddpm", "ddim"):
-        raise ValueError(f"--sampler {text!r}: expected ddpm[:STEPS] or ddim[:STEPS]")
+        raise ValueError(f"--sampler {text!r}: expected default, paper, ddpm[:STEPS] or ddim[:STEPS]")
     if not steps:
         return name, 0
     try:
@@ -77,16 +109,22 @@ def parse_sampler(text: str) -> tuple[str, int]:
 
 
 def settings_from(samplers: list[str] | None, frames_per_step: list[int] | None) -> list[Setting]:
-    """Every combination of the given samplers and frames-per-step values (defaults: ddpm, 1)."""
+    """Every combination of the given samplers and frames-per-step values (defaults: ddpm, 1).
+
+    ``default`` and ``paper`` are named settings with their own frames per step (``named_setting``);
+    they are not combined with ``frames_per_step``.
+    """
     out = []
+    for k in frames_per_step or []:
+        if k < 0:
+            raise ValueError(f"--frames-per-step {k}: expected >= 1 (or 0 for the model's default)")
     for text in samplers or ["ddpm"]:
-        name, steps = parse_sampler(text)
-        for k in frames_per_step or [1]:
-            if k < 0:
-                raise ValueError(f"--frames-per-step {k}: expected >= 1 (or 0 for the model's default)")
-            s = Setting(name, steps, int(k))
-            if s not in out:
-                out.append(s)
+        if text.strip().lower() in NAMED_SETTINGS:
+            candidates = [named_setting(text.strip().lower())]
+        else:
+            name, steps = parse_sampler(text)
+            candidates = [Setting(name, steps, int(k)) for k in frames_per_step or [1]]
+        out += [s for s in candidates if s not in out]
     return out
 
 
@@ -102,6 +140,7 @@ class Source:
     horizon_frames: int
     schedule_steps: int
     default_frames_per_step: int
+    default_sampler: tuple[str, int] = ("ddpm", 0)  # the manifest's (name, steps): ``--sampler default``
     pose_mean: np.ndarray  # (P,) raw pose that the network sees as 0 (normalized): a missing value
     test_indices: list[int] | None = None  # the run's own test clips, when it recorded them
     data_file: str | None = None  # the prepared file the model was trained on, when known
@@ -135,6 +174,7 @@ class BundleSource(Source):
         self.history_frames, self.horizon_frames = m.history_frames, m.horizon_frames
         self.schedule_steps = m.schedule.config.steps
         self.default_frames_per_step = m.frames_per_step
+        self.default_sampler = (m.default_sampler.name, int(m.default_sampler.steps))
         self.pose_mean = np.asarray(m.normalization.pose_mean, np.float64)
         self.data_file = m.training.get("data_file") or None
         self.info = {"model": dict(m.model), "training": _training_summary(m.training)}
@@ -178,6 +218,7 @@ class RunSource(Source):
         self.history_frames, self.horizon_frames = m.history_frames, m.horizon_frames
         self.schedule_steps = m.schedule.config.steps
         self.default_frames_per_step = m.frames_per_step
+        self.default_sampler = (m.default_sampler.name, int(m.default_sampler.steps))
         self.pose_mean = np.asarray(m.normalization.pose_mean, np.float64)
         data = ck.get("data", {}) or {}
         self.data_file = data.get("file") or None
