@@ -34,13 +34,44 @@ COLUMNS = {
     "skate": ("skate (cm/s)", 2, "recorded"),
     "diversity": ("diversity (cm)", 2, None),
     "pos_rmse_re": ("position RMSE_re (cm)", 2, "zero"),
+    "f_est_rel": ("f_est / recorded f_max", 2, "recorded"),
+    "bones_off_15": ("frames with a bone >15% off", 3, "zero"),
+    "bone_worst": ("worst bone error (fraction of length)", 2, "zero"),
+    "skate_camdm": ("CAMDM skate (toe / root displacement)", 3, "recorded"),
+    "skate_gmd": ("GMD skating ratio", 3, "recorded"),
+    "skate_dart": ("DART skate (m/s)", 3, "recorded"),
+    "jerk": ("DART jerk (m/s³)", 0, "recorded"),
 }
 TABLE_I = ("f_est", "v_tol95", "mu", "sigma", "rmse")
 TABLE_II = ("f_est", "v_tol95", "mu", "sigma", "rmse_ge", "rmse_re")
-EXTRA_I = ("f_max", "skate", "diversity")
-EXTRA_II = ("f_max", "skate", "diversity", "pos_rmse_re")
+EXTRA_I = ("f_max", "f_est_rel", "skate", "diversity")
+EXTRA_II = ("f_max", "f_est_rel", "skate", "diversity", "pos_rmse_re")
+FRAMES = ("bones_off_15", "bone_worst")
+SKATING = ("skate", "skate_camdm", "skate_gmd", "skate_dart", "jerk")
+SUMMARY = ("f_est", "f_est_rel", "v_tol95", "rmse", "bones_off_15", "bone_worst", "skate", "skate_camdm",
+           "skate_gmd", "skate_dart")
 TITLES = {"complete": "Table I: complete input",
           "incomplete": "Table II: incomplete input (right arm of the past frames missing)"}
+NOT_PEAKED = "†"  # marks f_est / v_tol^95 of a row whose footstep curve has not peaked in the sweep
+
+
+def conditions(entry: dict) -> list[str]:
+    """The condition keys of one setting's entry: "complete", "incomplete", "incomplete_<context>"."""
+    keys = [k for k in ("complete", "incomplete") if k in entry]
+    return keys + sorted(k for k in entry if k.startswith("incomplete_"))
+
+
+def condition_title(entry: dict, key: str) -> str:
+    if key == "complete":
+        return TITLES["complete"]
+    what = entry[key].get("description")
+    head = TITLES["incomplete"] if key == "incomplete" else "Table II variant: incomplete input"
+    return f"{head}; {what}" if what else head
+
+
+def not_peaked(row: dict) -> int:
+    """Seeds in which the row's footstep curve has not peaked by the end of the sweep."""
+    return int(row.get("footstep_curve", {}).get("not_peaked_seeds", 0))
 
 
 def _mean(row: dict, key: str):
@@ -82,8 +113,12 @@ def format_value(entry: dict | None, decimals: int) -> str:
     return text
 
 
-def markdown_table(rows: list[dict], columns: tuple[str, ...]) -> str:
-    """One table: the first row is the recorded data, bold marks the model value closest to it."""
+def markdown_table(rows: list[dict], columns: tuple[str, ...], names: list[str] | None = None) -> str:
+    """One table: the first row is the recorded data, bold marks the model value closest to it.
+
+    ``names`` replaces the rows' model names in the first column. f_est and v_tol^95 of a row
+    whose footstep curve has not peaked in the sweep carry ``NOT_PEAKED``.
+    """
     header = "| Model | " + " | ".join(COLUMNS[c][0] for c in columns) + " |"
     lines = [header, "|" + "---|" * (len(columns) + 1)]
     recorded, models = rows[0], rows[1:]
@@ -98,9 +133,56 @@ def markdown_table(rows: list[dict], columns: tuple[str, ...]) -> str:
             text = format_value(row.get("metrics", {}).get(c), COLUMNS[c][1])
             if i > 0 and (i - 1) in bold[c] and text != "-":
                 text = f"**{text}**"
+            if c in ("f_est", "v_tol95") and not_peaked(row) and text != "-":
+                text += f" {NOT_PEAKED}"
             cells.append(text)
-        lines.append(f"| {row['model']} | " + " | ".join(cells) + " |")
+        lines.append(f"| {row['model'] if names is None else names[i]} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def _not_peaked_note(rows: list[dict], v_max: float, names: list[str] | None = None) -> list[str]:
+    names = [r["model"] for r in rows] if names is None else names
+    flagged = [f"{name} ({not_peaked(r)}/{len(r['footstep_curve']['peaked_per_seed'])} seeds)"
+               for r, name in zip(rows, names) if not_peaked(r)]
+    if not flagged:
+        return []
+    return ["", f"{NOT_PEAKED} The footstep curve has not peaked by the end of the sweep ({v_max:g} cm/s): "
+                "f_max, v_tol^95 and f_est are set by where the sweep stops, not by the motion: "
+                + ", ".join(flagged) + "."]
+
+
+def _worst_note(rows: list[dict], n: int = 4) -> list[str]:
+    lines = []
+    for r in rows[1:]:
+        frames = r.get("worst_frames", [])[:n]
+        if frames:
+            lines.append(f"- {r['model']}: " + "; ".join(
+                f"clip {w['clip']} seed {w['seed']} frame {w['clip_frame']} ({w['bone']} {w['rel_error']:.0%} off)"
+                for w in frames))
+    return ["", "Worst generated frames (largest relative bone error; frame index within the clip):", ""] + lines \
+        if lines else []
+
+
+def summary_rows(report: dict) -> tuple[list[dict], list[str]]:
+    """The rows of ``summary_table`` and their names ("model, sampler")."""
+    rows, names = [], []
+    for entry in report["settings"]:
+        table = entry["complete"]["rows"]
+        if not rows:
+            rows.append(table[0])
+            names.append(table[0]["model"])
+        for r in table[1:]:
+            rows.append(r)
+            names.append(f"{r['model']}, {r.get('sampler', {}).get('label', entry['label'])}"
+                         + (" [default]" if entry.get("slug") == "default" else ""))
+    return rows, names
+
+
+def summary_table(report: dict) -> str:
+    """Every model under every setting in one table (complete input): the default sampler beside
+    the paper's, recorded data first."""
+    rows, names = summary_rows(report)
+    return markdown_table(rows, SUMMARY, names)
 
 
 def markdown_report(report: dict, figures: dict[str, list[str]] | None = None) -> str:
@@ -123,18 +205,36 @@ def markdown_report(report: dict, figures: dict[str, list[str]] | None = None) -
         f"(± std over seeds). Definitions: docs/EVALUATION.md.",
         "",
         "Models: " + ", ".join(f"{m['label']} ({m['kind']} `{m['path']}`)" for m in report["models"]) + ".",
+        "",
+        f"Frames: the generated frames, each against the recorded clip's mean bone lengths; a frame is off when "
+        f"some bone is more than 15% off (`bones_off_15`: the fraction of such frames; worst: the largest relative "
+        f"error of any frame). Foot skating at {d['fps']:g} fps, positions in "
+        f"{'metres' if d.get('unit_cm', 100) == 100 else str(d.get('unit_cm')) + ' cm units'}: ours = mean heel "
+        f"speed (heels: {', '.join(d.get('heel_joints', []))}) while below {p['skate_height_cm']:g} cm, cm/s; CAMDM, "
+        f"GMD and DART use the toe joints ({', '.join(d.get('toe_joints', []))}"
+        + ("; this skeleton has no toes: its toes are its ankles" if d.get("toe_joints") == d.get("heel_joints") else "")
+        + "): CAMDM = mean horizontal displacement of toes below 1 cm (above the lowest toe) / mean root "
+        "displacement; GMD = fraction of frames in which a toe below 5 cm moves faster than 0.5 m/s (instant and "
+        "5-frame mean); DART = displacement x (2 - 2^clamp(h / 3 cm, 0, 1)) x fps, m/s; jerk = mean norm of the "
+        "third difference x fps³, m/s³, all joints. f_est_rel = f_est / the recorded data's peak count (f_max).",
     ]
+    if report["settings"]:
+        rows, names = summary_rows(report)
+        lines += ["", "## Summary: every model under every sampler setting (complete input)", "",
+                  markdown_table(rows, SUMMARY, names)]
+        lines += _not_peaked_note(rows, p["v_tols"][-1], names)
     for entry in report["settings"]:
         lines += ["", f"## Sampler {entry['label']}"]
-        for condition in ("complete", "incomplete"):
-            if condition not in entry:
-                continue
+        for condition in conditions(entry):
             rows = entry[condition]["rows"]
             main, extra = (TABLE_I, EXTRA_I) if condition == "complete" else (TABLE_II, EXTRA_II)
-            lines += ["", f"### {TITLES[condition]}", "", markdown_table(rows, main), "",
-                      "Additional metrics (foot skating: mean heel speed while the heel is below "
+            lines += ["", f"### {condition_title(entry, condition)}", "", markdown_table(rows, main)]
+            lines += _not_peaked_note(rows, p["v_tols"][-1])
+            lines += ["", "Additional metrics (foot skating: mean heel speed while the heel is below "
                       f"{p['skate_height_cm']:g} cm; diversity: mean pairwise distance between seeds):", "",
-                      markdown_table(rows, extra)]
+                      markdown_table(rows, extra), "", "Frames and foot skating under the field's definitions:", "",
+                      markdown_table(rows, FRAMES + SKATING)]
+            lines += _worst_note(rows)
             for fig in (figures or {}).get(f"{entry['slug']}/{condition}", []):
                 lines += ["", f"![{fig}]({fig})"]
     return "\n".join(lines) + "\n"
@@ -247,8 +347,6 @@ def plot_snapshots(
     spacing = max(1.4 * float(np.ptp(ref[..., 2], axis=-1).max()), 0.6 * float(ref[..., 1].max()), 0.3)
     top = 1.15 * float(ref[..., 1].max()) + 0.05
     bottom = -0.18 * top
-    side = _side(skeleton)
-    colors = {"l": "tab:blue", "r": "tab:red", "c": "0.35"}
     hl = set(highlight or [])
     inch = 0.95  # width of one snapshot
     row_h = inch * (top - bottom) / spacing
@@ -260,23 +358,68 @@ def plot_snapshots(
             x0 = i * spacing
             if f < history_frames:
                 ax.axvspan(x0 - spacing / 2, x0 + spacing / 2, color="0.92", lw=0)
-            for parent, child in skeleton.bones():
-                c = colors[side[child]]
-                if f < history_frames and child in hl and not label.startswith("Recorded"):
-                    c = "tab:green"
-                ax.plot(x0 + pos[f, [parent, child], 2] - pos[f, 0, 2], pos[f, [parent, child], 1], color=c, lw=1.4)
+            green = hl if f < history_frames and not label.startswith("Recorded") else set()
+            _draw_pose(ax, pos[f], x0, skeleton, green)
             ax.text(x0, bottom * 0.35, f"t={f}", ha="center", va="top", fontsize=6)
-        ax.axhline(0.0, color="0.6", lw=0.6)
-        ax.set_xlim(-spacing / 2, (len(frames) - 0.5) * spacing)
-        ax.set_ylim(bottom, top)
-        ax.set_aspect("equal")
-        ax.set_xticks([])
-        ax.set_yticks([])
-        ax.set_ylabel(label, fontsize=8)
-        for s in ax.spines.values():
-            s.set_visible(False)
+        _strip_axes(ax, len(frames), spacing, bottom, top, label)
     note = "grey: given history; blue/red: left/right limbs" + ("; green: reconstructed" if hl else "")
     fig.suptitle(f"{title}\n({note})", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def _draw_pose(ax, pos: np.ndarray, x0: float, skeleton: Skeleton, green: set[int] = frozenset(),
+               color: str | None = None) -> None:
+    """Side view of one pose ``(J, 3)`` (forward z to the right, y up) centred at ``x0``."""
+    side = _side(skeleton)
+    colors = {"l": "tab:blue", "r": "tab:red", "c": "0.35"}
+    for parent, child in skeleton.bones():
+        c = "tab:green" if child in green else (color or colors[side[child]])
+        ax.plot(x0 + pos[[parent, child], 2] - pos[0, 2], pos[[parent, child], 1], color=c, lw=1.4)
+
+
+def _strip_axes(ax, n: int, spacing: float, bottom: float, top: float, label: str) -> None:
+    ax.axhline(0.0, color="0.6", lw=0.6)
+    ax.set_xlim(-spacing / 2, (n - 0.5) * spacing)
+    ax.set_ylim(bottom, top)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_ylabel(label, fontsize=8)
+    for sp in ax.spines.values():
+        sp.set_visible(False)
+
+
+def plot_worst_frames(worst: dict[str, list], skeleton: Skeleton, path: Path, title: str) -> Path:
+    """The worst generated frames of every model beside the recorded pose of the same frame.
+
+    Args:
+        worst: label -> ``[(recorded (P,), generated (P,), caption)]``, worst first (4 drawn).
+    Returns:
+        ``path``. One row per model: for each frame, the recorded pose (grey) and the generated
+        one (left/right limbs blue/red) side by side, with the clip, seed, frame and error.
+    """
+    plt = _pyplot()
+    labels = [k for k, v in worst.items() if v]
+    n = max((min(4, len(worst[k])) for k in labels), default=1)
+    ref = np.stack([M.positions(r[None])[0] for k in labels for r, _, _ in worst[k][:4]]) if labels \
+        else np.zeros((1, skeleton.num_joints, 3))
+    spacing = max(1.4 * float(np.ptp(ref[..., 2], axis=-1).max()), 0.6 * float(ref[..., 1].max()), 0.3)
+    top = 1.6 * float(ref[..., 1].max()) + 0.05  # room for a stretched bone
+    bottom = -0.5 * top
+    inch = 0.95
+    fig, axes = plt.subplots(max(1, len(labels)), 1, dpi=130, squeeze=False,
+                             figsize=(inch * 2 * n + 0.5, inch * (top - bottom) / spacing * max(1, len(labels)) + 0.6))
+    for ax, label in zip(axes[:, 0], labels or ["(no model)"]):
+        for i, (rec, gen, caption) in enumerate(worst.get(label, [])[:4]):
+            _draw_pose(ax, M.positions(np.asarray(rec)[None])[0], 2 * i * spacing, skeleton, color="0.6")
+            _draw_pose(ax, M.positions(np.asarray(gen)[None])[0], (2 * i + 1) * spacing, skeleton)
+            ax.text((2 * i + 0.5) * spacing, bottom * 0.3, caption, ha="center", va="top", fontsize=5)
+        _strip_axes(ax, 2 * n, spacing, bottom, top, label)
+    fig.suptitle(f"{title}\n(worst generated frames: grey = recorded pose of that frame, then the generated one)",
+                 fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -300,12 +443,11 @@ def write_report(result, out_dir: str | Path, skeleton: Skeleton) -> list[Path]:
     T_h = report["data"]["history_frames"]
     arm = M.right_arm_joints(skeleton)
     for entry in report["settings"]:
-        for condition in ("complete", "incomplete"):
-            if condition not in entry:
-                continue
+        for condition in conditions(entry):
             rows = entry[condition]["rows"]
             stem = f"{entry['slug']}_{condition}"
-            title = f"{TITLES[condition].split(':')[0]}, {condition} input, sampler {entry['label']}"
+            kind = "complete" if condition == "complete" else "incomplete"
+            title = f"{TITLES[kind].split(':')[0]}, {condition.replace('_', ' ')} input, sampler {entry['label']}"
             names = []
             written.append(plot_footsteps(rows, p["v_tols"], p["fraction"], out / f"footsteps_{stem}.png", title))
             written.append(plot_bone_errors(rows, report["bones"], out / f"bones_{stem}.png", title))
@@ -313,8 +455,12 @@ def write_report(result, out_dir: str | Path, skeleton: Skeleton) -> list[Path]:
             examples = result.examples.get((entry["slug"], condition))
             if examples:
                 written.append(plot_snapshots(examples, skeleton, T_h, out / f"snapshots_{stem}.png", title,
-                                              highlight=arm if condition == "incomplete" else None))
+                                              highlight=arm if kind == "incomplete" else None))
                 names.append(f"snapshots_{stem}.png")
+            worst = getattr(result, "worst", {}).get((entry["slug"], condition))
+            if worst:
+                written.append(plot_worst_frames(worst, skeleton, out / f"worst_{stem}.png", title))
+                names.append(f"worst_{stem}.png")
             figures[f"{entry['slug']}/{condition}"] = names
     report = dict(report, figures=figures)
     (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8")
