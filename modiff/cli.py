@@ -15,6 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("model.nn.export", "export a training run to an ONNX bundle"),
     "quantize": ("model.runtime.quantize", "write the int8 variant of a bundle (faster, same interface)"),
     "eval": ("model.eval.cli", "footstep, bone-length and reconstruction evaluation with report"),
+    "eval-rollout": ("model.eval.long_rollout", "footstep rate of a long rollout per test clip against the recorded one"),
     "generate": ("model.runtime.cli", "generate motion from a bundle, without the service"),
     "reconstruct": ("model.runtime.cli", "fill missing joints and frames with a bundle"),
     "serve": ("service.cli", "run the HTTP and gRPC service"),

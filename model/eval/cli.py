@@ -1,7 +1,7 @@
 """``modiff eval``: footstep, bone-length and reconstruction evaluation of bundles and runs.
 
     modiff eval --bundle modiff-drop=bundles/drop --bundle bundles/nodrop --run runs/lstm \\
-        --data data/clips.npz --out reports/eval --sampler ddpm:100 --sampler ddim:20 --seeds 3
+        --data data/clips.npz --out reports/eval --sampler default --sampler paper --seeds 3
 
 writes ``report.md``, ``report.json`` and PNG figures into ``--out`` (docs/EVALUATION.md).
 """
@@ -25,8 +25,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, metavar="FILE.npz", help="prepared clip file (modiff prepare)")
     parser.add_argument("--out", required=True, metavar="REPORT_DIR",
                         help="directory for report.md, report.json and the figures")
-    parser.add_argument("--sampler", action="append", default=None, metavar="NAME[:STEPS]",
-                        help="sampler setting, e.g. ddpm:100 or ddim:20; repeatable "
+    parser.add_argument("--sampler", action="append", default=None, metavar="default|paper|NAME[:STEPS]",
+                        help="sampler setting, repeatable: 'default' (each model's manifest sampler and frames "
+                             "per step), 'paper' (ddpm over the full schedule, 1 frame per step), or NAME[:STEPS] "
+                             "such as ddim:20, combined with every --frames-per-step "
                              "(default: ddpm over the full schedule)")
     parser.add_argument("--frames-per-step", action="append", type=int, default=None, metavar="K",
                         help="frames committed per denoising loop, repeatable; 0 = the model's default (default 1)")
@@ -43,8 +45,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--all-clips", action="store_true",
                         help="evaluate every clip of the file, not only the test split")
     parser.add_argument("--no-incomplete", action="store_true", help="skip Table II (incomplete input)")
-    parser.add_argument("--incomplete-context", choices=("zero", "reconstructed"), default="zero",
-                        help="Table II generation context: missing joints set to 0 (paper) or reconstructed first")
+    parser.add_argument("--incomplete-context", action="append", choices=("zero", "mean", "reconstructed"),
+                        default=None,
+                        help="Table II generation context, repeatable (the first is the Table II row, the others "
+                             "are reported beside it): 'zero' = missing raw coordinates set to 0 (the paper's "
+                             "wording, default), 'mean' = the training mean pose (0 after normalization), "
+                             "'reconstructed' = filled by reconstruction first")
     parser.add_argument("--v-tol-max", type=float, default=40.0, help="largest v_tol of the sweep, cm/s (default 40)")
     parser.add_argument("--v-tol-step", type=float, default=1.0, help="step of the v_tol sweep, cm/s (default 1)")
     parser.add_argument("--min-step-frames", type=int, default=1, help="shortest footstep in speed samples (default 1)")
@@ -68,12 +74,13 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         settings = settings_from(args.sampler, args.frames_per_step)
+        contexts = list(dict.fromkeys(args.incomplete_context or ["zero"]))  # in order, each once
         v_tols = np.arange(args.v_tol_step, args.v_tol_max + 1e-9, args.v_tol_step)
         protocol = P.Protocol(
             seeds=args.seeds, seed0=args.seed, horizon=args.horizon, v_tols=tuple(float(v) for v in v_tols),
             min_frames=args.min_step_frames, incomplete=not args.no_incomplete,
             skate_height_cm=P.Protocol.skate_height_cm if args.skate_height is None else args.skate_height,
-            incomplete_context=args.incomplete_context,
+            incomplete_context=contexts[0], extra_contexts=tuple(contexts[1:]),
         )
     except ValueError as e:
         log.error("%s", e)

@@ -481,9 +481,10 @@ def jerk(world: np.ndarray, unit_cm: float, fps: float) -> float:
 def footstep_onsets(speeds: np.ndarray, v_tol: float, min_frames: int = 1) -> np.ndarray:
     """Where footsteps start: ``(N, T', H)`` bool, True at the first sample of every footstep.
 
-    A footstep is what ``footstep_sweep`` counts at ``v_tol`` (a run of at least ``min_frames``
-    samples below it; a run that touches the window's start starts there), so the onsets of a
-    window sum to its footstep count.
+    A footstep is a run of at least ``min_frames`` samples below ``v_tol`` (as ``footstep_sweep``
+    counts them), but a run that touches the window's start began before it and is left out:
+    counting it (as f_est does) would add about one footstep per heel and clip whatever the
+    clip's length, so the rate of short recorded clips would be biased up against long rollouts.
     """
     s = np.asarray(speeds, dtype=np.float64)
     if s.ndim != 3:
@@ -491,7 +492,7 @@ def footstep_onsets(speeds: np.ndarray, v_tol: float, min_frames: int = 1) -> np
     n, length, h = s.shape
     below = np.moveaxis(s < v_tol, 2, 1).reshape(n * h, length)
     rows, start, end = _runs(below)
-    keep = (end - start) >= min_frames
+    keep = ((end - start) >= min_frames) & (start > 0)
     out = np.zeros((n * h, length), bool)
     out[rows[keep], start[keep]] = True
     return np.moveaxis(out.reshape(n, h, length), 1, 2)

@@ -426,6 +426,34 @@ def plot_worst_frames(worst: dict[str, list], skeleton: Skeleton, path: Path, ti
     return path
 
 
+def plot_rollout_rate(report: dict, path: Path) -> Path:
+    """Footstep rate over a long rollout (``long_rollout.run_rollout``'s report): the mean over
+    rollouts per window (band: ± one std across rollouts), the recorded rate and its ± tolerance band."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7.0, 3.8), dpi=120)
+    t = np.asarray(report["window_starts_s"], float) + report["window_s"] / 2  # window centres
+    mean, std = np.asarray(report["window_rate_mean"], float), np.asarray(report["window_rate_std"], float)
+    lo, hi = report["band"]
+    ax.axhspan(lo, hi, color="0.85", lw=0, label=f"recorded ±{report['tolerance']:.0%}")
+    ax.axhline(report["recorded_rate"], color="black", lw=1.6, label=f"recorded ({report['recorded_rate']:.2f}/s)")
+    if t.size:
+        ax.plot(t, mean, "-o", color="tab:red", lw=1.6, ms=3,
+                label=f"rollout, {report['window_s']:g} s windows (whole: {report['whole_rate']:.2f}/s)")
+        ax.fill_between(t, mean - std, mean + std, color="tab:red", alpha=0.15, lw=0)
+    ax.set_xlim(0, report["seconds"])
+    ax.set_ylim(bottom=0)
+    ax.set_xlabel("time after the history (s), window centre")
+    ax.set_ylabel("footsteps per second (both heels)")
+    verdict = "within" if report["stays_within"] else "NOT within"
+    ax.set_title(f"{report['model']['label']}, {report['sampler']['label']}: {verdict} the band", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def write_report(result, out_dir: str | Path, skeleton: Skeleton) -> list[Path]:
     """Write report.json, the figures and report.md into ``out_dir`` (created).
 
