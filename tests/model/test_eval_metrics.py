@@ -234,3 +234,133 @@ def test_diversity():
 def test_mean_std_ignores_missing():
     assert M.mean_std([1.0, 3.0, float("nan"), None]) == (2.0, 1.0)
     assert all(np.isnan(M.mean_std([])))
+
+
+# --- frames: relative bone errors --------------------------------------------------------------
+
+
+def test_frames_with_a_bone_off_and_the_worst_frame():
+    pos = sequence(10)  # (T, J, 3), every bone at its reference length
+    reference = M.bone_lengths(pos[0], SK)  # (B,)
+    wrist, elbow = SK.joints.index("left_wrist"), SK.joints.index("left_elbow")
+    bone = SK.bones().index((elbow, wrist))
+    forearm = pos[:, wrist] - pos[:, elbow]
+    pos[3, wrist] = pos[3, elbow] + 1.2 * forearm[3]  # 20% long: off
+    pos[7, wrist] = pos[7, elbow] + 0.5 * forearm[7]  # 50% short: off, the worst
+    pos[8, wrist] = pos[8, elbow] + 1.1 * forearm[8]  # 10% long: not off
+    err, which = M.frame_bone_errors(flat(pos)[None], reference[None], SK)
+    assert err.shape == (1, 10)
+    np.testing.assert_allclose(err[0], [0, 0, 0, 0.2, 0, 0, 0, 0.5, 0.1, 0], atol=1e-9)
+    assert which[0, 3] == which[0, 7] == bone
+    summary = M.bone_frame_summary(err)
+    assert summary["bones_off_15"] == pytest.approx(0.2)  # 2 of 10 frames
+    assert summary["bone_worst"] == pytest.approx(0.5)
+    assert M.worst_frames(err, 3) == [(0, 7), (0, 3), (0, 8)]
+
+
+@pytest.mark.parametrize("curve, peaked", [
+    (np.arange(1, 41), False),  # still rising at the sweep's end
+    (np.r_[np.arange(1, 38), [40, 40, 40]], False),  # first reaches its maximum at 38 of 40
+    (np.r_[np.arange(1, 21), np.arange(20, 0, -1)], True),  # rises then merges
+    (np.full(40, 7), True),  # flat from the start: planted heels exactly still
+    (np.r_[np.arange(1, 31), np.full(10, 30)], True),  # a plateau over the last quarter
+    (np.zeros(40), False),  # no footstep at all
+])
+def test_a_curve_that_has_not_peaked_is_flagged(curve, peaked):
+    assert M.curve_peaked(curve) is peaked
+    summary = M.footstep_analysis(np.zeros((1, 3, 2)), FPS)  # a real summary carries the flag
+    assert summary.to_dict()["peaked"] is True  # heels still: 2 footsteps at every tolerance
+
+
+# --- foot skating under the field's definitions --------------------------------------------------
+
+
+def walking_toes(frames: int, root_cm: float, toe_a: tuple[float, float], toe_b: tuple[float, float],
+                 lift_cm: float = 0.0) -> np.ndarray:
+    """(T, J, 3) world positions: the root moves root_cm per frame along z; toe (heights, cm per
+    frame) of each humanoid3d toe as given; the whole motion lifted by lift_cm."""
+    pos = sequence(frames)
+    t = np.arange(frames)[:, None]
+    pos[:, :, 2] += t * root_cm / 100.0
+    for toe, (height, per_frame) in zip(SK.toes, (toe_a, toe_b)):
+        pos[:, toe, 1] = height / 100.0
+        pos[:, toe, 2] = t[:, 0] * per_frame / 100.0
+    pos[:, :, 1] += lift_cm / 100.0
+    return pos
+
+
+def test_camdm_skate_is_contact_toe_displacement_over_root_displacement():
+    # Toe A on the floor sliding 0.5 cm per frame, toe B 10 cm up moving 5 cm; root 2 cm per frame.
+    world = walking_toes(20, 2.0, (0.0, 0.5), (10.0, 5.0))
+    assert M.skate_camdm(world, SK) == pytest.approx(0.25)
+    # Grounded on the lowest toe: lifting the whole motion by 20 cm changes nothing.
+    assert M.skate_camdm(walking_toes(20, 2.0, (0.0, 0.5), (10.0, 5.0), lift_cm=20.0), SK) == pytest.approx(0.25)
+    # Both toes well above the lowest toe's 1 cm: B at 0, A at 3 cm -> only B counts.
+    assert M.skate_camdm(walking_toes(20, 2.0, (3.0, 0.5), (0.0, 5.0)), SK) == pytest.approx(2.5)
+
+
+def test_gmd_skating_ratio_needs_low_feet_and_speed_now_and_over_five_frames():
+    frames = 30
+    world = walking_toes(frames, 1.0, (2.0, 0.0), (20.0, 0.0))  # toe A low and still, toe B high
+    toe = SK.toes[0]
+    # Toe A slides at 1 m/s (5 cm per frame at 20 fps) over speed samples 5..14: ten samples.
+    for t in range(6, frames):
+        world[t, toe, 2] = world[t - 1, toe, 2] + (0.05 if 5 <= t - 1 < 15 else 0.0)
+    assert M.skate_gmd(world, SK, FPS) == pytest.approx(10 / 29)  # edges: 5-frame mean 60 cm/s > 50
+    # The same slide 6 cm up is not on the ground.
+    high = world.copy()
+    high[:, toe, 1] = 0.06
+    assert M.skate_gmd(high, SK, FPS) == 0.0
+    # One fast sample alone: its 5-frame mean is 20 cm/s, below 0.5 m/s.
+    spike = walking_toes(frames, 1.0, (2.0, 0.0), (20.0, 0.0))
+    spike[11:, toe, 2] += 0.05
+    assert M.skate_gmd(spike, SK, FPS) == 0.0
+
+
+def test_dart_skate_weights_displacement_by_height():
+    # Toe A on the floor (weight 1) moves 1 cm per frame; toe B at 1.5 cm (weight 2 - 2^0.5) 2 cm.
+    world = walking_toes(10, 1.0, (0.0, 1.0), (1.5, 2.0))
+    expected = (1.0 + 2.0 * (2.0 - 2.0**0.5)) / 2 * FPS / 100.0  # m/s
+    assert M.skate_dart(world, SK, FPS) == pytest.approx(expected)
+    assert M.skate_dart(walking_toes(10, 1.0, (3.0, 1.0), (5.0, 2.0)), SK, FPS) == pytest.approx(0.0)  # >= 3 cm
+
+
+def test_jerk_of_a_cubic_motion():
+    c = 0.002  # metres: every joint moves by c t^3 along x (t in frames)
+    pos = sequence(12)
+    pos[..., 0] += c * np.arange(12)[:, None] ** 3
+    assert M.jerk(pos, SK.unit_cm, FPS) == pytest.approx(6 * c * FPS**3)  # third difference of t^3 is 6
+    assert np.isnan(M.jerk(pos[:3], SK.unit_cm, FPS))
+
+
+# --- footstep rate over time -------------------------------------------------------------------
+
+
+def periodic_speeds(samples: int, period: int = 10, stance: int = 6, offset: int = 3, stop: int | None = None):
+    """(1, samples, 2) heel speeds (cm/s): 0 for ``stance`` samples of every period (starting at
+    ``offset`` + k * period), 100 otherwise; from ``stop`` on, 100 (the feet slide: no contact)."""
+    t = np.arange(samples)
+    s = np.where((t - offset) % period < stance, 0.0, 100.0)
+    if stop is not None:
+        s[stop:] = 100.0
+    return np.stack([s, np.roll(s, period // 2)], axis=-1)[None]
+
+
+def test_footstep_onsets_leave_out_a_run_cut_by_the_start():
+    s = periodic_speeds(40, offset=0)  # heel 0 in contact at sample 0: that run began earlier
+    onsets = M.footstep_onsets(s, 5.0)
+    assert onsets[0, :, 0].nonzero()[0].tolist() == [10, 20, 30]
+    assert onsets[0, :, 1].nonzero()[0].tolist() == [5, 15, 25, 35]
+    assert M.footstep_rate(onsets, FPS) == pytest.approx(7 / 2.0)  # 7 footsteps in 40 samples = 2 s
+
+
+def test_windowed_footstep_rate_sees_the_gait_stop():
+    steady = M.footstep_onsets(periodic_speeds(400), 5.0)
+    starts, rates = M.windowed_footstep_rate(steady, FPS, window_s=4.0, step_s=1.0)
+    assert starts.tolist() == [float(s) for s in range(17)]  # 4 s windows in 20 s, every second
+    np.testing.assert_allclose(rates, 4.0)  # 2 heels x 1 footstep per 10 frames at 20 fps
+    stopped = M.footstep_onsets(periodic_speeds(400, stop=200), 5.0)
+    _, rates = M.windowed_footstep_rate(stopped, FPS, 4.0, 1.0)
+    assert rates[0, :7].tolist() == [4.0] * 7  # windows ending by 10 s
+    assert rates[0, 7] == pytest.approx(3.0)  # 7..11 s: 12 footsteps in 4 s
+    assert rates[0, 10:].tolist() == [0.0] * 7  # from 10 s on, nothing
