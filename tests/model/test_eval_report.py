@@ -351,3 +351,156 @@ def test_a_training_run_through_the_reference_sampler(tmp_path):
     np.testing.assert_array_equal(filled[:, :, :18], test.poses[:, :20, :18])  # observed values kept
     result = P.evaluate(test, [run], [setting], P.Protocol(seeds=1), progress=False)
     assert result.report["models"][0]["kind"] == "run"
+
+
+# --- issue 12: named samplers, Table II contexts, frames, worst frames, unpeaked curves -------------
+
+
+def test_named_sampler_settings():
+    s = settings_from(["default", "paper", "ddim:20"], [1, 4])
+    assert [x.slug for x in s] == ["default", "paper", "ddim20_k1", "ddim20_k4"]  # named: not crossed with K
+    src = OracleSource(np.zeros((1, T, SK.pose_dim + 3), np.float32), "m")
+    src.default_sampler, src.default_frames_per_step = ("ddim", 10), 4
+    assert s[0].concrete(src) == Setting("ddim", 10, 4)
+    assert s[1].concrete(src) is s[1] and s[1].resolve(100, 4) == ("ddpm", 100, 1)  # DDPM-100, one frame kept
+    assert s[2].concrete(src) is s[2]
+    src.default_sampler = ("ddim", 100)  # the full schedule
+    assert s[0].concrete(src).resolve(100, 4) == ("ddim", 100, 4)
+    assert settings_from(["ddpm:100"], [2]) == [Setting("ddpm", 100, 2)]  # NAME:STEPS unchanged
+    with pytest.raises(ValueError, match="default, paper"):
+        settings_from(["fast"], None)
+
+
+class RecordingOracle(OracleSource):
+    """An oracle that keeps the histories and settings it was asked to generate from."""
+
+    def generate(self, history, controls, seeds, setting):
+        self.histories = np.array(history)
+        return super().generate(history, controls, seeds, setting)
+
+
+def test_table_two_contexts_zero_is_raw_zero_and_mean_is_the_mean_pose(tmp_path):
+    test = P.load_test_set(write_data(tmp_path / "clips.npz"), all_clips=True)
+    src = RecordingOracle(test.clips, "oracle")
+    src.default_sampler, src.default_frames_per_step = ("ddim", 10), 4
+    protocol = P.Protocol(seeds=1, incomplete_context="zero", extra_contexts=("mean",))
+    result = P.evaluate(test, [src], [Setting("default", 0, 0, name="default")], protocol, progress=False)
+    n = len(test.indices)
+    arm = np.zeros(SK.pose_dim, bool)
+    for j in (6, 7, 8):  # right shoulder, elbow, wrist
+        arm[3 * j: 3 * j + 3] = True
+    complete, zero, mean = np.split(src.histories, 3)  # one batch: complete, then each context
+    assert zero.shape[0] == mean.shape[0] == n
+    np.testing.assert_array_equal(complete, test.poses[:, :10])
+    assert np.all(zero[..., arm] == 0.0) and np.array_equal(zero[..., ~arm], complete[..., ~arm])
+    np.testing.assert_allclose(mean[..., arm], np.broadcast_to(src.pose_mean[arm], mean[..., arm].shape), rtol=1e-6)
+    # "default" ran as the model's own sampler, and the rows say so.
+    assert [c[2] for c in src.calls] == [Setting("ddim", 10, 4)] * 2
+    entry = result.report["settings"][0]
+    assert entry["incomplete"]["context"] == "zero" and "raw coordinates 0" in entry["incomplete"]["description"]
+    assert entry["incomplete_mean"]["context"] == "mean" and "mean pose" in entry["incomplete_mean"]["description"]
+    assert entry["complete"]["rows"][1]["sampler"]["label"].startswith("ddim:10, 4 frame")
+    with pytest.raises(ValueError):
+        P.Protocol(incomplete_context="mean", extra_contexts=("mean",))
+
+
+def standing_data(path: Path, clips: int = 4) -> Path:
+    """Clips of a rigid standing pose (every bone exactly its length in every frame), no motion."""
+    rng = np.random.default_rng(3)
+    rest = np.zeros((SK.num_joints, 3))
+    for j, p in enumerate(SK.parents):
+        if p >= 0:
+            rest[j] = rest[p] + rng.normal(0.0, 0.2, 3)
+    rest[:, 1] += 1.0 - rest[list(SK.heels), 1].min()
+    one = np.concatenate([np.tile(rest.reshape(1, -1), (T, 1)), np.zeros((T, 3))], axis=1)
+    np.savez(path, clips=np.stack([one] * clips).astype(np.float32), skeleton=np.array(json.dumps(SK.to_dict())),
+             fps=np.array(FPS), source=np.array([f"stand{i}" for i in range(clips)]), segment=np.arange(clips),
+             start=np.zeros(clips, int))
+    return path
+
+
+class StretchingOracle(OracleSource):
+    """The recorded continuation, except the frames of ``stretch`` {(row, frame): factor}, whose
+    pose is scaled about the root by ``factor`` (every bone ``factor`` times its length)."""
+
+    stretch: dict = {}
+
+    def generate(self, history, controls, seeds, setting):
+        out = super().generate(history, controls, seeds, setting)
+        for (row, frame), factor in self.stretch.items():
+            pos = out[row, frame].reshape(-1, 3)
+            out[row, frame] = (pos[0] + factor * (pos - pos[0])).reshape(-1)
+        return out
+
+
+def test_frames_off_and_the_worst_frames_are_located(tmp_path):
+    test = P.load_test_set(standing_data(tmp_path / "stand.npz"), all_clips=True)
+    src = StretchingOracle(test.clips, "stretchy")
+    N, F, K = len(test.indices), T - 10, 2
+    seeds = P.row_seeds(test.indices, K)
+    # Row r of the generate batch is seed r // N, clip r % N (the complete context comes first).
+    src.stretch = {(1 * N + 2, 5): 1.5, (0 * N + 1, 7): 1.1}  # seed 1 clip 2: 50% long; seed 0 clip 1: 10%
+    result = P.evaluate(test, [src], [Setting()], P.Protocol(seeds=K, incomplete=False), progress=False)
+    written = R.write_report(result, tmp_path / "report", SK)
+    recorded, row = result.report["settings"][0]["complete"]["rows"]
+    assert recorded["metrics"]["bones_off_15"]["mean"] == 0.0
+    assert recorded["metrics"]["bone_worst"]["mean"] == pytest.approx(0.0, abs=1e-6)  # float32 data
+    assert row["metrics"]["bones_off_15"]["per_seed"] == [0.0, pytest.approx(1 / (N * F))]
+    assert row["metrics"]["bone_worst"]["per_seed"] == [pytest.approx(0.1), pytest.approx(0.5)]
+    worst = row["worst_frames"]
+    assert worst[0]["clip"] == int(test.indices[2]) and worst[0]["seed"] == int(seeds[1, 2])
+    assert worst[0]["generated_frame"] == 5 and worst[0]["clip_frame"] == 15
+    assert worst[0]["rel_error"] == pytest.approx(0.5)
+    assert (worst[1]["clip"], worst[1]["seed"], worst[1]["generated_frame"]) == (int(test.indices[1]), int(seeds[0, 1]), 7)
+    assert worst[2]["rel_error"] == pytest.approx(0.0, abs=1e-6)
+    figure = tmp_path / "report" / "worst_ddpmS_k1_complete.png"
+    assert figure in written and figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    md = (tmp_path / "report" / "report.md").read_text()
+    assert f"clip {test.indices[2]} seed {seeds[1, 2]} frame 15" in md and "50% off" in md
+
+
+def test_an_unpeaked_curve_is_marked_and_f_est_relative_to_the_recorded_peak(evaluated):
+    _, result, _, out, _ = evaluated
+    recorded, oracle, _ = result.report["settings"][0]["complete"]["rows"]
+    assert recorded["footstep_curve"]["not_peaked_seeds"] == 0  # flat curve: planted heels are exactly still
+    assert oracle["metrics"]["f_est_rel"]["mean"] == pytest.approx(1.0)  # f_est = the recorded peak
+    rising = {"model": "jittery", "metrics": {"f_est": {"mean": 40.0, "std": 0.0, "per_seed": [40.0]},
+                                               "v_tol95": {"mean": 38.0, "std": 0.0, "per_seed": [38.0]}},
+              "footstep_curve": {"peaked_per_seed": [False, True], "not_peaked_seeds": 1}}
+    rows = [dict(recorded), oracle, rising]
+    table = R.markdown_table(rows, ("f_est", "v_tol95", "rmse")).splitlines()
+    assert table[-1].startswith("| jittery | 40 † | 38 † | - |")
+    assert "†" not in table[-2] and "†" not in table[2]
+    note = R._not_peaked_note(rows, 40.0)
+    assert len(note) == 2 and "jittery (1/2 seeds)" in note[1] and "oracle" not in note[1]
+
+
+def test_report_puts_every_sampler_in_one_summary_and_states_units(evaluated):
+    _, _, _, out, _ = evaluated
+    md = (out / "report.md").read_text()
+    summary = md.split("## Summary")[1].split("\n## ")[0]
+    lines = [l for l in summary.splitlines() if l.startswith("| ")]
+    assert lines[1].startswith("| Recorded data |")  # lines[0]: the header ("|---|" is not "| ")
+    assert [l.split(" | ")[0] for l in lines[2:]] == [
+        "| oracle, ddpm:S, 1 frame(s) per step", "| noisy, ddpm:S, 1 frame(s) per step",
+        "| oracle, ddim:5, 1 frame(s) per step", "| noisy, ddim:5, 1 frame(s) per step"]
+    assert "GMD skating ratio" in lines[0] and "DART skate (m/s)" in lines[0]
+    assert "at 20 fps, positions in metres" in md and "its toes are its ankles" in md
+    report = json.loads((out / "report.json").read_text())
+    assert report["data"]["toe_joints"] == ["left_ankle", "right_ankle"]
+    noisy = report["settings"][0]["complete"]["rows"][2]["metrics"]
+    for k in ("skate_camdm", "skate_gmd", "skate_dart", "jerk", "bones_off_15", "bone_worst", "f_est_rel"):
+        assert len(noisy[k]["per_seed"]) == 2, k
+    assert noisy["bones_off_15"]["mean"] > 0.5  # 1 cm noise on every joint of short bones
+
+
+def test_cli_incomplete_contexts_and_named_samplers_parse():
+    from model.eval import cli
+
+    parser = argparse.ArgumentParser()
+    cli.add_arguments(parser)
+    args = parser.parse_args(["--bundle", "b", "--data", "d.npz", "--out", "o", "--sampler", "default",
+                              "--sampler", "paper", "--incomplete-context", "zero", "--incomplete-context", "mean"])
+    assert args.sampler == ["default", "paper"] and args.incomplete_context == ["zero", "mean"]
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--data", "d", "--out", "o", "--incomplete-context", "half"])
