@@ -11,12 +11,17 @@ window of ``--frames`` frames (default 3 T_h) and damaged in three ways:
 - ``right arm, all frames``: the same joints removed from every frame;
 - ``frames dropped``: ``--gap`` whole frames (default T_h) removed after the first T_h.
 
-Then ``paper`` (Sec. III-E), ``inpaint`` (masked diffusion) and the ``naive`` baseline (linear
-interpolation in time, mean pose where never observed) fill the holes, and the filled values are
+Then ``paper`` (Sec. III-E), ``inpaint`` (masked diffusion), the ``naive`` baseline (linear
+interpolation in time, mean pose where never observed) and the ``mean`` baseline (the bundle's
+training mean pose pasted into every missing joint) fill the holes, and the filled values are
 compared with the recording: position RMSE and mean joint error over the filled joints, the bone
 length RMSE of the bones that end in a filled joint (against the clip's recorded lengths), the
 velocity RMSE over frame steps that touch a filled joint, and the wall time. Stochastic methods
 run with ``--seeds`` seeds; the table gives mean ± std over seeds. Runs on any bundle.
+
+Issue 12's targets are reported as ratios of position RMSE: a missing right arm against the
+``mean`` baseline (target <= 0.5x), dropped frames against linear interpolation (``naive``,
+target <= 0.8x).
 """
 
 from __future__ import annotations
@@ -32,7 +37,27 @@ import numpy as np
 
 log = logging.getLogger("bench.reconstruction_compare")
 
-METHODS = ("paper", "inpaint", "naive")
+METHODS = ("paper", "inpaint", "naive", "mean")
+# The baseline each scenario's ratio is taken against, and the target ratio (issue 12).
+BASELINES = {"right arm": ("mean", 0.5), "frames dropped": ("naive", 0.8)}
+
+
+def baseline_of(scenario: str) -> tuple[str, float]:
+    """(baseline method, target ratio) of a scenario name."""
+    return next(v for k, v in BASELINES.items() if k in scenario)
+
+
+def ratios(rows: list[dict]) -> None:
+    """Add ``ratio`` (position RMSE over the scenario's baseline's), ``baseline`` and ``target``
+    to every row of a model method (in place)."""
+    for r in rows:
+        base, target = baseline_of(r["scenario"])
+        ref = [b for b in rows if b["scenario"] == r["scenario"] and b["method"] == base]
+        if r["method"] == base or not ref:
+            continue
+        r["baseline"], r["target"] = base, target
+        r["ratio"] = float(np.mean(r["pos_rmse"]) / np.mean(ref[0]["pos_rmse"]))
+        r["meets_target"] = bool(r["ratio"] <= target)
 
 
 def limb(skeleton, root: int) -> list[int]:
@@ -116,14 +141,18 @@ def run(args: argparse.Namespace) -> int:
         damaged.reshape(N, F, -1, 3)[:, removed] = np.nan
         mask = np.broadcast_to(removed, (N,) + removed.shape)
         for method in args.methods:
-            seeds = [0] if method == "naive" else list(range(args.seeds))
+            seeds = [0] if method in ("naive", "mean") else list(range(args.seeds))
             per_seed, seconds = [], 0.0
             for k in seeds:
                 t0 = time.perf_counter()
-                out = reconstruct_many(bundle, list(damaged), list(controls), method=method,
-                                       seeds=[k * 100_003 + i for i in range(N)], sampler=sampler, frames_per_step=fps_)
+                if method == "mean":  # paste the training mean pose into every missing value
+                    pred = np.where(np.isnan(damaged), np.asarray(m.normalization.pose_mean, np.float32), damaged)
+                else:
+                    out = reconstruct_many(bundle, list(damaged), list(controls), method=method,
+                                           seeds=[k * 100_003 + i for i in range(N)], sampler=sampler,
+                                           frames_per_step=fps_)
+                    pred = np.stack([o.poses for o in out])
                 seconds += time.perf_counter() - t0
-                pred = np.stack([o.poses for o in out])
                 assert np.array_equal(pred[~np.isnan(damaged)], damaged[~np.isnan(damaged)])
                 per_seed.append(measure(pred, poses, mask, m.skeleton, m.fps))
             row = {"scenario": scen, "method": method, "seconds_per_clip": seconds / (len(seeds) * N)}
@@ -133,8 +162,9 @@ def run(args: argparse.Namespace) -> int:
             log.info("%s / %s: position RMSE %s cm (%.2f s per clip)", scen, method, _fmt(row["pos_rmse"]),
                      row["seconds_per_clip"])
 
+    ratios(rows)
     lines = [
-        f"# Reconstruction: paper (III-E) vs inpainting vs naive interpolation",
+        f"# Reconstruction: paper (III-E) vs inpainting vs naive interpolation vs the mean pose",
         "",
         f"- bundle: `{Path(args.bundle).name}` ({m.model.get('name')} {m.model.get('version')}), "
         f"sampler {sampler.name} {sampler.steps} steps, {fps_} frame(s) per step",
@@ -143,12 +173,24 @@ def run(args: argparse.Namespace) -> int:
         "- errors over the filled joints only, against the recording; bone RMSE over bones ending in "
         "a filled joint, against each clip's recorded lengths; mean ± std over seeds",
         "",
-        "| scenario | method | position RMSE (cm) | joint error (cm) | bone-length RMSE (cm) | velocity RMSE (cm/s) | s / clip |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "- baselines: `naive` = linear interpolation in time per value (held at the ends, the mean pose where "
+        "never observed); `mean` = the training mean pose pasted into every missing joint",
+        "",
+        "| scenario | method | position RMSE (cm) | ratio to baseline | joint error (cm) | bone-length RMSE (cm) "
+        "| velocity RMSE (cm/s) | s / clip |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
-        lines.append(f"| {r['scenario']} | {r['method']} | {_fmt(r['pos_rmse'])} | {_fmt(r['joint_err'])} | "
+        ratio = f"{r['ratio']:.2f} x {r['baseline']}" if "ratio" in r else "-"
+        lines.append(f"| {r['scenario']} | {r['method']} | {_fmt(r['pos_rmse'])} | {ratio} | {_fmt(r['joint_err'])} | "
                      f"{_fmt(r['bone_rmse'])} | {_fmt(r['vel_rmse'], 1)} | {r['seconds_per_clip']:.3f} |")
+    targets = [r for r in rows if "ratio" in r and r["method"] in ("paper", "inpaint")]
+    if targets:
+        lines += ["", "## Targets (issue 12): position RMSE as a ratio to the baseline", "",
+                  "| scenario | method | ratio | target | met |", "| --- | --- | --- | --- | --- |"]
+        for r in targets:
+            lines.append(f"| {r['scenario']} | {r['method']} | {r['ratio']:.2f} x {r['baseline']} | "
+                         f"<= {r['target']:g} | {'yes' if r['meets_target'] else 'no'} |")
     text = "\n".join(lines) + "\n"
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
