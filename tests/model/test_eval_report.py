@@ -319,7 +319,7 @@ def test_the_evaluation_never_imports_torch():
     import sys
 
     code = ("import sys, model.eval.cli, model.eval.protocol, model.eval.report, model.eval.sources, "
-            "model.eval.metrics; "
+            "model.eval.metrics, model.eval.long_rollout; "
             "sys.exit('torch' in sys.modules or 'matplotlib' in sys.modules)")
     assert subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[2]).returncode == 0
 
