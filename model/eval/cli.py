@@ -1,7 +1,7 @@
 """``modiff eval``: footstep, bone-length and reconstruction evaluation of bundles and runs.
 
     modiff eval --bundle modiff-drop=bundles/drop --bundle bundles/nodrop --run runs/lstm \\
-        --data data/clips.npz --out reports/eval --sampler ddpm:100 --sampler ddim:20 --seeds 3
+        --moglow MoGlow=runs/moglow --data data/clips.npz --out reports/eval --sampler ddpm:100 --sampler ddim:20 --seeds 3
 
 writes ``report.md``, ``report.json`` and PNG figures into ``--out`` (docs/EVALUATION.md).
 """
@@ -22,6 +22,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="a bundle directory, run by the torch-free runtime (repeatable)")
     src.add_argument("--run", action="append", default=[], metavar="[LABEL=]RUN_DIR",
                      help="a training run directory, sampled by the PyTorch reference sampler (repeatable)")
+    src.add_argument("--moglow", action="append", default=[], metavar="[LABEL=]RUN_DIR",
+                     help="a MoGlow training run (modiff train --model moglow), rolled out in PyTorch (repeatable)")
+    parser.add_argument("--eps-std", type=float, default=None,
+                        help="MoGlow sampling temperature (default: the run's eps_std, 1.0 as published)")
     parser.add_argument("--data", required=True, metavar="FILE.npz", help="prepared clip file (modiff prepare)")
     parser.add_argument("--out", required=True, metavar="REPORT_DIR",
                         help="directory for report.md, report.json and the figures")
@@ -63,8 +67,8 @@ def run(args: argparse.Namespace) -> int:
     from model.eval.report import write_report
     from model.eval.sources import BundleSource, RunSource, parse_source_arg, settings_from
 
-    if not args.bundle and not args.run:
-        log.error("give at least one --bundle or --run")
+    if not args.bundle and not args.run and not args.moglow:
+        log.error("give at least one --bundle, --run or --moglow")
         return 2
     try:
         settings = settings_from(args.sampler, args.frames_per_step)
@@ -97,6 +101,15 @@ def run(args: argparse.Namespace) -> int:
     for text in args.run:
         label, path = parse_source_arg(text)
         sources.append(RunSource(path, label, threads=args.threads))
+    for text in args.moglow:
+        from model.eval.moglow_source import MoGlowSource
+
+        label, path = parse_source_arg(text)
+        try:
+            sources.append(MoGlowSource(path, label, threads=args.threads, eps_std=args.eps_std))
+        except (OSError, ValueError) as e:
+            log.error("--moglow %s: %s", path, e)
+            return 2
     t0 = time.perf_counter()
     result = P.evaluate(test, sources, settings, protocol, progress=not args.no_progress)
     result.report["seconds"] = round(time.perf_counter() - t0, 1)

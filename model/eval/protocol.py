@@ -289,8 +289,8 @@ def evaluate(
     recorded.per_bone.append(per_bone)
     recorded.f_est_per_clip.append(steps.per_clip.tolist())
 
-    calls_per = 2 if protocol.incomplete else 1  # (reconstruct and) one generate per model and setting
-    bar = _progress(len(settings) * len(sources) * calls_per, progress)
+    calls = sum(1 + (protocol.incomplete and s.can_reconstruct) for s in sources)  # (reconstruct and) generate
+    bar = _progress(len(settings) * calls, progress)
     results, examples = [], {}
     try:
         for setting in settings:
@@ -338,7 +338,7 @@ def _evaluate_source(src, setting, protocol, poses, controls, T_h, F, reference,
     incomplete = protocol.incomplete
 
     filled = None
-    if incomplete:
+    if incomplete and src.can_reconstruct:
         # Reconstruction window: the T_h past frames with the right arm missing, then T_h frames
         # to come (all missing) under their recorded controls: the paper generates those forward,
         # reverses time and fills the holes (Sec. III-E).
@@ -354,7 +354,9 @@ def _evaluate_source(src, setting, protocol, poses, controls, T_h, F, reference,
     # One generate call for every clip and seed, complete and incomplete contexts together.
     contexts = [hist]
     if incomplete:
-        if protocol.incomplete_context == "zero":
+        if protocol.incomplete_context == "reconstructed" and filled is None:
+            log.warning("%s cannot reconstruct: its Table II context is the zeroed one", src.label)
+        if filled is None or protocol.incomplete_context == "zero":
             zeroed = hist.copy()
             zeroed[:, :, arm_cols] = src.pose_mean[arm_cols]  # normalized 0
             contexts.append(zeroed)
@@ -379,10 +381,12 @@ def _evaluate_source(src, setting, protocol, poses, controls, T_h, F, reference,
             values, steps, per_bone = measure_motion(full, controls, T_h, reference, sk, fps, protocol)
             if condition == "incomplete":
                 values["rmse_ge"] = values["rmse"]
-                past = filled.reshape(K, N, T_h, P)[k]
-                values["rmse_re"] = M.bone_length_errors(past, reference, sk, bones=arm_bones)[0]
-                mask = np.broadcast_to(arm_cols, past.shape)
-                values["pos_rmse_re"] = M.masked_rmse(past, poses[:, :T_h], mask, sk.unit_cm)
+                values["rmse_re"] = values["pos_rmse_re"] = float("nan")  # a source without reconstruction
+                if filled is not None:
+                    past = filled.reshape(K, N, T_h, P)[k]
+                    values["rmse_re"] = M.bone_length_errors(past, reference, sk, bones=arm_bones)[0]
+                    mask = np.broadcast_to(arm_cols, past.shape)
+                    values["pos_rmse_re"] = M.masked_rmse(past, poses[:, :T_h], mask, sk.unit_cm)
             row.add(values)
             row.curves.append(steps.curve)
             row.per_bone.append(per_bone)
@@ -391,7 +395,7 @@ def _evaluate_source(src, setting, protocol, poses, controls, T_h, F, reference,
         row.per_seed["diversity"] = [div]
         example = np.concatenate([poses[0, :T_h], gen[0, 0]], axis=0)
         if condition == "incomplete":
-            example[:T_h] = filled[0]
+            example[:T_h] = contexts[1][0]
         examples[(setting.slug, condition)][src.label] = example
         rows.append(row)
     return rows[0], (rows[1] if len(rows) > 1 else None)

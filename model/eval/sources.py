@@ -94,7 +94,7 @@ class Source:
     """A model to evaluate. Subclasses set the attributes and implement the two calls."""
 
     label: str
-    kind: str  # "bundle" or "run"
+    kind: str  # "bundle", "run" or "moglow"
     path: Path
     skeleton: Skeleton
     fps: float
@@ -106,6 +106,7 @@ class Source:
     test_indices: list[int] | None = None  # the run's own test clips, when it recorded them
     data_file: str | None = None  # the prepared file the model was trained on, when known
     info: dict  # model description for the report (name, encoder, dropout, ...)
+    can_reconstruct: bool = True  # False: Table II generates from the zeroed context and leaves RMSE_re empty
 
     def generate(self, history: np.ndarray, controls: np.ndarray, seeds: np.ndarray, setting: Setting) -> np.ndarray:
         raise NotImplementedError

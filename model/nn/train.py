@@ -46,6 +46,8 @@ VAL_SEED = 20240601  # fixed draws (windows, steps, noise) of the validation los
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", choices=("modiff", "moglow"), default="modiff",
+                        help="modiff (default; --encoder lstm for TimeGrad-style) or the MoGlow baseline (model.nn.moglow_train)")
     parser.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="configuration preset (default cpu)")
     parser.add_argument("--data", required=True, help="prepared clip file (.npz from modiff prepare)")
     parser.add_argument("--out", required=True, help="run directory (train.log, checkpoint.pt)")
@@ -83,6 +85,10 @@ def config_from_args(args: argparse.Namespace) -> Config:
 
 
 def run(args: argparse.Namespace) -> int:
+    if getattr(args, "model", "modiff") == "moglow":
+        from model.nn.moglow_train import run as run_moglow
+
+        return run_moglow(args)
     out = Path(args.out)
     if args.resume:
         if not (out / CHECKPOINT).is_file():
