@@ -87,7 +87,7 @@ def prepare(
     next_segment = 0
     for path in sources:
         if file_kind(path) == "moglow":
-            c, index, s = read_moglow(path, skeleton, length, hop)
+            c, index, s = read_moglow(path, skeleton, length, hop, units)
             clips.append(c)
             source += [path.name] * len(c)
             segment.append(index + next_segment)
@@ -147,7 +147,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output .npz (CONTRACTS prepared data file)")
     parser.add_argument(
         "--units", type=_units, default="auto",
-        help="BVH length unit: auto (from the leg length), cmu (x0.056444), cm, m, mm, inch, or metres per unit",
+        help="BVH / MoGlow .npz length unit: auto (a prepared file's skeleton, else from the leg length), "
+        "cmu (x0.056444, the published MoGlow data), cm, m, mm, inch, or metres per unit",
     )
     parser.add_argument(
         "--loop-seconds", type=float, default=DEFAULT_LOOP_SECONDS,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -20,9 +21,11 @@ from model.data.deepmimic import (
     load_frames,
     read_deepmimic,
 )
-from model.data.moglow import MoGlowError, read_moglow
+from model.data.bvh import UNITS
+from model.data.dataset import PreparedData, save_prepared
+from model.data.moglow import MoGlowError, controls_from_moglow, controls_to_moglow, read_moglow
 from model.data.prepare import add_arguments, find_sources, run
-from model.data.representation import to_representation
+from model.data.representation import integrate_controls, to_representation
 from model.data.rotations import forward_kinematics
 from model.skeleton import CMU21, HUMANOID3D
 
@@ -215,20 +218,88 @@ def test_deepmimic_bad_file_error(tmp_path):
 # --- MoGlow npz ------------------------------------------------------------------------------
 
 
-def test_moglow_npz_round_trip(tmp_path):
+def moglow_layout(rep, scale: float = UNITS["cmu"]) -> np.ndarray:
+    """(T, 66) in the published MoGlow layout, written from the published playback
+    (StyleGestures visualization/plot_animation.py): rot = Ry(-dr_t) rot; pos += rot (dx_t, 0, dz_t).
+
+    So dr_t = h_t - h_{t+1} and (dx_t, dz_t) is the step t -> t+1 in frame t+1's heading, in CMU units.
+    """
+    h, root = rep.heading, rep.root_xz
+    step = root[1:] - root[:-1]  # (T-1, 2) world steps, metres
+    c, s = np.cos(h[1:]), np.sin(h[1:])
+    dx, dz = step[:, 0] * c - step[:, 1] * s, step[:, 0] * s + step[:, 1] * c  # R(h_{t+1})^-1 step
+    vel = np.stack([dx / scale, dz / scale, h[:-1] - h[1:]], -1)
+    vel = np.concatenate([vel, vel[-1:]])  # the last frame repeats, as ours does
+    return np.concatenate([rep.poses / scale, vel], -1)
+
+
+def moglow_playback(clip: np.ndarray) -> np.ndarray:
+    """World root (X, Z) per frame of a MoGlow-layout clip (T, 66), the published playback's way."""
+    heading, pos, out = 0.0, np.zeros(2), []
+    for dx, dz, dr in clip[:, -3:]:
+        out.append(pos.copy())
+        heading -= dr  # rot = R.from_rotvec([0, -dr, 0]) * rot
+        c, s = np.cos(heading), np.sin(heading)
+        pos = pos + [dx * c + dz * s, -dx * s + dz * c]  # rot.apply([dx, 0, dz]) with the updated heading
+    return np.asarray(out)
+
+
+def test_moglow_npz_in_the_published_layout_reads_as_metres_and_frame_t_controls(tmp_path):
     take = read_bvh(BVH_131)
     rep = to_representation(take.positions, CMU21, 20.0)
-    clips, _ = slice_clips(rep.poses, rep.controls, 120, 60)  # MoGlow-like 6 s clips, (N, 120, 66)
+    assert np.abs(rep.controls[:, 2]).max() > 0.02  # the take turns, so the heading convention matters
+    layout = moglow_layout(rep)  # (T, 66), CMU units
+    clips, starts = slice_clips(layout[:, :63], layout[:, 63:], 120, 60)  # MoGlow-like 6 s clips, (N, 120, 66)
     path = tmp_path / "moglow.npz"
     np.savez(path, clips=clips)
-    out, index, start = read_moglow(path, CMU21, length=120, hop=60)
-    np.testing.assert_array_equal(out, clips)
+    out, index, start = read_moglow(path, CMU21, length=120, hop=60)  # units detected from the leg: cmu
+    assert out.shape == clips.shape
     np.testing.assert_array_equal(index, np.arange(len(clips)))
+    ours, _ = slice_clips(rep.poses, rep.controls, 120, 60)
+    np.testing.assert_allclose(out[..., :63], ours[..., :63], atol=1e-5)  # metres
+    np.testing.assert_allclose(out[..., 63:], ours[..., 63:], atol=1e-6)  # [dx, dz, dr] of CONTRACTS
+    # integrating the converted controls (CONTRACTS) retraces the published playback's path
+    for k in range(len(clips)):
+        root, _ = integrate_controls(out[k, :, 63:])
+        np.testing.assert_allclose(root, moglow_playback(clips[k]) * UNITS["cmu"], atol=1e-5)
+    # bone lengths in cm come out as the BVH's
+    bones = [(p, j) for j, p in enumerate(CMU21.parents) if p >= 0]
+    def lengths(poses):
+        p = poses.reshape(-1, 21, 3)
+        return np.array([np.linalg.norm(p[:, j] - p[:, q], axis=-1).mean() for q, j in bones])
+    np.testing.assert_allclose(lengths(out[..., :63]) * CMU21.unit_cm, lengths(ours[..., :63]) * 100.0, rtol=1e-5)
+    assert 35 < lengths(out[..., :63])[1] * CMU21.unit_cm < 50  # a thigh in cm
+    # an explicit unit wins over detection; a wrong one is visible in the leg length
+    inch, _, _ = read_moglow(path, CMU21, length=120, hop=60, units="inch")
+    np.testing.assert_allclose(inch[..., :63], clips[..., :63] * 0.0254, rtol=1e-5)
     # longer clips are cut again into 80-frame windows taken every 40 frames
     out80, index80, start80 = read_moglow(path, CMU21)
     assert out80.shape == (2 * len(clips), 80, 66)
-    np.testing.assert_array_equal(out80[1], clips[0, 40:120])
+    np.testing.assert_allclose(out80[1], out[0, 40:120], atol=1e-6)
     assert start80.tolist() == [0, 40] * len(clips)
+
+
+def test_moglow_control_conversion_inverts():
+    c = np.random.default_rng(0).normal(size=(50, 3)) * [0.05, 0.1, 0.2]
+    np.testing.assert_allclose(controls_from_moglow(controls_to_moglow(c)), c, atol=1e-12)
+
+
+def test_a_prepared_file_keeps_its_convention_and_takes_the_unit_from_its_skeleton(tmp_path):
+    take = read_bvh(BVH_131)
+    rep = to_representation(take.positions, CMU21, 20.0)
+    ours, _ = slice_clips(rep.poses, rep.controls, 80, 40)
+    path = tmp_path / "prepared.npz"
+    save_prepared(path, PreparedData(ours, CMU21, 20.0, np.array(["a"] * len(ours)), np.zeros(len(ours), int),
+                                     np.arange(len(ours)) * 40))
+    out, _, _ = read_moglow(path, CMU21)
+    np.testing.assert_allclose(out, ours, atol=1e-6)
+    cm = dataclasses.replace(CMU21, unit_cm=1.0)  # a skeleton in cm: positions and (dx, dz) scaled, dr not
+    scaled = ours.copy()
+    scaled[..., :65] *= 100.0
+    save_prepared(path, PreparedData(scaled, cm, 20.0, np.array(["a"] * len(ours)), np.zeros(len(ours), int),
+                                     np.arange(len(ours)) * 40))
+    out_cm, _, _ = read_moglow(path, CMU21)
+    np.testing.assert_allclose(out_cm, ours, atol=1e-5)
 
 
 def test_moglow_npz_wrong_width_is_an_error(tmp_path):
@@ -269,7 +340,8 @@ def test_prepare_writes_the_contract_file(tmp_path):
 
 def test_prepare_mixes_bvh_and_moglow_and_numbers_segments(tmp_path):
     moglow = tmp_path / "m.npz"
-    np.savez(moglow, clips=np.zeros((3, 80, 66), np.float32))
+    layout = moglow_layout(to_representation(read_bvh(BVH_131).positions, CMU21, 20.0))
+    np.savez(moglow, clips=slice_clips(layout[:, :63], layout[:, 63:], 80, 40)[0][:3].astype(np.float32))
     out = tmp_path / "c.npz"
     assert run(prepare_args(str(BVH_131), str(moglow), "--skeleton", "cmu21", "--out", str(out))) == 0
     data = load_prepared(out)
