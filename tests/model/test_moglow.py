@@ -32,6 +32,15 @@ def real_data(tmp_path_factory) -> Path:
     return path
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """One torch thread, as ``train(threads=1)``: on the small shared CPU more threads spin and crawl."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def tiny(steps: int = 40, **train_changes) -> MoGlowConfig:
     return get_preset("tiny").replace(train={"max_steps": steps, **train_changes})
 
