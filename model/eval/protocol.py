@@ -335,8 +335,8 @@ def evaluate(
     bone_names = [f"{sk.joints[p]}-{sk.joints[c]}" for p, c in sk.bones()]
 
     conditions = ["complete"] + [key for key, _ in protocol.conditions]
-    calls_per = 2 if protocol.incomplete else 1  # (reconstruct and) one generate per model and setting
-    bar = _progress(len(settings) * len(sources) * calls_per, progress)
+    calls = sum(1 + (protocol.incomplete and s.can_reconstruct) for s in sources)  # (reconstruct and) generate
+    bar = _progress(len(settings) * calls, progress)
     results, examples, worst = [], {}, {}
     try:
         for setting in settings:
@@ -387,7 +387,7 @@ def _evaluate_source(src, setting, protocol, poses, controls, T_h, F, reference,
     conditions = [("complete", None)] + protocol.conditions
 
     filled = None
-    if protocol.incomplete:
+    if protocol.incomplete and src.can_reconstruct:
         # Reconstruction window: the T_h past frames with the right arm missing, then T_h frames
         # to come (all missing) under their recorded controls: the paper generates those forward,
         # reverses time and fills the holes (Sec. III-E).
@@ -403,6 +403,9 @@ def _evaluate_source(src, setting, protocol, poses, controls, T_h, F, reference,
     # One generate call for every clip and seed, complete and incomplete contexts together.
     contexts = [hist]
     for _, context in conditions[1:]:
+        if context == "reconstructed" and filled is None:
+            log.warning("%s cannot reconstruct: its reconstructed Table II context is the mean-pose one", src.label)
+            context = "mean"
         if context == "reconstructed":
             contexts.append(filled)
             continue
@@ -433,10 +436,12 @@ def _evaluate_source(src, setting, protocol, poses, controls, T_h, F, reference,
             values["f_est_rel"] = _ratio(steps.f_est, recorded_peak)
             if condition != "complete":
                 values["rmse_ge"] = values["rmse"]
-                past = filled.reshape(K, N, T_h, P)[k]
-                values["rmse_re"] = M.bone_length_errors(past, reference, sk, bones=arm_bones)[0]
-                mask = np.broadcast_to(arm_cols, past.shape)
-                values["pos_rmse_re"] = M.masked_rmse(past, poses[:, :T_h], mask, sk.unit_cm)
+                values["rmse_re"] = values["pos_rmse_re"] = float("nan")  # a source without reconstruction
+                if filled is not None:
+                    past = filled.reshape(K, N, T_h, P)[k]
+                    values["rmse_re"] = M.bone_length_errors(past, reference, sk, bones=arm_bones)[0]
+                    mask = np.broadcast_to(arm_cols, past.shape)
+                    values["pos_rmse_re"] = M.masked_rmse(past, poses[:, :T_h], mask, sk.unit_cm)
             row.add(values)
             row.add_footsteps(steps, per_bone)
             errs.append(err)
@@ -452,7 +457,7 @@ def _evaluate_source(src, setting, protocol, poses, controls, T_h, F, reference,
             for k, n, f in M.worst_frames(errs, 4)]
         example = np.concatenate([poses[0, :T_h], gen[0, 0]], axis=0)
         if condition != "complete":
-            example[:T_h] = filled[0]  # the reconstructed history (its arm drawn in green)
+            example[:T_h] = filled[0] if filled is not None else contexts[c][0]  # reconstructed arm in green
         examples[(setting.slug, condition)][src.label] = example
         rows[condition] = row
     return rows
