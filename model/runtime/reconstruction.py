@@ -9,7 +9,8 @@ Methods:
 first frame with a missing joint; take the history window of T_h frames that starts
 ``T_h // 2`` frames before A (clipped to the motion), so it holds the observed frames just before
 the hole; (1) generate T_h frames forward from that window, its missing values fed as 0 in
-normalized space (the mean pose, as the model saw under diffusion data dropout); (2) reverse the
+normalized space (the mean pose; not what diffusion data dropout trains on, which is the
+forward-diffused context x_s); (2) reverse the
 generated frames and the controls in time (``trajectory.reverse_controls``: the augmentation's time
 reversal) and, with that reversed context, generate backwards from the window's last frame down
 to A; (3) fill the holes of frames A .. window end with the backward frames. Every committed frame

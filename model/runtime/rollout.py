@@ -76,7 +76,8 @@ class GenerationJob:
         manifest: the bundle's manifest (window sizes, schedule, normalization, defaults).
         history_poses: raw poses (H, P), H >= 1; the last T_h are used (fewer: padded at the front
             as missing). NaN marks a missing value, fed to the encoder as 0 in normalized space
-            (the mean pose), as the model saw under diffusion data dropout.
+            (the mean pose). This is not what diffusion data dropout trained on (dropout feeds the
+            forward-diffused context x_s), only the most neutral value.
         history_controls: raw controls (H, 3), one per history pose.
         controls: raw controls of the frames to generate (N, 3); may be empty when streaming.
         seed, rng: the request's randomness (``rng`` is used as is; else ``PCG64(seed)``).
