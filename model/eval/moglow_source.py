@@ -26,7 +26,7 @@ class MoGlowSource(Source):
     def __init__(self, path: str | Path, label: str | None = None, threads: int = 1, eps_std: float | None = None) -> None:
         import torch
 
-        from model.data.normalization import Normalizer
+        from model.runtime.normalization import Normalization
         from model.nn.moglow_train import load_moglow_run
 
         torch.set_num_threads(max(1, int(threads)))
@@ -35,7 +35,7 @@ class MoGlowSource(Source):
         self.eps_std = float(self.cfg.eps_std if eps_std is None else eps_std)
         if not self.eps_std > 0:
             raise ValueError(f"--eps-std: expected > 0, got {self.eps_std}")
-        self.norm = Normalizer.from_dict(ck["normalization"])
+        self.norm = Normalization.from_dict(ck["normalization"])
         self.skeleton, self.fps = Skeleton.from_dict(ck["skeleton"]), float(ck["fps"])
         self.history_frames, self.horizon_frames = self.cfg.flow.history_frames, 1
         self.schedule_steps, self.default_frames_per_step = 0, 1

@@ -25,7 +25,8 @@ from model.data.bvh import UNITS
 from model.data.dataset import PreparedData, save_prepared
 from model.data.moglow import MoGlowError, controls_from_moglow, controls_to_moglow, read_moglow
 from model.data.prepare import add_arguments, find_sources, run
-from model.data.representation import integrate_controls, to_representation
+from model.data.representation import to_representation
+from model.runtime.trajectory import frame_states
 from model.data.rotations import forward_kinematics
 from model.skeleton import CMU21, HUMANOID3D
 
@@ -260,7 +261,7 @@ def test_moglow_npz_in_the_published_layout_reads_as_metres_and_frame_t_controls
     np.testing.assert_allclose(out[..., 63:], ours[..., 63:], atol=1e-6)  # [dx, dz, dr] of CONTRACTS
     # integrating the converted controls (CONTRACTS) retraces the published playback's path
     for k in range(len(clips)):
-        root, _ = integrate_controls(out[k, :, 63:])
+        root = frame_states(out[k, :, 63:])[:, :2]
         np.testing.assert_allclose(root, moglow_playback(clips[k]) * UNITS["cmu"], atol=1e-5)
     # bone lengths in cm come out as the BVH's
     bones = [(p, j) for j, p in enumerate(CMU21.parents) if p >= 0]

@@ -15,7 +15,7 @@ from model.nn.moglow_train import MoGlowTrainer, constant_dims, load_moglow_run,
 from model.nn.train import CHECKPOINT, LOG_FILE
 from model.runtime.rollout import make_rng
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 PREPARED = ROOT / "data" / "prepared" / "humanoid3d.npz"
 
 
