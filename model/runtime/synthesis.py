@@ -30,6 +30,7 @@ def _job(bundle: Bundle, history_poses, history_controls, controls, seed, rng, s
     hp = np.asarray(history_poses, np.float32)
     assert hp.ndim == 2 and hp.shape[0] >= m.history_frames, f"history {hp.shape}"  # validated by the caller
     assert np.shape(history_controls) == (hp.shape[0], m.control_dim), f"history controls {np.shape(history_controls)}"
+    assert np.isfinite(history_controls).all() and np.isfinite(controls).all(), "controls must be finite"
     return GenerationJob(
         m, hp, history_controls, controls, seed=seed, rng=rng, sampler=sampler,
         frames_per_step=frames_per_step, frames=frames,

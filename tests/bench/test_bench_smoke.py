@@ -46,8 +46,14 @@ def test_paper_preset_counts():
     from model.nn.config import get_preset
 
     d = F.Dims.from_config(dataclasses.replace(get_preset("paper").model, pose_dim=63))
-    assert F.encoder_core(d) == 384_394_240  # PERF-NOTES: "384 MFLOP per sample"
-    assert round(F.flops_per_frame(d, 100, 1) / 1e9, 2) == 6.30
+    # By hand for PyTorch's standard layer (FF 2048): 2 D (3D + D + 2F) per token of a layer plus
+    # 4 L^2 D of attention: motion 2 x (10 tokens), control 2 x (20), cross-modal 6 x (30), plus the
+    # two input projections = 636,052,480 (PERF-NOTES' 384 MFLOP was for FF 1024).
+    D, Ff = 256, 2048
+    layer = lambda L: L * 2 * D * (3 * D + D + 2 * Ff) + 4 * L * L * D  # noqa: E731
+    assert F.encoder_core(d) == 2 * layer(10) + 2 * layer(20) + 6 * layer(30) + 2 * 10 * 63 * D + 2 * 20 * 3 * D
+    assert F.encoder_core(d) == 636_052_480
+    assert round(F.flops_per_frame(d, 100, 1) / 1e9, 2) == 9.70
 
 
 @pytest.mark.parametrize("preset", ["tiny", "cpu"])

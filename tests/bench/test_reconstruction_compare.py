@@ -27,7 +27,7 @@ def test_ratios_take_each_scenario_against_its_baseline():
 
 
 def test_reconstruction_compare_on_a_bundle(tmp_path, analytic_bundle_dir):
-    from tests.model.test_eval_report import write_data
+    from tests.model.eval.test_eval_report import write_data
 
     data = write_data(tmp_path / "clips.npz", n_segments=10)
     out = tmp_path / "recon.md"

@@ -114,7 +114,7 @@ def test_a_gait_that_stops_after_10_s_fails_and_says_when():
 
 
 def test_eval_rollout_command_on_a_bundle(tmp_path, analytic_bundle_dir):
-    from tests.model.test_eval_report import write_data
+    from tests.model.eval.test_eval_report import write_data
 
     data = write_data(tmp_path / "clips.npz", n_segments=10)
     parser = argparse.ArgumentParser()

@@ -80,9 +80,9 @@ def test_errors(bundle):
         generate(bundle, hist, hctl, ctl)
     with pytest.raises(ValueError, match="sampler"):
         generate(bundle, hist, hctl, ctl, seed=0, sampler={"name": "ddim", "steps": 0})
-    with pytest.raises(ValueError, match="history.controls"):
+    with pytest.raises(AssertionError, match="history controls"):
         generate(bundle, hist, hctl[:-1], ctl, seed=0)
-    with pytest.raises(ValueError, match="controls"):
+    with pytest.raises(AssertionError, match="controls"):
         generate(bundle, hist, hctl, np.full((2, 3), np.nan), seed=0)
 
 
