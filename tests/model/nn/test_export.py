@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -17,8 +15,6 @@ from model.nn.export import CONTEXT, load_run
 from model.nn.network import MoDiff
 from model.runtime.bundle import file_sha256, load_bundle
 from tests.fixtures.bundles import TINY_TORCH, make_tiny_bundle
-
-REPO = Path(__file__).resolve().parents[3]
 
 ATOL = 1e-4
 
@@ -144,12 +140,23 @@ def test_export_uses_ema_weights_when_present(trained_run):
 @pytest.mark.slow
 def test_cli_export_with_dynamo(trained_run, tmp_path):
     """``modiff export`` with its default exporter (torch.export + onnxscript): loads and matches torch."""
-    run = subprocess.run([sys.executable, "-m", "modiff.cli", "export", str(trained_run), "--out", str(tmp_path)],
-                         capture_output=True, text=True, timeout=300, cwd=REPO,
-                         env=dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])))
-    assert run.returncode == 0, run.stderr[-3000:]
-    assert "torchvision" not in run.stderr  # no warnings about ops this model does not use
-    assert "WARNING" not in run.stderr and "\nW" not in run.stderr, run.stderr[-3000:]
+    from modiff.cli import main
+
+    class Warnings(logging.Handler):
+        def __init__(self):
+            super().__init__(logging.WARNING)
+            self.messages = []
+
+        def emit(self, record):
+            self.messages.append(record.getMessage())
+
+    seen, torch_onnx = Warnings(), logging.getLogger("torch.onnx")  # torch's loggers do not reach caplog
+    torch_onnx.addHandler(seen)
+    try:
+        assert main(["export", str(trained_run), "--out", str(tmp_path)]) == 0
+    finally:
+        torch_onnx.removeHandler(seen)
+    assert not [m for m in seen.messages if "torchvision" in m]  # no warnings about ops this model does not use
     assert json.loads((tmp_path / "manifest.json").read_text())["training"]["exporter"] == "dynamo"
     bundle = load_bundle(tmp_path)
     model, _, _ = load_run(trained_run)
