@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from model.runtime.trajectory import CONTROL_DIM
+
 
 @dataclass(frozen=True)
 class Dims:
@@ -21,7 +23,7 @@ class Dims:
     history_frames: int = 10  # T_h
     horizon_frames: int = 10  # T_p
     pose_dim: int = 45  # P
-    control_dim: int = 3  # C
+    control_dim: int = CONTROL_DIM  # C
     width: int = 256  # D
     heads: int = 4  # H (does not change the count: heads split D)
     ff_width: int = 1024  # F
