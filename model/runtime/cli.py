@@ -3,19 +3,13 @@
 Clip files are prepared data files (docs/CONTRACTS.md): ``FILE.npz[:clip]`` picks clip ``clip``
 (default 0) of ``clips`` (N, 80, 3J + 3), poses then controls.
 
-Named controls (``--controls``): comma-separated segments ``NAME[:FRAMES]``; segments without
-FRAMES share the frames of ``--frames`` that the others leave (``walk,turn-left:20`` with
-``--frames 100``: 80 frames of walking, then 20 of turning). Speeds come from the bundle's normalization statistics, so they
-are typical of its training data: the forward speed is the root-mean-square of dz,
-sqrt(mean_dz^2 + std_dz^2) per frame (time-reversal augmentation makes mean dz alone close to 0),
-the lateral speed half of it; a turn is a fixed yaw rate (``--yaw-rate``, default 90 degrees per
-second at the bundle's fps) with the data's sign, dr > 0 turns left (towards +x).
-
-    walk           [0, v, 0]              run          [0, 2 v, 0]
-    turn-left      [0, v, +w]             turn-right   [0, v, -w]
-    spin-left      [0, 0, +w]             spin-right   [0, 0, -w]
-    strafe-left    [+v/2, 0, 0]           strafe-right [-v/2, 0, 0]
-    backward       [0, -v, 0]             stop         [0, 0, 0]
+Named controls (``--controls``): comma-separated segments ``NAME[:FRAMES]`` of the commands of
+``model.runtime.commands`` (walk, run, stop, turn-left, turn-right, strafe-left, strafe-right,
+backward, spin-left, spin-right); segments without FRAMES share the frames of ``--frames`` that
+the others leave (``walk,turn-left:20`` with ``--frames 100``: 80 frames of walking, then 20 of
+turning), and the last command is held if the segments are shorter. The controls ramp from the
+history's last control (``command_controls``); ``--speed`` (m/s) and ``--turn-rate`` (rad/s) set
+the speed and turn rate of every segment that takes them, instead of the calibrated defaults.
 
 Missing parts (``--missing``, comma-separated, repeatable): ``right-arm``, ``left-arm``,
 ``right-leg``, ``left-leg`` (the shoulder or hip joint and every joint below it),
@@ -28,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 from pathlib import Path
 
 import numpy as np
@@ -36,13 +29,6 @@ import numpy as np
 COMMAND_TAKES_NAME = True
 log = logging.getLogger(__name__)
 
-NAMED_CONTROLS = {  # (lateral in v, forward in v, yaw in w)
-    "walk": (0.0, 1.0, 0.0), "run": (0.0, 2.0, 0.0), "turn-left": (0.0, 1.0, 1.0),
-    "turn-right": (0.0, 1.0, -1.0), "spin-left": (0.0, 0.0, 1.0), "spin-right": (0.0, 0.0, -1.0),
-    "strafe-left": (0.5, 0.0, 0.0), "strafe-right": (-0.5, 0.0, 0.0), "backward": (0.0, -1.0, 0.0),
-    "stop": (0.0, 0.0, 0.0),
-}
-DEFAULT_YAW_DEG_PER_S = 90.0
 
 
 def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
@@ -63,8 +49,10 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                             help="FILE.npz[:clip] (its frames after the history) or named segments, e.g. walk:40,turn-left")
         parser.add_argument("--frames", type=int, default=None,
                             help="frames to generate (default: all the file's controls, or 100 for named controls)")
-        parser.add_argument("--speed", type=float, default=None, help="forward speed per frame for named controls")
-        parser.add_argument("--yaw-rate", type=float, default=None, help="turn rate in radians per frame for named controls")
+        parser.add_argument("--speed", type=float, default=None,
+                            help="speed in m/s of the named controls that take one (default: calibrated per command)")
+        parser.add_argument("--turn-rate", type=float, default=None,
+                            help="turn rate in rad/s of the named controls that take one (default: calibrated)")
     elif name == "reconstruct":
         parser.add_argument("--input", required=True, help="FILE.npz[:clip]: the motion to damage and reconstruct")
         parser.add_argument("--missing", action="append", required=True,
@@ -103,38 +91,38 @@ def load_clip(text: str, pose_dim: int) -> tuple[np.ndarray, np.ndarray]:
     return clip[:, :pose_dim], clip[:, pose_dim:]
 
 
-def typical_speeds(manifest) -> tuple[float, float]:
-    """(forward speed per frame, yaw rate per frame) for named controls, from the bundle."""
-    n = manifest.normalization
-    v = float(math.hypot(n.control_mean[1], n.control_std[1]))
-    w = math.radians(DEFAULT_YAW_DEG_PER_S) / float(manifest.fps)
-    return v, w
+def named_controls(spec: str, frames: int, manifest, start=None, speed: float | None = None,
+                   turn_rate: float | None = None) -> np.ndarray:
+    """Controls (frames, 3) from ``NAME[:FRAMES],...`` (see the module docstring), ramped from ``start``."""
+    from model.runtime.commands import COMMANDS, Command, command_controls, takes
 
-
-def named_controls(spec: str, frames: int, speed: float, yaw_rate: float) -> np.ndarray:
-    """Controls (frames, 3) from ``NAME[:FRAMES],...`` (see the module docstring)."""
     segs = []
     for seg in [s.strip() for s in spec.split(",") if s.strip()]:
         name, _, count = seg.partition(":")
-        if name not in NAMED_CONTROLS:
-            raise SystemExit(f"--controls: unknown control {name!r} (expected one of {', '.join(NAMED_CONTROLS)})")
+        if name not in COMMANDS:
+            raise SystemExit(f"--controls: unknown control {name!r} (expected one of {', '.join(COMMANDS)})")
         if count and not count.isdigit():
             raise SystemExit(f"--controls: {seg!r}: expected NAME or NAME:FRAMES")
-        segs.append((name, int(count) if count else None))
+        segs.append([name, int(count) if count else None])
     # Segments without a length share the frames the others leave (the first ones take the rest).
     open_ = [i for i, (_, n) in enumerate(segs) if n is None]
     left = max(frames - sum(n for _, n in segs if n is not None), 0)
     for k, i in enumerate(open_):
-        segs[i] = (segs[i][0], left // len(open_) + (k < left % len(open_)))
-    rows: list[np.ndarray] = []
-    for name, n in segs:
-        a, b, c = NAMED_CONTROLS[name]
-        rows.append(np.tile(np.array([a * speed, b * speed, c * yaw_rate], np.float32), (n, 1)))
-    out = np.concatenate(rows) if rows else np.empty((0, 3), np.float32)
-    if out.shape[0] == 0:
+        segs[i][1] = left // len(open_) + (k < left % len(open_))
+    segs = [seg for seg in segs if seg[1] > 0]
+    total = sum(n for _, n in segs)
+    if not segs:
         raise SystemExit("--controls: no frames")
-    if out.shape[0] < frames:
-        out = np.concatenate([out, np.repeat(out[-1:], frames - out.shape[0], axis=0)])
+    if total < frames:
+        segs[-1][1] += frames - total  # the last command is held
+    commands = []
+    for name, n in segs:
+        commands.append(Command(name, n, speed if "speed" in takes(name) else None,
+                                turn_rate if "turn_rate" in takes(name) else None))
+    try:
+        out = command_controls(commands, manifest.fps, manifest.control_sign, start=start, field="--controls")
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
     return out[:frames]
 
 
@@ -233,10 +221,8 @@ def _generate(args, bundle) -> int:
     hist_p, hist_c = poses[s0:s0 + T_h], ctl[s0:s0 + T_h]
     named = parse_clip_arg(args.controls)[0].suffix != ".npz"
     if named:
-        v, w = typical_speeds(m)
         frames = args.frames or 100
-        controls = named_controls(args.controls, frames, args.speed if args.speed is not None else v,
-                                  args.yaw_rate if args.yaw_rate is not None else w)
+        controls = named_controls(args.controls, frames, m, start=hist_c[-1], speed=args.speed, turn_rate=args.turn_rate)
     else:
         _, fctl = load_clip(args.controls, m.pose_dim)
         same = parse_clip_arg(args.controls) == parse_clip_arg(args.history)

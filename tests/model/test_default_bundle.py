@@ -12,7 +12,7 @@ import pytest
 
 from model.data.dataset import load_prepared
 from model.runtime.bundle import load_bundle
-from model.runtime.cli import named_controls, typical_speeds
+from model.runtime.cli import named_controls
 from model.runtime.synthesis import generate
 from model.runtime.trajectory import to_world
 
@@ -50,21 +50,21 @@ def _steer(bundle, name: str, frames: int, seed: int):
     clip = data.clips[0]
     P = bundle.manifest.pose_dim
     T_h = bundle.manifest.history_frames
-    controls = named_controls(name, frames, *typical_speeds(bundle.manifest))
+    controls = named_controls(name, frames, bundle.manifest, start=clip[T_h - 1, P:])
     res = generate(bundle, clip[:T_h, :P], clip[:T_h, P:], controls, seed=seed)
     return res, to_world(res.frames, res.trajectory)
 
 
 @pytest.mark.parametrize("name,sign", [("turn-left", 1.0), ("turn-right", -1.0)])
 def test_generated_body_turns_the_way_it_is_steered(bundle, name, sign):
-    frames = 40  # 2 s: at the default 90 degrees/s the command turns by pi
+    frames = 60  # 3 s: at the calibrated 39 degrees/s the command turns by about 1.8 rad after its ramp
     res, world = _steer(bundle, name, frames, seed=3)
     skel = bundle.manifest.skeleton
     assert np.isfinite(res.frames).all()
     facing = _facing(world.reshape(frames, skel.num_joints, 3), skel)
     turned = facing[-5:].mean() - facing[:5].mean()
     commanded = res.trajectory[-1, 2] - res.trajectory[0, 2]
-    assert sign * commanded > 2.5  # the command itself turns the right way
+    assert sign * commanded > 1.5  # the command itself turns the right way
     # the generated body follows it: it turns the same way, by at least half of the command
     assert sign * turned > 0.5 * abs(commanded)
 

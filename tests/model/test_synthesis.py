@@ -86,17 +86,21 @@ def test_errors(bundle):
 
 
 def test_named_controls_for_the_cli(bundle):
-    from model.runtime.cli import named_controls, typical_speeds
+    from model.runtime.cli import named_controls
+    from model.runtime.commands import Command, command_controls
 
-    v, w = typical_speeds(bundle.manifest)
-    norm = bundle.manifest.normalization
-    assert v == pytest.approx(float(np.hypot(norm.control_mean[1], norm.control_std[1])))
-    assert w == pytest.approx(np.radians(90) / 20)
-    c = named_controls("walk,turn-left:3,turn-right:2", 10, v, w)
+    m = bundle.manifest
+    start = np.array([0.0, 0.03, 0.01], np.float32)
+    c = named_controls("walk,turn-left:3,turn-right:2", 10, m, start=start)
     assert c.shape == (10, 3)
-    np.testing.assert_allclose(c[:5], np.tile([0, v, 0], (5, 1)), rtol=1e-6)
-    assert np.all(c[5:8, 2] > 0) and np.all(c[8:, 2] < 0)  # dr > 0 turns left
-    np.testing.assert_allclose(named_controls("stop", 3, v, w), 0.0)
-    assert named_controls("strafe-left:2", 4, v, w)[3, 0] > 0  # held: the last segment repeats
+    same = command_controls([Command("walk", 5), Command("turn-left", 3), Command("turn-right", 2)], m.fps,
+                            m.control_sign, start=start)
+    np.testing.assert_array_equal(c, same)  # the CLI's named controls are the runtime's commands
+    assert np.all(np.diff(c[5:8, 2]) > 0) and np.all(np.diff(c[7:, 2]) < 0)  # dr > 0 turns left; ramped
+    np.testing.assert_allclose(named_controls("stop", 3, m), 0.0)
+    held = named_controls("strafe-left:2", 40, m)  # the last segment is held
+    assert held[39, 0] > held[1, 0] > 0
+    fast = named_controls("run", 60, m, speed=1.5)
+    assert fast[-1, 1] == pytest.approx(1.5 / m.fps, rel=1e-5)
     with pytest.raises(SystemExit):
-        named_controls("jog", 3, v, w)
+        named_controls("jog", 3, m)
