@@ -22,7 +22,7 @@ from service.engine import Engine
 from service.errors import CapacityExceeded, NotReady, ServiceError, Unauthenticated, error_body
 from service.metrics import Metrics
 from service.middleware import BodyLimitMiddleware, MetricsMiddleware
-from service.routers import generate, model, ops, reconstruct
+from service.routers import demo, generate, model, ops, reconstruct, stream_ws
 from service.schemas import GenerateRequest, ReconstructRequest, format_pydantic_errors
 from service.settings import Settings
 
@@ -34,7 +34,9 @@ DESCRIPTION = """MoDiff: autoregressive diffusion for controllable human motion.
 `POST /generate` synthesizes frames that follow a history of poses under per-frame controls
 `[dx, dz, dr]`; `POST /reconstruct` fills missing joints and frames. `GET /model` gives the
 skeleton, the window sizes (`history_frames`, `horizon_frames`), `pose_dim` and the limits.
-The same engine serves gRPC (`modiff.v1.MotionService`, with bidirectional streaming).
+The same engine serves gRPC (`modiff.v1.MotionService`, with bidirectional streaming) and the
+WebSocket `/v1/stream` (the same stream as JSON messages); `GET /demo` is a browser page that steers
+a character live over it.
 """
 
 
@@ -82,6 +84,8 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
     app.include_router(reconstruct.router)
     app.include_router(model.router)
     app.include_router(ops.router)
+    app.include_router(stream_ws.router)
+    app.include_router(demo.demo_router())
     if settings.metrics_enabled:
         app.include_router(ops.metrics_router())
 

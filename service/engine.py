@@ -181,7 +181,7 @@ class Engine:
                 pose_dim=m.pose_dim, control_dim=m.control_dim, history_frames=m.history_frames,
                 horizon_frames=m.horizon_frames,
                 diffusion_steps=m.schedule.steps, default_sampler=(m.default_sampler.name, int(m.default_sampler.steps)),
-                max_frames=s.max_frames_per_request,
+                max_frames=s.max_frames_per_request, fps=float(m.fps), control_sign=m.control_sign,
             )
             self.metrics.set_model(self.model_name, self.model_version)
             self._ibundle = InstrumentedBundle(self.bundle, self.metrics)

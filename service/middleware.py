@@ -17,7 +17,7 @@ from service.metrics import Metrics
 # Path -> endpoint label; anything else is "other" (bounded label set).
 ENDPOINTS = {
     "/generate": "generate", "/reconstruct": "reconstruct", "/model": "model", "/healthz": "healthz",
-    "/readyz": "readyz", "/metrics": "metrics", "/openapi.json": "openapi", "/docs": "docs",
+    "/readyz": "readyz", "/metrics": "metrics", "/openapi.json": "openapi", "/docs": "docs", "/demo": "demo",
 }
 
 

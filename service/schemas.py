@@ -16,14 +16,15 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Annotated, Any, Optional, Union
 
 import numpy as np
 from pydantic import (
-    BaseModel, ConfigDict, Field, PrivateAttr, StrictFloat, StrictInt, ValidationError, ValidationInfo,
-    model_validator,
+    BaseModel, ConfigDict, Discriminator, Field, PrivateAttr, StrictFloat, StrictInt, Tag, ValidationError,
+    ValidationInfo, model_validator,
 )
 
+from model.runtime.commands import COMMANDS, Command, check_commands, command_controls
 from service.errors import InvalidRequest
 
 SAMPLER_NAMES = ("ddpm", "ddim")
@@ -51,6 +52,33 @@ class HistoryIn(BaseModel):
     controls: list[list[StrictFloat]] = Field(description="one [dx, dz, dr] per history pose")
 
 
+class CommandIn(BaseModel):
+    """A command segment: ``command`` held for ``frames`` frames (``model.runtime.commands``)."""
+
+    model_config = ConfigDict(extra="forbid")
+    command: str = Field(description="command token", json_schema_extra={"enum": list(COMMANDS)})
+    frames: StrictInt = Field(description="frames the command is held, >= 1")
+    speed: Optional[StrictFloat] = Field(None, description="m/s (walk, run, turn-*, strafe-*, backward); "
+                                         "absent: the command's calibrated default")
+    turn_rate: Optional[StrictFloat] = Field(None, description="rad/s (turn-*, spin-*); absent: the calibrated default")
+
+
+def _controls_kind(value: Any) -> str:
+    """'commands' when the list holds objects (command segments), else 'rows' ([dx, dz, dr] per frame)."""
+    if isinstance(value, list) and value and isinstance(value[0], dict):
+        return "commands"
+    return "rows"
+
+
+# ``controls``: one [dx, dz, dr] per frame, or a list of command segments that ramp from the last
+# history control (an addition to the contract, docs/API.md).
+ControlsIn = Annotated[
+    Union[Annotated[list[list[StrictFloat]], Tag("rows")], Annotated[list[CommandIn], Tag("commands")]],
+    Discriminator(_controls_kind),
+]
+_UNION_TAGS = ("rows", "commands")
+
+
 class _Validated(BaseModel):
     """A request model whose model-aware checks run when the context carries ``limits``."""
 
@@ -65,16 +93,17 @@ class _Validated(BaseModel):
 
     @model_validator(mode="after")
     def _against_model(self, info: ValidationInfo):
-        limits = (info.context or {}).get("limits")
+        context = info.context or {}
+        limits = context.get("limits")
         self._context_free_checks()
         if limits is not None:
-            self._spec = self._build_spec(limits)
+            self._spec = self._build_spec(limits, context)
         return self
 
     def _context_free_checks(self) -> None:
         raise NotImplementedError
 
-    def _build_spec(self, limits: "ModelLimits"):
+    def _build_spec(self, limits: "ModelLimits", context: dict):
         raise NotImplementedError
 
 
@@ -84,7 +113,8 @@ class GenerateRequest(_Validated):
     model_config = ConfigDict(extra="forbid")
     session_id: str = Field(description="1-128 characters from [A-Za-z0-9._:-]", examples=["player-7"])
     history: HistoryIn
-    controls: list[list[StrictFloat]] = Field(description="[dx, dz, dr] per frame to generate")
+    controls: ControlsIn = Field(description="[dx, dz, dr] per frame to generate, or command segments "
+                                 "{command, frames, speed?, turn_rate?} ramped from the last history control")
     seed: Optional[StrictInt] = Field(None, description="integer in [0, 2^53); absent: derived from session_id")
     sampler: Optional[SamplerIn] = Field(None, description="absent: the model's default sampler")
 
@@ -93,10 +123,9 @@ class GenerateRequest(_Validated):
         check_seed(self.seed)
         check_sampler_name(self.sampler)
 
-    def _build_spec(self, limits: "ModelLimits") -> "GenerateSpec":
+    def _build_spec(self, limits: "ModelLimits", context: dict) -> "GenerateSpec":
         poses, hist_controls = _history(self.history, limits)
-        check_frame_count(len(self.controls), "controls", limits)
-        controls = rows_to_array(self.controls, limits.control_dim, "controls")
+        controls = controls_to_array(self.controls, limits, "controls", start=hist_controls[-1])
         return GenerateSpec(self.session_id, poses, hist_controls, controls, self.seed,
                             check_sampler(self.sampler, limits))
 
@@ -116,11 +145,29 @@ class StreamStartIn(_Validated):
         check_seed(self.seed, "start.seed")
         check_sampler_name(self.sampler, "start.sampler")
 
-    def _build_spec(self, limits: "ModelLimits") -> "GenerateSpec":
+    def _build_spec(self, limits: "ModelLimits", context: dict) -> "GenerateSpec":
         poses, hist_controls = _history(self.history, limits, "start.history")
         return GenerateSpec(self.session_id, poses, hist_controls, np.zeros((0, limits.control_dim), np.float32),
                             self.seed, check_sampler(self.sampler, limits, "start.sampler"),
                             check_lookahead(self.lookahead, limits, "start.lookahead"))
+
+
+class StreamControlsIn(_Validated):
+    """A control message of the ``/v1/stream`` WebSocket: rows or command segments.
+
+    Command segments ramp from ``context["start"]``, the stream's last control so far.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+    controls: ControlsIn
+
+    def _context_free_checks(self) -> None:
+        if not self.controls:
+            _fail("controls: expected at least one control, got 0")
+
+    def _build_spec(self, limits: "ModelLimits", context: dict) -> np.ndarray:
+        return controls_to_array(self.controls, limits, "controls", start=context.get("start"),
+                                 check_rows_count=False)
 
 
 class ReconstructRequest(_Validated):
@@ -142,7 +189,7 @@ class ReconstructRequest(_Validated):
         if self.method not in METHODS:
             _fail(f"method: expected one of {list(METHODS)}, got {self.method[:40]!r}")
 
-    def _build_spec(self, limits: "ModelLimits") -> "ReconstructSpec":
+    def _build_spec(self, limits: "ModelLimits", context: dict) -> "ReconstructSpec":
         check_frame_count(len(self.poses), "poses", limits)
         poses = rows_to_array(self.poses, limits.pose_dim, "poses", allow_missing=True)
         if len(self.controls) != len(self.poses):
@@ -241,6 +288,8 @@ class ModelLimits:
     default_sampler: tuple[str, int]
     max_frames: int
     horizon_frames: int = 10  # T_p: a stream's lookahead is at most T_p - 1
+    fps: float = 20.0  # command speeds (per second) become per-frame controls at this rate
+    control_sign: str = "dr > 0 turns left (towards +x)"  # the manifest's: which sign of dr turns left
 
 
 @dataclass(frozen=True)
@@ -290,7 +339,7 @@ def format_loc(loc: tuple) -> str:
             continue
         if isinstance(part, int):
             out += f"[{part}]"
-        elif part in ("float", "int", "none", "str"):  # union branch tags
+        elif part in ("float", "int", "none", "str") + _UNION_TAGS:  # union branch tags
             continue
         else:
             out += ("." if out else "") + str(part)
@@ -330,7 +379,8 @@ def format_pydantic_errors(errors: list[dict]) -> list[str]:
     return lines
 
 
-def parse_request(model: type[_Validated], data: Any, limits: "ModelLimits", prefix: str = "") -> _Validated:
+def parse_request(model: type[_Validated], data: Any, limits: "ModelLimits", prefix: str = "",
+                  **context: Any) -> _Validated:
     """Validate a request dict against the model; InvalidRequest with formatted messages on failure.
 
     Args:
@@ -338,11 +388,12 @@ def parse_request(model: type[_Validated], data: Any, limits: "ModelLimits", pre
         data: the decoded JSON (or a dict built from a protobuf message).
         limits: the loaded model's limits (checked in the model validator).
         prefix: prepended to field paths of type errors (``start.`` for a stream's start).
+        context: more for the model's checks (``start``: the control a stream's commands ramp from).
     Returns:
         The validated request; ``.spec`` is the engine's numpy spec.
     """
     try:
-        return model.model_validate(data, context={"limits": limits})
+        return model.model_validate(data, context={"limits": limits, **context})
     except ValidationError as e:
         lines = [prefix + line if not line.startswith("body") else line
                  for line in format_pydantic_errors(e.errors(include_url=False))]
@@ -421,6 +472,28 @@ def rows_to_array(rows: list, width: int, field: str, allow_missing: bool = Fals
         i, j = (int(k) for k in np.argwhere(bad)[0])
         _fail(f"{field}[{i}][{j}]: expected a finite float32 number, got {float(a[i, j])!r}")
     return a.astype(np.float32)
+
+
+def controls_to_array(controls: list, limits: ModelLimits, field: str, start: np.ndarray | None = None,
+                      check_rows_count: bool = True) -> np.ndarray:
+    """Validated ``controls`` (rows, or ``CommandIn`` segments) -> float32 (N, control_dim).
+
+    Segments become controls through ``model.runtime.commands.command_controls`` at the model's fps
+    and sign, ramped from ``start``; their frames add up to at most ``max_frames``. Rows are
+    counted against ``max_frames`` too unless ``check_rows_count`` is False (a stream's rows are
+    bounded by ``max_stream_pending`` instead).
+    """
+    if controls and isinstance(controls[0], CommandIn):
+        commands = [Command(c.command, c.frames, c.speed, c.turn_rate) for c in controls]
+        try:
+            check_commands(commands, field)
+        except ValueError as e:
+            _fail(str(e))
+        check_frame_count(sum(c.frames for c in commands), f"{field} (frames of all segments)", limits)
+        return command_controls(commands, limits.fps, limits.control_sign, start=start, field=field)
+    if check_rows_count:
+        check_frame_count(len(controls), field, limits)
+    return rows_to_array(controls, limits.control_dim, field)
 
 
 def check_frame_count(n: int, field: str, limits: ModelLimits, minimum: int = 1) -> None:
