@@ -8,7 +8,7 @@ if [ ! -x "$VENV/bin/python" ]; then
     python3 -m venv "$VENV"
 fi
 PY="$VENV/bin/python"
-if ! "$PY" -c "import modiff, torch, onnxruntime, grpc_tools, schemathesis" 2>/dev/null; then
+if ! "$PY" -c "import modiff, torch, onnxruntime, grpc_tools, schemathesis, websockets, playwright, PIL" 2>/dev/null; then
     "$PY" -m pip install -q --upgrade pip
     "$PY" -m pip install -q torch==2.13.0
     "$PY" -m pip install -q -e ".[train,dev]"

@@ -184,6 +184,8 @@ def test_builder_stage_wheel_from_the_build_context(tmp_path):
         rel = path.relative_to(REPO).as_posix()
         if path.is_file() and "__pycache__" not in rel:
             assert rel in names, f"the shipped bundle's {rel} is missing from the wheel (the image serves it)"
+    for path in (REPO / "service" / "static" / "demo").iterdir():  # GET /demo serves them
+        assert path.relative_to(REPO).as_posix() in names, f"the demo page's {path.name} is missing from the wheel"
     assert re.search(r"^modiff\s*=\s*modiff\.cli:main", entry_points, re.M)
     for line in metadata.splitlines():
         if line.startswith("Requires-Dist:") and "torch" in line:

@@ -1,0 +1,34 @@
+"""``GET /demo``: the page's files are served from the package, offline, and reach only this server."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+DEMO = Path(__file__).resolve().parents[2] / "service" / "static" / "demo"
+
+
+async def test_the_page_and_its_files_are_served_with_a_self_only_policy(http_app):
+    async with http_app() as (app, client):
+        page = await client.get("/demo")
+        script = await client.get("/demo/demo.js")
+        style = await client.get("/demo/demo.css")
+        missing = await client.get("/demo/three.min.js")
+        traversal = await client.get("/demo/..%2Fapp.py")
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    assert page.text == (DEMO / "index.html").read_text()
+    assert script.status_code == 200 and script.headers["content-type"].startswith("text/javascript")
+    assert style.status_code == 200 and style.headers["content-type"].startswith("text/css")
+    csp = page.headers["content-security-policy"]
+    assert "default-src 'none'" in csp and "connect-src 'self'" in csp and "script-src 'self'" in csp
+    assert missing.status_code == 404 and missing.json()["code"] == "not_found"
+    assert traversal.status_code == 404
+
+
+def test_the_page_names_no_other_host():
+    """No CDN, no font or analytics service: every URL in the files is relative to this server."""
+    for path in DEMO.iterdir():
+        text = path.read_text()
+        assert not re.search(r"(?<![A-Za-z])(https?:)?//[A-Za-z0-9.-]+\.[A-Za-z]{2,}", text), path.name
+        for ref in re.findall(r'(?:src|href)="([^"]+)"', text):
+            assert ref.startswith("/demo/") or ref == "data:,", (path.name, ref)
