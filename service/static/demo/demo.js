@@ -5,7 +5,8 @@
 // ramped control (model.runtime.commands) and answers with one frame. Drawn on a 2D canvas with a
 // perspective camera that follows the root. Query: ?seed=N&session=ID&sampler=ddim:10&lookahead=K;
 // an API key goes in the fragment (#key=...), which never leaves the browser except to this server.
-// State for tests and tools: window.modiffDemo (heading in radians, per-frame log, figure box).
+// State for tests and tools: window.modiffDemo (heading in radians, per-frame log with the command
+// each frame's control carried, key presses with the first frame sent after them, figure box).
 "use strict";
 
 (() => {
@@ -24,7 +25,7 @@
   const state = {
     status: "connecting", model: null, sampler: null, fps: 0, latency: { p50: null, p95: null },
     frames: 0, heading: 0, root: [0, 0, 0], command: "stop", input: "keyboard", error: null,
-    controlSign: null, log: [], figureBox: null, dpr: 1, background: COLORS.bg,
+    controlSign: null, log: [], keyLog: [], figureBox: null, dpr: 1, background: COLORS.bg,
   };
   window.modiffDemo = state;
 
@@ -57,6 +58,7 @@
 
   window.addEventListener("keydown", (e) => {
     if (!STEERING.has(e.code)) return;
+    if (!e.repeat) state.keyLog.push({ code: e.code, t: performance.now(), nextFrame: sent });
     keys.add(e.code);
     if (KEY.stop.includes(e.code)) setLatched("stop");
     e.preventDefault();
