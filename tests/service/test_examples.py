@@ -64,3 +64,38 @@ async def test_service_md_stream_snippet(grpc_app, capsys, monkeypatch):
     assert len(lines) == 40 and lines[0].startswith("0 ") and lines[-1].startswith("39 ")
     headings = [float(line.split()[3]) for line in lines]
     assert headings[21] > headings[20] == headings[0]  # the turn starts after control 20
+
+
+async def test_ws_stream_client_example(make_settings, loaded_bundle, capsys):
+    """The WebSocket example against a real uvicorn server (the websockets package dials it)."""
+    import asyncio
+
+    import uvicorn
+
+    from service.app import create_app
+    from service.engine import Engine
+    from service.metrics import Metrics
+    from service_support import free_port, wait_until
+
+    settings = make_settings()
+    engine = Engine(settings, Metrics(), bundle=loaded_bundle)
+    await engine.start()
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(create_app(settings, engine), host="127.0.0.1", port=port,
+                                           lifespan="off", log_config=None))
+    task = asyncio.create_task(server.serve())
+    try:
+        await wait_until(lambda: server.started, timeout=30)
+        client = _load("ws_stream_client")
+        args = client.parse_args(["--url", f"ws://127.0.0.1:{port}/v1/stream", "--frames", "12", "--turn-at", "6",
+                                  "--rate", "200", "--sampler", "ddim:4"])
+        assert await client.run(args) == 0
+    finally:
+        server.should_exit = True
+        await task
+        engine.begin_drain()
+        await engine.stop()
+    out = capsys.readouterr().out
+    assert "frame   11" in out and "closed 1000" in out and "<- turning" in out
+    headings = [float(line.split("heading=")[1].split()[0]) for line in out.splitlines() if line.startswith("frame")]
+    assert headings[7] > headings[6] and headings[11] > headings[7]  # turn-left: dr > 0 here, ramping up
