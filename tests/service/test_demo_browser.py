@@ -1,11 +1,12 @@
 """The demo page in a real browser: Debian's chromium, headless, driven by Playwright, against a live
-``modiff serve`` of the shipped default model (or the bundle named by ``DEMO_BUNDLE``), so the figure
-is a real one: a test bundle's poses are not a body.
+``modiff serve``. Its bundle is a puppet (``make_analytic_bundle(hold=True)`` with the shipped default
+model's normalization: every frame is that model's mean pose, a body, at no compute cost, so the
+frame rate does not depend on how busy the machine is), or the bundle ``DEMO_BUNDLE`` names.
 
 One scenario runs once per module (load, stream, hold W, press A, screenshot, straighten, press D,
-close) and each test checks one property of it. Waits are on conditions, bounded; never sleeps.
+move a gamepad's stick, click a button, close) and each test checks one property of it. Waits are on conditions, bounded; never sleeps.
 
-    DEMO_SCREENSHOT=docs/demo.png bash scripts/test.sh tests/service/test_demo_browser.py
+    DEMO_BUNDLE=default DEMO_SCREENSHOT=docs/demo.png bash scripts/test.sh tests/service/test_demo_browser.py
 
 rewrites ``docs/demo.png`` from the shipped default model.
 """
@@ -64,7 +65,16 @@ def _gauge(url: str, name: str) -> float:
 @pytest.fixture(scope="module")
 def served(tmp_path_factory):
     """A real ``modiff serve`` on free loopback ports; yields its base URL."""
-    bundle = os.environ.get("DEMO_BUNDLE") or "default"
+    bundle = os.environ.get("DEMO_BUNDLE")
+    if not bundle:
+        import json
+
+        from service.settings import default_bundle_path
+        from tests.fixtures.bundles import make_analytic_bundle
+
+        shipped = json.loads((default_bundle_path() / "manifest.json").read_text())
+        bundle = str(make_analytic_bundle(tmp_path_factory.mktemp("puppet"), hold=True, default_sampler=("ddim", 1),
+                                          normalization=shipped["normalization"]))  # one network call a frame
     env = {k: v for k, v in os.environ.items() if not k.startswith("MODIFF_")}
     env.update(PYTHONPATH=os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]), MODIFF_INTRA_OP_THREADS="1")
     http_port = free_port()
@@ -107,6 +117,10 @@ def scenario(served, tmp_path_factory):
             args=FLAGS, viewport={"width": 960, "height": 600}, device_scale_factor=1)
         try:
             page = context.new_page()
+            # A gamepad the test can move: the Gamepad API has no synthetic events, so the page's
+            # navigator.getGamepads() sees window.fakePad while the test sets one.
+            page.add_init_script("""(() => { const real = navigator.getGamepads.bind(navigator);
+                navigator.getGamepads = () => (window.fakePad ? [window.fakePad] : real()); })();""")
             page.on("console", lambda m: m.type == "error" and rec["console_errors"].append(m.text))
             page.on("pageerror", lambda e: rec["page_errors"].append(str(e)))
             page.on("request", lambda r: rec["requests"].append(r.url))
@@ -131,11 +145,24 @@ def scenario(served, tmp_path_factory):
                         page.screenshot(path=str(Path(os.environ["DEMO_SCREENSHOT"]).resolve()))
                 n = state("frames")
                 _wait(lambda: state("frames") >= n + 25, "25 frames walking straight again", page=page)
+            page.keyboard.up("KeyW")
+            # the gamepad: left stick right and forward, then released
+            page.evaluate("""() => { window.fakePad = { connected: true, axes: [0.8, -1.0, 0, 0],
+                buttons: Array.from({ length: 16 }, () => ({ pressed: false, value: 0 })) }; }""")
+            _wait(lambda: state("log.filter(f => f.input === 'gamepad').length") >= TURN_FRAMES // 2,
+                  "gamepad frames", page=page)
+            page.evaluate("() => { window.fakePad = null; }")
+            # an on-screen button holds its command until another is clicked
+            page.click("#buttons button[data-command='turn-left']")
+            _wait(lambda: state("log.filter(f => f.input === 'buttons' && f.command === 'turn-left').length")
+                  >= TURN_FRAMES // 2, "button frames", page=page)
+            page.click("#buttons button[data-command='stop']")
             rec["log"] = state("log")
             rec["key_log"] = state("keyLog")
             rec["panel"] = {k: page.inner_text(f"#{k}") for k in ("fps", "latency", "model", "sampler", "heading")}
-            rec["heading_attr"] = float(page.get_attribute("#view", "data-heading"))
-            rec["heading_state"] = state("heading")
+            rec["heading_now"] = page.evaluate("""() => ({  // in one turn of the page's loop: consistent
+                attr: Number(document.getElementById('view').dataset.heading), state: window.modiffDemo.heading,
+                logged: window.modiffDemo.log.at(-1).heading, panel: document.getElementById('heading').textContent })""")
             rec["model_info"] = httpx.get(served + "/model", timeout=5).json()
             page.close()
             rec["active_streams_closed"] = _gauge(served, "modiff_active_streams")
@@ -181,15 +208,31 @@ def test_a_key_press_turns_the_character_the_commanded_way(scenario, key, comman
     steps = np.diff(heading)  # step j moves frame k - 5 + j to the next
     np.testing.assert_allclose(steps[:5], 0.0, atol=1e-6)  # walking straight before the key
     assert np.all(direction * left * steps[5:] > 0), steps  # from frame k to k + 1 on: the commanded way
-    assert np.all(direction * left * np.diff(steps[5:]) > -1e-7)  # the turn ramps up, not stepped
+    assert np.all(direction * left * np.diff(steps[5:]) > -1e-6)  # the turn ramps up (float32 roots)
+    assert direction * left * (steps[5] - steps[-1]) < 0 and abs(steps[5]) < abs(steps[-1]) / 3  # not stepped
     assert direction * left * (heading[-1] - heading[5]) > 0.01
 
 
+def test_the_gamepad_and_the_buttons_steer_too(scenario):
+    left = left_turn_sign(scenario["model_info"]["control_sign"])
+    log = scenario["log"]
+    pad = [f for f in log if f["input"] == "gamepad"]
+    assert pad and {f["command"] for f in pad} == {"turn-right"}  # stick to the right, forward
+    i = log.index(pad[0])
+    steps = np.diff([f["heading"] for f in log[i:i + len(pad) + 1]])
+    assert np.all(-left * steps[1:] > 0), steps  # turning right from the frame after the first
+    held = [f for f in log if f["input"] == "buttons" and f["command"] == "turn-left"]
+    j = log.index(held[0])
+    rate = np.diff([f["heading"] for f in log[j:j + len(held) + 1]])
+    assert np.all(left * np.diff(rate) > -1e-6), rate  # the yaw rate swings towards left, ramped
+    assert left * (rate[-1] - rate[0]) > 0.01
+
+
 def test_the_page_reports_the_heading_for_tests_and_people(scenario):
-    assert scenario["heading_attr"] == pytest.approx(scenario["heading_state"], abs=1e-5)
-    assert scenario["heading_state"] == pytest.approx(scenario["log"][-1]["heading"])
-    degrees = float(scenario["panel"]["heading"].split("°")[0])
-    assert degrees == pytest.approx(np.degrees(scenario["heading_state"]), abs=0.1)
+    now = scenario["heading_now"]
+    assert now["attr"] == pytest.approx(now["state"], abs=1e-5) and now["state"] == now["logged"]
+    assert float(now["panel"].split("°")[0]) == pytest.approx(np.degrees(now["state"]), abs=0.1)
+    assert max(abs(f["heading"]) for f in scenario["log"]) > 0.05  # it turned: a heading stuck at 0 fails
 
 
 def test_the_screenshot_shows_the_figure(scenario):

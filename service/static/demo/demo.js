@@ -37,13 +37,14 @@
   let sent = 0; // control frames sent
   let received = 0; // frames received
   const sentAt = new Map(); // frame index -> performance.now() when its control was sent
-  const commandAt = new Map(); // frame index -> command name
+  const commandAt = new Map(); // frame index -> the command its control carried ({command, input, ...})
   const arrivals = []; // arrival times of the last frames
   const latencies = []; // ms, the last 200 frames
   let current = null; // {pose, root}
   let path = []; // [x, z] per frame
   let camYaw = null;
   let lastDraw = 0;
+  let dirty = true; // a frame arrived since the last drawing
   let latched = "stop"; // the command the buttons hold
   const keys = new Set();
 
@@ -204,7 +205,7 @@
     if (c.speed !== undefined) segment.speed = c.speed;
     if (c.turn_rate !== undefined) segment.turn_rate = c.turn_rate;
     ws.send(JSON.stringify({ controls: [segment] }));
-    for (let i = sent; i < sent + n; i++) { sentAt.set(i, now); commandAt.set(i, c.command); }
+    for (let i = sent; i < sent + n; i++) { sentAt.set(i, now); commandAt.set(i, c); }
     sent += n;
   }
 
@@ -222,7 +223,8 @@
       if (latencies.length > 200) latencies.shift();
       sentAt.delete(msg.index);
     }
-    state.log.push({ index: msg.index, heading, x, z, t: now, command: commandAt.get(msg.index) });
+    const c = commandAt.get(msg.index) || {};
+    state.log.push({ index: msg.index, heading, x, z, t: now, command: c.command, input: c.input });
     commandAt.delete(msg.index);
     if (state.log.length > LOG_KEEP) state.log.shift();
     state.frames = received;
@@ -232,6 +234,7 @@
     const sorted = latencies.slice().sort((a, b) => a - b);
     const pick = (q) => sorted[Math.min(sorted.length - 1, Math.floor(q * sorted.length))];
     state.latency = sorted.length ? { p50: pick(0.5), p95: pick(0.95) } : { p50: null, p95: null };
+    dirty = true;
     canvas.dataset.frames = String(received);
     canvas.dataset.heading = heading.toFixed(6);
     updatePanel();
@@ -302,6 +305,11 @@
   }
 
   function draw(time) {
+    // Redraw for every new frame, else at most at the model's frame rate (the camera still eases):
+    // a software-rastered canvas at the display's 60 Hz would cost three times the CPU for nothing.
+    const period = 1000 / (info ? info.fps : 20);
+    if (!dirty && lastDraw && time - lastDraw < period) { requestAnimationFrame(draw); return; }
+    dirty = false;
     const dt = lastDraw ? Math.min((time - lastDraw) / 1000, 0.25) : 0;
     lastDraw = time;
     const dpr = window.devicePixelRatio || 1;
