@@ -72,8 +72,7 @@ async def stream(websocket: WebSocket) -> None:
         await _Session(websocket, engine).run()
     except ServiceError as e:
         outcome = e.grpc_code
-        if not isinstance(e, Cancelled):
-            await _send_error(websocket, e)
+        await _send_error(websocket, e)  # nothing is sent once the client has gone
     except (WebSocketDisconnect, OSError, RuntimeError) as e:  # the client went away mid-send
         log.debug("websocket closed by the client: %r", e)
         outcome = "CANCELLED"
@@ -94,7 +93,7 @@ async def _send_error(websocket: WebSocket, error: ServiceError) -> None:
     if isinstance(error, (CapacityExceeded, NotReady)):
         body["retry_after_s"] = error.retry_after_s
     with contextlib.suppress(WebSocketDisconnect, OSError, RuntimeError):
-        if websocket.application_state == WebSocketState.CONNECTED:
+        if WebSocketState.CONNECTED == websocket.client_state == websocket.application_state:
             await websocket.send_text(json.dumps(body))
             await websocket.close(close_code(error), error.message.encode()[:120].decode("utf-8", "ignore"))
 
