@@ -15,13 +15,14 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Annotated, Any, Optional, Union
 
 import numpy as np
 from pydantic import (
-    BaseModel, ConfigDict, Field, StrictFloat, StrictInt, ValidationError, model_validator,
+    BaseModel, ConfigDict, Discriminator, Field, StrictFloat, StrictInt, Tag, ValidationError, model_validator,
 )
 
+from model.runtime.commands import COMMANDS, Command, check_commands, command_controls
 from model.runtime.reconstruction import MODEL_METHODS as METHODS
 from service.errors import InvalidRequest
 
@@ -50,6 +51,33 @@ class HistoryIn(BaseModel):
     controls: list[list[StrictFloat]] = Field(description="one [dx, dz, dr] per history pose")
 
 
+class CommandIn(BaseModel):
+    """A command segment: ``command`` held for ``frames`` frames (``model.runtime.commands``)."""
+
+    model_config = ConfigDict(extra="forbid")
+    command: str = Field(description="command token", json_schema_extra={"enum": list(COMMANDS)})
+    frames: StrictInt = Field(description="frames the command is held, >= 1")
+    speed: Optional[StrictFloat] = Field(None, description="m/s (walk, run, turn-*, strafe-*, backward); "
+                                         "absent: the command's calibrated default")
+    turn_rate: Optional[StrictFloat] = Field(None, description="rad/s (turn-*, spin-*); absent: the calibrated default")
+
+
+def _controls_kind(value: Any) -> str:
+    """'commands' when the list holds objects (command segments), else 'rows' ([dx, dz, dr] per frame)."""
+    if isinstance(value, list) and value and isinstance(value[0], dict):
+        return "commands"
+    return "rows"
+
+
+# ``controls``: one [dx, dz, dr] per frame, or a list of command segments that ramp from the last
+# history control (an addition to the contract, docs/API.md).
+ControlsIn = Annotated[
+    Union[Annotated[list[list[StrictFloat]], Tag("rows")], Annotated[list[CommandIn], Tag("commands")]],
+    Discriminator(_controls_kind),
+]
+_UNION_TAGS = ("rows", "commands")
+
+
 class _Request(BaseModel):
     """A request model: JSON types by pydantic, then the checks that need no model (session id,
     seed, names) in its validator; ``to_spec(limits)`` adds the checks against the loaded model
@@ -74,7 +102,8 @@ class GenerateRequest(_Request):
     model_config = ConfigDict(extra="forbid")
     session_id: str = Field(description="1-128 characters from [A-Za-z0-9._:-]", examples=["player-7"])
     history: HistoryIn
-    controls: list[list[StrictFloat]] = Field(description="[dx, dz, dr] per frame to generate")
+    controls: ControlsIn = Field(description="[dx, dz, dr] per frame to generate, or command segments "
+                                 "{command, frames, speed?, turn_rate?} ramped from the last history control")
     seed: Optional[StrictInt] = Field(None, description="integer in [0, 2^53); absent: derived from session_id")
     sampler: Optional[SamplerIn] = Field(None, description="absent: the model's default sampler")
     format: str = Field("json", json_schema_extra={"enum": list(FORMATS)},
@@ -88,8 +117,7 @@ class GenerateRequest(_Request):
 
     def to_spec(self, limits: "ModelLimits") -> "GenerateSpec":
         poses, hist_controls = _history(self.history, limits)
-        check_frame_count(len(self.controls), "controls", limits)
-        controls = rows_to_array(self.controls, limits.control_dim, "controls")
+        controls = controls_to_array(self.controls, limits, "controls", start=hist_controls[-1])
         return GenerateSpec(self.session_id, poses, hist_controls, controls, self.seed,
                             check_sampler(self.sampler, limits))
 
@@ -114,6 +142,21 @@ class StreamStartIn(_Request):
         return GenerateSpec(self.session_id, poses, hist_controls, np.zeros((0, limits.control_dim), np.float32),
                             self.seed, check_sampler(self.sampler, limits, "start.sampler"),
                             check_lookahead(self.lookahead, limits, "start.lookahead"))
+
+
+class StreamControlsIn(_Request):
+    """A control message of the ``/v1/stream`` WebSocket: rows or command segments."""
+
+    model_config = ConfigDict(extra="forbid")
+    controls: ControlsIn
+
+    def _context_free_checks(self) -> None:
+        if not self.controls:
+            _fail("controls: expected at least one control, got 0")
+
+    def to_spec(self, limits: "ModelLimits", start: np.ndarray | None = None) -> np.ndarray:
+        """The controls (k, C); command segments ramp from ``start``, the stream's last control so far."""
+        return controls_to_array(self.controls, limits, "controls", start=start, check_rows_count=False)
 
 
 class ReconstructRequest(_Request):
@@ -250,6 +293,8 @@ class ModelLimits:
     default_sampler: tuple[str, int]
     max_frames: int
     horizon_frames: int  # T_p: a stream's lookahead is at most T_p - 1
+    fps: float  # command speeds (per second) become per-frame controls at this rate
+    control_sign: str  # the manifest's: which sign of dr turns left
 
 
 @dataclass(frozen=True)
@@ -299,7 +344,7 @@ def format_loc(loc: tuple) -> str:
             continue
         if isinstance(part, int):
             out += f"[{part}]"
-        elif part in ("float", "int", "none", "str"):  # union branch tags
+        elif part in ("float", "int", "none", "str") + _UNION_TAGS:  # union branch tags
             continue
         else:
             out += ("." if out else "") + str(part)
@@ -445,6 +490,28 @@ def rows_to_array(rows: list, width: int, field: str, allow_missing: bool = Fals
         i, j = (int(k) for k in np.argwhere(bad)[0])
         _fail(f"{field}[{i}][{j}]: expected a finite float32 number, got {float(a[i, j])!r}")
     return a.astype(np.float32)
+
+
+def controls_to_array(controls: list, limits: ModelLimits, field: str, start: np.ndarray | None = None,
+                      check_rows_count: bool = True) -> np.ndarray:
+    """Validated ``controls`` (rows, or ``CommandIn`` segments) -> float32 (N, control_dim).
+
+    Segments become controls through ``model.runtime.commands.command_controls`` at the model's fps
+    and sign, ramped from ``start``; their frames add up to at most ``max_frames``. Rows are
+    counted against ``max_frames`` too unless ``check_rows_count`` is False (a stream's rows are
+    bounded by ``max_stream_pending`` instead).
+    """
+    if controls and isinstance(controls[0], CommandIn):
+        commands = [Command(c.command, c.frames, c.speed, c.turn_rate) for c in controls]
+        try:
+            check_commands(commands, field)
+        except ValueError as e:
+            _fail(str(e))
+        check_frame_count(sum(c.frames for c in commands), f"{field} (frames of all segments)", limits)
+        return command_controls(commands, limits.fps, limits.control_sign, start=start, field=field)
+    if check_rows_count:
+        check_frame_count(len(controls), field, limits)
+    return rows_to_array(controls, limits.control_dim, field)
 
 
 def check_frame_count(n: int, field: str, limits: ModelLimits, minimum: int = 1) -> None:
