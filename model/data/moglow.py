@@ -22,7 +22,7 @@ import numpy as np
 
 from model.data.bvh import TYPICAL_LEG_M, UNITS
 from model.data.clips import clip_starts
-from model.data.representation import rotate, wrap_angle
+from model.runtime.trajectory import rotate, wrap_angle
 from model.skeleton import CMU21, Skeleton
 
 
