@@ -12,7 +12,8 @@ OURS = ("model", "service", "modiff")
 
 # package -> module prefixes it may import (its own included), as the module map says
 ALLOWED = {
-    "model/data": ("model.data", "model.skeleton", "model.runtime.trajectory", "model.runtime.normalization"),
+    "model/data": ("model.data", "model.skeleton", "model.runtime.trajectory", "model.runtime.normalization",
+                   "model.runtime.quaternions"),
     "model/runtime": ("model.runtime", "model.skeleton"),
     "model/nn": ("model.nn", "model.runtime", "model.data", "model.skeleton"),
     "model/eval": ("model.eval", "model.runtime", "model.data", "model.skeleton", "model.nn"),
