@@ -38,7 +38,7 @@ def render(bundle_dir: str, data: str, clip: int, controls: str, seed: int, out:
 
     from model.data.dataset import load_prepared
     from model.runtime.bundle import load_bundle
-    from model.runtime.cli import named_controls, typical_speeds
+    from model.runtime.cli import named_controls
     from model.runtime.synthesis import generate
     from model.runtime.trajectory import to_world
 
@@ -47,9 +47,9 @@ def render(bundle_dir: str, data: str, clip: int, controls: str, seed: int, out:
     P, T_h, sk = m.pose_dim, m.history_frames, m.skeleton
     segs = _segments(controls)
     frames = sum(n for _, n in segs)
-    ctl = named_controls(controls, frames, *typical_speeds(m))
-    labels = [name for name, n in segs for _ in range(n)]
     c = load_prepared(data).clips[clip]
+    ctl = named_controls(controls, frames, m, start=c[T_h - 1, P:])  # ramped from the history's last control
+    labels = [name for name, n in segs for _ in range(n)]
     res = generate(b, c[:T_h, :P], c[:T_h, P:], ctl, seed=seed)
     world = to_world(res.frames, res.trajectory).reshape(frames, -1, 3)  # (F, J, 3) metres, y up
     root = world[:, 0]
