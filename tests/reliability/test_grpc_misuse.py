@@ -11,6 +11,7 @@ sending without half-closing.
 from __future__ import annotations
 
 import asyncio
+import time
 import contextlib
 import math
 
@@ -149,6 +150,11 @@ async def test_client_that_never_reads(live, body):
                 await asyncio.sleep(0.05)  # time for the server to generate them
         await asyncio.wait_for(call.code(), 30)
         TRIED["grpc/misuse/never_reads"] += 1
+    # the server counts the outcome as it ends the call, which can be after the client sees the
+    # status on a loaded machine: wait (bounded) for the count rather than reading it once
+    deadline = time.monotonic() + 20
+    while _exhausted_streams(live.url) < before + 1 and time.monotonic() < deadline:
+        await asyncio.sleep(0.1)
     assert _exhausted_streams(live.url) == before + 1
     assert_healthy(live.url)
 
