@@ -117,7 +117,11 @@ def mutate(data, body: dict, request: str, kind: str, proto: bool = False) -> tu
             return body, field_name(path + (j,)) + ": expected a number", 422
         if target == "row":
             path = data.draw(st.sampled_from(paths))
-            put(body, path, data.draw(st.sampled_from(["x", 1.5, {"a": 1}, None])))
+            value = data.draw(st.sampled_from(["x", 1.5, {"a": 1}, None]))
+            put(body, path, value)
+            if request == "generate" and path[:2] == ("controls", 0) and isinstance(value, dict):
+                # an object first in `controls` makes it a list of command segments (docs/API.md)
+                return body, field_name(path) + ".command: required field missing", 422
             return body, field_name(path) + ": expected a list", 422
         name = data.draw(st.sampled_from(["session_id", "seed", "sampler", "controls"]))
         value = {"session_id": data.draw(st.sampled_from([12, None, ["a"], {"a": "b"}])),
