@@ -65,3 +65,14 @@ class Windows:
         frames = torch.from_numpy(i[:, None] + np.arange(self.Th + self.Tp)[None, :])  # (B, T_h+T_p)
         w = self.clips[torch.from_numpy(c)[:, None], frames]  # (B, T_h+T_p, P+3)
         return w[:, : self.Th, : self.P], w[:, :, self.P :], w[:, self.Th :, : self.P]
+
+
+def provenance(data: PreparedData, data_file: str, splits: Splits, split_seed: int) -> dict:
+    """A checkpoint's ``data`` section: the file, its sources, the training sources and the split."""
+    return {
+        "file": data_file,
+        "sources": sorted(set(data.source.tolist())),
+        "train_sources": sorted(set(data.source[splits.indices["train"]].tolist())),
+        "split_seed": split_seed,
+        "indices": splits.indices,
+    }

@@ -82,16 +82,22 @@ class Geometry(torch.nn.Module):
         return (joints[..., self.bone_a, :] - joints[..., self.bone_b, :]).norm(dim=-1)
 
 
+def step_controls(control: torch.Tensor, horizon: int) -> torch.Tensor:
+    """The controls that move the root into each future frame of a window: (B, T_h + T_p, 3) ->
+    (B, T_p, 3), the last history frame's control, then the futures' but the last."""
+    Th = control.shape[1] - horizon
+    return control[:, Th - 1:Th - 1 + horizon]
+
+
 def geometric_terms(geo: Geometry, x0_hat: torch.Tensor, y0: torch.Tensor, last_hist: torch.Tensor,
-                    controls: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                    controls: torch.Tensor) -> dict[str, torch.Tensor]:
     """Bone, velocity and planted-foot errors of predicted clean futures.
 
     Args:
         x0_hat, y0: (N, T_p, P) normalized prediction and recording.
         last_hist: (N, P) normalized last history frame (the clean one).
-        controls: (N, T_p, 3) normalized controls of the frames before each future frame (the
-            last history frame's, then the futures' but the last): they place the feet in the
-            world. Without them the foot term is the local velocity where it is small.
+        controls: (N, T_p, 3) normalized controls of the frames before each future frame
+            (``step_controls``): they place the feet in the world.
     Returns:
         {"bone": cm^2, "velocity": (cm/frame)^2, "foot": (cm/frame)^2}, scalar tensors. ``foot``
         is the predicted horizontal world displacement of the feet in the frames where the
@@ -103,11 +109,8 @@ def geometric_terms(geo: Geometry, x0_hat: torch.Tensor, y0: torch.Tensor, last_
     vp = torch.diff(torch.cat([h, jp], dim=1), dim=1)  # (N, T_p, J, 3)
     vt = torch.diff(torch.cat([h, jt], dim=1), dim=1)
     velocity = (vp - vt).square().sum(-1).mean()
-    if controls is not None:
-        wp = geo.world_steps(jp[:, :, geo.feet], h[:, :, geo.feet], controls)  # (N, T_p, F, 2)
-        wt = geo.world_steps(jt[:, :, geo.feet], h[:, :, geo.feet], controls)
-    else:
-        wp, wt = vp[:, :, geo.feet][..., [0, 2]], vt[:, :, geo.feet][..., [0, 2]]
+    wp = geo.world_steps(jp[:, :, geo.feet], h[:, :, geo.feet], controls)  # (N, T_p, F, 2)
+    wt = geo.world_steps(jt[:, :, geo.feet], h[:, :, geo.feet], controls)
     planted = (wt.norm(dim=-1) < CONTACT_SPEED_CM).to(wp.dtype)  # (N, T_p, F)
     foot = (wp.square().sum(-1) * planted).sum() / planted.sum().clamp(min=1.0)
     return {"bone": bone, "velocity": velocity, "foot": foot}
@@ -171,8 +174,7 @@ def diffusion_loss(
     parts = {"mse": float(mse.detach())}
     if loss.geometric:
         last = motion[:, -1][:, None].expand(B, K, P).reshape(B * K, P)
-        Th = motion.shape[1]
-        steps = control[:, Th - 1:Th - 1 + Tp][:, None].expand(B, K, Tp, control.shape[-1]).reshape(B * K, Tp, -1)
+        steps = step_controls(control, Tp)[:, None].expand(B, K, Tp, control.shape[-1]).reshape(B * K, Tp, -1)
         g = geometric_terms(geometry, out, y0k, last, steps)
         for name in ("bone", "velocity", "foot"):
             w = getattr(loss, name)

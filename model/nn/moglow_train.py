@@ -22,10 +22,10 @@ import numpy as np
 import torch
 
 from model.data.dataset import PreparedData, load_prepared
-from model.nn.data import Splits, Windows, make_splits
+from model.nn.data import Splits, Windows, make_splits, provenance
 from model.nn.moglow import MoGlow, count_parameters, pose_history_dropout, sequence_inputs
 from model.nn.moglow_config import MoGlowConfig, get_preset
-from model.nn.train import CHECKPOINT, LOG_FILE, VAL_SEED, _add_file_log
+from model.nn.train import CHECKPOINT, VAL_SEED, _add_file_log, save_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -146,13 +146,7 @@ class MoGlowTrainer:
             "normalization": self.splits.normalization.to_dict(),
             "skeleton": d.skeleton.to_dict(),
             "fps": d.fps,
-            "data": {
-                "file": self.data_file,
-                "sources": sorted(set(d.source.tolist())),
-                "train_sources": sorted(set(d.source[self.splits.indices["train"]].tolist())),
-                "split_seed": self.cfg.train.split_seed,
-                "indices": self.splits.indices,
-            },
+            "data": provenance(d, self.data_file, self.splits, self.cfg.train.split_seed),
             "step": self.step,
             "epoch": self.epoch,
             "total_steps": self.total_steps,
@@ -164,9 +158,7 @@ class MoGlowTrainer:
         }
 
     def save(self) -> None:
-        tmp = self.out / (CHECKPOINT + ".tmp")
-        torch.save(self.state(), tmp)
-        os.replace(tmp, self.out / CHECKPOINT)
+        save_checkpoint(self.state(), self.out / CHECKPOINT)
         log.info("checkpoint: step %d, epoch %d -> %s", self.step, self.epoch, CHECKPOINT)
 
     def load(self, ck: dict) -> None:

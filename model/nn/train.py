@@ -25,11 +25,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.nn.config import ENCODERS, PREDICTIONS, PRESETS, Config, LossConfig, get_preset, schedule_for
+from model.nn.config import ENCODERS, PREDICTIONS, PRESETS, Config, get_preset, schedule_for
 from model.data.dataset import PreparedData, load_prepared
-from model.nn.data import Splits, Windows, make_splits
+from model.nn.data import Splits, Windows, make_splits, provenance
 from model.nn.dropout import DropoutScheduler
-from model.nn.losses import Geometry, diffusion_loss
+from model.nn.losses import Geometry, diffusion_loss, geometric_terms, step_controls
 from model.nn.network import MoDiff, count_parameters
 from model.runtime.schedule import NoiseSchedule
 
@@ -258,13 +258,7 @@ class Trainer:
             "normalization": self.splits.normalization.to_dict(),
             "skeleton": d.skeleton.to_dict(),
             "fps": d.fps,
-            "data": {
-                "file": self.data_file,
-                "sources": sorted(set(d.source.tolist())),
-                "train_sources": sorted(set(d.source[self.splits.indices["train"]].tolist())),
-                "split_seed": self.cfg.train.split_seed,
-                "indices": self.splits.indices,
-            },
+            "data": provenance(d, self.data_file, self.splits, self.cfg.train.split_seed),
             "step": self.step,
             "epoch": self.epoch,
             "total_steps": self.total_steps,
@@ -282,9 +276,7 @@ class Trainer:
     def save(self, name: str = CHECKPOINT) -> None:
         if not self.d.main:
             return
-        tmp = self.out / (name + ".tmp")
-        torch.save(self.state(), tmp)
-        os.replace(tmp, self.out / name)
+        save_checkpoint(self.state(), self.out / name)
         log.info("checkpoint: step %d, epoch %d -> %s", self.step, self.epoch, name)
 
     def load(self, ck: dict) -> None:
@@ -328,25 +320,24 @@ class Trainer:
         the prediction implies, comparable between eps and x0 runs; ``bone``/``velocity``/``foot``:
         the geometric terms of that clean future (cm^2, (cm/frame)^2).
         """
-        from model.nn.losses import geometric_terms
-
         model = model or self.model
         was = model.training
         model.eval()
         motion, control, y0, s, noise = self.val_batch
         sums: dict[str, float] = {}
-        one = LossConfig(noise_levels=1)
+        x0_model = self.cfg.diffusion.prediction == "x0"
         for i in range(0, len(y0), 256):
             sl = slice(i, i + 256)
             n = len(y0[sl])
-            _, parts = self.loss(model, motion[sl], control[sl], y0[sl], 0.0, None, s[sl], noise[sl], loss_cfg=one)
             ab = self.alpha_bars[s[sl] - 1].view(-1, 1, 1)
             y_s = ab.sqrt() * y0[sl] + (1.0 - ab).sqrt() * noise[sl]
-            out = model(motion[sl], control[sl], y_s, s[sl]).float()
-            x0 = out if self.cfg.diffusion.prediction == "x0" else (y_s - (1.0 - ab).sqrt() * out) / ab.sqrt()
-            Th, Tp = motion.shape[1], y0.shape[1]
-            g = geometric_terms(self.geometry, x0, y0[sl], motion[sl][:, -1], control[sl][:, Th - 1:Th - 1 + Tp])
-            vals = {"loss": parts["mse"], "x0": float(((x0 - y0[sl]) ** 2).mean()), **{k: float(v) for k, v in g.items()}}
+            with torch.autocast(self.d.device.type, dtype=torch.bfloat16, enabled=self.cfg.train.autocast == "bf16"):
+                out = model(motion[sl], control[sl], y_s, s[sl]).float()  # one forward for every number
+            x0 = out if x0_model else (y_s - (1.0 - ab).sqrt() * out) / ab.sqrt()
+            target = y0[sl] if x0_model else noise[sl]
+            g = geometric_terms(self.geometry, x0, y0[sl], motion[sl][:, -1], step_controls(control[sl], y0.shape[1]))
+            vals = {"loss": float(((out - target) ** 2).mean()), "x0": float(((x0 - y0[sl]) ** 2).mean()),
+                    **{k: float(v) for k, v in g.items()}}
             for k, v in vals.items():
                 sums[k] = sums.get(k, 0.0) + v * n
         model.train(was)
@@ -459,6 +450,14 @@ class Trainer:
         if bar is not None:
             bar.close()
         return {"step": self.step, "epoch": self.epoch, "seconds": self.seconds, "history": self.history}
+
+
+def save_checkpoint(state: dict, path: Path) -> None:
+    """Write a checkpoint atomically (a temporary file, then a rename): an interrupted save never
+    leaves a truncated checkpoint.pt."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
 
 
 def _add_file_log(out: Path) -> logging.Handler:

@@ -8,37 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from model.data.dataset import load_prepared, save_prepared
+from model.data.dataset import load_prepared
 from model.nn.moglow import MoGlow, pose_history_dropout, sample, sequence_inputs
 from model.nn.moglow_config import FlowConfig, MoGlowConfig, get_preset
 from model.nn.moglow_train import MoGlowTrainer, constant_dims, load_moglow_run, lr_at, train
 from model.nn.train import CHECKPOINT, LOG_FILE
 from model.runtime.rollout import make_rng
 
-ROOT = Path(__file__).resolve().parents[3]
-PREPARED = ROOT / "data" / "prepared" / "humanoid3d.npz"
-
-
-@pytest.fixture(scope="module")
-def real_data(tmp_path_factory) -> Path:
-    if PREPARED.is_file():
-        return PREPARED
-    from model.data.prepare import find_sources, prepare
-    from model.skeleton import HUMANOID3D
-
-    sources = find_sources([ROOT / "data" / "mocap" / "deepmimic", ROOT / "data" / "mocap" / "pybullet_walker"])
-    path = tmp_path_factory.mktemp("prepared") / "humanoid3d.npz"
-    save_prepared(path, prepare(sources, HUMANOID3D))
-    return path
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread, as ``train(threads=1)``: on the small shared CPU more threads spin and crawl."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+# real_data and the one-thread guard come from tests/model/nn/conftest.py
 
 
 def tiny(steps: int = 40, **train_changes) -> MoGlowConfig:
