@@ -125,23 +125,24 @@ def bench_model_calls(mut: ModelUnderTest, work: Path, batches=(1, 4, 16, 64), r
         ctx = bundle.encode(x["motion"], x["control"])
         enc_feed = {"motion": x["motion"], "control": x["control"]}
         dec_feed = {"y_s": x["y_s"], "step": x["step"], **ctx}
+        out_name = bundle.manifest.decoder_output  # "eps" or "x0": what the decoder predicts
         eps_ref = bundle.denoise(x["y_s"], x["step"], ctx)
         enc_cases = {"onnxruntime fp32": lambda: bundle.encode(x["motion"], x["control"])}
         dec_cases = {"onnxruntime fp32": lambda: bundle.denoise(x["y_s"], x["step"], ctx)}
         if threads > 1:
             enc_cases["onnxruntime fp32, 1 thread"] = lambda: enc1.run(list(CONTEXT), enc_feed)
-            dec_cases["onnxruntime fp32, 1 thread"] = lambda: dec1.run(["eps"], dec_feed)
+            dec_cases["onnxruntime fp32, 1 thread"] = lambda: dec1.run([out_name], dec_feed)
             enc_cases[f"onnxruntime fp32, rows split across {threads} threads"] = lambda: split.encode(x["motion"], x["control"])
             dec_cases[f"onnxruntime fp32, rows split across {threads} threads"] = lambda: split.denoise(x["y_s"], x["step"], ctx)
         enc_cases["onnxruntime fp32, IO binding"] = IOBound(bundle._enc, enc_feed, {n: np.empty_like(v) for n, v in ctx.items()})
-        dec_cases["onnxruntime fp32, IO binding"] = IOBound(bundle._dec, dec_feed, {"eps": np.empty_like(eps_ref)})
+        dec_cases["onnxruntime fp32, IO binding"] = IOBound(bundle._dec, dec_feed, {out_name: np.empty_like(eps_ref)})
         errors = {}
         if int8:
             enc_cases["onnxruntime int8"] = lambda: encq.run(list(CONTEXT), enc_feed)
-            dec_cases["onnxruntime int8"] = lambda: decq.run(["eps"], dec_feed)
+            dec_cases["onnxruntime int8"] = lambda: decq.run([out_name], dec_feed)
             q_ctx = dict(zip(CONTEXT, encq.run(list(CONTEXT), enc_feed)))
             errors[("encoder", "onnxruntime int8")] = max(float(np.abs(q_ctx[n] - ctx[n]).max()) for n in CONTEXT)
-            q_eps = decq.run(["eps"], dec_feed)[0]
+            q_eps = decq.run([out_name], dec_feed)[0]
             errors[("decoder", "onnxruntime int8")] = float(np.abs(q_eps - eps_ref).max())
         if model is not None:
             tm, tc = torch.from_numpy(x["motion"]), torch.from_numpy(x["control"])

@@ -125,7 +125,9 @@ def table(res: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="cpu")
-    ap.add_argument("--prediction", default="x0", choices=("eps", "x0"))
+    from model.runtime.schedule import PREDICTIONS
+
+    ap.add_argument("--prediction", default="x0", choices=PREDICTIONS)
     ap.add_argument("--data", default="data/prepared/humanoid3d.npz")
     ap.add_argument("--threads", type=lambda s: [int(x) for x in s.split(",")], default=[1, 2])
     ap.add_argument("--batch", type=lambda s: [int(x) for x in s.split(",")], default=[64, 256])
