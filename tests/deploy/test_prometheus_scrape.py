@@ -19,6 +19,7 @@ from tests.deploy.helpers import (
     HTTP_PORT, PROMETHEUS_CONFIG, dashboard_exprs, free_port, generate_once, http_get, prometheus_tool,
     promql_for_prometheus,
 )
+from tests.fixtures.processes import stop_process
 
 COMPOSE_TARGET = f"modiff:{HTTP_PORT}"
 
@@ -93,12 +94,7 @@ def running_prometheus(config_text: str, workdir):
             raise AssertionError(str(err)) from None
         yield prom
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
+        stop_process(proc, timeout=15)
 
 
 def test_repo_config_passes_promtool():

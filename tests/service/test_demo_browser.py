@@ -29,6 +29,7 @@ import pytest
 
 from model.runtime.commands import left_turn_sign
 from service_support import free_port
+from tests.fixtures.processes import stop_process
 
 REPO = Path(__file__).resolve().parents[2]
 CHROMIUM = Path("/usr/bin/chromium")
@@ -96,12 +97,7 @@ def served(tmp_path_factory):
         _wait(ready, "the service to be ready", timeout=120)
         yield url
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_process(proc, timeout=30)
 
 
 @pytest.fixture(scope="module")
