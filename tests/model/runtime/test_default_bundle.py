@@ -97,7 +97,7 @@ def test_no_generated_frame_stretches_a_bone_on_the_test_split(bundle):
 
     The eps-model under deterministic DDIM failed this on particular noise draws at any step
     count (40% of frames off, worst 2.8x; docs/EVALUATION.md, "Why DDIM broke bones")."""
-    from model.eval.metrics import reference_bone_lengths
+    from model.eval.metrics import frame_bone_errors, reference_bone_lengths
     from model.eval.protocol import row_seeds, test_indices
     from model.runtime.synthesis import generate_many
 
@@ -116,10 +116,7 @@ def test_no_generated_frame_stretches_a_bone_on_the_test_split(bundle):
     gen = np.stack([r.frames for r in out])  # (36, F, P)
     skel = m.skeleton
     ref = np.tile(reference_bone_lengths(clips[:, :, :P], skel), (3, 1))  # (36, B) cm
-    j = gen.reshape(gen.shape[0], gen.shape[1], -1, 3) * skel.unit_cm
-    bones = np.asarray(skel.bones())
-    lengths = np.linalg.norm(j[:, :, bones[:, 0]] - j[:, :, bones[:, 1]], axis=-1)  # (36, F, B)
-    rel = np.abs(lengths / ref[:, None, :] - 1.0)
-    worst = np.unravel_index(np.argmax(rel), rel.shape)
-    assert rel.max() <= 0.15, (f"{(rel.max(axis=2) > 0.15).mean():.1%} of frames have a bone > 15% off; worst "
-                               f"{rel.max():.2f} at row {worst[0]} frame {worst[1]} bone {worst[2]}")
+    err, bone = frame_bone_errors(gen, ref, skel)  # (36, F): each frame's worst relative bone error
+    row, frame = np.unravel_index(np.argmax(err), err.shape)
+    assert err.max() <= 0.15, (f"{(err > 0.15).mean():.1%} of frames have a bone > 15% off; worst "
+                               f"{err.max():.2f} at row {row} frame {frame} bone {bone[row, frame]}")
