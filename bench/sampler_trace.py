@@ -21,17 +21,16 @@ import numpy as np
 
 def trace(bundle, clip: np.ndarray, frames: int, seed: int, name: str, steps: int) -> dict:
     from model.runtime.rollout import GenerationJob, Phase
+    from model.eval.metrics import frame_bone_errors, reference_bone_lengths
     from model.runtime.samplers import SamplerSpec
 
     m = bundle.manifest
     P, T_h, sk = m.pose_dim, m.history_frames, m.skeleton
-    bones = np.asarray(sk.bones())
-    ref = clip[:, :P].reshape(len(clip), -1, 3)
-    ref_len = np.linalg.norm(ref[:, bones[:, 0]] - ref[:, bones[:, 1]], axis=-1).mean(0)
+    ref_len = reference_bone_lengths(clip[None, :, :P], sk)  # (1, B) cm, the clip's mean lengths
 
     def worst_rel(pose_n):
-        j = m.normalization.denormalize_pose(pose_n).reshape(-1, 3)
-        return float(np.abs(np.linalg.norm(j[bones[:, 0]] - j[bones[:, 1]], axis=-1) / ref_len - 1).max())
+        raw = m.normalization.denormalize_pose(pose_n)[None, None]  # (1, 1, P)
+        return float(frame_bone_errors(raw, ref_len, sk)[0].max())
 
     job = GenerationJob(m, clip[:T_h, :P], clip[:T_h, P:], clip[T_h:T_h + frames, P:], seed=seed,
                         sampler=SamplerSpec(name, steps), frames_per_step=1)
