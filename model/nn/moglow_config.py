@@ -121,7 +121,7 @@ def _cpu() -> MoGlowConfig:
     return MoGlowConfig(
         preset="cpu",
         flow=FlowConfig(hidden=128),
-        train=MoGlowTrainConfig(batch_size=50, seq_frames=40, warmup_steps=200, max_steps=2400, eval_every=300,
+        train=MoGlowTrainConfig(batch_size=50, seq_frames=40, warmup_steps=200, max_steps=2400, eval_every=100,
                                 checkpoint_every=300, val_windows=512),
     )
 

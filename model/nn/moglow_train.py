@@ -30,6 +30,7 @@ from model.nn.train import CHECKPOINT, VAL_SEED, _add_file_log, save_checkpoint
 log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = 1
+BEST = "best.pt"  # the checkpoint of the lowest validation NLL so far (flows overfit small data: early stopping)
 MODIFF_ONLY = ("encoder", "horizon")  # ``modiff train`` options that mean nothing for MoGlow
 CONSTANT_STD = 1e-6  # a pose value whose training std is below this (data units) is constant
 
@@ -132,6 +133,7 @@ class MoGlowTrainer:
         self.seconds = 0.0
         self.epoch_rng_state = self.window_rng.bit_generator.state
         self.history: dict[str, list] = {"val": [], "train": []}
+        self.best_val = float("inf")
         self.val_batch = self._fixed_val_batch()
 
     # ------------------------------------------------------------------ checkpoint
@@ -155,17 +157,26 @@ class MoGlowTrainer:
             "rng": {"torch": torch.get_rng_state(), "dropout": self.dropout_gen.get_state(),
                     "window_epoch_start": self.epoch_rng_state},
             "history": self.history,
+            "best_val": self.best_val,
         }
 
     def save(self) -> None:
         save_checkpoint(self.state(), self.out / CHECKPOINT)
         log.info("checkpoint: step %d, epoch %d -> %s", self.step, self.epoch, CHECKPOINT)
 
+    def save_if_best(self, val: float) -> None:
+        """Keep ``best.pt``, the checkpoint of the lowest validation NLL so far."""
+        if val < self.best_val:
+            self.best_val = val
+            save_checkpoint(self.state(), self.out / BEST)
+            log.info("best validation nll so far: step %d -> %s", self.step, BEST)
+
     def load(self, ck: dict) -> None:
         self.model.load_state_dict(ck["model"])
         self.opt.load_state_dict(ck["optimizer"])
         self.step, self.epoch, self.seconds = int(ck["step"]), int(ck["epoch"]), float(ck["seconds"])
         self.history = ck.get("history", self.history)
+        self.best_val = float(ck.get("best_val", float("inf")))
         torch.set_rng_state(ck["rng"]["torch"])
         self.dropout_gen.set_state(ck["rng"]["dropout"])
         self.epoch_rng_state = ck["rng"]["window_epoch_start"]
@@ -266,6 +277,7 @@ class MoGlowTrainer:
                     last_val = self.validate()
                     self.history["val"].append([self.step, last_val])
                     log.info("step %d validation nll %.5f nats/dim", self.step, last_val)
+                    self.save_if_best(last_val)
                 if self.step % t.checkpoint_every == 0 or self.step in (self.total_steps, stop):
                     self.save()
         if bar is not None:
@@ -301,9 +313,12 @@ def train(cfg: MoGlowConfig, data_path: str | Path, out: str | Path, resume: boo
         handler.close()
 
 
-def load_moglow_run(run_dir: str | Path) -> tuple[MoGlow, MoGlowConfig, dict]:
-    """Rebuild the trained flow from ``RUN_DIR/checkpoint.pt`` (eval mode, CPU)."""
-    path = Path(run_dir) / CHECKPOINT
+def load_moglow_run(run: str | Path) -> tuple[MoGlow, MoGlowConfig, dict]:
+    """Rebuild the trained flow from ``RUN_DIR/checkpoint.pt``, or from the checkpoint file ``run``
+    (e.g. ``RUN_DIR/best.pt``, the lowest validation NLL), in eval mode on the CPU."""
+    path = Path(run)
+    if path.is_dir():
+        path = path / CHECKPOINT
     ck = torch.load(path, map_location="cpu", weights_only=True)
     if ck.get("kind") != MoGlowConfig.kind:
         raise ValueError(f"{path}: not a MoGlow checkpoint (train one with modiff train --model moglow)")

@@ -11,7 +11,7 @@ import torch
 from model.data.dataset import load_prepared
 from model.nn.moglow import MoGlow, pose_history_dropout, sample, sequence_inputs
 from model.nn.moglow_config import FlowConfig, MoGlowConfig, get_preset
-from model.nn.moglow_train import MoGlowTrainer, constant_dims, load_moglow_run, lr_at, train
+from model.nn.moglow_train import BEST, MoGlowTrainer, constant_dims, load_moglow_run, lr_at, train
 from model.nn.train import CHECKPOINT, LOG_FILE
 from model.runtime.rollout import make_rng
 
@@ -214,6 +214,25 @@ def test_cli_trains_moglow_and_logs_the_nll(real_data, tmp_path):
     assert main(["train", "--model", "moglow", "--resume", "--data", str(real_data), "--out", str(modiff)]) == 2
     with pytest.raises(ValueError, match="not a MoGlow checkpoint"):
         load_moglow_run(modiff)
+
+
+def test_best_pt_holds_the_lowest_validation_nll_and_loads(real_data, tmp_path):
+    """Early stopping: best.pt is rewritten only when a validation NLL beats every earlier one,
+    survives a resume, and ``load_moglow_run`` reads it as a run."""
+    trainer = MoGlowTrainer(tiny(), load_prepared(real_data), "h.npz", tmp_path, progress=False)
+    for step, val in ((20, 3.0), (40, 2.0), (60, 2.5)):
+        trainer.step = step
+        trainer.save_if_best(val)
+    _, _, ck = load_moglow_run(tmp_path / BEST)
+    assert ck["step"] == 40 and ck["best_val"] == 2.0
+    trainer.save()
+    resumed = MoGlowTrainer(tiny(), load_prepared(real_data), "h.npz", tmp_path, progress=False)
+    resumed.load(torch.load(tmp_path / CHECKPOINT, weights_only=True))
+    resumed.step = 80
+    resumed.save_if_best(2.2)  # worse than step 40's: best.pt stays
+    assert load_moglow_run(tmp_path / BEST)[2]["step"] == 40
+    resumed.save_if_best(1.5)
+    assert load_moglow_run(tmp_path / BEST)[2]["step"] == 80
 
 
 # ---------------------------------------------------------------------------------- sampling
