@@ -24,7 +24,7 @@ from service.engine import Engine
 from service.errors import CapacityExceeded, NotReady, ServiceError, Unauthenticated, error_body
 from service.metrics import Metrics
 from service.middleware import BodyLimitMiddleware, MetricsMiddleware
-from service.routers import demo, generate, model, ops, reconstruct, stream_ws
+from service.routers import demo, export, generate, model, ops, reconstruct, stream_ws
 from service.schemas import format_pydantic_errors
 from service.settings import Settings
 
@@ -84,6 +84,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
 
     app.include_router(generate.router)
     app.include_router(reconstruct.router)
+    app.include_router(export.router)
     app.include_router(model.router)
     app.include_router(ops.router)
     app.include_router(stream_ws.router)

@@ -30,6 +30,7 @@ SAMPLER_NAMES = ("ddpm", "ddim")
 FORMATS = ("json", "bvh")  # response formats of POST /generate and /reconstruct (and gRPC `format`)
 SESSION_ID_RE = re.compile(r"[A-Za-z0-9._:-]{1,128}")
 SEED_LIMIT = 2**53
+EXPORT_MAX_FRAMES = 12000  # frames of one POST /bvh take: 10 minutes at 20 fps
 F32_MAX = float(np.finfo(np.float32).max)
 
 # --------------------------------------------------------------------------- request models
@@ -197,6 +198,28 @@ class ReconstructRequest(_Request):
                                check_sampler(self.sampler, limits))
 
 
+class BvhRequest(_Request):
+    """``POST /bvh``: frames a client already holds (a stream's take, a generation's ``frames`` and
+    ``trajectory``) as a BVH file of the loaded model's skeleton; no model call."""
+
+    model_config = ConfigDict(extra="forbid")
+    session_id: str = Field("take", description="names the file (Content-Disposition); 1-128 characters "
+                            "from [A-Za-z0-9._:-]", examples=["demo-take"])
+    frames: list[list[StrictFloat]] = Field(description=f"N poses of pose_dim numbers, 1 <= N <= {EXPORT_MAX_FRAMES}")
+    trajectory: list[list[StrictFloat]] = Field(description="N [x, z, heading]: the root state at each frame")
+
+    def _context_free_checks(self) -> None:
+        check_session_id(self.session_id)
+        if not 1 <= len(self.frames) <= EXPORT_MAX_FRAMES:
+            _fail(f"frames: expected 1 to {EXPORT_MAX_FRAMES} frames, got {len(self.frames)}")
+        if len(self.trajectory) != len(self.frames):
+            _fail(f"trajectory: expected {len(self.frames)} rows (one per frame), got {len(self.trajectory)}")
+
+    def to_spec(self, limits: "ModelLimits") -> "BvhSpec":
+        return BvhSpec(self.session_id, rows_to_array(self.frames, limits.pose_dim, "frames"),
+                       rows_to_array(self.trajectory, 3, "trajectory"))
+
+
 # --------------------------------------------------------------------------- response models
 
 
@@ -331,6 +354,15 @@ class ReconstructSpec:
     method: str
     seed: int | None
     sampler: SamplerChoice
+
+
+@dataclass(frozen=True)
+class BvhSpec:
+    """A validated ``POST /bvh`` take."""
+
+    session_id: str
+    frames: np.ndarray  # (N, P)
+    trajectory: np.ndarray  # (N, 3) [x, z, heading]
 
 
 # --------------------------------------------------------------------------- formatting

@@ -7,6 +7,7 @@ import copy
 import json
 import socket
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -107,3 +108,19 @@ def sample_value(metrics, name: str, labels: dict | None = None) -> float:
     """A sample's value from the engine's own registry (0 when absent)."""
     v = metrics.registry.get_sample_value(name, labels or {})
     return 0.0 if v is None else v
+
+
+def bvh_positions(text: str, joints, tmp_path: Path) -> tuple[np.ndarray, float]:
+    """(F, J, 3) metres by bvhio's forward kinematics, and the file's frame time."""
+    import bvhio
+
+    path = tmp_path / "take.bvh"
+    path.write_text(text)
+    root = bvhio.readAsHierarchy(str(path))
+    frames = bvhio.readAsBvh(str(path))
+    out = []
+    for f in range(frames.FrameCount):
+        root.loadPose(f)
+        by_name = {j.Name: tuple(j.PositionWorld) for j, _, _ in root.layout()}
+        out.append([by_name[n] for n in joints])
+    return np.asarray(out) / 100.0, float(frames.FrameTime)

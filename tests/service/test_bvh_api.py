@@ -13,7 +13,7 @@ from model.runtime.trajectory import frame_states, history_trajectory, to_world
 from modiff.v1 import modiff_pb2 as pb
 from modiff.v1 import modiff_pb2_grpc as pb_grpc
 from service.bvh_export import generation_bvh
-from service_support import generate_pb
+from service_support import bvh_positions, generate_pb
 
 bvhio = pytest.importorskip("bvhio")
 
@@ -34,20 +34,6 @@ def generate_body(engine, frames: int = 12, **extra) -> dict:
             "controls": clip[T_h:T_h + frames, P:].tolist(), "seed": 3, "sampler": {"name": "ddim", "steps": 4}}
     body.update(extra)
     return body
-
-
-def bvh_positions(text: str, joints, tmp_path: Path) -> tuple[np.ndarray, float]:
-    """(F, J, 3) metres by bvhio's forward kinematics, and the file's frame time."""
-    path = tmp_path / "take.bvh"
-    path.write_text(text)
-    root = bvhio.readAsHierarchy(str(path))
-    frames = bvhio.readAsBvh(str(path))
-    out = []
-    for f in range(frames.FrameCount):
-        root.loadPose(f)
-        by_name = {j.Name: tuple(j.PositionWorld) for j, _, _ in root.layout()}
-        out.append([by_name[n] for n in joints])
-    return np.asarray(out) / 100.0, float(frames.FrameTime)
 
 
 async def test_generate_bvh_is_the_history_then_the_json_frames(http_app, tmp_path):
@@ -142,3 +128,42 @@ async def test_grpc_format_bvh_adds_the_same_file_to_the_response(grpc_app, http
         answer = await stub.Reconstruct(request)
         assert answer.bvh.startswith("HIERARCHY\nROOT root\n")
         assert f"Frames: {len(rec['poses'])}\n" in answer.bvh
+
+
+async def test_post_bvh_converts_frames_the_client_holds(http_app, tmp_path):
+    """A stream's take as the demo page posts it: a recorded clip's poses on its root states come
+    back within 1 cm under bvhio's forward kinematics (recorded bones are rigid)."""
+    async with http_app() as (app, client):
+        m = app.state.engine.bundle.manifest
+        clip = recorded_clip()
+        P = m.pose_dim
+        trajectory = frame_states(clip[:, P:])
+        body = {"session_id": "demo-take", "frames": clip[:, :P].tolist(), "trajectory": trajectory.tolist()}
+        r = await client.post("/bvh", json=body)
+        assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
+        assert r.headers["content-disposition"] == 'attachment; filename="demo-take.bvh"'
+        assert "x-modiff-seed" not in r.headers  # nothing was sampled
+        spec = (await client.get("/openapi.json")).json()
+        assert set(spec["paths"]["/bvh"]["post"]["responses"]["200"]["content"]) == {"text/plain"}
+    got, frame_time = bvh_positions(r.text, m.skeleton.joints, tmp_path)
+    truth = to_world(clip[:, :P], trajectory).reshape(len(clip), -1, 3)
+    assert frame_time == pytest.approx(1.0 / m.fps) and got.shape == truth.shape
+    assert np.linalg.norm(got - truth, axis=-1).max() <= 0.01
+
+
+@pytest.mark.parametrize("change,message", [
+    (lambda b: b["frames"][2].pop(), "frames[2]: expected {P} numbers, got {P1}"),
+    (lambda b: b["trajectory"].pop(), "trajectory: expected 4 rows (one per frame), got 3"),
+    (lambda b: b["trajectory"][1].append(0.0), "trajectory[1]: expected 3 numbers, got 4"),
+    (lambda b: b.update(frames=[], trajectory=[]), "frames: expected 1 to 12000 frames, got 0"),
+    (lambda b: b.update(session_id="a b"), "session_id: expected 1-128 characters from [A-Za-z0-9._:-], got 'a b' (3 characters)"),
+])
+async def test_post_bvh_names_the_bad_field(http_app, change, message):
+    async with http_app() as (app, client):
+        P = app.state.engine.bundle.manifest.pose_dim
+        clip = recorded_clip()[:4]
+        body = {"frames": clip[:, :P].tolist(), "trajectory": frame_states(clip[:, P:]).tolist()}
+        change(body)
+        r = await client.post("/bvh", json=body)
+        assert r.status_code == 422, r.text
+        assert r.json()["message"] == message.format(P=P, P1=P - 1)

@@ -4,7 +4,7 @@ model's normalization: every frame is that model's mean pose, a body, at no comp
 frame rate does not depend on how busy the machine is), or the bundle ``DEMO_BUNDLE`` names.
 
 One scenario runs once per module (load, stream, hold W, press A, screenshot, straighten, press D,
-move a gamepad's stick, click a button, close) and each test checks one property of it. Waits are on conditions, bounded; never sleeps.
+move a gamepad's stick, click a button, download the take as BVH, close) and each test checks one property of it. Waits are on conditions, bounded; never sleeps.
 
     DEMO_BUNDLE=default DEMO_SCREENSHOT=docs/demo.png bash scripts/test.sh tests/service/test_demo_browser.py
 
@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 
 from model.runtime.commands import left_turn_sign
-from service_support import free_port
+from service_support import bvh_positions, free_port
 from tests.fixtures.processes import stop_process
 
 REPO = Path(__file__).resolve().parents[2]
@@ -153,6 +153,13 @@ def scenario(served, tmp_path_factory):
             _wait(lambda: state("log.filter(f => f.input === 'buttons' && f.command === 'turn-left').length")
                   >= TURN_FRAMES // 2, "button frames", page=page)
             page.click("#buttons button[data-command='stop']")
+            # "download BVH": the take so far, converted by POST /bvh, saved by the browser
+            with page.expect_download(timeout=60000) as download:
+                page.click("#download")
+            rec["bvh_name"] = download.value.suggested_filename
+            rec["bvh_text"] = Path(download.value.path()).read_text()
+            _wait(lambda: state("download") is not None and state("download") != "saving", "the download note", page=page)
+            rec["download_note"], rec["take"] = state("download"), state("take")
             rec["log"] = state("log")
             rec["key_log"] = state("keyLog")
             rec["panel"] = {k: page.inner_text(f"#{k}") for k in ("fps", "latency", "model", "sampler", "heading")}
@@ -249,3 +256,21 @@ def test_the_screenshot_shows_the_figure(scenario):
 def test_closing_the_page_frees_the_stream(scenario):
     assert scenario["active_streams_open"] == 1
     assert scenario["active_streams_after"] == 0
+
+
+def test_the_take_downloads_as_bvh_that_bvhio_reads_back(scenario, tmp_path):
+    """The BVH the page saved holds the frames it had received when clicked, on their root path:
+    bvhio's forward kinematics gives the joints the stream sent within 1 cm."""
+    from model.runtime.trajectory import to_world
+
+    text, take, names = scenario["bvh_text"], scenario["take"], scenario["model_info"]["skeleton"]["joints"]
+    assert scenario["bvh_name"] == "browser-test.bvh"
+    n = int(re.search(r"^Frames: (\d+)$", text, re.M).group(1))
+    assert scenario["download_note"] == f"saved {n} frames" and 45 < n <= len(take["frames"])
+    got, frame_time = bvh_positions(text, names, tmp_path)
+    assert frame_time == pytest.approx(1.0 / scenario["model_info"]["fps"])
+    sent = to_world(np.asarray(take["frames"][:n], np.float32), np.asarray(take["trajectory"][:n], np.float32))
+    sent = sent.reshape(n, len(names), 3)
+    assert np.linalg.norm(got - sent, axis=-1).max() <= 0.01
+    heading = np.asarray(take["trajectory"][:n])[:, 2]
+    assert np.ptp(heading) > 0.05  # the take holds the turns, not only the start

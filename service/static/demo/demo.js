@@ -6,12 +6,13 @@
 // perspective camera that follows the root. Query: ?seed=N&session=ID&sampler=ddim:10&lookahead=K;
 // an API key goes in the fragment (#key=...), which never leaves the browser except to this server.
 // State for tests and tools: window.modiffDemo (heading in radians, per-frame log with the command
-// each frame's control carried, key presses with the first frame sent after them, figure box).
+// each frame's control carried, key presses with the first frame sent after them, figure box, the
+// take: the last LOG_KEEP frames as received). "download BVH" posts the take to POST /bvh.
 "use strict";
 
 (() => {
   const MAX_IN_FLIGHT = 8; // frames asked for and not yet received; beyond, the page waits (no backlog)
-  const LOG_KEEP = 4000; // frames kept in modiffDemo.log and in the traced path
+  const LOG_KEEP = 4000; // frames kept in modiffDemo.log, the take and the traced path (200 s at 20 fps)
   const COLORS = { bg: "#10151c", grid: "#1e2833", gridMajor: "#2b3a4c", path: "#4f7f78", shadow: "#18202a",
                    left: "#f5b945", right: "#7fb8ff", center: "#f0f0f0" };
 
@@ -26,6 +27,7 @@
     status: "connecting", model: null, sampler: null, fps: 0, latency: { p50: null, p95: null },
     frames: 0, heading: 0, root: [0, 0, 0], command: "stop", input: "keyboard", error: null,
     controlSign: null, log: [], keyLog: [], figureBox: null, dpr: 1, background: COLORS.bg,
+    session: null, take: { frames: [], trajectory: [] }, download: null,
   };
   window.modiffDemo = state;
 
@@ -137,10 +139,13 @@
     sentAt.clear(); commandAt.clear();
     arrivals.length = latencies.length = 0;
     state.log = []; path = []; current = null; camYaw = null;
+    state.take = { frames: [], trajectory: [] };
+    $("download").disabled = true;
     const url = (location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/v1/stream";
     ws = new WebSocket(url, apiKey ? ["modiff.v1", "bearer." + apiKey] : ["modiff.v1"]);
     ws.onopen = () => {
       const startMsg = { session_id: query.get("session") || "demo-" + Math.random().toString(36).slice(2, 10) };
+      state.session = startMsg.session_id;
       if (query.has("seed")) startMsg.seed = parseInt(query.get("seed"), 10);
       if (query.has("lookahead")) startMsg.lookahead = parseInt(query.get("lookahead"), 10);
       if (query.has("sampler")) {
@@ -216,6 +221,10 @@
     current = { pose: msg.pose, root: [x, z, heading] };
     path.push([x, z]);
     if (path.length > LOG_KEEP) path.shift();
+    state.take.frames.push(msg.pose);
+    state.take.trajectory.push([x, z, heading]);
+    if (state.take.frames.length > LOG_KEEP) { state.take.frames.shift(); state.take.trajectory.shift(); }
+    if (received === 1) $("download").disabled = false;
     arrivals.push(now);
     if (arrivals.length > 41) arrivals.shift();
     if (sentAt.has(msg.index)) {
@@ -401,6 +410,34 @@
   }
 
   $("restart").addEventListener("click", () => { if (info) connect(); });
+
+  // The take so far as a BVH file: the server converts it (POST /bvh, the model's skeleton) and the
+  // page saves the answer. state.download: "saving", then "saved N frames" or the error.
+  async function downloadBvh() {
+    const n = state.take.frames.length;
+    if (!n) return;
+    state.download = "saving";
+    const headers = { "Content-Type": "application/json" };
+    if (apiKey) headers.Authorization = "Bearer " + apiKey;
+    const body = { session_id: state.session, frames: state.take.frames.slice(), trajectory: state.take.trajectory.slice() };
+    try {
+      const r = await fetch("/bvh", { method: "POST", headers, body: JSON.stringify(body) });
+      if (!r.ok) throw new Error(`POST /bvh: ${r.status} ${(await r.text()).slice(0, 200)}`);
+      const url = URL.createObjectURL(await r.blob());
+      const a = document.createElement("a");
+      a.href = url;
+      a.download = `${state.session}.bvh`;
+      document.body.appendChild(a);
+      a.click();
+      a.remove();
+      setTimeout(() => URL.revokeObjectURL(url), 60000);
+      state.download = `saved ${n} frames`;
+    } catch (err) {
+      state.download = "error: " + err.message;
+      console.error(err);
+    }
+  }
+  $("download").addEventListener("click", () => { downloadBvh(); });
   window.addEventListener("pagehide", () => { if (ws && ws.readyState === WebSocket.OPEN) ws.close(1000); });
 
   requestAnimationFrame(draw);
