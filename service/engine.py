@@ -253,10 +253,18 @@ class Engine:
         finally:
             self._batcher.cancel(ticket)  # no-op when finished; frees the slot when cancelled
 
+    @property
+    def stream_frames_per_step(self) -> int:
+        """Frames a stream's step commits (settings.stream_frames_per_step, 0: the bundle's; at most T_p)."""
+        m = self.bundle.manifest
+        k = self.settings.stream_frames_per_step or m.frames_per_step
+        return max(1, min(k, m.horizon_frames))
+
     def _job(self, spec: GenerateSpec, seed: int, streaming: bool) -> GenerationJob:
         return GenerationJob(
             self.bundle.manifest, spec.history_poses, spec.history_controls, spec.controls, seed=seed,
             sampler=SamplerSpec(spec.sampler.name, spec.sampler.steps), streaming=streaming,
+            frames_per_step=self.stream_frames_per_step if streaming else None,
             lookahead=spec.lookahead if streaming else 0, keep_frames=False,
         )
 

@@ -40,6 +40,10 @@ class Settings(BaseSettings):
     max_stream_pending: int = Field(600, ge=1, description="controls a stream may have buffered, not yet generated")
     request_timeout_s: float = Field(60.0, gt=0, description="deadline of a unary request (a shorter gRPC deadline wins)")
     stream_idle_timeout_s: float = Field(120.0, gt=0, description="a stream with nothing to do for this long ends")
+    stream_frames_per_step: int = Field(4, ge=0, description="frames a stream's autoregressive step commits, the "
+                                        "last control held for those whose control has not arrived (0: the "
+                                        "bundle's frames_per_step; capped at T_p): a control change shows in the "
+                                        "poses at most this many frames minus one later")
     max_body_bytes: int = Field(8 << 20, ge=1024, description="largest HTTP body / gRPC message accepted (413 beyond)")
     retry_after_s: int = Field(1, ge=0, description="Retry-After sent with 429 and 503")
 

@@ -1,8 +1,13 @@
 """An open StreamGenerate on the engine: push controls, read frames in order, half-close.
 
+One frame per control, in order. Under the hold policy (``model.runtime.rollout``) the worker
+commits a step's ``frames_per_step`` frames when the step's first control is there; the frames
+whose controls have not arrived yet wait here and go out the moment their control is pushed (no
+model call, no trip through the worker), and those past a half-close are dropped.
+
 What a stream holds is bounded: the controls received whose frames the client has not read
-yet (at most ``max_stream_pending``, checked here, once), the root state and the job's own
-windows; nothing grows with the stream's length.
+yet (at most ``max_stream_pending``, checked here, once), at most a step of frames generated
+ahead, the root state and the job's own windows; nothing grows with the stream's length.
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ from model.runtime.trajectory import integrate
 from service.batcher import Batcher
 from service.errors import CapacityExceeded, ServiceError
 from service.schemas import GenerateSpec
-from service.tickets import Done, Failed, Frames, StreamTicket
+from service.tickets import ControlsArrived, Done, Failed, Frames, StreamTicket
 
 
 @dataclass(frozen=True)
@@ -43,6 +48,7 @@ class GenerationStream:
         self._root = np.zeros(3, np.float64)  # (x, z, heading) at the last frame given out
         self._step = np.asarray(spec.history_controls[-1], np.float32)  # moves the root into the next frame
         self._unread: deque[np.ndarray] = deque()  # controls received, their frames not given out yet
+        self._ahead: deque[np.ndarray] = deque()  # frames committed, their controls not received yet
         self._index = 0
 
     @property
@@ -65,6 +71,8 @@ class GenerationStream:
                 "read frames before sending more", self._retry_after_s)
         self._batcher.push_controls(self._ticket, controls)
         self._unread.extend(controls)
+        if self._ahead:  # frames generated ahead can go now
+            self._ticket.events.put_nowait(ControlsArrived())
 
     def close_input(self) -> None:
         """No more controls: the frames already asked for still come, then the stream ends."""
@@ -90,10 +98,11 @@ class GenerationStream:
         while True:
             event = await self._ticket.next_event()
             if isinstance(event, Frames):
-                for pose in event.frames:
-                    yield StreamFrame(self._index, pose, self._next_root())
-                    self._index += 1
-            elif isinstance(event, Done):
-                return
-            else:
+                self._ahead.extend(event.frames)
+            elif isinstance(event, Failed):
                 raise event.error
+            while self._ahead and self._unread:  # a frame goes out once its control is here
+                yield StreamFrame(self._index, self._ahead.popleft(), self._next_root())
+                self._index += 1
+            if isinstance(event, Done):
+                return  # frames generated past the half-close (held controls) are dropped

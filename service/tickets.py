@@ -43,7 +43,12 @@ class Failed:
     error: ServiceError
 
 
-Event = Union[Frames, Done, Failed]
+@dataclass(frozen=True)
+class ControlsArrived:
+    """Put by the event loop itself (``GenerationStream.push``): frames generated ahead may go out."""
+
+
+Event = Union[Frames, Done, Failed, ControlsArrived]
 log = logging.getLogger(__name__)
 Committed = Mapping[GenerationJob, np.ndarray]
 

@@ -25,10 +25,15 @@ Streaming look-ahead: a streaming job may generate frame j as soon as control j 
 (``lookahead = 0``, the API's "one frame per control as soon as it is ready"); the look-ahead
 controls j+1 .. j+T_p-1 that have not arrived yet are padded with the last received control, as
 for the end of a finite request. With ``lookahead = k`` it waits until controls j .. j+k have
-arrived (or the stream is closed). The controls are fixed when the window is encoded: only the
-frames whose own control was known then are committed (so ``frames_per_step > 1`` commits fewer
-frames while controls trickle in). A stream that receives all controls before a frame is encoded
-gives exactly the frames of the equivalent non-streaming request.
+arrived (or the stream is closed). The controls are fixed when the window is encoded, and an
+open stream commits ``frames_per_step`` frames per step whether or not their own controls have
+arrived: a frame past the last control received is generated with that control held (the hold
+policy, docs/API.md "Streams"). The job's ``frames_done`` may so run up to ``frames_per_step - 1``
+frames ahead of the controls; whoever hands the frames out (``service.streams``) releases each
+one when its control arrives and drops those past a half-close. A change of control so shows in
+the poses at the next step, at most ``frames_per_step - 1`` frames later; the root follows the
+controls received at once. A stream that receives all controls before a frame is encoded gives
+exactly the frames of the equivalent non-streaming request.
 """
 
 from __future__ import annotations
@@ -213,7 +218,8 @@ class GenerationJob:
         self._update_ready()
 
     def close(self) -> None:
-        """Streaming: no more controls; the job ends after the frames it has controls for."""
+        """Streaming: no more controls; the job ends after the frames it has controls for (frames
+        already committed past them, under the hold policy, are the caller's to drop)."""
         if not self.closed:
             self.closed = True
             self.total = self.controls_received
@@ -262,9 +268,8 @@ class GenerationJob:
         lo = j - self._c_first  # buffer row of number j, the window's first control
         idx = np.minimum(np.arange(lo, lo + self.T_h + self.T_p), self._c_len - 1)  # repeat the last
         control = self._cbuf[idx]  # (T_h + T_p, C), a copy
-        n_known = self.controls_received - j  # frames from j on with their own control
-        # Streaming commits only frames whose own control was known at encode time.
-        remaining = n_known if self.streaming else self.total - j
+        # An open stream holds its last control for the frames of the step it has none for yet.
+        remaining = self.frames_per_step if self.total is None else self.total - j
         self._commit_n = max(1, min(self.frames_per_step, remaining))
         return self._hist, control
 

@@ -143,7 +143,8 @@ async def _lockstep(stub, body, controls):
 
 
 async def test_stream_one_at_a_time_and_in_chunks(grpc_app):
-    async with grpc_app() as (engine, channel):
+    # one frame per step, as the unary request (the bundle's frames_per_step): the same frames
+    async with grpc_app(stream_frames_per_step=0) as (engine, channel):
         stub = pb_grpc.MotionServiceStub(channel)
         body = generate_body(engine, frames=12, sampler={"name": "ddpm", "steps": 6}, turn=0.05)
         controls = body["controls"]
@@ -176,11 +177,12 @@ async def test_stream_one_at_a_time_and_in_chunks(grpc_app):
 
 
 async def test_stream_lookahead_holds_frames_until_their_future_controls(grpc_app):
-    """``start.lookahead = 1``: frame j waits for control j + 1; the frames are the runtime's own."""
+    """``start.lookahead = 1``: frame j waits for control j + 1; the frames are the runtime's own
+    (one frame per step: the hold policy's own test is ``test_stream_holds_the_last_control...``)."""
     from model.runtime.rollout import GenerationJob, run_to_completion
     from model.runtime.samplers import SamplerSpec
 
-    async with grpc_app() as (engine, channel):
+    async with grpc_app(stream_frames_per_step=0) as (engine, channel):
         stub = pb_grpc.MotionServiceStub(channel)
         body = generate_body(engine, frames=6, sampler={"name": "ddim", "steps": 4}, turn=0.1)
         controls = body["controls"]
@@ -221,16 +223,24 @@ async def test_stream_lookahead_holds_frames_until_their_future_controls(grpc_ap
         await call.done_writing()
 
 
-async def test_stream_controls_change_mid_stream(grpc_app):
-    async with grpc_app() as (engine, channel):
+@pytest.mark.parametrize("k", [1, 4])
+async def test_stream_controls_change_mid_stream(grpc_app, k):
+    """A joystick's control changes at frame 5. The root turns at once; the poses follow from the
+    next autoregressive step on: with ``stream_frames_per_step = k`` a step commits k frames (the
+    last control held for those whose control has not come), so the first changed pose is the
+    first step boundary at or after frame 5, at most k - 1 frames late (docs/API.md, "Streams")."""
+    async with grpc_app(stream_frames_per_step=k) as (engine, channel):
         stub = pb_grpc.MotionServiceStub(channel)
         body = generate_body(engine, frames=1, sampler={"name": "ddim", "steps": 5})
         walk, turn = [0.0, 0.06, 0.0], [0.0, 0.03, 0.3]
-        straight = await _lockstep(stub, body, [walk] * 10)
-        turning = await _lockstep(stub, body, [walk] * 5 + [turn] * 5)
+        straight = await _lockstep(stub, body, [walk] * 12)
+        turning = await _lockstep(stub, body, [walk] * 5 + [turn] * 7)
+        assert [m.index for m in turning] == list(range(12))  # one frame per control, in order
         s, t = frames_of(m.pose for m in straight), frames_of(m.pose for m in turning)
-        np.testing.assert_array_equal(s[:5], t[:5])  # the same until the control changed
-        assert np.abs(s[5:] - t[5:]).max() > 1e-3  # then the new control steers the motion
+        changed = -(-5 // k) * k  # the first step that starts at or after frame 5
+        assert changed - 5 <= k - 1
+        np.testing.assert_array_equal(s[:changed], t[:changed])  # the same until that step
+        assert np.abs(s[changed] - t[changed]).max() > 1e-3  # then the new control steers the motion
         heading = [m.root.heading for m in turning]
         assert heading[5] == pytest.approx(0.0, abs=1e-6)  # frame 5 reached under control 4 (walk)
         assert heading[6] == pytest.approx(0.3, rel=1e-5) and heading[9] == pytest.approx(1.2, rel=1e-5)

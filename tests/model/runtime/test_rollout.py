@@ -248,16 +248,29 @@ def test_stream_lookahead_waits_for_future_controls(imperfect):
     assert job.done and job.frames_done == 3
 
 
-def test_stream_commits_only_frames_with_known_controls(imperfect):
+def test_stream_holds_the_last_control_for_the_rest_of_its_step(imperfect):
+    """Hold policy: an open stream commits frames_per_step frames once the step's first control is
+    in; those whose control has not come are the frames of that control held (the frames of a
+    finite request whose controls repeat it), and the next step waits for the next new control."""
     bundle, _ = imperfect
-    hist, hctl, ctl = _request(bundle, n=5)
-    job = GenerationJob(bundle.manifest, hist, hctl, streaming=True, frames_per_step=4, seed=0, sampler=SamplerSpec("ddim", 2))
+    hist, hctl, ctl = _request(bundle, n=6)
+    spec = SamplerSpec("ddim", 2)
+    job = GenerationJob(bundle.manifest, hist, hctl, streaming=True, frames_per_step=4, seed=0, sampler=spec)
     job.push_controls(ctl[:2])
     run_to_completion(bundle, [job])
-    assert job.frames_done == 2
-    job.push_controls(ctl[2:5])
+    assert job.frames_done == 4 and job.phase is Phase.STARVED  # 2 frames ahead of the controls
+    held = GenerationJob(bundle.manifest, hist, hctl, np.concatenate([ctl[:2], ctl[1:2], ctl[1:2]]), seed=0,
+                         sampler=spec, frames_per_step=4)
+    run_to_completion(bundle, [held])
+    np.testing.assert_array_equal(job.frames, held.frames)
+    job.push_controls(ctl[2:4])  # frames 2 and 3 exist already: nothing to run
+    assert job.phase is Phase.STARVED
+    job.push_controls(ctl[4:5])  # frame 4's control starts the next step
+    assert job.phase is Phase.ENCODE
     run_to_completion(bundle, [job])
-    assert job.frames_done == 5
+    assert job.frames_done == 8
+    job.close()  # 5 controls: done; frames 5-7 are past them (the caller drops them)
+    assert job.done and job.total == 5
 
 
 def test_seed_for_session_ids():
