@@ -47,7 +47,7 @@ def Server(bundle_dir: Path, threads: int, max_streams: int = 256, ready_timeout
     onnxruntime threads and ``row_split``; no API key."""
     from bench.load import Server as Serve
 
-    env = {"MODIFF_MAX_STREAMS": max_streams, "MODIFF_MAX_ACTIVE_JOBS": max_streams, "MODIFF_MAX_QUEUE": max_streams,
+    env = {"MODIFF_MAX_STREAMS": max_streams, "MODIFF_STREAM_CAPACITY": max_streams, "MODIFF_MAX_ACTIVE_JOBS": max_streams, "MODIFF_MAX_QUEUE": max_streams,
            "MODIFF_INTRA_OP_THREADS": threads, "MODIFF_INTER_OP_THREADS": 1, "MODIFF_ROW_SPLIT": row_split,
            "MODIFF_LOG_LEVEL": "WARNING", "MODIFF_API_KEY": ""}
     server = Serve(Path(bundle_dir), env={k: str(v) for k, v in env.items()},

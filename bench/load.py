@@ -548,7 +548,8 @@ class Sizes:
 
 QUICK = Sizes(frames=4, capacity_s=4.0, overload_s=5.0, soak_s=15.0,
               soak_workers={"rest": 2, "grpc": 2, "stream": 2, "reconstruct": 1}, max_requests=4000,
-              service_env={"MODIFF_MAX_ACTIVE_JOBS": 8, "MODIFF_MAX_QUEUE": 8, "MODIFF_MAX_STREAMS": 8},
+              service_env={"MODIFF_MAX_ACTIVE_JOBS": 8, "MODIFF_MAX_QUEUE": 8, "MODIFF_MAX_STREAMS": 8,
+                           "MODIFF_STREAM_CAPACITY": 8},  # not the self-benchmark: CI's machine is shared
               stream_sampler={"name": "ddim", "steps": 2})  # cheap frames: many of them in CI's 20 s
 FULL = Sizes(frames=8, capacity_s=20.0, overload_s=30.0, soak_s=180.0,
              soak_workers={"rest": 4, "grpc": 4, "stream": 4, "reconstruct": 1}, max_requests=200000,
@@ -782,7 +783,8 @@ def _is_json(r) -> bool:
 
 def run_shutdown(bundle: Path, sizes: Sizes, streams: int, unary: int, grace_s: float) -> dict:
     server = Server(bundle, env={**sizes.service_env, "MODIFF_SHUTDOWN_GRACE_S": grace_s,
-                                 "MODIFF_MAX_STREAMS": max(streams, 8), "MODIFF_MAX_ACTIVE_JOBS": max(streams + unary, 8)})
+                                 "MODIFF_MAX_STREAMS": max(streams, 8), "MODIFF_STREAM_CAPACITY": max(streams, 8),
+                                 "MODIFF_MAX_ACTIVE_JOBS": max(streams + unary, 8)})
     server.start()
     try:
         base = bodies(server.url)

@@ -124,7 +124,7 @@ def _settings(n: int, frames: int, threads: int, max_rows: int | None = None):
 
     return Settings(
         warmup=False, max_active_jobs=max(64, n), max_queue=max(64, n), max_batch_rows=max_rows or max(64, n),
-        max_streams=max(32, n), max_frames_per_request=max(600, frames), request_timeout_s=3600.0,
+        max_streams=max(32, n), stream_capacity=max(32, n), max_frames_per_request=max(600, frames), request_timeout_s=3600.0,
         intra_op_threads=threads, inter_op_threads=1, metrics_enabled=False,
     )
 

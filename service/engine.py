@@ -30,6 +30,7 @@ from model.runtime.rollout import GenerationJob, make_rng, seed_for, tick
 from model.runtime.samplers import SamplerSpec
 from model.runtime.trajectory import generation_trajectory
 from service.batcher import Batcher
+from service.capacity import StreamCapacity, measure_capacity
 from service.errors import CapacityExceeded, NotReady
 from service.instrumented import InstrumentedBundle
 from service.lifecycle import Lifecycle
@@ -101,6 +102,7 @@ class Engine:
         self._batcher: Batcher | None = None
         self._streams = 0
         self._reconstructions = 0
+        self.capacity: StreamCapacity | None = None  # set by start()
         self._start_lock: asyncio.Lock | None = None
 
     # ------------------------------------------------------------------ lifecycle
@@ -157,10 +159,26 @@ class Engine:
                 t0 = time.perf_counter()
                 await self._generate(self._warmup_spec(), timeout_s=None)
                 log.info("warm-up generation took %.3f s", time.perf_counter() - t0)
+            self.capacity = await self._stream_capacity()
+            self.metrics.stream_capacity.set(self.capacity.streams)
             self._life.set("ready")
             m = self.bundle.manifest
             log.info("engine ready: %s %s (T_h=%d, T_p=%d, P=%d)", self.model.name, self.model.version,
                      m.history_frames, m.horizon_frames, m.pose_dim)
+
+    async def _stream_capacity(self) -> StreamCapacity:
+        """settings.stream_capacity, or (0) the self-benchmark of ``service.capacity`` on this machine."""
+        s = self.settings
+        if s.stream_capacity:
+            return StreamCapacity(min(s.stream_capacity, s.max_streams), "settings", {})
+        t0 = time.perf_counter()
+        cap = await asyncio.to_thread(measure_capacity, self.bundle, self.bundle.manifest.default_sampler,
+                                      self.stream_frames_per_step, s.stream_load_target, s.max_streams)
+        log.info("stream capacity %d (self-benchmark in %.2f s: %s ms per step by batch rows; %d frames per step, "
+                 "load target %.2f, max_streams %d)", cap.streams, time.perf_counter() - t0,
+                 ", ".join(f"{b}: {ms:.1f}" for b, ms in cap.step_ms.items()), self.stream_frames_per_step,
+                 s.stream_load_target, s.max_streams)
+        return cap
 
     def begin_drain(self) -> None:
         """Stop taking new work (503 / UNAVAILABLE); work in flight goes on."""
@@ -197,8 +215,12 @@ class Engine:
         return self._loaded().ref()
 
     def model_info(self) -> dict:
-        """What ``GET /model`` and ``GetModelInfo`` return (API.md), plus the service's limits."""
-        return self._loaded().info()
+        """What ``GET /model`` and ``GetModelInfo`` return (API.md), plus the service's limits (with the
+        stream capacity in force and the frames a stream's step commits)."""
+        info = self._loaded().info()
+        info["limits"].update(stream_frames_per_step=self.stream_frames_per_step,
+                              stream_capacity=self.capacity.streams if self.capacity else None)
+        return info
 
     def example_generate_request(self, frames: int = 4) -> dict:
         """A valid ``POST /generate`` body for the loaded model (its mean pose, walking forward)."""
@@ -299,14 +321,15 @@ class Engine:
     async def open_stream(self, spec: GenerateSpec, timeout_s: float | None = None) -> AsyncIterator[GenerationStream]:
         """A streaming generation that lives as long as the ``async with`` block.
 
-        Raises NotReady or CapacityExceeded (``max_streams`` open, or no slot in the queue).
+        Raises NotReady or CapacityExceeded (the stream capacity open, or no slot in the queue).
         Leaving the block (half-close done, error or cancellation) frees the slot at once.
         """
         self.require_ready()
         s = self.settings
-        if self._streams >= s.max_streams:
+        if self._streams >= self.capacity.streams:
             self.metrics.rejected.labels("capacity").inc()
-            raise CapacityExceeded(f"at capacity: {self._streams} streams open", s.retry_after_s)
+            raise CapacityExceeded(f"at capacity: {self._streams} streams open, this server's real-time capacity "
+                                   f"({self.capacity.source}); retry after {s.retry_after_s} s", s.retry_after_s)
         seed = self.seed_of(spec.session_id, spec.seed)
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         ticket = StreamTicket(self._job(spec, seed, streaming=True), deadline=deadline,

@@ -9,7 +9,9 @@ builds the protobuf answer. Errors are ``ServiceError``s, mapped to status codes
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
+import time
 from typing import AsyncIterator
 
 import numpy as np
@@ -22,6 +24,30 @@ from service.errors import InvalidRequest, ServiceError
 from service.schemas import GenerateRequest, ReconstructRequest, StreamStartIn, parse_model, parse_request, rows_to_array
 
 log = logging.getLogger(__name__)
+
+# StreamGenerate's handshake (docs/API.md, "Streams"): the server answers a start message with
+# initial metadata ADMISSION_KEY = "admitted" or "refused" before anything else; a client waits for
+# it before it writes controls. A refused call then reads (and drops) what the client writes until
+# it half-closes, pauses REFUSAL_IDLE_S, or REFUSAL_DRAIN_S pass, and only then ends with its
+# status: a client that wrote at once would otherwise have a write in flight when the call ends,
+# and grpc would report that write's failure (INTERNAL "Failed execute_batch") instead of the
+# server's RESOURCE_EXHAUSTED.
+ADMISSION_KEY = "modiff-admission"
+FRAMES_PER_STEP_KEY = "modiff-frames-per-step"
+REFUSAL_IDLE_S = 0.25
+REFUSAL_DRAIN_S = 2.0
+
+
+async def _drain(messages, idle_s: float = REFUSAL_IDLE_S, limit_s: float = REFUSAL_DRAIN_S) -> None:
+    """Read and drop request messages until a half-close, a pause of ``idle_s`` or ``limit_s`` in all."""
+    end = time.monotonic() + limit_s
+    while (left := end - time.monotonic()) > 0:
+        try:
+            await asyncio.wait_for(messages.__anext__(), timeout=min(idle_s, left))
+        except (StopAsyncIteration, asyncio.TimeoutError):
+            return
+        except Exception:  # the client went away, or the call broke: nothing left to protect
+            return
 
 
 def _controls(controls) -> list[list[float]]:
@@ -129,19 +155,16 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
         the client half-closes, the remaining frames follow and the call ends with OK.
         """
         engine = self.engine
-        engine.require_ready()
         messages = request_iterator.__aiter__()
-        try:
-            first = await messages.__anext__()
-        except StopAsyncIteration:
-            raise InvalidRequest("start: expected a start message first, got none") from None
-        if first.WhichOneof("kind") != "start":
-            raise InvalidRequest(f"start: expected the first message to be start, got {first.WhichOneof('kind') or 'an empty message'}")
-        st = first.start
-        data = {"session_id": st.session_id, "history": _history(st.history), "seed": _seed(st), "sampler": _sampler(st),
-                "lookahead": int(st.lookahead) if st.HasField("lookahead") else None}
-        spec = parse_request(StreamStartIn, data, engine.limits, prefix="start.")
-        async with engine.open_stream(spec, _timeout(context)) as stream:
+        async with contextlib.AsyncExitStack() as stack:
+            try:
+                stream = await stack.enter_async_context(self._admit(messages, context))
+            except ServiceError:
+                await context.send_initial_metadata(((ADMISSION_KEY, "refused"),))
+                await _drain(messages)
+                raise
+            await context.send_initial_metadata(((ADMISSION_KEY, "admitted"),
+                                                 (FRAMES_PER_STEP_KEY, str(engine.stream_frames_per_step))))
             reader = asyncio.create_task(self._read_controls(messages, stream))
             try:
                 async for frame in stream.frames():
@@ -153,6 +176,25 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
                 reader.cancel()
                 if reader.done() and not reader.cancelled():
                     reader.exception()  # retrieved: the same error already ended frames()
+
+    @contextlib.asynccontextmanager
+    async def _admit(self, messages, context) -> AsyncIterator[GenerationStream]:
+        """Read and validate the start message and open the stream (NotReady, InvalidRequest or
+        CapacityExceeded when it cannot be)."""
+        engine = self.engine
+        engine.require_ready()
+        try:
+            first = await messages.__anext__()
+        except StopAsyncIteration:
+            raise InvalidRequest("start: expected a start message first, got none") from None
+        if first.WhichOneof("kind") != "start":
+            raise InvalidRequest(f"start: expected the first message to be start, got {first.WhichOneof('kind') or 'an empty message'}")
+        st = first.start
+        data = {"session_id": st.session_id, "history": _history(st.history), "seed": _seed(st), "sampler": _sampler(st),
+                "lookahead": int(st.lookahead) if st.HasField("lookahead") else None}
+        spec = parse_request(StreamStartIn, data, engine.limits, prefix="start.")
+        async with engine.open_stream(spec, _timeout(context)) as stream:
+            yield stream
 
     async def _read_controls(self, messages, stream: GenerationStream) -> None:
         """Feed control chunks to the stream as they arrive; half-close ends its input."""

@@ -48,6 +48,8 @@ class Metrics:
         self.queue_depth = Gauge("modiff_queue_depth", "Generation jobs waiting for a slot", registry=r)
         self.active_jobs = Gauge("modiff_active_jobs", "Generation jobs in the batch (streams included)", registry=r)
         self.active_streams = Gauge("modiff_active_streams", "Open StreamGenerate calls", registry=r)
+        self.stream_capacity = Gauge("modiff_stream_capacity", "Streams admitted at once (settings or the "
+                                     "start-up self-benchmark)", registry=r)
         self.reconstructions = Gauge("modiff_active_reconstructions", "Reconstructions running or waiting", registry=r)
         self.rejected = Counter(
             "modiff_rejected", "Requests turned away before any work: capacity or not ready", ["reason"], registry=r,

@@ -34,7 +34,13 @@ class Settings(BaseSettings):
     # Limits
     max_frames_per_request: int = Field(600, ge=1, description="frames per generate request or reconstruct clip")
     max_active_jobs: int = Field(64, ge=1, description="requests in the batch at once: generations, streams, reconstructions")
-    max_streams: int = Field(32, ge=0, description="concurrent StreamGenerate calls")
+    max_streams: int = Field(64, ge=0, description="concurrent StreamGenerate calls at most (stream_capacity "
+                             "admits fewer when the machine cannot serve more in real time)")
+    stream_capacity: int = Field(0, ge=0, description="streams admitted at once, beyond: RESOURCE_EXHAUSTED at "
+                                 "StreamStart; 0: measured at start-up by a self-benchmark (service.capacity), "
+                                 "capped at max_streams")
+    stream_load_target: float = Field(0.5, gt=0, le=1, description="self-benchmark: the share of each frame period "
+                                      "the model may take (docs/BENCHMARKS.md, 'Real-time streams')")
     max_queue: int = Field(64, ge=0, description="requests waiting for a slot in the batch; beyond: 429 / RESOURCE_EXHAUSTED")
     max_batch_rows: int = Field(64, ge=1, description="rows per encoder or decoder call")
     max_stream_pending: int = Field(600, ge=1, description="controls a stream may have buffered, not yet generated")

@@ -77,7 +77,8 @@ def served(tmp_path_factory):
         bundle = str(make_analytic_bundle(tmp_path_factory.mktemp("puppet"), hold=True, default_sampler=("ddim", 1),
                                           normalization=shipped["normalization"]))  # one network call a frame
     env = {k: v for k, v in os.environ.items() if not k.startswith("MODIFF_")}
-    env.update(PYTHONPATH=os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]), MODIFF_INTRA_OP_THREADS="1")
+    env.update(PYTHONPATH=os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]), MODIFF_INTRA_OP_THREADS="1",
+               MODIFF_STREAM_CAPACITY="4")  # not the self-benchmark: a busy machine must not refuse the page
     http_port = free_port()
     log = tmp_path_factory.mktemp("serve") / "serve.log"
     with open(log, "w") as out:

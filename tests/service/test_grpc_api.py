@@ -327,6 +327,54 @@ async def test_capacity_resource_exhausted(grpc_app):
         assert len((await stub.Generate(generate_pb(body))).frames) == 2
 
 
+async def test_the_handshake_says_admitted_or_refused_in_initial_metadata(grpc_app):
+    """docs/API.md "Streams": initial metadata answers the start message; a client that waits for
+    it before writing learns of a refusal without writing a control."""
+    async with grpc_app(max_streams=1, retry_after_s=3, stream_frames_per_step=4) as (engine, channel):
+        stub = pb_grpc.MotionServiceStub(channel)
+        body = generate_body(engine, frames=2)
+        first = stub.StreamGenerate()
+        await first.write(stream_start(body))
+        meta = dict(await asyncio.wait_for(first.initial_metadata(), 10))
+        assert meta["modiff-admission"] == "admitted" and meta["modiff-frames-per-step"] == "4"
+        second = stub.StreamGenerate()
+        await second.write(stream_start(body))
+        assert dict(await asyncio.wait_for(second.initial_metadata(), 10))["modiff-admission"] == "refused"
+        assert await second.code() == grpc.StatusCode.RESOURCE_EXHAUSTED  # it wrote no control
+        assert ("retry-after", "3") in tuple(await second.trailing_metadata())
+        await first.write(chunk(body["controls"]))
+        await first.done_writing()
+        assert len([m async for m in first]) == 2 and await first.code() == grpc.StatusCode.OK
+
+
+@pytest.mark.parametrize("half_close", [True, False])
+async def test_a_refused_client_that_writes_at_once_learns_resource_exhausted(grpc_app, half_close):
+    """A client that writes its controls right after the start, without waiting for the
+    handshake, still gets RESOURCE_EXHAUSTED and never a client-side INTERNAL ("Failed
+    execute_batch", a write in flight as the call ends): the refused call drains its writes first.
+    Without that drain this client saw INTERNAL in 16 of 60 tries."""
+    async with grpc_app(max_streams=0) as (engine, channel):
+        stub = pb_grpc.MotionServiceStub(channel)
+        body = generate_body(engine, frames=20)
+        outcomes = []
+        for i in range(12):
+            call = stub.StreamGenerate()
+            try:
+                await call.write(stream_start(body))
+                for c in body["controls"]:
+                    await call.write(chunk([c]))
+                    await asyncio.sleep(0.002 * (i % 3))
+                if half_close:
+                    await call.done_writing()
+            except asyncio.InvalidStateError:  # the call ended (refused) before this write: fine
+                pass
+            except grpc.aio.AioRpcError as e:
+                outcomes.append(f"write raised {e.code().name}")
+                continue
+            outcomes.append((await call.code()).name)
+        assert outcomes == ["RESOURCE_EXHAUSTED"] * 12
+
+
 async def test_pending_controls_are_bounded(grpc_app):
     async with grpc_app(max_stream_pending=20) as (engine, channel):
         stub = pb_grpc.MotionServiceStub(channel)
