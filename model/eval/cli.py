@@ -36,6 +36,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default: ddpm over the full schedule)")
     parser.add_argument("--frames-per-step", action="append", type=int, default=None, metavar="K",
                         help="frames committed per denoising loop, repeatable; 0 = the model's default (default 1)")
+    parser.add_argument("--stream", action="store_true",
+                        help="evaluate every setting streamed, as a joystick client of StreamGenerate sees it: one "
+                             "control per frame, future controls unknown (held), frames_per_step frames per step "
+                             "(the service streams at its stream_frames_per_step, 4 unless configured: give "
+                             "--frames-per-step 4 to match it), look-ahead 0, all clips and seeds batched as the "
+                             "service batches its streams. Bundles only (--run is refused; MoGlow only ever uses "
+                             "the controls up to the current frame, so its rows are the same). Table II's "
+                             "generation rows are streamed too; its reconstruction (RMSE_re and the "
+                             "'reconstructed' context) is not: it runs unstreamed, as the service's Reconstruct")
     parser.add_argument("--seeds", type=int, default=3, help="samples per clip (default 3)")
     parser.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
     parser.add_argument("--max-clips", type=int, default=None, help="evaluate at most N held-back clips")
@@ -76,8 +85,12 @@ def run(args: argparse.Namespace) -> int:
     if not args.bundle and not args.run and not args.moglow:
         log.error("give at least one --bundle, --run or --moglow")
         return 2
+    if args.stream and args.run:
+        log.error("--stream: only bundles are evaluated as streams (--run %s: export the run with modiff export "
+                  "and give the bundle)", ", ".join(args.run))
+        return 2
     try:
-        settings = settings_from(args.sampler, args.frames_per_step)
+        settings = settings_from(args.sampler, args.frames_per_step, stream=args.stream)
         contexts = list(dict.fromkeys(args.incomplete_context or ["zero"]))  # in order, each once
         v_tols = np.arange(args.v_tol_step, args.v_tol_max + 1e-9, args.v_tol_step)
         protocol = P.Protocol(

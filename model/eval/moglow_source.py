@@ -58,6 +58,9 @@ class MoGlowSource(Source):
 
     def generate(self, history: np.ndarray, controls: np.ndarray, seeds: np.ndarray, setting: Setting) -> np.ndarray:
         """(B, T_h, P) history and (B, T_h + F, 3) controls in data units -> (B, F, P)."""
+        # ``setting.stream`` is ignored: the rollout (``model.nn.moglow.sample``) generates frame j
+        # from the poses before it and the controls up to control j only, never a later one, so a
+        # stream that sends one control per frame gets exactly these frames.
         from model.nn.moglow import sample
         from model.runtime.rollout import make_rng
 

@@ -174,7 +174,7 @@ def summary_rows(report: dict) -> tuple[list[dict], list[str]]:
         for r in table[1:]:
             rows.append(r)
             names.append(f"{r['model']}, {r.get('sampler', {}).get('label', entry['label'])}"
-                         + (" [default]" if entry.get("slug") == "default" else ""))
+                         + (" [default]" if entry.get("setting", {}).get("name", entry.get("slug")) == "default" else ""))
     return rows, names
 
 

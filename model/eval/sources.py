@@ -30,29 +30,36 @@ class Setting:
     ``steps = 0`` means the full schedule (the paper's DDPM); ``frames_per_step = 0`` means the
     model's own default. A named setting (``name``) is one of ``NAMED_SETTINGS``: ``default`` is
     each model's own manifest sampler and frames per step (``concrete`` resolves it per model),
-    ``paper`` is DDPM over the full schedule keeping one frame per step.
+    ``paper`` is DDPM over the full schedule keeping one frame per step. ``stream``: generate as a
+    joystick client of ``StreamGenerate`` gets it, one control per frame with the future ones
+    unknown (``model.runtime.synthesis.stream_many``); reconstruction is never streamed.
     """
 
     sampler: str = "ddpm"
     steps: int = 0
     frames_per_step: int = 1
     name: str = ""  # "default" or "paper" for a named setting; "" for NAME[:STEPS] x K
+    stream: bool = False
 
     @property
     def label(self) -> str:
         if self.name:
-            return NAMED_SETTINGS[self.name]
-        steps = "S" if self.steps == 0 else str(self.steps)
-        k = "default" if self.frames_per_step == 0 else str(self.frames_per_step)
-        return f"{self.sampler}:{steps}, {k} frame(s) per step"
+            text = NAMED_SETTINGS[self.name]
+        else:
+            steps = "S" if self.steps == 0 else str(self.steps)
+            k = "default" if self.frames_per_step == 0 else str(self.frames_per_step)
+            text = f"{self.sampler}:{steps}, {k} frame(s) per step"
+        return text + (", streamed one control per frame" if self.stream else "")
 
     @property
     def slug(self) -> str:
         if self.name:
-            return self.name
-        steps = "S" if self.steps == 0 else str(self.steps)
-        k = "d" if self.frames_per_step == 0 else str(self.frames_per_step)
-        return f"{self.sampler}{steps}_k{k}"
+            text = self.name
+        else:
+            steps = "S" if self.steps == 0 else str(self.steps)
+            k = "d" if self.frames_per_step == 0 else str(self.frames_per_step)
+            text = f"{self.sampler}{steps}_k{k}"
+        return text + ("_stream" if self.stream else "")
 
     def concrete(self, source: "Source") -> "Setting":
         """The sampler that runs for ``source``: ``default`` becomes the model's manifest sampler
@@ -60,7 +67,8 @@ class Setting:
         if self.name != "default":
             return self
         name, steps = getattr(source, "default_sampler", ("ddpm", 0))
-        return Setting(name, 0 if steps >= source.schedule_steps else int(steps), source.default_frames_per_step)
+        return Setting(name, 0 if steps >= source.schedule_steps else int(steps), source.default_frames_per_step,
+                       stream=self.stream)
 
     def resolve(self, schedule_steps: int, default_frames_per_step: int) -> tuple[str, int, int]:
         """(name, steps, frames_per_step) for a model with ``schedule_steps`` diffusion steps."""
@@ -72,7 +80,11 @@ class Setting:
 
     def to_dict(self) -> dict:
         d = {"sampler": self.sampler, "steps": self.steps or None, "frames_per_step": self.frames_per_step or None}
-        return {**d, "name": self.name} if self.name else d
+        if self.name:
+            d["name"] = self.name
+        if self.stream:
+            d["stream"] = True
+        return d
 
 
 # Named settings of ``--sampler`` (not crossed with ``--frames-per-step``).
@@ -82,12 +94,12 @@ NAMED_SETTINGS = {
 }
 
 
-def named_setting(name: str) -> Setting:
+def named_setting(name: str, stream: bool = False) -> Setting:
     """``Setting`` of a named sampler setting (``NAMED_SETTINGS``)."""
     if name == "paper":
-        return Setting("ddpm", 0, 1, name="paper")
+        return Setting("ddpm", 0, 1, name="paper", stream=stream)
     if name == "default":
-        return Setting("default", 0, 0, name="default")
+        return Setting("default", 0, 0, name="default", stream=stream)
     raise ValueError(f"--sampler {name!r}: expected one of {sorted(NAMED_SETTINGS)} or ddpm[:STEPS] / ddim[:STEPS]")
 
 
@@ -108,11 +120,11 @@ def parse_sampler(text: str) -> tuple[str, int]:
     return name, n
 
 
-def settings_from(samplers: list[str] | None, frames_per_step: list[int] | None) -> list[Setting]:
+def settings_from(samplers: list[str] | None, frames_per_step: list[int] | None, stream: bool = False) -> list[Setting]:
     """Every combination of the given samplers and frames-per-step values (defaults: ddpm, 1).
 
     ``default`` and ``paper`` are named settings with their own frames per step (``named_setting``);
-    they are not combined with ``frames_per_step``.
+    they are not combined with ``frames_per_step``. ``stream``: every setting is streamed.
     """
     out = []
     for k in frames_per_step or []:
@@ -120,10 +132,10 @@ def settings_from(samplers: list[str] | None, frames_per_step: list[int] | None)
             raise ValueError(f"--frames-per-step {k}: expected >= 1 (or 0 for the model's default)")
     for text in samplers or ["ddpm"]:
         if text.strip().lower() in NAMED_SETTINGS:
-            candidates = [named_setting(text.strip().lower())]
+            candidates = [named_setting(text.strip().lower(), stream)]
         else:
             name, steps = parse_sampler(text)
-            candidates = [Setting(name, steps, int(k)) for k in frames_per_step or [1]]
+            candidates = [Setting(name, steps, int(k), stream=stream) for k in frames_per_step or [1]]
         out += [s for s in candidates if s not in out]
     return out
 
@@ -184,9 +196,11 @@ class BundleSource(Source):
     def generate(self, history, controls, seeds, setting):
         synthesis = importlib.import_module("model.runtime.synthesis")
         name, steps, k = setting.resolve(self.schedule_steps, self.default_frames_per_step)
-        return _call_generate_many(synthesis, self.bundle, history, controls, seeds, name, steps, k)
+        call = _call_stream_many if setting.stream else _call_generate_many
+        return call(synthesis, self.bundle, history, controls, seeds, name, steps, k)
 
     def reconstruct(self, poses, controls, seeds, setting):
+        # Never streamed: the service's Reconstruct is one request that knows all its controls.
         reconstruction = importlib.import_module("model.runtime.reconstruction")
         name, steps, k = setting.resolve(self.schedule_steps, self.default_frames_per_step)
         return _call_reconstruct(reconstruction, self.bundle, poses, controls, seeds, name, steps, k)
@@ -233,6 +247,9 @@ class RunSource(Source):
         from model.runtime.rollout import make_rng
         from model.runtime.samplers import SamplerSpec
 
+        if setting.stream:
+            raise ValueError(f"--stream: only bundles are evaluated as streams ({self.label} is a training run; "
+                             "export it with modiff export and evaluate the bundle)")
         name, steps, k = setting.resolve(self.schedule_steps, self.default_frames_per_step)
         norm = self.bundle.manifest.normalization
         t_h = history.shape[1]
@@ -300,6 +317,17 @@ def _call_generate_many(synthesis, bundle, history, controls, seeds, name, steps
     """``synthesis.generate_many`` over rows: (B, T_h, P), (B, T_h + F, 3) -> (B, F, P)."""
     t_h = history.shape[1]
     out = synthesis.generate_many(
+        bundle, [h for h in history], [c[:t_h] for c in controls], [c[t_h:] for c in controls],
+        seeds=[int(s) for s in seeds], sampler={"name": name, "steps": steps}, frames_per_step=k,
+    )
+    return np.stack([np.asarray(o.frames, np.float32) for o in out])
+
+
+def _call_stream_many(synthesis, bundle, history, controls, seeds, name, steps, k):
+    """``synthesis.stream_many`` over rows (one joystick stream per row, lookahead 0):
+    (B, T_h, P), (B, T_h + F, 3) -> (B, F, P)."""
+    t_h = history.shape[1]
+    out = synthesis.stream_many(
         bundle, [h for h in history], [c[:t_h] for c in controls], [c[t_h:] for c in controls],
         seeds=[int(s) for s in seeds], sampler={"name": name, "steps": steps}, frames_per_step=k,
     )

@@ -1,6 +1,7 @@
-"""Motion synthesis from a bundle: ``generate`` (one request) and ``generate_many`` (a batch).
+"""Motion synthesis from a bundle: ``generate`` (one request), ``generate_many`` (a batch) and
+``stream_many`` (a batch of joystick streams, one control per frame).
 
-Both drive ``GenerationJob`` with ``tick``, as the service's engine does, so a request gives the
+All drive ``GenerationJob`` with ``tick``, as the service's engine does, so a request gives the
 same frames here, batched here, or in the service.
 """
 
@@ -25,7 +26,8 @@ class GenerationResult:
     frames_per_step: int
 
 
-def _job(bundle: Bundle, history_poses, history_controls, controls, seed, rng, sampler, frames_per_step, frames):
+def _job(bundle: Bundle, history_poses, history_controls, controls, seed, rng, sampler, frames_per_step, frames,
+         **stream):
     m = bundle.manifest
     hp = np.asarray(history_poses, np.float32)
     assert hp.ndim == 2 and hp.shape[0] >= m.history_frames, f"history {hp.shape}"  # validated by the caller
@@ -33,7 +35,7 @@ def _job(bundle: Bundle, history_poses, history_controls, controls, seed, rng, s
     assert np.isfinite(history_controls).all() and np.isfinite(controls).all(), "controls must be finite"
     return GenerationJob(
         m, hp, history_controls, controls, seed=seed, rng=rng, sampler=sampler,
-        frames_per_step=frames_per_step, frames=frames,
+        frames_per_step=frames_per_step, frames=frames, **stream,
     )
 
 
@@ -76,6 +78,64 @@ def generate_many(
             for h, hc, c, s, r in zip(histories, history_controls, controls, seeds, rngs)]
     run_to_completion(bundle, jobs)
     return [GenerationResult(j.frames, _trajectory(hc, c, j.total), s, j.sampler, j.frames_per_step)
+            for j, hc, c, s in zip(jobs, history_controls, controls, seeds)]
+
+
+def stream_many(
+    bundle: Bundle,
+    histories: list[np.ndarray],
+    history_controls: list[np.ndarray],
+    controls: list[np.ndarray],
+    seeds: list[int],
+    sampler: SamplerSpec | dict | None = None,
+    frames_per_step: int | None = None,
+    lookahead: int = 0,
+) -> list[GenerationResult]:
+    """What N joystick clients of ``StreamGenerate`` get, each sending one control per frame in lockstep.
+
+    Every request is a streaming ``GenerationJob`` (its seed, ``sampler``, ``frames_per_step``
+    and ``lookahead``, as the service makes it) that learns its controls one at a time: for frame
+    i = 0 .. F-1 control i is pushed to every stream that has one, then all jobs run until each
+    is starved (``run_to_completion``; one encoder / decoder call per tick for all of them, as
+    the service's batcher batches its streams); after the last control every stream is closed
+    and run out. So each step is encoded from the controls received so far: under the hold
+    policy (``model.runtime.rollout``) an open stream commits ``frames_per_step`` frames as soon
+    as the step's first control is in, generating the frames whose control has not arrived with
+    the last received control held, and pads the window's look-ahead controls with the last
+    received one. ``generate_many``, by contrast, knows every future control.
+
+    Args are lists with one entry per request, as for ``generate_many`` (controls (F, 3), the
+    stream's controls in order; seeds required). ``frames_per_step``: frames a step commits
+    (default: the manifest's; the service streams at its ``stream_frames_per_step``, 4 unless
+    configured). ``lookahead``: controls beyond control j a stream awaits before generating
+    frame j (the API's ``lookahead``, 0 = as soon as control j arrives).
+    Returns:
+        one ``GenerationResult`` per request: its first F committed frames (a stream drops the
+        frames committed past its half-close) and the trajectory of its F controls.
+    """
+    n = len(histories)
+    if len(history_controls) != n or len(controls) != n:
+        raise ValueError(f"stream_many: {n} histories but {len(history_controls)} history controls "
+                         f"and {len(controls)} control sequences")
+    if seeds is None or len(seeds) != n:
+        raise ValueError(f"seeds: expected {n}, got {None if seeds is None else len(seeds)}")
+    m = bundle.manifest
+    controls = [np.asarray(c, np.float32).reshape(-1, m.control_dim) for c in controls]
+    if not all(np.isfinite(c).all() for c in controls):
+        raise ValueError("controls must be finite")
+    sampler = as_sampler(sampler)
+    jobs = [_job(bundle, h, hc, np.empty((0, m.control_dim), np.float32), s, None, sampler, frames_per_step, None,
+                 streaming=True, lookahead=lookahead, keep_frames=True)
+            for h, hc, s in zip(histories, history_controls, seeds)]
+    for i in range(max((len(c) for c in controls), default=0)):
+        for job, c in zip(jobs, controls):
+            if i < len(c) and job.controls_received == i:  # this stream has not got control i yet
+                job.push_controls(c[i:i + 1])
+        run_to_completion(bundle, jobs)  # starved streams are skipped
+    for job in jobs:
+        job.close()
+    run_to_completion(bundle, jobs)
+    return [GenerationResult(j.frames[:len(c)], _trajectory(hc, c, len(c)), s, j.sampler, j.frames_per_step)
             for j, hc, c, s in zip(jobs, history_controls, controls, seeds)]
 
 

@@ -504,3 +504,85 @@ def test_cli_incomplete_contexts_and_named_samplers_parse():
     assert args.sampler == ["default", "paper"] and args.incomplete_context == ["zero", "mean"]
     with pytest.raises(SystemExit):
         parser.parse_args(["--data", "d", "--out", "o", "--incomplete-context", "half"])
+
+
+# --- --stream: settings evaluated as a joystick client of StreamGenerate sees them ---------------
+
+
+def test_streamed_settings_are_labelled_and_kept_apart():
+    s = settings_from(["ddim:20", "default"], [1, 4], stream=True)
+    assert [x.slug for x in s] == ["ddim20_k1_stream", "ddim20_k4_stream", "default_stream"]
+    assert all(x.stream for x in s)
+    assert s[1].label == "ddim:20, 4 frame(s) per step, streamed one control per frame"
+    assert s[2].label.endswith(", streamed one control per frame") and s[2].label.startswith("default (")
+    assert s[1].to_dict() == {"sampler": "ddim", "steps": 20, "frames_per_step": 4, "stream": True}
+    assert "stream" not in Setting("ddim", 20, 4).to_dict() and Setting("ddim", 20, 4) != s[1]
+    src = OracleSource(np.zeros((1, T, SK.pose_dim + 3), np.float32), "m")
+    src.default_sampler, src.default_frames_per_step = ("ddim", 10), 4
+    assert s[2].concrete(src) == Setting("ddim", 10, 4, stream=True)  # "default" stays streamed
+    # The summary keeps tagging the streamed default setting as the default.
+    rec = {"model": "Recorded data", "metrics": {}}
+    row = {"model": "m", "metrics": {}, "sampler": {"label": s[2].concrete(src).label}}
+    entry = {"setting": s[2].to_dict(), "label": s[2].label, "slug": s[2].slug, "complete": {"rows": [rec, row]}}
+    _, names = R.summary_rows({"settings": [entry]})
+    assert names[1] == "m, ddim:10, 4 frame(s) per step, streamed one control per frame [default]"
+
+
+def test_a_streamed_bundle_source_is_stream_many(analytic_bundle_dir):
+    from model.eval.sources import BundleSource
+    from model.runtime.synthesis import stream_many
+
+    src = BundleSource(analytic_bundle_dir)
+    rng = np.random.default_rng(0)
+    norm = src.bundle.manifest.normalization
+    history = norm.denormalize_pose(rng.normal(size=(2, 10, SK.pose_dim))).astype(np.float32)
+    controls = norm.denormalize_control(rng.normal(size=(2, 16, 3))).astype(np.float32)  # changing controls
+    seeds = np.array([4, 5])
+    streamed = src.generate(history, controls, seeds, Setting("ddim", 2, 2, stream=True))
+    assert streamed.shape == (2, 6, SK.pose_dim)
+    direct = stream_many(src.bundle, list(history), list(controls[:, :10]), list(controls[:, 10:]), [4, 5],
+                         sampler={"name": "ddim", "steps": 2}, frames_per_step=2)
+    np.testing.assert_array_equal(streamed, np.stack([d.frames for d in direct]))
+    finite = src.generate(history, controls, seeds, Setting("ddim", 2, 2))
+    assert np.abs(streamed - finite).max() > 1e-4  # the finite request knows the future controls
+
+
+def test_only_bundles_are_streamed():
+    from model.eval import cli
+    from model.eval.sources import RunSource
+
+    run = object.__new__(RunSource)  # refused before the network is touched
+    run.label = "tiny run"
+    with pytest.raises(ValueError, match="--stream: only bundles are evaluated as streams"):
+        run.generate(np.zeros((1, 10, SK.pose_dim)), np.zeros((1, 12, 3)), np.array([0]), Setting(stream=True))
+    parser = argparse.ArgumentParser()
+    cli.add_arguments(parser)
+    args = parser.parse_args(["--run", "r", "--data", "missing.npz", "--out", "o", "--stream"])
+    assert args.stream and cli.run(args) == 2
+    assert not parser.parse_args(["--bundle", "b", "--data", "d", "--out", "o"]).stream
+
+
+def test_modiff_eval_stream_on_an_analytic_bundle(tmp_path, analytic_bundle_dir):
+    from model.eval import cli
+
+    data = write_data(tmp_path / "clips.npz", n_segments=10)
+    parser = argparse.ArgumentParser()
+    cli.add_arguments(parser)
+    out = tmp_path / "report"
+    args = parser.parse_args([
+        "--bundle", f"analytic={analytic_bundle_dir}", "--data", str(data), "--out", str(out), "--stream",
+        "--sampler", "ddim:2", "--frames-per-step", "4", "--seeds", "1", "--max-clips", "2", "--split-test", "0.3",
+        "--no-progress",
+    ])
+    assert cli.run(args) == 0
+    report = json.loads((out / "report.json").read_text())
+    entry = report["settings"][0]
+    assert entry["slug"] == "ddim2_k4_stream" and entry["setting"]["stream"] is True
+    row = entry["complete"]["rows"][1]
+    assert row["model"] == "analytic" and "streamed" in row["sampler"]["label"]
+    assert "streamed" in entry["incomplete"]["rows"][1]["sampler"]["label"]  # Table II's generation too
+    assert entry["incomplete"]["rows"][1]["metrics"]["rmse_re"]["mean"] is not None  # reconstructed, unstreamed
+    md = (out / "report.md").read_text()
+    assert "## Sampler ddim:2, 4 frame(s) per step, streamed one control per frame" in md
+    assert "| analytic, ddim:2, 4 frame(s) per step, streamed one control per frame |" in md
+    assert (out / "snapshots_ddim2_k4_stream_complete.png").is_file()
