@@ -2,7 +2,9 @@
 
 Walks straight for ``--turn-at`` frames, then turns left (the control changes mid-stream), sending
 one control frame every 1/``--rate`` seconds like a game pad, and half-closes after ``--frames``:
-the server answers every control with one frame, in order, then ends the call with OK.
+the server answers every control with one frame, in order, then ends the call with OK. It follows
+the handshake: after the start message it waits for the server's initial metadata
+(``modiff-admission: admitted`` or ``refused``) before it writes a control.
 
     modiff serve &                                  # HTTP :8000, gRPC :50051
     .venv/bin/python examples/grpc_stream_client.py --frames 60 --turn-at 30   # the service's venv: it needs grpc
@@ -103,17 +105,26 @@ async def run(args: argparse.Namespace) -> int:
               f"default sampler {info.default_sampler.name}:{info.default_sampler.steps}")
         controls = joystick(body, args.frames, args.turn_at, args.turn_rate)
         sent_at: list[float] = []
+        call = stub.StreamGenerate(metadata=metadata, timeout=args.timeout)
+        await call.write(start_message(body, args.seed, args.sampler, args.lookahead))
+        # The handshake (docs/API.md, "Streams"): wait for the server's answer to the start message
+        # before writing controls. A refused stream ends with RESOURCE_EXHAUSTED and a retry-after.
+        admission = dict(await call.initial_metadata()).get("modiff-admission")
+        if admission != "admitted":
+            status = await call.code()
+            retry = dict(await call.trailing_metadata()).get("retry-after", "?")
+            print(f"refused: {status.name}: {await call.details()} (retry after {retry} s)")
+            return 1
 
-        async def requests():
-            yield start_message(body, args.seed, args.sampler, args.lookahead)
+        async def write_controls():
             for control in controls:
                 sent_at.append(time.perf_counter())
-                yield pb.StreamRequest(controls=pb.ControlChunk(controls=[control]))
+                await call.write(pb.StreamRequest(controls=pb.ControlChunk(controls=[control])))
                 if args.rate > 0:
                     await asyncio.sleep(1.0 / args.rate)
-            # Leaving the generator half-closes: the remaining frames still come.
+            await call.done_writing()  # the half-close: the remaining frames still come
 
-        call = stub.StreamGenerate(requests(), metadata=metadata, timeout=args.timeout)
+        writer = asyncio.create_task(write_controls())
         latencies = []
         async for frame in call:
             latencies.append(time.perf_counter() - sent_at[frame.index])
@@ -121,6 +132,7 @@ async def run(args: argparse.Namespace) -> int:
             mark = "  <- turning" if frame.index == args.turn_at else ""
             print(f"frame {frame.index:4d}  root x={r.x:+.3f} z={r.z:+.3f} heading={r.heading:+.3f}  "
                   f"pelvis y={frame.pose.values[1]:.3f}  {1000 * latencies[-1]:6.1f} ms{mark}")
+        await writer
         status = await call.code()
         latencies.sort()
         print(f"{len(latencies)} frames, status {status.name}; latency from control to frame: "

@@ -48,6 +48,11 @@ async def test_stream_client_example(grpc_app, capsys):
         assert await client.run(args) == 0
     out = capsys.readouterr().out
     assert "frame   11" in out and "status OK" in out and "<- turning" in out
+    async with grpc_app(stream_capacity=0, max_streams=0) as env:  # no stream admitted: the handshake says so
+        args = client.parse_args(["--target", env.target, "--frames", "12", "--wait", "5"])
+        assert await client.run(args) == 1
+    out = capsys.readouterr().out
+    assert "refused: RESOURCE_EXHAUSTED: at capacity" in out and "(retry after 1 s)" in out and "frame" not in out
 
 
 async def test_service_md_stream_snippet(grpc_app, capsys, monkeypatch):
