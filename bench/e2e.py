@@ -41,15 +41,16 @@ MIN_STREAM_FPS = 19.5
 
 
 def Server(bundle_dir: Path, threads: int, max_streams: int = 256, ready_timeout_s: float = 180.0,
-           launcher: list[str] | None = None, row_split: int = 1):
+           launcher: list[str] | None = None, row_split: int = 1, env_extra: dict | None = None):
     """A started ``bench.load.Server`` (use it as a context manager) sized for a benchmark: stream
     and job caps raised to ``max_streams`` so that the model, not a limit, decides; ``threads``
-    onnxruntime threads and ``row_split``; no API key."""
+    onnxruntime threads and ``row_split``; no API key; ``env_extra``: more ``MODIFF_*`` values
+    (they win)."""
     from bench.load import Server as Serve
 
     env = {"MODIFF_MAX_STREAMS": max_streams, "MODIFF_STREAM_CAPACITY": max_streams, "MODIFF_MAX_ACTIVE_JOBS": max_streams, "MODIFF_MAX_QUEUE": max_streams,
            "MODIFF_INTRA_OP_THREADS": threads, "MODIFF_INTER_OP_THREADS": 1, "MODIFF_ROW_SPLIT": row_split,
-           "MODIFF_LOG_LEVEL": "WARNING", "MODIFF_API_KEY": ""}
+           "MODIFF_LOG_LEVEL": "WARNING", "MODIFF_API_KEY": "", **(env_extra or {})}
     server = Serve(Path(bundle_dir), env={k: str(v) for k, v in env.items()},
                    **({"launcher": tuple(launcher)} if launcher else {}))
     server.start(timeout=ready_timeout_s)
@@ -96,46 +97,62 @@ async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, ch
         recv = [0.0] * total
         got = 0
         phase = t_start + period * k / n
-
-        async def requests():
-            start = pb.StreamStart(session_id=f"bench-stream-{k}", history=history, seed=k)
-            if lookahead:
-                start.lookahead = lookahead
-            yield pb.StreamRequest(start=start)
-            for i in range(0, total, chunk):
-                delay = phase + (i // chunk) * period - time.perf_counter()
-                if delay > 0:
-                    await asyncio.sleep(delay)
-                now = time.perf_counter()
-                for j in range(i, min(i + chunk, total)):
-                    sent[j] = now
-                yield pb.StreamRequest(controls=pb.ControlChunk(controls=controls[i:i + chunk]))
-
+        start = pb.StreamStart(session_id=f"bench-stream-{k}", history=history, seed=k)
+        if lookahead:
+            start.lookahead = lookahead
+        call = stub.StreamGenerate()
+        err = refused = None
         try:
-            async for resp in stub.StreamGenerate(requests()):
+            await call.write(pb.StreamRequest(start=start))
+            # the handshake (docs/API.md, "Streams"): no control before the server admitted the stream
+            if dict(await call.initial_metadata()).get("modiff-admission") != "admitted":
+                code = await call.code()
+                retry = dict(await call.trailing_metadata()).get("retry-after")
+                refused = {"code": code.name, "retry_after": retry}
+                return {"frames": 0, "expected": 0, "error": None, "refused": refused, "latencies": [], "fps": None}
+
+            async def write() -> None:
+                for i in range(0, total, chunk):
+                    delay = phase + (i // chunk) * period - time.perf_counter()
+                    if delay > 0:
+                        await asyncio.sleep(delay)
+                    now = time.perf_counter()
+                    for j in range(i, min(i + chunk, total)):
+                        sent[j] = now
+                    await call.write(pb.StreamRequest(controls=pb.ControlChunk(controls=controls[i:i + chunk])))
+                await call.done_writing()
+
+            writer = asyncio.create_task(write())
+            async for resp in call:
                 recv[resp.index] = time.perf_counter()
                 got += 1
-            err = None
+            await writer
         except grpc.aio.AioRpcError as e:
             err = f"{e.code().name}: {e.details()}"
         skip = int(warmup_s * FPS)
         lat = [recv[i] - sent[i] for i in range(skip, total) if recv[i] > 0]
         window = [i for i in range(skip, total) if recv[i] > 0]
         fps = (len(window) / (max(recv[i] for i in window) - sent[window[0]])) if len(window) > 1 else 0.0
-        return {"frames": got, "expected": total, "error": err, "latencies": lat, "fps": fps}
+        return {"frames": got, "expected": total, "error": err, "refused": None, "latencies": lat, "fps": fps}
 
     results = await asyncio.gather(*(one(k) for k in range(n)))
     await channel.close()
+    refused = [r["refused"] for r in results if r["refused"]]
+    results = [r for r in results if not r["refused"]]  # the admitted streams
     lat = [x for r in results for x in r["latencies"]]
     errors = [r["error"] for r in results if r["error"]]
     out = {
         "streams": n, "pattern": pattern_name(chunk, lookahead), "lookahead": lookahead, "seconds": seconds,
-        "frames": sum(r["frames"] for r in results), "expected": n * total, "errors": len(errors),
+        "admitted": len(results), "refused": len(refused),
+        "refused_codes": sorted({r["code"] for r in refused}),
+        "refused_without_retry_after": sum(r["retry_after"] is None for r in refused),
+        "frames": sum(r["frames"] for r in results), "expected": len(results) * total, "errors": len(errors),
         "first_error": errors[0] if errors else None,
         "p50_ms": percentile(lat, 50) * 1e3 if lat else None, "p90_ms": percentile(lat, 90) * 1e3 if lat else None,
         "p99_ms": percentile(lat, 99) * 1e3 if lat else None, "max_ms": max(lat) * 1e3 if lat else None,
         "worst_stream_p99_ms": max(percentile(r["latencies"], 99) for r in results if r["latencies"]) * 1e3 if lat else None,
-        "min_stream_fps": min(r["fps"] for r in results), "median_stream_fps": median([r["fps"] for r in results]),
+        "min_stream_fps": min((r["fps"] for r in results), default=0.0),
+        "median_stream_fps": median([r["fps"] for r in results]) if results else 0.0,
     }
     out["passed"] = bool(not errors and out["frames"] == out["expected"] and lat and out["p99_ms"] < LATENCY_BUDGET_S * 1e3
                          and out["min_stream_fps"] >= MIN_STREAM_FPS)

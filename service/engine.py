@@ -282,12 +282,18 @@ class Engine:
         k = self.settings.stream_frames_per_step or m.frames_per_step
         return max(1, min(k, m.horizon_frames))
 
+    def stream_lookahead(self, asked: int | None) -> int:
+        """The look-ahead a stream runs with: the client's, else -1 (prefetch) or 0 by settings.stream_prefetch."""
+        if asked is not None:
+            return asked
+        return -1 if self.settings.stream_prefetch else 0
+
     def _job(self, spec: GenerateSpec, seed: int, streaming: bool) -> GenerationJob:
         return GenerationJob(
             self.bundle.manifest, spec.history_poses, spec.history_controls, spec.controls, seed=seed,
             sampler=SamplerSpec(spec.sampler.name, spec.sampler.steps), streaming=streaming,
             frames_per_step=self.stream_frames_per_step if streaming else None,
-            lookahead=spec.lookahead if streaming else 0, keep_frames=False,
+            lookahead=self.stream_lookahead(spec.lookahead) if streaming else 0, keep_frames=False,
         )
 
     # ------------------------------------------------------------------ generation

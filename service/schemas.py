@@ -341,7 +341,7 @@ class GenerateSpec:
     controls: np.ndarray  # (N, 3); for a stream, (0, 3) and controls arrive later
     seed: int | None  # None: derive from session_id
     sampler: SamplerChoice
-    lookahead: int = 0  # streams only: future controls awaited before a frame is generated
+    lookahead: int | None = None  # streams only: future controls awaited before a step (None: the server's)
 
 
 @dataclass(frozen=True)
@@ -450,10 +450,10 @@ def _fail(msg: str) -> None:
     raise InvalidRequest(msg)
 
 
-def check_lookahead(lookahead: int | None, limits: "ModelLimits", field: str = "lookahead") -> int:
-    """A stream's lookahead (absent: 0), or InvalidRequest outside [0, T_p - 1]."""
+def check_lookahead(lookahead: int | None, limits: "ModelLimits", field: str = "lookahead") -> int | None:
+    """A stream's lookahead (absent: None, the server's choice), or InvalidRequest outside [0, T_p - 1]."""
     if lookahead is None:
-        return 0
+        return None
     if not 0 <= lookahead < limits.horizon_frames:
         _fail(f"{field}: expected an integer in [0, {limits.horizon_frames - 1}] (future controls awaited "
               f"before each frame, below the model's horizon of {limits.horizon_frames} frames), got {lookahead}")

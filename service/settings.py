@@ -39,6 +39,10 @@ class Settings(BaseSettings):
     stream_capacity: int = Field(0, ge=0, description="streams admitted at once, beyond: RESOURCE_EXHAUSTED at "
                                  "StreamStart; 0: measured at start-up by a self-benchmark (service.capacity), "
                                  "capped at max_streams")
+    stream_prefetch: bool = Field(True, description="a stream without a look-ahead of its own starts a step one "
+                                  "frame early, once the previous frame's control is in (its frames are ready when "
+                                  "their controls arrive; a control change shows at most stream_frames_per_step "
+                                  "frames later)")
     stream_load_target: float = Field(0.5, gt=0, le=1, description="self-benchmark: the share of each frame period "
                                       "the model may take (docs/BENCHMARKS.md, 'Real-time streams')")
     max_queue: int = Field(64, ge=0, description="requests waiting for a slot in the batch; beyond: 429 / RESOURCE_EXHAUSTED")

@@ -40,11 +40,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="evaluate every setting streamed, as a joystick client of StreamGenerate sees it: one "
                              "control per frame, future controls unknown (held), frames_per_step frames per step "
                              "(the service streams at its stream_frames_per_step, 4 unless configured: give "
-                             "--frames-per-step 4 to match it), look-ahead 0, all clips and seeds batched as the "
+                             "--frames-per-step 4 to match it), --stream-lookahead, all clips and seeds batched as the "
                              "service batches its streams. Bundles only (--run is refused; MoGlow only ever uses "
                              "the controls up to the current frame, so its rows are the same). Table II's "
                              "generation rows are streamed too; its reconstruction (RMSE_re and the "
                              "'reconstructed' context) is not: it runs unstreamed, as the service's Reconstruct")
+    parser.add_argument("--stream-lookahead", type=int, default=-1, metavar="K",
+                        help="with --stream: the streams' look-ahead; -1 (default) is the service's default "
+                             "prefetch (stream_prefetch: a step starts once the control before it is in), 0 starts "
+                             "a step when its own first control is in, K > 0 awaits K more controls")
     parser.add_argument("--seeds", type=int, default=3, help="samples per clip (default 3)")
     parser.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
     parser.add_argument("--max-clips", type=int, default=None, help="evaluate at most N held-back clips")
@@ -90,7 +94,8 @@ def run(args: argparse.Namespace) -> int:
                   "and give the bundle)", ", ".join(args.run))
         return 2
     try:
-        settings = settings_from(args.sampler, args.frames_per_step, stream=args.stream)
+        settings = settings_from(args.sampler, args.frames_per_step, stream=args.stream,
+                                 stream_lookahead=args.stream_lookahead)
         contexts = list(dict.fromkeys(args.incomplete_context or ["zero"]))  # in order, each once
         v_tols = np.arange(args.v_tol_step, args.v_tol_max + 1e-9, args.v_tol_step)
         protocol = P.Protocol(

@@ -32,7 +32,8 @@ class Setting:
     each model's own manifest sampler and frames per step (``concrete`` resolves it per model),
     ``paper`` is DDPM over the full schedule keeping one frame per step. ``stream``: generate as a
     joystick client of ``StreamGenerate`` gets it, one control per frame with the future ones
-    unknown (``model.runtime.synthesis.stream_many``); reconstruction is never streamed.
+    unknown (``model.runtime.synthesis.stream_many``) and ``stream_lookahead`` (-1: the service's
+    default prefetch; 0: a step starts when its first control is in); reconstruction is never streamed.
     """
 
     sampler: str = "ddpm"
@@ -40,6 +41,15 @@ class Setting:
     frames_per_step: int = 1
     name: str = ""  # "default" or "paper" for a named setting; "" for NAME[:STEPS] x K
     stream: bool = False
+    stream_lookahead: int = -1
+
+    def _stream_suffix(self, label: bool) -> str:
+        if not self.stream:
+            return ""
+        if label:
+            la = " (prefetch)" if self.stream_lookahead == -1 else f", look-ahead {self.stream_lookahead}"
+            return ", streamed one control per frame" + la
+        return "_stream" + ("" if self.stream_lookahead == -1 else f"_la{self.stream_lookahead}")
 
     @property
     def label(self) -> str:
@@ -49,7 +59,7 @@ class Setting:
             steps = "S" if self.steps == 0 else str(self.steps)
             k = "default" if self.frames_per_step == 0 else str(self.frames_per_step)
             text = f"{self.sampler}:{steps}, {k} frame(s) per step"
-        return text + (", streamed one control per frame" if self.stream else "")
+        return text + self._stream_suffix(label=True)
 
     @property
     def slug(self) -> str:
@@ -59,7 +69,7 @@ class Setting:
             steps = "S" if self.steps == 0 else str(self.steps)
             k = "d" if self.frames_per_step == 0 else str(self.frames_per_step)
             text = f"{self.sampler}{steps}_k{k}"
-        return text + ("_stream" if self.stream else "")
+        return text + self._stream_suffix(label=False)
 
     def concrete(self, source: "Source") -> "Setting":
         """The sampler that runs for ``source``: ``default`` becomes the model's manifest sampler
@@ -68,7 +78,7 @@ class Setting:
             return self
         name, steps = getattr(source, "default_sampler", ("ddpm", 0))
         return Setting(name, 0 if steps >= source.schedule_steps else int(steps), source.default_frames_per_step,
-                       stream=self.stream)
+                       stream=self.stream, stream_lookahead=self.stream_lookahead)
 
     def resolve(self, schedule_steps: int, default_frames_per_step: int) -> tuple[str, int, int]:
         """(name, steps, frames_per_step) for a model with ``schedule_steps`` diffusion steps."""
@@ -84,6 +94,7 @@ class Setting:
             d["name"] = self.name
         if self.stream:
             d["stream"] = True
+            d["stream_lookahead"] = self.stream_lookahead
         return d
 
 
@@ -94,12 +105,12 @@ NAMED_SETTINGS = {
 }
 
 
-def named_setting(name: str, stream: bool = False) -> Setting:
+def named_setting(name: str, stream: bool = False, stream_lookahead: int = -1) -> Setting:
     """``Setting`` of a named sampler setting (``NAMED_SETTINGS``)."""
     if name == "paper":
-        return Setting("ddpm", 0, 1, name="paper", stream=stream)
+        return Setting("ddpm", 0, 1, name="paper", stream=stream, stream_lookahead=stream_lookahead)
     if name == "default":
-        return Setting("default", 0, 0, name="default", stream=stream)
+        return Setting("default", 0, 0, name="default", stream=stream, stream_lookahead=stream_lookahead)
     raise ValueError(f"--sampler {name!r}: expected one of {sorted(NAMED_SETTINGS)} or ddpm[:STEPS] / ddim[:STEPS]")
 
 
@@ -120,7 +131,8 @@ def parse_sampler(text: str) -> tuple[str, int]:
     return name, n
 
 
-def settings_from(samplers: list[str] | None, frames_per_step: list[int] | None, stream: bool = False) -> list[Setting]:
+def settings_from(samplers: list[str] | None, frames_per_step: list[int] | None, stream: bool = False,
+                  stream_lookahead: int = -1) -> list[Setting]:
     """Every combination of the given samplers and frames-per-step values (defaults: ddpm, 1).
 
     ``default`` and ``paper`` are named settings with their own frames per step (``named_setting``);
@@ -132,10 +144,11 @@ def settings_from(samplers: list[str] | None, frames_per_step: list[int] | None,
             raise ValueError(f"--frames-per-step {k}: expected >= 1 (or 0 for the model's default)")
     for text in samplers or ["ddpm"]:
         if text.strip().lower() in NAMED_SETTINGS:
-            candidates = [named_setting(text.strip().lower(), stream)]
+            candidates = [named_setting(text.strip().lower(), stream, stream_lookahead)]
         else:
             name, steps = parse_sampler(text)
-            candidates = [Setting(name, steps, int(k), stream=stream) for k in frames_per_step or [1]]
+            candidates = [Setting(name, steps, int(k), stream=stream, stream_lookahead=stream_lookahead)
+                          for k in frames_per_step or [1]]
         out += [s for s in candidates if s not in out]
     return out
 
@@ -196,8 +209,10 @@ class BundleSource(Source):
     def generate(self, history, controls, seeds, setting):
         synthesis = importlib.import_module("model.runtime.synthesis")
         name, steps, k = setting.resolve(self.schedule_steps, self.default_frames_per_step)
-        call = _call_stream_many if setting.stream else _call_generate_many
-        return call(synthesis, self.bundle, history, controls, seeds, name, steps, k)
+        if setting.stream:
+            return _call_stream_many(synthesis, self.bundle, history, controls, seeds, name, steps, k,
+                                     setting.stream_lookahead)
+        return _call_generate_many(synthesis, self.bundle, history, controls, seeds, name, steps, k)
 
     def reconstruct(self, poses, controls, seeds, setting):
         # Never streamed: the service's Reconstruct is one request that knows all its controls.
@@ -323,13 +338,13 @@ def _call_generate_many(synthesis, bundle, history, controls, seeds, name, steps
     return np.stack([np.asarray(o.frames, np.float32) for o in out])
 
 
-def _call_stream_many(synthesis, bundle, history, controls, seeds, name, steps, k):
-    """``synthesis.stream_many`` over rows (one joystick stream per row, lookahead 0):
+def _call_stream_many(synthesis, bundle, history, controls, seeds, name, steps, k, lookahead):
+    """``synthesis.stream_many`` over rows (one joystick stream per row, with ``lookahead``):
     (B, T_h, P), (B, T_h + F, 3) -> (B, F, P)."""
     t_h = history.shape[1]
     out = synthesis.stream_many(
         bundle, [h for h in history], [c[:t_h] for c in controls], [c[t_h:] for c in controls],
-        seeds=[int(s) for s in seeds], sampler={"name": name, "steps": steps}, frames_per_step=k,
+        seeds=[int(s) for s in seeds], sampler={"name": name, "steps": steps}, frames_per_step=k, lookahead=lookahead,
     )
     return np.stack([np.asarray(o.frames, np.float32) for o in out])
 

@@ -25,7 +25,9 @@ Streaming look-ahead: a streaming job may generate frame j as soon as control j 
 (``lookahead = 0``, the API's "one frame per control as soon as it is ready"); the look-ahead
 controls j+1 .. j+T_p-1 that have not arrived yet are padded with the last received control, as
 for the end of a finite request. With ``lookahead = k`` it waits until controls j .. j+k have
-arrived (or the stream is closed). The controls are fixed when the window is encoded, and an
+arrived (or the stream is closed); with ``lookahead = -1`` (prefetch) a step at frame j starts
+once control j-1 is in (the first step still waits for control 0), one frame early, so that its frames are ready when
+their controls arrive. The controls are fixed when the window is encoded, and an
 open stream commits ``frames_per_step`` frames per step whether or not their own controls have
 arrived: a frame past the last control received is generated with that control held (the hold
 policy, docs/API.md "Streams"). The job's ``frames_done`` may so run up to ``frames_per_step - 1``
@@ -91,8 +93,9 @@ class GenerationJob:
         frames: number of frames to generate when not streaming (default len(controls); extra
             frames repeat the last control).
         streaming: controls arrive with ``push_controls``; the job ends after ``close()``.
-        lookahead: streaming only: future controls required beyond control j before frame j is
-            generated (0..T_p-1; 0 = as soon as control j arrives).
+        lookahead: streaming only: future controls required beyond control j before a step at
+            frame j starts (0..T_p-1; 0 = as soon as control j arrives; -1 = prefetch: once control
+            j-1 is in, so that the step's frames are ready when their controls arrive).
         observed: optional normalized (N, P) values of the frames to generate, NaN where unknown:
             committed frames take these values where known (reconstruction).
         inpaint: with ``observed``, replace the known entries of the sample by their forward-
@@ -136,7 +139,8 @@ class GenerationJob:
         self.plan_next = self.sampler_impl.next_steps()  # (K,)
         self.frames_per_step = int(frames_per_step if frames_per_step is not None else m.frames_per_step)
         assert 1 <= self.frames_per_step <= self.T_p, f"frames_per_step {self.frames_per_step} not in [1, {self.T_p}]"
-        assert 0 <= int(lookahead) < self.T_p, f"lookahead {lookahead} not in [0, {self.T_p - 1}]"
+        assert -1 <= int(lookahead) < self.T_p, f"lookahead {lookahead} not in [-1, {self.T_p - 1}]"
+        assert lookahead >= 0 or streaming, "lookahead -1 (prefetch) is for streams"
         self.lookahead = int(lookahead)
         self.rng = make_rng(seed, rng)
         self.seed = seed
@@ -237,7 +241,12 @@ class GenerationJob:
             self.phase = Phase.ENCODE
             return
         avail = self.controls_received - self.frames_done
-        need = 1 if self.closed else 1 + self.lookahead
+        if self.closed:
+            need = 1
+        elif self.lookahead < 0:  # prefetch, from the first control on
+            need = 0 if self.controls_received > 0 else 1
+        else:
+            need = 1 + self.lookahead
         self.phase = Phase.ENCODE if avail >= need else Phase.STARVED
 
     @property

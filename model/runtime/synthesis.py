@@ -108,7 +108,8 @@ def stream_many(
     stream's controls in order; seeds required). ``frames_per_step``: frames a step commits
     (default: the manifest's; the service streams at its ``stream_frames_per_step``, 4 unless
     configured). ``lookahead``: controls beyond control j a stream awaits before generating
-    frame j (the API's ``lookahead``, 0 = as soon as control j arrives).
+    frame j (the API's ``lookahead``, 0 = as soon as control j arrives; -1 = the service's default
+    prefetch, ``stream_prefetch``: a step starts once the control before it is in).
     Returns:
         one ``GenerationResult`` per request: its first F committed frames (a stream drops the
         frames committed past its half-close) and the trajectory of its F controls.

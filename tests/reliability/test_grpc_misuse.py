@@ -137,13 +137,15 @@ def _exhausted_streams(url: str) -> float:
 async def test_client_that_never_reads(live, body):
     """It keeps sending controls and never reads a frame: the server keeps at most
     max_stream_pending frames for it, then ends the call with RESOURCE_EXHAUSTED and frees the slot.
-    (The client itself may see its next write fail instead: it never reads the status.)"""
+    (The client itself may see its next write fail instead: it never reads the status.) The
+    stream asks for DDPM over all 100 steps, so that its frames are made slower than it asks for
+    them (a stream whose frames keep up leaves them in grpc's own flow-control window)."""
     c = body["controls"][0]
     before = _exhausted_streams(live.url)
     async with grpc.aio.insecure_channel(live.grpc_target) as ch:
         stub = pb_grpc.MotionServiceStub(ch)
         call = stub.StreamGenerate(timeout=30)
-        await call.write(stream_start(body))
+        await call.write(stream_start({**body, "sampler": {"name": "ddpm", "steps": 100}}))
         with contextlib.suppress(asyncio.InvalidStateError, grpc.aio.AioRpcError):
             for _ in range(40):  # 40 x 20 = 800 controls, far more than max_stream_pending
                 await call.write(chunk([c] * 20))

@@ -21,7 +21,8 @@ def build_settings(bundle_dir, **overrides):
     """Settings for tests: the analytic bundle, one onnxruntime thread, no warm-up, small limits."""
     from service.settings import Settings
 
-    values = dict(bundle=bundle_dir, intra_op_threads=1, inter_op_threads=1, warmup=False, stream_capacity=1000, host="127.0.0.1",
+    values = dict(bundle=bundle_dir, intra_op_threads=1, inter_op_threads=1, warmup=False, host="127.0.0.1",
+                  stream_capacity=1000, stream_prefetch=False,  # no self-benchmark; frames not timing-dependent
                   http_port=0, grpc_port=0, api_key=None, request_timeout_s=30.0, shutdown_grace_s=2.0)
     values.update(overrides)
     return Settings(**values)

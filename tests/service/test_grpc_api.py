@@ -143,8 +143,9 @@ async def _lockstep(stub, body, controls):
 
 
 async def test_stream_one_at_a_time_and_in_chunks(grpc_app):
-    # one frame per step, as the unary request (the bundle's frames_per_step): the same frames
-    async with grpc_app(stream_frames_per_step=0) as (engine, channel):
+    # one frame per step, as the unary request (the bundle's frames_per_step), and no prefetch (a
+    # step starts when its control is in, as for the request): the same frames
+    async with grpc_app(stream_frames_per_step=0, stream_prefetch=False) as (engine, channel):
         stub = pb_grpc.MotionServiceStub(channel)
         body = generate_body(engine, frames=12, sampler={"name": "ddpm", "steps": 6}, turn=0.05)
         controls = body["controls"]
@@ -223,13 +224,15 @@ async def test_stream_lookahead_holds_frames_until_their_future_controls(grpc_ap
         await call.done_writing()
 
 
-@pytest.mark.parametrize("k", [1, 4])
-async def test_stream_controls_change_mid_stream(grpc_app, k):
+@pytest.mark.parametrize("k,prefetch", [(1, False), (4, False), (1, True), (4, True)])
+async def test_stream_controls_change_mid_stream(grpc_app, k, prefetch):
     """A joystick's control changes at frame 5. The root turns at once; the poses follow from the
     next autoregressive step on: with ``stream_frames_per_step = k`` a step commits k frames (the
     last control held for those whose control has not come), so the first changed pose is the
-    first step boundary at or after frame 5, at most k - 1 frames late (docs/API.md, "Streams")."""
-    async with grpc_app(stream_frames_per_step=k) as (engine, channel):
+    first step boundary at or after frame 5, at most k - 1 frames late; with the prefetch (the
+    default) a step starts one frame early, so the boundary after frame 5, at most k frames late
+    (docs/API.md, "Streams")."""
+    async with grpc_app(stream_frames_per_step=k, stream_prefetch=prefetch) as (engine, channel):
         stub = pb_grpc.MotionServiceStub(channel)
         body = generate_body(engine, frames=1, sampler={"name": "ddim", "steps": 5})
         walk, turn = [0.0, 0.06, 0.0], [0.0, 0.03, 0.3]
@@ -237,8 +240,8 @@ async def test_stream_controls_change_mid_stream(grpc_app, k):
         turning = await _lockstep(stub, body, [walk] * 5 + [turn] * 7)
         assert [m.index for m in turning] == list(range(12))  # one frame per control, in order
         s, t = frames_of(m.pose for m in straight), frames_of(m.pose for m in turning)
-        changed = -(-5 // k) * k  # the first step that starts at or after frame 5
-        assert changed - 5 <= k - 1
+        changed = -(-(5 + prefetch) // k) * k  # the first step whose start sees control 5
+        assert changed - 5 <= k - 1 + prefetch
         np.testing.assert_array_equal(s[:changed], t[:changed])  # the same until that step
         assert np.abs(s[changed] - t[changed]).max() > 1e-3  # then the new control steers the motion
         heading = [m.root.heading for m in turning]

@@ -513,9 +513,13 @@ def test_streamed_settings_are_labelled_and_kept_apart():
     s = settings_from(["ddim:20", "default"], [1, 4], stream=True)
     assert [x.slug for x in s] == ["ddim20_k1_stream", "ddim20_k4_stream", "default_stream"]
     assert all(x.stream for x in s)
-    assert s[1].label == "ddim:20, 4 frame(s) per step, streamed one control per frame"
-    assert s[2].label.endswith(", streamed one control per frame") and s[2].label.startswith("default (")
-    assert s[1].to_dict() == {"sampler": "ddim", "steps": 20, "frames_per_step": 4, "stream": True}
+    assert s[1].label == "ddim:20, 4 frame(s) per step, streamed one control per frame (prefetch)"
+    assert s[2].label.endswith(", streamed one control per frame (prefetch)") and s[2].label.startswith("default (")
+    assert s[1].to_dict() == {"sampler": "ddim", "steps": 20, "frames_per_step": 4, "stream": True,
+                              "stream_lookahead": -1}
+    la0 = settings_from(["ddim:20"], [4], stream=True, stream_lookahead=0)[0]
+    assert la0.slug == "ddim20_k4_stream_la0" and la0.label.endswith("streamed one control per frame, look-ahead 0")
+    assert la0 != s[1]
     assert "stream" not in Setting("ddim", 20, 4).to_dict() and Setting("ddim", 20, 4) != s[1]
     src = OracleSource(np.zeros((1, T, SK.pose_dim + 3), np.float32), "m")
     src.default_sampler, src.default_frames_per_step = ("ddim", 10), 4
@@ -525,7 +529,7 @@ def test_streamed_settings_are_labelled_and_kept_apart():
     row = {"model": "m", "metrics": {}, "sampler": {"label": s[2].concrete(src).label}}
     entry = {"setting": s[2].to_dict(), "label": s[2].label, "slug": s[2].slug, "complete": {"rows": [rec, row]}}
     _, names = R.summary_rows({"settings": [entry]})
-    assert names[1] == "m, ddim:10, 4 frame(s) per step, streamed one control per frame [default]"
+    assert names[1] == "m, ddim:10, 4 frame(s) per step, streamed one control per frame (prefetch) [default]"
 
 
 def test_a_streamed_bundle_source_is_stream_many(analytic_bundle_dir):
@@ -541,7 +545,7 @@ def test_a_streamed_bundle_source_is_stream_many(analytic_bundle_dir):
     streamed = src.generate(history, controls, seeds, Setting("ddim", 2, 2, stream=True))
     assert streamed.shape == (2, 6, SK.pose_dim)
     direct = stream_many(src.bundle, list(history), list(controls[:, :10]), list(controls[:, 10:]), [4, 5],
-                         sampler={"name": "ddim", "steps": 2}, frames_per_step=2)
+                         sampler={"name": "ddim", "steps": 2}, frames_per_step=2, lookahead=-1)
     np.testing.assert_array_equal(streamed, np.stack([d.frames for d in direct]))
     finite = src.generate(history, controls, seeds, Setting("ddim", 2, 2))
     assert np.abs(streamed - finite).max() > 1e-4  # the finite request knows the future controls
@@ -584,5 +588,5 @@ def test_modiff_eval_stream_on_an_analytic_bundle(tmp_path, analytic_bundle_dir)
     assert entry["incomplete"]["rows"][1]["metrics"]["rmse_re"]["mean"] is not None  # reconstructed, unstreamed
     md = (out / "report.md").read_text()
     assert "## Sampler ddim:2, 4 frame(s) per step, streamed one control per frame" in md
-    assert "| analytic, ddim:2, 4 frame(s) per step, streamed one control per frame |" in md
+    assert "| analytic, ddim:2, 4 frame(s) per step, streamed one control per frame (prefetch) |" in md
     assert (out / "snapshots_ddim2_k4_stream_complete.png").is_file()

@@ -273,6 +273,40 @@ def test_stream_holds_the_last_control_for_the_rest_of_its_step(imperfect):
     assert job.done and job.total == 5
 
 
+def test_stream_prefetch_starts_each_step_one_frame_early(imperfect):
+    """lookahead -1 (the service's stream_prefetch): the first step waits for control 0; every
+    later step starts once the control before it is in, its first frame generated with that
+    control held; a finite job cannot prefetch."""
+    bundle, _ = imperfect
+    hist, hctl, ctl = _request(bundle, n=8)
+    spec = SamplerSpec("ddim", 2)
+    job = GenerationJob(bundle.manifest, hist, hctl, streaming=True, frames_per_step=4, lookahead=-1, seed=0,
+                        sampler=spec)
+    assert job.phase is Phase.STARVED  # no control yet: nothing to prefetch from
+    job.push_controls(ctl[:1])
+    run_to_completion(bundle, [job])
+    assert job.frames_done == 4
+    job.push_controls(ctl[1:3])
+    assert job.phase is Phase.STARVED  # control 3 (the one before frame 4) is not in yet
+    job.push_controls(ctl[3:4])
+    assert job.phase is Phase.ENCODE  # frame 4's step starts without control 4
+    run_to_completion(bundle, [job])
+    assert job.frames_done == 8
+    # the same stream without prefetch, whose control 4 repeats control 3, waits for it and then
+    # encodes the same window: the prefetched frames 4-7 are control 3 held
+    late = GenerationJob(bundle.manifest, hist, hctl, streaming=True, frames_per_step=4, seed=0, sampler=spec)
+    late.push_controls(ctl[:1])
+    run_to_completion(bundle, [late])
+    late.push_controls(ctl[1:4])
+    run_to_completion(bundle, [late])
+    assert late.frames_done == 4  # it waits for control 4
+    late.push_controls(ctl[3:4])
+    run_to_completion(bundle, [late])
+    np.testing.assert_array_equal(job.frames, late.frames)
+    with pytest.raises(AssertionError, match="prefetch"):
+        GenerationJob(bundle.manifest, hist, hctl, ctl, lookahead=-1, seed=0, sampler=spec)
+
+
 def test_seed_for_session_ids():
     import hashlib
 

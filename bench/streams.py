@@ -1,0 +1,202 @@
+"""Real-time streams: the stream capacity of one ``modiff serve`` and its admission, side by side.
+
+``python -m bench.streams --out docs/bench`` runs, on this machine, one server after another
+(``bench.e2e.Server``: a ``modiff serve`` subprocess; the load clients in a second process):
+
+- **settings** (``--configs``): each a set of ``MODIFF_*`` values (``stream_frames_per_step``,
+  threads, the bundle); for each, the client patterns of ``bench.e2e`` (``joystick``: one control
+  per message every 50 ms; ``chunk4``: 4 controls every 200 ms) at the issue's loads (32 joystick
+  and 48 chunk4 streams, ``--seconds`` each, 30 by default), then a ladder of larger loads
+  (``--ladder-seconds``) until one fails. The stream capacity is raised out of the way
+  (``MODIFF_STREAM_CAPACITY=256``): the model, not a limit, decides. A load passes with no errors,
+  every frame delivered, every stream >= 19.5 frames/s and p99 control-to-frame latency < 100 ms.
+- **admission**: the first setting again with ``MODIFF_STREAM_CAPACITY=0`` (the start-up
+  self-benchmark of ``service.capacity`` decides, read back from ``GET /model``), offered twice
+  that capacity of joystick streams: the admitted streams must pass, every other one must be
+  refused at ``StreamStart`` (the handshake's ``modiff-admission: refused``) with
+  RESOURCE_EXHAUSTED and a ``retry-after``.
+
+Writes ``OUT/streams.json`` and ``OUT/streams.md``. The machine is shared: compare rows of one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+from bench.e2e import LATENCY_BUDGET_S, MIN_STREAM_FPS, Server, _client, pattern_name
+
+log = logging.getLogger(__name__)
+
+REPO = Path(__file__).resolve().parents[1]
+TARGETS = {"joystick": 32, "chunk4": 48}  # streams at p99 <= 100 ms (issue 14)
+CONFIGS = {
+    "hold4-1thread": {"bundle": "default", "threads": 1, "env": {"MODIFF_STREAM_FRAMES_PER_STEP": 4}},
+    "hold4-2threads": {"bundle": "default", "threads": 2, "env": {"MODIFF_STREAM_FRAMES_PER_STEP": 4}},
+    "hold4-rowsplit2": {"bundle": "default", "threads": 1,
+                        "env": {"MODIFF_STREAM_FRAMES_PER_STEP": 4, "MODIFF_ROW_SPLIT": 2}},
+    "hold4-int8-1thread": {"bundle": "default-int8", "threads": 1, "env": {"MODIFF_STREAM_FRAMES_PER_STEP": 4}},
+    "hold4-int8-2threads": {"bundle": "default-int8", "threads": 2, "env": {"MODIFF_STREAM_FRAMES_PER_STEP": 4}},
+    "tmp-ddim4-fp32": {"bundle": "/tmp/b-default-ddim4", "threads": 1, "env": {"MODIFF_STREAM_FRAMES_PER_STEP": 4}},
+    "tmp-ddim4-int8": {"bundle": "/tmp/b-default-int8-ddim4", "threads": 1, "env": {"MODIFF_STREAM_FRAMES_PER_STEP": 4}},
+    "hold1-1thread": {"bundle": "default", "threads": 1, "env": {"MODIFF_STREAM_FRAMES_PER_STEP": 1}},
+}
+
+
+def _bundle_dir(name: str) -> Path:
+    from model.runtime.bundle import resolve_bundle
+
+    return Path(resolve_bundle(name)) if "/" not in name else Path(name)
+
+
+def trial(server, bundle: Path, chunk: int, n: int, seconds: float) -> dict:
+    """One load of ``n`` streams of ``chunk`` controls per message; with the server's CPU use."""
+    cpu0 = server.cpu_s()
+    r = _client(["grpc", "--target", server.grpc_target, "--bundle", str(bundle), "--streams", str(n),
+                 "--seconds", str(seconds), "--chunk", str(chunk)], timeout_s=seconds * 6 + 120)
+    cpu1 = server.cpu_s()
+    if cpu0 is not None and cpu1 is not None:
+        r["server_cpu_cores"] = (cpu1 - cpu0) / (r["seconds"] + 0.5)
+        r["server_cpu_ms_per_frame"] = (cpu1 - cpu0) * 1e3 / r["frames"] if r["frames"] else None
+    log.info("%s x %d: admitted %d, refused %d, p99 %.1f ms, min %.2f fps, %d errors: %s", r["pattern"], n,
+             r["admitted"], r["refused"], r["p99_ms"] or -1, r["min_stream_fps"], r["errors"],
+             "pass" if r["passed"] else "FAIL")
+    return r
+
+
+def measure_setting(name: str, cfg: dict, seconds: float, ladder_seconds: float, quick: bool) -> dict:
+    bundle = _bundle_dir(cfg["bundle"])
+    out: dict = {"setting": name, **{k: v for k, v in cfg.items() if k != "env"}, "env": cfg["env"], "patterns": []}
+    with Server(bundle, cfg["threads"], env_extra=cfg["env"]) as server:
+        trial(server, bundle, 1, 2, 2.0)  # warm-up
+        for chunk in (1, 4):
+            pattern = pattern_name(chunk)
+            target = TARGETS[pattern]
+            at_target = trial(server, bundle, chunk, target, seconds)
+            ladder = []
+            n = target
+            if at_target["passed"]:
+                while not quick and n < 128:
+                    n = int(n * 1.25) + 1
+                    r = trial(server, bundle, chunk, n, ladder_seconds)
+                    ladder.append(r)
+                    if not r["passed"]:
+                        break
+            else:
+                while not quick and n > 2:
+                    n = max(1, int(n * 0.7))
+                    r = trial(server, bundle, chunk, n, ladder_seconds)
+                    ladder.append(r)
+                    if r["passed"]:
+                        break
+            passing = [r["streams"] for r in [at_target, *ladder] if r["passed"]]
+            out["patterns"].append({"pattern": pattern, "target": target, "at_target": at_target, "ladder": ladder,
+                                    "largest_passing": max(passing) if passing else 0})
+    return out
+
+
+def measure_admission(cfg: dict, seconds: float) -> dict:
+    """Capacity from the self-benchmark, then twice that many joystick streams."""
+    bundle = _bundle_dir(cfg["bundle"])
+    env = {**cfg["env"], "MODIFF_STREAM_CAPACITY": 0}
+    with Server(bundle, cfg["threads"], env_extra=env) as server:
+        limits = httpx.get(server.url + "/model", timeout=10).json()["limits"]
+        capacity = int(limits["stream_capacity"])
+        trial(server, bundle, 1, 2, 2.0)  # warm-up
+        offered = 2 * capacity
+        r = trial(server, bundle, 1, offered, seconds)
+    checks = {
+        "admitted_the_capacity": r["admitted"] == capacity,
+        "refused_the_rest": r["refused"] == offered - capacity,
+        "refusals_are_resource_exhausted": r["refused_codes"] in ([], ["RESOURCE_EXHAUSTED"]),
+        "every_refusal_has_retry_after": r["refused_without_retry_after"] == 0,
+        "admitted_streams_pass": r["passed"],
+    }
+    return {"capacity": capacity, "self_benchmark": limits, "offered": offered, "trial": r, "checks": checks}
+
+
+def _row(r: dict) -> str:
+    def f(v, spec=".1f"):
+        return "-" if v is None else format(v, spec)
+
+    return (f"| {r['streams']} | {r['admitted']} | {r['refused']} | {f(r['p50_ms'])} | {f(r['p99_ms'])} | "
+            f"{f(r['worst_stream_p99_ms'])} | {f(r['min_stream_fps'], '.2f')} | {r['errors']} | "
+            f"{f(r.get('server_cpu_cores'), '.2f')} | {f(r.get('server_cpu_ms_per_frame'), '.2f')} | "
+            f"{'pass' if r['passed'] else 'fail'} |")
+
+
+HEADER = ("| streams | admitted | refused | p50 ms | p99 ms | worst stream p99 ms | slowest stream frames/s | errors "
+          "| server CPU cores | server CPU ms per frame | verdict |\n| ---: | ---: | ---: | ---: | ---: | ---: | ---: "
+          "| ---: | ---: | ---: | --- |")
+
+
+def markdown(res: dict) -> str:
+    lines = [f"# Real-time streams (`python -m bench.streams`), {res['date']}", "",
+             f"Machine: {res['machine']}. Each load: {res['seconds']:g} s at the targets, "
+             f"{res['ladder_seconds']:g} s on the ladder; pass = no errors, every frame, every stream >= "
+             f"{MIN_STREAM_FPS} frames/s, p99 < {LATENCY_BUDGET_S * 1e3:.0f} ms.", "",
+             "| setting | bundle | onnxruntime threads | stream frames per step | joystick: 32 streams p99 ms | "
+             "largest passing joystick load | chunk4: 48 streams p99 ms | largest passing chunk4 load |",
+             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for s in res["settings"]:
+        j, c = s["patterns"]
+        k = s["env"].get("MODIFF_STREAM_FRAMES_PER_STEP", "-")
+
+        def p99(p):
+            v = p["at_target"]["p99_ms"]
+            return ("-" if v is None else f"{v:.1f}") + (" (pass)" if p["at_target"]["passed"] else " (fail)")
+
+        lines.append(f"| {s['setting']} | {s['bundle']} | {s['threads']} | {k} | {p99(j)} | {j['largest_passing']} | "
+                     f"{p99(c)} | {c['largest_passing']} |")
+    for s in res["settings"]:
+        for p in s["patterns"]:
+            lines += ["", f"**{s['setting']}, {p['pattern']}**", "", HEADER, _row(p["at_target"])]
+            lines += [_row(r) for r in p["ladder"]]
+    a = res.get("admission")
+    if a:
+        lines += ["", f"**Admission** ({res['admission_setting']}, stream capacity from the start-up self-benchmark: "
+                  f"{a['capacity']} streams; offered {a['offered']} joystick streams)", "", HEADER, _row(a["trial"]), "",
+                  "Checks: " + ", ".join(f"{k} {'ok' if v else 'FAILED'}" for k, v in a["checks"].items()) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, default=REPO / "runs" / "bench")
+    ap.add_argument("--configs", default=",".join(CONFIGS), help=f"comma-separated, of {', '.join(CONFIGS)}")
+    ap.add_argument("--seconds", type=float, default=30.0, help="seconds of each load at the targets and admission")
+    ap.add_argument("--ladder-seconds", type=float, default=10.0, help="seconds of each ladder load")
+    ap.add_argument("--no-admission", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="the targets only, no ladder")
+    args = ap.parse_args(argv)
+    from bench.machine import cpu_model
+
+    names = [c for c in args.configs.split(",") if c]
+    unknown = [c for c in names if c not in CONFIGS]
+    if unknown:
+        ap.error(f"--configs: unknown {unknown}; expected some of {list(CONFIGS)}")
+    res: dict = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "machine": f"{cpu_model()}, {os.cpu_count()} cores",
+                 "seconds": args.seconds, "ladder_seconds": args.ladder_seconds, "settings": []}
+    for name in names:
+        res["settings"].append(measure_setting(name, CONFIGS[name], args.seconds, args.ladder_seconds, args.quick))
+    if not args.no_admission:
+        res["admission_setting"] = names[0]
+        res["admission"] = measure_admission(CONFIGS[names[0]], args.seconds)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "streams.json").write_text(json.dumps(res, indent=1) + "\n")
+    (args.out / "streams.md").write_text(markdown(res))
+    print(markdown(res))
+    ok = all(res.get("admission", {}).get("checks", {"none": True}).values())
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    sys.exit(main())
