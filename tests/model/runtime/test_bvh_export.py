@@ -16,6 +16,7 @@ from model.runtime.ik import fit_offsets, solve_rotations
 from model.runtime.quaternions import forward_kinematics, qangle, qaxis, qmul, qnormalize
 from model.runtime.trajectory import frame_states, generation_trajectory, history_trajectory, integrate
 from model.skeleton import CMU21, HUMANOID3D, Skeleton
+from tests.fixtures.bvh import bvhio_positions
 
 bvhio = pytest.importorskip("bvhio")
 
@@ -26,18 +27,6 @@ PREPARED = {"humanoid3d": REPO / "data/prepared/humanoid3d.npz", "cmu21": REPO /
 def load_clips(name: str) -> tuple[Skeleton, np.ndarray, float]:
     with np.load(PREPARED[name], allow_pickle=False) as z:
         return Skeleton.from_dict(json.loads(str(z["skeleton"]))), z["clips"].astype(np.float64), float(z["fps"])
-
-
-def bvhio_positions(path: Path, joints: tuple[str, ...]) -> tuple[np.ndarray, float]:
-    """World joint positions (F, J, 3) in file units by bvhio's own forward kinematics, and its frame time."""
-    container = bvhio.readAsBvh(str(path))
-    root = bvhio.readAsHierarchy(str(path))
-    out = []
-    for frame in range(container.FrameCount):
-        root.loadPose(frame)
-        by_name = {j.Name: tuple(j.PositionWorld) for j, _, _ in root.layout()}
-        out.append([by_name[n] for n in joints])
-    return np.asarray(out), float(container.FrameTime)
 
 
 def write(tmp_path: Path, name: str, text: str) -> Path:
