@@ -74,8 +74,9 @@ def pattern_name(chunk: int, lookahead: int = 0) -> str:
 
 
 async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, chunk: int, warmup_s: float = 1.0,
-                       lookahead: int = 0) -> dict:
-    """N real-time StreamGenerate calls; latency per frame from its control's send time."""
+                       lookahead: int = 0, sampler: str | None = None) -> dict:
+    """N real-time StreamGenerate calls; latency per frame from its control's send time.
+    ``sampler``: "NAME:STEPS" in every StreamStart (default: the model's)."""
     import grpc
 
     from modiff.v1 import modiff_pb2 as pb
@@ -100,6 +101,9 @@ async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, ch
         start = pb.StreamStart(session_id=f"bench-stream-{k}", history=history, seed=k)
         if lookahead:
             start.lookahead = lookahead
+        if sampler:
+            name, steps = sampler.split(":")
+            start.sampler.CopyFrom(pb.Sampler(name=name, steps=int(steps)))
         call = stub.StreamGenerate()
         err = refused = None
         try:
@@ -300,6 +304,7 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--seconds", type=float, default=8.0)
     g.add_argument("--chunk", type=int, default=1)
     g.add_argument("--lookahead", type=int, default=0, help="StreamStart.lookahead of every stream")
+    g.add_argument("--sampler", default=None, help="NAME:STEPS in every StreamStart (default: the model's)")
     r = kind.add_parser("rest")
     r.add_argument("--url", required=True)
     r.add_argument("--bundle", required=True, type=Path)
@@ -310,7 +315,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.process_time()
     if args.kind == "grpc":
         res = asyncio.run(grpc_streams(args.target, args.bundle, args.streams, args.seconds, args.chunk,
-                                       lookahead=args.lookahead))
+                                       lookahead=args.lookahead, sampler=args.sampler))
     else:
         res = asyncio.run(rest_load(args.url, args.bundle, args.concurrency, args.seconds, args.frames))
     res["client_cpu_s"] = time.process_time() - t0

@@ -44,23 +44,25 @@ CONFIGS = {
                         "env": {"MODIFF_STREAM_FRAMES_PER_STEP": 4, "MODIFF_ROW_SPLIT": 2}},
     "hold4-int8-1thread": {"bundle": "default-int8", "threads": 1, "env": {"MODIFF_STREAM_FRAMES_PER_STEP": 4}},
     "hold4-int8-2threads": {"bundle": "default-int8", "threads": 2, "env": {"MODIFF_STREAM_FRAMES_PER_STEP": 4}},
-    "tmp-ddim4-fp32": {"bundle": "/tmp/b-default-ddim4", "threads": 1, "env": {"MODIFF_STREAM_FRAMES_PER_STEP": 4}},
-    "tmp-ddim4-int8": {"bundle": "/tmp/b-default-int8-ddim4", "threads": 1, "env": {"MODIFF_STREAM_FRAMES_PER_STEP": 4}},
     "hold1-1thread": {"bundle": "default", "threads": 1, "env": {"MODIFF_STREAM_FRAMES_PER_STEP": 1}},
+    "hold4-noprefetch": {"bundle": "default", "threads": 1,
+                         "env": {"MODIFF_STREAM_FRAMES_PER_STEP": 4, "MODIFF_STREAM_PREFETCH": "false"}},
+    "hold4-ddpm8": {"bundle": "default", "threads": 1, "sampler": "ddpm:8", "env": {"MODIFF_STREAM_FRAMES_PER_STEP": 4}},
 }
 
 
 def _bundle_dir(name: str) -> Path:
     from model.runtime.bundle import resolve_bundle
 
-    return Path(resolve_bundle(name)) if "/" not in name else Path(name)
+    return Path(resolve_bundle(name))
 
 
-def trial(server, bundle: Path, chunk: int, n: int, seconds: float) -> dict:
+def trial(server, bundle: Path, chunk: int, n: int, seconds: float, sampler: str | None = None) -> dict:
     """One load of ``n`` streams of ``chunk`` controls per message; with the server's CPU use."""
     cpu0 = server.cpu_s()
     r = _client(["grpc", "--target", server.grpc_target, "--bundle", str(bundle), "--streams", str(n),
-                 "--seconds", str(seconds), "--chunk", str(chunk)], timeout_s=seconds * 6 + 120)
+                 "--seconds", str(seconds), "--chunk", str(chunk), *(["--sampler", sampler] if sampler else [])],
+                timeout_s=seconds * 6 + 120)
     cpu1 = server.cpu_s()
     if cpu0 is not None and cpu1 is not None:
         r["server_cpu_cores"] = (cpu1 - cpu0) / (r["seconds"] + 0.5)
@@ -79,20 +81,20 @@ def measure_setting(name: str, cfg: dict, seconds: float, ladder_seconds: float,
         for chunk in (1, 4):
             pattern = pattern_name(chunk)
             target = TARGETS[pattern]
-            at_target = trial(server, bundle, chunk, target, seconds)
+            at_target = trial(server, bundle, chunk, target, seconds, cfg.get("sampler"))
             ladder = []
             n = target
             if at_target["passed"]:
                 while not quick and n < 128:
                     n = int(n * 1.25) + 1
-                    r = trial(server, bundle, chunk, n, ladder_seconds)
+                    r = trial(server, bundle, chunk, n, ladder_seconds, cfg.get("sampler"))
                     ladder.append(r)
                     if not r["passed"]:
                         break
             else:
                 while not quick and n > 2:
                     n = max(1, int(n * 0.7))
-                    r = trial(server, bundle, chunk, n, ladder_seconds)
+                    r = trial(server, bundle, chunk, n, ladder_seconds, cfg.get("sampler"))
                     ladder.append(r)
                     if r["passed"]:
                         break
@@ -142,9 +144,9 @@ def markdown(res: dict) -> str:
              f"Machine: {res['machine']}. Each load: {res['seconds']:g} s at the targets, "
              f"{res['ladder_seconds']:g} s on the ladder; pass = no errors, every frame, every stream >= "
              f"{MIN_STREAM_FPS} frames/s, p99 < {LATENCY_BUDGET_S * 1e3:.0f} ms.", "",
-             "| setting | bundle | onnxruntime threads | stream frames per step | joystick: 32 streams p99 ms | "
+             "| setting | bundle | sampler | onnxruntime threads | stream frames per step | joystick: 32 streams p99 ms | "
              "largest passing joystick load | chunk4: 48 streams p99 ms | largest passing chunk4 load |",
-             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+             "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for s in res["settings"]:
         j, c = s["patterns"]
         k = s["env"].get("MODIFF_STREAM_FRAMES_PER_STEP", "-")
@@ -153,7 +155,10 @@ def markdown(res: dict) -> str:
             v = p["at_target"]["p99_ms"]
             return ("-" if v is None else f"{v:.1f}") + (" (pass)" if p["at_target"]["passed"] else " (fail)")
 
-        lines.append(f"| {s['setting']} | {s['bundle']} | {s['threads']} | {k} | {p99(j)} | {j['largest_passing']} | "
+        extra = {k2: v for k2, v in s["env"].items() if k2 != "MODIFF_STREAM_FRAMES_PER_STEP"}
+        name = s["setting"] + (" (" + ", ".join(f"{k2}={v}" for k2, v in extra.items()) + ")" if extra else "")
+        lines.append(f"| {name} | {s['bundle']} | {s.get('sampler') or 'default'} | {s['threads']} | {k} | {p99(j)} | "
+                     f"{j['largest_passing']} | "
                      f"{p99(c)} | {c['largest_passing']} |")
     for s in res["settings"]:
         for p in s["patterns"]:
@@ -174,6 +179,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=30.0, help="seconds of each load at the targets and admission")
     ap.add_argument("--ladder-seconds", type=float, default=10.0, help="seconds of each ladder load")
     ap.add_argument("--no-admission", action="store_true")
+    ap.add_argument("--admission-only", action="store_true", help="only the admission run (on the first --configs)")
     ap.add_argument("--quick", action="store_true", help="the targets only, no ladder")
     args = ap.parse_args(argv)
     from bench.machine import cpu_model
@@ -184,14 +190,15 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--configs: unknown {unknown}; expected some of {list(CONFIGS)}")
     res: dict = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "machine": f"{cpu_model()}, {os.cpu_count()} cores",
                  "seconds": args.seconds, "ladder_seconds": args.ladder_seconds, "settings": []}
-    for name in names:
+    for name in ([] if args.admission_only else names):
         res["settings"].append(measure_setting(name, CONFIGS[name], args.seconds, args.ladder_seconds, args.quick))
     if not args.no_admission:
         res["admission_setting"] = names[0]
         res["admission"] = measure_admission(CONFIGS[names[0]], args.seconds)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "streams.json").write_text(json.dumps(res, indent=1) + "\n")
-    (args.out / "streams.md").write_text(markdown(res))
+    stem = "streams-admission" if args.admission_only else "streams"
+    (args.out / f"{stem}.json").write_text(json.dumps(res, indent=1) + "\n")
+    (args.out / f"{stem}.md").write_text(markdown(res))
     print(markdown(res))
     ok = all(res.get("admission", {}).get("checks", {"none": True}).values())
     return 0 if ok else 1

@@ -47,8 +47,8 @@ services:
     stop_grace_period: 30s
     restart: unless-stopped
     # The size the Kubernetes pods get too (deploy/README.md: sizing). One onnxruntime thread
-    # (MODIFF_INTRA_OP_THREADS) leaves the other CPU to the event loop and gRPC: twice the
-    # real-time streams of two threads on 2 CPUs (docs/BENCHMARKS.md, section 5).
+    # (MODIFF_INTRA_OP_THREADS) leaves the other CPU to the event loop and gRPC: 32 real-time
+    # joystick streams at p99 64 ms on 2 CPUs (docs/BENCHMARKS.md, "Real-time streams").
     deploy:
       resources:
         limits:
