@@ -113,15 +113,9 @@ def sample_value(metrics, name: str, labels: dict | None = None) -> float:
 
 def bvh_positions(text: str, joints, tmp_path: Path) -> tuple[np.ndarray, float]:
     """(F, J, 3) metres by bvhio's forward kinematics, and the file's frame time."""
-    import bvhio
+    from tests.fixtures.bvh import bvhio_positions
 
     path = tmp_path / "take.bvh"
     path.write_text(text)
-    root = bvhio.readAsHierarchy(str(path))
-    frames = bvhio.readAsBvh(str(path))
-    out = []
-    for f in range(frames.FrameCount):
-        root.loadPose(f)
-        by_name = {j.Name: tuple(j.PositionWorld) for j, _, _ in root.layout()}
-        out.append([by_name[n] for n in joints])
-    return np.asarray(out) / 100.0, float(frames.FrameTime)
+    cm, frame_time = bvhio_positions(path, joints)
+    return cm / 100.0, frame_time
