@@ -272,6 +272,12 @@ def test_the_take_downloads_as_bvh_that_bvhio_reads_back(scenario, tmp_path):
     assert frame_time == pytest.approx(1.0 / scenario["model_info"]["fps"])
     sent = to_world(np.asarray(take["frames"][:n], np.float32), np.asarray(take["trajectory"][:n], np.float32))
     sent = sent.reshape(n, len(names), 3)
-    assert np.linalg.norm(got - sent, axis=-1).max() <= 0.01
+    # The puppet's bones are rigid: within 1 cm. A real model's generated bones stretch a little
+    # (DEMO_BUNDLE): the file's fixed offsets then differ from the stream's joints by up to about
+    # the take's largest bone-length deviation, along a chain of two bones.
+    parents = scenario["model_info"]["skeleton"]["parents"]
+    bones = np.stack([np.linalg.norm(sent[:, j] - sent[:, p], axis=-1) for j, p in enumerate(parents) if p >= 0], 1)
+    deviation = np.abs(bones - bones.mean(0)).max()
+    assert np.linalg.norm(got - sent, axis=-1).max() <= 0.01 + 2 * deviation, deviation
     heading = np.asarray(take["trajectory"][:n])[:, 2]
     assert np.ptp(heading) > 0.05  # the take holds the turns, not only the start
