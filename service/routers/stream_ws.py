@@ -145,7 +145,8 @@ class _Session:
         async with engine.open_stream(spec) as stream:
             await self.ws.send_text(json.dumps({
                 "type": "started", "session_id": stream.session_id, "seed": stream.seed,
-                "sampler": stream.sampler.to_dict(), "lookahead": engine.stream_lookahead(spec.lookahead), "model": engine.model_ref(),
+                "sampler": stream.sampler.to_dict(), "lookahead": engine.stream_lookahead(spec.lookahead),
+                "frames_per_step": engine.stream_frames_per_step, "model": engine.model_ref(),
                 "commands": {"names": list(COMMANDS), "defaults": DEFAULT_SPEEDS.to_dict()},
             }))
             reader = asyncio.create_task(self._read_controls(stream))

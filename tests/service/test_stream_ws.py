@@ -75,6 +75,7 @@ def test_a_stream_answers_each_control_with_one_frame_in_order(client_for, servi
         assert code == 1000
         assert started["type"] == "started" and started["seed"] == 11 and started["session_id"] == "ws-1"
         assert started["sampler"] == engine.model_info()["default_sampler"] and "walk" in started["commands"]["names"]
+        assert started["frames_per_step"] == 4 and started["lookahead"] == 0  # the settings' (tests: no prefetch)
         frames = frames_of(messages)
         assert [f["index"] for f in frames] == list(range(9)) and messages[-1] == {"type": "end", "frames": 9}
         hist_last = np.array(start["start"]["history"]["controls"][-1])
