@@ -35,7 +35,6 @@ import logging
 import math
 import os
 import random
-import re
 import signal
 import socket
 import subprocess

@@ -47,7 +47,7 @@ async def test_generate_bvh_is_the_history_then_the_json_frames(http_app, tmp_pa
         assert r.headers["content-disposition"] == 'attachment; filename="take-1.bvh"'
         assert r.headers["x-modiff-seed"] == "3"
         text = r.text
-    T_h, P = m.history_frames, m.pose_dim
+    T_h = m.history_frames
     got, frame_time = bvh_positions(text, m.skeleton.joints, tmp_path)
     assert frame_time == pytest.approx(1.0 / m.fps) and got.shape == (T_h + 12, m.skeleton.num_joints, 3)
     hist = np.asarray(body["history"]["poses"], np.float32)

@@ -9,7 +9,6 @@ import json
 import numpy as np
 import pytest
 from starlette.testclient import TestClient
-from starlette.websockets import WebSocketDisconnect
 
 from model.runtime.commands import Command, command_controls
 from model.runtime.trajectory import integrate
