@@ -122,6 +122,7 @@ class TrainConfig:
     checkpoint_every: int = 1000  # steps between checkpoints (and one at the end)
     log_every: int = 50  # steps between log lines in train.log
     augment: bool = True  # mirror + time-reverse the training clips (model.data.augment)
+    hold_future: float = 0.0  # share of windows whose future controls are cut and held, as a stream sees them
     seed: int = 0  # seeds torch, numpy and the window sampler
     autocast: str = ""  # "bf16": bfloat16 autocast of the forward pass (GPU; CPUs with AVX-512 BF16)
     time_limit_minutes: float = 0.0  # > 0: the run's length is fixed after 30 steps to fit this box

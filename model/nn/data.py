@@ -76,3 +76,22 @@ def provenance(data: PreparedData, data_file: str, splits: Splits, split_seed: i
         "split_seed": split_seed,
         "indices": splits.indices,
     }
+
+
+def hold_future_controls(control: torch.Tensor, history_frames: int, p: float,
+                         gen: torch.Generator) -> torch.Tensor:
+    """Windows' controls (B, T_h + T_p, C) as a stream without its future controls sees them.
+
+    With probability ``p`` a window keeps k of its T_p future controls (k uniform in 0 .. T_p - 1;
+    0 is the service's prefetch, whose step starts before its first frame's control) and every
+    later one repeats the last kept (the history's last when k = 0), as ``GenerationJob.window``
+    pads a stream's window. The other windows are returned as they are (a new tensor).
+    """
+    B, L, _ = control.shape
+    T_p = L - history_frames
+    held = torch.rand(B, generator=gen) < p
+    known = torch.randint(0, T_p, (B,), generator=gen)  # future controls kept
+    last = history_frames + known - 1  # index of the last control kept
+    idx = torch.arange(L).expand(B, L)
+    src = torch.where(held[:, None] & (idx > last[:, None]), last[:, None], idx)
+    return torch.gather(control, 1, src[..., None].expand_as(control))

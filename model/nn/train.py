@@ -27,7 +27,7 @@ import torch
 
 from model.nn.config import ENCODERS, PREDICTIONS, PRESETS, Config, get_preset, schedule_for
 from model.data.dataset import PreparedData, load_prepared
-from model.nn.data import Splits, Windows, make_splits, provenance
+from model.nn.data import Splits, Windows, hold_future_controls, make_splits, provenance
 from model.nn.dropout import DropoutScheduler
 from model.nn.losses import Geometry, diffusion_loss, geometric_terms, step_controls
 from model.nn.network import MoDiff, count_parameters
@@ -67,6 +67,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--velocity-loss", type=float, default=None, help="weight of the joint-velocity term (x0 only)")
     parser.add_argument("--foot-loss", type=float, default=None, help="weight of the planted-foot term (x0 only)")
     parser.add_argument("--autocast", choices=("fp32", "bf16"), default=None, help="forward precision")
+    parser.add_argument("--hold-future", type=float, default=None, metavar="P",
+                        help="share of training windows whose future controls are cut at a random frame and "
+                             "the last one held, as a stream without them sees its window (also on --resume)")
     parser.add_argument("--minutes", type=float, default=None,
                         help="time box: after 30 steps, fix the run's length to what fits in MINUTES (GPU runs)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
@@ -98,6 +101,8 @@ def config_from_args(args: argparse.Namespace) -> Config:
         train["time_limit_minutes"] = args.minutes
     if args.autocast is not None:
         train["autocast"] = "" if args.autocast == "fp32" else args.autocast
+    if args.hold_future is not None:
+        train["hold_future"] = args.hold_future
     diffusion, loss = {}, {}
     if args.prediction:
         diffusion["prediction"] = args.prediction
@@ -129,6 +134,8 @@ def run(args: argparse.Namespace) -> int:
         loss = {name: getattr(args, key) for key, name in LOSS_ARGS if getattr(args, key, None) is not None}
         if loss:  # a resumed run may be fine-tuned with other loss weights (recorded in its config)
             cfg = cfg.replace(loss=loss)
+        if getattr(args, "hold_future", None) is not None:  # ... or on held future controls
+            cfg = cfg.replace(train={"hold_future": args.hold_future})
         if args.no_dropout and cfg.dropout.enabled:
             # Branch a no-dropout ablation from a checkpoint taken while the dropout rate was still
             # 0 (the first half of the paper's schedule): until then both runs are the same run.
@@ -238,6 +245,7 @@ class Trainer:
         # process) draws steps, noise and dropout; the global torch RNG drives Bernoulli dropout.
         self.window_rng = np.random.default_rng(t.seed)
         self.noise_gen = torch.Generator(device=d.device).manual_seed(t.seed * 1000 + d.rank + 1)
+        self.hold_gen = torch.Generator().manual_seed(t.seed * 1000 + d.rank + 2)  # hold_future's draws
         self.step = 0
         self.epoch = 0
         self.seconds = 0.0
@@ -267,6 +275,7 @@ class Trainer:
             "rng": {
                 "torch": torch.get_rng_state(),
                 "noise": self.noise_gen.get_state(),
+                "hold": self.hold_gen.get_state(),
                 "window_epoch_start": self.epoch_rng_state,
                 "cuda": torch.cuda.get_rng_state(self.d.device) if self.d.device.type == "cuda" else None,
             },
@@ -289,6 +298,8 @@ class Trainer:
         torch.set_rng_state(ck["rng"]["torch"])
         if self.d.world == 1:  # per-process noise streams: only a same-size run restores them exactly
             self.noise_gen.set_state(ck["rng"]["noise"])
+            if ck["rng"].get("hold") is not None:
+                self.hold_gen.set_state(ck["rng"]["hold"])
             if self.d.device.type == "cuda" and ck["rng"].get("cuda") is not None:
                 torch.cuda.set_rng_state(ck["rng"]["cuda"], self.d.device)
         self.epoch_rng_state = ck["rng"]["window_epoch_start"]
@@ -400,7 +411,11 @@ class Trainer:
                     break
                 t0 = time.perf_counter()
                 idx = perm[k * t.batch_size : (k + 1) * t.batch_size][d.rank * B_local : (d.rank + 1) * B_local]
-                motion, control, y0 = (x.to(d.device, non_blocking=True) for x in self.windows.get(idx))
+                motion, control, y0 = self.windows.get(idx)
+                if t.hold_future > 0:
+                    control = hold_future_controls(control, self.cfg.model.history_frames, t.hold_future,
+                                                   self.hold_gen)
+                motion, control, y0 = (x.to(d.device, non_blocking=True) for x in (motion, control, y0))
                 rate = self.dropout.rate_at_step(self.step, self.total_steps)
                 lr = lr_at(self.cfg, self.step, self.total_steps)
                 for g in self.opt.param_groups:

@@ -15,7 +15,7 @@ from model.data.clips import augment
 from model.data.dataset import load_prepared, save_prepared
 from model.runtime.normalization import Normalization
 from model.nn.config import Config, get_preset
-from model.nn.data import Windows
+from model.nn.data import Windows, hold_future_controls
 from model.nn.train import BRANCH_CHECKPOINT, CHECKPOINT, LOG_FILE, Dist, Trainer, lr_at, train
 from model.runtime.schedule import NoiseSchedule
 
@@ -52,7 +52,7 @@ def test_tiny_cli_run_writes_a_complete_checkpoint(real_data, tmp_path):
     assert ck["data"]["file"] == real_data.name
     assert "humanoid3d_long_walk1.txt" in ck["data"]["sources"]
     assert all("/" not in s for s in ck["data"]["sources"])
-    assert ck["optimizer"]["state"] and set(ck["rng"]) == {"torch", "noise", "window_epoch_start", "cuda"}
+    assert ck["optimizer"]["state"] and set(ck["rng"]) == {"torch", "noise", "hold", "window_epoch_start", "cuda"}
     assert ck["seconds"] > 0 and ck["history"]["val"]
     log = (tmp_path / "run" / LOG_FILE).read_text()
     assert "validation loss" in log and "checkpoint: step 40" in log
@@ -119,6 +119,52 @@ def test_resume_continues_exactly(real_data, straight_run, tmp_path):
     for k in a["model"]:
         assert torch.equal(a["model"][k], b["model"][k]), k
     assert a["history"]["val"] == b["history"]["val"]
+
+
+def test_hold_future_controls_cuts_and_holds_as_a_stream_pads():
+    """p = 1: every window keeps its history and k of its T_p future controls (k in 0 .. T_p - 1,
+    each drawn), the rest repeat the last kept one; p = 0 changes nothing."""
+    T_h, T_p, B = 4, 5, 400
+    control = torch.arange(B * (T_h + T_p) * 3, dtype=torch.float32).reshape(B, T_h + T_p, 3)
+    g = torch.Generator().manual_seed(0)
+    out = hold_future_controls(control, T_h, 1.0, g)
+    ks = []
+    for b in range(B):
+        k = next(k for k in range(T_p + 1) if k == T_p or not torch.equal(out[b, T_h + k], control[b, T_h + k]))
+        assert k < T_p  # something was held
+        assert torch.equal(out[b, :T_h + k], control[b, :T_h + k])
+        assert torch.equal(out[b, T_h + k:], control[b, T_h + k - 1].expand(T_p - k, 3))
+        ks.append(k)
+    assert set(ks) == set(range(T_p))  # every cut, the prefetch's k = 0 included
+    assert torch.equal(hold_future_controls(control, T_h, 0.0, g), control)
+    half = hold_future_controls(control, T_h, 0.5, g)
+    changed = (half != control).any(dim=(1, 2)).float().mean()
+    assert 0.35 < changed < 0.65
+
+
+def test_hold_future_trains_resumes_exactly_and_changes_the_run(real_data, straight_run, tmp_path):
+    """A resumed run with --hold-future gives the weights of the same run uninterrupted (its draws
+    are checkpointed), and differs from the run without it."""
+    from modiff.cli import main
+
+    whole = tmp_path / "whole"
+    train(tiny(hold_future=0.5), real_data, whole, threads=1, progress=False)
+    part = tmp_path / "part"
+    train(tiny(hold_future=0.5), real_data, part, threads=1, progress=False, until=15)
+    assert main(["train", "--preset", "tiny", "--data", str(real_data), "--out", str(part), "--resume", "--threads",
+                 "1", "--max-steps", "30", "--no-progress"]) == 0
+    a, b, plain = load(whole), load(part), load(straight_run)
+    assert b["config"]["train"]["hold_future"] == 0.5
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    assert any(not torch.equal(a["model"][k], plain["model"][k]) for k in a["model"])
+    # a fine-tune of a finished run on held future controls: --resume --hold-future
+    import shutil
+
+    tune = tmp_path / "tune"
+    shutil.copytree(straight_run, tune)
+    assert main(["train", "--preset", "tiny", "--data", str(real_data), "--out", str(tune), "--resume", "--threads",
+                 "1", "--max-steps", "32", "--hold-future", "0.7", "--no-progress"]) == 0
+    assert load(tune)["step"] == 32 and load(tune)["config"]["train"]["hold_future"] == 0.7
 
 
 def test_no_dropout_ablation_branches_from_the_dropout_start(real_data, straight_run, tmp_path):
