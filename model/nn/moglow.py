@@ -245,7 +245,3 @@ def sample(model: MoGlow, history: np.ndarray, controls: np.ndarray, rngs: list[
         out[:, j] = frame
         window = torch.cat([window[:, 1:], frame[:, None]], 1)
     return out.numpy()
-
-
-def count_parameters(model: nn.Module) -> int:
-    return sum(p.numel() for p in model.parameters() if p.requires_grad)

@@ -22,10 +22,11 @@ import numpy as np
 import torch
 
 from model.data.dataset import PreparedData, load_prepared
-from model.nn.data import Splits, Windows, make_splits, provenance
-from model.nn.moglow import MoGlow, count_parameters, pose_history_dropout, sequence_inputs
+from model.nn.data import Splits, Windows, make_splits
+from model.nn.moglow import MoGlow, pose_history_dropout, sequence_inputs
 from model.nn.moglow_config import MoGlowConfig, get_preset
-from model.nn.train import CHECKPOINT, VAL_SEED, _add_file_log, save_checkpoint
+from model.nn.network import count_parameters
+from model.nn.train import CHECKPOINT, VAL_SEED, _add_file_log, run_record, save_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -138,22 +139,13 @@ class MoGlowTrainer:
 
     # ------------------------------------------------------------------ checkpoint
     def state(self) -> dict:
-        d = self.data
         return {
             "format": CHECKPOINT_FORMAT,
             "kind": MoGlowConfig.kind,
             "config": self.cfg.to_dict(),
             "model": self.model.state_dict(),
             "optimizer": self.opt.state_dict(),
-            "normalization": self.splits.normalization.to_dict(),
-            "skeleton": d.skeleton.to_dict(),
-            "fps": d.fps,
-            "data": provenance(d, self.data_file, self.splits, self.cfg.train.split_seed),
-            "step": self.step,
-            "epoch": self.epoch,
-            "total_steps": self.total_steps,
-            "seconds": self.seconds,
-            "parameters": count_parameters(self.model),
+            **run_record(self),
             "rng": {"torch": torch.get_rng_state(), "dropout": self.dropout_gen.get_state(),
                     "window_epoch_start": self.epoch_rng_state},
             "history": self.history,

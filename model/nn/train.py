@@ -256,22 +256,13 @@ class Trainer:
     # ------------------------------------------------------------------ checkpoint
     def state(self) -> dict:
         """Everything a checkpoint stores (weights, optimizer, RNG, config, data provenance)."""
-        d = self.data
         return {
             "format": CHECKPOINT_FORMAT,
             "config": self.cfg.to_dict(),
             "model": self.model.state_dict(),
             "ema": self.ema.state_dict() if self.ema is not None else None,
             "optimizer": self.opt.state_dict(),
-            "normalization": self.splits.normalization.to_dict(),
-            "skeleton": d.skeleton.to_dict(),
-            "fps": d.fps,
-            "data": provenance(d, self.data_file, self.splits, self.cfg.train.split_seed),
-            "step": self.step,
-            "epoch": self.epoch,
-            "total_steps": self.total_steps,
-            "seconds": self.seconds,
-            "parameters": count_parameters(self.model),
+            **run_record(self),
             "rng": {
                 "torch": torch.get_rng_state(),
                 "noise": self.noise_gen.get_state(),
@@ -465,6 +456,23 @@ class Trainer:
         if bar is not None:
             bar.close()
         return {"step": self.step, "epoch": self.epoch, "seconds": self.seconds, "history": self.history}
+
+
+def run_record(trainer) -> dict:
+    """The checkpoint fields both trainers (MoDiff's ``Trainer``, ``MoGlowTrainer``) keep about a
+    run: normalization, skeleton, frame rate, data provenance, progress and the parameter count."""
+    d = trainer.data
+    return {
+        "normalization": trainer.splits.normalization.to_dict(),
+        "skeleton": d.skeleton.to_dict(),
+        "fps": d.fps,
+        "data": provenance(d, trainer.data_file, trainer.splits, trainer.cfg.train.split_seed),
+        "step": trainer.step,
+        "epoch": trainer.epoch,
+        "total_steps": trainer.total_steps,
+        "seconds": trainer.seconds,
+        "parameters": count_parameters(trainer.model),
+    }
 
 
 def save_checkpoint(state: dict, path: Path) -> None:
