@@ -209,20 +209,28 @@ def _client(args: list[str], timeout_s: float) -> dict:
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
+def grpc_trial(server, bundle_dir: Path, n: int, seconds: float, chunk: int, lookahead: int = 0,
+               sampler: str | None = None) -> dict:
+    """One load of ``n`` real-time streams (the ``client grpc`` subprocess), with the server's CPU
+    use over it: ``server_cpu_cores`` and ``server_cpu_ms_per_frame`` (None where unreadable)."""
+    cpu0 = server.cpu_s()
+    r = _client(["grpc", "--target", server.grpc_target, "--bundle", str(bundle_dir), "--streams", str(n),
+                 "--seconds", str(seconds), "--chunk", str(chunk), "--lookahead", str(lookahead),
+                 *(["--sampler", sampler] if sampler else [])], timeout_s=seconds * 6 + 120)
+    cpu1 = server.cpu_s()
+    r["server_cpu_cores"] = (cpu1 - cpu0) / (r["seconds"] + 0.5) if cpu0 is not None and cpu1 is not None else None
+    r["server_cpu_ms_per_frame"] = ((cpu1 - cpu0) * 1e3 / r["frames"]
+                                    if cpu0 is not None and cpu1 is not None and r["frames"] else None)
+    return r
+
+
 def stream_search(server: "bench.load.Server", bundle_dir: Path, chunk: int, seconds: float, ladder: tuple[int, ...],
                   bisect: int = 2, lookahead: int = 0) -> dict:
     """Climb ``ladder`` until a load fails, then bisect; the largest passing N and every trial."""
     trials: list[dict] = []
 
     def trial(n: int) -> dict:
-        cpu0 = server.cpu_s()
-        r = _client(["grpc", "--target", server.grpc_target, "--bundle", str(bundle_dir), "--streams", str(n),
-                     "--seconds", str(seconds), "--chunk", str(chunk), "--lookahead", str(lookahead)],
-                    timeout_s=seconds * 6 + 120)
-        cpu1 = server.cpu_s()
-        r["server_cpu_cores"] = (cpu1 - cpu0) / (r["seconds"] + 0.5) if cpu0 is not None and cpu1 is not None else None
-        r["server_cpu_ms_per_frame"] = ((cpu1 - cpu0) * 1e3 / r["frames"]
-                                        if cpu0 is not None and cpu1 is not None and r["frames"] else None)
+        r = grpc_trial(server, bundle_dir, n, seconds, chunk, lookahead)
         trials.append(r)
         log.info("gRPC %s x %d streams: p99 %.1f ms, min stream %.2f fps, %d errors: %s", r["pattern"], n,
                  r["p99_ms"] or -1, r["min_stream_fps"], r["errors"], "pass" if r["passed"] else "FAIL")

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import httpx
 
-from bench.e2e import LATENCY_BUDGET_S, MIN_STREAM_FPS, Server, _client, pattern_name
+from bench.e2e import LATENCY_BUDGET_S, MIN_STREAM_FPS, Server, grpc_trial, pattern_name
 
 log = logging.getLogger(__name__)
 
@@ -58,15 +58,8 @@ def _bundle_dir(name: str) -> Path:
 
 
 def trial(server, bundle: Path, chunk: int, n: int, seconds: float, sampler: str | None = None) -> dict:
-    """One load of ``n`` streams of ``chunk`` controls per message; with the server's CPU use."""
-    cpu0 = server.cpu_s()
-    r = _client(["grpc", "--target", server.grpc_target, "--bundle", str(bundle), "--streams", str(n),
-                 "--seconds", str(seconds), "--chunk", str(chunk), *(["--sampler", sampler] if sampler else [])],
-                timeout_s=seconds * 6 + 120)
-    cpu1 = server.cpu_s()
-    if cpu0 is not None and cpu1 is not None:
-        r["server_cpu_cores"] = (cpu1 - cpu0) / (r["seconds"] + 0.5)
-        r["server_cpu_ms_per_frame"] = (cpu1 - cpu0) * 1e3 / r["frames"] if r["frames"] else None
+    """One load of ``n`` streams of ``chunk`` controls per message (``bench.e2e.grpc_trial``), logged."""
+    r = grpc_trial(server, bundle, n, seconds, chunk, sampler=sampler)
     log.info("%s x %d: admitted %d, refused %d, p99 %.1f ms, min %.2f fps, %d errors: %s", r["pattern"], n,
              r["admitted"], r["refused"], r["p99_ms"] or -1, r["min_stream_fps"], r["errors"],
              "pass" if r["passed"] else "FAIL")
