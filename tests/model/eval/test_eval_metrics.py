@@ -8,6 +8,7 @@ import pytest
 from model.eval import metrics as M
 from model.runtime.trajectory import frame_states
 from model.skeleton import CMU21, HUMANOID3D
+from tests.fixtures.poses import random_rest_pose
 
 FPS = 20.0
 SK = HUMANOID3D  # 15 joints, heels (11, 5), metres
@@ -15,12 +16,7 @@ SK = HUMANOID3D  # 15 joints, heels (11, 5), metres
 
 def rest_pose(skeleton=SK) -> np.ndarray:
     """A fixed pose (J, 3) in metres with non-degenerate bones, heels on the floor."""
-    rng = np.random.default_rng(0)
-    pos = np.zeros((skeleton.num_joints, 3))
-    for j, p in enumerate(skeleton.parents):
-        if p >= 0:
-            pos[j] = pos[p] + rng.normal(0.0, 0.2, 3)
-    pos[:, 1] += 1.0
+    pos = random_rest_pose(skeleton, seed=0, std=0.2)
     for h in skeleton.heels:
         pos[h, 1] = 0.0
     return pos

@@ -13,6 +13,7 @@ from model.eval import protocol as P
 from model.eval import report as R
 from model.eval.sources import Setting, Source, parse_sampler, parse_source_arg, settings_from
 from model.skeleton import HUMANOID3D
+from tests.fixtures.poses import random_rest_pose
 
 SK = HUMANOID3D
 FPS = 20.0
@@ -23,12 +24,7 @@ STANCE, SWING = 12, 8  # frames: a 1 s gait cycle at 20 fps
 def walking_clip(speed: float, phase: int) -> np.ndarray:
     """(T, P + 3) straight walk at ``speed`` m/s: heels planted (world-fixed, on the floor) for
     STANCE frames, then swung forward and up for SWING frames; the other joints ride with the root."""
-    rng = np.random.default_rng(1)
-    rest = np.zeros((SK.num_joints, 3))
-    for j, p in enumerate(SK.parents):
-        if p >= 0:
-            rest[j] = rest[p] + rng.normal(0.0, 0.15, 3)
-    rest[:, 1] += 1.0
+    rest = random_rest_pose(SK, seed=1, std=0.15)
     step = speed / FPS  # root advance per frame (m)
     cycle = STANCE + SWING
     root_z = np.arange(T) * step

@@ -13,6 +13,7 @@ from model.eval import long_rollout as L
 from model.eval import protocol as P
 from model.eval.sources import Setting, Source
 from model.skeleton import HUMANOID3D
+from tests.fixtures.poses import random_rest_pose
 
 SK = HUMANOID3D
 FPS = 20.0
@@ -25,12 +26,7 @@ def gait(first: int, frames: int, stop: int | None = None) -> np.ndarray:
     """Local poses (frames, P) of absolute frames first .. first + frames - 1 of a straight walk:
     each heel planted (world-fixed, on the floor) for STANCE frames of every PERIOD, then swung to
     its next plant; from absolute frame ``stop`` on the heels ride with the root (no contact)."""
-    rng = np.random.default_rng(5)
-    rest = np.zeros((SK.num_joints, 3))
-    for j, p in enumerate(SK.parents):
-        if p >= 0:
-            rest[j] = rest[p] + rng.normal(0.0, 0.15, 3)
-    rest[:, 1] += 1.0
+    rest = random_rest_pose(SK, seed=5, std=0.15)
     out = np.repeat(rest[None], frames, axis=0)
     for i, t in enumerate(range(first, first + frames)):
         for side, heel in enumerate(SK.heels):
