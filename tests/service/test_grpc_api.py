@@ -240,9 +240,13 @@ async def test_stream_controls_change_mid_stream(grpc_app, k, prefetch):
         turning = await _lockstep(stub, body, [walk] * 5 + [turn] * 7)
         assert [m.index for m in turning] == list(range(12))  # one frame per control, in order
         s, t = frames_of(m.pose for m in straight), frames_of(m.pose for m in turning)
-        changed = -(-(5 + prefetch) // k) * k  # the first step whose start sees control 5
+        boundary = -(-5 // k) * k  # the first step starting at or after frame 5: no earlier step can see control 5
+        # A step starts once its first frame's control is in, or with the prefetch once the one
+        # before it is; a step starting at frame 5 itself then may or may not have control 5 (it
+        # races the client's next write), so the change is certain from the step after it.
+        changed = boundary + k if prefetch and boundary == 5 else boundary
         assert changed - 5 <= k - 1 + prefetch
-        np.testing.assert_array_equal(s[:changed], t[:changed])  # the same until that step
+        np.testing.assert_array_equal(s[:boundary], t[:boundary])  # the same until that step
         assert np.abs(s[changed] - t[changed]).max() > 1e-3  # then the new control steers the motion
         heading = [m.root.heading for m in turning]
         assert heading[5] == pytest.approx(0.0, abs=1e-6)  # frame 5 reached under control 4 (walk)
