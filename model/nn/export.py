@@ -23,6 +23,7 @@ from torch import nn
 
 from model.nn.config import Config
 from model.nn.network import MoDiff
+from model.runtime.footlock import FootLockConfig
 from model.skeleton import Skeleton
 
 log = logging.getLogger(__name__)
@@ -177,6 +178,7 @@ def export_model(
     version: str = "1.0.0",
     default_sampler: dict | None = None,
     exporter: str = "dynamo",
+    foot_lock: dict | None = None,
 ):
     """Write encoder.onnx, decoder.onnx and manifest.json for ``model`` into ``out``.
 
@@ -189,6 +191,8 @@ def export_model(
         name, version: model name (default ``modiff-{skeleton}-{preset}``) and version.
         default_sampler: overrides the config's default sampler ({name, steps, frames_per_step}).
         exporter: "dynamo" (default) or "torchscript" (fast legacy tracer, see ``_onnx_export``).
+        foot_lock: the manifest's ``foot_lock`` (``model.runtime.footlock.FootLockConfig`` fields):
+            the bundle serves with planted heels pinned unless a request says otherwise; None: off.
     Returns:
         the parsed ``model.runtime.bundle.Manifest`` as written.
     """
@@ -229,6 +233,8 @@ def export_model(
         "training": {**training, "parity_max_abs_error": worst, "exporter": exporter},
         "control_sign": CONTROL_SIGN,
     }
+    if foot_lock is not None:
+        manifest["foot_lock"] = dict(foot_lock)
     return write_manifest(out, manifest)
 
 
@@ -246,7 +252,7 @@ def load_run(run_dir: str | Path, use_ema: bool = True) -> tuple[MoDiff, Config,
 
 def export_run(run_dir: str | Path, out: str | Path, name: str | None = None, version: str = "1.0.0",
                use_ema: bool = True, licence: str | None = None, default_sampler: dict | None = None,
-               exporter: str = "dynamo"):
+               exporter: str = "dynamo", foot_lock: dict | None = None):
     """Export a training run directory to a bundle; returns the written Manifest."""
     model, cfg, ck = load_run(run_dir, use_ema)
     data = ck.get("data", {})
@@ -266,7 +272,7 @@ def export_run(run_dir: str | Path, out: str | Path, name: str | None = None, ve
     return export_model(
         model, cfg, out, normalization=ck["normalization"], skeleton=Skeleton.from_dict(ck["skeleton"]),
         fps=float(ck["fps"]), training=training, name=name, version=version, default_sampler=default_sampler,
-        exporter=exporter,
+        exporter=exporter, foot_lock=foot_lock,
     )
 
 
@@ -280,6 +286,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sampler", choices=("ddpm", "ddim"), default=None, help="default sampler override")
     parser.add_argument("--sampler-steps", type=int, default=None, help="default sampler steps override")
     parser.add_argument("--frames-per-step", type=int, default=None, help="default frames kept per step override")
+    parser.add_argument("--foot-lock", action="store_true",
+                        help="serve with planted heels pinned by default (model.runtime.footlock, its default "
+                             "thresholds in the manifest; a request's foot_lock overrides it)")
     parser.add_argument("--exporter", choices=EXPORTERS, default="dynamo", help="ONNX exporter (default dynamo)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
 
@@ -290,7 +299,8 @@ def run(args: argparse.Namespace) -> int:
     sampler = {k: v for k, v in (("name", args.sampler), ("steps", args.sampler_steps),
                                  ("frames_per_step", args.frames_per_step)) if v is not None}
     manifest = export_run(args.run_dir, args.out, name=args.name, version=args.version, use_ema=not args.raw_weights,
-                          licence=args.licence, default_sampler=sampler or None, exporter=args.exporter)
+                          licence=args.licence, default_sampler=sampler or None, exporter=args.exporter,
+                          foot_lock=FootLockConfig().to_dict() if args.foot_lock else None)
     log.info("bundle %s written to %s (%s, %d training steps)", manifest.model.get("name"), args.out,
              manifest.default_sampler.to_dict(), manifest.training.get("steps", 0))
     return 0

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from model.runtime.footlock import FootLockConfig
 from model.runtime.normalization import Normalization
 from model.runtime.samplers import SamplerSpec
 from model.runtime.schedule import PREDICTIONS, NoiseSchedule
@@ -100,6 +101,7 @@ class Manifest:
     decoder: GraphSpec
     training: dict = field(default_factory=dict)
     control_sign: str = CONTROL_SIGN
+    foot_lock: FootLockConfig | None = None  # the served clean-up of planted feet (None: off)
     extra: dict = field(default_factory=dict)  # unknown top-level keys, kept on a round trip
 
     @property
@@ -131,9 +133,9 @@ class Manifest:
         known = {
             "format_version", "model", "skeleton", "fps", "history_frames", "horizon_frames", "pose_dim",
             "control_dim", "schedule", "normalization", "default_sampler", "encoder", "decoder", "training",
-            "control_sign",
+            "control_sign", "foot_lock",
         }
-        missing = sorted(k for k in known - {"training", "control_sign"} if k not in d)
+        missing = sorted(k for k in known - {"training", "control_sign", "foot_lock"} if k not in d)
         if missing:
             raise ValueError(f"manifest: missing field(s) {missing}")
         try:
@@ -194,13 +196,17 @@ class Manifest:
         unknown = [n for n in ctx if n not in encoder.outputs]
         if unknown:
             raise ValueError(f"decoder.context_inputs: {unknown} are not encoder outputs {list(encoder.outputs)}")
+        try:
+            foot_lock = FootLockConfig.from_dict(d["foot_lock"]) if d.get("foot_lock") is not None else None
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"foot_lock: {e}") from None
         return cls(
             format_version=version, model=dict(d["model"]), skeleton=skeleton, fps=float(d["fps"]),
             history_frames=ints["history_frames"], horizon_frames=ints["horizon_frames"],
             pose_dim=ints["pose_dim"], control_dim=ints["control_dim"], schedule=schedule,
             normalization=norm, default_sampler=sampler, frames_per_step=fps_, encoder=encoder,
             decoder=decoder, training=dict(d.get("training", {})),
-            control_sign=str(d.get("control_sign", CONTROL_SIGN)),
+            control_sign=str(d.get("control_sign", CONTROL_SIGN)), foot_lock=foot_lock,
             extra={k: v for k, v in d.items() if k not in known},
         )
 
@@ -225,6 +231,8 @@ class Manifest:
             "training": dict(self.training),
             "control_sign": self.control_sign,
         }
+        if self.foot_lock is not None:
+            d["foot_lock"] = self.foot_lock.to_dict()
         d.update(self.extra)
         return d
 

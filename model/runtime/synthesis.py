@@ -11,7 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.runtime.bundle import Bundle
+from model.runtime.bundle import Bundle, Manifest
+from model.runtime.footlock import FootLock, FootLockConfig
 from model.runtime.rollout import GenerationJob, make_rng, run_to_completion
 from model.runtime.samplers import SamplerSpec, as_sampler
 from model.runtime.trajectory import generation_trajectory
@@ -39,6 +40,23 @@ def _job(bundle: Bundle, history_poses, history_controls, controls, seed, rng, s
     )
 
 
+def foot_lock_config(manifest: Manifest, foot_lock: bool | None) -> FootLockConfig | None:
+    """The lock a request gets: ``foot_lock`` None takes the bundle's choice (its manifest's
+    ``foot_lock``), True the bundle's thresholds (or the defaults), False none."""
+    if foot_lock is None:
+        return manifest.foot_lock
+    return (manifest.foot_lock or FootLockConfig()) if foot_lock else None
+
+
+def _result(manifest: Manifest, job: GenerationJob, history_poses, history_controls, controls, n: int, seed,
+            lock: FootLockConfig | None) -> GenerationResult:
+    frames, trajectory = job.frames[:n], _trajectory(history_controls, controls, n)
+    if lock is not None:
+        frames = FootLock.after_history(manifest.skeleton, manifest.fps, lock, history_poses,
+                                        history_controls).apply(frames, trajectory)
+    return GenerationResult(frames, trajectory, seed, job.sampler, job.frames_per_step)
+
+
 def _trajectory(history_controls, controls, n: int) -> np.ndarray:
     c = np.asarray(controls, np.float32).reshape(-1, 3)
     if c.shape[0] < n:  # frames beyond the last control repeat it
@@ -56,11 +74,12 @@ def generate_many(
     sampler: SamplerSpec | dict | None = None,
     frames_per_step: int | None = None,
     frames: int | None = None,
+    foot_lock: bool | None = None,
 ) -> list[GenerationResult]:
     """``generate`` for several requests, batched (one encoder / decoder call per tick for all).
 
     Args are lists with one entry per request (see ``generate``); ``seeds`` or ``rngs`` is
-    required; ``sampler``, ``frames_per_step`` and ``frames`` apply to every request.
+    required; ``sampler``, ``frames_per_step``, ``frames`` and ``foot_lock`` apply to every request.
     """
     n = len(histories)
     if len(history_controls) != n or len(controls) != n:
@@ -77,8 +96,9 @@ def generate_many(
     jobs = [_job(bundle, h, hc, c, s, r, sampler, frames_per_step, frames)
             for h, hc, c, s, r in zip(histories, history_controls, controls, seeds, rngs)]
     run_to_completion(bundle, jobs)
-    return [GenerationResult(j.frames, _trajectory(hc, c, j.total), s, j.sampler, j.frames_per_step)
-            for j, hc, c, s in zip(jobs, history_controls, controls, seeds)]
+    lock = foot_lock_config(bundle.manifest, foot_lock)
+    return [_result(bundle.manifest, j, h, hc, c, j.total, s, lock)
+            for j, h, hc, c, s in zip(jobs, histories, history_controls, controls, seeds)]
 
 
 def stream_many(
@@ -90,6 +110,7 @@ def stream_many(
     sampler: SamplerSpec | dict | None = None,
     frames_per_step: int | None = None,
     lookahead: int = 0,
+    foot_lock: bool | None = None,
 ) -> list[GenerationResult]:
     """What N joystick clients of ``StreamGenerate`` get, each sending one control per frame in lockstep.
 
@@ -110,6 +131,7 @@ def stream_many(
     configured). ``lookahead``: controls beyond control j a stream awaits before generating
     frame j (the API's ``lookahead``, 0 = as soon as control j arrives; -1 = the service's default
     prefetch, ``stream_prefetch``: a step starts once the control before it is in).
+    ``foot_lock``: as for ``generate`` (the lock is causal: a stream locks each frame as it goes out).
     Returns:
         one ``GenerationResult`` per request: its first F committed frames (a stream drops the
         frames committed past its half-close) and the trajectory of its F controls.
@@ -136,8 +158,9 @@ def stream_many(
     for job in jobs:
         job.close()
     run_to_completion(bundle, jobs)
-    return [GenerationResult(j.frames[:len(c)], _trajectory(hc, c, len(c)), s, j.sampler, j.frames_per_step)
-            for j, hc, c, s in zip(jobs, history_controls, controls, seeds)]
+    lock = foot_lock_config(m, foot_lock)
+    return [_result(m, j, h, hc, c, len(c), s, lock)
+            for j, h, hc, c, s in zip(jobs, histories, history_controls, controls, seeds)]
 
 
 def generate(
@@ -150,6 +173,7 @@ def generate(
     sampler: SamplerSpec | dict | None = None,
     frames_per_step: int | None = None,
     frames: int | None = None,
+    foot_lock: bool | None = None,
 ) -> GenerationResult:
     """Synthesize frames that follow a history under controls.
 
@@ -162,11 +186,12 @@ def generate(
         sampler: SamplerSpec or {"name", "steps"} (default: the bundle's).
         frames_per_step: frames kept per denoising loop, 1..T_p (default: the bundle's).
         frames: frames to generate (default N; frames beyond N repeat the last control).
+        foot_lock: pin planted heels (``model.runtime.footlock``); None: the bundle's choice.
     Returns:
         GenerationResult with frames (N, P) and trajectory (N, 3).
     """
     return generate_many(
         bundle, [history_poses], [history_controls], [controls],
         seeds=None if seed is None else [seed], rngs=None if rng is None else [rng],
-        sampler=sampler, frames_per_step=frames_per_step, frames=frames,
+        sampler=sampler, frames_per_step=frames_per_step, frames=frames, foot_lock=foot_lock,
     )[0]
