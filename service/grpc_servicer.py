@@ -70,6 +70,10 @@ def _seed(message) -> int | None:
     return int(message.seed) if message.HasField("seed") else None
 
 
+def _foot_lock(message) -> bool | None:
+    return bool(message.foot_lock) if message.HasField("foot_lock") else None
+
+
 def _timeout(context) -> float | None:
     remaining = context.time_remaining()
     return None if remaining is None else max(float(remaining), 0.0)
@@ -99,7 +103,7 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
         data = {
             "session_id": request.session_id, "history": _history(request.history),
             "controls": _controls(request.controls), "seed": _seed(request), "sampler": _sampler(request),
-            "format": request.format or "json",
+            "format": request.format or "json", "foot_lock": _foot_lock(request),
         }
         req = parse_model(GenerateRequest, data)
         spec = req.to_spec(engine.limits)
@@ -146,6 +150,7 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
             heels=sk["heels"], toes=sk["toes"], fps=info["fps"], history_frames=info["history_frames"],
             horizon_frames=info["horizon_frames"], pose_dim=info["pose_dim"], control_dim=info["control_dim"],
             diffusion_steps=info["diffusion_steps"], default_sampler=pb.Sampler(**info["default_sampler"]),
+            foot_lock=info["foot_lock"] is not None,
         )
 
     async def StreamGenerate(self, request_iterator, context) -> AsyncIterator[pb.StreamResponse]:
@@ -191,7 +196,7 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
             raise InvalidRequest(f"start: expected the first message to be start, got {first.WhichOneof('kind') or 'an empty message'}")
         st = first.start
         data = {"session_id": st.session_id, "history": _history(st.history), "seed": _seed(st), "sampler": _sampler(st),
-                "lookahead": int(st.lookahead) if st.HasField("lookahead") else None}
+                "lookahead": int(st.lookahead) if st.HasField("lookahead") else None, "foot_lock": _foot_lock(st)}
         spec = parse_request(StreamStartIn, data, engine.limits, prefix="start.")
         async with engine.open_stream(spec, _timeout(context)) as stream:
             yield stream

@@ -48,6 +48,7 @@ class ModelDescription:
             "default_sampler": {"name": m.default_sampler.name, "steps": int(m.default_sampler.steps)},
             "frames_per_step": m.frames_per_step,
             "control_sign": m.control_sign,
+            "foot_lock": None if m.foot_lock is None else m.foot_lock.to_dict(),
             "limits": {name: getattr(self.settings, name) for name in LIMITS},
         }
 

@@ -19,7 +19,7 @@ from typing import Annotated, Any, Optional, Union
 
 import numpy as np
 from pydantic import (
-    BaseModel, ConfigDict, Discriminator, Field, StrictFloat, StrictInt, Tag, ValidationError, model_validator,
+    BaseModel, ConfigDict, Discriminator, Field, StrictBool, StrictFloat, StrictInt, Tag, ValidationError, model_validator,
 )
 
 from model.runtime.commands import COMMANDS, Command, check_commands, command_controls
@@ -109,6 +109,8 @@ class GenerateRequest(_Request):
     sampler: Optional[SamplerIn] = Field(None, description="absent: the model's default sampler")
     format: str = Field("json", json_schema_extra={"enum": list(FORMATS)},
                         description="'json' (default) or 'bvh': the history and generated frames as a BVH file (text/plain)")
+    foot_lock: Optional[StrictBool] = Field(None, description="pin planted heels (bending the knees to reach); "
+                                            "absent: the model's choice (GET /model: foot_lock)")
 
     def _context_free_checks(self) -> None:
         check_session_id(self.session_id)
@@ -120,7 +122,7 @@ class GenerateRequest(_Request):
         poses, hist_controls = _history(self.history, limits)
         controls = controls_to_array(self.controls, limits, "controls", start=hist_controls[-1])
         return GenerateSpec(self.session_id, poses, hist_controls, controls, self.seed,
-                            check_sampler(self.sampler, limits))
+                            check_sampler(self.sampler, limits), foot_lock=self.foot_lock)
 
 
 class StreamStartIn(_Request):
@@ -132,6 +134,7 @@ class StreamStartIn(_Request):
     seed: Optional[StrictInt] = None
     sampler: Optional[SamplerIn] = None
     lookahead: Optional[StrictInt] = None
+    foot_lock: Optional[StrictBool] = None
 
     def _context_free_checks(self) -> None:
         check_session_id(self.session_id, "start.session_id")
@@ -142,7 +145,7 @@ class StreamStartIn(_Request):
         poses, hist_controls = _history(self.history, limits, "start.history")
         return GenerateSpec(self.session_id, poses, hist_controls, np.zeros((0, limits.control_dim), np.float32),
                             self.seed, check_sampler(self.sampler, limits, "start.sampler"),
-                            check_lookahead(self.lookahead, limits, "start.lookahead"))
+                            check_lookahead(self.lookahead, limits, "start.lookahead"), foot_lock=self.foot_lock)
 
 
 class StreamControlsIn(_Request):
@@ -278,6 +281,9 @@ class ModelInfoResponse(BaseModel):
     default_sampler: SamplerOut
     frames_per_step: int = Field(description="frames committed per autoregressive step by default")
     control_sign: str = Field(description="the sign convention of dr, from the model card")
+    foot_lock: Optional[dict[str, float | int | bool]] = Field(
+        None, description="the planted-foot lock a request gets unless its foot_lock says otherwise (its thresholds); "
+                          "null: off by default")
     limits: dict[str, float | int] = Field(description="the service's limits (settings)")
 
 
@@ -342,6 +348,7 @@ class GenerateSpec:
     seed: int | None  # None: derive from session_id
     sampler: SamplerChoice
     lookahead: int | None = None  # streams only: future controls awaited before a step (None: the server's)
+    foot_lock: bool | None = None  # pin planted heels (None: the bundle's choice)
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,7 @@ from typing import AsyncIterator
 
 import numpy as np
 
+from model.runtime.footlock import FootLock
 from model.runtime.trajectory import integrate
 from service.batcher import Batcher
 from service.errors import CapacityExceeded, ServiceError
@@ -38,7 +39,7 @@ class GenerationStream:
     """The event-loop side of one stream; ``Engine.open_stream`` makes it."""
 
     def __init__(self, batcher: Batcher, ticket: StreamTicket, spec: GenerateSpec, seed: int,
-                 max_pending: int, retry_after_s: int) -> None:
+                 max_pending: int, retry_after_s: int, foot_lock: FootLock | None = None) -> None:
         self._batcher = batcher
         self._ticket = ticket
         self.session_id = spec.session_id
@@ -50,6 +51,12 @@ class GenerationStream:
         self._unread: deque[np.ndarray] = deque()  # controls received, their frames not given out yet
         self._ahead: deque[np.ndarray] = deque()  # frames committed, their controls not received yet
         self._index = 0
+        self._lock = foot_lock  # pins planted heels of each frame as it goes out (causal)
+
+    @property
+    def foot_lock(self) -> bool:
+        """Whether this stream's frames go out with planted heels pinned."""
+        return self._lock is not None
 
     @property
     def pending(self) -> int:
@@ -102,7 +109,8 @@ class GenerationStream:
             elif isinstance(event, Failed):
                 raise event.error
             while self._ahead and self._unread:  # a frame goes out once its control is here
-                yield StreamFrame(self._index, self._ahead.popleft(), self._next_root())
+                pose, root = self._ahead.popleft(), self._next_root()
+                yield StreamFrame(self._index, pose if self._lock is None else self._lock.step(pose, root), root)
                 self._index += 1
             if isinstance(event, Done):
                 return  # frames generated past the half-close (held controls) are dropped

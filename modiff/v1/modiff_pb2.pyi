@@ -57,20 +57,22 @@ class ModelRef(_message.Message):
     def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ...) -> None: ...
 
 class GenerateRequest(_message.Message):
-    __slots__ = ("session_id", "history", "controls", "seed", "sampler", "format")
+    __slots__ = ("session_id", "history", "controls", "seed", "sampler", "format", "foot_lock")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     HISTORY_FIELD_NUMBER: _ClassVar[int]
     CONTROLS_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     SAMPLER_FIELD_NUMBER: _ClassVar[int]
     FORMAT_FIELD_NUMBER: _ClassVar[int]
+    FOOT_LOCK_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     history: History
     controls: _containers.RepeatedCompositeFieldContainer[Control]
     seed: int
     sampler: Sampler
     format: str
-    def __init__(self, session_id: _Optional[str] = ..., history: _Optional[_Union[History, _Mapping]] = ..., controls: _Optional[_Iterable[_Union[Control, _Mapping]]] = ..., seed: _Optional[int] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ..., format: _Optional[str] = ...) -> None: ...
+    foot_lock: bool
+    def __init__(self, session_id: _Optional[str] = ..., history: _Optional[_Union[History, _Mapping]] = ..., controls: _Optional[_Iterable[_Union[Control, _Mapping]]] = ..., seed: _Optional[int] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ..., format: _Optional[str] = ..., foot_lock: _Optional[bool] = ...) -> None: ...
 
 class GenerateResponse(_message.Message):
     __slots__ = ("session_id", "frames", "trajectory", "seed", "sampler", "model", "bvh")
@@ -133,18 +135,20 @@ class ReconstructResponse(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., poses: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., filled: _Optional[_Iterable[_Union[JointMask, _Mapping]]] = ..., seed: _Optional[int] = ..., model: _Optional[_Union[ModelRef, _Mapping]] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ..., bvh: _Optional[str] = ...) -> None: ...
 
 class StreamStart(_message.Message):
-    __slots__ = ("session_id", "history", "seed", "sampler", "lookahead")
+    __slots__ = ("session_id", "history", "seed", "sampler", "lookahead", "foot_lock")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     HISTORY_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     SAMPLER_FIELD_NUMBER: _ClassVar[int]
     LOOKAHEAD_FIELD_NUMBER: _ClassVar[int]
+    FOOT_LOCK_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     history: History
     seed: int
     sampler: Sampler
     lookahead: int
-    def __init__(self, session_id: _Optional[str] = ..., history: _Optional[_Union[History, _Mapping]] = ..., seed: _Optional[int] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ..., lookahead: _Optional[int] = ...) -> None: ...
+    foot_lock: bool
+    def __init__(self, session_id: _Optional[str] = ..., history: _Optional[_Union[History, _Mapping]] = ..., seed: _Optional[int] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ..., lookahead: _Optional[int] = ..., foot_lock: _Optional[bool] = ...) -> None: ...
 
 class ControlChunk(_message.Message):
     __slots__ = ("controls",)
@@ -175,7 +179,7 @@ class GetModelInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "version", "joints", "parents", "heels", "toes", "fps", "history_frames", "horizon_frames", "pose_dim", "control_dim", "diffusion_steps", "default_sampler")
+    __slots__ = ("name", "version", "joints", "parents", "heels", "toes", "fps", "history_frames", "horizon_frames", "pose_dim", "control_dim", "diffusion_steps", "default_sampler", "foot_lock")
     NAME_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     JOINTS_FIELD_NUMBER: _ClassVar[int]
@@ -189,6 +193,7 @@ class ModelInfo(_message.Message):
     CONTROL_DIM_FIELD_NUMBER: _ClassVar[int]
     DIFFUSION_STEPS_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_SAMPLER_FIELD_NUMBER: _ClassVar[int]
+    FOOT_LOCK_FIELD_NUMBER: _ClassVar[int]
     name: str
     version: str
     joints: _containers.RepeatedScalarFieldContainer[str]
@@ -202,4 +207,5 @@ class ModelInfo(_message.Message):
     control_dim: int
     diffusion_steps: int
     default_sampler: Sampler
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., joints: _Optional[_Iterable[str]] = ..., parents: _Optional[_Iterable[int]] = ..., heels: _Optional[_Iterable[int]] = ..., toes: _Optional[_Iterable[int]] = ..., fps: _Optional[float] = ..., history_frames: _Optional[int] = ..., horizon_frames: _Optional[int] = ..., pose_dim: _Optional[int] = ..., control_dim: _Optional[int] = ..., diffusion_steps: _Optional[int] = ..., default_sampler: _Optional[_Union[Sampler, _Mapping]] = ...) -> None: ...
+    foot_lock: bool
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., joints: _Optional[_Iterable[str]] = ..., parents: _Optional[_Iterable[int]] = ..., heels: _Optional[_Iterable[int]] = ..., toes: _Optional[_Iterable[int]] = ..., fps: _Optional[float] = ..., history_frames: _Optional[int] = ..., horizon_frames: _Optional[int] = ..., pose_dim: _Optional[int] = ..., control_dim: _Optional[int] = ..., diffusion_steps: _Optional[int] = ..., default_sampler: _Optional[_Union[Sampler, _Mapping]] = ..., foot_lock: _Optional[bool] = ...) -> None: ...

@@ -146,7 +146,8 @@ class _Session:
             await self.ws.send_text(json.dumps({
                 "type": "started", "session_id": stream.session_id, "seed": stream.seed,
                 "sampler": stream.sampler.to_dict(), "lookahead": engine.stream_lookahead(spec.lookahead),
-                "frames_per_step": engine.stream_frames_per_step, "model": engine.model_ref(),
+                "frames_per_step": engine.stream_frames_per_step, "foot_lock": stream.foot_lock,
+                "model": engine.model_ref(),
                 "commands": {"names": list(COMMANDS), "defaults": DEFAULT_SPEEDS.to_dict()},
             }))
             reader = asyncio.create_task(self._read_controls(stream))

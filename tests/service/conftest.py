@@ -32,15 +32,16 @@ def make_settings(service_bundle_dir):
 
 @pytest.fixture
 def http_app(make_settings, loaded_bundle):
-    """An async context manager factory: ``async with http_app(**settings) as (app, client)``."""
+    """An async context manager factory: ``async with http_app(**settings) as (app, client)``
+    (``loaded=`` another loaded bundle, with its directory as the ``bundle`` setting)."""
     from service.app import create_app
     from service.engine import Engine
     from service.metrics import Metrics
 
     @contextlib.asynccontextmanager
-    async def open_app(**overrides):
-        settings = make_settings(**overrides)
-        engine = Engine(settings, Metrics(), bundle=loaded_bundle)
+    async def open_app(loaded=None, **overrides):
+        settings = make_settings(**({"bundle": loaded.path} if loaded is not None else {}), **overrides)
+        engine = Engine(settings, Metrics(), bundle=loaded or loaded_bundle)
         app = create_app(settings, engine)
         await engine.start()
         transport = httpx.ASGITransport(app=app)
@@ -67,15 +68,15 @@ class _GrpcEnv(tuple):
 @pytest.fixture
 def grpc_app(make_settings, loaded_bundle):
     """``async with grpc_app(**settings) as (engine, channel)``: the gRPC server on a free loopback port
-    (the value also has ``.target``)."""
+    (the value also has ``.target``; ``loaded=`` another loaded bundle, as for ``http_app``)."""
     from service.engine import Engine
     from service.grpc_server import create_grpc_server
     from service.metrics import Metrics
 
     @contextlib.asynccontextmanager
-    async def open_server(start_engine: bool = True, **overrides):
-        settings = make_settings(**overrides)
-        engine = Engine(settings, Metrics(), bundle=loaded_bundle)
+    async def open_server(start_engine: bool = True, loaded=None, **overrides):
+        settings = make_settings(**({"bundle": loaded.path} if loaded is not None else {}), **overrides)
+        engine = Engine(settings, Metrics(), bundle=loaded or loaded_bundle)
         server = create_grpc_server(engine, settings, host="127.0.0.1", port=0)
         await server.start()
         if start_engine:
