@@ -49,6 +49,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --stream: the streams' look-ahead; -1 (default) is the service's default "
                              "prefetch (stream_prefetch: a step starts once the control before it is in), 0 starts "
                              "a step when its own first control is in, K > 0 awaits K more controls")
+    parser.add_argument("--foot-lock", action="append", choices=("model", "on", "off"), default=None,
+                        help="pin planted heels (model.runtime.footlock), repeatable and combined with every "
+                             "sampler setting: 'model' (default) as each bundle's manifest says, 'on', 'off' (the "
+                             "raw network). Bundles only; training runs and MoGlow are never locked")
     parser.add_argument("--seeds", type=int, default=3, help="samples per clip (default 3)")
     parser.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
     parser.add_argument("--max-clips", type=int, default=None, help="evaluate at most N held-back clips")
@@ -95,7 +99,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         settings = settings_from(args.sampler, args.frames_per_step, stream=args.stream,
-                                 stream_lookahead=args.stream_lookahead)
+                                 stream_lookahead=args.stream_lookahead,
+                                 foot_locks=[{"model": None, "on": True, "off": False}[v] for v in args.foot_lock or ["model"]])
         contexts = list(dict.fromkeys(args.incomplete_context or ["zero"]))  # in order, each once
         v_tols = np.arange(args.v_tol_step, args.v_tol_max + 1e-9, args.v_tol_step)
         protocol = P.Protocol(

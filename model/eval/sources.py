@@ -42,14 +42,16 @@ class Setting:
     name: str = ""  # "default" or "paper" for a named setting; "" for NAME[:STEPS] x K
     stream: bool = False
     stream_lookahead: int = -1
+    foot_lock: bool | None = None  # pin planted heels (model.runtime.footlock); None: the bundle's choice
 
-    def _stream_suffix(self, label: bool) -> str:
+    def _suffix(self, label: bool) -> str:
+        lock = {None: ("", ""), True: (", foot lock", "_lock"), False: (", no foot lock", "_nolock")}[self.foot_lock]
         if not self.stream:
-            return ""
+            return lock[0] if label else lock[1]
         if label:
             la = " (prefetch)" if self.stream_lookahead == -1 else f", look-ahead {self.stream_lookahead}"
-            return ", streamed one control per frame" + la
-        return "_stream" + ("" if self.stream_lookahead == -1 else f"_la{self.stream_lookahead}")
+            return ", streamed one control per frame" + la + lock[0]
+        return "_stream" + ("" if self.stream_lookahead == -1 else f"_la{self.stream_lookahead}") + lock[1]
 
     @property
     def label(self) -> str:
@@ -59,7 +61,7 @@ class Setting:
             steps = "S" if self.steps == 0 else str(self.steps)
             k = "default" if self.frames_per_step == 0 else str(self.frames_per_step)
             text = f"{self.sampler}:{steps}, {k} frame(s) per step"
-        return text + self._stream_suffix(label=True)
+        return text + self._suffix(label=True)
 
     @property
     def slug(self) -> str:
@@ -69,7 +71,7 @@ class Setting:
             steps = "S" if self.steps == 0 else str(self.steps)
             k = "d" if self.frames_per_step == 0 else str(self.frames_per_step)
             text = f"{self.sampler}{steps}_k{k}"
-        return text + self._stream_suffix(label=False)
+        return text + self._suffix(label=False)
 
     def concrete(self, source: "Source") -> "Setting":
         """The sampler that runs for ``source``: ``default`` becomes the model's manifest sampler
@@ -78,7 +80,7 @@ class Setting:
             return self
         name, steps = getattr(source, "default_sampler", ("ddpm", 0))
         return Setting(name, 0 if steps >= source.schedule_steps else int(steps), source.default_frames_per_step,
-                       stream=self.stream, stream_lookahead=self.stream_lookahead)
+                       stream=self.stream, stream_lookahead=self.stream_lookahead, foot_lock=self.foot_lock)
 
     def resolve(self, schedule_steps: int, default_frames_per_step: int) -> tuple[str, int, int]:
         """(name, steps, frames_per_step) for a model with ``schedule_steps`` diffusion steps."""
@@ -95,6 +97,8 @@ class Setting:
         if self.stream:
             d["stream"] = True
             d["stream_lookahead"] = self.stream_lookahead
+        if self.foot_lock is not None:
+            d["foot_lock"] = self.foot_lock
         return d
 
 
@@ -105,12 +109,13 @@ NAMED_SETTINGS = {
 }
 
 
-def named_setting(name: str, stream: bool = False, stream_lookahead: int = -1) -> Setting:
+def named_setting(name: str, stream: bool = False, stream_lookahead: int = -1, foot_lock: bool | None = None) -> Setting:
     """``Setting`` of a named sampler setting (``NAMED_SETTINGS``)."""
+    kw = {"stream": stream, "stream_lookahead": stream_lookahead, "foot_lock": foot_lock}
     if name == "paper":
-        return Setting("ddpm", 0, 1, name="paper", stream=stream, stream_lookahead=stream_lookahead)
+        return Setting("ddpm", 0, 1, name="paper", **kw)
     if name == "default":
-        return Setting("default", 0, 0, name="default", stream=stream, stream_lookahead=stream_lookahead)
+        return Setting("default", 0, 0, name="default", **kw)
     raise ValueError(f"--sampler {name!r}: expected one of {sorted(NAMED_SETTINGS)} or ddpm[:STEPS] / ddim[:STEPS]")
 
 
@@ -132,8 +137,9 @@ def parse_sampler(text: str) -> tuple[str, int]:
 
 
 def settings_from(samplers: list[str] | None, frames_per_step: list[int] | None, stream: bool = False,
-                  stream_lookahead: int = -1) -> list[Setting]:
-    """Every combination of the given samplers and frames-per-step values (defaults: ddpm, 1).
+                  stream_lookahead: int = -1, foot_locks: list[bool | None] | None = None) -> list[Setting]:
+    """Every combination of the given samplers, frames-per-step values and foot-lock choices
+    (defaults: ddpm, 1, the bundle's choice).
 
     ``default`` and ``paper`` are named settings with their own frames per step (``named_setting``);
     they are not combined with ``frames_per_step``. ``stream``: every setting is streamed.
@@ -143,13 +149,14 @@ def settings_from(samplers: list[str] | None, frames_per_step: list[int] | None,
         if k < 0:
             raise ValueError(f"--frames-per-step {k}: expected >= 1 (or 0 for the model's default)")
     for text in samplers or ["ddpm"]:
-        if text.strip().lower() in NAMED_SETTINGS:
-            candidates = [named_setting(text.strip().lower(), stream, stream_lookahead)]
-        else:
-            name, steps = parse_sampler(text)
-            candidates = [Setting(name, steps, int(k), stream=stream, stream_lookahead=stream_lookahead)
-                          for k in frames_per_step or [1]]
-        out += [s for s in candidates if s not in out]
+        for lock in foot_locks or [None]:
+            if text.strip().lower() in NAMED_SETTINGS:
+                candidates = [named_setting(text.strip().lower(), stream, stream_lookahead, lock)]
+            else:
+                name, steps = parse_sampler(text)
+                candidates = [Setting(name, steps, int(k), stream=stream, stream_lookahead=stream_lookahead,
+                                      foot_lock=lock) for k in frames_per_step or [1]]
+            out += [s for s in candidates if s not in out]
     return out
 
 
@@ -211,8 +218,8 @@ class BundleSource(Source):
         name, steps, k = setting.resolve(self.schedule_steps, self.default_frames_per_step)
         if setting.stream:
             return _call_stream_many(synthesis, self.bundle, history, controls, seeds, name, steps, k,
-                                     setting.stream_lookahead)
-        return _call_generate_many(synthesis, self.bundle, history, controls, seeds, name, steps, k)
+                                     setting.stream_lookahead, setting.foot_lock)
+        return _call_generate_many(synthesis, self.bundle, history, controls, seeds, name, steps, k, setting.foot_lock)
 
     def reconstruct(self, poses, controls, seeds, setting):
         # Never streamed: the service's Reconstruct is one request that knows all its controls.
@@ -262,9 +269,11 @@ class RunSource(Source):
         from model.runtime.rollout import make_rng
         from model.runtime.samplers import SamplerSpec
 
-        if setting.stream:
-            raise ValueError(f"--stream: only bundles are evaluated as streams ({self.label} is a training run; "
-                             "export it with modiff export and evaluate the bundle)")
+        if setting.stream or setting.foot_lock:
+            what = "--stream: only bundles are evaluated as streams" if setting.stream else \
+                "--foot-lock on: only bundles are locked"
+            raise ValueError(f"{what} ({self.label} is a training run; export it with modiff export and evaluate "
+                             "the bundle)")
         name, steps, k = setting.resolve(self.schedule_steps, self.default_frames_per_step)
         norm = self.bundle.manifest.normalization
         t_h = history.shape[1]
@@ -328,23 +337,24 @@ class TorchBundle:
         return eps.numpy()
 
 
-def _call_generate_many(synthesis, bundle, history, controls, seeds, name, steps, k):
+def _call_generate_many(synthesis, bundle, history, controls, seeds, name, steps, k, foot_lock=None):
     """``synthesis.generate_many`` over rows: (B, T_h, P), (B, T_h + F, 3) -> (B, F, P)."""
     t_h = history.shape[1]
     out = synthesis.generate_many(
         bundle, [h for h in history], [c[:t_h] for c in controls], [c[t_h:] for c in controls],
-        seeds=[int(s) for s in seeds], sampler={"name": name, "steps": steps}, frames_per_step=k,
+        seeds=[int(s) for s in seeds], sampler={"name": name, "steps": steps}, frames_per_step=k, foot_lock=foot_lock,
     )
     return np.stack([np.asarray(o.frames, np.float32) for o in out])
 
 
-def _call_stream_many(synthesis, bundle, history, controls, seeds, name, steps, k, lookahead):
+def _call_stream_many(synthesis, bundle, history, controls, seeds, name, steps, k, lookahead, foot_lock=None):
     """``synthesis.stream_many`` over rows (one joystick stream per row, with ``lookahead``):
     (B, T_h, P), (B, T_h + F, 3) -> (B, F, P)."""
     t_h = history.shape[1]
     out = synthesis.stream_many(
         bundle, [h for h in history], [c[:t_h] for c in controls], [c[t_h:] for c in controls],
         seeds=[int(s) for s in seeds], sampler={"name": name, "steps": steps}, frames_per_step=k, lookahead=lookahead,
+        foot_lock=foot_lock,
     )
     return np.stack([np.asarray(o.frames, np.float32) for o in out])
 

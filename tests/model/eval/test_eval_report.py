@@ -555,6 +555,8 @@ def test_only_bundles_are_streamed():
     run.label = "tiny run"
     with pytest.raises(ValueError, match="--stream: only bundles are evaluated as streams"):
         run.generate(np.zeros((1, 10, SK.pose_dim)), np.zeros((1, 12, 3)), np.array([0]), Setting(stream=True))
+    with pytest.raises(ValueError, match="--foot-lock on: only bundles are locked"):
+        run.generate(np.zeros((1, 10, SK.pose_dim)), np.zeros((1, 12, 3)), np.array([0]), Setting(foot_lock=True))
     parser = argparse.ArgumentParser()
     cli.add_arguments(parser)
     args = parser.parse_args(["--run", "r", "--data", "missing.npz", "--out", "o", "--stream"])
@@ -586,3 +588,22 @@ def test_modiff_eval_stream_on_an_analytic_bundle(tmp_path, analytic_bundle_dir)
     assert "## Sampler ddim:2, 4 frame(s) per step, streamed one control per frame" in md
     assert "| analytic, ddim:2, 4 frame(s) per step, streamed one control per frame (prefetch) |" in md
     assert (out / "snapshots_ddim2_k4_stream_complete.png").is_file()
+
+
+def test_foot_lock_choices_cross_every_setting_and_stay_apart():
+    s = settings_from(["default", "ddim:4"], [4], foot_locks=[True, False])
+    assert [x.slug for x in s] == ["default_lock", "default_nolock", "ddim4_k4_lock", "ddim4_k4_nolock"]
+    assert s[2].label == "ddim:4, 4 frame(s) per step, foot lock" and s[3].label.endswith(", no foot lock")
+    assert s[0].to_dict()["foot_lock"] is True and "foot_lock" not in Setting("ddim", 4, 4).to_dict()
+    src = OracleSource(np.zeros((1, T, SK.pose_dim + 3), np.float32), "m")
+    src.default_sampler, src.default_frames_per_step = ("ddim", 10), 1
+    assert s[1].concrete(src) == Setting("ddim", 10, 1, foot_lock=False)  # "default" keeps its lock choice
+    streamed = settings_from(["ddim:4"], [4], stream=True, foot_locks=[None, True])
+    assert [x.slug for x in streamed] == ["ddim4_k4_stream", "ddim4_k4_stream_lock"]
+    parser = argparse.ArgumentParser()
+    from model.eval import cli
+
+    cli.add_arguments(parser)
+    assert parser.parse_args(["--data", "d", "--out", "o", "--foot-lock", "on", "--foot-lock", "off"]).foot_lock == ["on", "off"]
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--data", "d", "--out", "o", "--foot-lock", "maybe"])

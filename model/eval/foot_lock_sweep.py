@@ -1,0 +1,141 @@
+"""How the foot lock's thresholds were chosen: each candidate on the VALIDATION clips (never the test split).
+
+    python -m model.eval.foot_lock_sweep --bundle modiff/bundles/default --data data/prepared/humanoid3d.npz \\
+        --out docs/eval/foot-lock-sweep.md
+
+The bundle generates every validation clip once (seed = the clip's row), unstreamed (all controls
+known) and streamed (``synthesis.stream_many``: one control per frame, 4 frames a step, the
+service's prefetch), with the lock off; then each candidate ``FootLockConfig`` (the defaults and
+one field changed at a time) is applied to those same frames (the lock is a causal post-process,
+so this is what the service would send) and measured as ``modiff eval`` measures: heel skating
+while below 2.5 cm, v_tol^95 and f_est of the footstep sweep, and the 99th percentile of the leg
+joints' acceleration (cm/frame^2: pops and jitter). Writes a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+# One field changed at a time from the defaults (the chosen setting is the first row).
+CANDIDATES: tuple[dict, ...] = (
+    {}, {"height_on_cm": 5.0}, {"height_on_cm": 3.0}, {"speed_on_cm_s": 20.0}, {"speed_on_cm_s": 40.0},
+    {"lift_off_cm": 1.0}, {"lift_off_cm": 2.5}, {"slide_off_cm": 4.0}, {"slide_off_cm": 12.0},
+    {"blend_frames": 6}, {"smooth": False}, {"catch_up_cm_s": 1e6},
+)
+
+
+def validation_clips(path: str | Path):
+    """(poses (N, T, P), controls (N, T, 3), skeleton, fps) of the training's validation segments."""
+    from model.data.clips import split
+    from model.eval.protocol import DEFAULT_SPLIT_SEED, DEFAULT_TEST_FRACTION, DEFAULT_VAL_FRACTION
+    from model.skeleton import Skeleton
+
+    with np.load(path, allow_pickle=False) as z:
+        clips = np.asarray(z["clips"], np.float32)
+        sk = Skeleton.from_dict(json.loads(str(z["skeleton"])))
+        fps = float(z["fps"])
+        segment = np.asarray(z["segment"]) if "segment" in z else np.arange(len(clips))
+    fractions = (1.0 - DEFAULT_VAL_FRACTION - DEFAULT_TEST_FRACTION, DEFAULT_VAL_FRACTION, DEFAULT_TEST_FRACTION)
+    _, val, _ = split(segment, fractions, DEFAULT_SPLIT_SEED)
+    x = clips[np.asarray(val, np.int64)]
+    return x[..., : sk.pose_dim], x[..., sk.pose_dim:], sk, fps
+
+
+def measure(poses: np.ndarray, controls: np.ndarray, sk, fps: float) -> dict:
+    """The columns of the table for generated (or recorded) frames (N, F, P) under controls (N, F, 3)."""
+    from model.eval import metrics as M
+
+    world = M.world_positions(poses, controls)  # (N, F, J, 3)
+    fs = M.footstep_analysis(M.heel_speeds(world, sk, fps), fps)
+    legs = sorted({j for h in sk.heels for j in (h, sk.parents[h])})
+    accel = np.linalg.norm(np.diff(world[:, :, legs] * sk.unit_cm, n=2, axis=1), axis=-1)
+    return {"skate": M.foot_skate(world, sk, fps), "v_tol95": fs.v_tol95, "f_est": fs.f_est,
+            "accel_p99": float(np.percentile(accel, 99))}
+
+
+def run(args: argparse.Namespace) -> int:
+    from model.runtime.bundle import load_bundle
+    from model.runtime.footlock import FootLock, FootLockConfig
+    from model.runtime.synthesis import generate_many, stream_many
+    from model.runtime.trajectory import generation_trajectory
+
+    bundle = load_bundle(args.bundle, intra_threads=args.threads)
+    T_h = bundle.manifest.history_frames
+    P, C, sk, fps = validation_clips(args.data)
+    seeds = list(range(len(P)))
+    inputs = ([p[:T_h] for p in P], [c[:T_h] for c in C], [c[T_h:] for c in C])
+    log.info("%d validation clips: generating, unstreamed and streamed", len(P))
+    raw = {
+        "unstreamed": np.stack([r.frames for r in generate_many(bundle, *inputs, seeds=seeds, foot_lock=False)]),
+        "streamed": np.stack([r.frames for r in stream_many(bundle, *inputs, seeds=seeds, frames_per_step=4,
+                                                            lookahead=-1, foot_lock=False)]),
+    }
+    future = C[:, T_h:]
+
+    def locked(frames, cfg):
+        return np.stack([FootLock.after_history(sk, fps, cfg, P[i, :T_h], C[i, :T_h])
+                         .apply(frames[i], generation_trajectory(C[i, T_h - 1], future[i])) for i in range(len(P))])
+
+    rows = [("recorded", measure(P[:, T_h:], future, sk, fps), None),
+            ("no lock", measure(raw["unstreamed"], future, sk, fps), measure(raw["streamed"], future, sk, fps))]
+    for change in CANDIDATES:
+        cfg = dataclasses.replace(FootLockConfig(), **change)
+        label = "defaults" if not change else ", ".join(f"{k} {v:g}" if not isinstance(v, bool) else f"{k} {v}"
+                                                          for k, v in change.items())
+        rows.append((label, *(measure(locked(raw[k], cfg), future, sk, fps) for k in ("unstreamed", "streamed"))))
+        log.info("%s done", label)
+    write(Path(args.out), rows, len(P), FootLockConfig())
+    log.info("wrote %s", args.out)
+    return 0
+
+
+def write(out: Path, rows, n: int, defaults) -> None:
+    cols = ("skate", "v_tol95", "f_est", "accel_p99")
+
+    def cells(m):
+        if m is None:
+            return ["", "", "", ""]
+        return [f"{m['skate']:.1f}", f"{m['v_tol95']:g}", f"{m['f_est']}", f"{m['accel_p99']:.1f}"]
+
+    lines = [
+        "# Foot lock: thresholds on the validation clips",
+        "",
+        f"`python -m model.eval.foot_lock_sweep` ({n} validation clips, one seed each; the test split is "
+        "never used to choose). Each row is the defaults with one field changed; the lock is applied to "
+        "the same generated frames. Columns: heel skating below 2.5 cm (cm/s), v_tol^95 (cm/s), f_est "
+        "(footsteps at v_tol^95), leg joints' acceleration p99 (cm/frame^2). Unstreamed = all controls known; "
+        "streamed = one control per frame, 4 frames a step, prefetch (as StreamGenerate serves a joystick).",
+        "",
+        f"Defaults (`model.runtime.footlock.FootLockConfig`): {json.dumps(defaults.to_dict())}",
+        "",
+        "| lock | " + " | ".join(f"{c} unstreamed" for c in cols) + " | " + " | ".join(f"{c} streamed" for c in cols) + " |",
+        "|" + " --- |" * (1 + 2 * len(cols)),
+    ]
+    for label, a, b in rows:
+        lines.append(f"| {label} | " + " | ".join(cells(a) + cells(b)) + " |")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(lines) + "\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m model.eval.foot_lock_sweep", description=__doc__.split("\n")[0])
+    parser.add_argument("--bundle", required=True, help="bundle directory")
+    parser.add_argument("--data", required=True, help="prepared clip file (modiff prepare)")
+    parser.add_argument("--out", required=True, help="Markdown file to write")
+    parser.add_argument("--threads", type=int, default=1, help="onnxruntime threads (default 1)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    return run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
