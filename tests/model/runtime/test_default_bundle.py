@@ -91,13 +91,10 @@ def test_generated_walk_moves_forward_on_the_floor_with_rigid_bones(bundle):
     assert rmse_cm < 6.0
 
 
-def test_no_generated_frame_stretches_a_bone_on_the_test_split(bundle):
-    """Issue 12's frame-level bar, at the default sampler: over 12 held-back clips x 3 seeds, no
-    generated frame has a bone more than 15% off its recorded length (worst frames, not means).
-
-    The eps-model under deterministic DDIM failed this on particular noise draws at any step
-    count (40% of frames off, worst 2.8x; docs/EVALUATION.md, "Why DDIM broke bones")."""
-    from model.eval.metrics import frame_bone_errors, reference_bone_lengths
+@pytest.fixture(scope="module")
+def test_split_rollouts(bundle):
+    """The evaluation's 36 rollouts (12 held-back clips x 3 seeds) at the bundle's default setting:
+    (recorded clips (12, T, P + 3), generated frames (36, F, P), controls of the generated frames (36, F, 3))."""
     from model.eval.protocol import row_seeds, test_indices
     from model.runtime.synthesis import generate_many
 
@@ -113,10 +110,37 @@ def test_no_generated_frame_stretches_a_bone_on_the_test_split(bundle):
     hctl = [c[:T_h, P:] for c in clips] * 3
     ctl = [c[T_h:, P:] for c in clips] * 3
     out = generate_many(bundle, hist, hctl, ctl, seeds=[int(s) for s in seeds.reshape(-1)])
-    gen = np.stack([r.frames for r in out])  # (36, F, P)
+    return clips, np.stack([r.frames for r in out]), np.stack(ctl)
+
+
+def test_no_generated_frame_stretches_a_bone_on_the_test_split(bundle, test_split_rollouts):
+    """Issue 12's frame-level bar, at the default sampler: over 12 held-back clips x 3 seeds, no
+    generated frame has a bone more than 15% off its recorded length (worst frames, not means).
+
+    The eps-model under deterministic DDIM failed this on particular noise draws at any step
+    count (40% of frames off, worst 2.8x; docs/EVALUATION.md, "Why DDIM broke bones")."""
+    from model.eval.metrics import frame_bone_errors, reference_bone_lengths
+
+    clips, gen, _ = test_split_rollouts
+    m = bundle.manifest
+    P = m.pose_dim
     skel = m.skeleton
     ref = np.tile(reference_bone_lengths(clips[:, :, :P], skel), (3, 1))  # (36, B) cm
     err, bone = frame_bone_errors(gen, ref, skel)  # (36, F): each frame's worst relative bone error
     row, frame = np.unravel_index(np.argmax(err), err.shape)
     assert err.max() <= 0.15, (f"{(err > 0.15).mean():.1%} of frames have a bone > 15% off; worst "
                                f"{err.max():.2f} at row {row} frame {frame} bone {bone[row, frame]}")
+
+
+def test_served_feet_skate_no_more_than_the_recording_on_the_test_split(bundle, test_split_rollouts):
+    """Skating at the served setting (the manifest's foot lock included): mean heel speed while the
+    heel is on the floor (below 2.5 cm) at most the recorded clips' (6.7 cm/s). Issue 12 asks for
+    2x; the network alone measures 11-12 cm/s (docs/eval/default), the lock brings it to about 2-3."""
+    from model.eval.metrics import foot_skate, world_positions
+
+    clips, gen, ctl = test_split_rollouts
+    m = bundle.manifest
+    T_h, P = m.history_frames, m.pose_dim
+    recorded = foot_skate(world_positions(clips[:, T_h:, :P], clips[:, T_h:, P:]), m.skeleton, m.fps)
+    generated = foot_skate(world_positions(gen, ctl), m.skeleton, m.fps)
+    assert generated <= recorded, f"skating {generated:.1f} cm/s against {recorded:.1f} recorded"
