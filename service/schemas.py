@@ -19,7 +19,8 @@ from typing import Annotated, Any, Optional, Union
 
 import numpy as np
 from pydantic import (
-    BaseModel, ConfigDict, Discriminator, Field, StrictBool, StrictFloat, StrictInt, Tag, ValidationError, model_validator,
+    BaseModel, ConfigDict, Discriminator, Field, StrictBool, StrictFloat, StrictInt, Tag, ValidationError,
+    model_validator,
 )
 
 from model.runtime.commands import COMMANDS, Command, check_commands, command_controls

@@ -14,6 +14,8 @@ import time
 
 log = logging.getLogger(__name__)
 
+FOOT_LOCKS = {"model": None, "on": True, "off": False}  # --foot-lock: the bundle's choice, on, off
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``modiff eval``."""
@@ -49,7 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --stream: the streams' look-ahead; -1 (default) is the service's default "
                              "prefetch (stream_prefetch: a step starts once the control before it is in), 0 starts "
                              "a step when its own first control is in, K > 0 awaits K more controls")
-    parser.add_argument("--foot-lock", action="append", choices=("model", "on", "off"), default=None,
+    parser.add_argument("--foot-lock", action="append", choices=tuple(FOOT_LOCKS), default=None,
                         help="pin planted heels (model.runtime.footlock), repeatable and combined with every "
                              "sampler setting: 'model' (default) as each bundle's manifest says, 'on', 'off' (the "
                              "raw network). Bundles only; training runs and MoGlow are never locked")
@@ -100,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         settings = settings_from(args.sampler, args.frames_per_step, stream=args.stream,
                                  stream_lookahead=args.stream_lookahead,
-                                 foot_locks=[{"model": None, "on": True, "off": False}[v] for v in args.foot_lock or ["model"]])
+                                 foot_locks=[FOOT_LOCKS[v] for v in args.foot_lock or ["model"]])
         contexts = list(dict.fromkeys(args.incomplete_context or ["zero"]))  # in order, each once
         v_tols = np.arange(args.v_tol_step, args.v_tol_max + 1e-9, args.v_tol_step)
         protocol = P.Protocol(

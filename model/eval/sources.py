@@ -109,7 +109,8 @@ NAMED_SETTINGS = {
 }
 
 
-def named_setting(name: str, stream: bool = False, stream_lookahead: int = -1, foot_lock: bool | None = None) -> Setting:
+def named_setting(name: str, stream: bool = False, stream_lookahead: int = -1,
+                  foot_lock: bool | None = None) -> Setting:
     """``Setting`` of a named sampler setting (``NAMED_SETTINGS``)."""
     kw = {"stream": stream, "stream_lookahead": stream_lookahead, "foot_lock": foot_lock}
     if name == "paper":

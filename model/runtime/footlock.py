@@ -1,12 +1,11 @@
 """Planted-foot lock: a causal, per-frame clean-up of generated poses (torch-free).
 
 The network's heels do not come fully to rest on contact: they slide at about 10 cm/s while the
-recorded ones stay under 4 (docs/EVALUATION.md, "Foot lock"). The lock pins a heel where it
-touched down, in world coordinates, while the generated heel stays low and near that spot, and
-bends the leg to reach it: two-bone IK from the hip (never moved) keeps the thigh and shin at
-their generated lengths and the knee in its generated bend plane. When the generated heel lifts
-(or slides too far from the pin) the lock lets go and blends back to the generated heel over a
-few frames, so nothing jumps.
+recorded ones stay under 4 (docs/EVALUATION.md, "Beyond the paper"). The lock pins a heel where
+it touched down, in world coordinates, and bends the leg to reach it: two-bone IK from the hip
+(never moved) keeps the thigh and shin at their generated lengths and the knee in its generated
+bend plane. A generated heel that slides on drags the pin behind it on a leash; when it lifts,
+the lock lets go and blends back to the generated heel over a few frames, so nothing jumps.
 
 Causal: frame t's output depends on frames up to t only, so a stream applies it to each frame as
 it goes out (``FootLock.step``) and a whole generation gets the same poses (``FootLock.apply``).
@@ -51,15 +50,14 @@ class FootLockConfig:
         out = {}
         for k, v in d.items():
             kind = type(getattr(cls, k))
-            if isinstance(v, bool) != (kind is bool) or not isinstance(v, int if kind is int else (int, float)) or not np.isfinite(v) or v < 0:
+            number = int if kind is int else (int, float)
+            if isinstance(v, bool) != (kind is bool) or not isinstance(v, number) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"{k}: expected a finite non-negative {kind.__name__}, got {v!r}")
             out[k] = kind(v)
         return cls(**out)
 
 
 _EPS = 1e-9
-
-
 Vec = tuple[float, float, float]
 
 

@@ -604,6 +604,7 @@ def test_foot_lock_choices_cross_every_setting_and_stay_apart():
     from model.eval import cli
 
     cli.add_arguments(parser)
-    assert parser.parse_args(["--data", "d", "--out", "o", "--foot-lock", "on", "--foot-lock", "off"]).foot_lock == ["on", "off"]
+    args = parser.parse_args(["--data", "d", "--out", "o", "--foot-lock", "on", "--foot-lock", "off"])
+    assert args.foot_lock == ["on", "off"]
     with pytest.raises(SystemExit):
         parser.parse_args(["--data", "d", "--out", "o", "--foot-lock", "maybe"])
