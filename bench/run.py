@@ -3,8 +3,8 @@
 Sections (``--sections``, all by default): ``peak`` (fp32 matmul limit), ``calls`` (encoder and
 decoder latency per variant and batch), ``sampling`` (engine against the naive PyTorch loop),
 ``e2e`` (live ``modiff serve``: gRPC streams and REST), ``quality`` (``modiff eval`` per sampler
-setting). Writes ``OUT/results.json``, ``OUT/tables.md``, ``OUT/throughput.png`` and the report
-``--doc`` (default: ``docs/BENCHMARKS.md`` when OUT is ``docs/bench``).
+setting). Writes ``OUT/results.json``, ``OUT/tables.md`` (the tables; docs/BENCHMARKS.md is
+written by hand from them) and ``OUT/throughput.png``.
 
 The models: a randomly initialised ``paper`` preset exported through the real exporter, and the
 ``cpu`` model: ``--bundle DIR``, else the shipped ``modiff/bundles/default``, else a random
@@ -31,8 +31,6 @@ SECTIONS = ("peak", "calls", "sampling", "e2e", "quality")
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--out", default="docs/bench", help="directory for results.json, tables.md, throughput.png")
-    ap.add_argument("--doc", default=None, help="markdown report to write (default: docs/BENCHMARKS.md when --out is "
-                                                "docs/bench, else OUT/BENCHMARKS.md)")
     ap.add_argument("--quick", action="store_true", help="short smoke run (~2 minutes)")
     ap.add_argument("--bundle", default=None, help="bundle to benchmark as the cpu model (default: the shipped one, "
                                                    "else a random cpu-preset export)")
@@ -101,18 +99,6 @@ class Context:
             self.spans[name] = (m0, time.monotonic())
             self.results.setdefault("section_seconds", {})[name] = round(time.perf_counter() - t0, 1)
             log.info("=== %s done in %.0f s", name, time.perf_counter() - t0)
-
-
-def _cpu_model_note(ctx: Context) -> str:
-    if not ctx.cpu.shipped and ctx.args.bundle is None:
-        return ("**The cpu model is a randomly initialised cpu-preset export**: the shipped bundle "
-                "(`modiff/bundles/default`) did not exist when this ran. Its speed is the shipped "
-                "model's (same graphs, same sizes); its quality numbers (section 6) are those of an "
-                "untrained network and say nothing about the trained model. Rerun the command once "
-                "the bundle is there: the harness picks it up.")
-    if ctx.cpu.shipped:
-        return "The cpu model is the shipped bundle (`modiff/bundles/default`)."
-    return f"The cpu model is the bundle given with `--bundle` ({Path(ctx.args.bundle).name})."
 
 
 def section_peak(ctx: Context) -> None:
@@ -218,9 +204,6 @@ def section_quality(ctx: Context) -> None:
     ctx.results["quality_model"] = cpu.label
     ctx.results["quality"] = ctx.timed("quality", lambda: bench_quality(
         Path(ctx.args.eval_data), ctx.work, qsettings, p["eval_seeds"], p["eval_clips"], 1, p["eval_horizon"]))
-    ctx.results["notes"].append(
-        "Quality (section 6) is measured on the cpu model for both sampler settings: the paper-preset model is "
-        "benchmarked with random weights (speed needs no training), so its motion says nothing.")
 
 
 def peak_again(ctx: Context) -> None:
@@ -252,14 +235,11 @@ def run(args: argparse.Namespace) -> int:
         log.error("--sections: unknown %s (expected %s)", unknown, ",".join(SECTIONS))
         return 2
     plan = _plan(args.quick)
-    out_dir = Path(args.out)
-    doc = Path(args.doc) if args.doc else (Path("docs/BENCHMARKS.md") if out_dir.resolve() == (root / "docs/bench").resolve()
-                                           else out_dir / "BENCHMARKS.md")
     command = "python -m bench.run " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     cpu0 = machine.process_cpu_s()
     monitor = machine.ContentionMonitor(interval=2.0 if args.quick else 5.0).start()
     results: dict = {"command": command, "quick": args.quick, "sections": sections,
-                     "machine": machine.describe(), "plan": {k: str(v) for k, v in plan.items()}, "notes": []}
+                     "machine": machine.describe(), "plan": {k: str(v) for k, v in plan.items()}}
     log.info("machine: %s", results["machine"])
     nproc = os.cpu_count() or 1
     if str(args.threads) == "auto":
@@ -274,7 +254,6 @@ def run(args: argparse.Namespace) -> int:
     from bench import models
 
     results["models"] = [models.describe(ctx.paper), models.describe(ctx.cpu)]
-    results["cpu_model_note"] = _cpu_model_note(ctx)
     for m in (ctx.paper, ctx.cpu):
         log.info("model %s: %.0f / %.1f MFLOP", m.label, encoder_graph(m.dims) / 1e6, decoder_graph(m.dims) / 1e6)
     for name in SECTIONS:
@@ -288,7 +267,7 @@ def run(args: argparse.Namespace) -> int:
     results["machine_end"] = machine.describe()
     results["seconds"] = time.perf_counter() - t_start
     results["cpu_cores_used"] = (machine.process_cpu_s() - cpu0) / results["seconds"]
-    written = report.write_all(results, out_dir, doc, command)
+    written = report.write_all(results, Path(args.out))
     log.info("wrote %s in %.0f s", ", ".join(str(p) for p in written), results["seconds"])
     return 0
 

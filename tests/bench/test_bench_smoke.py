@@ -188,16 +188,23 @@ def test_quality_close():
     assert report.quality_close({"f_est": 1.0, "v_tol95": None, "rmse": 1.0}, {"f_est": 1.0, "v_tol95": 5.0, "rmse": 1.0})[0] is False
 
 
-def test_report_writes_every_section(tmp_path):
+def test_report_writes_every_section_as_tables_only(tmp_path):
     res = _results()
-    written = report.write_all(res, tmp_path / "bench", tmp_path / "BENCHMARKS.md", res["command"])
-    md = (tmp_path / "BENCHMARKS.md").read_text()
+    written = report.write_all(res, tmp_path / "bench")
+    md = (tmp_path / "bench" / "tables.md").read_text()
     for heading in ("## Machine", "## Targets", "## 1. Model calls", "## 2. The machine's limit", "## 3-4.",
                     "## 5. End to end", "## 6. Quality"):
         assert heading in md
-    assert md.count("python -m bench.run --out docs/bench") >= 6  # the command beside every table
-    assert "(bench/throughput.png)" in md
+    assert md.count("python -m bench.run --out docs/bench") == 1  # the command once, at the top
+    # tables only: what they mean is docs/BENCHMARKS.md's (hand-written) prose
+    for line in filter(None, md.splitlines()):
+        assert line.startswith(("#", "|", "**", "![", "    python -m bench.run", "Written by", "_")), line
+    assert "(throughput.png)" in md
     assert (tmp_path / "bench" / "throughput.png").stat().st_size > 1000
     assert json.loads((tmp_path / "bench" / "results.json").read_text())["threads"] == 2
     assert str(tmp_path) not in md  # no machine paths
-    assert any(p.name == "tables.md" for p in written)
+    assert {p.name for p in written} == {"tables.md", "results.json", "throughput.png"}
+    # the same tables again from the stored results.json
+    (tmp_path / "bench" / "tables.md").unlink()
+    assert report.main([str(tmp_path / "bench" / "results.json")]) == 0
+    assert (tmp_path / "bench" / "tables.md").read_text() == md
