@@ -40,8 +40,7 @@ LATENCY_BUDGET_S = 0.100
 MIN_STREAM_FPS = 19.5
 
 
-def Server(bundle_dir: Path, threads: int, max_streams: int = 256, ready_timeout_s: float = 180.0,
-           launcher: list[str] | None = None, row_split: int = 1, env_extra: dict | None = None):
+def Server(bundle_dir: Path, threads: int, max_streams: int = 256, row_split: int = 1, env_extra: dict | None = None):
     """A started ``bench.load.Server`` (use it as a context manager) sized for a benchmark: stream
     and job caps raised to ``max_streams`` so that the model, not a limit, decides; ``threads``
     onnxruntime threads and ``row_split``; no API key; ``env_extra``: more ``MODIFF_*`` values
@@ -51,9 +50,8 @@ def Server(bundle_dir: Path, threads: int, max_streams: int = 256, ready_timeout
     env = {"MODIFF_MAX_STREAMS": max_streams, "MODIFF_STREAM_CAPACITY": max_streams, "MODIFF_MAX_ACTIVE_JOBS": max_streams, "MODIFF_MAX_QUEUE": max_streams,
            "MODIFF_INTRA_OP_THREADS": threads, "MODIFF_INTER_OP_THREADS": 1, "MODIFF_ROW_SPLIT": row_split,
            "MODIFF_LOG_LEVEL": "WARNING", "MODIFF_API_KEY": "", **(env_extra or {})}
-    server = Serve(Path(bundle_dir), env={k: str(v) for k, v in env.items()},
-                   **({"launcher": tuple(launcher)} if launcher else {}))
-    server.start(timeout=ready_timeout_s)
+    server = Serve(Path(bundle_dir), env={k: str(v) for k, v in env.items()})
+    server.start(timeout=180.0)
     log.info("modiff serve ready (HTTP %d, gRPC %d, pid %d)", server.http_port, server.grpc_port, server.proc.pid)
     return server
 

@@ -92,7 +92,6 @@ class Server:
     bundle: Path
     env: dict[str, str] = field(default_factory=dict)
     log_path: Path | None = None
-    launcher: tuple[str, ...] = ("-m", "modiff.cli", "serve")  # python arguments before the serve options
     proc: subprocess.Popen | None = None
     http_port: int = 0
     grpc_port: int = 0
@@ -117,7 +116,7 @@ class Server:
             self.log_path = Path(name)
         self._log = open(self.log_path, "w")
         self.proc = subprocess.Popen(
-            [sys.executable, *self.launcher, "--bundle", str(self.bundle), "--host", "127.0.0.1",
+            [sys.executable, "-m", "modiff.cli", "serve", "--bundle", str(self.bundle), "--host", "127.0.0.1",
              "--port", str(self.http_port), "--grpc-port", str(self.grpc_port)],
             cwd=REPO, env=env, stdout=self._log, stderr=subprocess.STDOUT)
         if wait_ready:

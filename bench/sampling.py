@@ -119,22 +119,21 @@ def request_inputs(manifest, frames: int) -> tuple[np.ndarray, np.ndarray, np.nd
 
 # ---------------------------------------------------------------------------------------------- engine
 
-def _settings(n: int, frames: int, threads: int, max_rows: int | None = None):
+def _settings(n: int, frames: int, threads: int):
     from service.settings import Settings
 
     return Settings(
-        warmup=False, max_active_jobs=max(64, n), max_queue=max(64, n), max_batch_rows=max_rows or max(64, n),
+        warmup=False, max_active_jobs=max(64, n), max_queue=max(64, n), max_batch_rows=max(64, n),
         max_streams=max(32, n), stream_capacity=max(32, n), max_frames_per_request=max(600, frames), request_timeout_s=3600.0,
         intra_op_threads=threads, inter_op_threads=1, metrics_enabled=False,
     )
 
 
-async def _engine_once(bundle: TimedBundle, setting: Setting, n: int, frames: int, threads: int,
-                       max_rows: int | None = None) -> dict:
+async def _engine_once(bundle: TimedBundle, setting: Setting, n: int, frames: int, threads: int) -> dict:
     from service.engine import Engine
     from service.schemas import GenerateSpec, SamplerChoice
 
-    engine = Engine(_settings(n, frames, threads, max_rows), bundle=bundle)
+    engine = Engine(_settings(n, frames, threads), bundle=bundle)
     await engine.start()
     hp, hc, ctrl = request_inputs(bundle.manifest, frames)
     specs = [GenerateSpec(f"bench-{i}", hp, hc, ctrl, i, SamplerChoice(setting.sampler, setting.steps)) for i in range(n)]
@@ -161,13 +160,9 @@ async def _engine_once(bundle: TimedBundle, setting: Setting, n: int, frames: in
     }
 
 
-def engine_run(bundle: TimedBundle, setting: Setting, n: int, frames: int, threads: int,
-               max_rows: int | None = None) -> dict:
-    """One engine measurement: N concurrent requests of ``frames`` frames (a fresh engine).
-
-    ``max_rows``: the engine's rows per model call (``max_batch_rows``; default: all N at once).
-    """
-    return asyncio.run(_engine_once(bundle, setting, n, frames, threads, max_rows))
+def engine_run(bundle: TimedBundle, setting: Setting, n: int, frames: int, threads: int) -> dict:
+    """One engine measurement: N concurrent requests of ``frames`` frames (a fresh engine, all N rows a call)."""
+    return asyncio.run(_engine_once(bundle, setting, n, frames, threads))
 
 
 # ---------------------------------------------------------------------------------------------- naive
