@@ -24,7 +24,7 @@ import numpy as np
 
 from bench import flops as F
 from bench.models import ModelUnderTest
-from bench.stats import median, time_calls
+from bench.stats import interleave, median, per_call
 
 log = logging.getLogger(__name__)
 
@@ -38,13 +38,6 @@ def session(path: Path, threads: int):
     from model.runtime.bundle import session_options
 
     return ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
-
-
-def quantized_graphs(bundle_dir: Path, work: Path) -> tuple[Path, Path]:
-    """The encoder and decoder of the bundle's int8 variant (``model.runtime.quantize``), cached in ``work``."""
-    d = int8_variant(bundle_dir, work)
-    m = json.loads((d / "manifest.json").read_text())
-    return d / m["encoder"]["file"], d / m["decoder"]["file"]
 
 
 def int8_variant(bundle_dir: Path, work: Path) -> Path:
@@ -112,8 +105,9 @@ def bench_model_calls(mut: ModelUnderTest, work: Path, batches=(1, 4, 16, 64), r
         split = load_bundle(mut.bundle_dir, 1, 1, row_split=threads)  # rows across threads, 1 onnxruntime thread each
     encq = decq = None
     if int8:
-        qe, qd = quantized_graphs(mut.bundle_dir, work)
-        encq, decq = session(qe, threads), session(qd, threads)
+        q = int8_variant(mut.bundle_dir, work)
+        qm = json.loads((q / "manifest.json").read_text())
+        encq, decq = session(q / qm["encoder"]["file"], threads), session(q / qm["decoder"]["file"], threads)
     model = cfg = None
     if torch_rows:
         model, cfg = mut.torch_model()
@@ -171,12 +165,10 @@ def bench_model_calls(mut: ModelUnderTest, work: Path, batches=(1, 4, 16, 64), r
             errors[("encoder", "torch eager")] = max(float(np.abs(t_ctx[n].numpy() - ctx[n]).max()) for n in CONTEXT)
             errors[("decoder", "torch eager")] = float(np.abs(t_dec().numpy() - eps_ref).max())
         for graph, cases in (("encoder", enc_cases), ("decoder", dec_cases)):
-            per_round: dict[str, list[float]] = {k: [] for k in cases}
             for fn in cases.values():  # warm-up (first calls allocate)
                 fn()
-            for _ in range(rounds):
-                for name, fn in cases.items():
-                    per_round[name].append(median(time_calls(fn, repeats=1, min_seconds=seconds_per_case / rounds, warmup=0)))
+            per_round = interleave({k: lambda fn=fn: per_call(fn, seconds_per_case / rounds) for k, fn in cases.items()},
+                                   rounds)
             for name, ts_ in per_round.items():
                 key = "decoder_uncached" if "no K/V cache" in name else graph
                 med = median(ts_)

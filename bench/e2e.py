@@ -31,6 +31,7 @@ import time
 from pathlib import Path
 
 
+from bench.load import closed_loop, controls_pb, stream_start_pb
 from bench.stats import median, percentile
 
 log = logging.getLogger(__name__)
@@ -56,11 +57,13 @@ def Server(bundle_dir: Path, threads: int, max_streams: int = 256, row_split: in
     return server
 
 
-def _inputs(bundle_dir: Path, frames: int):
+def _body(bundle_dir: Path, frames: int) -> dict:
+    """A ``/generate`` body of ``frames`` realistic controls (``bench.sampling.request_inputs``)."""
     from bench.sampling import request_inputs
     from model.runtime.bundle import read_manifest
 
-    return request_inputs(read_manifest(bundle_dir), frames)
+    hp, hc, ctrl = request_inputs(read_manifest(bundle_dir), frames)
+    return {"history": {"poses": hp.tolist(), "controls": hc.tolist()}, "controls": ctrl.tolist()}
 
 
 PATTERNS = ((1, 0), (1, 1), (4, 0))  # (controls per message, StreamStart.lookahead) of each client pattern
@@ -77,14 +80,14 @@ async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, ch
     ``sampler``: "NAME:STEPS" in every StreamStart (default: the model's)."""
     import grpc
 
-    from modiff.v1 import modiff_pb2 as pb
     from modiff.v1 import modiff_pb2_grpc as pb_grpc
 
     total = int(round(seconds * FPS))
-    hp, hc, ctrl = _inputs(bundle_dir, total)
-    history = pb.History(poses=[pb.Pose(values=p.tolist()) for p in hp],
-                         controls=[pb.Control(dx=float(c[0]), dz=float(c[1]), dr=float(c[2])) for c in hc])
-    controls = [pb.Control(dx=float(c[0]), dz=float(c[1]), dr=float(c[2])) for c in ctrl]
+    body = _body(bundle_dir, total)
+    if sampler:
+        name, steps = sampler.split(":")
+        body["sampler"] = {"name": name, "steps": int(steps)}
+    chunks = [controls_pb(body["controls"][i:i + chunk]) for i in range(0, total, chunk)]
     period = chunk / FPS
     channel = grpc.aio.insecure_channel(target, options=[("grpc.max_receive_message_length", 8 << 20)])
     stub = pb_grpc.MotionServiceStub(channel)
@@ -96,16 +99,11 @@ async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, ch
         recv = [0.0] * total
         got = 0
         phase = t_start + period * k / n
-        start = pb.StreamStart(session_id=f"bench-stream-{k}", history=history, seed=k)
-        if lookahead:
-            start.lookahead = lookahead
-        if sampler:
-            name, steps = sampler.split(":")
-            start.sampler.CopyFrom(pb.Sampler(name=name, steps=int(steps)))
+        start = stream_start_pb({**body, "controls": [], "session_id": f"bench-stream-{k}", "seed": k}, lookahead)
         call = stub.StreamGenerate()
         err = refused = None
         try:
-            await call.write(pb.StreamRequest(start=start))
+            await call.write(start)
             # the handshake (docs/API.md, "Streams"): no control before the server admitted the stream
             if dict(await call.initial_metadata()).get("modiff-admission") != "admitted":
                 code = await call.code()
@@ -121,7 +119,7 @@ async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, ch
                     now = time.perf_counter()
                     for j in range(i, min(i + chunk, total)):
                         sent[j] = now
-                    await call.write(pb.StreamRequest(controls=pb.ControlChunk(controls=controls[i:i + chunk])))
+                    await call.write(chunks[i // chunk])
                 await call.done_writing()
 
             writer = asyncio.create_task(write())
@@ -162,39 +160,14 @@ async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, ch
 
 
 async def rest_load(url: str, bundle_dir: Path, concurrency: int, seconds: float, frames: int) -> dict:
-    """C clients posting /generate back to back for ``seconds``; latency percentiles and throughput."""
-    import httpx
-
-    hp, hc, ctrl = _inputs(bundle_dir, frames)
-    body = {"history": {"poses": hp.tolist(), "controls": hc.tolist()}, "controls": ctrl.tolist()}
-    lat: list[float] = []
-    errors: list[str] = []
-    limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
-    async with httpx.AsyncClient(base_url=url, limits=limits, timeout=120.0) as client:
-        await client.post("/generate", json={**body, "session_id": "bench-warmup", "seed": 0})
-        t_end = time.perf_counter() + seconds
-        t0 = time.perf_counter()
-
-        async def worker(k: int):
-            i = 0
-            while time.perf_counter() < t_end:
-                t = time.perf_counter()
-                r = await client.post("/generate", json={**body, "session_id": f"bench-rest-{k}-{i}", "seed": i})
-                if r.status_code == 200:
-                    lat.append(time.perf_counter() - t)
-                else:
-                    errors.append(f"{r.status_code}: {r.text[:120]}")
-                i += 1
-
-        await asyncio.gather(*(worker(k) for k in range(concurrency)))
-        wall = time.perf_counter() - t0
-    return {
-        "concurrency": concurrency, "frames_per_request": frames, "seconds": wall, "requests": len(lat),
-        "errors": len(errors), "first_error": errors[0] if errors else None,
-        "requests_per_s": len(lat) / wall, "frames_per_s": len(lat) * frames / wall,
-        "p50_ms": percentile(lat, 50) * 1e3 if lat else None, "p90_ms": percentile(lat, 90) * 1e3 if lat else None,
-        "p99_ms": percentile(lat, 99) * 1e3 if lat else None,
-    }
+    """C clients posting /generate back to back for ``seconds`` (``bench.load.closed_loop``), after one warm-up."""
+    body = _body(bundle_dir, frames)
+    r = await closed_loop(url, lambda k: {**body, "session_id": f"bench-rest-{k}", "seed": k}, concurrency, seconds,
+                          frames, warmup=True)
+    ms = {f"{q}_ms": r[f"{q}_s"] * 1e3 if r["requests"] else None for q in ("p50", "p90", "p99")}
+    return {"concurrency": concurrency, "frames_per_request": frames, "seconds": r["seconds"], "requests": r["requests"],
+            "errors": r["total"] - r["requests"], "first_error": next((k for k in r["outcomes"] if k != "200"), None),
+            "requests_per_s": r["requests_per_s"], "frames_per_s": r["frames_per_s"], **ms}
 
 
 def _client(args: list[str], timeout_s: float) -> dict:
@@ -207,18 +180,28 @@ def _client(args: list[str], timeout_s: float) -> dict:
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
+def _server_cpu(server, args: list[str], timeout_s: float, lead_s: float = 0.0) -> dict:
+    """One load in a client subprocess with the server's CPU use over it: ``server_cpu_cores`` (over
+    the load's seconds plus ``lead_s``) and, for streams, ``server_cpu_ms_per_frame`` (None where unreadable)."""
+    cpu0 = server.cpu_s()
+    r = _client(args, timeout_s)
+    cpu1 = server.cpu_s()
+    used = None if cpu0 is None or cpu1 is None else cpu1 - cpu0
+    r["server_cpu_cores"] = None if used is None else used / (r["seconds"] + lead_s)
+    if "frames" in r:
+        r["server_cpu_ms_per_frame"] = used * 1e3 / r["frames"] if used is not None and r["frames"] else None
+    return r
+
+
 def grpc_trial(server, bundle_dir: Path, n: int, seconds: float, chunk: int, lookahead: int = 0,
                sampler: str | None = None) -> dict:
-    """One load of ``n`` real-time streams (the ``client grpc`` subprocess), with the server's CPU
-    use over it: ``server_cpu_cores`` and ``server_cpu_ms_per_frame`` (None where unreadable)."""
-    cpu0 = server.cpu_s()
-    r = _client(["grpc", "--target", server.grpc_target, "--bundle", str(bundle_dir), "--streams", str(n),
-                 "--seconds", str(seconds), "--chunk", str(chunk), "--lookahead", str(lookahead),
-                 *(["--sampler", sampler] if sampler else [])], timeout_s=seconds * 6 + 120)
-    cpu1 = server.cpu_s()
-    r["server_cpu_cores"] = (cpu1 - cpu0) / (r["seconds"] + 0.5) if cpu0 is not None and cpu1 is not None else None
-    r["server_cpu_ms_per_frame"] = ((cpu1 - cpu0) * 1e3 / r["frames"]
-                                    if cpu0 is not None and cpu1 is not None and r["frames"] else None)
+    """One load of ``n`` real-time streams (the ``client grpc`` subprocess) with the server's CPU use, logged."""
+    r = _server_cpu(server, ["grpc", "--target", server.grpc_target, "--bundle", str(bundle_dir), "--streams", str(n),
+                             "--seconds", str(seconds), "--chunk", str(chunk), "--lookahead", str(lookahead),
+                             *(["--sampler", sampler] if sampler else [])], seconds * 6 + 120, lead_s=0.5)
+    log.info("gRPC %s x %d streams: admitted %d, refused %d, p99 %.1f ms, min stream %.2f fps, %d errors: %s",
+             r["pattern"], n, r["admitted"], r["refused"], r["p99_ms"] or -1, r["min_stream_fps"], r["errors"],
+             "pass" if r["passed"] else "FAIL")
     return r
 
 
@@ -228,11 +211,8 @@ def stream_search(server: "bench.load.Server", bundle_dir: Path, chunk: int, sec
     trials: list[dict] = []
 
     def trial(n: int) -> dict:
-        r = grpc_trial(server, bundle_dir, n, seconds, chunk, lookahead)
-        trials.append(r)
-        log.info("gRPC %s x %d streams: p99 %.1f ms, min stream %.2f fps, %d errors: %s", r["pattern"], n,
-                 r["p99_ms"] or -1, r["min_stream_fps"], r["errors"], "pass" if r["passed"] else "FAIL")
-        return r
+        trials.append(grpc_trial(server, bundle_dir, n, seconds, chunk, lookahead))
+        return trials[-1]
 
     best, fail = 0, None
     for n in ladder:
@@ -287,11 +267,8 @@ def bench_e2e(bundle_dir: Path, threads: int, quick: bool = False, start: dict |
         out["streams"] = stream_capacities(server, bundle_dir, seconds, start, quick)
         out["rest"] = []
         for c in ((1, 8) if quick else (1, 8, 32)):
-            cpu0 = server.cpu_s()
-            r = _client(["rest", "--url", server.url, "--bundle", str(bundle_dir), "--concurrency", str(c),
-                         "--seconds", str(3.0 if quick else 6.0), "--frames", "20"], timeout_s=300)
-            cpu1 = server.cpu_s()
-            r["server_cpu_cores"] = (cpu1 - cpu0) / r["seconds"] if cpu0 is not None and cpu1 is not None else None
+            r = _server_cpu(server, ["rest", "--url", server.url, "--bundle", str(bundle_dir), "--concurrency", str(c),
+                                     "--seconds", str(3.0 if quick else 6.0), "--frames", "20"], 300)
             out["rest"].append(r)
             log.info("REST /generate x %d clients: %.1f req/s, p50 %.0f ms, p99 %.0f ms, %d errors", c,
                      r["requests_per_s"], r["p50_ms"] or -1, r["p99_ms"] or -1, r["errors"])

@@ -44,6 +44,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from bench.stats import percentile
+
 log = logging.getLogger(__name__)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -138,11 +140,9 @@ class Server:
 
     def cpu_s(self) -> float | None:
         """User + system CPU seconds of the server process so far (from /proc/PID/stat)."""
-        try:
-            fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
-            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-        except (AttributeError, OSError, ValueError, IndexError):
-            return None
+        from bench.machine import proc_cpu_s
+
+        return proc_cpu_s(self.proc.pid) if self.proc else None
 
     def log_text(self) -> str:
         return self.log_path.read_text(errors="replace") if self.log_path else ""
@@ -245,10 +245,10 @@ def generate_pb(body: dict):
     return req
 
 
-def stream_start_pb(body: dict):
+def stream_start_pb(body: dict, lookahead: int = 0):
     pb, _ = _pb()
     g = generate_pb(body)
-    start = pb.StreamStart(session_id=g.session_id, history=g.history, seed=g.seed)
+    start = pb.StreamStart(session_id=g.session_id, history=g.history, seed=g.seed, lookahead=lookahead)
     if g.HasField("sampler"):
         start.sampler.CopyFrom(g.sampler)
     return pb.StreamRequest(start=start)
@@ -257,14 +257,6 @@ def stream_start_pb(body: dict):
 def controls_pb(rows):
     pb, _ = _pb()
     return pb.StreamRequest(controls=pb.ControlChunk(controls=[pb.Control(dx=c[0], dz=c[1], dr=c[2]) for c in rows]))
-
-
-def percentile(values: list[float], q: float) -> float:
-    if not values:
-        return float("nan")
-    s = sorted(values)
-    k = min(len(s) - 1, max(0, int(round(q / 100.0 * (len(s) - 1)))))
-    return s[k]
 
 
 @dataclass
@@ -299,8 +291,8 @@ class Tally:
     def summary(self) -> dict:
         lat = self.latencies_ok
         return {"outcomes": dict(sorted(self.outcomes.items())), "total": self.total,
-                "p50_s": round(percentile(lat, 50), 4), "p99_s": round(percentile(lat, 99), 4),
-                "max_s": round(max(lat), 4) if lat else None, "missing_retry_after": self.missing_retry_after,
+                **{f"p{q}_s": round(percentile(lat, q), 6) for q in (50, 90, 99)},
+                "max_s": round(max(lat), 6) if lat else None, "missing_retry_after": self.missing_retry_after,
                 "problems": self.problems}
 
 
@@ -335,26 +327,30 @@ async def rest_generate(client, body: dict, tally: Tally, frames: int) -> None:
 # ----------------------------------------------------------------------------------- phases
 
 
-async def closed_loop(url: str, base: dict, clients: int, seconds: float, frames: int, max_requests: int) -> dict:
-    """``clients`` REST clients posting back to back for ``seconds``: requests/s and latency."""
+async def closed_loop(url: str, body_for, clients: int, seconds: float, frames: int, max_requests: int = 10**9,
+                      warmup: bool = False) -> dict:
+    """``clients`` REST clients posting ``body_for(k)`` back to back for ``seconds`` (after one untimed
+    request with ``warmup``): requests/s and latency."""
     import httpx
 
     tally, sent = Tally(), 0
     limits = httpx.Limits(max_connections=clients + 4, max_keepalive_connections=clients + 4)
     async with httpx.AsyncClient(base_url=url, timeout=120, limits=limits) as client:
+        if warmup:
+            await rest_generate(client, body_for(-1), Tally(), frames)
         t_end = time.perf_counter() + seconds
 
         async def worker(i: int) -> None:
             nonlocal sent
             while time.perf_counter() < t_end and sent < max_requests:
                 sent += 1
-                await rest_generate(client, generate_body(base, frames, sent), tally, frames)
+                await rest_generate(client, body_for(sent), tally, frames)
 
         t0 = time.perf_counter()
         await asyncio.gather(*(worker(i) for i in range(clients)))
         elapsed = time.perf_counter() - t0
     ok = tally.count("200")
-    return {"clients": clients, "seconds": round(elapsed, 2), "requests_per_s": round(ok / elapsed, 2),
+    return {"clients": clients, "seconds": round(elapsed, 2), "requests": ok, "requests_per_s": round(ok / elapsed, 2),
             "frames_per_s": round(ok * frames / elapsed, 1), **tally.summary()}
 
 
@@ -557,11 +553,12 @@ FULL = Sizes(frames=8, capacity_s=20.0, overload_s=30.0, soak_s=180.0,
 def run_overload(server: Server, base: dict, sizes: Sizes, factor: float) -> dict:
     """Capacity, then ``factor`` x capacity open loop, then capacity again (recovery)."""
     clients = int(base["model"]["limits"]["max_active_jobs"])
-    cap = asyncio.run(closed_loop(server.url, base["generate"], clients, sizes.capacity_s, sizes.frames, sizes.max_requests))
+    body_for = lambda k: generate_body(base["generate"], sizes.frames, k)  # noqa: E731
+    cap = asyncio.run(closed_loop(server.url, body_for, clients, sizes.capacity_s, sizes.frames, sizes.max_requests))
     rate = max(cap["requests_per_s"] * factor, 1.0)
     over = asyncio.run(open_loop(server.url, base["generate"], rate, sizes.overload_s, sizes.frames, sizes.max_requests))
     gauges_after = server.wait_gauges_zero()
-    again = asyncio.run(closed_loop(server.url, base["generate"], clients, sizes.capacity_s, sizes.frames, sizes.max_requests))
+    again = asyncio.run(closed_loop(server.url, body_for, clients, sizes.capacity_s, sizes.frames, sizes.max_requests))
     # Bounded: no admitted request may run into the service's own deadline (it would be a 504).
     p99_bound = float(base["model"]["limits"]["request_timeout_s"])
     recovery = again["requests_per_s"] / cap["requests_per_s"] if cap["requests_per_s"] else 0.0

@@ -28,28 +28,25 @@ ENGINES = ("numpy", "torch", "onnxruntime")
 SIZES = (512, 1024, 2048)
 
 
+def _cpuinfo(key: str) -> str | None:
+    """The value of the first ``key`` line of /proc/cpuinfo."""
+    try:
+        return next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                     if ln.startswith(key)), None)
+    except OSError:
+        return None
+
+
 def cpu_model() -> str:
     """The 'model name' line of /proc/cpuinfo (or the platform's processor string)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+    return _cpuinfo("model name") or platform.processor() or "unknown"
 
 
 def cpu_flags() -> list[str]:
     """The vector-unit flags that matter for matmul speed (AVX2/AVX-512/AMX/VNNI)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                flags = line.split(":", 1)[1].split()
-                keep = ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "avx512_fp16", "amx_bf16", "amx_int8")
-                return [f for f in keep if f in flags]
-    except OSError:
-        pass
-    return []
+    flags = (_cpuinfo("flags") or "").split()
+    return [f for f in ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "avx512_fp16", "amx_bf16", "amx_int8")
+            if f in flags]
 
 
 def describe() -> dict:
@@ -66,42 +63,37 @@ def describe() -> dict:
         "numpy": numpy.__version__,
         "onnxruntime": onnxruntime.__version__,
     }
-    try:
-        import torch
-
-        d["torch"] = torch.__version__
-    except ImportError:
-        d["torch"] = None
-    try:
-        with open("/proc/meminfo") as f:
-            d["mem_gib"] = round(int(f.readline().split()[1]) / 2**20, 1)
-    except (OSError, ValueError, IndexError):
-        d["mem_gib"] = None
-    try:
-        d["load_avg_1m"] = round(os.getloadavg()[0], 2)
-    except OSError:
-        d["load_avg_1m"] = None
-    try:
-        d["niceness"] = os.nice(0)
-    except OSError:
-        d["niceness"] = None
+    probes = {"torch": lambda: __import__("torch").__version__,
+              "mem_gib": lambda: round(int(Path("/proc/meminfo").read_text().split()[1]) / 2**20, 1),
+              "load_avg_1m": lambda: round(os.getloadavg()[0], 2), "niceness": lambda: os.nice(0)}
+    for key, probe in probes.items():
+        try:
+            d[key] = probe()
+        except (ImportError, OSError, ValueError, IndexError):
+            d[key] = None
     d["busy_processes"] = busy_processes()
     return d
 
 
+def _proc_stat(pid) -> tuple[int, int, int, str] | None:
+    """(cpu ticks, nice, ppid, name) of a process from /proc/PID/stat, None where it cannot be read."""
+    try:
+        rest = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)
+        f = rest[1].split()
+        return int(f[11]) + int(f[12]), int(f[16]), int(f[1]), rest[0].split("(", 1)[1]
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def proc_cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of a process so far."""
+    st = _proc_stat(pid)
+    return None if st is None else st[0] / os.sysconf("SC_CLK_TCK")
+
+
 def _proc_table() -> dict[int, tuple[int, int, int, str]]:
     """pid -> (cpu ticks, nice, ppid, name) for every readable process."""
-    out = {}
-    for p in Path("/proc").iterdir():
-        if not p.name.isdigit():
-            continue
-        try:
-            rest = (p / "stat").read_text().rsplit(")", 1)
-            f = rest[1].split()
-            out[int(p.name)] = (int(f[11]) + int(f[12]), int(f[16]), int(f[1]), rest[0].split("(", 1)[1])
-        except (OSError, ValueError, IndexError):
-            continue
-    return out
+    return {int(p.name): st for p in Path("/proc").iterdir() if p.name.isdigit() and (st := _proc_stat(p.name))}
 
 
 def _cpu_steal() -> tuple[int, int] | None:
@@ -197,26 +189,13 @@ class ContentionMonitor:
 
 def busy_processes(seconds: float = 1.0, min_share: float = 0.2) -> list[dict]:
     """Other processes using at least ``min_share`` of a core over ``seconds`` (name and nice only)."""
-    def snapshot():
-        out = {}
-        for p in Path("/proc").iterdir():
-            if not p.name.isdigit() or int(p.name) == os.getpid():
-                continue
-            try:
-                rest = (p / "stat").read_text().rsplit(")", 1)
-                f = rest[1].split()
-                out[int(p.name)] = (int(f[11]) + int(f[12]), int(f[16]), rest[0].split("(", 1)[1])
-            except (OSError, ValueError, IndexError):
-                continue
-        return out
-
     tick = os.sysconf("SC_CLK_TCK")
-    a = snapshot()
+    a = _proc_table()
     time.sleep(seconds)
-    b = snapshot()
+    b = _proc_table()
     busy = []
-    for pid, (cpu, nice, name) in b.items():
-        if pid in a:
+    for pid, (cpu, nice, _, name) in b.items():
+        if pid in a and pid != os.getpid():
             share = (cpu - a[pid][0]) / tick / seconds
             if share >= min_share:
                 busy.append({"name": name, "nice": nice, "cores": round(share, 2)})
@@ -309,19 +288,49 @@ def choose_threads(max_threads: int, seconds: float = 0.5, size: int = 512, roun
     which was chosen and why). Thread counts alternate over ``rounds``; the fewest threads whose
     median is within 15% of the best median win.
     """
-    from bench.stats import median
+    from bench.stats import interleave, median
 
     counts = list(range(1, max(1, max_threads) + 1))
-    runs: dict[int, list[float]] = {t: [] for t in counts}
-    for _ in range(rounds):
-        for t in counts:
-            runs[t].append(peak(t, (size,), seconds, engines=("onnxruntime",))["peak_gflops"])
+    runs = interleave({t: lambda t=t: peak(t, (size,), seconds, engines=("onnxruntime",))["peak_gflops"]
+                       for t in counts}, rounds)
     probe = {t: median(v) for t, v in runs.items()}
     top = max(probe.values()) if probe else 0.0
     # the fewest threads within 15% of the best: an extra thread that adds nothing to a large matmul
     # (its core is busy elsewhere) costs far more in the small operators of these graphs
     best = min((t for t in counts if probe[t] >= 0.85 * top), default=1)
     return {"threads": best, "probe_gflops": {str(k): v for k, v in probe.items()}, "rounds": rounds}
+
+
+def choose_engine_config(bundle_dir, nproc: int, batch: int = 64, rounds: int = 3, seconds: float = 0.5) -> dict:
+    """How the engine should use the cores: the fastest of (nproc onnxruntime threads), (1 thread,
+    rows split across nproc threads) and (1 thread), by one autoregressive step's model calls
+    (an encoder call and ten decoder calls at ``batch`` rows), alternating rounds."""
+    import numpy as np
+
+    from bench.stats import interleave, median, per_call
+    from model.runtime.bundle import load_bundle
+
+    configs = {(nproc, 1), (1, nproc), (1, 1)} if nproc > 1 else {(1, 1)}
+    bundles = {c: load_bundle(bundle_dir, c[0], 1, row_split=c[1]) for c in sorted(configs)}
+    m = next(iter(bundles.values())).manifest
+    rng = np.random.default_rng(0)
+    motion = rng.standard_normal((batch, m.history_frames, m.pose_dim), dtype=np.float32)
+    control = rng.standard_normal((batch, m.history_frames + m.horizon_frames, m.control_dim), dtype=np.float32)
+    y = rng.standard_normal((batch, m.horizon_frames, m.pose_dim), dtype=np.float32)
+    s = rng.integers(1, m.schedule.steps + 1, size=batch).astype(np.int64)
+
+    def step(b):
+        ctx = b.encode(motion, control)
+        for _ in range(10):
+            b.denoise(y, s, ctx)
+
+    for b in bundles.values():
+        step(b)  # warm-up
+    runs = interleave({c: lambda b=b: per_call(lambda: step(b), seconds) for c, b in bundles.items()}, rounds)
+    probe = {c: median(v) for c, v in runs.items()}
+    best = min(probe, key=probe.get)
+    return {"intra_threads": best[0], "row_split": best[1], "batch": batch,
+            "probe_ms": {f"{t} thread(s), rows split {k}": v * 1e3 for (t, k), v in probe.items()}}
 
 
 def process_cpu_s() -> float:
@@ -348,37 +357,3 @@ def main(argv: list[str] | None = None) -> int:
 if __name__ == "__main__":
     sys.exit(main())
 
-
-def choose_engine_config(bundle_dir, nproc: int, batch: int = 64, rounds: int = 3, seconds: float = 0.5) -> dict:
-    """How the engine should use the cores: the fastest of (nproc onnxruntime threads), (1 thread,
-    rows split across nproc threads) and (1 thread), by one autoregressive step's model calls
-    (an encoder call and ten decoder calls at ``batch`` rows), alternating rounds."""
-    import numpy as np
-
-    from bench.stats import median, time_calls
-    from model.runtime.bundle import load_bundle
-
-    configs = {(nproc, 1), (1, nproc), (1, 1)} if nproc > 1 else {(1, 1)}
-    bundles = {c: load_bundle(bundle_dir, c[0], 1, row_split=c[1]) for c in sorted(configs)}
-    m = next(iter(bundles.values())).manifest
-    rng = np.random.default_rng(0)
-    motion = rng.standard_normal((batch, m.history_frames, m.pose_dim), dtype=np.float32)
-    control = rng.standard_normal((batch, m.history_frames + m.horizon_frames, m.control_dim), dtype=np.float32)
-    y = rng.standard_normal((batch, m.horizon_frames, m.pose_dim), dtype=np.float32)
-    s = rng.integers(1, m.schedule.steps + 1, size=batch).astype(np.int64)
-
-    def step(b):
-        ctx = b.encode(motion, control)
-        for _ in range(10):
-            b.denoise(y, s, ctx)
-
-    runs: dict = {c: [] for c in bundles}
-    for b in bundles.values():
-        step(b)  # warm-up
-    for _ in range(rounds):
-        for c, b in bundles.items():
-            runs[c].append(median(time_calls(lambda: step(b), repeats=1, min_seconds=seconds, warmup=0)))
-    probe = {c: median(v) for c, v in runs.items()}
-    best = min(probe, key=probe.get)
-    return {"intra_threads": best[0], "row_split": best[1], "batch": batch,
-            "probe_ms": {f"{t} thread(s), rows split {k}": v * 1e3 for (t, k), v in probe.items()}}

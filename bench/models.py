@@ -45,19 +45,23 @@ class ModelUnderTest:
 
     def torch_model(self):
         """(MoDiff in eval mode, Config) with this bundle's weights."""
-        import torch
-
-        from model.nn.config import Config
-        from model.nn.network import MoDiff
-
         if self._torch_path is None:
             raise RuntimeError(f"{self.label}: no torch weights for this bundle (pass --torch-weights RUN_DIR)")
-        ck = torch.load(self._torch_path, map_location="cpu", weights_only=True)
-        cfg = Config.from_dict(ck["config"])
-        model = MoDiff(cfg.model)
-        state = ck.get("ema") if ck.get("ema") is not None else ck["model"]
-        model.load_state_dict(state)
-        return model.eval(), cfg
+        return load_checkpoint(self._torch_path)
+
+
+def load_checkpoint(path: Path):
+    """(MoDiff in eval mode, Config) of a checkpoint (its EMA weights when it has them)."""
+    import torch
+
+    from model.nn.config import Config
+    from model.nn.network import MoDiff
+
+    ck = torch.load(path, map_location="cpu", weights_only=True)
+    cfg = Config.from_dict(ck["config"])
+    model = MoDiff(cfg.model)
+    model.load_state_dict(ck.get("ema") if ck.get("ema") is not None else ck["model"])
+    return model.eval(), cfg
 
 
 def repo_root() -> Path:
@@ -154,19 +158,11 @@ def _from_bundle(bundle_dir: Path, label: str, torch_path: Path | None, torch_so
 
 def _checkpoint_matches(ck_path: Path, bundle_dir: Path, atol: float = 1e-3) -> bool:
     """True when the run's (EMA) weights reproduce the bundle's encoder and decoder outputs."""
-    import torch
-
-    from model.nn.config import Config
     from model.nn.export import check_parity
-    from model.nn.network import MoDiff
 
     try:
-        ck = torch.load(ck_path, map_location="cpu", weights_only=True)
-        cfg = Config.from_dict(ck["config"])
-        model = MoDiff(cfg.model)
-        state = ck.get("ema") if ck.get("ema") is not None else ck["model"]
-        model.load_state_dict(state)
-        check_parity(model.eval(), cfg, Path(bundle_dir), batches=(2,), atol=atol)
+        model, cfg = load_checkpoint(ck_path)
+        check_parity(model, cfg, Path(bundle_dir), batches=(2,), atol=atol)
         return True
     except Exception as e:  # a different run, a different shape, a partial file: not this bundle's weights
         log.debug("%s does not match %s: %s", ck_path, bundle_dir, e)

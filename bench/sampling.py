@@ -37,7 +37,7 @@ import numpy as np
 
 from bench import flops as F
 from bench.models import ModelUnderTest, repo_root
-from bench.stats import median
+from bench.stats import interleave, median, spread
 
 log = logging.getLogger(__name__)
 
@@ -72,28 +72,22 @@ class TimedBundle:
         return getattr(self._bundle, name)
 
     def reset(self) -> None:
-        self.enc_s = self.dec_s = 0.0
-        self.enc_calls = self.dec_calls = self.enc_rows = self.dec_rows = 0
+        self.totals = {"encoder": [0.0, 0, 0], "decoder": [0.0, 0, 0]}  # seconds, calls, rows
+
+    def _timed(self, part: str, fn, *args):
+        t0 = time.perf_counter()
+        out = fn(*args)
+        dt = time.perf_counter() - t0
+        with self._lock:
+            t = self.totals[part]
+            t[0], t[1], t[2] = t[0] + dt, t[1] + 1, t[2] + int(args[0].shape[0])
+        return out
 
     def encode(self, motion_n, control_n):
-        t0 = time.perf_counter()
-        out = self._bundle.encode(motion_n, control_n)
-        dt = time.perf_counter() - t0
-        with self._lock:
-            self.enc_s += dt
-            self.enc_calls += 1
-            self.enc_rows += int(motion_n.shape[0])
-        return out
+        return self._timed("encoder", self._bundle.encode, motion_n, control_n)
 
     def denoise(self, y_s, step, context):
-        t0 = time.perf_counter()
-        out = self._bundle.denoise(y_s, step, context)
-        dt = time.perf_counter() - t0
-        with self._lock:
-            self.dec_s += dt
-            self.dec_calls += 1
-            self.dec_rows += int(y_s.shape[0])
-        return out
+        return self._timed("decoder", self._bundle.denoise, y_s, step, context)
 
 
 def request_inputs(manifest, frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -155,8 +149,7 @@ async def _engine_once(bundle: TimedBundle, setting: Setting, n: int, frames: in
         "wall_s": wall, "frames": total, "aggregate_fps": total / wall,
         "per_stream_fps": median([r[1] / r[0] for r in results]),
         "finite": all(r[2] for r in results),
-        "encoder_s": bundle.enc_s, "decoder_s": bundle.dec_s, "encoder_calls": bundle.enc_calls,
-        "decoder_calls": bundle.dec_calls, "encoder_rows": bundle.enc_rows, "decoder_rows": bundle.dec_rows,
+        **{f"{part}_{k}": v for part, t in bundle.totals.items() for k, v in zip(("s", "calls", "rows"), t)},
     }
 
 
@@ -234,18 +227,17 @@ class Naive:
         s = torch.tensor([m.schedule.steps // 2])
         with torch.inference_mode():
             ctx = self.model.encode(x, c)
-        times: dict[int, list[float]] = {t: [] for t in candidates}
-        for _ in range(3):
-            for t in candidates:
-                torch.set_num_threads(t)
-                with torch.inference_mode():
+        def probe(t: int) -> float:
+            torch.set_num_threads(t)
+            with torch.inference_mode():
+                self.model.denoise(y, s, ctx)
+                n, t0 = 0, time.perf_counter()
+                while time.perf_counter() - t0 < seconds / 3 / len(candidates) or n < 3:
                     self.model.denoise(y, s, ctx)
-                    n, t0 = 0, time.perf_counter()
-                    while time.perf_counter() - t0 < seconds / 3 / len(candidates) or n < 3:
-                        self.model.denoise(y, s, ctx)
-                        n += 1
-                times[t].append((time.perf_counter() - t0) / n)
-        per_call = {t: median(v) for t, v in times.items()}
+                    n += 1
+            return (time.perf_counter() - t0) / n
+
+        per_call = {t: median(v) for t, v in interleave({t: lambda t=t: probe(t) for t in candidates}, 3).items()}
         self.threads = min(per_call, key=per_call.get)
         torch.set_num_threads(self.threads)
         return per_call
@@ -343,9 +335,8 @@ def bench_setting(mut: ModelUnderTest, setting: Setting, sessions: tuple[int, ..
                      frames, r + 1, eng_runs[-1]["aggregate_fps"],
                      f", naive {nai_runs[-1]['aggregate_fps']:.2f} fps" if nai_runs else "")
         row = {"sessions": n, "frames_per_session": frames, "engine": eng_runs, "naive": nai_runs}
-        agg = [e["aggregate_fps"] for e in eng_runs]
-        row["engine_aggregate_fps"] = median(agg)
-        row["engine_aggregate_min"], row["engine_aggregate_max"] = min(agg), max(agg)
+        row["engine_aggregate_fps"], row["engine_aggregate_min"], row["engine_aggregate_max"] = spread(
+            [e["aggregate_fps"] for e in eng_runs])
         row["engine_per_stream_fps"] = median([e["per_stream_fps"] for e in eng_runs])
         best = max(eng_runs, key=lambda e: e["aggregate_fps"])
         row["model_time_share"] = (best["encoder_s"] + best["decoder_s"]) / best["wall_s"]
@@ -355,14 +346,12 @@ def bench_setting(mut: ModelUnderTest, setting: Setting, sessions: tuple[int, ..
         row["mean_encoder_batch"] = best["encoder_rows"] / max(best["encoder_calls"], 1)
         row["finite"] = all(e["finite"] for e in eng_runs)
         if nai_runs:
-            nagg = [x["aggregate_fps"] for x in nai_runs]
-            row["naive_aggregate_fps"] = median(nagg)
-            row["naive_aggregate_min"], row["naive_aggregate_max"] = min(nagg), max(nagg)
+            row["naive_aggregate_fps"], row["naive_aggregate_min"], row["naive_aggregate_max"] = spread(
+                [x["aggregate_fps"] for x in nai_runs])
             row["naive_per_stream_fps"] = median([x["per_stream_fps"] for x in nai_runs])
             row["naive_requests_measured"] = min(x["requests_measured"] for x in nai_runs)
-            ratios = [e["aggregate_fps"] / x["aggregate_fps"] for e, x in zip(eng_runs, nai_runs)]
-            row["ratio"] = median(ratios)
-            row["ratio_min"], row["ratio_max"] = min(ratios), max(ratios)
+            row["ratio"], row["ratio_min"], row["ratio_max"] = spread(
+                [e["aggregate_fps"] / x["aggregate_fps"] for e, x in zip(eng_runs, nai_runs)])
         out["rows"].append(row)
     if nv is not None and plain_frames:
         nv.torch.set_num_threads(nv.threads)

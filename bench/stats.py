@@ -48,6 +48,11 @@ def time_calls(fn: Callable[[], object], repeats: int, min_seconds: float = 0.0,
     return out
 
 
+def per_call(fn: Callable[[], object], seconds: float) -> float:
+    """Median seconds per call of ``fn`` over at least one call and ``seconds`` in total (no warm-up)."""
+    return median(time_calls(fn, repeats=1, min_seconds=seconds, warmup=0))
+
+
 def interleave(cases: dict[str, Callable[[], float]], rounds: int) -> dict[str, list[float]]:
     """Run each case once per round, in turn (A B C A B C ...), so that a drift of the machine's
     speed hits every case alike; each case returns one measurement. Returns the lists per case."""

@@ -32,6 +32,7 @@ from pathlib import Path
 import httpx
 
 from bench.e2e import LATENCY_BUDGET_S, MIN_STREAM_FPS, Server, grpc_trial, pattern_name
+from bench.tables import markdown_table
 
 log = logging.getLogger(__name__)
 
@@ -57,40 +58,22 @@ def _bundle_dir(name: str) -> Path:
     return Path(resolve_bundle(name))
 
 
-def trial(server, bundle: Path, chunk: int, n: int, seconds: float, sampler: str | None = None) -> dict:
-    """One load of ``n`` streams of ``chunk`` controls per message (``bench.e2e.grpc_trial``), logged."""
-    r = grpc_trial(server, bundle, n, seconds, chunk, sampler=sampler)
-    log.info("%s x %d: admitted %d, refused %d, p99 %.1f ms, min %.2f fps, %d errors: %s", r["pattern"], n,
-             r["admitted"], r["refused"], r["p99_ms"] or -1, r["min_stream_fps"], r["errors"],
-             "pass" if r["passed"] else "FAIL")
-    return r
-
-
 def measure_setting(name: str, cfg: dict, seconds: float, ladder_seconds: float, quick: bool) -> dict:
+    """Each pattern at its target load, then 1.25x up after a pass (0.7x down after a failure) until it turns."""
     bundle = _bundle_dir(cfg["bundle"])
     out: dict = {"setting": name, **{k: v for k, v in cfg.items() if k != "env"}, "env": cfg["env"], "patterns": []}
     with Server(bundle, cfg["threads"], env_extra=cfg["env"]) as server:
-        trial(server, bundle, 1, 2, 2.0)  # warm-up
+        grpc_trial(server, bundle, 2, 2.0, 1)  # warm-up
         for chunk in (1, 4):
             pattern = pattern_name(chunk)
-            target = TARGETS[pattern]
-            at_target = trial(server, bundle, chunk, target, seconds, cfg.get("sampler"))
-            ladder = []
-            n = target
-            if at_target["passed"]:
-                while not quick and n < 128:
-                    n = int(n * 1.25) + 1
-                    r = trial(server, bundle, chunk, n, ladder_seconds, cfg.get("sampler"))
-                    ladder.append(r)
-                    if not r["passed"]:
-                        break
-            else:
-                while not quick and n > 2:
-                    n = max(1, int(n * 0.7))
-                    r = trial(server, bundle, chunk, n, ladder_seconds, cfg.get("sampler"))
-                    ladder.append(r)
-                    if r["passed"]:
-                        break
+            n = target = TARGETS[pattern]
+            at_target = grpc_trial(server, bundle, target, seconds, chunk, sampler=cfg.get("sampler"))
+            ladder, up = [], at_target["passed"]
+            while not quick and (n < 128 if up else n > 2):
+                n = int(n * 1.25) + 1 if up else max(1, int(n * 0.7))
+                ladder.append(grpc_trial(server, bundle, n, ladder_seconds, chunk, sampler=cfg.get("sampler")))
+                if ladder[-1]["passed"] != up:
+                    break
             passing = [r["streams"] for r in [at_target, *ladder] if r["passed"]]
             out["patterns"].append({"pattern": pattern, "target": target, "at_target": at_target, "ladder": ladder,
                                     "largest_passing": max(passing) if passing else 0})
@@ -104,9 +87,9 @@ def measure_admission(cfg: dict, seconds: float) -> dict:
     with Server(bundle, cfg["threads"], env_extra=env) as server:
         limits = httpx.get(server.url + "/model", timeout=10).json()["limits"]
         capacity = int(limits["stream_capacity"])
-        trial(server, bundle, 1, 2, 2.0)  # warm-up
+        grpc_trial(server, bundle, 2, 2.0, 1)  # warm-up
         offered = 2 * capacity
-        r = trial(server, bundle, 1, offered, seconds)
+        r = grpc_trial(server, bundle, offered, seconds, 1)
     checks = {
         "admitted_the_capacity": r["admitted"] == capacity,
         "refused_the_rest": r["refused"] == offered - capacity,
@@ -117,19 +100,17 @@ def measure_admission(cfg: dict, seconds: float) -> dict:
     return {"capacity": capacity, "self_benchmark": limits, "offered": offered, "trial": r, "checks": checks}
 
 
-def _row(r: dict) -> str:
+def _trials(trials: list[dict]) -> str:
     def f(v, spec=".1f"):
         return "-" if v is None else format(v, spec)
 
-    return (f"| {r['streams']} | {r['admitted']} | {r['refused']} | {f(r['p50_ms'])} | {f(r['p99_ms'])} | "
-            f"{f(r['worst_stream_p99_ms'])} | {f(r['min_stream_fps'], '.2f')} | {r['errors']} | "
-            f"{f(r.get('server_cpu_cores'), '.2f')} | {f(r.get('server_cpu_ms_per_frame'), '.2f')} | "
-            f"{'pass' if r['passed'] else 'fail'} |")
-
-
-HEADER = ("| streams | admitted | refused | p50 ms | p99 ms | worst stream p99 ms | slowest stream frames/s | errors "
-          "| server CPU cores | server CPU ms per frame | verdict |\n| ---: | ---: | ---: | ---: | ---: | ---: | ---: "
-          "| ---: | ---: | ---: | --- |")
+    return markdown_table(
+        ["streams", "admitted", "refused", "p50 ms", "p99 ms", "worst stream p99 ms", "slowest stream frames/s", "errors",
+         "server CPU cores", "server CPU ms per frame", "verdict"],
+        [(str(r["streams"]), str(r["admitted"]), str(r["refused"]), f(r["p50_ms"]), f(r["p99_ms"]),
+          f(r["worst_stream_p99_ms"]), f(r["min_stream_fps"], ".2f"), str(r["errors"]), f(r.get("server_cpu_cores"), ".2f"),
+          f(r.get("server_cpu_ms_per_frame"), ".2f"), "pass" if r["passed"] else "fail") for r in trials],
+        align="r" * 10 + "l")
 
 
 def markdown(res: dict) -> str:
@@ -155,12 +136,11 @@ def markdown(res: dict) -> str:
                      f"{p99(c)} | {c['largest_passing']} |")
     for s in res["settings"]:
         for p in s["patterns"]:
-            lines += ["", f"**{s['setting']}, {p['pattern']}**", "", HEADER, _row(p["at_target"])]
-            lines += [_row(r) for r in p["ladder"]]
+            lines += ["", f"**{s['setting']}, {p['pattern']}**", "", _trials([p["at_target"], *p["ladder"]])]
     a = res.get("admission")
     if a:
         lines += ["", f"**Admission** ({res['admission_setting']}, stream capacity from the start-up self-benchmark: "
-                  f"{a['capacity']} streams; offered {a['offered']} joystick streams)", "", HEADER, _row(a["trial"]), "",
+                  f"{a['capacity']} streams; offered {a['offered']} joystick streams)", "", _trials([a["trial"]]), "",
                   "Checks: " + ", ".join(f"{k} {'ok' if v else 'FAILED'}" for k, v in a["checks"].items()) + "."]
     return "\n".join(lines) + "\n"
 
