@@ -205,7 +205,7 @@ def grpc_trial(server, bundle_dir: Path, n: int, seconds: float, chunk: int, loo
     return r
 
 
-def stream_search(server: "bench.load.Server", bundle_dir: Path, chunk: int, seconds: float, ladder: tuple[int, ...],
+def stream_search(server, bundle_dir: Path, chunk: int, seconds: float, ladder: tuple[int, ...],
                   bisect: int = 2, lookahead: int = 0) -> dict:
     """Climb ``ladder`` until a load fails, then bisect; the largest passing N and every trial."""
     trials: list[dict] = []

@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
 import json
 import logging
 import math
@@ -41,6 +42,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -210,8 +212,13 @@ def bodies(url: str) -> dict:
 
 
 def _auth_headers() -> dict:
+    """The ``authorization`` header for ``MODIFF_LOAD_API_KEY`` (none without it); ``_grpc_metadata`` the same."""
     key = os.environ.get("MODIFF_LOAD_API_KEY")
     return {"authorization": f"Bearer {key}"} if key else {}
+
+
+def _grpc_metadata():
+    return tuple(_auth_headers().items()) or None
 
 
 def generate_body(base: dict, frames: int, k: int = 0, sampler: dict | None = None) -> dict:
@@ -404,11 +411,6 @@ async def grpc_unary(stub, body: dict, tally: Tally, frames: int) -> None:
     tally.add("OK", time.perf_counter() - t0)
 
 
-def _grpc_metadata():
-    key = os.environ.get("MODIFF_LOAD_API_KEY")
-    return (("authorization", f"Bearer {key}"),) if key else None
-
-
 async def stream_session(stub, body: dict, tally: Tally, rng: random.Random, cancel: bool, chunks: int = 6,
                          pace_s: float = 0.02) -> None:
     """One stream: start, send ``chunks`` control chunks (the control changes half-way), then
@@ -483,26 +485,22 @@ async def mixed_load(server: Server, base: dict, seconds: float, workers: dict, 
             grpc.aio.insecure_channel(server.grpc_target) as channel:
         stub = pb_grpc.MotionServiceStub(channel)
 
+        kinds = {  # one operation of each kind of worker
+            "rest": lambda: rest_generate(client, generate_body(base["generate"], frames, ops), tally, frames),
+            "grpc": lambda: grpc_unary(stub, generate_body(base["generate"], frames, ops), tally, frames),
+            "stream": lambda: stream_session(stub, generate_body(base["generate"], 1, ops), tally, rng,
+                                             cancel=rng.random() < 0.3),
+            "reconstruct": lambda: rest_reconstruct(client, recon, tally),
+        }
+
         def more() -> bool:
             nonlocal ops
             ops += 1
             return time.perf_counter() < t_end and ops <= max_ops
 
-        async def rest_worker(i):
+        async def worker(kind: str) -> None:
             while more():
-                await rest_generate(client, generate_body(base["generate"], frames, ops), tally, frames)
-
-        async def grpc_worker(i):
-            while more():
-                await grpc_unary(stub, generate_body(base["generate"], frames, ops), tally, frames)
-
-        async def stream_worker(i):
-            while more():
-                await stream_session(stub, generate_body(base["generate"], 1, ops), tally, rng, cancel=rng.random() < 0.3)
-
-        async def reconstruct_worker(i):
-            while more():
-                await rest_reconstruct(client, recon, tally)
+                await kinds[kind]()
 
         async def sampler():
             t0 = time.perf_counter()
@@ -512,9 +510,8 @@ async def mixed_load(server: Server, base: dict, seconds: float, workers: dict, 
                                 **{g: m.get(g) for g in GAUGES}})
                 await asyncio.sleep(sample_every_s)
 
-        kinds = {"rest": rest_worker, "grpc": grpc_worker, "stream": stream_worker, "reconstruct": reconstruct_worker}
         t0 = time.perf_counter()
-        await asyncio.gather(sampler(), *(kinds[k](i) for k, n in workers.items() for i in range(n)))
+        await asyncio.gather(sampler(), *(worker(k) for k, n in workers.items() for _ in range(n)))
         elapsed = time.perf_counter() - t0
     return {"seconds": round(elapsed, 1), "operations": tally.total, "workers": workers, "samples": samples,
             **tally.summary()}
@@ -731,10 +728,13 @@ async def _shutdown_scenario(server: Server, base: dict, streams: int, unary: in
             body = generate_body(gen, frames, 1000 + i, sampler={"name": "ddpm", "steps": int(base["model"]["diffusion_steps"])})
             try:
                 r = await client.post("/generate", json=body)
-                ok = r.status_code != 200 or len(r.json()["frames"]) == frames
-                unary_results.append({"status": r.status_code, "whole": ok, "json": _is_json(r)})
+                data = r.json()
+                unary_results.append({"status": r.status_code, "whole": r.status_code != 200 or len(data["frames"]) == frames,
+                                      "json": True})
             except httpx.HTTPError as e:
                 unary_results.append({"status": type(e).__name__, "whole": False, "json": False})
+            except ValueError:  # not JSON
+                unary_results.append({"status": r.status_code, "whole": False, "json": False})
 
         tasks = [asyncio.create_task(joystick(i)) for i in range(streams)]
         # Half the unary requests finish within the grace period, half would not.
@@ -766,14 +766,6 @@ async def _shutdown_scenario(server: Server, base: dict, streams: int, unary: in
     return {"streams": stream_results, "unary": unary_results, "ready_flip_s": ready_flip_s,
             "new_rest_status": refused.status_code, "new_rest_retry_after": refused.headers.get("retry-after"),
             "new_grpc_code": grpc_refused, "exit_code": exit_code, "exit_s": round(exit_s, 2)}
-
-
-def _is_json(r) -> bool:
-    try:
-        r.json()
-        return True
-    except Exception:
-        return False
 
 
 def run_shutdown(bundle: Path, sizes: Sizes, streams: int, unary: int, grace_s: float) -> dict:
@@ -835,17 +827,12 @@ def write_report(out: Path, result: dict) -> None:
                   f"(allowed {ls['rss_allowed_growth_kb']} kB)", ""]
     if "shutdown" in result:
         d = result["shutdown"]
-        codes: dict[str, int] = {}
-        for st in d["streams"]:
-            codes[st["code"]] = codes.get(st["code"], 0) + 1
-        statuses: dict[str, int] = {}
-        for u in d["unary"]:
-            statuses[str(u["status"])] = statuses.get(str(u["status"]), 0) + 1
+        codes, statuses = Counter(st["code"] for st in d["streams"]), Counter(str(u["status"]) for u in d["unary"])
         lines += ["## Shutdown under load", "",
                   f"- SIGTERM with {len(d['streams'])} streams and {len(d['unary'])} REST requests in flight, grace {d['grace_s']} s",
                   f"- readiness 503 after {d['ready_flip_s']} s; new REST {d['new_rest_status']} (Retry-After "
                   f"{d['new_rest_retry_after']}), new gRPC {d['new_grpc_code']}",
-                  f"- streams ended {codes}; REST answers {statuses}; exit {d['exit_code']} after {d['exit_s']} s", ""]
+                  f"- streams ended {dict(codes)}; REST answers {dict(statuses)}; exit {d['exit_code']} after {d['exit_s']} s", ""]
     lines += ["## Checks", ""]
     for section in SECTIONS:
         for name, ok in result.get(section, {}).get("checks", {}).items():
@@ -866,11 +853,8 @@ def run(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("httpx").setLevel(logging.WARNING)  # one line per request would be most of the output
-    sizes = QUICK if args.quick else FULL
-    if args.soak_s:
-        sizes = Sizes(**{**sizes.__dict__, "soak_s": args.soak_s})
-    if args.stream_s:
-        sizes = Sizes(**{**sizes.__dict__, "stream_s": args.stream_s})
+    sizes = dataclasses.replace(QUICK if args.quick else FULL,
+                                **{k: v for k, v in (("soak_s", args.soak_s), ("stream_s", args.stream_s)) if v})
     parts = args.only or list(SECTIONS)
     command = "python -m bench.load " + " ".join(argv if argv is not None else sys.argv[1:])
     result: dict = {"size": "quick" if args.quick else "full", "command": command, "frames": sizes.frames}
@@ -882,15 +866,12 @@ def run(argv: list[str] | None = None) -> int:
             try:
                 base = bodies(server.url)
                 result["model"] = {k: base["model"][k] for k in ("name", "version", "limits")}
-                if "overload" in parts:
-                    log.info("overload run")
-                    result["overload"] = run_overload(server, base, sizes, args.overload_factor)
-                if "soak" in parts:
-                    log.info("soak run (%.0f s)", sizes.soak_s)
-                    result["soak"] = run_soak(server, base, sizes)
-                if "long_stream" in parts:
-                    log.info("long stream (%.0f s)", sizes.stream_s)
-                    result["long_stream"] = run_long_stream(server, base, sizes)
+                on_one_server = {"overload": lambda: run_overload(server, base, sizes, args.overload_factor),
+                                 "soak": lambda: run_soak(server, base, sizes),
+                                 "long_stream": lambda: run_long_stream(server, base, sizes)}
+                for name in (n for n in on_one_server if n in parts):
+                    log.info("%s run", name)
+                    result[name] = on_one_server[name]()
             finally:
                 result["exit_code"] = server.stop()
                 result["server_log_has_traceback"] = "Traceback" in server.log_text()

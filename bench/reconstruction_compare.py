@@ -158,7 +158,7 @@ def run(args: argparse.Namespace) -> int:
 
     ratios(rows)
     lines = [
-        f"# Reconstruction: paper (III-E) vs inpainting vs naive interpolation vs the mean pose",
+        "# Reconstruction: paper (III-E) vs inpainting vs naive interpolation vs the mean pose",
         "",
         f"- bundle: `{Path(args.bundle).name}` ({m.model.get('name')} {m.model.get('version')}), "
         f"sampler {sampler.name} {sampler.steps} steps, {fps_} frame(s) per step",
