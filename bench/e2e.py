@@ -1,22 +1,16 @@
-"""Section 5: end to end against a live ``modiff serve`` on loopback.
+"""Section 5: end to end against a live ``modiff serve`` on loopback (docs/BENCHMARKS.md, section 5).
 
-The server is a subprocess (``python -m modiff.cli serve --bundle DIR``, free ports, the stream
-and job caps raised above the load so that the model, not a limit, decides). The load runs in a
-second subprocess (``python -m bench.e2e client ...``) so that it does not share the server's
-interpreter; both share the machine's cores, as a sidecar client would.
+The server is a subprocess (``bench.load.Server``, the stream and job caps raised above the load
+so that the model, not a limit, decides); the load runs in a second subprocess
+(``python -m bench.e2e client grpc|rest ...``) on the same cores, as a sidecar client would.
 
-- **gRPC streams**: N concurrent ``StreamGenerate`` calls, each sending controls in real time
-  (20 per second, the data's frame rate) for a fixed time: pattern ``joystick`` sends one
-  control every 50 ms; pattern ``chunk4`` sends 4 controls every 200 ms (a client that plans
-  200 ms ahead); pattern ``joystick-lookahead1`` is the joystick with ``StreamStart.lookahead = 1``
-  (the server waits for control j+1 before frame j: two frames per autoregressive step, every
-  other frame up to 50 ms later). Stream phases are spread evenly over the period. Frame latency = time from
-  sending a control to receiving its frame. The first second of each stream is warm-up. A load
-  passes when no call fails, every frame arrives, every stream receives >= 19.5 frames/s and the
-  p99 frame latency over all streams is under 100 ms. The search climbs a ladder of N and
-  bisects between the last pass and the first failure.
-- **REST**: C concurrent clients, each posting ``POST /generate`` (20 frames, the model's default
-  sampler) back to back for a fixed time: requests/s, frames/s and latency percentiles.
+- **gRPC streams** (``grpc_streams``): N ``StreamGenerate`` calls sending controls in real time,
+  one per 50 ms (``joystick``), the same with ``StreamStart.lookahead = 1``, or 4 per 200 ms
+  (``chunk4``), phases spread over the period; frame latency = a frame's receive time minus its
+  control's send time, the first second is warm-up. A load passes with no failed call, every
+  frame, every stream >= 19.5 frames/s and p99 < 100 ms; ``stream_search`` climbs a ladder of N
+  and bisects between the last pass and the first failure.
+- **REST** (``rest_load``): C clients posting ``/generate`` (20 frames) back to back.
 """
 
 from __future__ import annotations

@@ -29,6 +29,13 @@ log = logging.getLogger("bench")
 SECTIONS = ("peak", "calls", "sampling", "e2e", "quality")
 
 
+def _sections(text: str) -> list[str]:
+    names = [s.strip() for s in text.split(",") if s.strip()]
+    if set(names) - set(SECTIONS):
+        raise argparse.ArgumentTypeError(f"unknown {sorted(set(names) - set(SECTIONS))} (expected {','.join(SECTIONS)})")
+    return names
+
+
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--out", default="docs/bench", help="directory for results.json, tables.md, throughput.png")
     ap.add_argument("--quick", action="store_true", help="short smoke run (~2 minutes)")
@@ -41,7 +48,8 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                     help="onnxruntime intra-op threads of every measurement, and of the matmul limit: a number, or "
                          "'auto' (default): the fewest threads in 1..nproc whose onnxruntime matmul rate right now is "
                          "within 15%% of the best (nproc on a quiet machine)")
-    ap.add_argument("--sections", default=",".join(SECTIONS), help=f"comma-separated subset of {','.join(SECTIONS)}")
+    ap.add_argument("--sections", type=_sections, default=list(SECTIONS),
+                    help=f"comma-separated subset of {','.join(SECTIONS)}")
     ap.add_argument("--eval-data", default="data/prepared/humanoid3d.npz", help="prepared clips for modiff eval")
     ap.add_argument("--log-level", default="INFO")
 
@@ -227,14 +235,8 @@ def run(args: argparse.Namespace) -> int:
     from bench.flops import decoder_graph, encoder_graph
 
     t_start = time.perf_counter()
-    root = Path(__file__).resolve().parent.parent
-    os.chdir(root)
-    sections = [s.strip() for s in args.sections.split(",") if s.strip()]
-    unknown = sorted(set(sections) - set(SECTIONS))
-    if unknown:
-        log.error("--sections: unknown %s (expected %s)", unknown, ",".join(SECTIONS))
-        return 2
-    plan = _plan(args.quick)
+    os.chdir(Path(__file__).resolve().parent.parent)
+    sections, plan = args.sections, _plan(args.quick)
     command = "python -m bench.run " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     cpu0 = machine.process_cpu_s()
     monitor = machine.ContentionMonitor(interval=2.0 if args.quick else 5.0).start()

@@ -1,25 +1,17 @@
 """Sections 3 and 4: sampling through the service engine against a naive PyTorch loop.
 
-- **Engine**: ``service.engine.Engine`` in this process (its Batcher worker thread, continuous
-  batching over diffusion steps, one ``model.runtime.rollout.tick`` per model call), fed by N
-  concurrent ``Engine.generate`` calls on an asyncio loop, each asking for F frames. Aggregate
-  frames/s = N F / wall time (first submit to last answer); per stream = F / that request's time.
-- **Naive baseline**: what a user would write from the paper: per request, the PyTorch
-  reference sampler (``model.nn.reference_sampler.sample``: paper Algorithm 2, encoder once per
-  autoregressive step, batch 1) in eager mode; N requests served one after another (a single
-  worker, no batching). Same weights, sampler, frames per step and frames per request as the
-  engine. Its torch thread count is the faster of 1 and ``threads`` (probed first), so the ratio
-  is not inflated by thread oversubscription.
-- **Plain Algorithm 2**: the paper's loop taken literally (the whole network, encoder included,
-  at every diffusion step), one request: shows what the reference sampler's once-per-step
-  encoding already saves.
+- **Engine**: ``service.engine.Engine`` in this process, fed by N concurrent ``Engine.generate``
+  calls of F frames; aggregate frames/s = N F / wall time, per stream = F / a request's time.
+- **Naive baseline** (``Naive``): per request, the PyTorch reference sampler
+  (``model.nn.reference_sampler.sample``: paper Algorithm 2, encoder once per autoregressive step,
+  batch 1, eager), the N requests one after another; same weights, sampler, frames per step and
+  frames as the engine, on the faster of the torch thread counts probed.
+- **Plain Algorithm 2**: the paper's loop taken literally (the whole network at every diffusion
+  step), one request.
 
-Engine and naive runs alternate (A B A B ...) at each concurrency; medians and min-max over the
-rounds are reported, and the ratio is the median of the per-round ratios.
-
-The model-time split (encoder calls, decoder calls, the rest) comes from timing every
-``encode``/``denoise`` call the engine makes; ``profile_tick_loop`` adds a cProfile of the same
-work driven by ``run_to_completion`` (the tick loop without the service around it).
+Engine and naive runs alternate at each concurrency: medians and min-max over the rounds, the
+ratio is the median of per-round ratios. ``TimedBundle`` splits the model time (encoder and
+decoder calls); ``profile_tick_loop`` is a cProfile of the same work without the service.
 """
 
 from __future__ import annotations
