@@ -1,22 +1,16 @@
-"""Section 5: end to end against a live ``modiff serve`` on loopback.
+"""Section 5: end to end against a live ``modiff serve`` on loopback (docs/BENCHMARKS.md, section 5).
 
-The server is a subprocess (``python -m modiff.cli serve --bundle DIR``, free ports, the stream
-and job caps raised above the load so that the model, not a limit, decides). The load runs in a
-second subprocess (``python -m bench.e2e client ...``) so that it does not share the server's
-interpreter; both share the machine's cores, as a sidecar client would.
+The server is a subprocess (``bench.load.Server``, the stream and job caps raised above the load
+so that the model, not a limit, decides); the load runs in a second subprocess
+(``python -m bench.e2e client grpc|rest ...``) on the same cores, as a sidecar client would.
 
-- **gRPC streams**: N concurrent ``StreamGenerate`` calls, each sending controls in real time
-  (20 per second, the data's frame rate) for a fixed time: pattern ``joystick`` sends one
-  control every 50 ms; pattern ``chunk4`` sends 4 controls every 200 ms (a client that plans
-  200 ms ahead); pattern ``joystick-lookahead1`` is the joystick with ``StreamStart.lookahead = 1``
-  (the server waits for control j+1 before frame j: two frames per autoregressive step, every
-  other frame up to 50 ms later). Stream phases are spread evenly over the period. Frame latency = time from
-  sending a control to receiving its frame. The first second of each stream is warm-up. A load
-  passes when no call fails, every frame arrives, every stream receives >= 19.5 frames/s and the
-  p99 frame latency over all streams is under 100 ms. The search climbs a ladder of N and
-  bisects between the last pass and the first failure.
-- **REST**: C concurrent clients, each posting ``POST /generate`` (20 frames, the model's default
-  sampler) back to back for a fixed time: requests/s, frames/s and latency percentiles.
+- **gRPC streams** (``grpc_streams``): N ``StreamGenerate`` calls sending controls in real time,
+  one per 50 ms (``joystick``), the same with ``StreamStart.lookahead = 1``, or 4 per 200 ms
+  (``chunk4``), phases spread over the period; frame latency = a frame's receive time minus its
+  control's send time, the first second is warm-up. A load passes with no failed call, every
+  frame, every stream >= 19.5 frames/s and p99 < 100 ms; ``stream_search`` climbs a ladder of N
+  and bisects between the last pass and the first failure.
+- **REST** (``rest_load``): C clients posting ``/generate`` (20 frames) back to back.
 """
 
 from __future__ import annotations
@@ -31,6 +25,7 @@ import time
 from pathlib import Path
 
 
+from bench.load import closed_loop, controls_pb, stream_start_pb
 from bench.stats import median, percentile
 
 log = logging.getLogger(__name__)
@@ -40,8 +35,7 @@ LATENCY_BUDGET_S = 0.100
 MIN_STREAM_FPS = 19.5
 
 
-def Server(bundle_dir: Path, threads: int, max_streams: int = 256, ready_timeout_s: float = 180.0,
-           launcher: list[str] | None = None, row_split: int = 1, env_extra: dict | None = None):
+def Server(bundle_dir: Path, threads: int, max_streams: int = 256, row_split: int = 1, env_extra: dict | None = None):
     """A started ``bench.load.Server`` (use it as a context manager) sized for a benchmark: stream
     and job caps raised to ``max_streams`` so that the model, not a limit, decides; ``threads``
     onnxruntime threads and ``row_split``; no API key; ``env_extra``: more ``MODIFF_*`` values
@@ -51,18 +45,19 @@ def Server(bundle_dir: Path, threads: int, max_streams: int = 256, ready_timeout
     env = {"MODIFF_MAX_STREAMS": max_streams, "MODIFF_STREAM_CAPACITY": max_streams, "MODIFF_MAX_ACTIVE_JOBS": max_streams, "MODIFF_MAX_QUEUE": max_streams,
            "MODIFF_INTRA_OP_THREADS": threads, "MODIFF_INTER_OP_THREADS": 1, "MODIFF_ROW_SPLIT": row_split,
            "MODIFF_LOG_LEVEL": "WARNING", "MODIFF_API_KEY": "", **(env_extra or {})}
-    server = Serve(Path(bundle_dir), env={k: str(v) for k, v in env.items()},
-                   **({"launcher": tuple(launcher)} if launcher else {}))
-    server.start(timeout=ready_timeout_s)
+    server = Serve(Path(bundle_dir), env={k: str(v) for k, v in env.items()})
+    server.start(timeout=180.0)
     log.info("modiff serve ready (HTTP %d, gRPC %d, pid %d)", server.http_port, server.grpc_port, server.proc.pid)
     return server
 
 
-def _inputs(bundle_dir: Path, frames: int):
+def _body(bundle_dir: Path, frames: int) -> dict:
+    """A ``/generate`` body of ``frames`` realistic controls (``bench.sampling.request_inputs``)."""
     from bench.sampling import request_inputs
     from model.runtime.bundle import read_manifest
 
-    return request_inputs(read_manifest(bundle_dir), frames)
+    hp, hc, ctrl = request_inputs(read_manifest(bundle_dir), frames)
+    return {"history": {"poses": hp.tolist(), "controls": hc.tolist()}, "controls": ctrl.tolist()}
 
 
 PATTERNS = ((1, 0), (1, 1), (4, 0))  # (controls per message, StreamStart.lookahead) of each client pattern
@@ -79,14 +74,14 @@ async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, ch
     ``sampler``: "NAME:STEPS" in every StreamStart (default: the model's)."""
     import grpc
 
-    from modiff.v1 import modiff_pb2 as pb
     from modiff.v1 import modiff_pb2_grpc as pb_grpc
 
     total = int(round(seconds * FPS))
-    hp, hc, ctrl = _inputs(bundle_dir, total)
-    history = pb.History(poses=[pb.Pose(values=p.tolist()) for p in hp],
-                         controls=[pb.Control(dx=float(c[0]), dz=float(c[1]), dr=float(c[2])) for c in hc])
-    controls = [pb.Control(dx=float(c[0]), dz=float(c[1]), dr=float(c[2])) for c in ctrl]
+    body = _body(bundle_dir, total)
+    if sampler:
+        name, steps = sampler.split(":")
+        body["sampler"] = {"name": name, "steps": int(steps)}
+    chunks = [controls_pb(body["controls"][i:i + chunk]) for i in range(0, total, chunk)]
     period = chunk / FPS
     channel = grpc.aio.insecure_channel(target, options=[("grpc.max_receive_message_length", 8 << 20)])
     stub = pb_grpc.MotionServiceStub(channel)
@@ -98,16 +93,11 @@ async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, ch
         recv = [0.0] * total
         got = 0
         phase = t_start + period * k / n
-        start = pb.StreamStart(session_id=f"bench-stream-{k}", history=history, seed=k)
-        if lookahead:
-            start.lookahead = lookahead
-        if sampler:
-            name, steps = sampler.split(":")
-            start.sampler.CopyFrom(pb.Sampler(name=name, steps=int(steps)))
+        start = stream_start_pb({**body, "controls": [], "session_id": f"bench-stream-{k}", "seed": k}, lookahead)
         call = stub.StreamGenerate()
         err = refused = None
         try:
-            await call.write(pb.StreamRequest(start=start))
+            await call.write(start)
             # the handshake (docs/API.md, "Streams"): no control before the server admitted the stream
             if dict(await call.initial_metadata()).get("modiff-admission") != "admitted":
                 code = await call.code()
@@ -123,7 +113,7 @@ async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, ch
                     now = time.perf_counter()
                     for j in range(i, min(i + chunk, total)):
                         sent[j] = now
-                    await call.write(pb.StreamRequest(controls=pb.ControlChunk(controls=controls[i:i + chunk])))
+                    await call.write(chunks[i // chunk])
                 await call.done_writing()
 
             writer = asyncio.create_task(write())
@@ -164,39 +154,14 @@ async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, ch
 
 
 async def rest_load(url: str, bundle_dir: Path, concurrency: int, seconds: float, frames: int) -> dict:
-    """C clients posting /generate back to back for ``seconds``; latency percentiles and throughput."""
-    import httpx
-
-    hp, hc, ctrl = _inputs(bundle_dir, frames)
-    body = {"history": {"poses": hp.tolist(), "controls": hc.tolist()}, "controls": ctrl.tolist()}
-    lat: list[float] = []
-    errors: list[str] = []
-    limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
-    async with httpx.AsyncClient(base_url=url, limits=limits, timeout=120.0) as client:
-        await client.post("/generate", json={**body, "session_id": "bench-warmup", "seed": 0})
-        t_end = time.perf_counter() + seconds
-        t0 = time.perf_counter()
-
-        async def worker(k: int):
-            i = 0
-            while time.perf_counter() < t_end:
-                t = time.perf_counter()
-                r = await client.post("/generate", json={**body, "session_id": f"bench-rest-{k}-{i}", "seed": i})
-                if r.status_code == 200:
-                    lat.append(time.perf_counter() - t)
-                else:
-                    errors.append(f"{r.status_code}: {r.text[:120]}")
-                i += 1
-
-        await asyncio.gather(*(worker(k) for k in range(concurrency)))
-        wall = time.perf_counter() - t0
-    return {
-        "concurrency": concurrency, "frames_per_request": frames, "seconds": wall, "requests": len(lat),
-        "errors": len(errors), "first_error": errors[0] if errors else None,
-        "requests_per_s": len(lat) / wall, "frames_per_s": len(lat) * frames / wall,
-        "p50_ms": percentile(lat, 50) * 1e3 if lat else None, "p90_ms": percentile(lat, 90) * 1e3 if lat else None,
-        "p99_ms": percentile(lat, 99) * 1e3 if lat else None,
-    }
+    """C clients posting /generate back to back for ``seconds`` (``bench.load.closed_loop``), after one warm-up."""
+    body = _body(bundle_dir, frames)
+    r = await closed_loop(url, lambda k: {**body, "session_id": f"bench-rest-{k}", "seed": k}, concurrency, seconds,
+                          frames, warmup=True)
+    ms = {f"{q}_ms": r[f"{q}_s"] * 1e3 if r["requests"] else None for q in ("p50", "p90", "p99")}
+    return {"concurrency": concurrency, "frames_per_request": frames, "seconds": r["seconds"], "requests": r["requests"],
+            "errors": r["total"] - r["requests"], "first_error": next((k for k in r["outcomes"] if k != "200"), None),
+            "requests_per_s": r["requests_per_s"], "frames_per_s": r["frames_per_s"], **ms}
 
 
 def _client(args: list[str], timeout_s: float) -> dict:
@@ -209,32 +174,39 @@ def _client(args: list[str], timeout_s: float) -> dict:
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
-def grpc_trial(server, bundle_dir: Path, n: int, seconds: float, chunk: int, lookahead: int = 0,
-               sampler: str | None = None) -> dict:
-    """One load of ``n`` real-time streams (the ``client grpc`` subprocess), with the server's CPU
-    use over it: ``server_cpu_cores`` and ``server_cpu_ms_per_frame`` (None where unreadable)."""
+def _server_cpu(server, args: list[str], timeout_s: float, lead_s: float = 0.0) -> dict:
+    """One load in a client subprocess with the server's CPU use over it: ``server_cpu_cores`` (over
+    the load's seconds plus ``lead_s``) and, for streams, ``server_cpu_ms_per_frame`` (None where unreadable)."""
     cpu0 = server.cpu_s()
-    r = _client(["grpc", "--target", server.grpc_target, "--bundle", str(bundle_dir), "--streams", str(n),
-                 "--seconds", str(seconds), "--chunk", str(chunk), "--lookahead", str(lookahead),
-                 *(["--sampler", sampler] if sampler else [])], timeout_s=seconds * 6 + 120)
+    r = _client(args, timeout_s)
     cpu1 = server.cpu_s()
-    r["server_cpu_cores"] = (cpu1 - cpu0) / (r["seconds"] + 0.5) if cpu0 is not None and cpu1 is not None else None
-    r["server_cpu_ms_per_frame"] = ((cpu1 - cpu0) * 1e3 / r["frames"]
-                                    if cpu0 is not None and cpu1 is not None and r["frames"] else None)
+    used = None if cpu0 is None or cpu1 is None else cpu1 - cpu0
+    r["server_cpu_cores"] = None if used is None else used / (r["seconds"] + lead_s)
+    if "frames" in r:
+        r["server_cpu_ms_per_frame"] = used * 1e3 / r["frames"] if used is not None and r["frames"] else None
     return r
 
 
-def stream_search(server: "bench.load.Server", bundle_dir: Path, chunk: int, seconds: float, ladder: tuple[int, ...],
+def grpc_trial(server, bundle_dir: Path, n: int, seconds: float, chunk: int, lookahead: int = 0,
+               sampler: str | None = None) -> dict:
+    """One load of ``n`` real-time streams (the ``client grpc`` subprocess) with the server's CPU use, logged."""
+    r = _server_cpu(server, ["grpc", "--target", server.grpc_target, "--bundle", str(bundle_dir), "--streams", str(n),
+                             "--seconds", str(seconds), "--chunk", str(chunk), "--lookahead", str(lookahead),
+                             *(["--sampler", sampler] if sampler else [])], seconds * 6 + 120, lead_s=0.5)
+    log.info("gRPC %s x %d streams: admitted %d, refused %d, p99 %.1f ms, min stream %.2f fps, %d errors: %s",
+             r["pattern"], n, r["admitted"], r["refused"], r["p99_ms"] or -1, r["min_stream_fps"], r["errors"],
+             "pass" if r["passed"] else "FAIL")
+    return r
+
+
+def stream_search(server, bundle_dir: Path, chunk: int, seconds: float, ladder: tuple[int, ...],
                   bisect: int = 2, lookahead: int = 0) -> dict:
     """Climb ``ladder`` until a load fails, then bisect; the largest passing N and every trial."""
     trials: list[dict] = []
 
     def trial(n: int) -> dict:
-        r = grpc_trial(server, bundle_dir, n, seconds, chunk, lookahead)
-        trials.append(r)
-        log.info("gRPC %s x %d streams: p99 %.1f ms, min stream %.2f fps, %d errors: %s", r["pattern"], n,
-                 r["p99_ms"] or -1, r["min_stream_fps"], r["errors"], "pass" if r["passed"] else "FAIL")
-        return r
+        trials.append(grpc_trial(server, bundle_dir, n, seconds, chunk, lookahead))
+        return trials[-1]
 
     best, fail = 0, None
     for n in ladder:
@@ -289,11 +261,8 @@ def bench_e2e(bundle_dir: Path, threads: int, quick: bool = False, start: dict |
         out["streams"] = stream_capacities(server, bundle_dir, seconds, start, quick)
         out["rest"] = []
         for c in ((1, 8) if quick else (1, 8, 32)):
-            cpu0 = server.cpu_s()
-            r = _client(["rest", "--url", server.url, "--bundle", str(bundle_dir), "--concurrency", str(c),
-                         "--seconds", str(3.0 if quick else 6.0), "--frames", "20"], timeout_s=300)
-            cpu1 = server.cpu_s()
-            r["server_cpu_cores"] = (cpu1 - cpu0) / r["seconds"] if cpu0 is not None and cpu1 is not None else None
+            r = _server_cpu(server, ["rest", "--url", server.url, "--bundle", str(bundle_dir), "--concurrency", str(c),
+                                     "--seconds", str(3.0 if quick else 6.0), "--frames", "20"], 300)
             out["rest"].append(r)
             log.info("REST /generate x %d clients: %.1f req/s, p50 %.0f ms, p99 %.0f ms, %d errors", c,
                      r["requests_per_s"], r["p50_ms"] or -1, r["p99_ms"] or -1, r["errors"])
