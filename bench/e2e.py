@@ -93,7 +93,8 @@ async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, ch
         recv = [0.0] * total
         got = 0
         phase = t_start + period * k / n
-        start = stream_start_pb({**body, "controls": [], "session_id": f"bench-stream-{k}", "seed": k}, lookahead)
+        start = stream_start_pb({**body, "controls": [], "session_id": f"bench-stream-{k}", "seed": k},
+                                lookahead or None)  # 0: the server's default, as a client that does not ask
         call = stub.StreamGenerate()
         err = refused = None
         try:

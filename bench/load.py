@@ -252,10 +252,14 @@ def generate_pb(body: dict):
     return req
 
 
-def stream_start_pb(body: dict, lookahead: int = 0):
+def stream_start_pb(body: dict, lookahead: int | None = None):
+    """The StreamStart of ``body``; ``lookahead`` None leaves the field unset, so the server's
+    default (the prefetch) applies: setting 0 would turn the prefetch off."""
     pb, _ = _pb()
     g = generate_pb(body)
-    start = pb.StreamStart(session_id=g.session_id, history=g.history, seed=g.seed, lookahead=lookahead)
+    start = pb.StreamStart(session_id=g.session_id, history=g.history, seed=g.seed)
+    if lookahead is not None:
+        start.lookahead = lookahead
     if g.HasField("sampler"):
         start.sampler.CopyFrom(g.sampler)
     return pb.StreamRequest(start=start)

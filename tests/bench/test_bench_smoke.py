@@ -208,3 +208,16 @@ def test_report_writes_every_section_as_tables_only(tmp_path):
     (tmp_path / "bench" / "tables.md").unlink()
     assert report.main([str(tmp_path / "bench" / "results.json")]) == 0
     assert (tmp_path / "bench" / "tables.md").read_text() == md
+
+
+def test_stream_start_leaves_lookahead_to_the_server_unless_asked():
+    """The benchmark's clients leave StreamStart.lookahead unset, as a client that does not ask:
+    an explicit 0 turns the server's prefetch off (docs/API.md, "Streams") and measured every
+    joystick load without it (p50 1 ms -> 29 ms at 32 streams)."""
+    from bench.load import stream_start_pb
+
+    body = {"session_id": "s", "seed": 1, "history": {"poses": [[0.0] * 45], "controls": [[0.0, 0.0, 0.0]]},
+            "controls": []}
+    assert not stream_start_pb(body).start.HasField("lookahead")
+    assert stream_start_pb(body, 0).start.HasField("lookahead")
+    assert stream_start_pb(body, 1).start.lookahead == 1
