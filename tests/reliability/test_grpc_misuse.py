@@ -147,9 +147,11 @@ async def test_client_that_never_reads(live, body):
         call = stub.StreamGenerate(timeout=30)
         await call.write(stream_start({**body, "sampler": {"name": "ddpm", "steps": 100}}))
         with contextlib.suppress(asyncio.InvalidStateError, grpc.aio.AioRpcError):
-            for _ in range(40):  # 40 x 20 = 800 controls, far more than max_stream_pending
+            # 40 x 20 = 800 controls at once, far more than max_stream_pending (50): the server
+            # cannot make their frames as fast as they arrive on any machine (with a pause between
+            # chunks, a quiet CI machine once kept up and the bound was never reached)
+            for _ in range(40):
                 await call.write(chunk([c] * 20))
-                await asyncio.sleep(0.05)  # time for the server to generate them
         await asyncio.wait_for(call.code(), 30)
         TRIED["grpc/misuse/never_reads"] += 1
     # the server counts the outcome as it ends the call, which can be after the client sees the
