@@ -147,20 +147,22 @@ async def test_client_that_never_reads(live, body):
         call = stub.StreamGenerate(timeout=30)
         await call.write(stream_start({**body, "sampler": {"name": "ddpm", "steps": 100}}))
         with contextlib.suppress(asyncio.InvalidStateError, grpc.aio.AioRpcError):
-            # 40 x 20 = 800 controls at once, far more than max_stream_pending (50): the server
-            # cannot make their frames as fast as they arrive on any machine (with a pause between
-            # chunks, a quiet CI machine once kept up and the bound was never reached)
-            for _ in range(40):
-                await call.write(chunk([c] * 20))
-        await asyncio.wait_for(call.code(), 30)
+            # 20 controls, then 780 more: however many frames of the first 20 the server has made
+            # and handed to grpc, the second message alone passes max_stream_pending (50). (40
+            # chunks of 20, 50 ms apart, left it to timing whether the bound or the deadline came first.)
+            await call.write(chunk([c] * 20))
+            await asyncio.sleep(0.05)
+            await call.write(chunk([c] * 780))
+        # The server ends the call; the client, which never reads, may not see that status before
+        # its deadline (grpc queues it behind the frames the client has not read), so the
+        # server's own count of the outcome is what is checked, bounded in time.
+        deadline = time.monotonic() + 20
+        while _exhausted_streams(live.url) < before + 1 and time.monotonic() < deadline:
+            await asyncio.sleep(0.1)
+        assert _exhausted_streams(live.url) == before + 1
         TRIED["grpc/misuse/never_reads"] += 1
-    # the server counts the outcome as it ends the call, which can be after the client sees the
-    # status on a loaded machine: wait (bounded) for the count rather than reading it once
-    deadline = time.monotonic() + 20
-    while _exhausted_streams(live.url) < before + 1 and time.monotonic() < deadline:
-        await asyncio.sleep(0.1)
-    assert _exhausted_streams(live.url) == before + 1
-    assert_healthy(live.url)
+        call.cancel()
+    assert_healthy(live.url)  # the slot is free again
 
 
 async def test_unread_frames_are_bounded_in_the_engine(service_bundle_dir):
