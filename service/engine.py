@@ -29,7 +29,7 @@ from model.runtime.footlock import FootLock
 from model.runtime.reconstruction import ReconstructionTask
 from model.runtime.rollout import GenerationJob, make_rng, seed_for, tick
 from model.runtime.samplers import SamplerSpec
-from model.runtime.synthesis import foot_lock_config
+from model.runtime.synthesis import request_lock
 from model.runtime.trajectory import generation_trajectory
 from service.batcher import Batcher
 from service.capacity import StreamCapacity, measure_capacity
@@ -323,19 +323,13 @@ class Engine:
         chunks, _ = await self._run(ticket)
         frames = np.concatenate(chunks) if chunks else np.zeros((0, self.bundle.manifest.pose_dim), np.float32)
         trajectory = generation_trajectory(spec.history_controls[-1], spec.controls)
-        lock = self.foot_lock(spec)
+        lock = self._foot_lock(spec)
         if lock is not None:
             frames = lock.apply(frames, trajectory)
         return Generation(spec.session_id, frames, trajectory, seed, spec.sampler)
 
-    def foot_lock(self, spec: GenerateSpec) -> FootLock | None:
-        """The planted-foot lock of a request (``model.runtime.footlock``), primed with its history;
-        None when the request (or, when it does not say, the bundle) has none."""
-        m = self.bundle.manifest
-        cfg = foot_lock_config(m, spec.foot_lock)
-        if cfg is None:
-            return None
-        return FootLock.after_history(m.skeleton, m.fps, cfg, spec.history_poses, spec.history_controls)
+    def _foot_lock(self, spec: GenerateSpec) -> FootLock | None:
+        return request_lock(self.bundle.manifest, spec.foot_lock, spec.history_poses, spec.history_controls)
 
     @contextlib.asynccontextmanager
     async def open_stream(self, spec: GenerateSpec, timeout_s: float | None = None) -> AsyncIterator[GenerationStream]:
@@ -360,7 +354,7 @@ class Engine:
         try:
             with self._life.in_flight():
                 yield GenerationStream(self._batcher, ticket, spec, seed, s.max_stream_pending, s.retry_after_s,
-                                       self.foot_lock(spec))
+                                       self._foot_lock(spec))
         finally:
             self._batcher.cancel(ticket)
             self._streams -= 1

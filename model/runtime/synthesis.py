@@ -40,20 +40,25 @@ def _job(bundle: Bundle, history_poses, history_controls, controls, seed, rng, s
     )
 
 
-def foot_lock_config(manifest: Manifest, foot_lock: bool | None) -> FootLockConfig | None:
-    """The lock a request gets: ``foot_lock`` None takes the bundle's choice (its manifest's
-    ``foot_lock``), True the bundle's thresholds (or the defaults), False none."""
+def request_lock(manifest: Manifest, foot_lock: bool | None, history_poses, history_controls) -> FootLock | None:
+    """The planted-foot lock a request gets, primed with its history, or None: ``foot_lock`` None
+    takes the bundle's choice (its manifest's ``foot_lock``), True the bundle's thresholds (or the
+    defaults), False none. The one place that decides it, for synthesis and the service alike."""
     if foot_lock is None:
-        return manifest.foot_lock
-    return (manifest.foot_lock or FootLockConfig()) if foot_lock else None
+        cfg = manifest.foot_lock
+    else:
+        cfg = (manifest.foot_lock or FootLockConfig()) if foot_lock else None
+    if cfg is None:
+        return None
+    return FootLock.after_history(manifest.skeleton, manifest.fps, cfg, history_poses, history_controls)
 
 
 def _result(manifest: Manifest, job: GenerationJob, history_poses, history_controls, controls, n: int, seed,
-            lock: FootLockConfig | None) -> GenerationResult:
+            foot_lock: bool | None) -> GenerationResult:
     frames, trajectory = job.frames[:n], _trajectory(history_controls, controls, n)
+    lock = request_lock(manifest, foot_lock, history_poses, history_controls)
     if lock is not None:
-        frames = FootLock.after_history(manifest.skeleton, manifest.fps, lock, history_poses,
-                                        history_controls).apply(frames, trajectory)
+        frames = lock.apply(frames, trajectory)
     return GenerationResult(frames, trajectory, seed, job.sampler, job.frames_per_step)
 
 
@@ -96,8 +101,7 @@ def generate_many(
     jobs = [_job(bundle, h, hc, c, s, r, sampler, frames_per_step, frames)
             for h, hc, c, s, r in zip(histories, history_controls, controls, seeds, rngs)]
     run_to_completion(bundle, jobs)
-    lock = foot_lock_config(bundle.manifest, foot_lock)
-    return [_result(bundle.manifest, j, h, hc, c, j.total, s, lock)
+    return [_result(bundle.manifest, j, h, hc, c, j.total, s, foot_lock)
             for j, h, hc, c, s in zip(jobs, histories, history_controls, controls, seeds)]
 
 
@@ -158,8 +162,7 @@ def stream_many(
     for job in jobs:
         job.close()
     run_to_completion(bundle, jobs)
-    lock = foot_lock_config(m, foot_lock)
-    return [_result(m, j, h, hc, c, len(c), s, lock)
+    return [_result(m, j, h, hc, c, len(c), s, foot_lock)
             for j, h, hc, c, s in zip(jobs, histories, history_controls, controls, seeds)]
 
 
