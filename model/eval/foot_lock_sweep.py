@@ -33,23 +33,6 @@ CANDIDATES: tuple[dict, ...] = (
 )
 
 
-def validation_clips(path: str | Path):
-    """(poses (N, T, P), controls (N, T, 3), skeleton, fps) of the training's validation segments."""
-    from model.data.clips import split
-    from model.eval.protocol import DEFAULT_SPLIT_SEED, DEFAULT_TEST_FRACTION, DEFAULT_VAL_FRACTION
-    from model.skeleton import Skeleton
-
-    with np.load(path, allow_pickle=False) as z:
-        clips = np.asarray(z["clips"], np.float32)
-        sk = Skeleton.from_dict(json.loads(str(z["skeleton"])))
-        fps = float(z["fps"])
-        segment = np.asarray(z["segment"]) if "segment" in z else np.arange(len(clips))
-    fractions = (1.0 - DEFAULT_VAL_FRACTION - DEFAULT_TEST_FRACTION, DEFAULT_VAL_FRACTION, DEFAULT_TEST_FRACTION)
-    _, val, _ = split(segment, fractions, DEFAULT_SPLIT_SEED)
-    x = clips[np.asarray(val, np.int64)]
-    return x[..., : sk.pose_dim], x[..., sk.pose_dim:], sk, fps
-
-
 def measure(poses: np.ndarray, controls: np.ndarray, sk, fps: float) -> dict:
     """The columns of the table for generated (or recorded) frames (N, F, P) under controls (N, F, 3)."""
     from model.eval import metrics as M
@@ -63,6 +46,7 @@ def measure(poses: np.ndarray, controls: np.ndarray, sk, fps: float) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    from model.eval.protocol import load_test_set
     from model.runtime.bundle import load_bundle
     from model.runtime.footlock import FootLock, FootLockConfig
     from model.runtime.synthesis import generate_many, stream_many
@@ -70,7 +54,8 @@ def run(args: argparse.Namespace) -> int:
 
     bundle = load_bundle(args.bundle, intra_threads=args.threads)
     T_h = bundle.manifest.history_frames
-    P, C, sk, fps = validation_clips(args.data)
+    val = load_test_set(args.data, part="val")
+    P, C, sk, fps = val.poses, val.controls, val.skeleton, val.fps
     seeds = list(range(len(P)))
     inputs = ([p[:T_h] for p in P], [c[:T_h] for c in C], [c[T_h:] for c in C])
     log.info("%d validation clips: generating, unstreamed and streamed", len(P))

@@ -68,13 +68,18 @@ class TestSet:
         return self.clips[..., self.skeleton.pose_dim:]
 
 
+SPLIT_PARTS = ("train", "val", "test")  # the parts of the training's segment split, in split()'s order
+
+
 def test_indices(
     segment: np.ndarray,
     val_fraction: float = DEFAULT_VAL_FRACTION,
     test_fraction: float = DEFAULT_TEST_FRACTION,
     seed: int = DEFAULT_SPLIT_SEED,
+    part: str = "test",
 ) -> np.ndarray:
-    """Indices of the test clips: the test part of the training's segment split.
+    """Indices of the test clips: the test part of the training's segment split (``part="val"``:
+    its validation part, where thresholds are tuned without touching the test clips).
 
     ``model.data.clips.split(segment, (1 - val - test, val, test), seed)`` is the split training
     makes (``model.nn.train``); with the training's fractions and seed, evaluation holds back the
@@ -85,8 +90,10 @@ def test_indices(
     if not 0.0 < test_fraction < 1.0 or not 0.0 <= val_fraction < 1.0 - test_fraction:
         raise ValueError(f"split fractions: expected 0 < test < 1 and 0 <= val < 1 - test, "
                          f"got {val_fraction}, {test_fraction}")
-    _, _, test = split(np.asarray(segment), (1.0 - val_fraction - test_fraction, val_fraction, test_fraction), seed)
-    return np.asarray(test, dtype=np.int64)
+    if part not in SPLIT_PARTS:
+        raise ValueError(f"part: expected one of {SPLIT_PARTS}, got {part!r}")
+    parts = split(np.asarray(segment), (1.0 - val_fraction - test_fraction, val_fraction, test_fraction), seed)
+    return np.asarray(parts[SPLIT_PARTS.index(part)], dtype=np.int64)
 
 
 def load_test_set(
@@ -96,8 +103,10 @@ def load_test_set(
     test_fraction: float = DEFAULT_TEST_FRACTION,
     seed: int = DEFAULT_SPLIT_SEED,
     all_clips: bool = False,
+    part: str = "test",
 ) -> TestSet:
-    """Read a prepared clip file and keep its test clips (or every clip with ``all_clips``).
+    """Read a prepared clip file and keep its test clips (or every clip with ``all_clips``, or
+    another part of the split with ``part``).
 
     Args:
         path: the ``.npz`` written by ``modiff prepare``.
@@ -113,9 +122,9 @@ def load_test_set(
         names = [str(s) for s in z["source"]] if "source" in z else [""] * len(clips)
     if clips.ndim != 3 or clips.shape[2] != skeleton.pose_dim + 3:
         raise ValueError(f"{path.name}: clips: expected (N, T, {skeleton.pose_dim + 3}), got {clips.shape}")
-    idx = np.arange(len(clips)) if all_clips else test_indices(segment, val_fraction, test_fraction, seed)
+    idx = np.arange(len(clips)) if all_clips else test_indices(segment, val_fraction, test_fraction, seed, part)
     if len(idx) == 0:
-        raise ValueError(f"{path.name}: the test split is empty ({len(np.unique(segment))} segments)")
+        raise ValueError(f"{path.name}: the {part} split is empty ({len(np.unique(segment))} segments)")
     if max_clips is not None and max_clips < len(idx):
         idx = idx[np.unique(np.linspace(0, len(idx) - 1, max_clips).round().astype(int))]
     return TestSet(clips[idx], skeleton, fps, idx, [names[i] for i in idx], path.name)

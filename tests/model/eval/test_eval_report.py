@@ -171,6 +171,12 @@ def test_test_set_is_the_training_splits_test_part(tmp_path):
     assert len(P.load_test_set(path, all_clips=True).indices) == 12
     with pytest.raises(ValueError):
         P.load_test_set(path, test_fraction=0.0)
+    # the validation part (where the foot lock is tuned) is the split's, and never a test clip
+    val = P.load_test_set(path, val_fraction=0.2, test_fraction=0.3, part="val")
+    assert val.indices.tolist() == split(segment, (0.5, 0.2, 0.3), 0)[1].tolist()
+    assert not set(val.indices) & set(P.load_test_set(path, val_fraction=0.2, test_fraction=0.3).indices)
+    with pytest.raises(ValueError, match="part"):
+        P.load_test_set(path, part="holdout")
 
 
 def test_row_seeds_are_distinct_and_paired():
