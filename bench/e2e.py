@@ -1,7 +1,7 @@
 """Section 5: end to end against a live ``modiff serve`` on loopback (docs/BENCHMARKS.md, section 5).
 
-The server is a subprocess (``bench.load.Server``, the stream and job caps raised above the load
-so that the model, not a limit, decides); the load runs in a second subprocess
+The server is a subprocess (``bench.live.Server.bench``: the stream and job caps raised above the
+load so that the model, not a limit, decides); the load runs in a second subprocess
 (``python -m bench.e2e client grpc|rest ...``) on the same cores, as a sidecar client would.
 
 - **gRPC streams** (``grpc_streams``): N ``StreamGenerate`` calls sending controls in real time,
@@ -24,8 +24,8 @@ import sys
 import time
 from pathlib import Path
 
-
-from bench.load import closed_loop, controls_pb, stream_start_pb
+from bench import REPO
+from bench.live import Server, Stream, closed_loop, stream_start_pb, stub
 from bench.stats import median, percentile
 
 log = logging.getLogger(__name__)
@@ -33,22 +33,6 @@ log = logging.getLogger(__name__)
 FPS = 20.0
 LATENCY_BUDGET_S = 0.100
 MIN_STREAM_FPS = 19.5
-
-
-def Server(bundle_dir: Path, threads: int, max_streams: int = 256, row_split: int = 1, env_extra: dict | None = None):
-    """A started ``bench.load.Server`` (use it as a context manager) sized for a benchmark: stream
-    and job caps raised to ``max_streams`` so that the model, not a limit, decides; ``threads``
-    onnxruntime threads and ``row_split``; no API key; ``env_extra``: more ``MODIFF_*`` values
-    (they win)."""
-    from bench.load import Server as Serve
-
-    env = {"MODIFF_MAX_STREAMS": max_streams, "MODIFF_STREAM_CAPACITY": max_streams, "MODIFF_MAX_ACTIVE_JOBS": max_streams, "MODIFF_MAX_QUEUE": max_streams,
-           "MODIFF_INTRA_OP_THREADS": threads, "MODIFF_INTER_OP_THREADS": 1, "MODIFF_ROW_SPLIT": row_split,
-           "MODIFF_LOG_LEVEL": "WARNING", "MODIFF_API_KEY": "", **(env_extra or {})}
-    server = Serve(Path(bundle_dir), env={k: str(v) for k, v in env.items()})
-    server.start(timeout=180.0)
-    log.info("modiff serve ready (HTTP %d, gRPC %d, pid %d)", server.http_port, server.grpc_port, server.proc.pid)
-    return server
 
 
 def _body(bundle_dir: Path, frames: int) -> dict:
@@ -74,80 +58,51 @@ async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, ch
     ``sampler``: "NAME:STEPS" in every StreamStart (default: the model's)."""
     import grpc
 
-    from modiff.v1 import modiff_pb2_grpc as pb_grpc
-
     total = int(round(seconds * FPS))
     body = _body(bundle_dir, total)
     if sampler:
         name, steps = sampler.split(":")
         body["sampler"] = {"name": name, "steps": int(steps)}
-    chunks = [controls_pb(body["controls"][i:i + chunk]) for i in range(0, total, chunk)]
     period = chunk / FPS
-    channel = grpc.aio.insecure_channel(target, options=[("grpc.max_receive_message_length", 8 << 20)])
-    stub = pb_grpc.MotionServiceStub(channel)
-    await channel.channel_ready()
-    t_start = time.perf_counter() + 0.5
+    async with grpc.aio.insecure_channel(target, options=[("grpc.max_receive_message_length", 8 << 20)]) as channel:
+        grpc_stub = stub(channel)
+        await channel.channel_ready()
+        t_start = time.perf_counter() + 0.5
 
-    async def one(k: int) -> dict:
-        sent = [0.0] * total
-        recv = [0.0] * total
-        got = 0
-        phase = t_start + period * k / n
-        start = stream_start_pb({**body, "controls": [], "session_id": f"bench-stream-{k}", "seed": k},
-                                lookahead or None)  # 0: the server's default, as a client that does not ask
-        call = stub.StreamGenerate()
-        err = refused = None
-        try:
-            await call.write(start)
-            # the handshake (docs/API.md, "Streams"): no control before the server admitted the stream
-            if dict(await call.initial_metadata()).get("modiff-admission") != "admitted":
-                code = await call.code()
-                retry = dict(await call.trailing_metadata()).get("retry-after")
-                refused = {"code": code.name, "retry_after": retry}
-                return {"frames": 0, "expected": 0, "error": None, "refused": refused, "latencies": [], "fps": None}
-
-            async def write() -> None:
+        def paced(k: int):  # stream k's chunks, one per period, its phase k / n of a period
+            async def controls(_):
                 for i in range(0, total, chunk):
-                    delay = phase + (i // chunk) * period - time.perf_counter()
-                    if delay > 0:
-                        await asyncio.sleep(delay)
-                    now = time.perf_counter()
-                    for j in range(i, min(i + chunk, total)):
-                        sent[j] = now
-                    await call.write(chunks[i // chunk])
-                await call.done_writing()
+                    await asyncio.sleep(max(0.0, t_start + period * (k / n + i // chunk) - time.perf_counter()))
+                    yield body["controls"][i:i + chunk]
+            return controls
 
-            writer = asyncio.create_task(write())
-            async for resp in call:
-                recv[resp.index] = time.perf_counter()
-                got += 1
-            await writer
-        except grpc.aio.AioRpcError as e:
-            err = f"{e.code().name}: {e.details()}"
-        skip = int(warmup_s * FPS)
-        lat = [recv[i] - sent[i] for i in range(skip, total) if recv[i] > 0]
-        window = [i for i in range(skip, total) if recv[i] > 0]
-        fps = (len(window) / (max(recv[i] for i in window) - sent[window[0]])) if len(window) > 1 else 0.0
-        return {"frames": got, "expected": total, "error": err, "refused": None, "latencies": lat, "fps": fps}
-
-    results = await asyncio.gather(*(one(k) for k in range(n)))
-    await channel.close()
-    refused = [r["refused"] for r in results if r["refused"]]
-    results = [r for r in results if not r["refused"]]  # the admitted streams
-    lat = [x for r in results for x in r["latencies"]]
-    errors = [r["error"] for r in results if r["error"]]
+        calls = [Stream(stream_start_pb({**body, "controls": [], "session_id": f"bench-stream-{k}", "seed": k},
+                                        lookahead or None), paced(k))  # 0: the server's default, as a client that does not ask
+                 for k in range(n)]
+        await asyncio.gather(*(s.run(grpc_stub) for s in calls))
+    skip = int(warmup_s * FPS)
+    results = [s for s in calls if not s.refused]  # the admitted streams
+    refused = [s for s in calls if s.refused]
+    latencies, fps = [], []  # per admitted stream
+    for s in results:
+        recv = dict(zip(s.frames, s.recv_at))
+        window = [i for i in range(skip, total) if i in recv]
+        latencies.append([recv[i] - s.sent_at[i] for i in window])
+        fps.append(len(window) / (max(recv[i] for i in window) - s.sent_at[window[0]]) if len(window) > 1 else 0.0)
+    lat = [x for per in latencies for x in per]
+    errors = [f"{s.code}: {s.details}" for s in results if s.code != "OK"]
     out = {
         "streams": n, "pattern": pattern_name(chunk, lookahead), "lookahead": lookahead, "seconds": seconds,
         "admitted": len(results), "refused": len(refused),
-        "refused_codes": sorted({r["code"] for r in refused}),
-        "refused_without_retry_after": sum(r["retry_after"] is None for r in refused),
-        "frames": sum(r["frames"] for r in results), "expected": len(results) * total, "errors": len(errors),
+        "refused_codes": sorted({s.code for s in refused}),
+        "refused_without_retry_after": sum(s.retry_after is None for s in refused),
+        "frames": sum(len(s.frames) for s in results), "expected": len(results) * total, "errors": len(errors),
         "first_error": errors[0] if errors else None,
         "p50_ms": percentile(lat, 50) * 1e3 if lat else None, "p90_ms": percentile(lat, 90) * 1e3 if lat else None,
         "p99_ms": percentile(lat, 99) * 1e3 if lat else None, "max_ms": max(lat) * 1e3 if lat else None,
-        "worst_stream_p99_ms": max(percentile(r["latencies"], 99) for r in results if r["latencies"]) * 1e3 if lat else None,
-        "min_stream_fps": min((r["fps"] for r in results), default=0.0),
-        "median_stream_fps": median([r["fps"] for r in results]) if results else 0.0,
+        "worst_stream_p99_ms": max(percentile(x, 99) for x in latencies if x) * 1e3 if lat else None,
+        "min_stream_fps": min(fps, default=0.0),
+        "median_stream_fps": median(fps) if results else 0.0,
     }
     out["passed"] = bool(not errors and out["frames"] == out["expected"] and lat and out["p99_ms"] < LATENCY_BUDGET_S * 1e3
                          and out["min_stream_fps"] >= MIN_STREAM_FPS)
@@ -155,7 +110,7 @@ async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, ch
 
 
 async def rest_load(url: str, bundle_dir: Path, concurrency: int, seconds: float, frames: int) -> dict:
-    """C clients posting /generate back to back for ``seconds`` (``bench.load.closed_loop``), after one warm-up."""
+    """C clients posting /generate back to back for ``seconds`` (``bench.live.closed_loop``), after one warm-up."""
     body = _body(bundle_dir, frames)
     r = await closed_loop(url, lambda k: {**body, "session_id": f"bench-rest-{k}", "seed": k}, concurrency, seconds,
                           frames, warmup=True)
@@ -165,21 +120,16 @@ async def rest_load(url: str, bundle_dir: Path, concurrency: int, seconds: float
             "requests_per_s": r["requests_per_s"], "frames_per_s": r["frames_per_s"], **ms}
 
 
-def _client(args: list[str], timeout_s: float) -> dict:
-    """Run one load in a client subprocess; returns its JSON result (with its CPU seconds)."""
-    cmd = [sys.executable, "-m", "bench.e2e", "client", *args]
-    root = Path(__file__).resolve().parent.parent
-    p = subprocess.run(cmd, cwd=str(root), capture_output=True, text=True, timeout=timeout_s)
+def _client(server: Server, args: list[str], timeout_s: float, lead_s: float = 0.0) -> dict:
+    """One load in a client subprocess (``python -m bench.e2e client ARGS``): its JSON result with
+    the server's CPU use over it, ``server_cpu_cores`` (over the load's seconds plus ``lead_s``) and,
+    for streams, ``server_cpu_ms_per_frame`` (None where unreadable)."""
+    cpu0 = server.cpu_s()
+    p = subprocess.run([sys.executable, "-m", "bench.e2e", "client", *args], cwd=str(REPO), capture_output=True,
+                       text=True, timeout=timeout_s)
     if p.returncode != 0:
         raise RuntimeError(f"load client failed: {p.stderr.strip().splitlines()[-3:]}")
-    return json.loads(p.stdout.strip().splitlines()[-1])
-
-
-def _server_cpu(server, args: list[str], timeout_s: float, lead_s: float = 0.0) -> dict:
-    """One load in a client subprocess with the server's CPU use over it: ``server_cpu_cores`` (over
-    the load's seconds plus ``lead_s``) and, for streams, ``server_cpu_ms_per_frame`` (None where unreadable)."""
-    cpu0 = server.cpu_s()
-    r = _client(args, timeout_s)
+    r = json.loads(p.stdout.strip().splitlines()[-1])
     cpu1 = server.cpu_s()
     used = None if cpu0 is None or cpu1 is None else cpu1 - cpu0
     r["server_cpu_cores"] = None if used is None else used / (r["seconds"] + lead_s)
@@ -188,12 +138,12 @@ def _server_cpu(server, args: list[str], timeout_s: float, lead_s: float = 0.0) 
     return r
 
 
-def grpc_trial(server, bundle_dir: Path, n: int, seconds: float, chunk: int, lookahead: int = 0,
+def grpc_trial(server: Server, bundle_dir: Path, n: int, seconds: float, chunk: int, lookahead: int = 0,
                sampler: str | None = None) -> dict:
     """One load of ``n`` real-time streams (the ``client grpc`` subprocess) with the server's CPU use, logged."""
-    r = _server_cpu(server, ["grpc", "--target", server.grpc_target, "--bundle", str(bundle_dir), "--streams", str(n),
-                             "--seconds", str(seconds), "--chunk", str(chunk), "--lookahead", str(lookahead),
-                             *(["--sampler", sampler] if sampler else [])], seconds * 6 + 120, lead_s=0.5)
+    r = _client(server, ["grpc", "--target", server.grpc_target, "--bundle", str(bundle_dir), "--streams", str(n),
+                         "--seconds", str(seconds), "--chunk", str(chunk), "--lookahead", str(lookahead),
+                         *(["--sampler", sampler] if sampler else [])], seconds * 6 + 120, lead_s=0.5)
     log.info("gRPC %s x %d streams: admitted %d, refused %d, p99 %.1f ms, min stream %.2f fps, %d errors: %s",
              r["pattern"], n, r["admitted"], r["refused"], r["p99_ms"] or -1, r["min_stream_fps"], r["errors"],
              "pass" if r["passed"] else "FAIL")
@@ -241,8 +191,7 @@ def ladder_from(start: int | None, quick: bool) -> tuple[int, ...]:
 def stream_capacities(server, bundle_dir: Path, seconds: float, start: dict | None, quick: bool) -> list[dict]:
     """A warm-up, then the largest real-time load per client pattern (``PATTERNS``), each ladder
     starting from ``start[pattern]`` when given (another server's result)."""
-    _client(["grpc", "--target", server.grpc_target, "--bundle", str(bundle_dir), "--streams", "2",
-             "--seconds", "2", "--chunk", "1"], timeout_s=120)  # warm-up
+    grpc_trial(server, bundle_dir, 2, 2.0, 1)  # warm-up
     return [stream_search(server, bundle_dir, chunk, seconds,
                           ladder_from((start or {}).get(pattern_name(chunk, lookahead)), quick),
                           bisect=1 if quick else 3, lookahead=lookahead)
@@ -258,12 +207,12 @@ def bench_e2e(bundle_dir: Path, threads: int, quick: bool = False, start: dict |
     seconds = 4.0 if quick else 8.0
     out: dict = {"bundle": Path(bundle_dir).name, "threads": threads, "row_split": row_split, "stream_seconds": seconds,
                  "latency_budget_ms": LATENCY_BUDGET_S * 1e3, "min_stream_fps": MIN_STREAM_FPS}
-    with Server(bundle_dir, threads, row_split=row_split) as server:
+    with Server.bench(bundle_dir, threads, row_split=row_split) as server:
         out["streams"] = stream_capacities(server, bundle_dir, seconds, start, quick)
         out["rest"] = []
         for c in ((1, 8) if quick else (1, 8, 32)):
-            r = _server_cpu(server, ["rest", "--url", server.url, "--bundle", str(bundle_dir), "--concurrency", str(c),
-                                     "--seconds", str(3.0 if quick else 6.0), "--frames", "20"], 300)
+            r = _client(server, ["rest", "--url", server.url, "--bundle", str(bundle_dir), "--concurrency", str(c),
+                                 "--seconds", str(3.0 if quick else 6.0), "--frames", "20"], 300)
             out["rest"].append(r)
             log.info("REST /generate x %d clients: %.1f req/s, p50 %.0f ms, p99 %.0f ms, %d errors", c,
                      r["requests_per_s"], r["p50_ms"] or -1, r["p99_ms"] or -1, r["errors"])

@@ -34,335 +34,45 @@ import dataclasses
 import json
 import logging
 import math
-import os
 import random
 import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
-from bench.stats import percentile
+from bench import REPO, SHIPPED
+from bench.live import (GAUGES, Server, Stream, Tally, closed_loop, generate_body, generate_pb, post,
+                        stream_start_pb, stub, unary)
 
 log = logging.getLogger(__name__)
 
-REPO = Path(__file__).resolve().parents[1]
-GAUGES = ("modiff_active_jobs", "modiff_queue_depth", "modiff_active_streams", "modiff_active_reconstructions")
 SECTIONS = ("overload", "soak", "long_stream", "shutdown")
-
-
-# ----------------------------------------------------------------------------------- the server
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def default_bundle(tmp: Path) -> Path:
     """The shipped bundle when present, else an analytic bundle written into ``tmp``."""
-    shipped = REPO / "modiff" / "bundles" / "default"
-    if (shipped / "manifest.json").is_file():
-        return shipped
+    if (SHIPPED / "manifest.json").is_file():
+        return SHIPPED
     sys.path.insert(0, str(REPO))
     from tests.fixtures.bundles import make_analytic_bundle
 
     return make_analytic_bundle(tmp / "analytic_bundle", imperfection=0.3)
 
 
-def parse_metrics(text: str) -> dict[str, float]:
-    """Prometheus text -> {'name{labels}': value} (labels as written)."""
-    out: dict[str, float] = {}
-    for line in text.splitlines():
-        if not line or line.startswith("#"):
-            continue
-        key, _, value = line.rpartition(" ")
-        try:
-            out[key] = float(value)
-        except ValueError:
-            continue
-    return out
-
-
-@dataclass
-class Server:
-    """A ``modiff serve`` subprocess on free loopback ports; its log goes to a file (never a pipe)."""
-
-    bundle: Path
-    env: dict[str, str] = field(default_factory=dict)
-    log_path: Path | None = None
-    proc: subprocess.Popen | None = None
-    http_port: int = 0
-    grpc_port: int = 0
-
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.http_port}"
-
-    @property
-    def grpc_target(self) -> str:
-        return f"127.0.0.1:{self.grpc_port}"
-
-    def start(self, wait_ready: bool = True, timeout: float = 90.0) -> "Server":
-        self.http_port, self.grpc_port = free_port(), free_port()
-        env = {k: v for k, v in os.environ.items() if not k.startswith("MODIFF_")}
-        env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
-        env.update({"MODIFF_INTRA_OP_THREADS": "1", "MODIFF_LOG_LEVEL": "INFO"})
-        env.update({k: str(v) for k, v in self.env.items()})
-        if self.log_path is None:
-            fd, name = tempfile.mkstemp(prefix="modiff-serve-", suffix=".log")
-            os.close(fd)
-            self.log_path = Path(name)
-        self._log = open(self.log_path, "w")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "modiff.cli", "serve", "--bundle", str(self.bundle), "--host", "127.0.0.1",
-             "--port", str(self.http_port), "--grpc-port", str(self.grpc_port)],
-            cwd=REPO, env=env, stdout=self._log, stderr=subprocess.STDOUT)
-        if wait_ready:
-            self.wait_ready(timeout)
-        return self
-
-    def wait_ready(self, timeout: float = 90.0) -> None:
-        import httpx
-
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"modiff serve exited with {self.proc.returncode}:\n{self.log_text()[-3000:]}")
-            with contextlib.suppress(httpx.HTTPError):
-                if httpx.get(self.url + "/readyz", timeout=2).status_code == 200:
-                    return
-            time.sleep(0.1)
-        raise RuntimeError("modiff serve did not become ready in time")
-
-    def cpu_s(self) -> float | None:
-        """User + system CPU seconds of the server process so far (from /proc/PID/stat)."""
-        from bench.machine import proc_cpu_s
-
-        return proc_cpu_s(self.proc.pid) if self.proc else None
-
-    def log_text(self) -> str:
-        return self.log_path.read_text(errors="replace") if self.log_path else ""
-
-    def rss_kb(self) -> int:
-        """VmRSS of the server process in kB (0 once it has exited)."""
-        try:
-            for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1])
-        except OSError:
-            pass
-        return 0
-
-    def metrics(self) -> dict[str, float]:
-        import httpx
-
-        return parse_metrics(httpx.get(self.url + "/metrics", timeout=10).text)
-
-    def gauges(self) -> dict[str, float]:
-        m = self.metrics()
-        return {g: m.get(g, float("nan")) for g in GAUGES}
-
-    def wait_gauges_zero(self, timeout: float = 30.0) -> dict[str, float]:
-        deadline = time.monotonic() + timeout
-        while True:
-            g = self.gauges()
-            if all(v == 0 for v in g.values()) or time.monotonic() > deadline:
-                return g
-            time.sleep(0.1)
-
-    def stop(self, timeout: float = 30.0) -> int:
-        """SIGTERM, wait; SIGKILL when it does not exit in ``timeout``. Returns the exit code."""
-        if self.proc is None:
-            return 0
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._log.close()
-        return self.proc.returncode
-
-    def __enter__(self) -> "Server":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
-
-# ----------------------------------------------------------------------------------- requests
-
-
 def bodies(url: str) -> dict:
     """Valid request bodies for the loaded model (the OpenAPI examples) and its description."""
     import httpx
 
-    doc = httpx.get(url + "/openapi.json", timeout=10).json()
-    info = httpx.get(url + "/model", timeout=10, headers=_auth_headers()).json()
-    schemas = doc["components"]["schemas"]
+    schemas = httpx.get(url + "/openapi.json", timeout=10).json()["components"]["schemas"]
     return {"generate": schemas["GenerateRequest"]["examples"][0],
-            "reconstruct": schemas["ReconstructRequest"]["examples"][0], "model": info}
-
-
-def _auth_headers() -> dict:
-    """The ``authorization`` header for ``MODIFF_LOAD_API_KEY`` (none without it); ``_grpc_metadata`` the same."""
-    key = os.environ.get("MODIFF_LOAD_API_KEY")
-    return {"authorization": f"Bearer {key}"} if key else {}
-
-
-def _grpc_metadata():
-    return tuple(_auth_headers().items()) or None
-
-
-def generate_body(base: dict, frames: int, k: int = 0, sampler: dict | None = None) -> dict:
-    body = json.loads(json.dumps(base))
-    c = body["controls"][0]
-    body["session_id"] = f"load-{k}"
-    body["seed"] = k
-    body["controls"] = [[c[0] + 0.001 * (k % 7), c[1], c[2] + 0.01 * (k % 5)]] * frames
-    if sampler is not None:
-        body["sampler"] = sampler
-    return body
-
-
-def _pb():
-    from modiff.v1 import modiff_pb2 as pb
-    from modiff.v1 import modiff_pb2_grpc as pb_grpc
-
-    return pb, pb_grpc
-
-
-def generate_pb(body: dict):
-    pb, _ = _pb()
-    h = body["history"]
-    req = pb.GenerateRequest(
-        session_id=body["session_id"],
-        history=pb.History(poses=[pb.Pose(values=p) for p in h["poses"]],
-                           controls=[pb.Control(dx=c[0], dz=c[1], dr=c[2]) for c in h["controls"]]),
-        controls=[pb.Control(dx=c[0], dz=c[1], dr=c[2]) for c in body["controls"]], seed=body.get("seed", 0))
-    if body.get("sampler"):
-        req.sampler.name, req.sampler.steps = body["sampler"]["name"], body["sampler"]["steps"]
-    return req
-
-
-def stream_start_pb(body: dict, lookahead: int | None = None):
-    """The StreamStart of ``body``; ``lookahead`` None leaves the field unset, so the server's
-    default (the prefetch) applies: setting 0 would turn the prefetch off."""
-    pb, _ = _pb()
-    g = generate_pb(body)
-    start = pb.StreamStart(session_id=g.session_id, history=g.history, seed=g.seed)
-    if lookahead is not None:
-        start.lookahead = lookahead
-    if g.HasField("sampler"):
-        start.sampler.CopyFrom(g.sampler)
-    return pb.StreamRequest(start=start)
-
-
-def controls_pb(rows):
-    pb, _ = _pb()
-    return pb.StreamRequest(controls=pb.ControlChunk(controls=[pb.Control(dx=c[0], dz=c[1], dr=c[2]) for c in rows]))
-
-
-@dataclass
-class Tally:
-    """Outcomes and latencies of one phase."""
-
-    outcomes: dict[str, int] = field(default_factory=dict)
-    latencies_ok: list[float] = field(default_factory=list)
-    missing_retry_after: int = 0
-    problems: list[str] = field(default_factory=list)
-
-    def add(self, outcome: str, latency: float | None = None) -> None:
-        self.outcomes[outcome] = self.outcomes.get(outcome, 0) + 1
-        if latency is not None:
-            self.latencies_ok.append(latency)
-
-    def problem(self, text: str) -> None:
-        if len(self.problems) < 20:
-            self.problems.append(text)
-
-    @property
-    def total(self) -> int:
-        return sum(self.outcomes.values())
-
-    def count(self, *names: str) -> int:
-        return sum(self.outcomes.get(n, 0) for n in names)
-
-    def server_errors(self) -> int:
-        return sum(v for k, v in self.outcomes.items() if k.startswith("5") and k not in ("503",)) + self.count(
-            "INTERNAL", "UNKNOWN", "DATA_LOSS")
-
-    def summary(self) -> dict:
-        lat = self.latencies_ok
-        return {"outcomes": dict(sorted(self.outcomes.items())), "total": self.total,
-                **{f"p{q}_s": round(percentile(lat, q), 6) for q in (50, 90, 99)},
-                "max_s": round(max(lat), 6) if lat else None, "missing_retry_after": self.missing_retry_after,
-                "problems": self.problems}
-
-
-async def rest_generate(client, body: dict, tally: Tally, frames: int) -> None:
-    import httpx
-
-    t0 = time.perf_counter()
-    try:
-        r = await client.post("/generate", json=body, headers=_auth_headers())
-    except httpx.HTTPError as e:
-        tally.add("transport_error")
-        tally.problem(f"REST transport error: {type(e).__name__}")
-        return
-    dt = time.perf_counter() - t0
-    status = str(r.status_code)
-    if r.status_code == 200:
-        data = r.json()
-        if len(data["frames"]) != frames or len(data["trajectory"]) != frames:
-            tally.problem(f"REST 200 with {len(data['frames'])} frames, expected {frames}")
-            status = "incomplete"
-        tally.add(status, dt)
-        return
-    tally.add(status)
-    if r.status_code in (429, 503) and "retry-after" not in r.headers:
-        tally.missing_retry_after += 1
-    try:
-        r.json()["code"]
-    except Exception:
-        tally.problem(f"REST {status} without a JSON error body")
+            "reconstruct": schemas["ReconstructRequest"]["examples"][0],
+            "model": httpx.get(url + "/model", timeout=10).json()}
 
 
 # ----------------------------------------------------------------------------------- phases
-
-
-async def closed_loop(url: str, body_for, clients: int, seconds: float, frames: int, max_requests: int = 10**9,
-                      warmup: bool = False) -> dict:
-    """``clients`` REST clients posting ``body_for(k)`` back to back for ``seconds`` (after one untimed
-    request with ``warmup``): requests/s and latency."""
-    import httpx
-
-    tally, sent = Tally(), 0
-    limits = httpx.Limits(max_connections=clients + 4, max_keepalive_connections=clients + 4)
-    async with httpx.AsyncClient(base_url=url, timeout=120, limits=limits) as client:
-        if warmup:
-            await rest_generate(client, body_for(-1), Tally(), frames)
-        t_end = time.perf_counter() + seconds
-
-        async def worker(i: int) -> None:
-            nonlocal sent
-            while time.perf_counter() < t_end and sent < max_requests:
-                sent += 1
-                await rest_generate(client, body_for(sent), tally, frames)
-
-        t0 = time.perf_counter()
-        await asyncio.gather(*(worker(i) for i in range(clients)))
-        elapsed = time.perf_counter() - t0
-    ok = tally.count("200")
-    return {"clients": clients, "seconds": round(elapsed, 2), "requests": ok, "requests_per_s": round(ok / elapsed, 2),
-            "frames_per_s": round(ok * frames / elapsed, 1), **tally.summary()}
 
 
 async def open_loop(url: str, base: dict, rate: float, seconds: float, frames: int, max_requests: int,
@@ -384,7 +94,8 @@ async def open_loop(url: str, base: dict, rate: float, seconds: float, frames: i
             if len(tasks) >= max_outstanding:
                 tally.add("client_backlog")  # the client itself could not keep up: counted, not sent
             else:
-                task = asyncio.create_task(rest_generate(client, generate_body(base, frames, n), tally, frames))
+                task = asyncio.create_task(post(client, "/generate", generate_body(base, frames, n), tally,
+                                                {"frames": frames, "trajectory": frames}))
                 tasks.add(task)
                 task.add_done_callback(tasks.discard)
             n += 1
@@ -396,82 +107,28 @@ async def open_loop(url: str, base: dict, rate: float, seconds: float, frames: i
             "admitted_per_s": round(ok / elapsed, 2), "shed": tally.count("429", "503"), **tally.summary()}
 
 
-async def grpc_unary(stub, body: dict, tally: Tally, frames: int) -> None:
-    import grpc
-
-    t0 = time.perf_counter()
-    try:
-        resp = await stub.Generate(generate_pb(body), timeout=60, metadata=_grpc_metadata())
-    except grpc.aio.AioRpcError as e:
-        tally.add(e.code().name)
-        if e.code() == grpc.StatusCode.RESOURCE_EXHAUSTED:
-            if not any(k == "retry-after" for k, _ in (e.trailing_metadata() or ())):
-                tally.missing_retry_after += 1
-        return
-    if len(resp.frames) != frames:
-        tally.problem(f"gRPC Generate gave {len(resp.frames)} frames, expected {frames}")
-        tally.add("incomplete")
-        return
-    tally.add("OK", time.perf_counter() - t0)
-
-
-async def stream_session(stub, body: dict, tally: Tally, rng: random.Random, cancel: bool, chunks: int = 6,
-                         pace_s: float = 0.02) -> None:
+async def soak_stream(grpc_stub, body: dict, tally: Tally, rng: random.Random, cancel: bool, chunks: int = 6,
+                      pace_s: float = 0.02) -> None:
     """One stream: start, send ``chunks`` control chunks (the control changes half-way), then
     half-close and read everything, or cancel after the first frames."""
-    import grpc
-
     c = body["controls"][0]
-    sent = 0
-    got: list[int] = []
 
-    async def requests():
-        nonlocal sent
-        yield stream_start_pb(body)
+    async def controls(_):
         for i in range(chunks):
-            turn = 0.05 if i >= chunks // 2 else 0.0
-            k = rng.randint(1, 3)
-            sent += k
-            yield controls_pb([[c[0], c[1], c[2] + turn]] * k)
+            yield [[c[0], c[1], c[2] + (0.05 if i >= chunks // 2 else 0.0)]] * rng.randint(1, 3)
             await asyncio.sleep(pace_s)
 
     t0 = time.perf_counter()
-    call = stub.StreamGenerate(requests(), timeout=60, metadata=_grpc_metadata())
-    try:
-        async for frame in call:
-            got.append(frame.index)
-            if cancel and len(got) >= 2:
-                call.cancel()
-                break
-        code = await call.code()
-    except grpc.aio.AioRpcError as e:
-        code = e.code()
-    if cancel and code == grpc.StatusCode.CANCELLED:
+    s = await Stream(stream_start_pb(body), controls, cancel_after=2 if cancel else None, timeout=60).run(grpc_stub)
+    if cancel and s.code == "CANCELLED":
         tally.add("stream_cancelled_by_client")
-        return
-    if code != grpc.StatusCode.OK:
-        tally.add(f"stream_{code.name}")
-        return
-    if got != list(range(sent)):
-        tally.problem(f"stream frames {got[:5]}... ({len(got)}) for {sent} controls")
+    elif s.code != "OK":
+        tally.add(f"stream_{s.code}")
+    elif s.frames != list(range(len(s.sent_at))):
+        tally.problem(f"stream frames {s.frames[:5]}... ({len(s.frames)}) for {len(s.sent_at)} controls")
         tally.add("stream_incomplete")
-        return
-    tally.add("stream_OK", time.perf_counter() - t0)
-
-
-async def rest_reconstruct(client, body: dict, tally: Tally) -> None:
-    import httpx
-
-    t0 = time.perf_counter()
-    try:
-        r = await client.post("/reconstruct", json=body, headers=_auth_headers())
-    except httpx.HTTPError:
-        tally.add("transport_error")
-        return
-    if r.status_code == 200 and len(r.json()["poses"]) != len(body["poses"]):
-        tally.add("incomplete")
-        return
-    tally.add(f"reconstruct_{r.status_code}", time.perf_counter() - t0 if r.status_code == 200 else None)
+    else:
+        tally.add("stream_OK", time.perf_counter() - t0)
 
 
 async def mixed_load(server: Server, base: dict, seconds: float, workers: dict, frames: int, max_ops: int,
@@ -480,21 +137,21 @@ async def mixed_load(server: Server, base: dict, seconds: float, workers: dict, 
     import grpc
     import httpx
 
-    _, pb_grpc = _pb()
     tally, rng, ops = Tally(), random.Random(0), 0
     samples: list[dict] = []
     t_end = time.perf_counter() + seconds
-    recon = base["reconstruct"]
+    recon, expect = base["reconstruct"], {"frames": frames, "trajectory": frames}
     async with httpx.AsyncClient(base_url=server.url, timeout=120) as client, \
             grpc.aio.insecure_channel(server.grpc_target) as channel:
-        stub = pb_grpc.MotionServiceStub(channel)
+        grpc_stub = stub(channel)
 
         kinds = {  # one operation of each kind of worker
-            "rest": lambda: rest_generate(client, generate_body(base["generate"], frames, ops), tally, frames),
-            "grpc": lambda: grpc_unary(stub, generate_body(base["generate"], frames, ops), tally, frames),
-            "stream": lambda: stream_session(stub, generate_body(base["generate"], 1, ops), tally, rng,
-                                             cancel=rng.random() < 0.3),
-            "reconstruct": lambda: rest_reconstruct(client, recon, tally),
+            "rest": lambda: post(client, "/generate", generate_body(base["generate"], frames, ops), tally, expect),
+            "grpc": lambda: unary(grpc_stub, generate_body(base["generate"], frames, ops), tally, frames),
+            "stream": lambda: soak_stream(grpc_stub, generate_body(base["generate"], 1, ops), tally, rng,
+                                          cancel=rng.random() < 0.3),
+            "reconstruct": lambda: post(client, "/reconstruct", recon, tally, {"poses": len(recon["poses"])},
+                                        label="reconstruct_"),
         }
 
         def more() -> bool:
@@ -570,7 +227,7 @@ def run_overload(server: Server, base: dict, sizes: Sizes, factor: float) -> dic
         and cap["outcomes"].get("transport_error", 0) <= 0.01 * cap["total"],
         "overload_sheds": over["shed"] > 0,
         "overload_retry_after_on_every_shed": over["missing_retry_after"] == 0,
-        "overload_no_5xx": Tally(outcomes=over["outcomes"]).server_errors() == 0,
+        "overload_no_5xx": not any(k.startswith("5") and k != "503" for k in over["outcomes"]),
         "overload_only_200_429_503": set(over["outcomes"]) <= {"200", "429", "503", "transport_error"},
         "overload_transport_errors_under_1pct": over["outcomes"].get("transport_error", 0) <= 0.01 * over["total"],
         "overload_p99_admitted_bounded": over["p99_s"] <= p99_bound,
@@ -603,69 +260,53 @@ def run_soak(server: Server, base: dict, sizes: Sizes) -> dict:
             "gauges_after": gauges_after, "checks": checks}
 
 
-async def long_stream(server: Server, base: dict, seconds: float, rate_hz: float, window_s: float,
-                      sampler: dict | None = None) -> dict:
-    """One stream for ``seconds``: a control per frame (at ``rate_hz``, or closed loop when 0),
-    frames read as they come; samples (t, RSS kB, server CPU s, frames) every ``window_s``.
-    ``sampler``: the stream's (default: the model's)."""
+async def long_stream(server: Server, base: dict, sizes: Sizes) -> dict:
+    """One stream for ``sizes.stream_s``: a control per frame (at ``stream_hz``, or closed loop when
+    0), frames read as they come; samples (t, RSS kB, server CPU s, frames) every ``stream_window_s``."""
     import grpc
 
-    _, pb_grpc = _pb()
-    body = generate_body(base["generate"], 1, k=1, sampler=sampler)
+    seconds, rate_hz, window_s = sizes.stream_s, sizes.stream_hz, sizes.stream_window_s
+    body = generate_body(base["generate"], 1, k=1, sampler=sizes.stream_sampler)
     c = body["controls"][0]
-    state = {"sent": 0, "got": 0, "out_of_order": 0}
-    caught_up = asyncio.Event()
     t0 = time.monotonic()
-    end = t0 + seconds
 
-    async def requests():
-        yield stream_start_pb(body)
-        while time.monotonic() < end:
-            i = state["sent"]
-            yield controls_pb([[c[0], c[1], c[2] + 0.03 * math.sin(i / 200.0)]])
-            state["sent"] += 1
+    async def controls(s: Stream):
+        i = 0
+        while time.monotonic() < t0 + seconds:
+            yield [[c[0], c[1], c[2] + 0.03 * math.sin(i / 200.0)]]
+            i += 1
             if rate_hz > 0:
-                await asyncio.sleep(max(0.0, t0 + state["sent"] / rate_hz - time.monotonic()))
+                await asyncio.sleep(max(0.0, t0 + i / rate_hz - time.monotonic()))
             else:
-                caught_up.clear()
-                if state["got"] < state["sent"]:
-                    await caught_up.wait()
+                await s.caught_up()
 
+    s = Stream(stream_start_pb(body), controls)
     samples: list[dict] = []
 
     def sample() -> None:
         samples.append({"t": round(time.monotonic() - t0, 2), "rss_kb": server.rss_kb(), "cpu_s": server.cpu_s(),
-                        "frames": state["got"]})
+                        "frames": len(s.frames)})
 
-    async def sampler() -> None:
+    async def sampler_task() -> None:
         while True:
             sample()
             await asyncio.sleep(window_s)
 
-    code = "OK"
     async with grpc.aio.insecure_channel(server.grpc_target) as channel:
-        stub = pb_grpc.MotionServiceStub(channel)
-        sampling = asyncio.create_task(sampler())
+        sampling = asyncio.create_task(sampler_task())
         try:
-            call = stub.StreamGenerate(requests(), metadata=_grpc_metadata())
-            async for frame in call:
-                state["out_of_order"] += frame.index != state["got"]
-                state["got"] += 1
-                if state["got"] >= state["sent"]:
-                    caught_up.set()
-            code = (await call.code()).name
-        except grpc.aio.AioRpcError as e:
-            code = e.code().name
+            await s.run(stub(channel))
         finally:
             sampling.cancel()
     sample()
-    return {"seconds": round(time.monotonic() - t0, 1), "rate_hz": rate_hz, "window_s": window_s, "code": code,
-            **state, "samples": samples}
+    return {"seconds": round(time.monotonic() - t0, 1), "rate_hz": rate_hz, "window_s": window_s, "code": s.code,
+            "sent": len(s.sent_at), "got": len(s.frames), "out_of_order": sum(f != i for i, f in enumerate(s.frames)),
+            "samples": samples}
 
 
 def run_long_stream(server: Server, base: dict, sizes: Sizes) -> dict:
     """The long stream, and whether RSS and CPU per frame stayed flat over it."""
-    r = asyncio.run(long_stream(server, base, sizes.stream_s, sizes.stream_hz, sizes.stream_window_s, sizes.stream_sampler))
+    r = asyncio.run(long_stream(server, base, sizes))
     s = [x for x in r["samples"] if x["cpu_s"] is not None]
     per_frame = [(b["cpu_s"] - a["cpu_s"]) / (b["frames"] - a["frames"]) * 1e3
                  for a, b in zip(s, s[1:]) if b["frames"] - a["frames"] > 0]  # ms of server CPU per frame
@@ -695,58 +336,37 @@ def run_long_stream(server: Server, base: dict, sizes: Sizes) -> dict:
             "rss_settled_kb": settled, "rss_growth_kb": growth_kb, "rss_allowed_growth_kb": allowed_kb, "checks": checks}
 
 
-async def _shutdown_scenario(server: Server, base: dict, streams: int, unary: int, grace_s: float) -> dict:
+async def _shutdown_scenario(server: Server, base: dict, streams: int, requests: int, grace_s: float) -> dict:
     import grpc
     import httpx
 
-    pb, pb_grpc = _pb()
     gen = base["generate"]
     c = gen["controls"][0]
-    stream_results: list[dict] = []
-    unary_results: list[dict] = []
+    tally = Tally()
     async with httpx.AsyncClient(base_url=server.url, timeout=120) as client, \
             grpc.aio.insecure_channel(server.grpc_target) as channel:
-        stub = pb_grpc.MotionServiceStub(channel)
+        grpc_stub = stub(channel)
 
-        async def joystick(i: int) -> None:
-            sent, got = 0, []
+        async def joystick(_):
+            while True:  # a joystick at 20 Hz that never half-closes
+                yield [c]
+                await asyncio.sleep(0.05)
 
-            async def requests():
-                nonlocal sent
-                yield stream_start_pb(generate_body(gen, 1, i))
-                while True:  # a joystick at 20 Hz that never half-closes
-                    sent += 1
-                    yield controls_pb([c])
-                    await asyncio.sleep(0.05)
+        async def stream(i: int) -> dict:
+            s = await Stream(stream_start_pb(generate_body(gen, 1, i)), joystick, timeout=grace_s + 30).run(grpc_stub)
+            return {"code": s.code, "frames": len(s.frames), "in_order": s.frames == list(range(len(s.frames)))}
 
-            call = stub.StreamGenerate(requests(), timeout=grace_s + 30)
-            try:
-                async for frame in call:
-                    got.append(frame.index)
-                code = (await call.code()).name
-            except grpc.aio.AioRpcError as e:
-                code = e.code().name
-            stream_results.append({"code": code, "frames": len(got), "in_order": got == list(range(len(got)))})
-
-        async def long_rest(i: int, frames: int) -> None:
+        def long_rest(i: int, frames: int):
             body = generate_body(gen, frames, 1000 + i, sampler={"name": "ddpm", "steps": int(base["model"]["diffusion_steps"])})
-            try:
-                r = await client.post("/generate", json=body)
-                data = r.json()
-                unary_results.append({"status": r.status_code, "whole": r.status_code != 200 or len(data["frames"]) == frames,
-                                      "json": True})
-            except httpx.HTTPError as e:
-                unary_results.append({"status": type(e).__name__, "whole": False, "json": False})
-            except ValueError:  # not JSON
-                unary_results.append({"status": r.status_code, "whole": False, "json": False})
+            return post(client, "/generate", body, tally, {"frames": frames})
 
-        tasks = [asyncio.create_task(joystick(i)) for i in range(streams)]
+        stream_tasks = [asyncio.create_task(stream(i)) for i in range(streams)]
         # Half the unary requests finish within the grace period, half would not.
-        tasks += [asyncio.create_task(long_rest(i, 4 if i % 2 == 0 else 400)) for i in range(unary)]
+        rest_tasks = [asyncio.create_task(long_rest(i, 4 if i % 2 == 0 else 400)) for i in range(requests)]
         t_wait = time.monotonic() + 20
         while time.monotonic() < t_wait:
             g = await asyncio.to_thread(server.gauges)
-            if g["modiff_active_streams"] >= streams and g["modiff_active_jobs"] >= streams + unary // 2:
+            if g["modiff_active_streams"] >= streams and g["modiff_active_jobs"] >= streams + requests // 2:
                 break
             await asyncio.sleep(0.1)
         t0 = time.monotonic()
@@ -760,38 +380,38 @@ async def _shutdown_scenario(server: Server, base: dict, streams: int, unary: in
             await asyncio.sleep(0.02)
         refused = await client.post("/generate", json=generate_body(gen, 2, 99))
         try:
-            await stub.Generate(generate_pb(generate_body(gen, 2, 98)), timeout=5)
+            await grpc_stub.Generate(generate_pb(generate_body(gen, 2, 98)), timeout=5)
             grpc_refused = "OK"
         except grpc.aio.AioRpcError as e:
             grpc_refused = e.code().name
-        await asyncio.gather(*tasks)
+        stream_results = await asyncio.gather(*stream_tasks)
+        await asyncio.gather(*rest_tasks)
     exit_code = await asyncio.to_thread(server.proc.wait, grace_s + 30)
     exit_s = time.monotonic() - t0
-    return {"streams": stream_results, "unary": unary_results, "ready_flip_s": ready_flip_s,
+    return {"streams": stream_results, "unary": tally.summary(), "ready_flip_s": ready_flip_s,
             "new_rest_status": refused.status_code, "new_rest_retry_after": refused.headers.get("retry-after"),
             "new_grpc_code": grpc_refused, "exit_code": exit_code, "exit_s": round(exit_s, 2)}
 
 
-def run_shutdown(bundle: Path, sizes: Sizes, streams: int, unary: int, grace_s: float) -> dict:
+def run_shutdown(bundle: Path, sizes: Sizes, streams: int, requests: int, grace_s: float) -> dict:
     server = Server(bundle, env={**sizes.service_env, "MODIFF_SHUTDOWN_GRACE_S": grace_s,
                                  "MODIFF_MAX_STREAMS": max(streams, 8), "MODIFF_STREAM_CAPACITY": max(streams, 8),
-                                 "MODIFF_MAX_ACTIVE_JOBS": max(streams + unary, 8)})
+                                 "MODIFF_MAX_ACTIVE_JOBS": max(streams + requests, 8)})
     server.start()
     try:
-        base = bodies(server.url)
-        result = asyncio.run(_shutdown_scenario(server, base, streams, unary, grace_s))
+        result = asyncio.run(_shutdown_scenario(server, bodies(server.url), streams, requests, grace_s))
     finally:
         server.stop()
-    text = server.log_text()
-    ok_codes = {"OK", "UNAVAILABLE"}
+    u = result["unary"]
     checks = {
         "readiness_flips_first": result["ready_flip_s"] is not None and result["ready_flip_s"] < 1.0,
         "new_work_refused": result["new_rest_status"] == 503 and result["new_rest_retry_after"] is not None
         and result["new_grpc_code"] == "UNAVAILABLE",
-        "streams_end_ok_or_unavailable": all(s["code"] in ok_codes and s["in_order"] for s in result["streams"]),
-        "unary_whole_200_or_503": all(u["status"] in (200, 503) and u["whole"] and u["json"] for u in result["unary"]),
+        "streams_end_ok_or_unavailable": all(s["code"] in ("OK", "UNAVAILABLE") and s["in_order"] for s in result["streams"]),
+        # whole: a 200 has every frame, a 503 a JSON error body
+        "unary_whole_200_or_503": set(u["outcomes"]) <= {"200", "503"} and not u["problems"],
         "exit_zero_within_grace": result["exit_code"] == 0 and result["exit_s"] <= grace_s + 3.0,
-        "no_traceback_in_log": "Traceback" not in text,
+        "no_traceback_in_log": "Traceback" not in server.log_text(),
     }
     return {**result, "grace_s": grace_s, "checks": checks}
 
@@ -831,12 +451,12 @@ def write_report(out: Path, result: dict) -> None:
                   f"(allowed {ls['rss_allowed_growth_kb']} kB)", ""]
     if "shutdown" in result:
         d = result["shutdown"]
-        codes, statuses = Counter(st["code"] for st in d["streams"]), Counter(str(u["status"]) for u in d["unary"])
+        codes = Counter(st["code"] for st in d["streams"])
         lines += ["## Shutdown under load", "",
-                  f"- SIGTERM with {len(d['streams'])} streams and {len(d['unary'])} REST requests in flight, grace {d['grace_s']} s",
+                  f"- SIGTERM with {len(d['streams'])} streams and {d['unary']['total']} REST requests in flight, grace {d['grace_s']} s",
                   f"- readiness 503 after {d['ready_flip_s']} s; new REST {d['new_rest_status']} (Retry-After "
                   f"{d['new_rest_retry_after']}), new gRPC {d['new_grpc_code']}",
-                  f"- streams ended {dict(codes)}; REST answers {dict(statuses)}; exit {d['exit_code']} after {d['exit_s']} s", ""]
+                  f"- streams ended {dict(codes)}; REST answers {d['unary']['outcomes']}; exit {d['exit_code']} after {d['exit_s']} s", ""]
     lines += ["## Checks", ""]
     for section in SECTIONS:
         for name, ok in result.get(section, {}).get("checks", {}).items():
@@ -864,7 +484,7 @@ def run(argv: list[str] | None = None) -> int:
     result: dict = {"size": "quick" if args.quick else "full", "command": command, "frames": sizes.frames}
     with tempfile.TemporaryDirectory(prefix="modiff-load-") as tmp:
         bundle = args.bundle or default_bundle(Path(tmp))
-        result["bundle"] = "shipped" if bundle == REPO / "modiff" / "bundles" / "default" else "analytic" if args.bundle is None else "given"
+        result["bundle"] = "shipped" if bundle == SHIPPED else "analytic" if args.bundle is None else "given"
         if {"overload", "soak", "long_stream"} & set(parts):
             server = Server(bundle, env=sizes.service_env).start()
             try:
@@ -882,7 +502,7 @@ def run(argv: list[str] | None = None) -> int:
         if "shutdown" in parts:
             log.info("shutdown run")
             result["shutdown"] = run_shutdown(bundle, sizes, streams=4 if args.quick else 16,
-                                              unary=4 if args.quick else 16, grace_s=args.grace_s)
+                                              requests=4 if args.quick else 16, grace_s=args.grace_s)
     write_report(args.out, result)
     failed = [f"{s}.{n}" for s in SECTIONS for n, ok in result.get(s, {}).get("checks", {}).items() if not ok]
     result["failed"] = failed

@@ -1,7 +1,8 @@
 """Real-time streams: the stream capacity of one ``modiff serve`` and its admission, side by side.
 
 ``python -m bench.streams --out docs/bench`` runs, on this machine, one server after another
-(``bench.e2e.Server``: a ``modiff serve`` subprocess; the load clients in a second process):
+(``bench.live.Server.bench``: a ``modiff serve`` subprocess; the load clients of ``bench.e2e`` in a
+second process):
 
 - **settings** (``--configs``): each a set of ``MODIFF_*`` values (``stream_frames_per_step``,
   threads, the bundle); for each, the client patterns of ``bench.e2e`` (``joystick``: one control
@@ -31,12 +32,14 @@ from pathlib import Path
 
 import httpx
 
-from bench.e2e import LATENCY_BUDGET_S, MIN_STREAM_FPS, Server, grpc_trial, pattern_name
+from bench import REPO
+from bench.e2e import LATENCY_BUDGET_S, MIN_STREAM_FPS, grpc_trial, pattern_name
+from bench.live import Server
 from bench.tables import markdown_table
+from model.runtime.bundle import resolve_bundle
 
 log = logging.getLogger(__name__)
 
-REPO = Path(__file__).resolve().parents[1]
 TARGETS = {"joystick": 32, "chunk4": 48}  # streams at p99 <= 100 ms (issue 14)
 CONFIGS = {
     "hold4-1thread": {"bundle": "default", "threads": 1, "env": {"MODIFF_STREAM_FRAMES_PER_STEP": 4}},
@@ -52,17 +55,11 @@ CONFIGS = {
 }
 
 
-def _bundle_dir(name: str) -> Path:
-    from model.runtime.bundle import resolve_bundle
-
-    return Path(resolve_bundle(name))
-
-
 def measure_setting(name: str, cfg: dict, seconds: float, ladder_seconds: float, quick: bool) -> dict:
     """Each pattern at its target load, then 1.25x up after a pass (0.7x down after a failure) until it turns."""
-    bundle = _bundle_dir(cfg["bundle"])
+    bundle = resolve_bundle(cfg["bundle"])
     out: dict = {"setting": name, **{k: v for k, v in cfg.items() if k != "env"}, "env": cfg["env"], "patterns": []}
-    with Server(bundle, cfg["threads"], env_extra=cfg["env"]) as server:
+    with Server.bench(bundle, cfg["threads"], env=cfg["env"]) as server:
         grpc_trial(server, bundle, 2, 2.0, 1)  # warm-up
         for chunk in (1, 4):
             pattern = pattern_name(chunk)
@@ -82,9 +79,8 @@ def measure_setting(name: str, cfg: dict, seconds: float, ladder_seconds: float,
 
 def measure_admission(cfg: dict, seconds: float) -> dict:
     """Capacity from the self-benchmark, then twice that many joystick streams."""
-    bundle = _bundle_dir(cfg["bundle"])
-    env = {**cfg["env"], "MODIFF_STREAM_CAPACITY": 0}
-    with Server(bundle, cfg["threads"], env_extra=env) as server:
+    bundle = resolve_bundle(cfg["bundle"])
+    with Server.bench(bundle, cfg["threads"], env={**cfg["env"], "MODIFF_STREAM_CAPACITY": 0}) as server:
         limits = httpx.get(server.url + "/model", timeout=10).json()["limits"]
         capacity = int(limits["stream_capacity"])
         grpc_trial(server, bundle, 2, 2.0, 1)  # warm-up
@@ -114,26 +110,24 @@ def _trials(trials: list[dict]) -> str:
 
 
 def markdown(res: dict) -> str:
+    def p99(p):
+        v = p["at_target"]["p99_ms"]
+        return ("-" if v is None else f"{v:.1f}") + (" (pass)" if p["at_target"]["passed"] else " (fail)")
+
+    rows = []
+    for s in res["settings"]:
+        j, c = s["patterns"]
+        extra = ", ".join(f"{k}={v}" for k, v in s["env"].items() if k != "MODIFF_STREAM_FRAMES_PER_STEP")
+        rows.append((s["setting"] + (f" ({extra})" if extra else ""), s["bundle"], s.get("sampler") or "default",
+                     str(s["threads"]), str(s["env"].get("MODIFF_STREAM_FRAMES_PER_STEP", "-")), p99(j),
+                     str(j["largest_passing"]), p99(c), str(c["largest_passing"])))
     lines = [f"# Real-time streams (`python -m bench.streams`), {res['date']}", "",
              f"Machine: {res['machine']}. Each load: {res['seconds']:g} s at the targets, "
              f"{res['ladder_seconds']:g} s on the ladder; pass = no errors, every frame, every stream >= "
              f"{MIN_STREAM_FPS} frames/s, p99 < {LATENCY_BUDGET_S * 1e3:.0f} ms.", "",
-             "| setting | bundle | sampler | onnxruntime threads | stream frames per step | joystick: 32 streams p99 ms | "
-             "largest passing joystick load | chunk4: 48 streams p99 ms | largest passing chunk4 load |",
-             "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
-    for s in res["settings"]:
-        j, c = s["patterns"]
-        k = s["env"].get("MODIFF_STREAM_FRAMES_PER_STEP", "-")
-
-        def p99(p):
-            v = p["at_target"]["p99_ms"]
-            return ("-" if v is None else f"{v:.1f}") + (" (pass)" if p["at_target"]["passed"] else " (fail)")
-
-        extra = {k2: v for k2, v in s["env"].items() if k2 != "MODIFF_STREAM_FRAMES_PER_STEP"}
-        name = s["setting"] + (" (" + ", ".join(f"{k2}={v}" for k2, v in extra.items()) + ")" if extra else "")
-        lines.append(f"| {name} | {s['bundle']} | {s.get('sampler') or 'default'} | {s['threads']} | {k} | {p99(j)} | "
-                     f"{j['largest_passing']} | "
-                     f"{p99(c)} | {c['largest_passing']} |")
+             markdown_table(["setting", "bundle", "sampler", "onnxruntime threads", "stream frames per step",
+                             "joystick: 32 streams p99 ms", "largest passing joystick load", "chunk4: 48 streams p99 ms",
+                             "largest passing chunk4 load"], rows, align="lll" + "r" * 6)]
     for s in res["settings"]:
         for p in s["patterns"]:
             lines += ["", f"**{s['setting']}, {p['pattern']}**", "", _trials([p["at_target"], *p["ladder"]])]

@@ -214,7 +214,7 @@ def test_stream_start_leaves_lookahead_to_the_server_unless_asked():
     """The benchmark's clients leave StreamStart.lookahead unset, as a client that does not ask:
     an explicit 0 turns the server's prefetch off (docs/API.md, "Streams") and measured every
     joystick load without it (p50 1 ms -> 29 ms at 32 streams)."""
-    from bench.load import stream_start_pb
+    from bench.live import stream_start_pb
 
     body = {"session_id": "s", "seed": 1, "history": {"poses": [[0.0] * 45], "controls": [[0.0, 0.0, 0.0]]},
             "controls": []}

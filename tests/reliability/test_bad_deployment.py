@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from bench.load import Server
+from bench.live import Server
 from reliability_support import TRIED
 
 

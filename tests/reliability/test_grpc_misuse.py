@@ -128,7 +128,7 @@ async def test_wrong_pose_lengths(live, body):
 def _exhausted_streams(url: str) -> float:
     import httpx
 
-    from bench.load import parse_metrics
+    from bench.live import parse_metrics
 
     m = parse_metrics(httpx.get(url + "/metrics", timeout=10).text)
     return m.get('modiff_requests_total{endpoint="StreamGenerate",outcome="RESOURCE_EXHAUSTED",transport="grpc"}', 0.0)

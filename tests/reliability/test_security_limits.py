@@ -22,7 +22,7 @@ import httpx
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from bench.load import parse_metrics
+from bench.live import parse_metrics
 from modiff.v1 import modiff_pb2 as pb
 from modiff.v1 import modiff_pb2_grpc as pb_grpc
 from reliability_support import MAX_BODY, MAX_FRAMES, TRIED, example_generate, example_reconstruct
