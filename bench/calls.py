@@ -6,10 +6,12 @@ Variants (each on the same weights and inputs, timed in interleaved rounds):
 - ``torch eager, no K/V cache`` (decoder only): the memory's cross-attention keys and values
   projected inside every decoder call, as a network written straight from the paper would do.
 - ``onnxruntime fp32``: the served path, ``model.runtime.bundle.Bundle.encode/denoise``.
-- ``onnxruntime fp32, 1 thread``: the same graphs with one intra-op thread.
+- ``onnxruntime fp32, 1 thread``: the same with one intra-op thread; ``rows split across N
+  threads``: the rows of a call split across N such calls at once (``Bundle``'s ``row_split``).
 - ``onnxruntime fp32, IO binding``: inputs and outputs bound to preallocated buffers.
-- ``onnxruntime int8``: ``onnxruntime.quantization.quantize_dynamic`` (int8 weights, dynamic
-  uint8 activations) of both graphs; its largest output difference from fp32 is reported.
+- ``onnxruntime int8``: ``modiff quantize`` (``onnxruntime.quantization.quantize_dynamic``: int8
+  weights, dynamic uint8 activations) of both graphs; its largest output difference from fp32
+  is reported.
 
 GFLOP/s = the analytic FLOPs of the call (``bench.flops``) over its median time.
 """
@@ -18,6 +20,8 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -27,33 +31,6 @@ from bench.models import ModelUnderTest
 from bench.stats import interleave, median, per_call
 
 log = logging.getLogger(__name__)
-
-CONTEXT = ("cross_k", "cross_v")
-
-
-def session(path: Path, threads: int):
-    """An onnxruntime session with the service's options (``model.runtime.bundle.session_options``)."""
-    import onnxruntime as ort
-
-    from model.runtime.bundle import session_options
-
-    return ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
-
-
-def int8_variant(bundle_dir: Path, work: Path) -> Path:
-    """``modiff quantize`` of the bundle into ``work/NAME-int8-bundle``, redone when the source changed."""
-    from model.runtime.quantize import quantize_bundle
-
-    src = json.loads((Path(bundle_dir) / "manifest.json").read_text())
-    out = Path(work) / f"{Path(bundle_dir).name}-int8-bundle"
-    try:
-        have = json.loads((out / "manifest.json").read_text())["model"]["quantized_from"]
-        fresh = all(have.get(f"{p}_sha256") == src[p]["sha256"] for p in ("encoder", "decoder"))
-    except (OSError, ValueError, KeyError):
-        fresh = False
-    if not fresh:
-        quantize_bundle(bundle_dir, out)
-    return out
 
 
 class IOBound:
@@ -95,49 +72,42 @@ def bench_model_calls(mut: ModelUnderTest, work: Path, batches=(1, 4, 16, 64), r
     """Latency rows for one model: {model, graph, variant, batch, ms, ms_min, ms_max, gflops, ...}."""
     import torch
 
+    from bench.models import int8_bundle
     from model.runtime.bundle import load_bundle
 
     torch.set_num_threads(threads)
     bundle = load_bundle(mut.bundle_dir, threads, 1)
-    enc1 = dec1 = split = None
+    variants = {"onnxruntime fp32": bundle}  # the served path, model.runtime.bundle.Bundle, of each graph
     if threads > 1:
-        enc1, dec1 = session(mut.bundle_dir / "encoder.onnx", 1), session(mut.bundle_dir / "decoder.onnx", 1)
-        split = load_bundle(mut.bundle_dir, 1, 1, row_split=threads)  # rows across threads, 1 onnxruntime thread each
-    encq = decq = None
-    if int8:
-        q = int8_variant(mut.bundle_dir, work)
-        qm = json.loads((q / "manifest.json").read_text())
-        encq, decq = session(q / qm["encoder"]["file"], threads), session(q / qm["decoder"]["file"], threads)
-    model = cfg = None
-    if torch_rows:
-        model, cfg = mut.torch_model()
+        variants["onnxruntime fp32, 1 thread"] = load_bundle(mut.bundle_dir, 1, 1)
+        # rows across threads, 1 onnxruntime thread each
+        variants[f"onnxruntime fp32, rows split across {threads} threads"] = load_bundle(mut.bundle_dir, 1, 1,
+                                                                                        row_split=threads)
+    q = load_bundle(int8_bundle(mut, work).bundle_dir, threads, 1) if int8 else None
+    model = mut.torch_model()[0] if torch_rows else None
     d = mut.dims
     flops = {"encoder": F.encoder_graph(d), "decoder": F.decoder_graph(d), "decoder_uncached": F.decoder_uncached(d)}
     rows: list[dict] = []
     for B in batches:
         x = _inputs(mut, B, seed=B)
         ctx = bundle.encode(x["motion"], x["control"])
-        enc_feed = {"motion": x["motion"], "control": x["control"]}
-        dec_feed = {"y_s": x["y_s"], "step": x["step"], **ctx}
-        out_name = bundle.manifest.decoder_output  # "eps" or "x0": what the decoder predicts
         eps_ref = bundle.denoise(x["y_s"], x["step"], ctx)
-        enc_cases = {"onnxruntime fp32": lambda: bundle.encode(x["motion"], x["control"])}
-        dec_cases = {"onnxruntime fp32": lambda: bundle.denoise(x["y_s"], x["step"], ctx)}
-        if threads > 1:
-            enc_cases["onnxruntime fp32, 1 thread"] = lambda: enc1.run(list(CONTEXT), enc_feed)
-            dec_cases["onnxruntime fp32, 1 thread"] = lambda: dec1.run([out_name], dec_feed)
-            enc_cases[f"onnxruntime fp32, rows split across {threads} threads"] = lambda: split.encode(x["motion"], x["control"])
-            dec_cases[f"onnxruntime fp32, rows split across {threads} threads"] = lambda: split.denoise(x["y_s"], x["step"], ctx)
-        enc_cases["onnxruntime fp32, IO binding"] = IOBound(bundle._enc, enc_feed, {n: np.empty_like(v) for n, v in ctx.items()})
-        dec_cases["onnxruntime fp32, IO binding"] = IOBound(bundle._dec, dec_feed, {out_name: np.empty_like(eps_ref)})
-        errors = {}
-        if int8:
-            enc_cases["onnxruntime int8"] = lambda: encq.run(list(CONTEXT), enc_feed)
-            dec_cases["onnxruntime int8"] = lambda: decq.run([out_name], dec_feed)
-            q_ctx = dict(zip(CONTEXT, encq.run(list(CONTEXT), enc_feed)))
-            errors[("encoder", "onnxruntime int8")] = max(float(np.abs(q_ctx[n] - ctx[n]).max()) for n in CONTEXT)
-            q_eps = decq.run([out_name], dec_feed)[0]
-            errors[("decoder", "onnxruntime int8")] = float(np.abs(q_eps - eps_ref).max())
+        enc_cases = {k: lambda b=b: b.encode(x["motion"], x["control"]) for k, b in variants.items()}
+        dec_cases = {k: lambda b=b: b.denoise(x["y_s"], x["step"], ctx) for k, b in variants.items()}
+        enc_cases["onnxruntime fp32, IO binding"] = IOBound(bundle._enc, {"motion": x["motion"], "control": x["control"]},
+                                                            {n: np.empty_like(v) for n, v in ctx.items()})
+        dec_cases["onnxruntime fp32, IO binding"] = IOBound(bundle._dec, {"y_s": x["y_s"], "step": x["step"], **ctx},
+                                                            {bundle.manifest.decoder_output: np.empty_like(eps_ref)})
+        errors = {}  # (graph, variant) -> largest output difference from onnxruntime fp32
+
+        def compare(variant: str, context: dict, eps) -> None:
+            errors["encoder", variant] = max(float(np.abs(np.asarray(context[n]) - ctx[n]).max()) for n in ctx)
+            errors["decoder", variant] = float(np.abs(np.asarray(eps) - eps_ref).max())
+
+        if q is not None:
+            enc_cases["onnxruntime int8"] = lambda: q.encode(x["motion"], x["control"])
+            dec_cases["onnxruntime int8"] = lambda: q.denoise(x["y_s"], x["step"], ctx)
+            compare("onnxruntime int8", q.encode(x["motion"], x["control"]), q.denoise(x["y_s"], x["step"], ctx))
         if model is not None:
             tm, tc = torch.from_numpy(x["motion"]), torch.from_numpy(x["control"])
             ty, ts = torch.from_numpy(x["y_s"]), torch.from_numpy(x["step"])
@@ -162,8 +132,7 @@ def bench_model_calls(mut: ModelUnderTest, work: Path, batches=(1, 4, 16, 64), r
 
             enc_cases = {"torch eager": t_enc, **enc_cases}
             dec_cases = {"torch eager": t_dec, "torch eager, no K/V cache": t_dec_nocache, **dec_cases}
-            errors[("encoder", "torch eager")] = max(float(np.abs(t_ctx[n].numpy() - ctx[n]).max()) for n in CONTEXT)
-            errors[("decoder", "torch eager")] = float(np.abs(t_dec().numpy() - eps_ref).max())
+            compare("torch eager", t_ctx, t_dec())
         for graph, cases in (("encoder", enc_cases), ("decoder", dec_cases)):
             for fn in cases.values():  # warm-up (first calls allocate)
                 fn()
@@ -186,32 +155,22 @@ def bench_model_calls(mut: ModelUnderTest, work: Path, batches=(1, 4, 16, 64), r
 
 def op_profile(mut: ModelUnderTest, graph: str, batch: int, threads: int, runs: int = 10) -> dict:
     """onnxruntime's own profiler over ``runs`` calls: time per operator type (share of kernel time)."""
-    import json
-    import os
-    import tempfile
-
     import onnxruntime as ort
 
-    from model.runtime.bundle import session_options
+    from model.runtime.bundle import load_bundle, session_options
 
+    x = _inputs(mut, batch)
+    feed = {"motion": x["motion"], "control": x["control"]}
+    if graph == "decoder":
+        feed = {"y_s": x["y_s"], "step": x["step"], **load_bundle(mut.bundle_dir, threads, 1).encode(*feed.values())}
     so = session_options(threads)
     so.enable_profiling = True
-    tmp = tempfile.mkdtemp(prefix="bench-ortprof-")
-    so.profile_file_prefix = os.path.join(tmp, "prof")
-    sess = ort.InferenceSession(str(mut.bundle_dir / f"{graph}.onnx"), so, providers=["CPUExecutionProvider"])
-    x = _inputs(mut, batch)
-    if graph == "encoder":
-        feed = {"motion": x["motion"], "control": x["control"]}
-    else:
-        enc = session(mut.bundle_dir / "encoder.onnx", threads)
-        ctx = dict(zip(CONTEXT, enc.run(list(CONTEXT), {"motion": x["motion"], "control": x["control"]})))
-        feed = {"y_s": x["y_s"], "step": x["step"], **ctx}
-    for _ in range(runs + 2):
-        sess.run(None, feed)
-    path = sess.end_profiling()
-    events = json.loads(open(path).read())
-    os.remove(path)
-    os.rmdir(tmp)
+    with tempfile.TemporaryDirectory(prefix="bench-ortprof-") as tmp:
+        so.profile_file_prefix = os.path.join(tmp, "prof")
+        sess = ort.InferenceSession(str(mut.bundle_dir / f"{graph}.onnx"), so, providers=["CPUExecutionProvider"])
+        for _ in range(runs + 2):
+            sess.run(None, feed)
+        events = json.loads(Path(sess.end_profiling()).read_text())
     per_op: dict[str, float] = {}
     model_runs = [e["dur"] for e in events if e.get("name") == "model_run"][2:]
     total = 0.0

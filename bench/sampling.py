@@ -27,9 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
+from bench import REPO
 from bench import flops as F
-from bench.models import ModelUnderTest, repo_root
-from bench.stats import interleave, median, spread
+from bench.models import ModelUnderTest
+from bench.stats import interleave, median, spread, time_calls
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +90,7 @@ def request_inputs(manifest, frames: int) -> tuple[np.ndarray, np.ndarray, np.nd
     the manifest's mean pose walking forward.
     """
     T_h, P = manifest.history_frames, manifest.pose_dim
-    path = repo_root() / "data" / "prepared" / f"{manifest.skeleton.name}.npz"
+    path = REPO / "data" / "prepared" / f"{manifest.skeleton.name}.npz"
     if path.is_file():
         with np.load(path, allow_pickle=False) as z:
             clip = z["clips"][0]
@@ -105,35 +106,37 @@ def request_inputs(manifest, frames: int) -> tuple[np.ndarray, np.ndarray, np.nd
 
 # ---------------------------------------------------------------------------------------------- engine
 
-def _settings(n: int, frames: int, threads: int):
+def engine_run(bundle: TimedBundle, setting: Setting, n: int, frames: int, threads: int) -> dict:
+    """One engine measurement: N concurrent requests of ``frames`` frames (a fresh engine, all N rows a call)."""
+    from service.engine import Engine
+    from service.schemas import GenerateSpec, SamplerChoice
     from service.settings import Settings
 
-    return Settings(
+    settings = Settings(
         warmup=False, max_active_jobs=max(64, n), max_queue=max(64, n), max_batch_rows=max(64, n),
         max_streams=max(32, n), stream_capacity=max(32, n), max_frames_per_request=max(600, frames), request_timeout_s=3600.0,
         intra_op_threads=threads, inter_op_threads=1, metrics_enabled=False,
     )
-
-
-async def _engine_once(bundle: TimedBundle, setting: Setting, n: int, frames: int, threads: int) -> dict:
-    from service.engine import Engine
-    from service.schemas import GenerateSpec, SamplerChoice
-
-    engine = Engine(_settings(n, frames, threads), bundle=bundle)
-    await engine.start()
     hp, hc, ctrl = request_inputs(bundle.manifest, frames)
     specs = [GenerateSpec(f"bench-{i}", hp, hc, ctrl, i, SamplerChoice(setting.sampler, setting.steps)) for i in range(n)]
-    bundle.reset()
 
-    async def one(spec):
-        t = time.perf_counter()
-        r = await engine.generate(spec)
-        return time.perf_counter() - t, len(r.frames), bool(np.all(np.isfinite(r.frames)))
+    async def run() -> tuple[float, list]:
+        engine = Engine(settings, bundle=bundle)
+        await engine.start()
+        bundle.reset()
 
-    t0 = time.perf_counter()
-    results = await asyncio.gather(*(one(s) for s in specs))
-    wall = time.perf_counter() - t0
-    await engine.stop()
+        async def one(spec):
+            t = time.perf_counter()
+            r = await engine.generate(spec)
+            return time.perf_counter() - t, len(r.frames), bool(np.all(np.isfinite(r.frames)))
+
+        t0 = time.perf_counter()
+        results = await asyncio.gather(*(one(s) for s in specs))
+        wall = time.perf_counter() - t0
+        await engine.stop()
+        return wall, results
+
+    wall, results = asyncio.run(run())
     total = sum(r[1] for r in results)
     if total != n * frames:
         raise RuntimeError(f"engine returned {total} frames, expected {n * frames}")
@@ -145,12 +148,20 @@ async def _engine_once(bundle: TimedBundle, setting: Setting, n: int, frames: in
     }
 
 
-def engine_run(bundle: TimedBundle, setting: Setting, n: int, frames: int, threads: int) -> dict:
-    """One engine measurement: N concurrent requests of ``frames`` frames (a fresh engine, all N rows a call)."""
-    return asyncio.run(_engine_once(bundle, setting, n, frames, threads))
-
-
 # ---------------------------------------------------------------------------------------------- naive
+
+class _WholeNetwork:
+    """MoDiff as Algorithm 2 writes it: eps_theta(y_s, s, x, c), encoder and decoder at every diffusion step."""
+
+    def __init__(self, model) -> None:
+        self.model, self.cfg = model, model.cfg
+
+    def encode(self, motion, control):
+        return motion, control
+
+    def denoise(self, y_s, step, context):
+        return self.model(*context, y_s, step)
+
 
 class Naive:
     """The per-request PyTorch eager loop (see the module docstring)."""
@@ -161,53 +172,24 @@ class Naive:
         from model.runtime.samplers import SamplerSpec
 
         self.torch = torch
-        self.model, cfg = mut.torch_model()
+        self.model = mut.torch_model()[0]
         self.manifest = manifest
-        self.schedule = manifest.schedule
         self.sampler = SamplerSpec(setting.sampler, setting.steps)
         self.setting = setting
         self.threads = 1
         self._inputs: dict[int, tuple] = {}
 
-    def _normalized(self, frames: int):
+    def request(self, seed: int, frames: int, whole_network: bool = False) -> np.ndarray:
+        """One request through the reference sampler; ``whole_network``: plain Algorithm 2 (``_WholeNetwork``)."""
+        from model.nn.reference_sampler import sample
+
         if frames not in self._inputs:
             norm = self.manifest.normalization
             hp, hc, ctrl = request_inputs(self.manifest, frames)
             self._inputs[frames] = (norm.normalize_pose(hp), norm.normalize_control(hc), norm.normalize_control(ctrl))
-        return self._inputs[frames]
-
-    def request(self, seed: int, frames: int) -> np.ndarray:
-        from model.nn.reference_sampler import sample
-
-        hp, hc, ctrl = self._normalized(frames)
-        return sample(self.model, self.schedule, hp, hc, ctrl, np.random.default_rng(seed), self.sampler,
+        model = _WholeNetwork(self.model) if whole_network else self.model
+        return sample(model, self.manifest.schedule, *self._inputs[frames], np.random.default_rng(seed), self.sampler,
                       self.setting.frames_per_step, self.manifest.prediction)
-
-    def plain_algorithm2(self, seed: int, frames: int) -> np.ndarray:
-        """Algorithm 2 literally: eps_theta(y_s, s, x, c) (encoder and decoder) at every step."""
-        torch = self.torch
-        hp, hc, ctrl = self._normalized(frames)
-        rng = np.random.default_rng(seed)
-        Th, Tp, P = self.manifest.history_frames, self.manifest.horizon_frames, self.manifest.pose_dim
-        sampler = self.sampler.build(self.schedule, self.manifest.prediction)
-        motion, hist_ctrl, done, out = hp[-Th:], hc[-Th:], 0, []
-        with torch.inference_mode():
-            while done < frames:
-                idx = np.minimum(done + np.arange(Tp), len(ctrl) - 1)
-                window = np.concatenate([hist_ctrl, ctrl[idx]])[None]
-                y = rng.standard_normal((1, Tp, P), dtype=np.float32)
-                for s, sp in zip(sampler.timesteps(), sampler.next_steps()):
-                    s_row, p_row = np.array([s]), np.array([sp])
-                    pred = self.model(torch.from_numpy(motion[None]), torch.from_numpy(window), torch.from_numpy(y),
-                                      torch.from_numpy(s_row)).numpy()
-                    z = rng.standard_normal((1, Tp, P), dtype=np.float32) if sampler.needs_noise(sp) else None
-                    y = sampler.step(y, pred, s_row, p_row, z)
-                k = min(self.setting.frames_per_step, frames - done)
-                out.append(y[0, :k])
-                motion = np.concatenate([motion, y[0, :k]])[-Th:]
-                hist_ctrl = np.concatenate([hist_ctrl, ctrl[done:done + k]])[-Th:]
-                done += k
-        return np.concatenate(out)
 
     def probe_threads(self, candidates: tuple[int, ...], seconds: float = 1.0) -> dict[int, float]:
         """Seconds per decoder call at batch 1 for each torch thread count (interleaved); sets the fastest."""
@@ -219,15 +201,11 @@ class Naive:
         s = torch.tensor([m.schedule.steps // 2])
         with torch.inference_mode():
             ctx = self.model.encode(x, c)
+
         def probe(t: int) -> float:
             torch.set_num_threads(t)
             with torch.inference_mode():
-                self.model.denoise(y, s, ctx)
-                n, t0 = 0, time.perf_counter()
-                while time.perf_counter() - t0 < seconds / 3 / len(candidates) or n < 3:
-                    self.model.denoise(y, s, ctx)
-                    n += 1
-            return (time.perf_counter() - t0) / n
+                return median(time_calls(lambda: self.model.denoise(y, s, ctx), 3, seconds / 3 / len(candidates)))
 
         per_call = {t: median(v) for t, v in interleave({t: lambda t=t: probe(t) for t in candidates}, 3).items()}
         self.threads = min(per_call, key=per_call.get)
@@ -348,7 +326,7 @@ def bench_setting(mut: ModelUnderTest, setting: Setting, sessions: tuple[int, ..
     if nv is not None and plain_frames:
         nv.torch.set_num_threads(nv.threads)
         t0 = time.perf_counter()
-        nv.plain_algorithm2(0, plain_frames)
+        nv.request(0, plain_frames, whole_network=True)
         wall = time.perf_counter() - t0
         out["plain_algorithm2"] = {"frames": plain_frames, "wall_s": wall, "fps": plain_frames / wall,
                                    "flops_per_frame": F.flops_per_frame(mut.dims, setting.steps, setting.frames_per_step,
