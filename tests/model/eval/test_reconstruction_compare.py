@@ -1,11 +1,11 @@
-"""bench/reconstruction_compare.py: the issue-12 ratios against each scenario's baseline."""
+"""model/eval/reconstruction_compare.py: the issue-12 ratios against each scenario's baseline."""
 
 from __future__ import annotations
 
 
 import pytest
 
-from bench import reconstruction_compare as RC
+from model.eval import reconstruction_compare as RC
 
 
 def _row(scenario, method, pos):

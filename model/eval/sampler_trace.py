@@ -1,4 +1,4 @@
-"""``python -m bench.sampler_trace``: follow the clean-sample estimate through every diffusion step.
+"""``python -m model.eval.sampler_trace``: follow the clean-sample estimate through every diffusion step.
 
 For one clip and seed, at one sampler, it rolls the bundle out frame by frame (one frame kept per
 step) and records, at every network call, the largest relative bone error of the x0 the sampler
@@ -8,7 +8,7 @@ x0 = (y_S - sqrt(1 - a_bar_S) eps) / sqrt(a_bar_S) multiplies the noise predicti
 1 / sqrt(a_bar_S)) is already broken, and the deterministic updates never correct it; the
 ancestral sampler's fresh noise washes it out. docs/EVALUATION.md, "Why DDIM broke bones".
 
-    python -m bench.sampler_trace --bundle modiff/bundles/default --sampler ddim:10 --clip 0 --seed 0
+    python -m model.eval.sampler_trace --bundle modiff/bundles/default --sampler ddim:10 --clip 0 --seed 0
 """
 
 from __future__ import annotations

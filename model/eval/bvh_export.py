@@ -1,6 +1,6 @@
 """How closely a BVH export follows the positions it was made from (the numbers of docs/SERVICE.md).
 
-    python -m bench.bvh_export [--bundle modiff/bundles/default] [--seeds 4] [--frames 80]
+    python -m model.eval.bvh_export [--bundle modiff/bundles/default] [--seeds 4] [--frames 80]
 
 Recorded clips (every clip of data/prepared/humanoid3d.npz and cmu21.npz): the joint position
 error of the exported rigid skeleton, mean / 90th percentile / max in cm. Generated clips (the
@@ -22,7 +22,7 @@ from model.runtime.bvh_writer import export_bvh
 from model.runtime.trajectory import frame_states, history_trajectory
 from model.skeleton import Skeleton
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _stats(e: np.ndarray) -> str:

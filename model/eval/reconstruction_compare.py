@@ -1,6 +1,6 @@
 """Compare the reconstruction methods of the runtime on real clips and write a markdown table.
 
-    python bench/reconstruction_compare.py --bundle BUNDLE_DIR --data data/prepared/humanoid3d.npz \
+    python -m model.eval.reconstruction_compare --bundle BUNDLE_DIR --data data/prepared/humanoid3d.npz \
         --clips 16 --seeds 2 --out reconstruction.md
 
 Each test clip (the training's held-back split, ``model.eval.protocol.load_test_set``) is cut to a
@@ -38,7 +38,7 @@ import numpy as np
 from model.runtime.cli import limb_joints as limb
 from model.runtime.reconstruction import METHODS as RUNTIME_METHODS
 
-log = logging.getLogger("bench.reconstruction_compare")
+log = logging.getLogger(__name__)
 
 METHODS = (*RUNTIME_METHODS, "mean")  # the runtime's, and pasting the training mean pose
 # The baseline each scenario's ratio is taken against, and the target ratio (issue 12).
