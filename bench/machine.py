@@ -22,6 +22,8 @@ import sys
 import time
 from pathlib import Path
 
+from bench import REPO
+
 log = logging.getLogger(__name__)
 
 ENGINES = ("numpy", "torch", "onnxruntime")
@@ -96,6 +98,15 @@ def _proc_table() -> dict[int, tuple[int, int, int, str]]:
     return {int(p.name): st for p in Path("/proc").iterdir() if p.name.isdigit() and (st := _proc_stat(p.name))}
 
 
+def _cores_used(prev: dict, cur: dict, seconds: float, skip: set[int]) -> dict[tuple[str, int], float]:
+    """Cores used over ``seconds`` between two ``_proc_table``s, by (name, nice), the ``skip`` pids left out."""
+    tick, out = os.sysconf("SC_CLK_TCK"), {}
+    for pid, (cpu, nice, _, name) in cur.items():
+        if pid in prev and pid not in skip and cpu > prev[pid][0]:
+            out[name, nice] = out.get((name, nice), 0.0) + (cpu - prev[pid][0]) / tick / max(seconds, 1e-6)
+    return out
+
+
 def _cpu_steal() -> tuple[int, int] | None:
     """(steal, total) jiffies over all CPUs from /proc/stat, or None where it cannot be read."""
     try:
@@ -122,20 +133,7 @@ class ContentionMonitor:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="bench-contention", daemon=True)
 
-    def _ours(self, table) -> set[int]:
-        me = os.getpid()
-        ours = {me}
-        changed = True
-        while changed:
-            changed = False
-            for pid, (_, _, ppid, _) in table.items():
-                if ppid in ours and pid not in ours:
-                    ours.add(pid)
-                    changed = True
-        return ours
-
     def _run(self) -> None:
-        tick = os.sysconf("SC_CLK_TCK")
         prev, t_prev = _proc_table(), time.monotonic()
         st_prev = _cpu_steal()
         ncpu = os.cpu_count() or 1
@@ -145,17 +143,14 @@ class ContentionMonitor:
             if st and st_prev and st[1] > st_prev[1]:
                 self.steal.append(ncpu * (st[0] - st_prev[0]) / (st[1] - st_prev[1]))
             st_prev = st
-            ours = self._ours(cur)
-            total = 0.0
-            for pid, (cpu, nice, _, name) in cur.items():
-                if pid in ours or pid not in prev:
-                    continue
-                used = (cpu - prev[pid][0]) / tick
-                if used > 0:
-                    total += used
-                    key = f"{name} (nice {nice})"
-                    self.names[key] = self.names.get(key, 0.0) + used
-            self.samples.append(total / max(now - t_prev, 1e-6))
+            ours = {os.getpid()}  # this process and its descendants
+            while new := {pid for pid, (_, _, ppid, _) in cur.items() if ppid in ours} - ours:
+                ours |= new
+            used = _cores_used(prev, cur, now - t_prev, ours)
+            for (name, nice), cores in used.items():
+                key = f"{name} (nice {nice})"
+                self.names[key] = self.names.get(key, 0.0) + cores * (now - t_prev)
+            self.samples.append(sum(used.values()))
             self.times.append(now)
             prev, t_prev = cur, now
 
@@ -188,26 +183,12 @@ class ContentionMonitor:
 
 
 def busy_processes(seconds: float = 1.0, min_share: float = 0.2) -> list[dict]:
-    """Other processes using at least ``min_share`` of a core over ``seconds`` (name and nice only)."""
-    tick = os.sysconf("SC_CLK_TCK")
+    """Other processes (by name and nice) using at least ``min_share`` of a core over ``seconds``."""
     a = _proc_table()
     time.sleep(seconds)
-    b = _proc_table()
-    busy = []
-    for pid, (cpu, nice, _, name) in b.items():
-        if pid in a and pid != os.getpid():
-            share = (cpu - a[pid][0]) / tick / seconds
-            if share >= min_share:
-                busy.append({"name": name, "nice": nice, "cores": round(share, 2)})
-    return sorted(busy, key=lambda x: -x["cores"])
-
-
-def thread_env(threads: int) -> dict:
-    """Environment that pins every BLAS/OpenMP pool to ``threads`` threads."""
-    env = dict(os.environ)
-    for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        env[k] = str(threads)
-    return env
+    used = _cores_used(a, _proc_table(), seconds, {os.getpid()})
+    return sorted(({"name": name, "nice": nice, "cores": round(c, 2)} for (name, nice), c in used.items()
+                   if c >= min_share), key=lambda x: -x["cores"])
 
 
 def _matmul_fn(engine: str, n: int, threads: int):
@@ -264,12 +245,12 @@ def measure_engine(engine: str, sizes: tuple[int, ...], threads: int, seconds: f
 def peak(threads: int, sizes: tuple[int, ...] = SIZES, seconds: float = 1.0, engines: tuple[str, ...] = ENGINES) -> dict:
     """Matmul GFLOP/s of each engine in its own subprocess; ``peak_gflops`` = the best median."""
     results = {}
+    env = {**os.environ, **{k: str(threads) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}}
     for engine in engines:
         cmd = [sys.executable, "-m", "bench.machine", "--engine", engine, "--threads", str(threads),
                "--seconds", str(seconds), "--sizes", ",".join(map(str, sizes))]
         t0 = time.perf_counter()
-        p = subprocess.run(cmd, capture_output=True, text=True, env=thread_env(threads),
-                           cwd=str(Path(__file__).resolve().parent.parent), timeout=600)
+        p = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=str(REPO), timeout=600)
         if p.returncode != 0:
             log.warning("matmul peak with %s failed: %s", engine, p.stderr.strip().splitlines()[-1:])
             continue
