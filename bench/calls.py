@@ -67,8 +67,7 @@ def _inputs(mut: ModelUnderTest, batch: int, seed: int = 0) -> dict[str, np.ndar
 
 
 def bench_model_calls(mut: ModelUnderTest, work: Path, batches=(1, 4, 16, 64), rounds: int = 3,
-                      seconds_per_case: float = 0.6, threads: int = 2, torch_rows: bool = True,
-                      int8: bool = True) -> list[dict]:
+                      seconds_per_case: float = 0.6, threads: int = 2) -> list[dict]:
     """Latency rows for one model: {model, graph, variant, batch, ms, ms_min, ms_max, gflops, ...}."""
     import torch
 
@@ -83,73 +82,65 @@ def bench_model_calls(mut: ModelUnderTest, work: Path, batches=(1, 4, 16, 64), r
         # rows across threads, 1 onnxruntime thread each
         variants[f"onnxruntime fp32, rows split across {threads} threads"] = load_bundle(mut.bundle_dir, 1, 1,
                                                                                         row_split=threads)
-    q = load_bundle(int8_bundle(mut, work).bundle_dir, threads, 1) if int8 else None
-    model = mut.torch_model()[0] if torch_rows else None
+    q = load_bundle(int8_bundle(mut, work).bundle_dir, threads, 1)
+    model = mut.torch_model()[0]
     d = mut.dims
     flops = {"encoder": F.encoder_graph(d), "decoder": F.decoder_graph(d), "decoder_uncached": F.decoder_uncached(d)}
     rows: list[dict] = []
-    for B in batches:
-        x = _inputs(mut, B, seed=B)
-        ctx = bundle.encode(x["motion"], x["control"])
-        eps_ref = bundle.denoise(x["y_s"], x["step"], ctx)
-        enc_cases = {k: lambda b=b: b.encode(x["motion"], x["control"]) for k, b in variants.items()}
-        dec_cases = {k: lambda b=b: b.denoise(x["y_s"], x["step"], ctx) for k, b in variants.items()}
-        enc_cases["onnxruntime fp32, IO binding"] = IOBound(bundle._enc, {"motion": x["motion"], "control": x["control"]},
-                                                            {n: np.empty_like(v) for n, v in ctx.items()})
-        dec_cases["onnxruntime fp32, IO binding"] = IOBound(bundle._dec, {"y_s": x["y_s"], "step": x["step"], **ctx},
-                                                            {bundle.manifest.decoder_output: np.empty_like(eps_ref)})
-        errors = {}  # (graph, variant) -> largest output difference from onnxruntime fp32
+    with torch.inference_mode():  # for the torch rows: no autograd
+        for B in batches:
+            x = _inputs(mut, B, seed=B)
+            ctx = bundle.encode(x["motion"], x["control"])
+            eps_ref = bundle.denoise(x["y_s"], x["step"], ctx)
+            enc_cases = {k: lambda b=b: b.encode(x["motion"], x["control"]) for k, b in variants.items()}
+            dec_cases = {k: lambda b=b: b.denoise(x["y_s"], x["step"], ctx) for k, b in variants.items()}
+            enc_cases["onnxruntime fp32, IO binding"] = IOBound(bundle._enc, {"motion": x["motion"], "control": x["control"]},
+                                                                {n: np.empty_like(v) for n, v in ctx.items()})
+            dec_cases["onnxruntime fp32, IO binding"] = IOBound(bundle._dec, {"y_s": x["y_s"], "step": x["step"], **ctx},
+                                                                {bundle.manifest.decoder_output: np.empty_like(eps_ref)})
+            errors = {}  # (graph, variant) -> largest output difference from onnxruntime fp32
 
-        def compare(variant: str, context: dict, eps) -> None:
-            errors["encoder", variant] = max(float(np.abs(np.asarray(context[n]) - ctx[n]).max()) for n in ctx)
-            errors["decoder", variant] = float(np.abs(np.asarray(eps) - eps_ref).max())
+            def compare(variant: str, context: dict, eps) -> None:
+                errors["encoder", variant] = max(float(np.abs(np.asarray(context[n]) - ctx[n]).max()) for n in ctx)
+                errors["decoder", variant] = float(np.abs(np.asarray(eps) - eps_ref).max())
 
-        if q is not None:
             enc_cases["onnxruntime int8"] = lambda: q.encode(x["motion"], x["control"])
             dec_cases["onnxruntime int8"] = lambda: q.denoise(x["y_s"], x["step"], ctx)
             compare("onnxruntime int8", q.encode(x["motion"], x["control"]), q.denoise(x["y_s"], x["step"], ctx))
-        if model is not None:
             tm, tc = torch.from_numpy(x["motion"]), torch.from_numpy(x["control"])
             ty, ts = torch.from_numpy(x["y_s"]), torch.from_numpy(x["step"])
+            t_ctx, memory = model.encode(tm, tc), model.encoder(tm, tc)
 
             def t_enc():
-                with torch.inference_mode():
-                    return model.encode(tm, tc)
-
-            t_ctx = t_enc()
+                return model.encode(tm, tc)
 
             def t_dec():
-                with torch.inference_mode():
-                    return model.denoise(ty, ts, t_ctx)
-
-            with torch.inference_mode():
-                memory = model.encoder(tm, tc)
+                return model.denoise(ty, ts, t_ctx)
 
             def t_dec_nocache():
-                with torch.inference_mode():
-                    k, v = model.denoiser.project_memory(memory)
-                    return model.denoiser(ty, ts, k, v)
+                k, v = model.denoiser.project_memory(memory)
+                return model.denoiser(ty, ts, k, v)
 
             enc_cases = {"torch eager": t_enc, **enc_cases}
             dec_cases = {"torch eager": t_dec, "torch eager, no K/V cache": t_dec_nocache, **dec_cases}
             compare("torch eager", t_ctx, t_dec())
-        for graph, cases in (("encoder", enc_cases), ("decoder", dec_cases)):
-            for fn in cases.values():  # warm-up (first calls allocate)
-                fn()
-            per_round = interleave({k: lambda fn=fn: per_call(fn, seconds_per_case / rounds) for k, fn in cases.items()},
-                                   rounds)
-            for name, ts_ in per_round.items():
-                key = "decoder_uncached" if "no K/V cache" in name else graph
-                med = median(ts_)
-                rows.append({
-                    "model": mut.label, "graph": graph, "variant": name, "batch": B,
-                    "ms": med * 1e3, "ms_min": min(ts_) * 1e3, "ms_max": max(ts_) * 1e3,
-                    "flops_per_sample": flops[key], "gflops": F.gflops(flops[key] * B, med),
-                    "max_abs_diff_vs_fp32": errors.get((graph, name)),
-                })
-        log.info("%s batch %d: encoder %s | decoder %s", mut.label, B,
-                 {r["variant"]: round(r["ms"], 2) for r in rows if r["batch"] == B and r["graph"] == "encoder"},
-                 {r["variant"]: round(r["ms"], 2) for r in rows if r["batch"] == B and r["graph"] == "decoder"})
+            for graph, cases in (("encoder", enc_cases), ("decoder", dec_cases)):
+                for fn in cases.values():  # warm-up (first calls allocate)
+                    fn()
+                per_round = interleave({k: lambda fn=fn: per_call(fn, seconds_per_case / rounds) for k, fn in cases.items()},
+                                       rounds)
+                for name, ts_ in per_round.items():
+                    key = "decoder_uncached" if "no K/V cache" in name else graph
+                    med = median(ts_)
+                    rows.append({
+                        "model": mut.label, "graph": graph, "variant": name, "batch": B,
+                        "ms": med * 1e3, "ms_min": min(ts_) * 1e3, "ms_max": max(ts_) * 1e3,
+                        "flops_per_sample": flops[key], "gflops": F.gflops(flops[key] * B, med),
+                        "max_abs_diff_vs_fp32": errors.get((graph, name)),
+                    })
+            log.info("%s batch %d: encoder %s | decoder %s", mut.label, B,
+                     {r["variant"]: round(r["ms"], 2) for r in rows if r["batch"] == B and r["graph"] == "encoder"},
+                     {r["variant"]: round(r["ms"], 2) for r in rows if r["batch"] == B and r["graph"] == "decoder"})
     return rows
 
 

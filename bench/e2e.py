@@ -52,8 +52,8 @@ def pattern_name(chunk: int, lookahead: int = 0) -> str:
     return f"{name}-lookahead{lookahead}" if lookahead else name
 
 
-async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, chunk: int, warmup_s: float = 1.0,
-                       lookahead: int = 0, sampler: str | None = None) -> dict:
+async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, chunk: int, lookahead: int = 0,
+                       sampler: str | None = None) -> dict:
     """N real-time StreamGenerate calls; latency per frame from its control's send time.
     ``sampler``: "NAME:STEPS" in every StreamStart (default: the model's)."""
     import grpc
@@ -80,7 +80,7 @@ async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, ch
                                         lookahead or None), paced(k))  # 0: the server's default, as a client that does not ask
                  for k in range(n)]
         await asyncio.gather(*(s.run(grpc_stub) for s in calls))
-    skip = int(warmup_s * FPS)
+    skip = int(FPS)  # the first second is warm-up
     results = [s for s in calls if not s.refused]  # the admitted streams
     refused = [s for s in calls if s.refused]
     latencies, fps = [], []  # per admitted stream

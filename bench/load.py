@@ -75,12 +75,11 @@ def bodies(url: str) -> dict:
 # ----------------------------------------------------------------------------------- phases
 
 
-async def open_loop(url: str, base: dict, rate: float, seconds: float, frames: int, max_requests: int,
-                    max_outstanding: int = 2000) -> dict:
+async def open_loop(url: str, base: dict, rate: float, seconds: float, frames: int, max_requests: int) -> dict:
     """REST arrivals at ``rate`` per second (evenly spaced) for ``seconds``, whatever the answers."""
     import httpx
 
-    tally = Tally()
+    tally, max_outstanding = Tally(), 2000
     limits = httpx.Limits(max_connections=max_outstanding, max_keepalive_connections=256)
     async with httpx.AsyncClient(base_url=url, timeout=120, limits=limits) as client:
         tasks: set[asyncio.Task] = set()
@@ -107,16 +106,15 @@ async def open_loop(url: str, base: dict, rate: float, seconds: float, frames: i
             "admitted_per_s": round(ok / elapsed, 2), "shed": tally.count("429", "503"), **tally.summary()}
 
 
-async def soak_stream(grpc_stub, body: dict, tally: Tally, rng: random.Random, cancel: bool, chunks: int = 6,
-                      pace_s: float = 0.02) -> None:
-    """One stream: start, send ``chunks`` control chunks (the control changes half-way), then
+async def soak_stream(grpc_stub, body: dict, tally: Tally, rng: random.Random, cancel: bool) -> None:
+    """One stream: start, send 6 control chunks 20 ms apart (the control changes half-way), then
     half-close and read everything, or cancel after the first frames."""
     c = body["controls"][0]
 
     async def controls(_):
-        for i in range(chunks):
-            yield [[c[0], c[1], c[2] + (0.05 if i >= chunks // 2 else 0.0)]] * rng.randint(1, 3)
-            await asyncio.sleep(pace_s)
+        for i in range(6):
+            yield [[c[0], c[1], c[2] + (0.05 if i >= 3 else 0.0)]] * rng.randint(1, 3)
+            await asyncio.sleep(0.02)
 
     t0 = time.perf_counter()
     s = await Stream(stream_start_pb(body), controls, cancel_after=2 if cancel else None, timeout=60).run(grpc_stub)
@@ -131,9 +129,9 @@ async def soak_stream(grpc_stub, body: dict, tally: Tally, rng: random.Random, c
         tally.add("stream_OK", time.perf_counter() - t0)
 
 
-async def mixed_load(server: Server, base: dict, seconds: float, workers: dict, frames: int, max_ops: int,
-                     sample_every_s: float = 1.0) -> dict:
-    """Each kind of worker loops until ``seconds`` pass or ``max_ops`` operations are done."""
+async def mixed_load(server: Server, base: dict, seconds: float, workers: dict, frames: int, max_ops: int) -> dict:
+    """Each kind of worker loops until ``seconds`` pass or ``max_ops`` operations are done; RSS and
+    the gauges are sampled every second."""
     import grpc
     import httpx
 
@@ -169,7 +167,7 @@ async def mixed_load(server: Server, base: dict, seconds: float, workers: dict, 
                 m = await asyncio.to_thread(server.metrics)
                 samples.append({"t_s": round(time.perf_counter() - t0, 2), "rss_kb": server.rss_kb(),
                                 **{g: m.get(g) for g in GAUGES}})
-                await asyncio.sleep(sample_every_s)
+                await asyncio.sleep(1.0)
 
         t0 = time.perf_counter()
         await asyncio.gather(sampler(), *(worker(k) for k, n in workers.items() for _ in range(n)))

@@ -65,7 +65,7 @@ def _normalization(preset: str, pose_dim: int) -> dict:
     return {"pose_mean": [0.0] * pose_dim, "pose_std": [1.0] * pose_dim, "control_mean": [0.0] * 3, "control_std": [1.0] * 3}
 
 
-def random_export(preset: str, work: Path, seed: int = 0) -> ModelUnderTest:
+def random_export(preset: str, work: Path) -> ModelUnderTest:
     """A randomly initialised ``preset`` model exported through the real exporter (cached in ``work``)."""
     import torch
 
@@ -77,13 +77,13 @@ def random_export(preset: str, work: Path, seed: int = 0) -> ModelUnderTest:
 
     skeleton = get_skeleton(PRESET_SKELETON[preset])
     cfg = get_preset(preset).replace(model={"pose_dim": skeleton.pose_dim})
-    out = Path(work) / f"{preset}-random-seed{seed}"
+    out = Path(work) / f"{preset}-random-seed0"
     key = json.dumps(cfg.to_dict(), sort_keys=True)
     stamp = out / "config.json"
     if not ((out / "manifest.json").is_file() and (out / CHECKPOINT).is_file() and stamp.is_file()
             and stamp.read_text() == key):
         log.info("exporting a random %s model (P=%d) to %s", preset, skeleton.pose_dim, out)
-        torch.manual_seed(seed)
+        torch.manual_seed(0)
         model = MoDiff(cfg.model).eval()
         export_model(
             model, cfg, out, normalization=_normalization(preset, skeleton.pose_dim), skeleton=skeleton, fps=20.0,

@@ -24,6 +24,8 @@ import sys
 import time
 from pathlib import Path
 
+from bench import REPO
+
 log = logging.getLogger("bench")
 
 SECTIONS = ("peak", "calls", "sampling", "e2e", "quality")
@@ -34,24 +36,6 @@ def _sections(text: str) -> list[str]:
     if set(names) - set(SECTIONS):
         raise argparse.ArgumentTypeError(f"unknown {sorted(set(names) - set(SECTIONS))} (expected {','.join(SECTIONS)})")
     return names
-
-
-def add_arguments(ap: argparse.ArgumentParser) -> None:
-    ap.add_argument("--out", default="docs/bench", help="directory for results.json, tables.md, throughput.png")
-    ap.add_argument("--quick", action="store_true", help="short smoke run (~2 minutes)")
-    ap.add_argument("--bundle", default=None, help="bundle to benchmark as the cpu model (default: the shipped one, "
-                                                   "else a random cpu-preset export)")
-    ap.add_argument("--torch-weights", default=None, metavar="RUN_DIR",
-                    help="training run whose checkpoint matches --bundle (for the torch rows; searched in runs/ otherwise)")
-    ap.add_argument("--work", default="runs/bench", help="work directory: exports, quantized graphs, eval reports")
-    ap.add_argument("--threads", default="auto",
-                    help="onnxruntime intra-op threads of every measurement, and of the matmul limit: a number, or "
-                         "'auto' (default): the fewest threads in 1..nproc whose onnxruntime matmul rate right now is "
-                         "within 15%% of the best (nproc on a quiet machine)")
-    ap.add_argument("--sections", type=_sections, default=list(SECTIONS),
-                    help=f"comma-separated subset of {','.join(SECTIONS)}")
-    ap.add_argument("--eval-data", default="data/prepared/humanoid3d.npz", help="prepared clips for modiff eval")
-    ap.add_argument("--log-level", default="INFO")
 
 
 def _plan(quick: bool) -> dict:
@@ -235,7 +219,7 @@ def run(args: argparse.Namespace) -> int:
     from bench.flops import decoder_graph, encoder_graph
 
     t_start = time.perf_counter()
-    os.chdir(Path(__file__).resolve().parent.parent)
+    os.chdir(REPO)
     sections, plan = args.sections, _plan(args.quick)
     command = "python -m bench.run " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     cpu0 = machine.process_cpu_s()
@@ -276,7 +260,21 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.run", description=__doc__.split("\n\n")[0])
-    add_arguments(ap)
+    ap.add_argument("--out", default="docs/bench", help="directory for results.json, tables.md, throughput.png")
+    ap.add_argument("--quick", action="store_true", help="short smoke run (~2 minutes)")
+    ap.add_argument("--bundle", default=None, help="bundle to benchmark as the cpu model (default: the shipped one, "
+                                                   "else a random cpu-preset export)")
+    ap.add_argument("--torch-weights", default=None, metavar="RUN_DIR",
+                    help="training run whose checkpoint matches --bundle (for the torch rows; searched in runs/ otherwise)")
+    ap.add_argument("--work", default="runs/bench", help="work directory: exports, quantized graphs, eval reports")
+    ap.add_argument("--threads", default="auto",
+                    help="onnxruntime intra-op threads of every measurement, and of the matmul limit: a number, or "
+                         "'auto' (default): the fewest threads in 1..nproc whose onnxruntime matmul rate right now is "
+                         "within 15%% of the best (nproc on a quiet machine)")
+    ap.add_argument("--sections", type=_sections, default=list(SECTIONS),
+                    help=f"comma-separated subset of {','.join(SECTIONS)}")
+    ap.add_argument("--eval-data", default="data/prepared/humanoid3d.npz", help="prepared clips for modiff eval")
+    ap.add_argument("--log-level", default="INFO")
     args = ap.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     for noisy in ("httpx", "onnxscript", "onnx_ir", "torch.onnx", "torch.export", "service.engine", "model.runtime.bundle"):

@@ -10,8 +10,8 @@
   step), one request.
 
 Engine and naive runs alternate at each concurrency: medians and min-max over the rounds, the
-ratio is the median of per-round ratios. ``TimedBundle`` splits the model time (encoder and
-decoder calls); ``profile_tick_loop`` is a cProfile of the same work without the service.
+ratio is the median of per-round ratios. The engine's own metrics split the model time (encoder
+and decoder calls); ``profile_tick_loop`` is a cProfile of the same work without the service.
 """
 
 from __future__ import annotations
@@ -20,7 +20,6 @@ import asyncio
 import cProfile
 import logging
 import pstats
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,36 +52,6 @@ class Setting:
         return f"{self.sampler.upper()} {self.steps} steps, {self.frames_per_step} frame(s) kept per step"
 
 
-class TimedBundle:
-    """A Bundle whose encode/denoise calls are timed (thread-safe accumulation)."""
-
-    def __init__(self, bundle) -> None:
-        self._bundle = bundle
-        self._lock = threading.Lock()
-        self.reset()
-
-    def __getattr__(self, name):
-        return getattr(self._bundle, name)
-
-    def reset(self) -> None:
-        self.totals = {"encoder": [0.0, 0, 0], "decoder": [0.0, 0, 0]}  # seconds, calls, rows
-
-    def _timed(self, part: str, fn, *args):
-        t0 = time.perf_counter()
-        out = fn(*args)
-        dt = time.perf_counter() - t0
-        with self._lock:
-            t = self.totals[part]
-            t[0], t[1], t[2] = t[0] + dt, t[1] + 1, t[2] + int(args[0].shape[0])
-        return out
-
-    def encode(self, motion_n, control_n):
-        return self._timed("encoder", self._bundle.encode, motion_n, control_n)
-
-    def denoise(self, y_s, step, context):
-        return self._timed("decoder", self._bundle.denoise, y_s, step, context)
-
-
 def request_inputs(manifest, frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Raw history poses (T_h, P), history controls (T_h, 3) and controls (frames, 3).
 
@@ -94,11 +63,9 @@ def request_inputs(manifest, frames: int) -> tuple[np.ndarray, np.ndarray, np.nd
     if path.is_file():
         with np.load(path, allow_pickle=False) as z:
             clip = z["clips"][0]
-        if clip.shape[-1] == P + 3:
-            poses, ctrl = clip[:, :P], clip[:, P:]
-            future = ctrl[T_h:]
-            reps = int(np.ceil(frames / len(future)))
-            return poses[:T_h].copy(), ctrl[:T_h].copy(), np.tile(future, (reps, 1))[:frames].copy()
+        future = clip[T_h:, P:]
+        reps = int(np.ceil(frames / len(future)))
+        return clip[:T_h, :P].copy(), clip[:T_h, P:].copy(), np.tile(future, (reps, 1))[:frames].copy()
     pose = manifest.normalization.pose_mean
     control = manifest.normalization.control_mean
     return np.tile(pose, (T_h, 1)), np.tile(control, (T_h, 1)), np.tile(control, (frames, 1))
@@ -106,8 +73,9 @@ def request_inputs(manifest, frames: int) -> tuple[np.ndarray, np.ndarray, np.nd
 
 # ---------------------------------------------------------------------------------------------- engine
 
-def engine_run(bundle: TimedBundle, setting: Setting, n: int, frames: int, threads: int) -> dict:
-    """One engine measurement: N concurrent requests of ``frames`` frames (a fresh engine, all N rows a call)."""
+def engine_run(bundle, setting: Setting, n: int, frames: int, threads: int) -> dict:
+    """One engine measurement: N concurrent requests of ``frames`` frames (a fresh engine, all N rows
+    a call), with the seconds, calls and rows of its encoder and decoder calls (its own metrics)."""
     from service.engine import Engine
     from service.schemas import GenerateSpec, SamplerChoice
     from service.settings import Settings
@@ -120,10 +88,10 @@ def engine_run(bundle: TimedBundle, setting: Setting, n: int, frames: int, threa
     hp, hc, ctrl = request_inputs(bundle.manifest, frames)
     specs = [GenerateSpec(f"bench-{i}", hp, hc, ctrl, i, SamplerChoice(setting.sampler, setting.steps)) for i in range(n)]
 
+    engine = Engine(settings, bundle=bundle)
+
     async def run() -> tuple[float, list]:
-        engine = Engine(settings, bundle=bundle)
         await engine.start()
-        bundle.reset()
 
         async def one(spec):
             t = time.perf_counter()
@@ -144,7 +112,9 @@ def engine_run(bundle: TimedBundle, setting: Setting, n: int, frames: int, threa
         "wall_s": wall, "frames": total, "aggregate_fps": total / wall,
         "per_stream_fps": median([r[1] / r[0] for r in results]),
         "finite": all(r[2] for r in results),
-        **{f"{part}_{k}": v for part, t in bundle.totals.items() for k, v in zip(("s", "calls", "rows"), t)},
+        **{f"{part}_{k}": engine.metrics.registry.get_sample_value(name, {"model": part}) for part in ("encoder", "decoder")
+           for k, name in (("s", "modiff_model_call_seconds_sum"), ("calls", "modiff_model_call_seconds_count"),
+                           ("rows", "modiff_batch_size_sum"))},
     }
 
 
@@ -241,8 +211,8 @@ class Naive:
 
 # ---------------------------------------------------------------------------------------------- profile
 
-def profile_tick_loop(bundle, setting: Setting, n: int, frames: int, top: int = 12) -> dict:
-    """cProfile of ``run_to_completion`` over N jobs: where the time goes besides the model calls."""
+def profile_tick_loop(bundle, setting: Setting, n: int, frames: int) -> dict:
+    """cProfile of ``run_to_completion`` over N jobs: where the time goes besides the model calls (the top 12)."""
     from model.runtime.rollout import GenerationJob, run_to_completion
     from model.runtime.samplers import SamplerSpec
 
@@ -259,7 +229,7 @@ def profile_tick_loop(bundle, setting: Setting, n: int, frames: int, top: int = 
     st = pstats.Stats(prof)
     total = sum(v[2] for v in st.stats.values())  # tottime over all functions
     rows = []
-    for (file, line, func), (cc, nc, tt, ct, callers) in sorted(st.stats.items(), key=lambda kv: -kv[1][2])[:top]:
+    for (file, line, func), (cc, nc, tt, ct, callers) in sorted(st.stats.items(), key=lambda kv: -kv[1][2])[:12]:
         where = Path(file).name if file != "~" else ""
         rows.append({"function": f"{where}:{func}" if where else func, "calls": nc, "tottime_s": tt,
                      "share": tt / total if total else float("nan")})
@@ -278,7 +248,7 @@ def bench_setting(mut: ModelUnderTest, setting: Setting, sessions: tuple[int, ..
     """
     from model.runtime.bundle import load_bundle
 
-    bundle = TimedBundle(load_bundle(mut.bundle_dir, threads, 1, row_split=row_split))
+    bundle = load_bundle(mut.bundle_dir, threads, 1, row_split=row_split)
     out = {"model": mut.label, "setting": setting.key, "title": setting.title, "sampler": setting.label(),
            "flops_per_frame": setting.flops_per_frame(mut.dims), "threads": threads, "row_split": row_split,
            "width": mut.dims.width,
@@ -334,7 +304,7 @@ def bench_setting(mut: ModelUnderTest, setting: Setting, sessions: tuple[int, ..
         log.info("%s / %s: plain Algorithm 2 loop %.3f fps", mut.label, setting.key, plain_frames / wall)
     out["profiles"] = {}
     for n in profile_at:
-        out["profiles"][str(n)] = profile_tick_loop(bundle._bundle, setting, n, setting.frames[n])
+        out["profiles"][str(n)] = profile_tick_loop(bundle, setting, n, setting.frames[n])
         log.info("%s / %s: tick loop without the service at %d sessions: %.2f fps", mut.label, setting.key, n,
                  out["profiles"][str(n)]["fps"])
     return out
