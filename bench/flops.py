@@ -109,25 +109,17 @@ def decoder_uncached(d: Dims) -> int:
     return decoder_graph(d) + kv_projection(d)
 
 
-def full_network(d: Dims) -> int:
-    """One call of eps_theta(y_s, s, x, c) as the paper writes it: encoder and decoder."""
-    return encoder_graph(d) + decoder_graph(d)
-
-
 def flops_per_frame(d: Dims, calls: int, frames_per_step: int, cached: bool = True) -> float:
     """FLOPs per committed frame for a sampler with ``calls`` decoder calls per AR step.
 
     Each autoregressive step runs the encoder once and the decoder ``calls`` times, then commits
     ``frames_per_step`` frames. ``cached=False``: the paper's Algorithm 2 taken literally, the
-    whole network (encoder included) at every diffusion step.
+    whole network (eps_theta(y_s, s, x, c): encoder and decoder) at every diffusion step.
     """
     if calls < 1 or frames_per_step < 1:
         raise ValueError("calls and frames_per_step must be >= 1")
-    if cached:
-        per_step = encoder_graph(d) + calls * decoder_graph(d)
-    else:
-        per_step = calls * full_network(d)
-    return per_step / frames_per_step
+    encoders = 1 if cached else calls
+    return (encoders * encoder_graph(d) + calls * decoder_graph(d)) / frames_per_step
 
 
 def frame_limit_fps(flops_per_frame_: float, peak_gflops: float) -> float:

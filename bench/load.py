@@ -194,13 +194,15 @@ class Sizes:
     stream_hz: float = 0.0  # its control rate; 0: closed loop (the next control once a frame is back)
     stream_window_s: float = 2.0  # RSS / CPU sampling window
     stream_sampler: dict | None = None  # the long stream's sampler (None: the model's default)
+    shutdown_load: int = 16  # streams, and as many REST requests, in flight at SIGTERM
 
 
 QUICK = Sizes(frames=4, capacity_s=4.0, overload_s=5.0, soak_s=15.0,
               soak_workers={"rest": 2, "grpc": 2, "stream": 2, "reconstruct": 1}, max_requests=4000,
               service_env={"MODIFF_MAX_ACTIVE_JOBS": 8, "MODIFF_MAX_QUEUE": 8, "MODIFF_MAX_STREAMS": 8,
                            "MODIFF_STREAM_CAPACITY": 8},  # not the self-benchmark: CI's machine is shared
-              stream_sampler={"name": "ddim", "steps": 2})  # cheap frames: many of them in CI's 20 s
+              stream_sampler={"name": "ddim", "steps": 2},  # cheap frames: many of them in CI's 20 s
+              shutdown_load=4)
 FULL = Sizes(frames=8, capacity_s=20.0, overload_s=30.0, soak_s=180.0,
              soak_workers={"rest": 4, "grpc": 4, "stream": 4, "reconstruct": 1}, max_requests=200000,
              service_env={}, stream_s=1800.0, stream_hz=20.0, stream_window_s=60.0)
@@ -236,25 +238,28 @@ def run_overload(server: Server, base: dict, sizes: Sizes, factor: float) -> dic
             "recovery": again, "recovery_ratio": round(recovery, 3), "factor": factor, "checks": checks}
 
 
+def rss_growth(samples: list[dict], end_kb: int, floor_kb: int, fraction: float) -> dict:
+    """RSS flat: the first sample after a warm-up tenth (allocators settle first) against the end;
+    the growth allowed is ``floor_kb`` or ``fraction`` of the settled RSS, the larger."""
+    settled = samples[max(1, len(samples) // 10)]["rss_kb"] if len(samples) > 2 else samples[0]["rss_kb"]
+    return {"rss_settled_kb": settled, "rss_growth_kb": end_kb - settled,
+            "rss_allowed_growth_kb": max(floor_kb, int(fraction * settled))}
+
+
 def run_soak(server: Server, base: dict, sizes: Sizes) -> dict:
     rss_start = server.rss_kb()
     soak = asyncio.run(mixed_load(server, base, sizes.soak_s, sizes.soak_workers, sizes.frames, sizes.max_requests))
     gauges_after = server.wait_gauges_zero()
     rss_end = server.rss_kb()
-    samples = soak["samples"]
-    # Flat: compare the first sample after a warm-up tenth with the end (allocators settle first).
-    settled = samples[max(1, len(samples) // 10)]["rss_kb"] if len(samples) > 2 else rss_start
-    growth_kb = rss_end - settled
-    allowed_kb = max(32 * 1024, int(0.15 * settled))
+    rss = rss_growth(soak["samples"] or [{"rss_kb": rss_start}], rss_end, 32 * 1024, 0.15)
     errors = {k: v for k, v in soak["outcomes"].items()
               if k not in ("200", "OK", "stream_OK", "stream_cancelled_by_client", "reconstruct_200")}
     checks = {
         "no_errors": not errors and not soak["problems"],
         "gauges_zero_at_end": all(v == 0 for v in gauges_after.values()),
-        "rss_flat": growth_kb <= allowed_kb,
+        "rss_flat": rss["rss_growth_kb"] <= rss["rss_allowed_growth_kb"],
     }
-    return {"soak": soak, "rss_start_kb": rss_start, "rss_settled_kb": settled, "rss_end_kb": rss_end,
-            "rss_growth_kb": growth_kb, "rss_allowed_growth_kb": allowed_kb, "errors": errors,
+    return {"soak": soak, "rss_start_kb": rss_start, **rss, "rss_end_kb": rss_end, "errors": errors,
             "gauges_after": gauges_after, "checks": checks}
 
 
@@ -322,16 +327,14 @@ def run_long_stream(server: Server, base: dict, sizes: Sizes) -> dict:
             early = (m["cpu_s"] - a["cpu_s"]) / (m["frames"] - a["frames"])
             late = (b["cpu_s"] - m["cpu_s"]) / (b["frames"] - m["frames"])
             cpu_ratio = late / early if early > 0 else float("nan")
-    settled = s[max(1, len(s) // 10)]["rss_kb"] if len(s) > 2 else (s[0]["rss_kb"] if s else 0)
-    growth_kb = (s[-1]["rss_kb"] - settled) if s else 0
-    allowed_kb = max(8 * 1024, int(0.03 * settled))
+    rss = rss_growth(s, s[-1]["rss_kb"], 8 * 1024, 0.03)
     checks = {
         "stream_ok": r["code"] == "OK" and r["got"] == r["sent"] and r["out_of_order"] == 0,
-        "rss_flat": growth_kb <= allowed_kb,
+        "rss_flat": rss["rss_growth_kb"] <= rss["rss_allowed_growth_kb"],
         "cpu_per_frame_flat": cpu_ratio <= 1.3,  # NaN (too few frames to judge) fails
     }
     return {"stream": r, "cpu_ms_per_frame": [round(v, 3) for v in per_frame], "cpu_ratio_late_to_early": round(cpu_ratio, 3),
-            "rss_settled_kb": settled, "rss_growth_kb": growth_kb, "rss_allowed_growth_kb": allowed_kb, "checks": checks}
+            **rss, "checks": checks}
 
 
 async def _shutdown_scenario(server: Server, base: dict, streams: int, requests: int, grace_s: float) -> dict:
@@ -391,7 +394,8 @@ async def _shutdown_scenario(server: Server, base: dict, streams: int, requests:
             "new_grpc_code": grpc_refused, "exit_code": exit_code, "exit_s": round(exit_s, 2)}
 
 
-def run_shutdown(bundle: Path, sizes: Sizes, streams: int, requests: int, grace_s: float) -> dict:
+def run_shutdown(bundle: Path, sizes: Sizes, grace_s: float) -> dict:
+    streams = requests = sizes.shutdown_load
     server = Server(bundle, env={**sizes.service_env, "MODIFF_SHUTDOWN_GRACE_S": grace_s,
                                  "MODIFF_MAX_STREAMS": max(streams, 8), "MODIFF_STREAM_CAPACITY": max(streams, 8),
                                  "MODIFF_MAX_ACTIVE_JOBS": max(streams + requests, 8)})
@@ -415,6 +419,7 @@ def run_shutdown(bundle: Path, sizes: Sizes, streams: int, requests: int, grace_
 
 
 def write_report(out: Path, result: dict) -> None:
+    """``out/load.json`` and ``out/load.md``."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "load.json").write_text(json.dumps(result, indent=2) + "\n")
     lines = [f"# modiff load run ({result['size']})", "", f"command: `{result['command']}`", ""]
@@ -499,12 +504,10 @@ def run(argv: list[str] | None = None) -> int:
                 result["server_log_has_traceback"] = "Traceback" in server.log_text()
         if "shutdown" in parts:
             log.info("shutdown run")
-            result["shutdown"] = run_shutdown(bundle, sizes, streams=4 if args.quick else 16,
-                                              requests=4 if args.quick else 16, grace_s=args.grace_s)
+            result["shutdown"] = run_shutdown(bundle, sizes, args.grace_s)
+    failed = result["failed"] = [f"{s}.{n}" for s in SECTIONS for n, ok in result.get(s, {}).get("checks", {}).items()
+                                 if not ok]
     write_report(args.out, result)
-    failed = [f"{s}.{n}" for s in SECTIONS for n, ok in result.get(s, {}).get("checks", {}).items() if not ok]
-    result["failed"] = failed
-    (args.out / "load.json").write_text(json.dumps(result, indent=2) + "\n")
     for name in failed:
         log.error("check failed: %s", name)
     log.info("wrote %s", args.out / "load.md")

@@ -17,11 +17,11 @@ import json
 import logging
 import os
 import tempfile
-import time
 from pathlib import Path
 
 from bench.flops import Dims, decoder_graph, encoder_graph
-from bench.stats import median
+from bench.stats import median, time_calls
+from bench.tables import markdown_table
 
 log = logging.getLogger("bench.train_throughput")
 
@@ -42,27 +42,20 @@ def _trainer(preset: str, data: str, batch: int, k: int, autocast: str, threads:
     return Trainer(cfg, load_prepared(data), Path(data).name, out, Dist(), progress=False)
 
 
-def time_steps(trainer, steps: int, seed: int = 0) -> float:
-    """Median seconds per optimiser step (batch cut, loss, backward, Adam, EMA) over ``steps`` steps."""
+def time_steps(trainer, steps: int, seed: int) -> float:
+    """Median seconds per optimiser step (batch cut, loss, backward, Adam, EMA) over ``steps`` steps,
+    after one untimed step (allocator, autocast caches)."""
     import numpy as np
 
     rng = np.random.default_rng(seed)
-    b = trainer.cfg.train.batch_size
-    times = []
-    for _ in range(steps):
-        t0 = time.perf_counter()
-        idx = rng.integers(0, len(trainer.windows), size=b)
-        motion, control, y0 = trainer.windows.get(idx)
-        trainer.optimizer_step(motion, control, y0, 0.1)
-        times.append(time.perf_counter() - t0)
-    return median(times)
+    n, b = len(trainer.windows), trainer.cfg.train.batch_size
+    return median(time_calls(lambda: trainer.optimizer_step(*trainer.windows.get(rng.integers(0, n, size=b)), 0.1),
+                             repeats=steps, warmup=1))
 
 
 def bf16_peak(threads: int, n: int = 1024, seconds: float = 0.5) -> float:
     """torch's bf16 matmul GFLOP/s at ``threads`` threads (median of timed products)."""
     import torch
-
-    from bench.stats import time_calls
 
     torch.set_num_threads(threads)
     a = torch.randn(n, n, dtype=torch.bfloat16)
@@ -91,8 +84,7 @@ def run(args) -> dict:
         for s in settings:
             torch.set_num_threads(s[0])
             tr = trainers[s]
-            time_steps(tr, 1, seed=r + 100)  # warm-up: allocator, autocast caches
-            per[s].append(time_steps(tr, args.steps))
+            per[s].append(time_steps(tr, args.steps, seed=r))
             log.info("round %d %s: %.3f s/step", r, s, per[s][-1])
     rows = []
     for (t, b, k, a), ts in per.items():
@@ -111,15 +103,14 @@ def run(args) -> dict:
 
 
 def table(res: dict) -> str:
-    lines = ["| threads | batch | K | precision | s/step | windows/s | terms/s | GFLOP/s | fp32 peak | of fp32 peak "
-             "| same-precision peak | of it | min/epoch |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for r in res["rows"]:
-        lines.append(f"| {r['threads']} | {r['batch']} | {r['noise_levels']} | {r['autocast']} | {r['s_per_step']:.3f} | "
-                     f"{r['windows_per_s']:.0f} | {r['terms_per_s']:.0f} | {r['gflops']:.1f} | {r['peak_gflops']:.0f} | "
-                     f"{100 * r['fraction_of_peak']:.0f}% | {r['peak_gflops_same_precision']:.0f} | "
-                     f"{100 * r['fraction_of_same_precision_peak']:.0f}% | {r['epoch_minutes']:.1f} |")
-    return "\n".join(lines)
+    return markdown_table(
+        ["threads", "batch", "K", "precision", "s/step", "windows/s", "terms/s", "GFLOP/s", "fp32 peak", "of fp32 peak",
+         "same-precision peak", "of it", "min/epoch"],
+        [(str(r["threads"]), str(r["batch"]), str(r["noise_levels"]), r["autocast"], f"{r['s_per_step']:.3f}",
+          f"{r['windows_per_s']:.0f}", f"{r['terms_per_s']:.0f}", f"{r['gflops']:.1f}", f"{r['peak_gflops']:.0f}",
+          f"{100 * r['fraction_of_peak']:.0f}%", f"{r['peak_gflops_same_precision']:.0f}",
+          f"{100 * r['fraction_of_same_precision_peak']:.0f}%", f"{r['epoch_minutes']:.1f}") for r in res["rows"]],
+        align="l" * 13)
 
 
 def main(argv=None) -> int:
