@@ -188,18 +188,9 @@ def ladder_from(start: int | None, quick: bool) -> tuple[int, ...]:
     return tuple(sorted({base, int(base * 1.5), base * 2, base * 3}))
 
 
-def stream_capacities(server, bundle_dir: Path, seconds: float, start: dict | None, quick: bool) -> list[dict]:
-    """A warm-up, then the largest real-time load per client pattern (``PATTERNS``), each ladder
-    starting from ``start[pattern]`` when given (another server's result)."""
-    grpc_trial(server, bundle_dir, 2, 2.0, 1)  # warm-up
-    return [stream_search(server, bundle_dir, chunk, seconds,
-                          ladder_from((start or {}).get(pattern_name(chunk, lookahead)), quick),
-                          bisect=1 if quick else 3, lookahead=lookahead)
-            for chunk, lookahead in PATTERNS]
-
-
 def bench_e2e(bundle_dir: Path, threads: int, quick: bool = False, start: dict | None = None, row_split: int = 1) -> dict:
-    """The live-server section: stream capacity per client pattern, then REST load.
+    """The live-server section: after a warm-up, the largest real-time load per client pattern
+    (``PATTERNS``), then REST load.
 
     Args:
         start: {pattern: streams} to start each ladder from (e.g. the fp32 result for a faster variant).
@@ -208,7 +199,11 @@ def bench_e2e(bundle_dir: Path, threads: int, quick: bool = False, start: dict |
     out: dict = {"bundle": Path(bundle_dir).name, "threads": threads, "row_split": row_split, "stream_seconds": seconds,
                  "latency_budget_ms": LATENCY_BUDGET_S * 1e3, "min_stream_fps": MIN_STREAM_FPS}
     with Server.bench(bundle_dir, threads, row_split=row_split) as server:
-        out["streams"] = stream_capacities(server, bundle_dir, seconds, start, quick)
+        grpc_trial(server, bundle_dir, 2, 2.0, 1)  # warm-up
+        out["streams"] = [stream_search(server, bundle_dir, chunk, seconds,
+                                        ladder_from((start or {}).get(pattern_name(chunk, lookahead)), quick),
+                                        bisect=1 if quick else 3, lookahead=lookahead)
+                          for chunk, lookahead in PATTERNS]
         out["rest"] = []
         for c in ((1, 8) if quick else (1, 8, 32)):
             r = _client(server, ["rest", "--url", server.url, "--bundle", str(bundle_dir), "--concurrency", str(c),
