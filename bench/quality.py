@@ -15,6 +15,8 @@ import sys
 import time
 from pathlib import Path
 
+from bench import REPO
+
 log = logging.getLogger(__name__)
 
 METRICS = ("f_est", "v_tol95", "mu", "sigma", "f_max", "rmse", "skate")
@@ -54,13 +56,12 @@ def bench_quality(data: Path, work: Path, settings: list[tuple[str, Path, str, i
                   seeds: int, max_clips: int | None, threads: int, horizon: int | None = None) -> list[dict]:
     """Run ``modiff eval`` once per (key, bundle_dir, sampler, steps, frames_per_step); rows with the metrics."""
     rows = []
-    root = Path(__file__).resolve().parent.parent
     for key, bundle_dir, sampler, steps, k in settings:
         out = Path(work) / f"eval-{key}"
         cmd = eval_command(bundle_dir, data, out, sampler, steps, k, seeds, max_clips, threads, horizon)
         run = [sys.executable, "-m", "modiff.cli", *cmd[1:]]  # the same command, through this interpreter
         t0 = time.perf_counter()
-        p = subprocess.run(run, cwd=str(root), capture_output=True, text=True, timeout=1800)
+        p = subprocess.run(run, cwd=str(REPO), capture_output=True, text=True, timeout=1800)
         wall = time.perf_counter() - t0
         if p.returncode != 0:
             log.warning("modiff eval (%s) failed: %s", key, p.stderr.strip().splitlines()[-3:])

@@ -13,6 +13,7 @@ import json
 import sys
 from pathlib import Path
 
+from bench import REPO
 from bench import flops as F
 from bench.tables import fmt, fmt_spread, markdown_table
 
@@ -391,7 +392,7 @@ def markdown(results: dict, plot_name: str | None = "throughput.png") -> str:
 def _rel(p: Path) -> str:
     """A path relative to the repository root when inside it (no machine paths in the docs)."""
     try:
-        return str(Path(p).resolve().relative_to(Path(__file__).resolve().parent.parent))
+        return str(Path(p).resolve().relative_to(REPO))
     except ValueError:
         return Path(p).name
 
