@@ -33,26 +33,15 @@ from bench.stats import interleave, median, per_call
 log = logging.getLogger(__name__)
 
 
-class IOBound:
-    """One session with inputs and outputs bound to fixed numpy buffers (no per-call allocation)."""
+def io_bound(sess, inputs: dict[str, np.ndarray], outputs: dict[str, np.ndarray]):
+    """A call of ``sess`` with its inputs and outputs bound to fixed numpy buffers (no per-call allocation)."""
+    import onnxruntime as ort
 
-    def __init__(self, sess, feed: dict[str, np.ndarray], outputs: dict[str, np.ndarray]):
-        import onnxruntime as ort
-
-        self.sess = sess
-        self.binding = sess.io_binding()
-        self._keep = []
-        for name, arr in feed.items():
-            v = ort.OrtValue.ortvalue_from_numpy(np.ascontiguousarray(arr))
-            self._keep.append(v)
-            self.binding.bind_ortvalue_input(name, v)
-        for name, arr in outputs.items():
-            v = ort.OrtValue.ortvalue_from_numpy(arr)
-            self._keep.append(v)
-            self.binding.bind_ortvalue_output(name, v)
-
-    def __call__(self):
-        self.sess.run_with_iobinding(self.binding)
+    binding = sess.io_binding()
+    values = {n: ort.OrtValue.ortvalue_from_numpy(np.ascontiguousarray(a)) for n, a in {**inputs, **outputs}.items()}
+    for n, v in values.items():
+        (binding.bind_ortvalue_input if n in inputs else binding.bind_ortvalue_output)(n, v)
+    return lambda values=values: sess.run_with_iobinding(binding)  # the default keeps the buffers alive
 
 
 def _inputs(mut: ModelUnderTest, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -94,9 +83,9 @@ def bench_model_calls(mut: ModelUnderTest, work: Path, batches=(1, 4, 16, 64), r
             eps_ref = bundle.denoise(x["y_s"], x["step"], ctx)
             enc_cases = {k: lambda b=b: b.encode(x["motion"], x["control"]) for k, b in variants.items()}
             dec_cases = {k: lambda b=b: b.denoise(x["y_s"], x["step"], ctx) for k, b in variants.items()}
-            enc_cases["onnxruntime fp32, IO binding"] = IOBound(bundle._enc, {"motion": x["motion"], "control": x["control"]},
+            enc_cases["onnxruntime fp32, IO binding"] = io_bound(bundle._enc, {"motion": x["motion"], "control": x["control"]},
                                                                 {n: np.empty_like(v) for n, v in ctx.items()})
-            dec_cases["onnxruntime fp32, IO binding"] = IOBound(bundle._dec, {"y_s": x["y_s"], "step": x["step"], **ctx},
+            dec_cases["onnxruntime fp32, IO binding"] = io_bound(bundle._dec, {"y_s": x["y_s"], "step": x["step"], **ctx},
                                                                 {bundle.manifest.decoder_output: np.empty_like(eps_ref)})
             errors = {}  # (graph, variant) -> largest output difference from onnxruntime fp32
 

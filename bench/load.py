@@ -129,15 +129,16 @@ async def soak_stream(grpc_stub, body: dict, tally: Tally, rng: random.Random, c
         tally.add("stream_OK", time.perf_counter() - t0)
 
 
-async def mixed_load(server: Server, base: dict, seconds: float, workers: dict, frames: int, max_ops: int) -> dict:
-    """Each kind of worker loops until ``seconds`` pass or ``max_ops`` operations are done; RSS and
-    the gauges are sampled every second."""
+async def mixed_load(server: Server, base: dict, sizes: Sizes) -> dict:
+    """``sizes.soak_workers`` of each kind loop until ``soak_s`` pass or ``max_requests`` operations
+    are done; RSS and the gauges are sampled every second."""
     import grpc
     import httpx
 
+    frames, workers, max_ops = sizes.frames, sizes.soak_workers, sizes.max_requests
     tally, rng, ops = Tally(), random.Random(0), 0
     samples: list[dict] = []
-    t_end = time.perf_counter() + seconds
+    t_end = time.perf_counter() + sizes.soak_s
     recon, expect = base["reconstruct"], {"frames": frames, "trajectory": frames}
     async with httpx.AsyncClient(base_url=server.url, timeout=120) as client, \
             grpc.aio.insecure_channel(server.grpc_target) as channel:
@@ -248,7 +249,7 @@ def rss_growth(samples: list[dict], end_kb: int, floor_kb: int, fraction: float)
 
 def run_soak(server: Server, base: dict, sizes: Sizes) -> dict:
     rss_start = server.rss_kb()
-    soak = asyncio.run(mixed_load(server, base, sizes.soak_s, sizes.soak_workers, sizes.frames, sizes.max_requests))
+    soak = asyncio.run(mixed_load(server, base, sizes))
     gauges_after = server.wait_gauges_zero()
     rss_end = server.rss_kb()
     rss = rss_growth(soak["samples"] or [{"rss_kb": rss_start}], rss_end, 32 * 1024, 0.15)
