@@ -8,8 +8,8 @@ load so that the model, not a limit, decides); the load runs in a second subproc
   one per 50 ms (``joystick``), the same with ``StreamStart.lookahead = 1``, or 4 per 200 ms
   (``chunk4``), phases spread over the period; frame latency = a frame's receive time minus its
   control's send time, the first second is warm-up. A load passes with no failed call, every
-  frame, every stream >= 19.5 frames/s and p99 < 100 ms; ``stream_search`` climbs a ladder of N
-  and bisects between the last pass and the first failure.
+  frame, every stream >= 19.5 frames/s and p99 < 100 ms; ``stream_search`` (``bench.streams``'
+  too) steps N up after a pass, down after a failure, until the verdict turns, then bisects.
 - **REST** (``rest_load``): C clients posting ``/generate`` (20 frames) back to back.
 """
 
@@ -150,59 +150,54 @@ def grpc_trial(server: Server, bundle_dir: Path, n: int, seconds: float, chunk: 
     return r
 
 
-def stream_search(server, bundle_dir: Path, chunk: int, seconds: float, ladder: tuple[int, ...],
-                  bisect: int = 2, lookahead: int = 0) -> dict:
-    """Climb ``ladder`` until a load fails, then bisect; the largest passing N and every trial."""
+def stream_search(server: Server, bundle_dir: Path, chunk: int, n: int, seconds: float, *, lookahead: int = 0,
+                  sampler: str | None = None, walk_seconds: float | None = None, grow: float = 1.25,
+                  shrink: float = 0.7, walk: int = 64, bisect: int = 0) -> dict:
+    """The largest real-time load of one client pattern: ``n`` streams, then ``grow`` times as many
+    after a pass (``shrink`` times after a failure) until the verdict turns, 128 streams pass or 2
+    fail (at most ``walk`` steps, each ``walk_seconds``), then ``bisect`` halvings between the
+    largest pass and the first failure above it. The largest passing N and every trial, in order."""
     trials: list[dict] = []
 
-    def trial(n: int) -> dict:
-        trials.append(grpc_trial(server, bundle_dir, n, seconds, chunk, lookahead))
-        return trials[-1]
+    def trial(n: int) -> bool:
+        length = walk_seconds if trials and walk_seconds else seconds
+        trials.append(grpc_trial(server, bundle_dir, n, length, chunk, lookahead, sampler))
+        return trials[-1]["passed"]
 
-    best, fail = 0, None
-    for n in ladder:
-        if trial(n)["passed"]:
-            best = n
-        else:
-            fail = n
+    def bounds() -> tuple[int, int | None]:
+        best = max((t["streams"] for t in trials if t["passed"]), default=0)
+        return best, min((t["streams"] for t in trials if not t["passed"] and t["streams"] > best), default=None)
+
+    up = trial(n)
+    for _ in range(walk):
+        if not (n < 128 if up else n > 2):
+            break
+        n = int(n * grow) + 1 if up else max(1, int(n * shrink))
+        if trial(n) != up:
             break
     for _ in range(bisect):
+        best, fail = bounds()
         if fail is None or fail - best <= 1:
             break
-        mid = (best + fail) // 2
-        if trial(mid)["passed"]:
-            best = mid
-        else:
-            fail = mid
-    return {"pattern": pattern_name(chunk, lookahead), "max_realtime_streams": best,
-            "first_failure": fail, "ladder_top_passed": fail is None, "trials": trials}
-
-
-def ladder_from(start: int | None, quick: bool) -> tuple[int, ...]:
-    """The loads to climb: a fixed ladder, or (after another variant's result) from that result up."""
-    if quick:
-        return (8, 32)
-    if start is None:
-        return (4, 8, 16, 32, 48, 64, 96)
-    base = max(start, 4)
-    return tuple(sorted({base, int(base * 1.5), base * 2, base * 3}))
+        trial((best + fail) // 2)
+    best, fail = bounds()
+    return {"pattern": pattern_name(chunk, lookahead), "max_realtime_streams": best, "first_failure": fail,
+            "ladder_top_passed": fail is None, "trials": trials}
 
 
 def bench_e2e(bundle_dir: Path, threads: int, quick: bool = False, start: dict | None = None, row_split: int = 1) -> dict:
     """The live-server section: after a warm-up, the largest real-time load per client pattern
-    (``PATTERNS``), then REST load.
-
-    Args:
-        start: {pattern: streams} to start each ladder from (e.g. the fp32 result for a faster variant).
-    """
+    (``PATTERNS``; ``stream_search`` doubling from 4 streams, or from ``start``'s {pattern: streams},
+    e.g. the fp32 result for a faster variant), then REST load."""
+    start = start or {}
     seconds = 4.0 if quick else 8.0
     out: dict = {"bundle": Path(bundle_dir).name, "threads": threads, "row_split": row_split, "stream_seconds": seconds,
                  "latency_budget_ms": LATENCY_BUDGET_S * 1e3, "min_stream_fps": MIN_STREAM_FPS}
     with Server.bench(bundle_dir, threads, row_split=row_split) as server:
         grpc_trial(server, bundle_dir, 2, 2.0, 1)  # warm-up
-        out["streams"] = [stream_search(server, bundle_dir, chunk, seconds,
-                                        ladder_from((start or {}).get(pattern_name(chunk, lookahead)), quick),
-                                        bisect=1 if quick else 3, lookahead=lookahead)
+        out["streams"] = [stream_search(server, bundle_dir, chunk, max(4, start.get(pattern_name(chunk, lookahead), 0)),
+                                        seconds, lookahead=lookahead, grow=2.0, shrink=0.5, walk=1 if quick else 64,
+                                        bisect=1 if quick else 3)
                           for chunk, lookahead in PATTERNS]
         out["rest"] = []
         for c in ((1, 8) if quick else (1, 8, 32)):

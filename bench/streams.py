@@ -33,7 +33,7 @@ from pathlib import Path
 import httpx
 
 from bench import REPO
-from bench.e2e import LATENCY_BUDGET_S, MIN_STREAM_FPS, grpc_trial, pattern_name
+from bench.e2e import LATENCY_BUDGET_S, MIN_STREAM_FPS, grpc_trial, pattern_name, stream_search
 from bench.live import Server
 from bench.tables import markdown_table
 from model.runtime.bundle import resolve_bundle
@@ -56,24 +56,18 @@ CONFIGS = {
 
 
 def measure_setting(name: str, cfg: dict, seconds: float, ladder_seconds: float, quick: bool) -> dict:
-    """Each pattern at its target load, then 1.25x up after a pass (0.7x down after a failure) until it turns."""
+    """Each pattern at its target load, then ``bench.e2e.stream_search``'s ladder (1.25x up after a
+    pass, 0.7x down after a failure) until it turns."""
     bundle = resolve_bundle(cfg["bundle"])
     out: dict = {"setting": name, **{k: v for k, v in cfg.items() if k != "env"}, "env": cfg["env"], "patterns": []}
     with Server.bench(bundle, cfg["threads"], env=cfg["env"]) as server:
         grpc_trial(server, bundle, 2, 2.0, 1)  # warm-up
         for chunk in (1, 4):
-            pattern = pattern_name(chunk)
-            n = target = TARGETS[pattern]
-            at_target = grpc_trial(server, bundle, target, seconds, chunk, sampler=cfg.get("sampler"))
-            ladder, up = [], at_target["passed"]
-            while not quick and (n < 128 if up else n > 2):
-                n = int(n * 1.25) + 1 if up else max(1, int(n * 0.7))
-                ladder.append(grpc_trial(server, bundle, n, ladder_seconds, chunk, sampler=cfg.get("sampler")))
-                if ladder[-1]["passed"] != up:
-                    break
-            passing = [r["streams"] for r in [at_target, *ladder] if r["passed"]]
-            out["patterns"].append({"pattern": pattern, "target": target, "at_target": at_target, "ladder": ladder,
-                                    "largest_passing": max(passing) if passing else 0})
+            target = TARGETS[pattern_name(chunk)]
+            s = stream_search(server, bundle, chunk, target, seconds, sampler=cfg.get("sampler"),
+                              walk_seconds=ladder_seconds, walk=0 if quick else 64)
+            out["patterns"].append({"pattern": s["pattern"], "target": target, "at_target": s["trials"][0],
+                                    "ladder": s["trials"][1:], "largest_passing": s["max_realtime_streams"]})
     return out
 
 

@@ -221,3 +221,28 @@ def test_stream_start_leaves_lookahead_to_the_server_unless_asked():
     assert not stream_start_pb(body).start.HasField("lookahead")
     assert stream_start_pb(body, 0).start.HasField("lookahead")
     assert stream_start_pb(body, 1).start.lookahead == 1
+
+
+@pytest.mark.parametrize("capacity, kwargs, loads, best, first_failure", [
+    # bench.streams: from the target 1.25x up after a pass, 0.7x down after a failure, until it turns
+    (40, {}, [32, 41], 32, 41),
+    (10, {}, [32, 22, 15, 10], 10, 15),
+    (10, {"walk": 0}, [32], 0, 32),  # --quick: the target only
+    # bench.run's e2e: doubling (halving) from 4 streams, then bisecting
+    (3, {"grow": 2.0, "shrink": 0.5, "bisect": 3}, [32, 16, 8, 4, 2, 3], 3, 4),
+    (200, {"grow": 2.0, "shrink": 0.5, "bisect": 3}, [32, 65, 131], 131, None),  # the top passed
+    (50, {"grow": 2.0, "shrink": 0.5, "bisect": 3}, [32, 65, 48, 56, 52], 48, 52),
+])
+def test_stream_search(monkeypatch, capacity, kwargs, loads, best, first_failure):
+    """The one capacity search of bench.run's e2e section and bench.streams, against a server that
+    passes up to ``capacity`` streams; the first load ``seconds``, the rest ``walk_seconds``."""
+    from bench import e2e
+
+    monkeypatch.setattr(e2e, "grpc_trial", lambda server, bundle, n, seconds, *a: {
+        "streams": n, "seconds": seconds, "passed": n <= capacity})
+    s = e2e.stream_search(None, None, 1, 32, 30.0, walk_seconds=10.0, **kwargs)
+    assert [t["streams"] for t in s["trials"]] == loads
+    assert [t["seconds"] for t in s["trials"]] == [30.0] + [10.0] * (len(loads) - 1)
+    assert (s["max_realtime_streams"], s["first_failure"], s["ladder_top_passed"]) == (best, first_failure,
+                                                                                       first_failure is None)
+
