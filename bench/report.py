@@ -15,7 +15,7 @@ from pathlib import Path
 
 from bench import REPO
 from bench import flops as F
-from bench.tables import fmt, fmt_spread, markdown_table
+from bench.tables import TRIAL_COLUMNS, fmt, fmt_spread, markdown_table, trial_table
 
 TARGET_LIMIT_FRACTION = 0.75
 TARGET_NAIVE_RATIO = 8.0
@@ -310,15 +310,10 @@ def _e2e(e: dict) -> str:
         return f"_failed: {e['error']}_"
     parts = []
     for s in e["streams"]:
-        rows = [(str(t["streams"]), fmt(t["p50_ms"]), fmt(t["p90_ms"]), fmt(t["p99_ms"]), fmt(t["worst_stream_p99_ms"]),
-                 fmt(t["min_stream_fps"]), str(t["errors"]), fmt(t.get("server_cpu_cores")),
-                 fmt(t.get("server_cpu_ms_per_frame")), "pass" if t["passed"] else "fail") for t in s["trials"]]
         top = "" if s["first_failure"] is not None else " (every load of the ladder passed)"
         parts.append(f"**gRPC `StreamGenerate`, {s['pattern']} client** — largest passing load: "
                      f"**{s['max_realtime_streams']} streams**{top}\n\n"
-                     + markdown_table(["streams", "p50 ms", "p90 ms", "p99 ms", "worst stream p99 ms",
-                                       "slowest stream frames/s", "errors", "server CPU cores",
-                                       "server CPU ms per frame", "verdict"], rows))
+                     + trial_table(s["trials"], [k for k in TRIAL_COLUMNS if k not in ("admitted", "refused")]))
     rows = [(str(r["concurrency"]), str(r["frames_per_request"]), fmt(r["requests_per_s"]), fmt(r["frames_per_s"]),
              fmt(r["p50_ms"]), fmt(r["p90_ms"]), fmt(r["p99_ms"]), str(r["errors"]), fmt(r.get("server_cpu_cores")))
             for r in e["rest"]]

@@ -35,7 +35,7 @@ import httpx
 from bench import REPO
 from bench.e2e import LATENCY_BUDGET_S, MIN_STREAM_FPS, grpc_trial, pattern_name, stream_search
 from bench.live import Server
-from bench.tables import markdown_table
+from bench.tables import TRIAL_COLUMNS, markdown_table, trial_table
 from model.runtime.bundle import resolve_bundle
 
 log = logging.getLogger(__name__)
@@ -91,16 +91,8 @@ def measure_admission(cfg: dict, seconds: float) -> dict:
 
 
 def _trials(trials: list[dict]) -> str:
-    def f(v, spec=".1f"):
-        return "-" if v is None else format(v, spec)
-
-    return markdown_table(
-        ["streams", "admitted", "refused", "p50 ms", "p99 ms", "worst stream p99 ms", "slowest stream frames/s", "errors",
-         "server CPU cores", "server CPU ms per frame", "verdict"],
-        [(str(r["streams"]), str(r["admitted"]), str(r["refused"]), f(r["p50_ms"]), f(r["p99_ms"]),
-          f(r["worst_stream_p99_ms"]), f(r["min_stream_fps"], ".2f"), str(r["errors"]), f(r.get("server_cpu_cores"), ".2f"),
-          f(r.get("server_cpu_ms_per_frame"), ".2f"), "pass" if r["passed"] else "fail") for r in trials],
-        align="r" * 10 + "l")
+    return trial_table(trials, [k for k in TRIAL_COLUMNS if k != "p90_ms"], align="r" * 10 + "l",
+                       number=lambda k, v: "-" if v is None else format(v, ".1f" if k.endswith("_ms") else ".2f"))
 
 
 def markdown(res: dict) -> str:

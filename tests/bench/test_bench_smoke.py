@@ -246,3 +246,12 @@ def test_stream_search(monkeypatch, capacity, kwargs, loads, best, first_failure
     assert (s["max_realtime_streams"], s["first_failure"], s["ladder_top_passed"]) == (best, first_failure,
                                                                                        first_failure is None)
 
+
+def test_trial_table():
+    from bench.tables import trial_table
+
+    t = {"streams": 4, "p99_ms": 12.345, "errors": 0, "passed": False}
+    assert trial_table([t], ["streams", "p99_ms", "passed"]).splitlines()[2] == "| 4 | 12.3 | fail |"
+    assert trial_table([t], ["p99_ms", "min_stream_fps"], number=lambda k, v: "-" if v is None else f"{v:.2f}",
+                       align="rr").splitlines() == ["| p99 ms | slowest stream frames/s |", "| ---: | ---: |",
+                                                    "| 12.35 | - |"]
