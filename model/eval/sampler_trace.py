@@ -8,7 +8,8 @@ x0 = (y_S - sqrt(1 - a_bar_S) eps) / sqrt(a_bar_S) multiplies the noise predicti
 1 / sqrt(a_bar_S)) is already broken, and the deterministic updates never correct it; the
 ancestral sampler's fresh noise washes it out. docs/EVALUATION.md, "Why DDIM broke bones".
 
-    python -m model.eval.sampler_trace --bundle modiff/bundles/default --sampler ddim:10 --clip 0 --seed 0
+    python -m model.eval.sampler_trace --bundle modiff/bundles/default --clip 0 --seed 0   # its own sampler
+    python -m model.eval.sampler_trace --bundle BUNDLE --sampler ddim:10   # NAME:STEPS within its schedule
 """
 
 from __future__ import annotations
@@ -69,11 +70,12 @@ def main(argv=None) -> int:
     ap.add_argument("--clip", type=int, default=0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--frames", type=int, default=30)
-    ap.add_argument("--sampler", default="ddim:10", help="NAME:STEPS")
+    ap.add_argument("--sampler", default=None, help="NAME:STEPS (default: the bundle's own, from its manifest)")
     args = ap.parse_args(argv)
-    name, steps = args.sampler.split(":")
-    res = trace(load_bundle(args.bundle), load_prepared(args.data).clips[args.clip], args.frames, args.seed, name,
-                int(steps))
+    bundle = load_bundle(args.bundle)
+    ds = bundle.manifest.default_sampler
+    name, steps = args.sampler.split(":") if args.sampler else (ds.name, ds.steps)
+    res = trace(bundle, load_prepared(args.data).clips[args.clip], args.frames, args.seed, name, int(steps))
     print(json.dumps(res, indent=1))
     return 0
 
