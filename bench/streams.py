@@ -132,7 +132,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=30.0, help="seconds of each load at the targets and admission")
     ap.add_argument("--ladder-seconds", type=float, default=10.0, help="seconds of each ladder load")
     ap.add_argument("--no-admission", action="store_true")
-    ap.add_argument("--admission-only", action="store_true", help="only the admission run (on the first --configs)")
     ap.add_argument("--quick", action="store_true", help="the targets only, no ladder")
     args = ap.parse_args(argv)
     from bench.machine import cpu_model
@@ -143,15 +142,14 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--configs: unknown {unknown}; expected some of {list(CONFIGS)}")
     res: dict = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "machine": f"{cpu_model()}, {os.cpu_count()} cores",
                  "seconds": args.seconds, "ladder_seconds": args.ladder_seconds, "settings": []}
-    for name in ([] if args.admission_only else names):
+    for name in names:
         res["settings"].append(measure_setting(name, CONFIGS[name], args.seconds, args.ladder_seconds, args.quick))
     if not args.no_admission:
         res["admission_setting"] = names[0]
         res["admission"] = measure_admission(CONFIGS[names[0]], args.seconds)
     args.out.mkdir(parents=True, exist_ok=True)
-    stem = "streams-admission" if args.admission_only else "streams"
-    (args.out / f"{stem}.json").write_text(json.dumps(res, indent=1) + "\n")
-    (args.out / f"{stem}.md").write_text(markdown(res))
+    (args.out / "streams.json").write_text(json.dumps(res, indent=1) + "\n")
+    (args.out / "streams.md").write_text(markdown(res))
     print(markdown(res))
     ok = all(res.get("admission", {}).get("checks", {"none": True}).values())
     return 0 if ok else 1
