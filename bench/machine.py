@@ -168,13 +168,10 @@ class ContentionMonitor:
     def stop(self) -> dict:
         self._stop.set()
         self._thread.join(timeout=self.interval + 2)
-        from bench.stats import median
-
         top = sorted(self.names.items(), key=lambda kv: -kv[1])[:4]
         span = self.interval * max(len(self.samples), 1)
         return {"interval_s": self.interval, "samples": len(self.samples),
                 "mean_other_cores": sum(self.samples) / len(self.samples) if self.samples else None,
-                "median_other_cores": median(self.samples) if self.samples else None,
                 "max_other_cores": max(self.samples) if self.samples else None,
                 "busy_fraction": (sum(1 for x in self.samples if x >= 0.3) / len(self.samples)) if self.samples else None,
                 "mean_steal_cores": sum(self.steal) / len(self.steal) if self.steal else None,

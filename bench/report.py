@@ -384,20 +384,13 @@ def markdown(results: dict, plot_name: str | None = "throughput.png") -> str:
     return "\n".join(x for i, x in enumerate(out) if x or (i and out[i - 1])) + "\n"
 
 
-def _rel(p: Path) -> str:
-    """A path relative to the repository root when inside it (no machine paths in the docs)."""
-    try:
-        return str(Path(p).resolve().relative_to(REPO))
-    except ValueError:
-        return Path(p).name
-
-
 def write_all(results: dict, out_dir: Path) -> list[Path]:
     """``results.json``, ``throughput.png`` (when there is a sampling section) and ``tables.md`` in ``out_dir``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     png = plot_throughput(results, out_dir / "throughput.png")
-    results["results_file"] = _rel(out_dir / "results.json")
+    path = (out_dir / "results.json").resolve()  # relative to the repository when inside it: no machine paths
+    results["results_file"] = str(path.relative_to(REPO)) if path.is_relative_to(REPO) else path.name
     (out_dir / "results.json").write_text(json.dumps(results, indent=1, default=float, allow_nan=True) + "\n")
     (out_dir / "tables.md").write_text(markdown(results, png.name if png else None))
     return [p for p in (png, out_dir / "results.json", out_dir / "tables.md") if p]
