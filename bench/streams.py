@@ -1,7 +1,8 @@
 """Real-time streams: the stream capacity of one ``modiff serve`` and its admission, side by side.
 
 ``python -m bench.streams --out docs/bench`` runs, on this machine, one server after another
-(``bench.e2e.Server``: a ``modiff serve`` subprocess; the load clients in a second process):
+(``bench.live.Server.bench``: a ``modiff serve`` subprocess; the load clients of ``bench.e2e`` in a
+second process):
 
 - **settings** (``--configs``): each a set of ``MODIFF_*`` values (``stream_frames_per_step``,
   threads, the bundle); for each, the client patterns of ``bench.e2e`` (``joystick``: one control
@@ -31,12 +32,14 @@ from pathlib import Path
 
 import httpx
 
-from bench.e2e import LATENCY_BUDGET_S, MIN_STREAM_FPS, Server, grpc_trial, pattern_name
-from bench.tables import markdown_table
+from bench import REPO
+from bench.e2e import LATENCY_BUDGET_S, MIN_STREAM_FPS, grpc_trial, pattern_name, stream_search
+from bench.live import Server
+from bench.tables import TRIAL_COLUMNS, markdown_table, trial_table
+from model.runtime.bundle import resolve_bundle
 
 log = logging.getLogger(__name__)
 
-REPO = Path(__file__).resolve().parents[1]
 TARGETS = {"joystick": 32, "chunk4": 48}  # streams at p99 <= 100 ms (issue 14)
 CONFIGS = {
     "hold4-1thread": {"bundle": "default", "threads": 1, "env": {"MODIFF_STREAM_FRAMES_PER_STEP": 4}},
@@ -52,39 +55,26 @@ CONFIGS = {
 }
 
 
-def _bundle_dir(name: str) -> Path:
-    from model.runtime.bundle import resolve_bundle
-
-    return Path(resolve_bundle(name))
-
-
 def measure_setting(name: str, cfg: dict, seconds: float, ladder_seconds: float, quick: bool) -> dict:
-    """Each pattern at its target load, then 1.25x up after a pass (0.7x down after a failure) until it turns."""
-    bundle = _bundle_dir(cfg["bundle"])
+    """Each pattern at its target load, then ``bench.e2e.stream_search``'s ladder (1.25x up after a
+    pass, 0.7x down after a failure) until it turns."""
+    bundle = resolve_bundle(cfg["bundle"])
     out: dict = {"setting": name, **{k: v for k, v in cfg.items() if k != "env"}, "env": cfg["env"], "patterns": []}
-    with Server(bundle, cfg["threads"], env_extra=cfg["env"]) as server:
+    with Server.bench(bundle, cfg["threads"], env=cfg["env"]) as server:
         grpc_trial(server, bundle, 2, 2.0, 1)  # warm-up
         for chunk in (1, 4):
-            pattern = pattern_name(chunk)
-            n = target = TARGETS[pattern]
-            at_target = grpc_trial(server, bundle, target, seconds, chunk, sampler=cfg.get("sampler"))
-            ladder, up = [], at_target["passed"]
-            while not quick and (n < 128 if up else n > 2):
-                n = int(n * 1.25) + 1 if up else max(1, int(n * 0.7))
-                ladder.append(grpc_trial(server, bundle, n, ladder_seconds, chunk, sampler=cfg.get("sampler")))
-                if ladder[-1]["passed"] != up:
-                    break
-            passing = [r["streams"] for r in [at_target, *ladder] if r["passed"]]
-            out["patterns"].append({"pattern": pattern, "target": target, "at_target": at_target, "ladder": ladder,
-                                    "largest_passing": max(passing) if passing else 0})
+            target = TARGETS[pattern_name(chunk)]
+            s = stream_search(server, bundle, chunk, target, seconds, sampler=cfg.get("sampler"),
+                              walk_seconds=ladder_seconds, walk=0 if quick else 64)
+            out["patterns"].append({"pattern": s["pattern"], "target": target, "at_target": s["trials"][0],
+                                    "ladder": s["trials"][1:], "largest_passing": s["max_realtime_streams"]})
     return out
 
 
 def measure_admission(cfg: dict, seconds: float) -> dict:
     """Capacity from the self-benchmark, then twice that many joystick streams."""
-    bundle = _bundle_dir(cfg["bundle"])
-    env = {**cfg["env"], "MODIFF_STREAM_CAPACITY": 0}
-    with Server(bundle, cfg["threads"], env_extra=env) as server:
+    bundle = resolve_bundle(cfg["bundle"])
+    with Server.bench(bundle, cfg["threads"], env={**cfg["env"], "MODIFF_STREAM_CAPACITY": 0}) as server:
         limits = httpx.get(server.url + "/model", timeout=10).json()["limits"]
         capacity = int(limits["stream_capacity"])
         grpc_trial(server, bundle, 2, 2.0, 1)  # warm-up
@@ -101,39 +91,29 @@ def measure_admission(cfg: dict, seconds: float) -> dict:
 
 
 def _trials(trials: list[dict]) -> str:
-    def f(v, spec=".1f"):
-        return "-" if v is None else format(v, spec)
-
-    return markdown_table(
-        ["streams", "admitted", "refused", "p50 ms", "p99 ms", "worst stream p99 ms", "slowest stream frames/s", "errors",
-         "server CPU cores", "server CPU ms per frame", "verdict"],
-        [(str(r["streams"]), str(r["admitted"]), str(r["refused"]), f(r["p50_ms"]), f(r["p99_ms"]),
-          f(r["worst_stream_p99_ms"]), f(r["min_stream_fps"], ".2f"), str(r["errors"]), f(r.get("server_cpu_cores"), ".2f"),
-          f(r.get("server_cpu_ms_per_frame"), ".2f"), "pass" if r["passed"] else "fail") for r in trials],
-        align="r" * 10 + "l")
+    return trial_table(trials, [k for k in TRIAL_COLUMNS if k != "p90_ms"], align="r" * 10 + "l",
+                       number=lambda k, v: "-" if v is None else format(v, ".1f" if k.endswith("_ms") else ".2f"))
 
 
 def markdown(res: dict) -> str:
+    def p99(p):
+        v = p["at_target"]["p99_ms"]
+        return ("-" if v is None else f"{v:.1f}") + (" (pass)" if p["at_target"]["passed"] else " (fail)")
+
+    rows = []
+    for s in res["settings"]:
+        j, c = s["patterns"]
+        extra = ", ".join(f"{k}={v}" for k, v in s["env"].items() if k != "MODIFF_STREAM_FRAMES_PER_STEP")
+        rows.append((s["setting"] + (f" ({extra})" if extra else ""), s["bundle"], s.get("sampler") or "default",
+                     str(s["threads"]), str(s["env"].get("MODIFF_STREAM_FRAMES_PER_STEP", "-")), p99(j),
+                     str(j["largest_passing"]), p99(c), str(c["largest_passing"])))
     lines = [f"# Real-time streams (`python -m bench.streams`), {res['date']}", "",
              f"Machine: {res['machine']}. Each load: {res['seconds']:g} s at the targets, "
              f"{res['ladder_seconds']:g} s on the ladder; pass = no errors, every frame, every stream >= "
              f"{MIN_STREAM_FPS} frames/s, p99 < {LATENCY_BUDGET_S * 1e3:.0f} ms.", "",
-             "| setting | bundle | sampler | onnxruntime threads | stream frames per step | joystick: 32 streams p99 ms | "
-             "largest passing joystick load | chunk4: 48 streams p99 ms | largest passing chunk4 load |",
-             "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
-    for s in res["settings"]:
-        j, c = s["patterns"]
-        k = s["env"].get("MODIFF_STREAM_FRAMES_PER_STEP", "-")
-
-        def p99(p):
-            v = p["at_target"]["p99_ms"]
-            return ("-" if v is None else f"{v:.1f}") + (" (pass)" if p["at_target"]["passed"] else " (fail)")
-
-        extra = {k2: v for k2, v in s["env"].items() if k2 != "MODIFF_STREAM_FRAMES_PER_STEP"}
-        name = s["setting"] + (" (" + ", ".join(f"{k2}={v}" for k2, v in extra.items()) + ")" if extra else "")
-        lines.append(f"| {name} | {s['bundle']} | {s.get('sampler') or 'default'} | {s['threads']} | {k} | {p99(j)} | "
-                     f"{j['largest_passing']} | "
-                     f"{p99(c)} | {c['largest_passing']} |")
+             markdown_table(["setting", "bundle", "sampler", "onnxruntime threads", "stream frames per step",
+                             "joystick: 32 streams p99 ms", "largest passing joystick load", "chunk4: 48 streams p99 ms",
+                             "largest passing chunk4 load"], rows, align="lll" + "r" * 6)]
     for s in res["settings"]:
         for p in s["patterns"]:
             lines += ["", f"**{s['setting']}, {p['pattern']}**", "", _trials([p["at_target"], *p["ladder"]])]
@@ -152,7 +132,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=30.0, help="seconds of each load at the targets and admission")
     ap.add_argument("--ladder-seconds", type=float, default=10.0, help="seconds of each ladder load")
     ap.add_argument("--no-admission", action="store_true")
-    ap.add_argument("--admission-only", action="store_true", help="only the admission run (on the first --configs)")
     ap.add_argument("--quick", action="store_true", help="the targets only, no ladder")
     args = ap.parse_args(argv)
     from bench.machine import cpu_model
@@ -163,15 +142,14 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--configs: unknown {unknown}; expected some of {list(CONFIGS)}")
     res: dict = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "machine": f"{cpu_model()}, {os.cpu_count()} cores",
                  "seconds": args.seconds, "ladder_seconds": args.ladder_seconds, "settings": []}
-    for name in ([] if args.admission_only else names):
+    for name in names:
         res["settings"].append(measure_setting(name, CONFIGS[name], args.seconds, args.ladder_seconds, args.quick))
     if not args.no_admission:
         res["admission_setting"] = names[0]
         res["admission"] = measure_admission(CONFIGS[names[0]], args.seconds)
     args.out.mkdir(parents=True, exist_ok=True)
-    stem = "streams-admission" if args.admission_only else "streams"
-    (args.out / f"{stem}.json").write_text(json.dumps(res, indent=1) + "\n")
-    (args.out / f"{stem}.md").write_text(markdown(res))
+    (args.out / "streams.json").write_text(json.dumps(res, indent=1) + "\n")
+    (args.out / "streams.md").write_text(markdown(res))
     print(markdown(res))
     ok = all(res.get("admission", {}).get("checks", {"none": True}).values())
     return 0 if ok else 1
