@@ -33,6 +33,7 @@ log = logging.getLogger(__name__)
 FPS = 20.0
 LATENCY_BUDGET_S = 0.100
 MIN_STREAM_FPS = 19.5
+STREAM_TARGETS = {"joystick": 32, "chunk4": 48}  # real-time streams at p99 <= 100 ms (issue 14)
 
 
 def _body(bundle_dir: Path, frames: int) -> dict:
@@ -188,16 +189,20 @@ def stream_search(server: Server, bundle_dir: Path, chunk: int, n: int, seconds:
 def bench_e2e(bundle_dir: Path, threads: int, quick: bool = False, start: dict | None = None, row_split: int = 1) -> dict:
     """The live-server section: after a warm-up, the largest real-time load per client pattern
     (``PATTERNS``; ``stream_search`` doubling from 4 streams, or from ``start``'s {pattern: streams},
-    e.g. the fp32 result for a faster variant), then REST load."""
+    e.g. the fp32 result for a faster variant; ``quick``: the joystick target, then one step), then
+    REST load."""
     start = start or {}
     seconds = 4.0 if quick else 8.0
     out: dict = {"bundle": Path(bundle_dir).name, "threads": threads, "row_split": row_split, "stream_seconds": seconds,
                  "latency_budget_ms": LATENCY_BUDGET_S * 1e3, "min_stream_fps": MIN_STREAM_FPS}
     with Server.bench(bundle_dir, threads, row_split=row_split) as server:
         grpc_trial(server, bundle_dir, 2, 2.0, 1)  # warm-up
-        out["streams"] = [stream_search(server, bundle_dir, chunk, max(4, start.get(pattern_name(chunk, lookahead), 0)),
-                                        seconds, lookahead=lookahead, grow=2.0, shrink=0.5, walk=1 if quick else 64,
-                                        bisect=1 if quick else 3)
+        # quick: the pattern's target itself, then twice it (or a quarter of it after a failure)
+        out["streams"] = [stream_search(server, bundle_dir, chunk,
+                                        STREAM_TARGETS.get(pattern_name(chunk, lookahead), STREAM_TARGETS["joystick"]), seconds,
+                                        lookahead=lookahead, grow=2.0, shrink=0.25, walk=1, bisect=0) if quick else
+                          stream_search(server, bundle_dir, chunk, max(4, start.get(pattern_name(chunk, lookahead), 0)),
+                                        seconds, lookahead=lookahead, grow=2.0, shrink=0.5, bisect=3)
                           for chunk, lookahead in PATTERNS]
         out["rest"] = []
         for c in ((1, 8) if quick else (1, 8, 32)):

@@ -15,11 +15,11 @@ from pathlib import Path
 
 from bench import REPO
 from bench import flops as F
+from bench.e2e import STREAM_TARGETS
 from bench.tables import TRIAL_COLUMNS, fmt, fmt_spread, markdown_table, trial_table
 
 TARGET_LIMIT_FRACTION = 0.75
 TARGET_NAIVE_RATIO = 8.0
-TARGET_STREAMS = 32
 QUALITY_TOLERANCE = 0.20  # "close": f_est, v_tol^95 and bone RMSE each within 20% of the reference setting's
 E2E_RUNS = ("e2e", "e2e_1thread", "e2e_split", "e2e_int8")
 
@@ -76,12 +76,11 @@ def verdicts(results: dict) -> list[dict]:
         e2e = results.get(key) or {}
         what = f"{'default, int8 graphs' if key == 'e2e_int8' else 'default'} ({cores_label(e2e)})"
         for s in e2e.get("streams", []):
-            n = s["max_realtime_streams"]
+            n, target = s["max_realtime_streams"], STREAM_TARGETS.get(s["pattern"], STREAM_TARGETS["joystick"])
             top = "" if s["first_failure"] is not None else " (the top of the ladder passed: the true limit is higher)"
             out.append(_target(
-                f"{what}: >= {TARGET_STREAMS} real-time gRPC streams, p99 < 100 ms ({s['pattern']} client)",
-                f"{n} streams{top}", n >= TARGET_STREAMS,
-                f"{TARGET_STREAMS - n} streams short ({n / TARGET_STREAMS:.0%} of the target)", n))
+                f"{what}: >= {target} real-time gRPC streams, p99 < 100 ms ({s['pattern']} client)",
+                f"{n} streams{top}", n >= target, f"{target - n} streams short ({n / target:.0%} of the target)", n))
     q = {r["setting"]: r for r in results.get("quality", []) if "model" in r}
     for key, ref in (("default", "paper-faithful"), ("default-int8", "default")):
         if key in q and ref in q:

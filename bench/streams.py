@@ -33,14 +33,13 @@ from pathlib import Path
 import httpx
 
 from bench import REPO
-from bench.e2e import LATENCY_BUDGET_S, MIN_STREAM_FPS, grpc_trial, pattern_name, stream_search
+from bench.e2e import LATENCY_BUDGET_S, MIN_STREAM_FPS, STREAM_TARGETS, grpc_trial, pattern_name, stream_search
 from bench.live import Server
 from bench.tables import TRIAL_COLUMNS, markdown_table, trial_table
 from model.runtime.bundle import resolve_bundle
 
 log = logging.getLogger(__name__)
 
-TARGETS = {"joystick": 32, "chunk4": 48}  # streams at p99 <= 100 ms (issue 14)
 CONFIGS = {
     "hold4-1thread": {"bundle": "default", "threads": 1, "env": {"MODIFF_STREAM_FRAMES_PER_STEP": 4}},
     "hold4-2threads": {"bundle": "default", "threads": 2, "env": {"MODIFF_STREAM_FRAMES_PER_STEP": 4}},
@@ -63,7 +62,7 @@ def measure_setting(name: str, cfg: dict, seconds: float, ladder_seconds: float,
     with Server.bench(bundle, cfg["threads"], env=cfg["env"]) as server:
         grpc_trial(server, bundle, 2, 2.0, 1)  # warm-up
         for chunk in (1, 4):
-            target = TARGETS[pattern_name(chunk)]
+            target = STREAM_TARGETS[pattern_name(chunk)]
             s = stream_search(server, bundle, chunk, target, seconds, sampler=cfg.get("sampler"),
                               walk_seconds=ladder_seconds, walk=0 if quick else 64)
             out["patterns"].append({"pattern": s["pattern"], "target": target, "at_target": s["trials"][0],
