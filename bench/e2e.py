@@ -36,6 +36,11 @@ MIN_STREAM_FPS = 19.5
 STREAM_TARGETS = {"joystick": 32, "chunk4": 48}  # real-time streams at p99 <= 100 ms (issue 14)
 
 
+def stream_target(pattern: str) -> int:
+    """The real-time streams a client pattern must reach (the joystick's for a pattern without its own)."""
+    return STREAM_TARGETS.get(pattern, STREAM_TARGETS["joystick"])
+
+
 def _body(bundle_dir: Path, frames: int) -> dict:
     """A ``/generate`` body of ``frames`` realistic controls (``bench.sampling.request_inputs``)."""
     from bench.sampling import request_inputs
@@ -62,8 +67,10 @@ async def grpc_streams(target: str, bundle_dir: Path, n: int, seconds: float, ch
     total = int(round(seconds * FPS))
     body = _body(bundle_dir, total)
     if sampler:
-        name, steps = sampler.split(":")
-        body["sampler"] = {"name": name, "steps": int(steps)}
+        from model.eval.sources import parse_sampler
+
+        name, steps = parse_sampler(sampler)
+        body["sampler"] = {"name": name, "steps": steps}
     period = chunk / FPS
     async with grpc.aio.insecure_channel(target, options=[("grpc.max_receive_message_length", 8 << 20)]) as channel:
         grpc_stub = stub(channel)
@@ -197,13 +204,14 @@ def bench_e2e(bundle_dir: Path, threads: int, quick: bool = False, start: dict |
                  "latency_budget_ms": LATENCY_BUDGET_S * 1e3, "min_stream_fps": MIN_STREAM_FPS}
     with Server.bench(bundle_dir, threads, row_split=row_split) as server:
         grpc_trial(server, bundle_dir, 2, 2.0, 1)  # warm-up
-        # quick: the pattern's target itself, then twice it (or a quarter of it after a failure)
-        out["streams"] = [stream_search(server, bundle_dir, chunk,
-                                        STREAM_TARGETS.get(pattern_name(chunk, lookahead), STREAM_TARGETS["joystick"]), seconds,
-                                        lookahead=lookahead, grow=2.0, shrink=0.25, walk=1, bisect=0) if quick else
-                          stream_search(server, bundle_dir, chunk, max(4, start.get(pattern_name(chunk, lookahead), 0)),
-                                        seconds, lookahead=lookahead, grow=2.0, shrink=0.5, bisect=3)
-                          for chunk, lookahead in PATTERNS]
+        out["streams"] = []
+        for chunk, lookahead in PATTERNS:
+            pattern = pattern_name(chunk, lookahead)
+            # quick: the pattern's target itself, then twice it (or a quarter of it after a failure)
+            n = stream_target(pattern) if quick else max(4, start.get(pattern, 0))
+            out["streams"].append(stream_search(server, bundle_dir, chunk, n, seconds, lookahead=lookahead, grow=2.0,
+                                                shrink=0.25 if quick else 0.5, walk=1 if quick else 64,
+                                                bisect=0 if quick else 3))
         out["rest"] = []
         for c in ((1, 8) if quick else (1, 8, 32)):
             r = _client(server, ["rest", "--url", server.url, "--bundle", str(bundle_dir), "--concurrency", str(c),

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from bench import REPO
 from bench import flops as F
-from bench.e2e import STREAM_TARGETS
+from bench.e2e import stream_target
 from bench.tables import TRIAL_COLUMNS, fmt, fmt_spread, markdown_table, trial_table
 
 TARGET_LIMIT_FRACTION = 0.75
@@ -76,7 +76,7 @@ def verdicts(results: dict) -> list[dict]:
         e2e = results.get(key) or {}
         what = f"{'default, int8 graphs' if key == 'e2e_int8' else 'default'} ({cores_label(e2e)})"
         for s in e2e.get("streams", []):
-            n, target = s["max_realtime_streams"], STREAM_TARGETS.get(s["pattern"], STREAM_TARGETS["joystick"])
+            n, target = s["max_realtime_streams"], stream_target(s["pattern"])
             top = "" if s["first_failure"] is not None else " (the top of the ladder passed: the true limit is higher)"
             out.append(_target(
                 f"{what}: >= {target} real-time gRPC streams, p99 < 100 ms ({s['pattern']} client)",

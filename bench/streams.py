@@ -33,7 +33,7 @@ from pathlib import Path
 import httpx
 
 from bench import REPO
-from bench.e2e import LATENCY_BUDGET_S, MIN_STREAM_FPS, STREAM_TARGETS, grpc_trial, pattern_name, stream_search
+from bench.e2e import LATENCY_BUDGET_S, MIN_STREAM_FPS, grpc_trial, pattern_name, stream_search, stream_target
 from bench.live import Server
 from bench.tables import TRIAL_COLUMNS, markdown_table, trial_table
 from model.runtime.bundle import resolve_bundle
@@ -62,7 +62,7 @@ def measure_setting(name: str, cfg: dict, seconds: float, ladder_seconds: float,
     with Server.bench(bundle, cfg["threads"], env=cfg["env"]) as server:
         grpc_trial(server, bundle, 2, 2.0, 1)  # warm-up
         for chunk in (1, 4):
-            target = STREAM_TARGETS[pattern_name(chunk)]
+            target = stream_target(pattern_name(chunk))
             s = stream_search(server, bundle, chunk, target, seconds, sampler=cfg.get("sampler"),
                               walk_seconds=ladder_seconds, walk=0 if quick else 64)
             out["patterns"].append({"pattern": s["pattern"], "target": target, "at_target": s["trials"][0],
@@ -111,8 +111,8 @@ def markdown(res: dict) -> str:
              f"{res['ladder_seconds']:g} s on the ladder; pass = no errors, every frame, every stream >= "
              f"{MIN_STREAM_FPS} frames/s, p99 < {LATENCY_BUDGET_S * 1e3:.0f} ms.", "",
              markdown_table(["setting", "bundle", "sampler", "onnxruntime threads", "stream frames per step",
-                             "joystick: 32 streams p99 ms", "largest passing joystick load", "chunk4: 48 streams p99 ms",
-                             "largest passing chunk4 load"], rows, align="lll" + "r" * 6)]
+                             f"joystick: {stream_target('joystick')} streams p99 ms", "largest passing joystick load",
+                             f"chunk4: {stream_target('chunk4')} streams p99 ms", "largest passing chunk4 load"], rows, align="lll" + "r" * 6)]
     for s in res["settings"]:
         for p in s["patterns"]:
             lines += ["", f"**{s['setting']}, {p['pattern']}**", "", _trials([p["at_target"], *p["ladder"]])]
@@ -148,8 +148,9 @@ def main(argv: list[str] | None = None) -> int:
         res["admission"] = measure_admission(CONFIGS[names[0]], args.seconds)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "streams.json").write_text(json.dumps(res, indent=1) + "\n")
-    (args.out / "streams.md").write_text(markdown(res))
-    print(markdown(res))
+    text = markdown(res)
+    (args.out / "streams.md").write_text(text)
+    print(text)
     ok = all(res.get("admission", {}).get("checks", {"none": True}).values())
     return 0 if ok else 1
 

@@ -62,6 +62,7 @@ def trace(bundle, clip: np.ndarray, frames: int, seed: int, name: str, steps: in
 
 def main(argv=None) -> int:
     from model.data.dataset import load_prepared
+    from model.eval.sources import parse_sampler
     from model.runtime.bundle import load_bundle
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -73,9 +74,10 @@ def main(argv=None) -> int:
     ap.add_argument("--sampler", default=None, help="NAME:STEPS (default: the bundle's own, from its manifest)")
     args = ap.parse_args(argv)
     bundle = load_bundle(args.bundle)
-    ds = bundle.manifest.default_sampler
-    name, steps = args.sampler.split(":") if args.sampler else (ds.name, ds.steps)
-    res = trace(bundle, load_prepared(args.data).clips[args.clip], args.frames, args.seed, name, int(steps))
+    m = bundle.manifest
+    name, steps = parse_sampler(args.sampler) if args.sampler else (m.default_sampler.name, m.default_sampler.steps)
+    res = trace(bundle, load_prepared(args.data).clips[args.clip], args.frames, args.seed, name,
+                steps or m.schedule.steps)  # NAME alone: the full schedule, as modiff eval reads it
     print(json.dumps(res, indent=1))
     return 0
 
