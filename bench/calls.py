@@ -9,6 +9,9 @@ Variants (each on the same weights and inputs, timed in interleaved rounds):
 - ``onnxruntime fp32, 1 thread``: the same with one intra-op thread; ``rows split across N
   threads``: the rows of a call split across N such calls at once (``Bundle``'s ``row_split``).
 - ``onnxruntime fp32, IO binding``: inputs and outputs bound to preallocated buffers.
+- ``onnxruntime fp32, SkipLayerNorm fused``: onnxruntime's default optimisations, with the
+  SkipLayerNormalization fusion the bundle sessions leave out
+  (``model.runtime.bundle.DISABLED_OPTIMIZERS``).
 - ``onnxruntime int8``: ``modiff quantize`` (``onnxruntime.quantization.quantize_dynamic``: int8
   weights, dynamic uint8 activations) of both graphs; its largest output difference from fp32
   is reported.
@@ -58,10 +61,11 @@ def _inputs(mut: ModelUnderTest, batch: int, seed: int = 0) -> dict[str, np.ndar
 def bench_model_calls(mut: ModelUnderTest, work: Path, batches=(1, 4, 16, 64), rounds: int = 3,
                       seconds_per_case: float = 0.6, threads: int = 2) -> list[dict]:
     """Latency rows for one model: {model, graph, variant, batch, ms, ms_min, ms_max, gflops, ...}."""
+    import onnxruntime as ort
     import torch
 
     from bench.models import int8_bundle
-    from model.runtime.bundle import load_bundle
+    from model.runtime.bundle import load_bundle, session_options
 
     torch.set_num_threads(threads)
     bundle = load_bundle(mut.bundle_dir, threads, 1)
@@ -72,6 +76,8 @@ def bench_model_calls(mut: ModelUnderTest, work: Path, batches=(1, 4, 16, 64), r
         variants[f"onnxruntime fp32, rows split across {threads} threads"] = load_bundle(mut.bundle_dir, 1, 1,
                                                                                         row_split=threads)
     q = load_bundle(int8_bundle(mut, work).bundle_dir, threads, 1)
+    fused_enc, fused_dec = (ort.InferenceSession(str(mut.bundle_dir / f"{g}.onnx"), session_options(threads, 1, ()),
+                                                 providers=["CPUExecutionProvider"]) for g in ("encoder", "decoder"))
     model = mut.torch_model()[0]
     d = mut.dims
     flops = {"encoder": F.encoder_graph(d), "decoder": F.decoder_graph(d), "decoder_uncached": F.decoder_uncached(d)}
@@ -87,6 +93,9 @@ def bench_model_calls(mut: ModelUnderTest, work: Path, batches=(1, 4, 16, 64), r
                                                                 {n: np.empty_like(v) for n, v in ctx.items()})
             dec_cases["onnxruntime fp32, IO binding"] = io_bound(bundle._dec, {"y_s": x["y_s"], "step": x["step"], **ctx},
                                                                 {bundle.manifest.decoder_output: np.empty_like(eps_ref)})
+            fused = "onnxruntime fp32, SkipLayerNorm fused"
+            enc_cases[fused] = lambda: fused_enc.run(None, {"motion": x["motion"], "control": x["control"]})
+            dec_cases[fused] = lambda: fused_dec.run(None, {"y_s": x["y_s"], "step": x["step"], **ctx})
             errors = {}  # (graph, variant) -> largest output difference from onnxruntime fp32
 
             def compare(variant: str, context: dict, eps) -> None:

@@ -282,8 +282,16 @@ def write_manifest(directory: str | os.PathLike, manifest_dict: dict) -> Manifes
     return manifest
 
 
-def session_options(intra_threads: int, inter_threads: int = 1):
-    """onnxruntime options of every bundle session: sequential, full optimisation, no spinning."""
+# onnxruntime graph rewrites left out of every bundle session. Its SkipLayerNormalization kernel
+# is slower than the Add + LayerNormalization it replaces: one thread, batch 32, the paper decoder
+# takes 25.6 ms instead of 28.6 and its int8 graph 8.7 instead of 12.0 (measured side by side by
+# `python -m bench.run --sections calls`, variant "onnxruntime fp32, SkipLayerNorm fused").
+DISABLED_OPTIMIZERS = ("SkipLayerNormFusion",)
+
+
+def session_options(intra_threads: int, inter_threads: int = 1, disabled_optimizers=DISABLED_OPTIMIZERS):
+    """onnxruntime options of every bundle session: sequential, full optimisation (less
+    ``disabled_optimizers``), no spinning."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -291,6 +299,8 @@ def session_options(intra_threads: int, inter_threads: int = 1):
     so.inter_op_num_threads = int(inter_threads)
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    if disabled_optimizers:
+        so.add_session_config_entry("optimization.disable_specified_optimizers", ",".join(disabled_optimizers))
     # Idle worker threads otherwise spin and steal the other core (docs PERF-NOTES).
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     so.add_session_config_entry("session.inter_op.allow_spinning", "0")

@@ -79,6 +79,34 @@ def test_sessions_have_spinning_off_and_thread_counts(analytic_bundle_dir):
         assert so.get_session_config_entry("session.intra_op.allow_spinning") == "0"
 
 
+def test_sessions_leave_out_the_skip_layer_norm_fusion(tmp_path):
+    """An Add feeding a LayerNormalization stays two nodes in a bundle session (its fused kernel is
+    the slower one, bench/calls.py), while onnxruntime's defaults fuse the same graph."""
+    import onnx
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    from model.runtime.bundle import session_options
+
+    D = 16
+    x, skip = (helper.make_tensor_value_info(n, TensorProto.FLOAT, [2, 3, D]) for n in ("x", "skip"))
+    graph = helper.make_graph(
+        [helper.make_node("Add", ["x", "skip"], ["s"]), helper.make_node("LayerNormalization", ["s", "g", "b"], ["y"], axis=-1)],
+        "skip_ln", [x, skip], [helper.make_tensor_value_info("y", TensorProto.FLOAT, [2, 3, D])],
+        [helper.make_tensor("g", TensorProto.FLOAT, [D], [1.0] * D), helper.make_tensor("b", TensorProto.FLOAT, [D], [0.0] * D)])
+    path = tmp_path / "skip_ln.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), path)
+
+    def optimized_ops(**kwargs) -> set[str]:
+        so = session_options(1, **kwargs)
+        so.optimized_model_filepath = str(tmp_path / "optimized.onnx")
+        ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        return {n.op_type for n in onnx.load(so.optimized_model_filepath).graph.node}
+
+    assert "SkipLayerNormalization" in optimized_ops(disabled_optimizers=())
+    assert optimized_ops() >= {"Add", "LayerNormalization"} and "SkipLayerNormalization" not in optimized_ops()
+
+
 def test_write_manifest_hashes_files(bundle_copy):
     d = json.loads((bundle_copy / "manifest.json").read_text())
     d["encoder"]["sha256"] = "stale"
