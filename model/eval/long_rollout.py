@@ -6,7 +6,9 @@ Each test clip is continued from its first T_h recorded frames for ``--seconds``
 recorded controls (those after the history, repeated), through the torch-free runtime
 (``synthesis.generate_many``). Footsteps are the heel-speed footsteps of ``metrics`` at the
 recorded data's v_tol^95; the rate (footsteps per second, both heels) is measured in sliding
-windows and over the whole rollout and compared with the recorded rate of the same clips.
+windows and over the whole rollout and compared with the recorded rate of the same clips. Beside
+it, the rate of stances (``metrics.STANCE_V_TOL_CM_S``, ``STANCE_MIN_FRAMES``), which the one- and
+two-frame dips of recorded heels below v_tol^95 do not inflate.
 Writes ``rollout.json``, ``rollout.md`` and ``rollout_rate.png`` (docs/EVALUATION.md).
 """
 
@@ -145,6 +147,9 @@ def run_rollout(source, test, seconds: float, setting, seeds: int = 1, seed0: in
     reference = np.tile(M.reference_bone_lengths(test.poses, sk), (K, 1))
     frame_err, _ = M.frame_bone_errors(gen, reference, sk)
     check = rate_check(rec_onsets, gen_onsets, fps, window_s, step_s, tolerance)
+    stance = {"v_tol": M.STANCE_V_TOL_CM_S, "min_frames": M.STANCE_MIN_FRAMES, **{
+        name: M.footstep_rate(M.footstep_onsets(speeds, M.STANCE_V_TOL_CM_S, M.STANCE_MIN_FRAMES), fps)
+        for name, speeds in (("recorded_rate", rec_speeds), ("whole_rate", gen_speeds))}}
     return {
         "model": source.describe(),
         "data": {"file": test.file, "clips": int(N), "clip_indices": test.indices.tolist(), "fps": fps,
@@ -156,6 +161,7 @@ def run_rollout(source, test, seconds: float, setting, seeds: int = 1, seed0: in
         "bones_off_15": float((frame_err > M.BONE_OFF).mean()),
         "window_bones_off_15": _window_means(frame_err > M.BONE_OFF, fps, window_s, step_s),
         **check,
+        "stance_rate": stance,
         "generation_seconds": round(seconds_taken, 1),
     }
 
@@ -196,6 +202,10 @@ def markdown(report: dict) -> str:
         lines.append(f"| rollout, {report['window_s']:g} s windows every {report['step_s']:g} s: min .. max | "
                      f"{m.min():.2f} .. {m.max():.2f} | {m.min() / report['recorded_rate']:.2f} .. "
                      f"{m.max() / report['recorded_rate']:.2f} |")
+    st = report["stance_rate"]
+    lines.append(f"| stances instead (heel below {st['v_tol']:g} cm/s for >= {st['min_frames']} frames): recorded / "
+                 f"rollout, whole | {st['recorded_rate']:.2f} / {st['whole_rate']:.2f} | "
+                 f"{st['whole_rate'] / st['recorded_rate']:.2f} |")
     lines.append(f"| frames with a bone >15% off, whole rollout | {report['bones_off_15']:.1%} | |")
     if report["first_window_out_s"] is not None:
         lines += ["", f"First window out of the band starts at {report['first_window_out_s']:g} s."]

@@ -463,6 +463,13 @@ def jerk(world: np.ndarray, unit_cm: float, fps: float) -> float:
 # Footstep rate over time (the long-rollout check)
 
 
+# Stances, for a footstep rate that mocap jitter does not inflate: a heel below 8 cm/s for at
+# least 3 frames (150 ms at 20 fps). Recorded heels dip below 3 cm/s for one or two frames several
+# times in one stance, so runs at v_tol^95 with no minimum length count those dips as footsteps.
+STANCE_V_TOL_CM_S = 8.0
+STANCE_MIN_FRAMES = 3
+
+
 def footstep_onsets(speeds: np.ndarray, v_tol: float, min_frames: int = 1) -> np.ndarray:
     """Where footsteps start: ``(N, T', H)`` bool, True at the first sample of every footstep.
 
@@ -470,6 +477,7 @@ def footstep_onsets(speeds: np.ndarray, v_tol: float, min_frames: int = 1) -> np
     counts them), but a run that touches the window's start began before it and is left out:
     counting it (as f_est does) would add about one footstep per heel and clip whatever the
     clip's length, so the rate of short recorded clips would be biased up against long rollouts.
+    A run cut by the window's end began inside it and counts whatever its length so far.
     """
     s = np.asarray(speeds, dtype=np.float64)
     if s.ndim != 3:
@@ -477,7 +485,7 @@ def footstep_onsets(speeds: np.ndarray, v_tol: float, min_frames: int = 1) -> np
     n, length, h = s.shape
     below = np.moveaxis(s < v_tol, 2, 1).reshape(n * h, length)
     rows, start, end = _runs(below)
-    keep = ((end - start) >= min_frames) & (start > 0)
+    keep = (((end - start) >= min_frames) | (end == length)) & (start > 0)
     out = np.zeros((n * h, length), bool)
     out[rows[keep], start[keep]] = True
     return np.moveaxis(out.reshape(n, h, length), 1, 2)

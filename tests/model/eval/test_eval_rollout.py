@@ -92,6 +92,9 @@ def test_a_steady_gait_stays_within_the_recorded_rate():
     np.testing.assert_allclose(report["window_rate_mean"], 4.0)
     assert report["stays_within"] and report["whole_within"] and report["windows_within"]
     assert report["first_window_out_s"] is None
+    # Stances (>= 3 frames below 8 cm/s): the same 6-frame plants, so the same rate.
+    st = report["stance_rate"]
+    assert st["recorded_rate"] == pytest.approx(4.0) and st["whole_rate"] == pytest.approx(4.0)
     (hist_shape, ctl_shape, seeds, setting), = src.calls  # one batched call: clips x seeds rows
     assert hist_shape == (6, T_H, SK.pose_dim) and ctl_shape == (6, T_H + 400, 3)
     assert seeds == P.row_seeds(np.arange(3) * 7, 2).reshape(-1).tolist()
@@ -107,6 +110,23 @@ def test_a_gait_that_stops_after_10_s_fails_and_says_when():
     assert not report["stays_within"] and not report["whole_within"] and not report["windows_within"]
     assert report["first_window_out_s"] == 7.0
     assert report["band"] == [pytest.approx(3.2), pytest.approx(4.8)]
+    # the right heel's plant at frames 208-209 (its stance began two frames before the stop) is
+    # too short for a stance: 39 in 20 s
+    assert report["stance_rate"]["whole_rate"] == pytest.approx(39 / 20)
+
+
+def test_stance_rate_ignores_one_frame_dips():
+    """A recorded heel that dips below v_tol for single frames inside its stance counts each dip
+    as a footstep at v_tol^95, but only the whole stance as one."""
+    from model.eval import metrics as M
+
+    speeds = np.full((1, 40, 1), 20.0)
+    for start in (5, 25):  # two stances of 8 frames at 5 cm/s, each with 3 one-frame dips to 0.5
+        speeds[0, start:start + 8, 0] = 5.0
+        speeds[0, [start + 1, start + 3, start + 5], 0] = 0.5
+    dips = M.footstep_onsets(speeds, 1.0)
+    stances = M.footstep_onsets(speeds, M.STANCE_V_TOL_CM_S, M.STANCE_MIN_FRAMES)
+    assert dips.sum() == 6 and stances.sum() == 2
 
 
 def test_eval_rollout_command_on_a_bundle(tmp_path, analytic_bundle_dir):
