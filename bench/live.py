@@ -1,6 +1,6 @@
 """A live ``modiff serve`` on loopback and the clients of every live measurement.
 
-``Server`` is the one launcher (``bench.load``, ``bench.e2e``, ``bench.streams`` and
+``Server`` is the one launcher (``bench.load``, ``bench.streams`` and
 ``tests/reliability`` start theirs with it): a subprocess on free loopback ports, its log in a
 file, readiness, RSS, CPU seconds and ``/metrics``. The clients: request bodies and their
 protobuf forms; ``Tally``, the outcomes and latencies of a phase; ``post`` (one REST call),
@@ -328,18 +328,15 @@ async def unary(grpc_stub, body: dict, tally: Tally, frames: int) -> None:
     tally.add("OK", time.perf_counter() - t0)
 
 
-async def closed_loop(url: str, body_for, clients: int, seconds: float, frames: int, max_requests: int = 10**9,
-                      warmup: bool = False) -> dict:
-    """``clients`` REST clients posting ``body_for(k)`` to ``/generate`` back to back for ``seconds``
-    (after one untimed request with ``warmup``): requests/s and latency."""
+async def closed_loop(url: str, body_for, clients: int, seconds: float, frames: int, max_requests: int = 10**9) -> dict:
+    """``clients`` REST clients posting ``body_for(k)`` to ``/generate`` back to back for ``seconds``:
+    requests/s and latency."""
     import httpx
 
     tally, sent = Tally(), 0
     expect = {"frames": frames, "trajectory": frames}
     limits = httpx.Limits(max_connections=clients + 4, max_keepalive_connections=clients + 4)
     async with httpx.AsyncClient(base_url=url, timeout=120, limits=limits) as client:
-        if warmup:
-            await post(client, "/generate", body_for(-1), Tally(), expect)
         t_end = time.perf_counter() + seconds
 
         async def worker() -> None:

@@ -15,13 +15,11 @@ from pathlib import Path
 
 from bench import REPO
 from bench import flops as F
-from bench.e2e import stream_target
-from bench.tables import TRIAL_COLUMNS, fmt, fmt_spread, markdown_table, trial_table
+from bench.tables import fmt, fmt_spread, markdown_table
 
 TARGET_LIMIT_FRACTION = 0.75
 TARGET_NAIVE_RATIO = 8.0
 QUALITY_TOLERANCE = 0.20  # "close": f_est, v_tol^95 and bone RMSE each within 20% of the reference setting's
-E2E_RUNS = ("e2e", "e2e_1thread", "e2e_split", "e2e_int8")
 
 
 def quality_close(a: dict, b: dict, tol: float = QUALITY_TOLERANCE) -> tuple[bool, dict]:
@@ -72,15 +70,6 @@ def verdicts(results: dict) -> list[dict]:
                 f"{key}: >= {TARGET_NAIVE_RATIO:g}x the naive baseline at 32 sessions",
                 f"{r['ratio']:.1f}x ({fmt(r['engine_aggregate_fps'])} vs {fmt(r['naive_aggregate_fps'])} frames/s)",
                 r["ratio"] >= TARGET_NAIVE_RATIO, f"short by {TARGET_NAIVE_RATIO / r['ratio']:.2f}x", r["ratio"]))
-    for key in E2E_RUNS:
-        e2e = results.get(key) or {}
-        what = f"{'default, int8 graphs' if key == 'e2e_int8' else 'default'} ({cores_label(e2e)})"
-        for s in e2e.get("streams", []):
-            n, target = s["max_realtime_streams"], stream_target(s["pattern"])
-            top = "" if s["first_failure"] is not None else " (the top of the ladder passed: the true limit is higher)"
-            out.append(_target(
-                f"{what}: >= {target} real-time gRPC streams, p99 < 100 ms ({s['pattern']} client)",
-                f"{n} streams{top}", n >= target, f"{target - n} streams short ({n / target:.0%} of the target)", n))
     q = {r["setting"]: r for r in results.get("quality", []) if "model" in r}
     for key, ref in (("default", "paper-faithful"), ("default-int8", "default")):
         if key in q and ref in q:
@@ -304,30 +293,6 @@ def _profile(results: dict) -> str:
     return "\n\n".join(parts)
 
 
-def _e2e(e: dict) -> str:
-    if e.get("error"):
-        return f"_failed: {e['error']}_"
-    parts = []
-    for s in e["streams"]:
-        top = "" if s["first_failure"] is not None else " (every load of the ladder passed)"
-        parts.append(f"**gRPC `StreamGenerate`, {s['pattern']} client** — largest passing load: "
-                     f"**{s['max_realtime_streams']} streams**{top}\n\n"
-                     + trial_table(s["trials"], [k for k in TRIAL_COLUMNS if k not in ("admitted", "refused")]))
-    rows = [(str(r["concurrency"]), str(r["frames_per_request"]), fmt(r["requests_per_s"]), fmt(r["frames_per_s"]),
-             fmt(r["p50_ms"]), fmt(r["p90_ms"]), fmt(r["p99_ms"]), str(r["errors"]), fmt(r.get("server_cpu_cores")))
-            for r in e["rest"]]
-    parts.append("**REST `POST /generate`** (the model's default sampler)\n\n" + markdown_table(
-        ["clients", "frames per request", "requests/s", "frames/s", "p50 ms", "p90 ms", "p99 ms", "errors",
-         "server CPU cores"], rows))
-    return "\n\n".join(parts)
-
-
-def _e2e_title(key: str, e: dict) -> str:
-    env = f"MODIFF_INTRA_OP_THREADS={e.get('threads')}" + (f" MODIFF_ROW_SPLIT={e['row_split']}"
-                                                            if (e.get("row_split") or 1) > 1 else "")
-    return f"{'int8 graphs' if key == 'e2e_int8' else 'fp32'}, {cores_label(e)} (`{env}`)"
-
-
 def _quality(results: dict) -> str:
     q = results.get("quality") or []
     if not q:
@@ -375,10 +340,6 @@ def markdown(results: dict, plot_name: str | None = "throughput.png") -> str:
         out += ["### The naive loop and plain Algorithm 2", "", _naive(results), ""]
         out += [f"![aggregate throughput against concurrent sessions]({plot_name})", ""] if plot_name else []
         out += ["### Where the time goes", "", _profile(results), ""]
-    out += ["## 5. End to end (live `modiff serve` on loopback)", ""]
-    for key in E2E_RUNS:
-        if results.get(key):
-            out += [f"### {_e2e_title(key, results[key])}", "", _e2e(results[key]), ""]
     out += ["## 6. Quality beside speed (`modiff eval`)", "", _quality(results), ""]
     return "\n".join(x for i, x in enumerate(out) if x or (i and out[i - 1])) + "\n"
 

@@ -2,8 +2,7 @@
 
 Sections (``--sections``, all by default): ``peak`` (fp32 matmul limit), ``calls`` (encoder and
 decoder latency per variant and batch), ``sampling`` (engine against the naive PyTorch loop),
-``e2e`` (live ``modiff serve``: gRPC streams and REST), ``quality`` (``modiff eval`` per sampler
-setting). Writes ``OUT/results.json``, ``OUT/tables.md`` (the tables; docs/BENCHMARKS.md is
+``quality`` (``modiff eval`` per sampler setting). Writes ``OUT/results.json``, ``OUT/tables.md`` (the tables; docs/BENCHMARKS.md is
 written by hand from them) and ``OUT/throughput.png``.
 
 The models: a randomly initialised ``paper`` preset exported through the real exporter, and the
@@ -28,7 +27,7 @@ from bench import REPO
 
 log = logging.getLogger("bench")
 
-SECTIONS = ("peak", "calls", "sampling", "e2e", "quality")
+SECTIONS = ("peak", "calls", "sampling", "quality")
 
 
 def _sections(text: str) -> list[str]:
@@ -146,43 +145,6 @@ def section_sampling(ctx: Context) -> None:
     ctx.results["sampling"] = ctx.timed("sampling", sampling)
 
 
-def _capacity(e2e: dict) -> tuple:
-    return tuple(sorted((s["max_realtime_streams"] for s in e2e.get("streams", [])), reverse=True))
-
-
-def _stream_start(e2e: dict) -> dict:
-    """Where a later stream-capacity search starts: the capacities found by an earlier one."""
-    return {s["pattern"]: s["max_realtime_streams"] for s in e2e.get("streams", [])}
-
-
-def section_e2e(ctx: Context) -> None:
-    from bench.e2e import bench_e2e
-
-    res, quick, nproc = ctx.results, ctx.args.quick, ctx.nproc
-
-    def e2e(m, t, start=None, split=1):
-        try:
-            return bench_e2e(m.bundle_dir, t, quick=quick, start=start, row_split=split)
-        except Exception as e:  # a server that does not start is a result to report, not a crash
-            log.exception("end-to-end section failed")
-            return {"error": str(e).splitlines()[0][:300], "threads": t, "row_split": split}
-
-    # every way of using the cores, whatever --threads says: on a small machine the server's event loop,
-    # gRPC and the load client need a core too, so one model thread fewer can serve more streams
-    res["e2e"] = ctx.timed("e2e", lambda: e2e(ctx.cpu, nproc))
-    best_cfg, best = (nproc, 1), res["e2e"]
-    if not quick and nproc != 1 and "streams" in res["e2e"]:
-        start = _stream_start(res["e2e"])
-        for key, cfg in (("e2e_1thread", (1, 1)), ("e2e_split", (1, nproc))):
-            res[key] = ctx.timed(f"e2e ({cfg[0]} thread, rows split {cfg[1]})", lambda: e2e(ctx.cpu, cfg[0], start, cfg[1]))
-            if _capacity(res[key]) > _capacity(best):
-                best_cfg, best = cfg, res[key]
-    res["e2e_best_threads"], res["e2e_best_row_split"] = best_cfg
-    if not quick and "streams" in best:
-        start = _stream_start(best)
-        res["e2e_int8"] = ctx.timed("e2e (int8)", lambda: e2e(ctx.cpu_int8(), best_cfg[0], start, best_cfg[1]))
-
-
 def section_quality(ctx: Context) -> None:
     from bench.quality import bench_quality
 
@@ -209,7 +171,7 @@ def peak_again(ctx: Context) -> None:
     res["peak"] = end if end["peak_gflops"] > start["peak_gflops"] else start
 
 
-SECTION_RUNNERS = {"peak": section_peak, "calls": section_calls, "sampling": section_sampling, "e2e": section_e2e,
+SECTION_RUNNERS = {"peak": section_peak, "calls": section_calls, "sampling": section_sampling,
                    "quality": section_quality}
 
 

@@ -51,21 +51,3 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence], align: str |
     for r in rows:
         lines.append("| " + " | ".join(c if isinstance(c, str) else fmt(c) for c in r) + " |")
     return "\n".join(lines)
-
-
-TRIAL_COLUMNS = {"streams": "streams", "admitted": "admitted", "refused": "refused", "p50_ms": "p50 ms",
-                 "p90_ms": "p90 ms", "p99_ms": "p99 ms", "worst_stream_p99_ms": "worst stream p99 ms",
-                 "min_stream_fps": "slowest stream frames/s", "errors": "errors", "server_cpu_cores": "server CPU cores",
-                 "server_cpu_ms_per_frame": "server CPU ms per frame", "passed": "verdict"}
-
-
-def trial_table(trials: Sequence[dict], keys: Sequence[str], number=lambda key, v: fmt(v), align: str | None = None) -> str:
-    """One row per real-time stream load (``bench.e2e.grpc_trial``): the ``keys`` of ``TRIAL_COLUMNS``,
-    counts as they are, other numbers through ``number(key, value)``, ``passed`` as the verdict."""
-    def cell(t: dict, k: str) -> str:
-        v = t.get(k)
-        if k == "passed":
-            return "pass" if v else "fail"
-        return str(v) if k in ("streams", "admitted", "refused", "errors") else number(k, v)
-
-    return markdown_table([TRIAL_COLUMNS[k] for k in keys], [[cell(t, k) for k in keys] for t in trials], align)

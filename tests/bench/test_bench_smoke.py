@@ -176,8 +176,7 @@ def test_verdicts():
     ratios = [x for x in report.verdicts(_results()) if "naive" in x["target"]]
     assert [r["met"] for r in ratios] == [True, False]  # 50/5 = 10x, 300/50 = 6x
     assert "short by 1.33x" in ratios[1]["gap"]
-    streams = [x for x in report.verdicts(_results()) if "streams" in x["target"]]
-    assert streams[0]["met"] is True
+    assert not [x for x in report.verdicts(_results()) if "streams" in x["target"]]  # bench.streams' targets
 
 
 def test_quality_close():
@@ -193,8 +192,9 @@ def test_report_writes_every_section_as_tables_only(tmp_path):
     written = report.write_all(res, tmp_path / "bench")
     md = (tmp_path / "bench" / "tables.md").read_text()
     for heading in ("## Machine", "## Targets", "## 1. Model calls", "## 2. The machine's limit", "## 3-4.",
-                    "## 5. End to end", "## 6. Quality"):
+                    "## 6. Quality"):
         assert heading in md
+    assert "End to end" not in md and "StreamGenerate" not in md  # an old run's "e2e" key is left out
     assert md.count("python -m bench.run --out docs/bench") == 1  # the command once, at the top
     # tables only: what they mean is docs/BENCHMARKS.md's (hand-written) prose
     for line in filter(None, md.splitlines()):
@@ -224,23 +224,20 @@ def test_stream_start_leaves_lookahead_to_the_server_unless_asked():
 
 
 @pytest.mark.parametrize("capacity, kwargs, loads, best, first_failure", [
-    # bench.streams: from the target 1.25x up after a pass, 0.7x down after a failure, until it turns
+    # from the target 1.25x up after a pass, 0.7x down after a failure, until the verdict turns
     (40, {}, [32, 41], 32, 41),
     (10, {}, [32, 22, 15, 10], 10, 15),
+    (200, {}, [32, 41, 52, 66, 83, 104, 131], 131, None),  # 128 streams passed: the top of the ladder
     (10, {"walk": 0}, [32], 0, 32),  # --quick: the target only
-    # bench.run's e2e: doubling (halving) from 4 streams, then bisecting
-    (3, {"grow": 2.0, "shrink": 0.5, "bisect": 3}, [32, 16, 8, 4, 2, 3], 3, 4),
-    (200, {"grow": 2.0, "shrink": 0.5, "bisect": 3}, [32, 65, 131], 131, None),  # the top passed
-    (50, {"grow": 2.0, "shrink": 0.5, "bisect": 3}, [32, 65, 48, 56, 52], 48, 52),
 ])
 def test_stream_search(monkeypatch, capacity, kwargs, loads, best, first_failure):
-    """The one capacity search of bench.run's e2e section and bench.streams, against a server that
-    passes up to ``capacity`` streams; the first load ``seconds``, the rest ``walk_seconds``."""
-    from bench import e2e
+    """bench.streams' capacity search against a server that passes up to ``capacity`` streams; the
+    first load ``seconds``, the rest ``walk_seconds``."""
+    from bench import streams
 
-    monkeypatch.setattr(e2e, "grpc_trial", lambda server, bundle, n, seconds, *a: {
+    monkeypatch.setattr(streams, "grpc_trial", lambda server, bundle, n, seconds, *a: {
         "streams": n, "seconds": seconds, "passed": n <= capacity})
-    s = e2e.stream_search(None, None, 1, 32, 30.0, walk_seconds=10.0, **kwargs)
+    s = streams.stream_search(None, None, 1, 32, 30.0, walk_seconds=10.0, **kwargs)
     assert [t["streams"] for t in s["trials"]] == loads
     assert [t["seconds"] for t in s["trials"]] == [30.0] + [10.0] * (len(loads) - 1)
     assert (s["max_realtime_streams"], s["first_failure"], s["ladder_top_passed"]) == (best, first_failure,
@@ -248,10 +245,11 @@ def test_stream_search(monkeypatch, capacity, kwargs, loads, best, first_failure
 
 
 def test_trial_table():
-    from bench.tables import trial_table
+    from bench.streams import trial_table
 
-    t = {"streams": 4, "p99_ms": 12.345, "errors": 0, "passed": False}
-    assert trial_table([t], ["streams", "p99_ms", "passed"]).splitlines()[2] == "| 4 | 12.3 | fail |"
-    assert trial_table([t], ["p99_ms", "min_stream_fps"], number=lambda k, v: "-" if v is None else f"{v:.2f}",
-                       align="rr").splitlines() == ["| p99 ms | slowest stream frames/s |", "| ---: | ---: |",
-                                                    "| 12.35 | - |"]
+    t = {"streams": 4, "admitted": 4, "refused": 0, "p99_ms": 12.345, "min_stream_fps": 19.987, "errors": 0,
+         "passed": False}
+    lines = trial_table([t, {**t, "passed": True}]).splitlines()
+    assert lines[0].startswith("| streams | admitted | refused | p50 ms | p99 ms |") and lines[0].endswith("| verdict |")
+    assert lines[2] == "| 4 | 4 | 0 | - | 12.3 | - | 19.99 | 0 | - | - | fail |"
+    assert lines[3].endswith("| pass |")
