@@ -187,11 +187,7 @@ def with_frames_per_step(mut: ModelUnderTest, work: Path, frames_per_step: int) 
 
 def int8_bundle(mut: ModelUnderTest, work: Path) -> ModelUnderTest:
     """The same bundle with both graphs int8-quantized (``modiff quantize``) into
-    ``work/NAME-int8-bundle``, redone when the source changed.
-
-    A serving variant: the runtime loads it like any bundle (same input and output names); the
-    report puts its speed beside its ``modiff eval`` numbers.
-    """
+    ``work/NAME-int8-bundle``, redone when the source changed."""
     from model.runtime.quantize import quantize_bundle
 
     src = json.loads((Path(mut.bundle_dir) / "manifest.json").read_text())

@@ -19,16 +19,6 @@ from bench.tables import fmt, fmt_spread, markdown_table
 
 TARGET_LIMIT_FRACTION = 0.75
 TARGET_NAIVE_RATIO = 8.0
-QUALITY_TOLERANCE = 0.20  # "close": f_est, v_tol^95 and bone RMSE each within 20% of the reference setting's
-
-
-def quality_close(a: dict, b: dict, tol: float = QUALITY_TOLERANCE) -> tuple[bool, dict]:
-    """Whether setting ``b``'s footstep and bone-length numbers are within ``tol`` of ``a``'s (relative)."""
-    diffs = {}
-    for k in ("f_est", "v_tol95", "rmse"):
-        x, y = a.get(k), b.get(k)
-        diffs[k] = None if x is None or y is None or x == 0 else (y - x) / abs(x)
-    return all(d is not None and abs(d) <= tol for d in diffs.values()), diffs
 
 
 def limit_fps(results: dict, setting: dict) -> float | None:
@@ -70,18 +60,6 @@ def verdicts(results: dict) -> list[dict]:
                 f"{key}: >= {TARGET_NAIVE_RATIO:g}x the naive baseline at 32 sessions",
                 f"{r['ratio']:.1f}x ({fmt(r['engine_aggregate_fps'])} vs {fmt(r['naive_aggregate_fps'])} frames/s)",
                 r["ratio"] >= TARGET_NAIVE_RATIO, f"short by {TARGET_NAIVE_RATIO / r['ratio']:.2f}x", r["ratio"]))
-    q = {r["setting"]: r for r in results.get("quality", []) if "model" in r}
-    for key, ref in (("default", "paper-faithful"), ("default-int8", "default")):
-        if key in q and ref in q:
-            a, b = q[ref]["model"], q[key]["model"]
-            ok, d = quality_close(a, b)
-            pct = ", ".join(f"{n} {v:+.0%}" if v is not None else f"{n} -" for n, v in
-                            (("f_est", d["f_est"]), ("v_tol95", d["v_tol95"]), ("bone RMSE", d["rmse"])))
-            out.append(_target(
-                f"{key}: footstep and bone-length metrics close to the {ref} setting (each within {QUALITY_TOLERANCE:.0%})",
-                f"f_est {fmt(b['f_est'])} vs {fmt(a['f_est'])}, v_tol95 {fmt(b['v_tol95'])} vs {fmt(a['v_tol95'])} cm/s, "
-                f"bone RMSE {fmt(b['rmse'])} vs {fmt(a['rmse'])} cm ({pct})", ok,
-                f"outside {QUALITY_TOLERANCE:.0%}: {pct}", None))
     return out
 
 
@@ -293,34 +271,6 @@ def _profile(results: dict) -> str:
     return "\n\n".join(parts)
 
 
-def _quality(results: dict) -> str:
-    q = results.get("quality") or []
-    if not q:
-        return "_not run_"
-    rows = []
-    rec = next((r["recorded"] for r in q if "recorded" in r), None)
-    if rec:
-        rows.append(("recorded data", "-", *(fmt(rec[k]) for k in ("f_est", "v_tol95", "mu", "sigma", "f_max", "rmse",
-                                                                  "skate")), "-"))
-    for r in q:
-        if "model" not in r:
-            rows.append((r["setting"], "-", *(["-"] * 7), f"failed: {r.get('error')}"))
-            continue
-        m = r["model"]
-
-        def pm(k):
-            return f"{fmt(m[k])} ± {fmt(m[k + '_std'], 2)}" if m.get(k) is not None and m.get(k + "_std") else fmt(m.get(k))
-
-        rows.append((r["setting"], f"{r.get('bundle', '-')}, {r['sampler']}, k={r['frames_per_step']}",
-                     *(pm(k) for k in ("f_est", "v_tol95", "mu", "sigma", "f_max", "rmse", "skate")), fmt(r["seconds"])))
-    first = next((r for r in q if "model" in r), None)
-    head = _kv([("model", results.get("quality_model")), ("test clips", f"{first.get('clips')} of `{first.get('data_file')}`"),
-                ("frames generated per clip", first.get("generated_frames")), ("seeds per clip", first.get("seeds")),
-                ("command per row (sampler and K per row)", f"`{first['command']}`")]) + "\n\n" if first else ""
-    return head + markdown_table(["setting", "bundle, sampler", "f_est", "v_tol^95 cm/s", "μ s", "σ s", "f_max",
-                                  "bone RMSE cm", "skate cm/s", "eval seconds"], rows)
-
-
 def markdown(results: dict, plot_name: str | None = "throughput.png") -> str:
     """Every table of a run, under the headings of docs/BENCHMARKS.md; the command once, at the top."""
     quick = " (`--quick` smoke run: short measurements, not the reference numbers)" if results.get("quick") else ""
@@ -340,7 +290,6 @@ def markdown(results: dict, plot_name: str | None = "throughput.png") -> str:
         out += ["### The naive loop and plain Algorithm 2", "", _naive(results), ""]
         out += [f"![aggregate throughput against concurrent sessions]({plot_name})", ""] if plot_name else []
         out += ["### Where the time goes", "", _profile(results), ""]
-    out += ["## 6. Quality beside speed (`modiff eval`)", "", _quality(results), ""]
     return "\n".join(x for i, x in enumerate(out) if x or (i and out[i - 1])) + "\n"
 
 

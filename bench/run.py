@@ -1,8 +1,7 @@
 """``python -m bench.run --out docs/bench``: the whole benchmark suite, tables and report.
 
 Sections (``--sections``, all by default): ``peak`` (fp32 matmul limit), ``calls`` (encoder and
-decoder latency per variant and batch), ``sampling`` (engine against the naive PyTorch loop),
-``quality`` (``modiff eval`` per sampler setting). Writes ``OUT/results.json``, ``OUT/tables.md`` (the tables; docs/BENCHMARKS.md is
+decoder latency per variant and batch), ``sampling`` (engine against the naive PyTorch loop). Writes ``OUT/results.json``, ``OUT/tables.md`` (the tables; docs/BENCHMARKS.md is
 written by hand from them) and ``OUT/throughput.png``.
 
 The models: a randomly initialised ``paper`` preset exported through the real exporter, and the
@@ -27,7 +26,7 @@ from bench import REPO
 
 log = logging.getLogger("bench")
 
-SECTIONS = ("peak", "calls", "sampling", "quality")
+SECTIONS = ("peak", "calls", "sampling")
 
 
 def _sections(text: str) -> list[str]:
@@ -45,7 +44,6 @@ def _plan(quick: bool) -> dict:
             "sessions": (1, 8), "rounds": 1,
             "paper_frames": {1: 1, 8: 1}, "default_frames": {1: 8, 8: 8}, "paper_cpu_frames": {1: 1, 8: 1},
             "plain_frames": 1, "profile_paper": (), "profile_default": (8,), "naive_budget_s": 8.0,
-            "eval_seeds": 1, "eval_clips": 2, "eval_horizon": 20,
         }
     return {
         "peak_sizes": (512, 1024, 2048), "peak_seconds": 1.0,
@@ -54,7 +52,6 @@ def _plan(quick: bool) -> dict:
         "paper_frames": {1: 3, 8: 2, 32: 2, 64: 2}, "default_frames": {1: 40, 8: 40, 32: 40, 64: 40},
         "paper_cpu_frames": {1: 3, 8: 2, 32: 2, 64: 2},
         "plain_frames": 2, "profile_paper": (64,), "profile_default": (32,), "naive_budget_s": 20.0,
-        "eval_seeds": 3, "eval_clips": None, "eval_horizon": None,
     }
 
 
@@ -145,21 +142,6 @@ def section_sampling(ctx: Context) -> None:
     ctx.results["sampling"] = ctx.timed("sampling", sampling)
 
 
-def section_quality(ctx: Context) -> None:
-    from bench.quality import bench_quality
-
-    p, cpu, ds = ctx.plan, ctx.cpu, ctx.cpu.default_sampler
-    name, steps, k = ds["name"], int(ds["steps"]), int(ds.get("frames_per_step", 1))
-    qsettings = [("paper-faithful", cpu.bundle_dir, "ddpm", cpu.diffusion_steps, 1),
-                 ("default", cpu.bundle_dir, name, steps, k),
-                 ("default-int8", ctx.cpu_int8().bundle_dir, name, steps, k)]
-    if k != 1:  # which half of the default's shortcut (fewer steps, more frames kept) costs the quality
-        qsettings.append(("default-sampler-k1", cpu.bundle_dir, name, steps, 1))
-    ctx.results["quality_model"] = cpu.label
-    ctx.results["quality"] = ctx.timed("quality", lambda: bench_quality(
-        Path(ctx.args.eval_data), ctx.work, qsettings, p["eval_seeds"], p["eval_clips"], 1, p["eval_horizon"]))
-
-
 def peak_again(ctx: Context) -> None:
     """The matmul peak once more at the end; the higher of the two is the limit (the machine drifts)."""
     from bench import machine
@@ -171,8 +153,7 @@ def peak_again(ctx: Context) -> None:
     res["peak"] = end if end["peak_gflops"] > start["peak_gflops"] else start
 
 
-SECTION_RUNNERS = {"peak": section_peak, "calls": section_calls, "sampling": section_sampling,
-                   "quality": section_quality}
+SECTION_RUNNERS = {"peak": section_peak, "calls": section_calls, "sampling": section_sampling}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -228,14 +209,13 @@ def main(argv: list[str] | None = None) -> int:
                                                    "else a random cpu-preset export)")
     ap.add_argument("--torch-weights", default=None, metavar="RUN_DIR",
                     help="training run whose checkpoint matches --bundle (for the torch rows; searched in runs/ otherwise)")
-    ap.add_argument("--work", default="runs/bench", help="work directory: exports, quantized graphs, eval reports")
+    ap.add_argument("--work", default="runs/bench", help="work directory: exports and quantized graphs")
     ap.add_argument("--threads", default="auto",
                     help="onnxruntime intra-op threads of every measurement, and of the matmul limit: a number, or "
                          "'auto' (default): the fewest threads in 1..nproc whose onnxruntime matmul rate right now is "
                          "within 15%% of the best (nproc on a quiet machine)")
     ap.add_argument("--sections", type=_sections, default=list(SECTIONS),
                     help=f"comma-separated subset of {','.join(SECTIONS)}")
-    ap.add_argument("--eval-data", default="data/prepared/humanoid3d.npz", help="prepared clips for modiff eval")
     ap.add_argument("--log-level", default="INFO")
     args = ap.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")

@@ -179,22 +179,14 @@ def test_verdicts():
     assert not [x for x in report.verdicts(_results()) if "streams" in x["target"]]  # bench.streams' targets
 
 
-def test_quality_close():
-    ok, d = report.quality_close({"f_est": 100.0, "v_tol95": 5.0, "rmse": 1.0}, {"f_est": 110.0, "v_tol95": 5.0, "rmse": 1.1})
-    assert ok and d["f_est"] == pytest.approx(0.1)
-    ok, d = report.quality_close({"f_est": 100.0, "v_tol95": 5.0, "rmse": 1.0}, {"f_est": 100.0, "v_tol95": 5.0, "rmse": 3.0})
-    assert not ok and d["rmse"] == pytest.approx(2.0)
-    assert report.quality_close({"f_est": 1.0, "v_tol95": None, "rmse": 1.0}, {"f_est": 1.0, "v_tol95": 5.0, "rmse": 1.0})[0] is False
-
-
 def test_report_writes_every_section_as_tables_only(tmp_path):
     res = _results()
     written = report.write_all(res, tmp_path / "bench")
     md = (tmp_path / "bench" / "tables.md").read_text()
-    for heading in ("## Machine", "## Targets", "## 1. Model calls", "## 2. The machine's limit", "## 3-4.",
-                    "## 6. Quality"):
+    for heading in ("## Machine", "## Targets", "## 1. Model calls", "## 2. The machine's limit", "## 3-4."):
         assert heading in md
-    assert "End to end" not in md and "StreamGenerate" not in md  # an old run's "e2e" key is left out
+    for gone in ("End to end", "StreamGenerate", "Quality", "f_est"):  # an old run's "e2e" and "quality" keys
+        assert gone not in md
     assert md.count("python -m bench.run --out docs/bench") == 1  # the command once, at the top
     # tables only: what they mean is docs/BENCHMARKS.md's (hand-written) prose
     for line in filter(None, md.splitlines()):
