@@ -258,27 +258,6 @@ def peak(threads: int, sizes: tuple[int, ...] = SIZES, seconds: float = 1.0, eng
     return {"threads": threads, "engines": results, "peak_gflops": best[0], "peak_engine": best[1], "peak_size": best[2]}
 
 
-def choose_threads(max_threads: int, seconds: float = 0.5, size: int = 512, rounds: int = 3) -> dict:
-    """``--threads auto``: the onnxruntime thread count with the best matmul rate on this machine now.
-
-    On a quiet machine that is every core; when another process holds a core at a higher priority,
-    a parallel region waits for its slowest thread and fewer threads are faster (the report says
-    which was chosen and why). Thread counts alternate over ``rounds``; the fewest threads whose
-    median is within 15% of the best median win.
-    """
-    from bench.stats import interleave, median
-
-    counts = list(range(1, max(1, max_threads) + 1))
-    runs = interleave({t: lambda t=t: peak(t, (size,), seconds, engines=("onnxruntime",))["peak_gflops"]
-                       for t in counts}, rounds)
-    probe = {t: median(v) for t, v in runs.items()}
-    top = max(probe.values()) if probe else 0.0
-    # the fewest threads within 15% of the best: an extra thread that adds nothing to a large matmul
-    # (its core is busy elsewhere) costs far more in the small operators of these graphs
-    best = min((t for t in counts if probe[t] >= 0.85 * top), default=1)
-    return {"threads": best, "probe_gflops": {str(k): v for k, v in probe.items()}, "rounds": rounds}
-
-
 def choose_engine_config(bundle_dir, nproc: int, batch: int = 64, rounds: int = 3, seconds: float = 0.5) -> dict:
     """How the engine should use the cores: the fastest of (nproc onnxruntime threads), (1 thread,
     rows split across nproc threads) and (1 thread), by one autoregressive step's model calls

@@ -1,4 +1,4 @@
-"""The files of a ``bench.run``: ``OUT/results.json``, ``OUT/throughput.png`` and ``OUT/tables.md``.
+"""The files of a ``bench.run``: ``OUT/results.json`` and ``OUT/tables.md``.
 
 ``tables.md`` holds tables only (and the command that wrote them): every cell is formatted from
 the results dict of the same run. What the tables mean is written by hand in docs/BENCHMARKS.md.
@@ -63,46 +63,6 @@ def verdicts(results: dict) -> list[dict]:
     return out
 
 
-# ---------------------------------------------------------------------------------------------- plot
-
-def plot_throughput(results: dict, path: Path) -> Path | None:
-    """Aggregate frames/s against concurrent sessions, engine and naive, per setting (PNG, Agg)."""
-    settings = [s for s in results.get("sampling", []) if s.get("rows")]
-    if not settings:
-        return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(settings), figsize=(5.2 * len(settings), 4.2), squeeze=False)
-    for ax, s in zip(axes[0], settings):
-        ns = [r["sessions"] for r in s["rows"]]
-        eng = [r["engine_aggregate_fps"] for r in s["rows"]]
-        err = [[r["engine_aggregate_fps"] - r["engine_aggregate_min"] for r in s["rows"]],
-               [r["engine_aggregate_max"] - r["engine_aggregate_fps"] for r in s["rows"]]]
-        ax.errorbar(ns, eng, yerr=err, marker="o", capsize=3, label="engine (onnxruntime, batched)")
-        if all(r.get("naive_aggregate_fps") for r in s["rows"]):
-            ax.plot(ns, [r["naive_aggregate_fps"] for r in s["rows"]], marker="s", label="naive torch loop")
-        lim = limit_fps(results, s)
-        if lim:
-            ax.axhline(lim, color="k", ls="--", lw=1, label=f"fp32 limit {fmt(lim)} frames/s")
-        ax.set_xscale("log", base=2)
-        ax.set_yscale("log")
-        ax.set_xticks(ns)
-        ax.set_xticklabels([str(n) for n in ns])
-        ax.set_xlabel("concurrent sessions")
-        ax.set_ylabel("aggregate frames/s")
-        ax.set_title(f"{s['title']}\n{s['model']}, {s['sampler']}", fontsize=9)
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
 # ---------------------------------------------------------------------------------------------- tables
 
 def _kv(rows) -> str:
@@ -120,12 +80,7 @@ def _machine(results: dict) -> str:
             ("vector units", ", ".join(m.get("cpu_flags") or []) or "-"), ("memory", f"{m.get('mem_gib')} GiB"),
             ("Python", m["python"]), ("numpy", m["numpy"]), ("onnxruntime", m["onnxruntime"]),
             ("torch", m.get("torch") or "-")]
-    t = str(results["threads"])
-    if results.get("thread_choice"):
-        ch = results["thread_choice"]
-        t += (f" (`--threads auto`; 512x512 matmul GFLOP/s by thread count, medians of {ch.get('rounds', 1)} rounds: "
-              + ", ".join(f"{k}: {fmt(v)}" for k, v in ch["probe_gflops"].items()) + ")")
-    rows.append(("onnxruntime threads (sections 1-2)", t))
+    rows.append(("onnxruntime threads (sections 1-2)", str(results["threads"])))
     if results.get("engine_config"):
         e = results["engine_config"]
         rows.append(("engine configuration (sections 3-4)",
@@ -271,7 +226,7 @@ def _profile(results: dict) -> str:
     return "\n\n".join(parts)
 
 
-def markdown(results: dict, plot_name: str | None = "throughput.png") -> str:
+def markdown(results: dict) -> str:
     """Every table of a run, under the headings of docs/BENCHMARKS.md; the command once, at the top."""
     quick = " (`--quick` smoke run: short measurements, not the reference numbers)" if results.get("quick") else ""
     targets = [(x["target"], x["measured"], "met" if x["met"] else "missed", x["gap"] or "-") for x in verdicts(results)]
@@ -288,30 +243,30 @@ def markdown(results: dict, plot_name: str | None = "throughput.png") -> str:
         out += [f"### {s['title']}: {s['model']}, {s['sampler']}", "", _sampling(results, s), ""]
     if results.get("sampling"):
         out += ["### The naive loop and plain Algorithm 2", "", _naive(results), ""]
-        out += [f"![aggregate throughput against concurrent sessions]({plot_name})", ""] if plot_name else []
         out += ["### Where the time goes", "", _profile(results), ""]
     return "\n".join(x for i, x in enumerate(out) if x or (i and out[i - 1])) + "\n"
 
 
 def write_all(results: dict, out_dir: Path) -> list[Path]:
-    """``results.json``, ``throughput.png`` (when there is a sampling section) and ``tables.md`` in ``out_dir``."""
+    """``results.json`` and ``tables.md`` in ``out_dir``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    png = plot_throughput(results, out_dir / "throughput.png")
     path = (out_dir / "results.json").resolve()  # relative to the repository when inside it: no machine paths
     results["results_file"] = str(path.relative_to(REPO)) if path.is_relative_to(REPO) else path.name
     (out_dir / "results.json").write_text(json.dumps(results, indent=1, default=float, allow_nan=True) + "\n")
-    (out_dir / "tables.md").write_text(markdown(results, png.name if png else None))
-    return [p for p in (png, out_dir / "results.json", out_dir / "tables.md") if p]
+    (out_dir / "tables.md").write_text(markdown(results))
+    return [out_dir / "results.json", out_dir / "tables.md"]
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.report", description="tables.md again from a stored results.json "
-                                 "(after a change of this file), beside it")
+                                 "(after a change of this file)")
     ap.add_argument("results", type=Path)
-    path = ap.parse_args(argv).results
-    png = "throughput.png" if (path.parent / "throughput.png").is_file() else None
-    (path.parent / "tables.md").write_text(markdown(json.loads(path.read_text()), png))
+    ap.add_argument("--out", type=Path, default=None, help="directory for tables.md (default: beside results.json)")
+    args = ap.parse_args(argv)
+    out = args.out or args.results.parent
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "tables.md").write_text(markdown(json.loads(args.results.read_text())))
     return 0
 
 

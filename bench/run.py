@@ -2,7 +2,7 @@
 
 Sections (``--sections``, all by default): ``peak`` (fp32 matmul limit), ``calls`` (encoder and
 decoder latency per variant and batch), ``sampling`` (engine against the naive PyTorch loop). Writes ``OUT/results.json``, ``OUT/tables.md`` (the tables; docs/BENCHMARKS.md is
-written by hand from them) and ``OUT/throughput.png``.
+written by hand from them).
 
 The models: a randomly initialised ``paper`` preset exported through the real exporter, and the
 ``cpu`` model: ``--bundle DIR``, else the shipped ``modiff/bundles/default``, else a random
@@ -170,16 +170,8 @@ def run(args: argparse.Namespace) -> int:
     results: dict = {"command": command, "quick": args.quick, "sections": sections,
                      "machine": machine.describe(), "plan": {k: str(v) for k, v in plan.items()}}
     log.info("machine: %s", results["machine"])
-    nproc = os.cpu_count() or 1
-    if str(args.threads) == "auto":
-        results["thread_choice"] = machine.choose_threads(nproc, seconds=0.3 if args.quick else 0.6)
-        threads = results["thread_choice"]["threads"]
-        log.info("threads: %d (onnxruntime matmul GFLOP/s by thread count: %s)", threads,
-                 {k: round(v) for k, v in results["thread_choice"]["probe_gflops"].items()})
-    else:
-        threads = int(args.threads)
-    results["threads"] = threads
-    ctx = Context(args, plan, threads, results)
+    results["threads"] = args.threads
+    ctx = Context(args, plan, args.threads, results)
     from bench import models
 
     results["models"] = [models.describe(ctx.paper), models.describe(ctx.cpu)]
@@ -203,17 +195,15 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.run", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", default="docs/bench", help="directory for results.json, tables.md, throughput.png")
+    ap.add_argument("--out", default="docs/bench", help="directory for results.json and tables.md")
     ap.add_argument("--quick", action="store_true", help="short smoke run (~2 minutes)")
     ap.add_argument("--bundle", default=None, help="bundle to benchmark as the cpu model (default: the shipped one, "
                                                    "else a random cpu-preset export)")
     ap.add_argument("--torch-weights", default=None, metavar="RUN_DIR",
                     help="training run whose checkpoint matches --bundle (for the torch rows; searched in runs/ otherwise)")
     ap.add_argument("--work", default="runs/bench", help="work directory: exports and quantized graphs")
-    ap.add_argument("--threads", default="auto",
-                    help="onnxruntime intra-op threads of every measurement, and of the matmul limit: a number, or "
-                         "'auto' (default): the fewest threads in 1..nproc whose onnxruntime matmul rate right now is "
-                         "within 15%% of the best (nproc on a quiet machine)")
+    ap.add_argument("--threads", type=int, default=os.cpu_count() or 1,
+                    help="threads of every measurement and of the matmul limit (default: nproc)")
     ap.add_argument("--sections", type=_sections, default=list(SECTIONS),
                     help=f"comma-separated subset of {','.join(SECTIONS)}")
     ap.add_argument("--log-level", default="INFO")

@@ -190,16 +190,16 @@ def test_report_writes_every_section_as_tables_only(tmp_path):
     assert md.count("python -m bench.run --out docs/bench") == 1  # the command once, at the top
     # tables only: what they mean is docs/BENCHMARKS.md's (hand-written) prose
     for line in filter(None, md.splitlines()):
-        assert line.startswith(("#", "|", "**", "![", "    python -m bench.run", "Written by", "_")), line
-    assert "(throughput.png)" in md
-    assert (tmp_path / "bench" / "throughput.png").stat().st_size > 1000
+        assert line.startswith(("#", "|", "**", "    python -m bench.run", "Written by", "_")), line
     assert json.loads((tmp_path / "bench" / "results.json").read_text())["threads"] == 2
     assert str(tmp_path) not in md  # no machine paths
-    assert {p.name for p in written} == {"tables.md", "results.json", "throughput.png"}
+    assert {p.name for p in written} == {"tables.md", "results.json"}
     # the same tables again from the stored results.json
     (tmp_path / "bench" / "tables.md").unlink()
     assert report.main([str(tmp_path / "bench" / "results.json")]) == 0
     assert (tmp_path / "bench" / "tables.md").read_text() == md
+    assert report.main([str(tmp_path / "bench" / "results.json"), "--out", str(tmp_path / "again")]) == 0
+    assert (tmp_path / "again" / "tables.md").read_text() == md
 
 
 def test_stream_start_leaves_lookahead_to_the_server_unless_asked():
