@@ -1,13 +1,6 @@
-"""Analytic FLOP counts of MoDiff's graphs (model/nn/network.py) and of one generated frame.
-
-Convention: 2 FLOPs per multiply-accumulate of every matrix product (linear layers, the
-attention products Q K^T and A V, LSTM gates); bias adds, layer norms, softmax, activations and
-the sampler's elementwise updates are not counted (they are a few percent at these sizes). This
-is what ``torch.utils.flop_counter.FlopCounterMode`` counts for the same modules, which
-tests/bench/test_bench_smoke.py checks.
-
-Pure functions of the model dimensions: no torch, no onnxruntime.
-"""
+"""Analytic FLOP counts of MoDiff's graphs (model/nn/network.py) and of one generated frame: 2 per
+multiply-accumulate of every matrix product (linear layers, attention products, LSTM gates), what
+``torch.utils.flop_counter`` counts (tests/bench); elementwise work is not counted."""
 
 from __future__ import annotations
 
@@ -37,7 +30,6 @@ class Dims:
 
     @classmethod
     def from_config(cls, model_cfg) -> "Dims":
-        """From a ``ModelConfig`` (or anything with the same attribute names)."""
         return cls(**{f: getattr(model_cfg, f) for f in cls.__dataclass_fields__})
 
     @property
@@ -110,12 +102,8 @@ def decoder_uncached(d: Dims) -> int:
 
 
 def flops_per_frame(d: Dims, calls: int, frames_per_step: int, cached: bool = True) -> float:
-    """FLOPs per committed frame for a sampler with ``calls`` decoder calls per AR step.
-
-    Each autoregressive step runs the encoder once and the decoder ``calls`` times, then commits
-    ``frames_per_step`` frames. ``cached=False``: the paper's Algorithm 2 taken literally, the
-    whole network (eps_theta(y_s, s, x, c): encoder and decoder) at every diffusion step.
-    """
+    """FLOPs per committed frame: the encoder once and the decoder ``calls`` times per autoregressive step
+    of ``frames_per_step`` frames; ``cached=False``: Algorithm 2 literally, the whole network per call."""
     if calls < 1 or frames_per_step < 1:
         raise ValueError("calls and frames_per_step must be >= 1")
     encoders = 1 if cached else calls
@@ -123,12 +111,11 @@ def flops_per_frame(d: Dims, calls: int, frames_per_step: int, cached: bool = Tr
 
 
 def frame_limit_fps(flops_per_frame_: float, peak_gflops: float) -> float:
-    """The machine's limit in frames per second: peak FLOP rate over FLOPs per frame."""
+    """The machine's limit in frames/s: peak FLOP rate over FLOPs per frame."""
     if flops_per_frame_ <= 0 or peak_gflops <= 0:
         raise ValueError("flops per frame and peak must be > 0")
     return peak_gflops * 1e9 / flops_per_frame_
 
 
 def gflops(flops: float, seconds: float) -> float:
-    """Achieved GFLOP/s of ``flops`` done in ``seconds``."""
     return flops / seconds / 1e9 if seconds > 0 else float("nan")

@@ -1,13 +1,6 @@
-"""The machine: its description, and its measured fp32 matmul limit on the benchmark's cores.
-
-``peak`` times square fp32 matrix products with the three matmul engines a request can end up in
-(numpy/OpenBLAS, torch, onnxruntime's MLAS) at a pinned thread count, each in a fresh
-subprocess so that the thread count is set before the library loads (OpenBLAS reads it once)
-and no idle thread pool of one engine competes with the next. The machine's fp32 limit is the
-best median over engines and sizes: no fp32 code on these cores does better than that.
-
-    python -m bench.machine --threads 2        # prints the peak measurement as JSON
-"""
+"""The machine: its description, the contention monitor, and the measured matmul peak (``peak``: the
+fp32 limit of docs/BENCHMARKS.md, section 2). ``python -m bench.machine --threads 2`` prints a peak
+measurement as JSON."""
 
 from __future__ import annotations
 
@@ -19,6 +12,7 @@ import os
 import platform
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -26,7 +20,7 @@ from bench import REPO
 
 log = logging.getLogger(__name__)
 
-ENGINES = ("numpy", "torch", "onnxruntime")
+ENGINES = ("numpy", "torch", "onnxruntime")  # the fp32 matmul engines a request can end up in
 SIZES = (512, 1024, 2048)
 
 
@@ -40,31 +34,21 @@ def _cpuinfo(key: str) -> str | None:
 
 
 def cpu_model() -> str:
-    """The 'model name' line of /proc/cpuinfo (or the platform's processor string)."""
     return _cpuinfo("model name") or platform.processor() or "unknown"
 
 
-def cpu_flags() -> list[str]:
-    """The vector-unit flags that matter for matmul speed (AVX2/AVX-512/AMX/VNNI)."""
-    flags = (_cpuinfo("flags") or "").split()
-    return [f for f in ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "avx512_fp16", "amx_bf16", "amx_int8")
-            if f in flags]
-
-
 def describe() -> dict:
-    """nproc, CPU model, memory, library versions and the date (UTC)."""
+    """nproc, CPU model and the vector units that matter for matmul, memory, library versions, load,
+    busy processes and the date (UTC)."""
     import numpy
     import onnxruntime
 
-    d = {
-        "date_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-        "nproc": os.cpu_count(),
-        "cpu_model": cpu_model(),
-        "cpu_flags": cpu_flags(),
-        "python": platform.python_version(),
-        "numpy": numpy.__version__,
-        "onnxruntime": onnxruntime.__version__,
-    }
+    flags = (_cpuinfo("flags") or "").split()
+    d = {"date_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "nproc": os.cpu_count(),
+         "cpu_model": cpu_model(),
+         "cpu_flags": [f for f in ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "avx512_fp16", "amx_bf16",
+                                   "amx_int8") if f in flags],
+         "python": platform.python_version(), "numpy": numpy.__version__, "onnxruntime": onnxruntime.__version__}
     probes = {"torch": lambda: __import__("torch").__version__,
               "mem_gib": lambda: round(int(Path("/proc/meminfo").read_text().split()[1]) / 2**20, 1),
               "load_avg_1m": lambda: round(os.getloadavg()[0], 2), "niceness": lambda: os.nice(0)}
@@ -93,8 +77,13 @@ def proc_cpu_s(pid: int) -> float | None:
     return None if st is None else st[0] / os.sysconf("SC_CLK_TCK")
 
 
+def process_cpu_s() -> float:
+    """CPU seconds used so far by this process and its finished children."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 def _proc_table() -> dict[int, tuple[int, int, int, str]]:
-    """pid -> (cpu ticks, nice, ppid, name) for every readable process."""
     return {int(p.name): st for p in Path("/proc").iterdir() if p.name.isdigit() and (st := _proc_stat(p.name))}
 
 
@@ -108,75 +97,12 @@ def _cores_used(prev: dict, cur: dict, seconds: float, skip: set[int]) -> dict[t
 
 
 def _cpu_steal() -> tuple[int, int] | None:
-    """(steal, total) jiffies over all CPUs from /proc/stat, or None where it cannot be read."""
+    """(steal, total) jiffies over all CPUs from /proc/stat."""
     try:
         f = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
     except (OSError, ValueError, IndexError):
         return None
     return (f[7] if len(f) > 7 else 0), sum(f[:8])
-
-
-class ContentionMonitor:
-    """A background thread that samples, every ``interval`` seconds, the CPU used by processes that are
-    not this one or its descendants (the other work sharing the machine during the run), and the
-    CPU time the hypervisor gave to other guests (``steal`` in /proc/stat): on a virtual machine
-    this takes cores away from the run without showing up as any process."""
-
-    def __init__(self, interval: float = 5.0) -> None:
-        import threading
-
-        self.interval = interval
-        self.samples: list[float] = []  # cores used by other processes, per interval
-        self.times: list[float] = []  # time.monotonic() at the end of each interval
-        self.names: dict[str, float] = {}  # name (nice) -> core-seconds
-        self.steal: list[float] = []  # cores stolen by the hypervisor, per interval
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="bench-contention", daemon=True)
-
-    def _run(self) -> None:
-        prev, t_prev = _proc_table(), time.monotonic()
-        st_prev = _cpu_steal()
-        ncpu = os.cpu_count() or 1
-        while not self._stop.wait(self.interval):
-            cur, now = _proc_table(), time.monotonic()
-            st = _cpu_steal()
-            if st and st_prev and st[1] > st_prev[1]:
-                self.steal.append(ncpu * (st[0] - st_prev[0]) / (st[1] - st_prev[1]))
-            st_prev = st
-            ours = {os.getpid()}  # this process and its descendants
-            while new := {pid for pid, (_, _, ppid, _) in cur.items() if ppid in ours} - ours:
-                ours |= new
-            used = _cores_used(prev, cur, now - t_prev, ours)
-            for (name, nice), cores in used.items():
-                key = f"{name} (nice {nice})"
-                self.names[key] = self.names.get(key, 0.0) + cores * (now - t_prev)
-            self.samples.append(sum(used.values()))
-            self.times.append(now)
-            prev, t_prev = cur, now
-
-    def start(self) -> "ContentionMonitor":
-        self._thread.start()
-        return self
-
-    def between(self, t0: float, t1: float, steal: bool = False) -> float | None:
-        """Mean cores used by other processes (``steal``: taken by the hypervisor) over the intervals
-        that ended in [t0, t1] (monotonic)."""
-        series = self.steal if steal else self.samples
-        xs = [x for x, t in zip(series, self.times) if t0 <= t <= t1 + self.interval]
-        return sum(xs) / len(xs) if xs else None
-
-    def stop(self) -> dict:
-        self._stop.set()
-        self._thread.join(timeout=self.interval + 2)
-        top = sorted(self.names.items(), key=lambda kv: -kv[1])[:4]
-        span = self.interval * max(len(self.samples), 1)
-        return {"interval_s": self.interval, "samples": len(self.samples),
-                "mean_other_cores": sum(self.samples) / len(self.samples) if self.samples else None,
-                "max_other_cores": max(self.samples) if self.samples else None,
-                "busy_fraction": (sum(1 for x in self.samples if x >= 0.3) / len(self.samples)) if self.samples else None,
-                "mean_steal_cores": sum(self.steal) / len(self.steal) if self.steal else None,
-                "max_steal_cores": max(self.steal) if self.steal else None,
-                "top": [{"name": k, "mean_cores": v / span} for k, v in top]}
 
 
 def busy_processes(seconds: float = 1.0, min_share: float = 0.2) -> list[dict]:
@@ -188,6 +114,58 @@ def busy_processes(seconds: float = 1.0, min_share: float = 0.2) -> list[dict]:
                    if c >= min_share), key=lambda x: -x["cores"])
 
 
+class ContentionMonitor:
+    """A thread sampling, every ``interval`` s, the cores used by processes other than this one and its
+    descendants, and the cores the hypervisor gave to other guests (``steal`` in /proc/stat)."""
+
+    def __init__(self, interval: float = 5.0) -> None:
+        self.interval = interval
+        self.samples: list[float] = []  # cores used by other processes, per interval
+        self.steal: list[float] = []  # cores stolen by the hypervisor, per interval
+        self.times: list[float] = []  # time.monotonic() at the end of each interval
+        self.names: dict[str, float] = {}  # "name (nice N)" -> core-seconds
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="bench-contention", daemon=True)
+
+    def _run(self) -> None:
+        prev, t_prev, st_prev, ncpu = _proc_table(), time.monotonic(), _cpu_steal(), os.cpu_count() or 1
+        while not self._stop.wait(self.interval):
+            cur, now, st = _proc_table(), time.monotonic(), _cpu_steal()
+            if st and st_prev and st[1] > st_prev[1]:
+                self.steal.append(ncpu * (st[0] - st_prev[0]) / (st[1] - st_prev[1]))
+            ours = {os.getpid()}  # this process and its descendants
+            while new := {pid for pid, (_, _, ppid, _) in cur.items() if ppid in ours} - ours:
+                ours |= new
+            used = _cores_used(prev, cur, now - t_prev, ours)
+            for (name, nice), cores in used.items():
+                key = f"{name} (nice {nice})"
+                self.names[key] = self.names.get(key, 0.0) + cores * (now - t_prev)
+            self.samples.append(sum(used.values()))
+            self.times.append(now)
+            prev, t_prev, st_prev = cur, now, st
+
+    def start(self) -> "ContentionMonitor":
+        self._thread.start()
+        return self
+
+    def between(self, t0: float, t1: float, steal: bool = False) -> float | None:
+        """Mean cores used by other processes (``steal``: taken by the hypervisor) over the intervals that
+        ended in [t0, t1] (monotonic)."""
+        xs = [x for x, t in zip(self.steal if steal else self.samples, self.times) if t0 <= t <= t1 + self.interval]
+        return sum(xs) / len(xs) if xs else None
+
+    def stop(self) -> dict:
+        self._stop.set()
+        self._thread.join(timeout=self.interval + 2)
+        s, st = self.samples, self.steal
+        span = self.interval * max(len(s), 1)
+        return {"interval_s": self.interval, "samples": len(s),
+                "mean_other_cores": sum(s) / len(s) if s else None, "max_other_cores": max(s, default=None),
+                "busy_fraction": sum(x >= 0.3 for x in s) / len(s) if s else None,
+                "mean_steal_cores": sum(st) / len(st) if st else None, "max_steal_cores": max(st, default=None),
+                "top": [{"name": k, "mean_cores": v / span} for k, v in sorted(self.names.items(), key=lambda kv: -kv[1])[:4]]}
+
+
 def _matmul_fn(engine: str, n: int, threads: int):
     import numpy as np
 
@@ -196,33 +174,26 @@ def _matmul_fn(engine: str, n: int, threads: int):
     b = rng.standard_normal((n, n), dtype=np.float32)
     if engine == "numpy":
         return lambda: a @ b
-    if engine == "torch":
+    if engine in ("torch", "torch-bf16"):
         import torch
 
         torch.set_num_threads(threads)
-        ta, tb = torch.from_numpy(a), torch.from_numpy(b)
+        dtype = torch.bfloat16 if engine == "torch-bf16" else torch.float32
+        ta, tb = torch.from_numpy(a).to(dtype), torch.from_numpy(b).to(dtype)
         return lambda: torch.mm(ta, tb)
-    if engine == "onnxruntime":
-        import onnxruntime as ort
-        from onnx import TensorProto, helper
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
 
-        g = helper.make_graph(
-            [helper.make_node("MatMul", ["A", "B"], ["C"])], "matmul",
-            [helper.make_tensor_value_info("A", TensorProto.FLOAT, [n, n]),
-             helper.make_tensor_value_info("B", TensorProto.FLOAT, [n, n])],
-            [helper.make_tensor_value_info("C", TensorProto.FLOAT, [n, n])],
-        )
-        m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
-        m.ir_version = 8
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = threads
-        so.inter_op_num_threads = 1
-        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        so.log_severity_level = 3
-        s = ort.InferenceSession(m.SerializeToString(), so, providers=["CPUExecutionProvider"])
-        feed = {"A": a, "B": b}
-        return lambda: s.run(None, feed)
-    raise ValueError(f"unknown engine {engine!r}")
+    g = helper.make_graph([helper.make_node("MatMul", ["A", "B"], ["C"])], "matmul",
+                          [helper.make_tensor_value_info(x, TensorProto.FLOAT, [n, n]) for x in "AB"],
+                          [helper.make_tensor_value_info("C", TensorProto.FLOAT, [n, n])])
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    m.ir_version = 8
+    so = ort.SessionOptions()
+    so.intra_op_num_threads, so.inter_op_num_threads, so.log_severity_level = threads, 1, 3
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    s = ort.InferenceSession(m.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    return lambda: s.run(None, {"A": a, "B": b})
 
 
 def measure_engine(engine: str, sizes: tuple[int, ...], threads: int, seconds: float) -> dict:
@@ -231,75 +202,36 @@ def measure_engine(engine: str, sizes: tuple[int, ...], threads: int, seconds: f
 
     out = {}
     for n in sizes:
-        fn = _matmul_fn(engine, n, threads)
-        ts = time_calls(fn, repeats=5, min_seconds=seconds, warmup=2)
-        rates = [2.0 * n ** 3 / t / 1e9 for t in ts]
-        med, lo, hi = spread(rates)
+        ts = time_calls(_matmul_fn(engine, n, threads), repeats=5, min_seconds=seconds, warmup=2)
+        med, lo, hi = spread([2.0 * n ** 3 / t / 1e9 for t in ts])
         out[str(n)] = {"median": med, "min": lo, "max": hi, "calls": len(ts)}
     return out
 
 
 def peak(threads: int, sizes: tuple[int, ...] = SIZES, seconds: float = 1.0, engines: tuple[str, ...] = ENGINES) -> dict:
-    """Matmul GFLOP/s of each engine in its own subprocess; ``peak_gflops`` = the best median."""
+    """Square matmul GFLOP/s of each engine at ``threads`` threads, ``peak_gflops`` the best median: no
+    code of that precision on these cores does better. Each engine runs in a fresh subprocess, so the
+    thread count is set before the library loads (OpenBLAS reads it once) and no idle thread pool of
+    one engine competes with the next."""
     results = {}
     env = {**os.environ, **{k: str(threads) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}}
     for engine in engines:
-        cmd = [sys.executable, "-m", "bench.machine", "--engine", engine, "--threads", str(threads),
-               "--seconds", str(seconds), "--sizes", ",".join(map(str, sizes))]
-        t0 = time.perf_counter()
-        p = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=str(REPO), timeout=600)
+        p = subprocess.run([sys.executable, "-m", "bench.machine", "--engine", engine, "--threads", str(threads),
+                            "--seconds", str(seconds), "--sizes", ",".join(map(str, sizes))],
+                           capture_output=True, text=True, env=env, cwd=str(REPO), timeout=600)
         if p.returncode != 0:
             log.warning("matmul peak with %s failed: %s", engine, p.stderr.strip().splitlines()[-1:])
             continue
         results[engine] = json.loads(p.stdout.strip().splitlines()[-1])
-        log.info("matmul %s, %d thread(s): %s (%.1f s)", engine, threads,
-                 {n: round(v["median"], 1) for n, v in results[engine].items()}, time.perf_counter() - t0)
+        log.info("matmul %s, %d thread(s): %s", engine, threads, {n: round(v["median"], 1) for n, v in results[engine].items()})
     best = max(((v["median"], e, n) for e, r in results.items() for n, v in r.items()), default=(float("nan"), None, None))
     return {"threads": threads, "engines": results, "peak_gflops": best[0], "peak_engine": best[1], "peak_size": best[2]}
 
 
-def choose_engine_config(bundle_dir, nproc: int, batch: int = 64, rounds: int = 3, seconds: float = 0.5) -> dict:
-    """How the engine should use the cores: the fastest of (nproc onnxruntime threads), (1 thread,
-    rows split across nproc threads) and (1 thread), by one autoregressive step's model calls
-    (an encoder call and ten decoder calls at ``batch`` rows), alternating rounds."""
-    import numpy as np
-
-    from bench.stats import interleave, median, per_call
-    from model.runtime.bundle import load_bundle
-
-    configs = {(nproc, 1), (1, nproc), (1, 1)} if nproc > 1 else {(1, 1)}
-    bundles = {c: load_bundle(bundle_dir, c[0], 1, row_split=c[1]) for c in sorted(configs)}
-    m = next(iter(bundles.values())).manifest
-    rng = np.random.default_rng(0)
-    motion = rng.standard_normal((batch, m.history_frames, m.pose_dim), dtype=np.float32)
-    control = rng.standard_normal((batch, m.history_frames + m.horizon_frames, m.control_dim), dtype=np.float32)
-    y = rng.standard_normal((batch, m.horizon_frames, m.pose_dim), dtype=np.float32)
-    s = rng.integers(1, m.schedule.steps + 1, size=batch).astype(np.int64)
-
-    def step(b):
-        ctx = b.encode(motion, control)
-        for _ in range(10):
-            b.denoise(y, s, ctx)
-
-    for b in bundles.values():
-        step(b)  # warm-up
-    runs = interleave({c: lambda b=b: per_call(lambda: step(b), seconds) for c, b in bundles.items()}, rounds)
-    probe = {c: median(v) for c, v in runs.items()}
-    best = min(probe, key=probe.get)
-    return {"intra_threads": best[0], "row_split": best[1], "batch": batch,
-            "probe_ms": {f"{t} thread(s), rows split {k}": v * 1e3 for (t, k), v in probe.items()}}
-
-
-def process_cpu_s() -> float:
-    """CPU seconds used so far by this process and its finished children."""
-    t = os.times()
-    return t.user + t.system + t.children_user + t.children_system
-
-
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.machine", description=__doc__.split("\n\n")[0])
     ap.add_argument("--threads", type=int, default=os.cpu_count())
-    ap.add_argument("--engine", choices=ENGINES, default=None, help="measure one engine in this process")
+    ap.add_argument("--engine", choices=(*ENGINES, "torch-bf16"), help="measure one engine in this process")
     ap.add_argument("--seconds", type=float, default=1.0)
     ap.add_argument("--sizes", default=",".join(map(str, SIZES)))
     args = ap.parse_args(argv)
@@ -313,4 +245,3 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
-

@@ -1,14 +1,6 @@
-"""``python -m bench.train_throughput``: ``modiff train`` speed against the machine's matmul peak.
-
-For each setting (threads, batch, noise levels K per encoded window, bf16 autocast) it builds
-the real ``Trainer`` on the prepared data and times optimiser steps (data, forward, backward,
-Adam, EMA), interleaving the settings over rounds so that a noisy neighbour hits all of them.
-Reports windows/s, loss terms/s (windows x K), the analytic training GFLOP/s (3x the forward
-FLOPs of ``bench.flops``: forward plus a backward of twice its cost) and that rate as a fraction
-of torch's measured fp32 matmul peak at the same thread count.
-
-    python -m bench.train_throughput --out docs/bench/train_throughput.json
-"""
+"""``python -m bench.train_throughput --out docs/bench/train_throughput.json``: ``modiff train`` steps per
+setting (threads, batch, noise levels K per window, bf16 autocast) against torch's measured matmul
+peak (bench/README.md; the results: docs/BENCHMARKS.md, "Training throughput")."""
 
 from __future__ import annotations
 
@@ -34,17 +26,16 @@ def _trainer(preset: str, data: str, batch: int, k: int, autocast: str, threads:
     from model.nn.train import Dist, Trainer
 
     torch.set_num_threads(threads)
-    cfg = get_preset(preset)
-    cfg = cfg.replace(train={"batch_size": batch, "autocast": autocast, "max_steps": 10**6, "eval_every": 10**9,
-                             "checkpoint_every": 10**9, "log_every": 10**9},
-                      loss={"noise_levels": k}, diffusion={"prediction": prediction})
+    cfg = get_preset(preset).replace(
+        train={"batch_size": batch, "autocast": autocast, "max_steps": 10**6, "eval_every": 10**9,
+               "checkpoint_every": 10**9, "log_every": 10**9},
+        loss={"noise_levels": k}, diffusion={"prediction": prediction})
     out = Path(tempfile.mkdtemp(prefix="modiff-tput-"))
     return Trainer(cfg, load_prepared(data), Path(data).name, out, Dist(), progress=False)
 
 
 def time_steps(trainer, steps: int, seed: int) -> float:
-    """Median seconds per optimiser step (batch cut, loss, backward, Adam, EMA) over ``steps`` steps,
-    after one untimed step (allocator, autocast caches)."""
+    """Median seconds per optimiser step (batch cut, loss, backward, Adam, EMA) after one untimed step."""
     import numpy as np
 
     rng = np.random.default_rng(seed)
@@ -53,50 +44,36 @@ def time_steps(trainer, steps: int, seed: int) -> float:
                              repeats=steps, warmup=1))
 
 
-def bf16_peak(threads: int, n: int = 1024, seconds: float = 0.5) -> float:
-    """torch's bf16 matmul GFLOP/s at ``threads`` threads (median of timed products)."""
-    import torch
-
-    torch.set_num_threads(threads)
-    a = torch.randn(n, n, dtype=torch.bfloat16)
-    b = torch.randn(n, n, dtype=torch.bfloat16)
-    ts = time_calls(lambda: torch.mm(a, b), repeats=5, min_seconds=seconds, warmup=2)
-    return 2.0 * n ** 3 / median(ts) / 1e9
-
-
 def run(args) -> dict:
+    """The settings interleaved over rounds; the training GFLOP/s is 3x the analytic forward count."""
     import torch
 
     from bench.machine import peak
     from model.nn.config import get_preset
 
-    cfg = get_preset(args.preset)
-    d = Dims.from_config(cfg.model)
+    d = Dims.from_config(get_preset(args.preset).model)
     enc, dec = encoder_graph(d), decoder_graph(d)
     settings = [(t, b, k, a) for t in args.threads for b in args.batch for k in args.k for a in args.autocast]
-    trainers = {}
-    for t, b, k, a in settings:
-        trainers[(t, b, k, a)] = _trainer(args.preset, args.data, b, k, a, t, args.prediction)
-    peaks = {t: peak(t, sizes=(512, 1024), seconds=0.5, engines=("torch",))["peak_gflops"] for t in args.threads}
-    peaks_bf16 = {t: bf16_peak(t) for t in args.threads}
+    trainers = {s: _trainer(args.preset, args.data, s[1], s[2], s[3], s[0], args.prediction) for s in settings}
+    peaks = {(t, a): peak(t, (512, 1024) if a != "bf16" else (1024,), 0.5,
+                          engines=("torch-bf16" if a == "bf16" else "torch",))["peak_gflops"]
+             for t in args.threads for a in {"", *args.autocast}}
     per = {s: [] for s in settings}
     for r in range(args.rounds):
         for s in settings:
             torch.set_num_threads(s[0])
-            tr = trainers[s]
-            per[s].append(time_steps(tr, args.steps, seed=r))
+            per[s].append(time_steps(trainers[s], args.steps, seed=r))
             log.info("round %d %s: %.3f s/step", r, s, per[s][-1])
     rows = []
     for (t, b, k, a), ts in per.items():
         sec = median(ts)
-        flops = 3 * (enc * b + dec * b * k)
-        g = flops / sec / 1e9
+        g = 3 * (enc * b + dec * b * k) / sec / 1e9
+        fp32, same = peaks[t, ""], peaks[t, a]
         rows.append({"threads": t, "batch": b, "noise_levels": k, "autocast": a or "fp32", "s_per_step": sec,
-                     "windows_per_s": b / sec, "terms_per_s": b * k / sec, "gflops": g,
-                     "peak_gflops": peaks[t], "fraction_of_peak": g / peaks[t],
-                     "peak_gflops_same_precision": peaks_bf16[t] if a == "bf16" else peaks[t],
-                     "fraction_of_same_precision_peak": g / (peaks_bf16[t] if a == "bf16" else peaks[t]),
-                     "epoch_minutes": len(trainers[(t, b, k, a)].windows) / (b / sec) / 60})
+                     "windows_per_s": b / sec, "terms_per_s": b * k / sec, "gflops": g, "peak_gflops": fp32,
+                     "fraction_of_peak": g / fp32, "peak_gflops_same_precision": same,
+                     "fraction_of_same_precision_peak": g / same,
+                     "epoch_minutes": len(trainers[t, b, k, a].windows) / (b / sec) / 60})
     return {"preset": args.preset, "prediction": args.prediction, "data": args.data, "cpu_count": os.cpu_count(),
             "forward_mflop_per_window": {"encoder": enc / 1e6, "decoder": dec / 1e6},
             "windows_per_epoch": len(next(iter(trainers.values())).windows), "rows": rows}
@@ -114,19 +91,20 @@ def table(res: dict) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--preset", default="cpu")
     from model.runtime.schedule import PREDICTIONS
 
+    ints = lambda s: [int(x) for x in s.split(",")]  # noqa: E731
+    ap = argparse.ArgumentParser(prog="python -m bench.train_throughput", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--preset", default="cpu")
     ap.add_argument("--prediction", default="x0", choices=PREDICTIONS)
     ap.add_argument("--data", default="data/prepared/humanoid3d.npz")
-    ap.add_argument("--threads", type=lambda s: [int(x) for x in s.split(",")], default=[1, 2])
-    ap.add_argument("--batch", type=lambda s: [int(x) for x in s.split(",")], default=[64, 256])
-    ap.add_argument("--k", type=lambda s: [int(x) for x in s.split(",")], default=[1, 4])
+    ap.add_argument("--threads", type=ints, default=[1, 2])
+    ap.add_argument("--batch", type=ints, default=[64, 256])
+    ap.add_argument("--k", type=ints, default=[1, 4])
     ap.add_argument("--autocast", type=lambda s: ["" if x == "fp32" else x for x in s.split(",")], default=["", "bf16"])
     ap.add_argument("--steps", type=int, default=5, help="timed steps per setting and round")
     ap.add_argument("--rounds", type=int, default=2)
-    ap.add_argument("--out", default=None, help="write the results as JSON here (and a .md table beside it)")
+    ap.add_argument("--out", help="write the results as JSON here (and a .md table beside it)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     res = run(args)
