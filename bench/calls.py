@@ -10,18 +10,19 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+import onnxruntime as ort
+import torch
 
 from bench import flops as F
-from bench.models import ModelUnderTest
+from bench.models import ModelUnderTest, int8_bundle
 from bench.stats import interleave, median, per_call
+from model.runtime.bundle import load_bundle, session_options
 
 log = logging.getLogger(__name__)
 
 
 def io_bound(sess, inputs: dict[str, np.ndarray], outputs: dict[str, np.ndarray]):
     """A call of ``sess`` with its inputs and outputs bound to fixed numpy buffers (no per-call allocation)."""
-    import onnxruntime as ort
-
     binding = sess.io_binding()
     values = {n: ort.OrtValue.ortvalue_from_numpy(np.ascontiguousarray(a)) for n, a in {**inputs, **outputs}.items()}
     for n, v in values.items():
@@ -44,12 +45,6 @@ def bench_model_calls(mut: ModelUnderTest, work: Path, batches=(1, 4, 16, 64), r
                       seconds_per_case: float = 0.6, threads: int = 2) -> list[dict]:
     """One row per graph, variant and batch: ms (median, min, max over rounds), GFLOP/s, and the largest
     output difference from onnxruntime fp32 where the weights or arithmetic differ."""
-    import onnxruntime as ort
-    import torch
-
-    from bench.models import int8_bundle
-    from model.runtime.bundle import load_bundle, session_options
-
     torch.set_num_threads(threads)
     bundle = load_bundle(mut.bundle_dir, threads, 1)
     bundles = {"onnxruntime fp32": bundle}  # the served path, model.runtime.bundle.Bundle
@@ -108,10 +103,6 @@ def bench_model_calls(mut: ModelUnderTest, work: Path, batches=(1, 4, 16, 64), r
 
 def op_profile(mut: ModelUnderTest, graph: str, batch: int, threads: int, runs: int = 10) -> dict:
     """onnxruntime's own profiler over ``runs`` calls: the share of kernel time per operator type."""
-    import onnxruntime as ort
-
-    from model.runtime.bundle import load_bundle, session_options
-
     x = call_inputs(mut, batch)
     feed = {"motion": x["motion"], "control": x["control"]}
     if graph == "decoder":

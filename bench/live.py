@@ -1,13 +1,6 @@
-"""A live ``modiff serve`` on loopback and the clients of every live measurement.
-
-``Server`` is the one launcher (``bench.load``, ``bench.streams`` and
-``tests/reliability`` start theirs with it): a subprocess on free loopback ports, its log in a
-file, readiness, RSS, CPU seconds and ``/metrics``. The clients: request bodies and their
-protobuf forms; ``Tally``, the outcomes and latencies of a phase; ``post`` (one REST call),
-``unary`` (one gRPC ``Generate``), ``closed_loop`` (clients posting back to back) and
-``Stream`` (one ``StreamGenerate`` call: the handshake, controls on the caller's schedule, the
-send time of every control and the receive time of every frame).
-"""
+"""A live ``modiff serve`` on loopback (``Server``: the one launcher of bench.load, bench.streams and
+tests/reliability) and the clients of every live measurement: request bodies, ``Tally``, ``post``
+(REST), ``unary`` (gRPC ``Generate``), ``closed_loop`` and ``Stream`` (one ``StreamGenerate`` call)."""
 
 from __future__ import annotations
 
@@ -26,15 +19,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import AsyncIterator, Callable
 
+import grpc
+import httpx
+import numpy as np
+
 from bench import REPO
 from bench.stats import percentile
+from modiff.v1 import modiff_pb2 as pb
+from modiff.v1 import modiff_pb2_grpc as pb_grpc
 
 log = logging.getLogger(__name__)
 
 GAUGES = ("modiff_active_jobs", "modiff_queue_depth", "modiff_active_streams", "modiff_active_reconstructions")
-
-
-# ----------------------------------------------------------------------------------- the server
 
 
 def free_port() -> int:
@@ -47,22 +43,18 @@ def parse_metrics(text: str) -> dict[str, float]:
     """Prometheus text -> {'name{labels}': value} (labels as written)."""
     out: dict[str, float] = {}
     for line in text.splitlines():
-        if not line or line.startswith("#"):
-            continue
-        key, _, value = line.rpartition(" ")
-        try:
-            out[key] = float(value)
-        except ValueError:
-            continue
+        if line and not line.startswith("#"):
+            key, _, value = line.rpartition(" ")
+            with contextlib.suppress(ValueError):
+                out[key] = float(value)
     return out
 
 
 @dataclass
 class Server:
-    """A ``modiff serve`` subprocess on free loopback ports; its log goes to a file (never a pipe).
-
-    The parent's ``MODIFF_*`` variables are not passed on: ``env`` is the whole configuration
-    (over one onnxruntime thread and INFO logging)."""
+    """A ``modiff serve`` subprocess on free loopback ports, its log in a file (never a pipe). The
+    parent's ``MODIFF_*`` variables are not passed on: ``env`` is the whole configuration (over one
+    onnxruntime thread and INFO logging)."""
 
     bundle: Path
     env: dict = field(default_factory=dict)
@@ -73,9 +65,8 @@ class Server:
 
     @classmethod
     def bench(cls, bundle: Path, threads: int, row_split: int = 1, env: dict | None = None) -> "Server":
-        """A started server sized for a benchmark: stream and job caps of 256, so that the model, not
-        a limit, decides; ``threads`` onnxruntime threads and ``row_split``; ``env``: more
-        ``MODIFF_*`` values (they win)."""
+        """A started server sized for a benchmark: stream and job caps of 256 (the model, not a limit,
+        decides), ``threads`` onnxruntime threads and ``row_split``; ``env``: more ``MODIFF_*`` values."""
         caps = {k: 256 for k in ("MODIFF_MAX_STREAMS", "MODIFF_STREAM_CAPACITY", "MODIFF_MAX_ACTIVE_JOBS", "MODIFF_MAX_QUEUE")}
         return cls(Path(bundle), env={**caps, "MODIFF_INTRA_OP_THREADS": threads, "MODIFF_INTER_OP_THREADS": 1,
                                       "MODIFF_ROW_SPLIT": row_split, "MODIFF_LOG_LEVEL": "WARNING",
@@ -93,8 +84,7 @@ class Server:
         self.http_port, self.grpc_port = free_port(), free_port()
         env = {k: v for k, v in os.environ.items() if not k.startswith("MODIFF_")}
         env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
-        env.update({"MODIFF_INTRA_OP_THREADS": "1", "MODIFF_LOG_LEVEL": "INFO"})
-        env.update({k: str(v) for k, v in self.env.items()})
+        env.update({"MODIFF_INTRA_OP_THREADS": "1", "MODIFF_LOG_LEVEL": "INFO", **{k: str(v) for k, v in self.env.items()}})
         if self.log_path is None:
             fd, name = tempfile.mkstemp(prefix="modiff-serve-", suffix=".log")
             os.close(fd)
@@ -110,8 +100,6 @@ class Server:
         return self
 
     def wait_ready(self, timeout: float = 90.0) -> None:
-        import httpx
-
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -123,7 +111,7 @@ class Server:
         raise RuntimeError("modiff serve did not become ready in time")
 
     def cpu_s(self) -> float | None:
-        """User + system CPU seconds of the server process so far (from /proc/PID/stat)."""
+        """User + system CPU seconds of the server process so far."""
         from bench.machine import proc_cpu_s
 
         return proc_cpu_s(self.proc.pid) if self.proc else None
@@ -133,17 +121,13 @@ class Server:
 
     def rss_kb(self) -> int:
         """VmRSS of the server process in kB (0 once it has exited)."""
-        try:
+        with contextlib.suppress(OSError):
             for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
                 if line.startswith("VmRSS:"):
                     return int(line.split()[1])
-        except OSError:
-            pass
         return 0
 
     def metrics(self) -> dict[str, float]:
-        import httpx
-
         return parse_metrics(httpx.get(self.url + "/metrics", timeout=10).text)
 
     def gauges(self) -> dict[str, float]:
@@ -152,11 +136,9 @@ class Server:
 
     def wait_gauges_zero(self, timeout: float = 30.0) -> dict[str, float]:
         deadline = time.monotonic() + timeout
-        while True:
-            g = self.gauges()
-            if all(v == 0 for v in g.values()) or time.monotonic() > deadline:
-                return g
+        while any((g := self.gauges()).values()) and time.monotonic() < deadline:
             time.sleep(0.1)
+        return g
 
     def stop(self, timeout: float = 30.0) -> int:
         """SIGTERM, wait; SIGKILL when it does not exit in ``timeout``. Returns the exit code."""
@@ -183,47 +165,52 @@ class Server:
 
 
 def generate_body(base: dict, frames: int, k: int = 0, sampler: dict | None = None) -> dict:
-    """``base`` (a ``/generate`` body) as request ``k``: its own session and seed, ``frames``
-    controls varied a little with ``k``, ``sampler`` when given."""
+    """``base`` (a ``/generate`` body) as request ``k``: its own session and seed, ``frames`` controls
+    varied a little with ``k``, ``sampler`` when given."""
     body = json.loads(json.dumps(base))
     c = body["controls"][0]
-    body["session_id"] = f"load-{k}"
-    body["seed"] = k
-    body["controls"] = [[c[0] + 0.001 * (k % 7), c[1], c[2] + 0.01 * (k % 5)]] * frames
+    body.update(session_id=f"load-{k}", seed=k, controls=[[c[0] + 0.001 * (k % 7), c[1], c[2] + 0.01 * (k % 5)]] * frames)
     if sampler is not None:
         body["sampler"] = sampler
     return body
 
 
-def _pb():
-    from modiff.v1 import modiff_pb2 as pb
-    from modiff.v1 import modiff_pb2_grpc as pb_grpc
-
-    return pb, pb_grpc
-
-
 def stub(channel):
     """A ``MotionServiceStub`` on ``channel``."""
-    return _pb()[1].MotionServiceStub(channel)
+    return pb_grpc.MotionServiceStub(channel)
+
+
+def request_inputs(manifest, frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Raw history poses (T_h, P), history controls (T_h, 3) and ``frames`` controls: the first clip of
+    the skeleton's prepared data when present (realistic values), else the mean pose walking forward."""
+    T_h, P = manifest.history_frames, manifest.pose_dim
+    path = REPO / "data" / "prepared" / f"{manifest.skeleton.name}.npz"
+    if path.is_file():
+        with np.load(path, allow_pickle=False) as z:
+            clip = z["clips"][0]
+        future = clip[T_h:, P:]
+        return clip[:T_h, :P].copy(), clip[:T_h, P:].copy(), np.tile(future, (-(-frames // len(future)), 1))[:frames]
+    pose, control = manifest.normalization.pose_mean, manifest.normalization.control_mean
+    return np.tile(pose, (T_h, 1)), np.tile(control, (T_h, 1)), np.tile(control, (frames, 1))
+
+
+def _controls(rows) -> list:
+    return [pb.Control(dx=c[0], dz=c[1], dr=c[2]) for c in rows]
 
 
 def generate_pb(body: dict):
-    pb, _ = _pb()
     h = body["history"]
-    req = pb.GenerateRequest(
-        session_id=body["session_id"],
-        history=pb.History(poses=[pb.Pose(values=p) for p in h["poses"]],
-                           controls=[pb.Control(dx=c[0], dz=c[1], dr=c[2]) for c in h["controls"]]),
-        controls=[pb.Control(dx=c[0], dz=c[1], dr=c[2]) for c in body["controls"]], seed=body.get("seed", 0))
+    req = pb.GenerateRequest(session_id=body["session_id"], controls=_controls(body["controls"]), seed=body.get("seed", 0),
+                             history=pb.History(poses=[pb.Pose(values=p) for p in h["poses"]],
+                                                controls=_controls(h["controls"])))
     if body.get("sampler"):
         req.sampler.name, req.sampler.steps = body["sampler"]["name"], body["sampler"]["steps"]
     return req
 
 
 def stream_start_pb(body: dict, lookahead: int | None = None):
-    """The StreamStart of ``body``; ``lookahead`` None leaves the field unset, so the server's
-    default (the prefetch) applies: setting 0 would turn the prefetch off."""
-    pb, _ = _pb()
+    """The StreamStart of ``body``; ``lookahead`` None leaves the field unset, so the server's default
+    (the prefetch) applies: setting 0 would turn the prefetch off."""
     g = generate_pb(body)
     start = pb.StreamStart(session_id=g.session_id, history=g.history, seed=g.seed)
     if lookahead is not None:
@@ -231,11 +218,6 @@ def stream_start_pb(body: dict, lookahead: int | None = None):
     if g.HasField("sampler"):
         start.sampler.CopyFrom(g.sampler)
     return pb.StreamRequest(start=start)
-
-
-def controls_pb(rows):
-    pb, _ = _pb()
-    return pb.StreamRequest(controls=pb.ControlChunk(controls=[pb.Control(dx=c[0], dz=c[1], dr=c[2]) for c in rows]))
 
 
 # ----------------------------------------------------------------------------------- clients
@@ -278,15 +260,12 @@ async def post(client, path: str, body: dict, tally: Tally, expect: dict[str, in
     """POST ``body`` to ``path``; ``tally`` gets ``label`` + the status (with the latency of a 200),
     ``transport_error``, or ``incomplete`` (a 200 whose lists ``expect`` names are not that long),
     and counts a 429/503 without ``Retry-After`` and any answer that is not JSON."""
-    import httpx
-
     t0 = time.perf_counter()
     try:
         r = await client.post(path, json=body)
     except httpx.HTTPError as e:
         tally.add(label + "transport_error")
-        tally.problem(f"{path}: transport error {type(e).__name__}")
-        return
+        return tally.problem(f"{path}: transport error {type(e).__name__}")
     dt = time.perf_counter() - t0
     try:
         data = r.json()
@@ -295,12 +274,10 @@ async def post(client, path: str, body: dict, tally: Tally, expect: dict[str, in
         tally.problem(f"{path}: {r.status_code} without a JSON body")
     if r.status_code == 200:
         got = {k: len(data[k]) if isinstance(data, dict) and k in data else None for k in expect}
-        if got != expect:
-            tally.problem(f"{path}: 200 with {got}, expected {expect}")
-            tally.add(label + "incomplete")
-        else:
-            tally.add(label + "200", dt)
-        return
+        if got == expect:
+            return tally.add(label + "200", dt)
+        tally.problem(f"{path}: 200 with {got}, expected {expect}")
+        return tally.add(label + "incomplete")
     tally.add(label + str(r.status_code))
     if r.status_code in (429, 503) and "retry-after" not in r.headers:
         tally.missing_retry_after += 1
@@ -310,42 +287,34 @@ async def post(client, path: str, body: dict, tally: Tally, expect: dict[str, in
 
 async def unary(grpc_stub, body: dict, tally: Tally, frames: int) -> None:
     """One gRPC ``Generate``: ``OK`` (with its latency), ``incomplete`` or the status code in ``tally``."""
-    import grpc
-
     t0 = time.perf_counter()
     try:
         resp = await grpc_stub.Generate(generate_pb(body), timeout=60)
     except grpc.aio.AioRpcError as e:
         tally.add(e.code().name)
-        if e.code() == grpc.StatusCode.RESOURCE_EXHAUSTED:
-            if not any(k == "retry-after" for k, _ in (e.trailing_metadata() or ())):
-                tally.missing_retry_after += 1
+        if e.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "retry-after" not in dict(e.trailing_metadata() or ()):
+            tally.missing_retry_after += 1
         return
     if len(resp.frames) != frames:
         tally.problem(f"gRPC Generate gave {len(resp.frames)} frames, expected {frames}")
-        tally.add("incomplete")
-        return
+        return tally.add("incomplete")
     tally.add("OK", time.perf_counter() - t0)
 
 
 async def closed_loop(url: str, body_for, clients: int, seconds: float, frames: int, max_requests: int = 10**9) -> dict:
     """``clients`` REST clients posting ``body_for(k)`` to ``/generate`` back to back for ``seconds``:
     requests/s and latency."""
-    import httpx
-
     tally, sent = Tally(), 0
-    expect = {"frames": frames, "trajectory": frames}
     limits = httpx.Limits(max_connections=clients + 4, max_keepalive_connections=clients + 4)
     async with httpx.AsyncClient(base_url=url, timeout=120, limits=limits) as client:
-        t_end = time.perf_counter() + seconds
+        t0 = time.perf_counter()
 
         async def worker() -> None:
             nonlocal sent
-            while time.perf_counter() < t_end and sent < max_requests:
+            while time.perf_counter() < t0 + seconds and sent < max_requests:
                 sent += 1
-                await post(client, "/generate", body_for(sent), tally, expect)
+                await post(client, "/generate", body_for(sent), tally, {"frames": frames, "trajectory": frames})
 
-        t0 = time.perf_counter()
         await asyncio.gather(*(worker() for _ in range(clients)))
         elapsed = time.perf_counter() - t0
     ok = tally.count("200")
@@ -356,13 +325,11 @@ async def closed_loop(url: str, body_for, clients: int, seconds: float, frames: 
 @dataclass
 class Stream:
     """One ``StreamGenerate`` call: ``start``, the handshake, then each list of control rows that
-    ``controls(self)`` yields (an async generator: it sets the pace, and may read this object's
-    progress, e.g. ``caught_up``), then the half-close; every frame is read as it comes.
-
-    ``cancel_after``: cancel the call after that many frames. ``run`` fills in the rest: the
-    status (``code``, ``details``), whether the server refused the stream at the handshake (with
-    its ``retry-after``), the send time of every control and the receive time of every frame
-    (``time.perf_counter``)."""
+    ``controls(self)`` yields (an async generator: it sets the pace and may wait for ``caught_up``),
+    then the half-close; every frame is read as it comes, and the call cancelled after
+    ``cancel_after`` frames. ``run`` fills in the status, whether the server refused the stream at
+    the handshake (with its ``retry-after``), and the ``time.perf_counter`` send time of every
+    control and receive time of every frame."""
 
     start: object
     controls: Callable[["Stream"], AsyncIterator[list]]
@@ -386,13 +353,11 @@ class Stream:
     async def _write(self, call) -> None:
         async for rows in self.controls(self):
             now = time.perf_counter()
-            await call.write(controls_pb(rows))
+            await call.write(pb.StreamRequest(controls=pb.ControlChunk(controls=_controls(rows))))
             self.sent_at += [now] * len(rows)
         await call.done_writing()
 
     async def run(self, grpc_stub) -> "Stream":
-        import grpc
-
         call = grpc_stub.StreamGenerate(timeout=self.timeout)
         writer = None
         try:

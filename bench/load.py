@@ -1,29 +1,7 @@
-"""Reliability load runs against a live ``modiff serve`` on loopback: capacity, overload, soak, shutdown.
-
-``python -m bench.load --out DIR`` starts ``modiff serve`` as a subprocess on free loopback ports
-(the shipped ``modiff/bundles/default`` when present, else an analytic bundle written to a temp
-dir), then runs, each bounded in count and time:
-
-- **capacity**: C closed-loop REST clients (C = max_active_jobs) posting ``/generate`` back to
-  back; requests/s is the capacity.
-- **overload**: open-loop REST arrivals at ``--overload-factor`` (default 2) times that capacity,
-  for a fixed time: the service must shed with 429/503 + ``Retry-After``, give no 5xx, keep the
-  p99 latency of admitted requests bounded, and afterwards (gauges back to zero) reach its full
-  throughput again (a second capacity run).
-- **soak**: a sustained mixed load (REST generate and reconstruct, unary gRPC, streams that start,
-  change their controls, half-close or cancel) for ``--soak-s`` seconds; RSS is sampled from
-  ``/proc/PID/status`` and the gauges from ``/metrics``: RSS flat, gauges back to zero, no errors.
-- **long_stream**: one gRPC stream that runs for ``--stream-s`` seconds (30 minutes in full, a
-  joystick at 20 Hz; closed loop in quick), its control turning slowly: server RSS and CPU per
-  frame are sampled per window and must stay flat (no state that grows with the stream's length).
-- **shutdown**: SIGTERM while streams and long unary requests run: readiness flips first, new
-  work is refused (503 / UNAVAILABLE), admitted work finishes or ends with 503 / UNAVAILABLE,
-  every answer is whole, and the process exits 0 within the grace period.
-
-Writes ``DIR/load.json`` and ``DIR/load.md``. ``--quick`` is the CI-sized variant that
-``tests/reliability`` runs (seconds, small limits); the full size is what ``docs/RELIABILITY.md``
-records. Exit code 1 when a check fails.
-"""
+"""``python -m bench.load --out DIR``: reliability runs against a live ``modiff serve`` on loopback
+(overload, soak, long stream, shutdown), each bounded in count and time; what each run does and
+checks, and the figures: docs/RELIABILITY.md. ``--quick`` is the size tests/reliability runs.
+Writes ``DIR/load.json`` and ``DIR/load.md``; exit code 1 when a check fails."""
 
 from __future__ import annotations
 
@@ -39,145 +17,20 @@ import signal
 import sys
 import tempfile
 import time
-from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
+
+import grpc
+import httpx
 
 from bench import REPO, SHIPPED
 from bench.live import (GAUGES, Server, Stream, Tally, closed_loop, generate_body, generate_pb, post,
                         stream_start_pb, stub, unary)
+from bench.tables import markdown_table
 
 log = logging.getLogger(__name__)
 
 SECTIONS = ("overload", "soak", "long_stream", "shutdown")
-
-
-def default_bundle(tmp: Path) -> Path:
-    """The shipped bundle when present, else an analytic bundle written into ``tmp``."""
-    if (SHIPPED / "manifest.json").is_file():
-        return SHIPPED
-    sys.path.insert(0, str(REPO))
-    from tests.fixtures.bundles import make_analytic_bundle
-
-    return make_analytic_bundle(tmp / "analytic_bundle", imperfection=0.3)
-
-
-def bodies(url: str) -> dict:
-    """Valid request bodies for the loaded model (the OpenAPI examples) and its description."""
-    import httpx
-
-    schemas = httpx.get(url + "/openapi.json", timeout=10).json()["components"]["schemas"]
-    return {"generate": schemas["GenerateRequest"]["examples"][0],
-            "reconstruct": schemas["ReconstructRequest"]["examples"][0],
-            "model": httpx.get(url + "/model", timeout=10).json()}
-
-
-# ----------------------------------------------------------------------------------- phases
-
-
-async def open_loop(url: str, base: dict, rate: float, seconds: float, frames: int, max_requests: int) -> dict:
-    """REST arrivals at ``rate`` per second (evenly spaced) for ``seconds``, whatever the answers."""
-    import httpx
-
-    tally, max_outstanding = Tally(), 2000
-    limits = httpx.Limits(max_connections=max_outstanding, max_keepalive_connections=256)
-    async with httpx.AsyncClient(base_url=url, timeout=120, limits=limits) as client:
-        tasks: set[asyncio.Task] = set()
-        t0 = time.perf_counter()
-        n = 0
-        while n < max_requests:
-            due = t0 + n / rate
-            if due - t0 > seconds:
-                break
-            await asyncio.sleep(max(0.0, due - time.perf_counter()))
-            if len(tasks) >= max_outstanding:
-                tally.add("client_backlog")  # the client itself could not keep up: counted, not sent
-            else:
-                task = asyncio.create_task(post(client, "/generate", generate_body(base, frames, n), tally,
-                                                {"frames": frames, "trajectory": frames}))
-                tasks.add(task)
-                task.add_done_callback(tasks.discard)
-            n += 1
-        offered_s = time.perf_counter() - t0
-        await asyncio.gather(*tasks)
-        elapsed = time.perf_counter() - t0
-    ok = tally.count("200")
-    return {"offered_per_s": round(n / offered_s, 2), "target_per_s": round(rate, 2), "seconds": round(elapsed, 2),
-            "admitted_per_s": round(ok / elapsed, 2), "shed": tally.count("429", "503"), **tally.summary()}
-
-
-async def soak_stream(grpc_stub, body: dict, tally: Tally, rng: random.Random, cancel: bool) -> None:
-    """One stream: start, send 6 control chunks 20 ms apart (the control changes half-way), then
-    half-close and read everything, or cancel after the first frames."""
-    c = body["controls"][0]
-
-    async def controls(_):
-        for i in range(6):
-            yield [[c[0], c[1], c[2] + (0.05 if i >= 3 else 0.0)]] * rng.randint(1, 3)
-            await asyncio.sleep(0.02)
-
-    t0 = time.perf_counter()
-    s = await Stream(stream_start_pb(body), controls, cancel_after=2 if cancel else None, timeout=60).run(grpc_stub)
-    if cancel and s.code == "CANCELLED":
-        tally.add("stream_cancelled_by_client")
-    elif s.code != "OK":
-        tally.add(f"stream_{s.code}")
-    elif s.frames != list(range(len(s.sent_at))):
-        tally.problem(f"stream frames {s.frames[:5]}... ({len(s.frames)}) for {len(s.sent_at)} controls")
-        tally.add("stream_incomplete")
-    else:
-        tally.add("stream_OK", time.perf_counter() - t0)
-
-
-async def mixed_load(server: Server, base: dict, sizes: Sizes) -> dict:
-    """``sizes.soak_workers`` of each kind loop until ``soak_s`` pass or ``max_requests`` operations
-    are done; RSS and the gauges are sampled every second."""
-    import grpc
-    import httpx
-
-    frames, workers, max_ops = sizes.frames, sizes.soak_workers, sizes.max_requests
-    tally, rng, ops = Tally(), random.Random(0), 0
-    samples: list[dict] = []
-    t_end = time.perf_counter() + sizes.soak_s
-    recon, expect = base["reconstruct"], {"frames": frames, "trajectory": frames}
-    async with httpx.AsyncClient(base_url=server.url, timeout=120) as client, \
-            grpc.aio.insecure_channel(server.grpc_target) as channel:
-        grpc_stub = stub(channel)
-
-        kinds = {  # one operation of each kind of worker
-            "rest": lambda: post(client, "/generate", generate_body(base["generate"], frames, ops), tally, expect),
-            "grpc": lambda: unary(grpc_stub, generate_body(base["generate"], frames, ops), tally, frames),
-            "stream": lambda: soak_stream(grpc_stub, generate_body(base["generate"], 1, ops), tally, rng,
-                                          cancel=rng.random() < 0.3),
-            "reconstruct": lambda: post(client, "/reconstruct", recon, tally, {"poses": len(recon["poses"])},
-                                        label="reconstruct_"),
-        }
-
-        def more() -> bool:
-            nonlocal ops
-            ops += 1
-            return time.perf_counter() < t_end and ops <= max_ops
-
-        async def worker(kind: str) -> None:
-            while more():
-                await kinds[kind]()
-
-        async def sampler():
-            t0 = time.perf_counter()
-            while time.perf_counter() < t_end and ops <= max_ops:
-                m = await asyncio.to_thread(server.metrics)
-                samples.append({"t_s": round(time.perf_counter() - t0, 2), "rss_kb": server.rss_kb(),
-                                **{g: m.get(g) for g in GAUGES}})
-                await asyncio.sleep(1.0)
-
-        t0 = time.perf_counter()
-        await asyncio.gather(sampler(), *(worker(k) for k, n in workers.items() for _ in range(n)))
-        elapsed = time.perf_counter() - t0
-    return {"seconds": round(elapsed, 1), "operations": tally.total, "workers": workers, "samples": samples,
-            **tally.summary()}
-
-
-# ----------------------------------------------------------------------------------- runs
 
 
 @dataclass
@@ -209,15 +62,66 @@ FULL = Sizes(frames=8, capacity_s=20.0, overload_s=30.0, soak_s=180.0,
              service_env={}, stream_s=1800.0, stream_hz=20.0, stream_window_s=60.0)
 
 
+def default_bundle(tmp: Path) -> Path:
+    """The shipped bundle when present, else an analytic bundle written into ``tmp``."""
+    if (SHIPPED / "manifest.json").is_file():
+        return SHIPPED
+    sys.path.insert(0, str(REPO))
+    from tests.fixtures.bundles import make_analytic_bundle
+
+    return make_analytic_bundle(tmp / "analytic_bundle", imperfection=0.3)
+
+
+def bodies(url: str) -> dict:
+    """Valid request bodies for the loaded model (the OpenAPI examples) and its description."""
+    schemas = httpx.get(url + "/openapi.json", timeout=10).json()["components"]["schemas"]
+    return {"generate": schemas["GenerateRequest"]["examples"][0],
+            "reconstruct": schemas["ReconstructRequest"]["examples"][0],
+            "model": httpx.get(url + "/model", timeout=10).json()}
+
+
+def rss_growth(samples: list[dict], end_kb: int, floor_kb: int, fraction: float) -> dict:
+    """RSS flat: the first sample after a warm-up tenth (allocators settle first) against the end;
+    the growth allowed is ``floor_kb`` or ``fraction`` of the settled RSS, the larger."""
+    settled = samples[max(1, len(samples) // 10)]["rss_kb"] if len(samples) > 2 else samples[0]["rss_kb"]
+    return {"rss_settled_kb": settled, "rss_growth_kb": end_kb - settled,
+            "rss_allowed_growth_kb": max(floor_kb, int(fraction * settled))}
+
+
+async def open_loop(url: str, base: dict, rate: float, seconds: float, frames: int, max_requests: int) -> dict:
+    """REST arrivals at ``rate`` per second (evenly spaced) for ``seconds``, whatever the answers."""
+    tally, max_outstanding, tasks, n = Tally(), 2000, set(), 0
+    limits = httpx.Limits(max_connections=max_outstanding, max_keepalive_connections=256)
+    async with httpx.AsyncClient(base_url=url, timeout=120, limits=limits) as client:
+        t0 = time.perf_counter()
+        while n < max_requests and n / rate <= seconds:
+            await asyncio.sleep(max(0.0, t0 + n / rate - time.perf_counter()))
+            if len(tasks) >= max_outstanding:
+                tally.add("client_backlog")  # the client itself could not keep up: counted, not sent
+            else:
+                task = asyncio.create_task(post(client, "/generate", generate_body(base, frames, n), tally,
+                                                {"frames": frames, "trajectory": frames}))
+                tasks.add(task)
+                task.add_done_callback(tasks.discard)
+            n += 1
+        offered_s = time.perf_counter() - t0
+        await asyncio.gather(*tasks)
+        elapsed = time.perf_counter() - t0
+    return {"offered_per_s": round(n / offered_s, 2), "target_per_s": round(rate, 2), "seconds": round(elapsed, 2),
+            "admitted_per_s": round(tally.count("200") / elapsed, 2), "shed": tally.count("429", "503"),
+            **tally.summary()}
+
+
 def run_overload(server: Server, base: dict, sizes: Sizes, factor: float) -> dict:
-    """Capacity, then ``factor`` x capacity open loop, then capacity again (recovery)."""
-    clients = int(base["model"]["limits"]["max_active_jobs"])
+    """Capacity (closed loop at max_active_jobs clients), then ``factor`` x capacity open loop, then
+    capacity again (recovery)."""
+    clients, limit = int(base["model"]["limits"]["max_active_jobs"]), sizes.max_requests
     body_for = lambda k: generate_body(base["generate"], sizes.frames, k)  # noqa: E731
-    cap = asyncio.run(closed_loop(server.url, body_for, clients, sizes.capacity_s, sizes.frames, sizes.max_requests))
+    cap = asyncio.run(closed_loop(server.url, body_for, clients, sizes.capacity_s, sizes.frames, limit))
     rate = max(cap["requests_per_s"] * factor, 1.0)
-    over = asyncio.run(open_loop(server.url, base["generate"], rate, sizes.overload_s, sizes.frames, sizes.max_requests))
+    over = asyncio.run(open_loop(server.url, base["generate"], rate, sizes.overload_s, sizes.frames, limit))
     gauges_after = server.wait_gauges_zero()
-    again = asyncio.run(closed_loop(server.url, body_for, clients, sizes.capacity_s, sizes.frames, sizes.max_requests))
+    again = asyncio.run(closed_loop(server.url, body_for, clients, sizes.capacity_s, sizes.frames, limit))
     # Bounded: no admitted request may run into the service's own deadline (it would be a 504).
     p99_bound = float(base["model"]["limits"]["request_timeout_s"])
     recovery = again["requests_per_s"] / cap["requests_per_s"] if cap["requests_per_s"] else 0.0
@@ -239,112 +143,141 @@ def run_overload(server: Server, base: dict, sizes: Sizes, factor: float) -> dic
             "recovery": again, "recovery_ratio": round(recovery, 3), "factor": factor, "checks": checks}
 
 
-def rss_growth(samples: list[dict], end_kb: int, floor_kb: int, fraction: float) -> dict:
-    """RSS flat: the first sample after a warm-up tenth (allocators settle first) against the end;
-    the growth allowed is ``floor_kb`` or ``fraction`` of the settled RSS, the larger."""
-    settled = samples[max(1, len(samples) // 10)]["rss_kb"] if len(samples) > 2 else samples[0]["rss_kb"]
-    return {"rss_settled_kb": settled, "rss_growth_kb": end_kb - settled,
-            "rss_allowed_growth_kb": max(floor_kb, int(fraction * settled))}
+async def soak_stream(grpc_stub, body: dict, tally: Tally, rng: random.Random, cancel: bool) -> None:
+    """One stream: 6 control chunks 20 ms apart (the control changes half-way), then the half-close
+    and every frame, or a cancel after the first frames."""
+    c = body["controls"][0]
+
+    async def controls(_):
+        for i in range(6):
+            yield [[c[0], c[1], c[2] + (0.05 if i >= 3 else 0.0)]] * rng.randint(1, 3)
+            await asyncio.sleep(0.02)
+
+    t0 = time.perf_counter()
+    s = await Stream(stream_start_pb(body), controls, cancel_after=2 if cancel else None, timeout=60).run(grpc_stub)
+    if cancel and s.code == "CANCELLED":
+        tally.add("stream_cancelled_by_client")
+    elif s.code != "OK":
+        tally.add(f"stream_{s.code}")
+    elif s.frames != list(range(len(s.sent_at))):
+        tally.problem(f"stream frames {s.frames[:5]}... ({len(s.frames)}) for {len(s.sent_at)} controls")
+        tally.add("stream_incomplete")
+    else:
+        tally.add("stream_OK", time.perf_counter() - t0)
+
+
+async def mixed_load(server: Server, base: dict, sizes: Sizes) -> dict:
+    """``sizes.soak_workers`` of each kind loop until ``soak_s`` pass or ``max_requests`` operations are
+    done; RSS and the gauges are sampled every second."""
+    frames, gen, recon = sizes.frames, base["generate"], base["reconstruct"]
+    tally, rng, ops, samples = Tally(), random.Random(0), 0, []
+    t0 = time.perf_counter()
+    t_end, expect = t0 + sizes.soak_s, {"frames": frames, "trajectory": frames}
+    async with httpx.AsyncClient(base_url=server.url, timeout=120) as client, \
+            grpc.aio.insecure_channel(server.grpc_target) as channel:
+        grpc_stub = stub(channel)
+        kinds = {  # one operation of each kind of worker
+            "rest": lambda: post(client, "/generate", generate_body(gen, frames, ops), tally, expect),
+            "grpc": lambda: unary(grpc_stub, generate_body(gen, frames, ops), tally, frames),
+            "stream": lambda: soak_stream(grpc_stub, generate_body(gen, 1, ops), tally, rng, cancel=rng.random() < 0.3),
+            "reconstruct": lambda: post(client, "/reconstruct", recon, tally, {"poses": len(recon["poses"])},
+                                        label="reconstruct_"),
+        }
+
+        async def worker(kind: str) -> None:
+            nonlocal ops
+            while (ops := ops + 1) <= sizes.max_requests and time.perf_counter() < t_end:
+                await kinds[kind]()
+
+        async def sampler():
+            while time.perf_counter() < t_end and ops <= sizes.max_requests:
+                m = await asyncio.to_thread(server.metrics)
+                samples.append({"t_s": round(time.perf_counter() - t0, 2), "rss_kb": server.rss_kb(),
+                                **{g: m.get(g) for g in GAUGES}})
+                await asyncio.sleep(1.0)
+
+        await asyncio.gather(sampler(), *(worker(k) for k, n in sizes.soak_workers.items() for _ in range(n)))
+    return {"seconds": round(time.perf_counter() - t0, 1), "operations": tally.total, "workers": sizes.soak_workers,
+            "samples": samples, **tally.summary()}
 
 
 def run_soak(server: Server, base: dict, sizes: Sizes) -> dict:
     rss_start = server.rss_kb()
     soak = asyncio.run(mixed_load(server, base, sizes))
-    gauges_after = server.wait_gauges_zero()
-    rss_end = server.rss_kb()
+    gauges_after, rss_end = server.wait_gauges_zero(), server.rss_kb()
     rss = rss_growth(soak["samples"] or [{"rss_kb": rss_start}], rss_end, 32 * 1024, 0.15)
     errors = {k: v for k, v in soak["outcomes"].items()
               if k not in ("200", "OK", "stream_OK", "stream_cancelled_by_client", "reconstruct_200")}
-    checks = {
-        "no_errors": not errors and not soak["problems"],
-        "gauges_zero_at_end": all(v == 0 for v in gauges_after.values()),
-        "rss_flat": rss["rss_growth_kb"] <= rss["rss_allowed_growth_kb"],
-    }
+    checks = {"no_errors": not errors and not soak["problems"],
+              "gauges_zero_at_end": all(v == 0 for v in gauges_after.values()),
+              "rss_flat": rss["rss_growth_kb"] <= rss["rss_allowed_growth_kb"]}
     return {"soak": soak, "rss_start_kb": rss_start, **rss, "rss_end_kb": rss_end, "errors": errors,
             "gauges_after": gauges_after, "checks": checks}
 
 
-async def long_stream(server: Server, base: dict, sizes: Sizes) -> dict:
-    """One stream for ``sizes.stream_s``: a control per frame (at ``stream_hz``, or closed loop when
-    0), frames read as they come; samples (t, RSS kB, server CPU s, frames) every ``stream_window_s``."""
-    import grpc
-
-    seconds, rate_hz, window_s = sizes.stream_s, sizes.stream_hz, sizes.stream_window_s
+def run_long_stream(server: Server, base: dict, sizes: Sizes) -> dict:
+    """One stream for ``sizes.stream_s`` (a control per frame at ``stream_hz``, or closed loop when 0),
+    the server's RSS and CPU sampled every ``stream_window_s``: whether both stayed flat."""
     body = generate_body(base["generate"], 1, k=1, sampler=sizes.stream_sampler)
-    c = body["controls"][0]
-    t0 = time.monotonic()
+    c, samples, t0 = body["controls"][0], [], time.monotonic()
 
     async def controls(s: Stream):
         i = 0
-        while time.monotonic() < t0 + seconds:
+        while time.monotonic() < t0 + sizes.stream_s:
             yield [[c[0], c[1], c[2] + 0.03 * math.sin(i / 200.0)]]
             i += 1
-            if rate_hz > 0:
-                await asyncio.sleep(max(0.0, t0 + i / rate_hz - time.monotonic()))
+            if sizes.stream_hz > 0:
+                await asyncio.sleep(max(0.0, t0 + i / sizes.stream_hz - time.monotonic()))
             else:
                 await s.caught_up()
 
     s = Stream(stream_start_pb(body), controls)
-    samples: list[dict] = []
 
     def sample() -> None:
         samples.append({"t": round(time.monotonic() - t0, 2), "rss_kb": server.rss_kb(), "cpu_s": server.cpu_s(),
                         "frames": len(s.frames)})
 
-    async def sampler_task() -> None:
-        while True:
-            sample()
-            await asyncio.sleep(window_s)
+    async def main() -> None:
+        async def sampler() -> None:
+            while True:
+                sample()
+                await asyncio.sleep(sizes.stream_window_s)
 
-    async with grpc.aio.insecure_channel(server.grpc_target) as channel:
-        sampling = asyncio.create_task(sampler_task())
-        try:
-            await s.run(stub(channel))
-        finally:
-            sampling.cancel()
+        async with grpc.aio.insecure_channel(server.grpc_target) as channel:
+            task = asyncio.create_task(sampler())
+            try:
+                await s.run(stub(channel))
+            finally:
+                task.cancel()
+
+    asyncio.run(main())
     sample()
-    return {"seconds": round(time.monotonic() - t0, 1), "rate_hz": rate_hz, "window_s": window_s, "code": s.code,
-            "sent": len(s.sent_at), "got": len(s.frames), "out_of_order": sum(f != i for i, f in enumerate(s.frames)),
-            "samples": samples}
-
-
-def run_long_stream(server: Server, base: dict, sizes: Sizes) -> dict:
-    """The long stream, and whether RSS and CPU per frame stayed flat over it."""
-    r = asyncio.run(long_stream(server, base, sizes))
-    s = [x for x in r["samples"] if x["cpu_s"] is not None]
+    r = {"seconds": round(time.monotonic() - t0, 1), "rate_hz": sizes.stream_hz, "window_s": sizes.stream_window_s,
+         "code": s.code, "sent": len(s.sent_at), "got": len(s.frames),
+         "out_of_order": sum(f != i for i, f in enumerate(s.frames)), "samples": samples}
+    w = [x for x in samples if x["cpu_s"] is not None]
     per_frame = [(b["cpu_s"] - a["cpu_s"]) / (b["frames"] - a["frames"]) * 1e3
-                 for a, b in zip(s, s[1:]) if b["frames"] - a["frames"] > 0]  # ms of server CPU per frame
-
-    def at(fraction: float) -> dict:  # the first sample with at least this fraction of the frames
-        return next(x for x in s if x["frames"] >= fraction * s[-1]["frames"])
-
+                 for a, b in zip(w, w[1:]) if b["frames"] > a["frames"]]  # ms of server CPU per frame, per window
     # Flat: server CPU per frame over the second half of the frames against the stretch from a
     # tenth (after warm-up) to the half; whole stretches, so that few frames per window do not
     # make the ratio noisy. Growth with the stream's length (a re-copied history) shows here.
     cpu_ratio = float("nan")
-    if len(s) >= 3 and s[-1]["frames"] >= 10:
-        a, m, b = at(0.1), at(0.5), s[-1]
-        if m["frames"] > a["frames"] and b["frames"] > m["frames"]:
-            early = (m["cpu_s"] - a["cpu_s"]) / (m["frames"] - a["frames"])
-            late = (b["cpu_s"] - m["cpu_s"]) / (b["frames"] - m["frames"])
-            cpu_ratio = late / early if early > 0 else float("nan")
-    rss = rss_growth(s, s[-1]["rss_kb"], 8 * 1024, 0.03)
-    checks = {
-        "stream_ok": r["code"] == "OK" and r["got"] == r["sent"] and r["out_of_order"] == 0,
-        "rss_flat": rss["rss_growth_kb"] <= rss["rss_allowed_growth_kb"],
-        "cpu_per_frame_flat": cpu_ratio <= 1.3,  # NaN (too few frames to judge) fails
-    }
-    return {"stream": r, "cpu_ms_per_frame": [round(v, 3) for v in per_frame], "cpu_ratio_late_to_early": round(cpu_ratio, 3),
-            **rss, "checks": checks}
+    if len(w) >= 3 and (b := w[-1])["frames"] >= 10:
+        a, m = (next(x for x in w if x["frames"] >= f * b["frames"]) for f in (0.1, 0.5))
+        if b["frames"] > m["frames"] > a["frames"] and m["cpu_s"] > a["cpu_s"]:
+            cpu_ratio = ((b["cpu_s"] - m["cpu_s"]) / (b["frames"] - m["frames"])
+                         / ((m["cpu_s"] - a["cpu_s"]) / (m["frames"] - a["frames"])))
+    rss = rss_growth(w, w[-1]["rss_kb"], 8 * 1024, 0.03)
+    checks = {"stream_ok": r["code"] == "OK" and r["got"] == r["sent"] and r["out_of_order"] == 0,
+              "rss_flat": rss["rss_growth_kb"] <= rss["rss_allowed_growth_kb"],
+              "cpu_per_frame_flat": cpu_ratio <= 1.3}  # NaN (too few frames to judge) fails
+    return {"stream": r, "cpu_ms_per_frame": [round(v, 3) for v in per_frame],
+            "cpu_ratio_late_to_early": round(cpu_ratio, 3), **rss, "checks": checks}
 
 
 async def _shutdown_scenario(server: Server, base: dict, streams: int, requests: int, grace_s: float) -> dict:
-    import grpc
-    import httpx
-
-    gen = base["generate"]
+    gen, tally = base["generate"], Tally()
     c = gen["controls"][0]
-    tally = Tally()
     async with httpx.AsyncClient(base_url=server.url, timeout=120) as client, \
             grpc.aio.insecure_channel(server.grpc_target) as channel:
         grpc_stub = stub(channel)
@@ -359,8 +292,8 @@ async def _shutdown_scenario(server: Server, base: dict, streams: int, requests:
             return {"code": s.code, "frames": len(s.frames), "in_order": s.frames == list(range(len(s.frames)))}
 
         def long_rest(i: int, frames: int):
-            body = generate_body(gen, frames, 1000 + i, sampler={"name": "ddpm", "steps": int(base["model"]["diffusion_steps"])})
-            return post(client, "/generate", body, tally, {"frames": frames})
+            sampler = {"name": "ddpm", "steps": int(base["model"]["diffusion_steps"])}
+            return post(client, "/generate", generate_body(gen, frames, 1000 + i, sampler), tally, {"frames": frames})
 
         stream_tasks = [asyncio.create_task(stream(i)) for i in range(streams)]
         # Half the unary requests finish within the grace period, half would not.
@@ -371,9 +304,8 @@ async def _shutdown_scenario(server: Server, base: dict, streams: int, requests:
             if g["modiff_active_streams"] >= streams and g["modiff_active_jobs"] >= streams + requests // 2:
                 break
             await asyncio.sleep(0.1)
-        t0 = time.monotonic()
+        t0, ready_flip_s = time.monotonic(), None
         server.proc.send_signal(signal.SIGTERM)
-        ready_flip_s = None
         while time.monotonic() - t0 < 5:
             with contextlib.suppress(httpx.HTTPError):
                 if (await client.get("/readyz", timeout=2)).status_code == 503:
@@ -389,20 +321,17 @@ async def _shutdown_scenario(server: Server, base: dict, streams: int, requests:
         stream_results = await asyncio.gather(*stream_tasks)
         await asyncio.gather(*rest_tasks)
     exit_code = await asyncio.to_thread(server.proc.wait, grace_s + 30)
-    exit_s = time.monotonic() - t0
     return {"streams": stream_results, "unary": tally.summary(), "ready_flip_s": ready_flip_s,
             "new_rest_status": refused.status_code, "new_rest_retry_after": refused.headers.get("retry-after"),
-            "new_grpc_code": grpc_refused, "exit_code": exit_code, "exit_s": round(exit_s, 2)}
+            "new_grpc_code": grpc_refused, "exit_code": exit_code, "exit_s": round(time.monotonic() - t0, 2)}
 
 
 def run_shutdown(bundle: Path, sizes: Sizes, grace_s: float) -> dict:
-    streams = requests = sizes.shutdown_load
-    server = Server(bundle, env={**sizes.service_env, "MODIFF_SHUTDOWN_GRACE_S": grace_s,
-                                 "MODIFF_MAX_STREAMS": max(streams, 8), "MODIFF_STREAM_CAPACITY": max(streams, 8),
-                                 "MODIFF_MAX_ACTIVE_JOBS": max(streams + requests, 8)})
-    server.start()
+    n = sizes.shutdown_load  # streams, and as many REST requests
+    server = Server(bundle, env={**sizes.service_env, "MODIFF_SHUTDOWN_GRACE_S": grace_s, "MODIFF_MAX_STREAMS": max(n, 8),
+                                 "MODIFF_STREAM_CAPACITY": max(n, 8), "MODIFF_MAX_ACTIVE_JOBS": max(2 * n, 8)}).start()
     try:
-        result = asyncio.run(_shutdown_scenario(server, bodies(server.url), streams, requests, grace_s))
+        result = asyncio.run(_shutdown_scenario(server, bodies(server.url), n, n, grace_s))
     finally:
         server.stop()
     u = result["unary"]
@@ -419,52 +348,26 @@ def run_shutdown(bundle: Path, sizes: Sizes, grace_s: float) -> dict:
     return {**result, "grace_s": grace_s, "checks": checks}
 
 
+def _numbers(d: dict, prefix: str = "") -> list[tuple[str, str]]:
+    """The scalar fields of a part's result, nested keys joined with dots (the lists of samples left out)."""
+    rows = []
+    for k, v in d.items():
+        if isinstance(v, dict) and k != "checks":
+            rows += _numbers(v, f"{prefix}{k}.")
+        elif not isinstance(v, (dict, list)):
+            rows.append((prefix + str(k), str(v)))
+    return rows
+
+
 def write_report(out: Path, result: dict) -> None:
-    """``out/load.json`` and ``out/load.md``."""
+    """``out/load.json`` (everything) and ``out/load.md``: each part's numbers and every check."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "load.json").write_text(json.dumps(result, indent=2) + "\n")
-    lines = [f"# modiff load run ({result['size']})", "", f"command: `{result['command']}`", ""]
-    if "overload" in result:
-        o = result["overload"]
-        lines += ["## Overload", "",
-                  f"- capacity: {o['capacity']['requests_per_s']} req/s with {o['capacity']['clients']} closed-loop clients "
-                  f"({result['frames']} frames each), p99 {o['capacity']['p99_s']} s",
-                  f"- offered {o['overload']['offered_per_s']} req/s ({o['factor']}x) for {o['overload']['seconds']} s: "
-                  f"{o['overload']['outcomes']}, admitted p99 {o['overload']['p99_s']} s (bound {o['p99_bound_s']} s), "
-                  f"Retry-After missing on {o['overload']['missing_retry_after']}",
-                  f"- after the load: gauges {o['gauges_after']}, throughput {o['recovery']['requests_per_s']} req/s "
-                  f"({o['recovery_ratio']} of capacity)", ""]
-    if "soak" in result:
-        s = result["soak"]
-        lines += ["## Soak", "",
-                  f"- {s['soak']['seconds']} s, workers {s['soak']['workers']}, {s['soak']['operations']} operations: "
-                  f"{s['soak']['outcomes']}",
-                  f"- RSS start {s['rss_start_kb']} kB, settled {s['rss_settled_kb']} kB, end {s['rss_end_kb']} kB "
-                  f"(growth {s['rss_growth_kb']} kB, allowed {s['rss_allowed_growth_kb']} kB)",
-                  f"- gauges at the end: {s['gauges_after']}", ""]
-    if "long_stream" in result:
-        ls = result["long_stream"]
-        st = ls["stream"]
-        lines += ["## Long stream", "",
-                  f"- {st['seconds']} s, {st['got']} frames for {st['sent']} controls "
-                  f"({'closed loop' if not st['rate_hz'] else str(st['rate_hz']) + ' Hz'}), ended {st['code']}",
-                  f"- server CPU per frame by {st['window_s']} s window (ms): first {ls['cpu_ms_per_frame'][:3]}, "
-                  f"last {ls['cpu_ms_per_frame'][-3:]}; second half of the frames / a tenth to half: "
-                  f"{ls['cpu_ratio_late_to_early']}",
-                  f"- RSS settled {ls['rss_settled_kb']} kB, growth {ls['rss_growth_kb']} kB "
-                  f"(allowed {ls['rss_allowed_growth_kb']} kB)", ""]
-    if "shutdown" in result:
-        d = result["shutdown"]
-        codes = Counter(st["code"] for st in d["streams"])
-        lines += ["## Shutdown under load", "",
-                  f"- SIGTERM with {len(d['streams'])} streams and {d['unary']['total']} REST requests in flight, grace {d['grace_s']} s",
-                  f"- readiness 503 after {d['ready_flip_s']} s; new REST {d['new_rest_status']} (Retry-After "
-                  f"{d['new_rest_retry_after']}), new gRPC {d['new_grpc_code']}",
-                  f"- streams ended {dict(codes)}; REST answers {d['unary']['outcomes']}; exit {d['exit_code']} after {d['exit_s']} s", ""]
-    lines += ["## Checks", ""]
-    for section in SECTIONS:
-        for name, ok in result.get(section, {}).get("checks", {}).items():
-            lines.append(f"- {'PASS' if ok else 'FAIL'} {section}.{name}")
+    lines = [f"# modiff load run ({result['size']})", "", f"command: `{result['command']}`"]
+    for part in (p for p in SECTIONS if p in result):
+        lines += ["", f"## {part}", "", markdown_table(["", ""], _numbers(result[part]), align="ll")]
+    lines += ["", "## Checks", ""] + [f"- {'PASS' if ok else 'FAIL'} {part}.{name}" for part in SECTIONS
+                                       for name, ok in result.get(part, {}).get("checks", {}).items()]
     (out / "load.md").write_text("\n".join(lines) + "\n")
 
 
@@ -484,22 +387,20 @@ def run(argv: list[str] | None = None) -> int:
     sizes = dataclasses.replace(QUICK if args.quick else FULL,
                                 **{k: v for k, v in (("soak_s", args.soak_s), ("stream_s", args.stream_s)) if v})
     parts = args.only or list(SECTIONS)
-    command = "python -m bench.load " + " ".join(argv if argv is not None else sys.argv[1:])
-    result: dict = {"size": "quick" if args.quick else "full", "command": command, "frames": sizes.frames}
+    result: dict = {"size": "quick" if args.quick else "full", "frames": sizes.frames,
+                    "command": "python -m bench.load " + " ".join(argv if argv is not None else sys.argv[1:])}
     with tempfile.TemporaryDirectory(prefix="modiff-load-") as tmp:
         bundle = args.bundle or default_bundle(Path(tmp))
         result["bundle"] = "shipped" if bundle == SHIPPED else "analytic" if args.bundle is None else "given"
-        if {"overload", "soak", "long_stream"} & set(parts):
+        if on_one_server := [n for n in ("overload", "soak", "long_stream") if n in parts]:
             server = Server(bundle, env=sizes.service_env).start()
             try:
                 base = bodies(server.url)
                 result["model"] = {k: base["model"][k] for k in ("name", "version", "limits")}
-                on_one_server = {"overload": lambda: run_overload(server, base, sizes, args.overload_factor),
-                                 "soak": lambda: run_soak(server, base, sizes),
-                                 "long_stream": lambda: run_long_stream(server, base, sizes)}
-                for name in (n for n in on_one_server if n in parts):
+                for name in on_one_server:
                     log.info("%s run", name)
-                    result[name] = on_one_server[name]()
+                    result[name] = (run_overload(server, base, sizes, args.overload_factor) if name == "overload"
+                                    else globals()[f"run_{name}"](server, base, sizes))
             finally:
                 result["exit_code"] = server.stop()
                 result["server_log_has_traceback"] = "Traceback" in server.log_text()

@@ -38,8 +38,8 @@ def cpu_model() -> str:
 
 
 def describe() -> dict:
-    """nproc, CPU model and the vector units that matter for matmul, memory, library versions, load,
-    busy processes and the date (UTC)."""
+    """nproc, CPU model and the vector units that matter for matmul, memory, library versions, load and
+    the date (UTC); the other work on the machine is the ``ContentionMonitor``'s."""
     import numpy
     import onnxruntime
 
@@ -57,7 +57,6 @@ def describe() -> dict:
             d[key] = probe()
         except (ImportError, OSError, ValueError, IndexError):
             d[key] = None
-    d["busy_processes"] = busy_processes()
     return d
 
 
@@ -103,15 +102,6 @@ def _cpu_steal() -> tuple[int, int] | None:
     except (OSError, ValueError, IndexError):
         return None
     return (f[7] if len(f) > 7 else 0), sum(f[:8])
-
-
-def busy_processes(seconds: float = 1.0, min_share: float = 0.2) -> list[dict]:
-    """Other processes (by name and nice) using at least ``min_share`` of a core over ``seconds``."""
-    a = _proc_table()
-    time.sleep(seconds)
-    used = _cores_used(a, _proc_table(), seconds, {os.getpid()})
-    return sorted(({"name": name, "nice": nice, "cores": round(c, 2)} for (name, nice), c in used.items()
-                   if c >= min_share), key=lambda x: -x["cores"])
 
 
 class ContentionMonitor:

@@ -1,27 +1,20 @@
-"""The models under test: random ``paper``/``cpu`` exports and the shipped bundle.
-
-Speed does not need training: a randomly initialised network of a preset's size does the same
-dense fp32 work as a trained one. ``random_export`` builds one through the real exporter
-(``model.nn.export.export_model``: dynamo export, K/V-cached decoder, onnxruntime parity check)
-into a work directory and keeps its torch weights beside it (a ``checkpoint.pt`` as a training
-run writes it), so the naive PyTorch baseline runs the very same weights. The shipped bundle
-(``modiff/bundles/default``) is used for the ``cpu`` rows when it exists; its torch weights come
-from a training run whose checkpoint reproduces the bundle's outputs (checked), else from
-``--torch-weights``.
-"""
+"""The models under test: random ``paper``/``cpu`` exports through the real exporter (their torch
+weights a ``checkpoint.pt`` beside them, for the naive baseline), the shipped bundle with the training
+run that reproduces it, and its int8 and frames-per-step variants (bench/README.md)."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
 import logging
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from bench import REPO, SHIPPED
-from bench.flops import Dims
+from bench import flops as F
 
 log = logging.getLogger(__name__)
 
@@ -34,10 +27,10 @@ PRESET_SKELETON = {"paper": "cmu21", "cpu": "humanoid3d"}
 class ModelUnderTest:
     """One bundle to benchmark, with what the naive torch baseline needs."""
 
-    label: str  # "paper (random)", "cpu (shipped)", ...
+    label: str  # "paper (random weights)", "cpu (shipped)", ...
     preset: str
     bundle_dir: Path
-    dims: Dims
+    dims: F.Dims
     default_sampler: dict  # {"name", "steps", "frames_per_step"} from the manifest
     diffusion_steps: int
     torch_source: str  # where the torch weights come from (for the report)
@@ -53,77 +46,66 @@ class ModelUnderTest:
         return load_run(self.torch_run)[:2]
 
 
-def _normalization(preset: str, pose_dim: int) -> dict:
-    """Statistics of the preset's prepared data when present (realistic value ranges), else unit."""
-    from model.runtime.normalization import Normalization
-
-    path = REPO / "data" / "prepared" / f"{PRESET_SKELETON[preset]}.npz"
-    if path.is_file():
-        with np.load(path, allow_pickle=False) as z:
-            n = Normalization.fit(z["clips"], pose_dim)
-        return {k: [float(v) for v in getattr(n, k)] for k in ("pose_mean", "pose_std", "control_mean", "control_std")}
-    return {"pose_mean": [0.0] * pose_dim, "pose_std": [1.0] * pose_dim, "control_mean": [0.0] * 3, "control_std": [1.0] * 3}
-
-
 def random_export(preset: str, work: Path) -> ModelUnderTest:
-    """A randomly initialised ``preset`` model exported through the real exporter (cached in ``work``)."""
+    """A randomly initialised ``preset`` model (the same dense work as a trained one) exported through
+    ``model.nn.export.export_model``, with the statistics of the preset's prepared data when present;
+    cached in ``work`` while the preset's config is unchanged."""
     import torch
 
     from model.nn.config import get_preset
     from model.nn.export import export_model
     from model.nn.network import MoDiff
     from model.nn.train import CHECKPOINT
+    from model.runtime.normalization import Normalization
     from model.skeleton import get_skeleton
 
     skeleton = get_skeleton(PRESET_SKELETON[preset])
-    cfg = get_preset(preset).replace(model={"pose_dim": skeleton.pose_dim})
-    out = Path(work) / f"{preset}-random-seed0"
-    key = json.dumps(cfg.to_dict(), sort_keys=True)
+    P = skeleton.pose_dim
+    cfg = get_preset(preset).replace(model={"pose_dim": P})
+    out, key = Path(work) / f"{preset}-random-seed0", json.dumps(cfg.to_dict(), sort_keys=True)
     stamp = out / "config.json"
     if not ((out / "manifest.json").is_file() and (out / CHECKPOINT).is_file() and stamp.is_file()
             and stamp.read_text() == key):
-        log.info("exporting a random %s model (P=%d) to %s", preset, skeleton.pose_dim, out)
+        log.info("exporting a random %s model (P=%d) to %s", preset, P, out)
+        data = REPO / "data" / "prepared" / f"{skeleton.name}.npz"
+        norm = {"pose_mean": [0.0] * P, "pose_std": [1.0] * P, "control_mean": [0.0] * 3, "control_std": [1.0] * 3}
+        if data.is_file():
+            with np.load(data, allow_pickle=False) as z:
+                n = Normalization.fit(z["clips"], P)
+            norm = {k: [float(v) for v in getattr(n, k)] for k in norm}
         torch.manual_seed(0)
         model = MoDiff(cfg.model).eval()
-        export_model(
-            model, cfg, out, normalization=_normalization(preset, skeleton.pose_dim), skeleton=skeleton, fps=20.0,
-            training={"data": [], "licence": "benchmark: random weights, not trained", "steps": 0, "seconds": 0.0},
-            name=f"bench-{preset}-random", version="0.0.0",
-        )
+        export_model(model, cfg, out, normalization=norm, skeleton=skeleton, fps=20.0,
+                     training={"data": [], "licence": "benchmark: random weights, not trained", "steps": 0,
+                               "seconds": 0.0}, name=f"bench-{preset}-random", version="0.0.0")
         torch.save({"config": cfg.to_dict(), "model": model.state_dict()}, out / CHECKPOINT)
         stamp.write_text(key)
     return _from_bundle(out, f"{preset} (random weights)", out, "the export's own random weights")
 
 
-def check_graph_dims(bundle_dir: Path, dims: Dims) -> None:
-    """The encoder's cross_k output must be (B, L, H, M, Dh) of ``dims`` (else the FLOP count is wrong)."""
-    import onnx
-
-    m = onnx.load(str(Path(bundle_dir) / "encoder.onnx"), load_external_data=False)
-    cross_k = {o.name: o for o in m.graph.output}["cross_k"]
-    shape = [d.dim_value if d.HasField("dim_value") else None for d in cross_k.type.tensor_type.shape.dim]
-    want = [None, dims.decoder_layers, dims.heads, dims.memory_tokens, dims.width // dims.heads]
-    if shape[1:] != want[1:]:
-        raise RuntimeError(f"{Path(bundle_dir).name}: cross_k is {shape}, the preset's dimensions give {want}: "
-                           "the FLOP count would not match this bundle")
-
-
 def _from_bundle(bundle_dir: Path, label: str, torch_run: Path | None, torch_source: str,
                  shipped: bool = False) -> ModelUnderTest:
+    """The bundle's dimensions from its manifest and preset, checked against its encoder graph's
+    ``cross_k`` output (else the FLOP count would not match the bundle)."""
+    import onnx
+
     from model.nn.config import get_preset
 
     manifest = json.loads((Path(bundle_dir) / "manifest.json").read_text())
     preset = manifest["model"].get("preset", "cpu")
     cfg = get_preset(preset).model
-    dims = Dims.from_config(dataclasses.replace(
+    dims = F.Dims.from_config(dataclasses.replace(
         cfg, pose_dim=int(manifest["pose_dim"]), history_frames=int(manifest["history_frames"]),
         horizon_frames=int(manifest["horizon_frames"]), encoder=manifest["model"].get("encoder", cfg.encoder)))
-    check_graph_dims(bundle_dir, dims)
-    return ModelUnderTest(
-        label=label, preset=preset, bundle_dir=Path(bundle_dir), dims=dims,
-        default_sampler=dict(manifest["default_sampler"]), diffusion_steps=int(manifest["schedule"]["steps"]),
-        torch_source=torch_source, shipped=shipped, torch_run=torch_run,
-    )
+    graph = onnx.load(str(Path(bundle_dir) / "encoder.onnx"), load_external_data=False).graph
+    cross_k = next(o for o in graph.output if o.name == "cross_k")  # (B, L, H, M, Dh)
+    shape = [d.dim_value if d.HasField("dim_value") else None for d in cross_k.type.tensor_type.shape.dim]
+    if shape[1:] != [dims.decoder_layers, dims.heads, dims.memory_tokens, dims.width // dims.heads]:
+        raise RuntimeError(f"{Path(bundle_dir).name}: cross_k is {shape}, not what the preset's dimensions give")
+    return ModelUnderTest(label=label, preset=preset, bundle_dir=Path(bundle_dir), dims=dims,
+                          default_sampler=dict(manifest["default_sampler"]),
+                          diffusion_steps=int(manifest["schedule"]["steps"]), torch_source=torch_source,
+                          shipped=shipped, torch_run=torch_run)
 
 
 def find_run(bundle_dir: Path, first: str | None = None) -> Path | None:
@@ -160,14 +142,9 @@ def cpu_model(work: Path, bundle: str | None, torch_weights: str | None) -> Mode
 
 
 def with_frames_per_step(mut: ModelUnderTest, work: Path, frames_per_step: int) -> ModelUnderTest:
-    """The same graphs with another default ``frames_per_step`` in the manifest (a copy).
-
-    The service takes frames per step from the manifest only; this is how the engine runs a
-    bundle under another setting without touching the bundle itself. Copied, not linked, so a
-    bundle re-exported during a run cannot invalidate the copy's checksums.
-    """
-    import shutil
-
+    """A copy of the bundle with another default ``frames_per_step`` in its manifest (the service takes
+    it from the manifest only). Copied, not linked: a bundle re-exported during a run cannot
+    invalidate the copy's checksums."""
     from model.runtime.bundle import write_manifest
 
     if int(mut.default_sampler.get("frames_per_step", 1)) == frames_per_step:
@@ -204,8 +181,6 @@ def int8_bundle(mut: ModelUnderTest, work: Path) -> ModelUnderTest:
 
 def describe(mut: ModelUnderTest) -> dict:
     """What the report says about a model (no machine paths)."""
-    from bench import flops as F
-
     d = mut.dims
     return {"label": mut.label, "preset": mut.preset, "bundle": Path(mut.bundle_dir).name, "shipped": mut.shipped,
             "dims": dataclasses.asdict(d), "default_sampler": mut.default_sampler, "diffusion_steps": mut.diffusion_steps,

@@ -1,10 +1,6 @@
-"""The files of a ``bench.run``: ``OUT/results.json`` and ``OUT/tables.md``.
-
-``tables.md`` holds tables only (and the command that wrote them): every cell is formatted from
-the results dict of the same run. What the tables mean is written by hand in docs/BENCHMARKS.md.
-
-    python -m bench.report docs/bench/results.json   # the tables of a stored run again, beside it
-"""
+"""The files of a ``bench.run``: ``OUT/results.json`` and ``OUT/tables.md``, tables only, every cell from
+the results of the same run (what they mean: docs/BENCHMARKS.md). ``python -m bench.report
+RESULTS.json [--out DIR]`` renders a stored run's tables again; the keys of removed sections are ignored."""
 
 from __future__ import annotations
 
@@ -23,15 +19,7 @@ TARGET_NAIVE_RATIO = 8.0
 
 def limit_fps(results: dict, setting: dict) -> float | None:
     peak = results.get("peak", {}).get("peak_gflops")
-    if not peak or not setting.get("flops_per_frame"):
-        return None
-    return F.frame_limit_fps(setting["flops_per_frame"], peak)
-
-
-def cores_label(e: dict) -> str:
-    """How a server used the cores: its onnxruntime threads and row split."""
-    t, k = e.get("threads"), e.get("row_split") or 1
-    return f"{t} onnxruntime thread{'s' if t != 1 else ''}" + (f", rows split across {k} threads" if k > 1 else "")
+    return F.frame_limit_fps(setting["flops_per_frame"], peak) if peak and setting.get("flops_per_frame") else None
 
 
 def _target(target: str, measured: str, met: bool, gap: str, value) -> dict:
@@ -63,15 +51,8 @@ def verdicts(results: dict) -> list[dict]:
     return out
 
 
-# ---------------------------------------------------------------------------------------------- tables
-
 def _kv(rows) -> str:
     return markdown_table(["", ""], [(k, str(v)) for k, v in rows], align="ll")
-
-
-def _busy(m: dict) -> str:
-    b = m.get("busy_processes")
-    return "-" if b is None else ", ".join(f"{p['name']} (nice {p['nice']}, {fmt(p['cores'], 2)} cores)" for p in b) or "none"
 
 
 def _machine(results: dict) -> str:
@@ -81,13 +62,11 @@ def _machine(results: dict) -> str:
             ("Python", m["python"]), ("numpy", m["numpy"]), ("onnxruntime", m["onnxruntime"]),
             ("torch", m.get("torch") or "-")]
     rows.append(("onnxruntime threads (sections 1-2)", str(results["threads"])))
-    if results.get("engine_config"):
-        e = results["engine_config"]
+    if e := results.get("engine_config"):
         rows.append(("engine configuration (sections 3-4)",
-                     f"{cores_label({'threads': e['intra_threads'], 'row_split': e['row_split']})} (one autoregressive step "
-                     f"at batch {e['batch']}: " + ", ".join(f"{k}: {fmt(v)} ms" for k, v in e["probe_ms"].items()) + ")"))
-    rows += [("1-minute load average at start / end", f"{m.get('load_avg_1m')} / {end.get('load_avg_1m')}"),
-             ("other busy processes at start / end", f"{_busy(m)} / {_busy(end)}")]
+                     f"{e['intra_threads']} onnxruntime thread(s), rows split across {e['row_split']} (one autoregressive "
+                     f"step at batch {e['batch']}: " + ", ".join(f"{k}: {fmt(v)} ms" for k, v in e["probe_ms"].items()) + ")"))
+    rows.append(("1-minute load average at start / end", f"{m.get('load_avg_1m')} / {end.get('load_avg_1m')}"))
     if c:
         top = ", ".join(f"{x['name']} {fmt(x['mean_cores'], 2)}" for x in c.get("top", [])) or "-"
         rows += [(f"cores used by other processes (every {fmt(c.get('interval_s'))} s): mean / max / share of the run "

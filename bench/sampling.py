@@ -12,11 +12,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 
-from bench import REPO
 from bench import flops as F
+from bench.calls import call_inputs
+from bench.live import request_inputs
 from bench.models import ModelUnderTest
 from bench.stats import interleave, median, per_call, spread, time_calls
+from model.nn.reference_sampler import sample
+from model.runtime.bundle import load_bundle
+from model.runtime.rollout import GenerationJob, run_to_completion
+from model.runtime.samplers import SamplerSpec
+from service.engine import Engine
+from service.schemas import GenerateSpec, SamplerChoice
+from service.settings import Settings
 
 log = logging.getLogger(__name__)
 
@@ -36,27 +45,10 @@ class Setting:
         return f"{self.sampler.upper()} {self.steps} steps, {self.frames_per_step} frame(s) kept per step"
 
 
-def request_inputs(manifest, frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Raw history poses (T_h, P), history controls (T_h, 3) and ``frames`` controls: the first clip of
-    the skeleton's prepared data when present (realistic values), else the mean pose walking forward."""
-    T_h, P = manifest.history_frames, manifest.pose_dim
-    path = REPO / "data" / "prepared" / f"{manifest.skeleton.name}.npz"
-    if path.is_file():
-        with np.load(path, allow_pickle=False) as z:
-            clip = z["clips"][0]
-        future = clip[T_h:, P:]
-        return clip[:T_h, :P].copy(), clip[:T_h, P:].copy(), np.tile(future, (-(-frames // len(future)), 1))[:frames]
-    pose, control = manifest.normalization.pose_mean, manifest.normalization.control_mean
-    return np.tile(pose, (T_h, 1)), np.tile(control, (T_h, 1)), np.tile(control, (frames, 1))
-
-
 def engine_config(mut: ModelUnderTest, threads: int, batch: int = 64, rounds: int = 3, seconds: float = 0.5) -> dict:
     """How the engine uses ``threads`` cores: the fastest of ``threads`` onnxruntime threads, one thread
     with the rows split across ``threads``, and one thread, for one autoregressive step's model calls
     (an encoder call and ten decoder calls at ``batch`` rows), alternating rounds."""
-    from bench.calls import call_inputs
-    from model.runtime.bundle import load_bundle
-
     x = call_inputs(mut, batch)
     bundles = {c: load_bundle(mut.bundle_dir, c[0], 1, row_split=c[1]) for c in sorted({(threads, 1), (1, threads), (1, 1)})}
 
@@ -78,10 +70,6 @@ def engine_config(mut: ModelUnderTest, threads: int, batch: int = 64, rounds: in
 def engine_run(bundle, setting: Setting, n: int, frames: int, threads: int) -> dict:
     """N concurrent requests of ``frames`` frames through a fresh engine, with the seconds, calls and
     rows of its encoder and decoder calls (its own metrics)."""
-    from service.engine import Engine
-    from service.schemas import GenerateSpec, SamplerChoice
-    from service.settings import Settings
-
     big = max(64, n)
     engine = Engine(Settings(warmup=False, max_active_jobs=big, max_queue=big, max_batch_rows=big, max_streams=big,
                              stream_capacity=big, max_frames_per_request=max(600, frames), request_timeout_s=3600.0,
@@ -132,17 +120,11 @@ class Naive:
     serving requests one after another, with the engine's weights, sampler and inputs."""
 
     def __init__(self, mut: ModelUnderTest, setting: Setting, manifest) -> None:
-        import torch
-
-        from model.runtime.samplers import SamplerSpec
-
-        self.torch, self.model, self.manifest, self.setting = torch, mut.torch_model()[0], manifest, setting
+        self.model, self.manifest, self.setting = mut.torch_model()[0], manifest, setting
         self.sampler, self.threads, self._inputs = SamplerSpec(setting.sampler, setting.steps), 1, {}
 
     def request(self, seed: int, frames: int, whole_network: bool = False) -> np.ndarray:
         """One request; ``whole_network``: plain Algorithm 2 (``_WholeNetwork``)."""
-        from model.nn.reference_sampler import sample
-
         if frames not in self._inputs:
             norm, (hp, hc, ctrl) = self.manifest.normalization, request_inputs(self.manifest, frames)
             self._inputs[frames] = (norm.normalize_pose(hp), norm.normalize_control(hc), norm.normalize_control(ctrl))
@@ -152,7 +134,7 @@ class Naive:
 
     def probe_threads(self, candidates: tuple[int, ...], seconds: float = 1.0) -> dict[int, float]:
         """Seconds per decoder call at batch 1 for each torch thread count (interleaved); keeps the fastest."""
-        torch, m = self.torch, self.manifest
+        m = self.manifest
         y, s = torch.randn(1, m.horizon_frames, m.pose_dim), torch.tensor([m.schedule.steps // 2])
         with torch.inference_mode():
             ctx = self.model.encode(torch.randn(1, m.history_frames, m.pose_dim),
@@ -172,7 +154,7 @@ class Naive:
         """N requests one after another; per-stream frames/s = F / each request's completion time. With
         ``budget_s``, it stops after the request that crosses the budget: the completion times of the
         requests not served are extrapolated as i x the median request time (``requests_measured`` < N)."""
-        self.torch.set_num_threads(self.threads)
+        torch.set_num_threads(self.threads)
         t0 = time.perf_counter()
         done_at, durations, total = [], [], 0
         for i in range(n):
@@ -191,9 +173,6 @@ class Naive:
 def profile_tick_loop(bundle, setting: Setting, n: int, frames: int) -> dict:
     """cProfile of ``run_to_completion`` over N jobs (the engine's work without the service): the top 12
     functions by own time."""
-    from model.runtime.rollout import GenerationJob, run_to_completion
-    from model.runtime.samplers import SamplerSpec
-
     m = bundle.manifest
     hp, hc, ctrl = request_inputs(m, frames)
     jobs = [GenerationJob(m, hp, hc, ctrl, seed=i, sampler=SamplerSpec(setting.sampler, setting.steps),
@@ -220,8 +199,6 @@ def bench_setting(mut: ModelUnderTest, setting: Setting, sessions: tuple[int, ..
                   naive_max_threads: int | None = None) -> dict:
     """The engine (``threads`` onnxruntime threads, ``row_split``) at each concurrency, against the naive
     loop (``naive``: on the faster of 1 .. ``naive_max_threads`` torch threads), in alternating rounds."""
-    from model.runtime.bundle import load_bundle
-
     bundle = load_bundle(mut.bundle_dir, threads, 1, row_split=row_split)
     out = {"model": mut.label, "setting": setting.key, "title": setting.title, "sampler": setting.label(),
            "flops_per_frame": F.flops_per_frame(mut.dims, setting.steps, setting.frames_per_step), "threads": threads,

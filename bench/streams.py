@@ -14,10 +14,16 @@ import sys
 import time
 from pathlib import Path
 
+import grpc
+import httpx
+
 from bench import REPO
-from bench.live import Server, Stream, stream_start_pb, stub
+from bench.live import Server, Stream, request_inputs, stream_start_pb, stub
+from bench.machine import cpu_model
 from bench.stats import median, percentile
 from bench.tables import markdown_table
+from model.eval.sources import parse_sampler
+from model.runtime.bundle import read_manifest, resolve_bundle
 
 log = logging.getLogger(__name__)
 
@@ -59,17 +65,10 @@ async def grpc_streams(target: str, bundle: str, n: int, seconds: float, chunk: 
     """``n`` real-time StreamGenerate calls (the load client, in its own process): stream k sends
     ``chunk`` controls every ``chunk / FPS`` s at phase k / n of that period; ``sampler``: "NAME:STEPS"
     in every StreamStart (default: the model's)."""
-    import grpc
-
-    from bench.sampling import request_inputs
-    from model.runtime.bundle import read_manifest
-
     total, period = int(round(seconds * FPS)), chunk / FPS
     hp, hc, ctrl = request_inputs(read_manifest(Path(bundle)), total)
     body = {"history": {"poses": hp.tolist(), "controls": hc.tolist()}, "controls": []}
     if sampler:
-        from model.eval.sources import parse_sampler
-
         body["sampler"] = dict(zip(("name", "steps"), parse_sampler(sampler)))
     async with grpc.aio.insecure_channel(target, options=[("grpc.max_receive_message_length", 8 << 20)]) as channel:
         grpc_stub = stub(channel)
@@ -156,8 +155,6 @@ def stream_search(server: Server, bundle: Path, chunk: int, n: int, seconds: flo
 
 def measure_setting(name: str, cfg: dict, seconds: float, ladder_seconds: float, quick: bool) -> dict:
     """Each client pattern at its target load, then ``stream_search``'s ladder (none with ``quick``)."""
-    from model.runtime.bundle import resolve_bundle
-
     bundle = resolve_bundle(cfg["bundle"])
     out: dict = {"setting": name, **cfg, "patterns": []}
     with Server.bench(bundle, cfg["threads"], env=cfg["env"]) as server:
@@ -173,10 +170,6 @@ def measure_setting(name: str, cfg: dict, seconds: float, ladder_seconds: float,
 
 def measure_admission(cfg: dict, seconds: float) -> dict:
     """The capacity from the start-up self-benchmark (``GET /model``), then twice that many joystick streams."""
-    import httpx
-
-    from model.runtime.bundle import resolve_bundle
-
     bundle = resolve_bundle(cfg["bundle"])
     with Server.bench(bundle, cfg["threads"], env={**cfg["env"], "MODIFF_STREAM_CAPACITY": 0}) as server:
         limits = httpx.get(server.url + "/model", timeout=10).json()["limits"]
@@ -256,8 +249,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-admission", action="store_true")
     ap.add_argument("--quick", action="store_true", help="the targets only, no ladder")
     args = ap.parse_args(argv)
-    from bench.machine import cpu_model
-
     names = [c for c in args.configs.split(",") if c]
     if unknown := [c for c in names if c not in CONFIGS]:
         ap.error(f"--configs: unknown {unknown}; expected some of {list(CONFIGS)}")
