@@ -64,13 +64,12 @@ class Server:
     grpc_port: int = 0
 
     @classmethod
-    def bench(cls, bundle: Path, threads: int, row_split: int = 1, env: dict | None = None) -> "Server":
+    def bench(cls, bundle: Path, threads: int, env: dict | None = None) -> "Server":
         """A started server sized for a benchmark: stream and job caps of 256 (the model, not a limit,
-        decides), ``threads`` onnxruntime threads and ``row_split``; ``env``: more ``MODIFF_*`` values."""
+        decides), ``threads`` onnxruntime threads; ``env``: more ``MODIFF_*`` values."""
         caps = {k: 256 for k in ("MODIFF_MAX_STREAMS", "MODIFF_STREAM_CAPACITY", "MODIFF_MAX_ACTIVE_JOBS", "MODIFF_MAX_QUEUE")}
         return cls(Path(bundle), env={**caps, "MODIFF_INTRA_OP_THREADS": threads, "MODIFF_INTER_OP_THREADS": 1,
-                                      "MODIFF_ROW_SPLIT": row_split, "MODIFF_LOG_LEVEL": "WARNING",
-                                      **(env or {})}).start(timeout=180.0)
+                                      "MODIFF_LOG_LEVEL": "WARNING", **(env or {})}).start(timeout=180.0)
 
     @property
     def url(self) -> str:
@@ -161,9 +160,6 @@ class Server:
         self.stop()
 
 
-# ----------------------------------------------------------------------------------- requests
-
-
 def generate_body(base: dict, frames: int, k: int = 0, sampler: dict | None = None) -> dict:
     """``base`` (a ``/generate`` body) as request ``k``: its own session and seed, ``frames`` controls
     varied a little with ``k``, ``sampler`` when given."""
@@ -218,9 +214,6 @@ def stream_start_pb(body: dict, lookahead: int | None = None):
     if g.HasField("sampler"):
         start.sampler.CopyFrom(g.sampler)
     return pb.StreamRequest(start=start)
-
-
-# ----------------------------------------------------------------------------------- clients
 
 
 @dataclass

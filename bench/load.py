@@ -15,7 +15,6 @@ import math
 import random
 import signal
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,10 +22,10 @@ from pathlib import Path
 import grpc
 import httpx
 
-from bench import REPO, SHIPPED
+from bench import SHIPPED
 from bench.live import (GAUGES, Server, Stream, Tally, closed_loop, generate_body, generate_pb, post,
                         stream_start_pb, stub, unary)
-from bench.tables import markdown_table
+from bench.stats import markdown_table
 
 log = logging.getLogger(__name__)
 
@@ -60,16 +59,6 @@ QUICK = Sizes(frames=4, capacity_s=4.0, overload_s=5.0, soak_s=15.0,
 FULL = Sizes(frames=8, capacity_s=20.0, overload_s=30.0, soak_s=180.0,
              soak_workers={"rest": 4, "grpc": 4, "stream": 4, "reconstruct": 1}, max_requests=200000,
              service_env={}, stream_s=1800.0, stream_hz=20.0, stream_window_s=60.0)
-
-
-def default_bundle(tmp: Path) -> Path:
-    """The shipped bundle when present, else an analytic bundle written into ``tmp``."""
-    if (SHIPPED / "manifest.json").is_file():
-        return SHIPPED
-    sys.path.insert(0, str(REPO))
-    from tests.fixtures.bundles import make_analytic_bundle
-
-    return make_analytic_bundle(tmp / "analytic_bundle", imperfection=0.3)
 
 
 def bodies(url: str) -> dict:
@@ -374,7 +363,7 @@ def write_report(out: Path, result: dict) -> None:
 def run(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.load", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=Path("load-out"), help="where load.json and load.md go")
-    p.add_argument("--bundle", type=Path, help="bundle directory (default: the shipped bundle, else an analytic one)")
+    p.add_argument("--bundle", type=Path, default=SHIPPED, help="bundle directory (default: the shipped one)")
     p.add_argument("--quick", action="store_true", help="the CI-sized run (small limits, seconds)")
     p.add_argument("--only", choices=SECTIONS, action="append", help="run only these parts")
     p.add_argument("--overload-factor", type=float, default=2.0)
@@ -389,24 +378,22 @@ def run(argv: list[str] | None = None) -> int:
     parts = args.only or list(SECTIONS)
     result: dict = {"size": "quick" if args.quick else "full", "frames": sizes.frames,
                     "command": "python -m bench.load " + " ".join(argv if argv is not None else sys.argv[1:])}
-    with tempfile.TemporaryDirectory(prefix="modiff-load-") as tmp:
-        bundle = args.bundle or default_bundle(Path(tmp))
-        result["bundle"] = "shipped" if bundle == SHIPPED else "analytic" if args.bundle is None else "given"
-        if on_one_server := [n for n in ("overload", "soak", "long_stream") if n in parts]:
-            server = Server(bundle, env=sizes.service_env).start()
-            try:
-                base = bodies(server.url)
-                result["model"] = {k: base["model"][k] for k in ("name", "version", "limits")}
-                for name in on_one_server:
-                    log.info("%s run", name)
-                    result[name] = (run_overload(server, base, sizes, args.overload_factor) if name == "overload"
-                                    else globals()[f"run_{name}"](server, base, sizes))
-            finally:
-                result["exit_code"] = server.stop()
-                result["server_log_has_traceback"] = "Traceback" in server.log_text()
-        if "shutdown" in parts:
-            log.info("shutdown run")
-            result["shutdown"] = run_shutdown(bundle, sizes, args.grace_s)
+    result["bundle"] = "shipped" if args.bundle == SHIPPED else args.bundle.name
+    if on_one_server := [n for n in ("overload", "soak", "long_stream") if n in parts]:
+        server = Server(args.bundle, env=sizes.service_env).start()
+        try:
+            base = bodies(server.url)
+            result["model"] = {k: base["model"][k] for k in ("name", "version", "limits")}
+            for name in on_one_server:
+                log.info("%s run", name)
+                result[name] = (run_overload(server, base, sizes, args.overload_factor) if name == "overload"
+                                else globals()[f"run_{name}"](server, base, sizes))
+        finally:
+            result["exit_code"] = server.stop()
+            result["server_log_has_traceback"] = "Traceback" in server.log_text()
+    if "shutdown" in parts:
+        log.info("shutdown run")
+        result["shutdown"] = run_shutdown(args.bundle, sizes, args.grace_s)
     failed = result["failed"] = [f"{s}.{n}" for s in SECTIONS for n, ok in result.get(s, {}).get("checks", {}).items()
                                  if not ok]
     write_report(args.out, result)

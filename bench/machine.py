@@ -86,15 +86,6 @@ def _proc_table() -> dict[int, tuple[int, int, int, str]]:
     return {int(p.name): st for p in Path("/proc").iterdir() if p.name.isdigit() and (st := _proc_stat(p.name))}
 
 
-def _cores_used(prev: dict, cur: dict, seconds: float, skip: set[int]) -> dict[tuple[str, int], float]:
-    """Cores used over ``seconds`` between two ``_proc_table``s, by (name, nice), the ``skip`` pids left out."""
-    tick, out = os.sysconf("SC_CLK_TCK"), {}
-    for pid, (cpu, nice, _, name) in cur.items():
-        if pid in prev and pid not in skip and cpu > prev[pid][0]:
-            out[name, nice] = out.get((name, nice), 0.0) + (cpu - prev[pid][0]) / tick / max(seconds, 1e-6)
-    return out
-
-
 def _cpu_steal() -> tuple[int, int] | None:
     """(steal, total) jiffies over all CPUs from /proc/stat."""
     try:
@@ -126,11 +117,12 @@ class ContentionMonitor:
             ours = {os.getpid()}  # this process and its descendants
             while new := {pid for pid, (_, _, ppid, _) in cur.items() if ppid in ours} - ours:
                 ours |= new
-            used = _cores_used(prev, cur, now - t_prev, ours)
-            for (name, nice), cores in used.items():
-                key = f"{name} (nice {nice})"
-                self.names[key] = self.names.get(key, 0.0) + cores * (now - t_prev)
-            self.samples.append(sum(used.values()))
+            dt, used = max(now - t_prev, 1e-6), 0.0
+            for pid, (cpu, nice, _, name) in cur.items():
+                if pid in prev and pid not in ours and cpu > prev[pid][0]:
+                    used += (cores := (cpu - prev[pid][0]) / os.sysconf("SC_CLK_TCK") / dt)
+                    self.names[f"{name} (nice {nice})"] = self.names.get(f"{name} (nice {nice})", 0.0) + cores * dt
+            self.samples.append(used)
             self.times.append(now)
             prev, t_prev, st_prev = cur, now, st
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from bench import REPO
 from bench import flops as F
-from bench.tables import fmt, fmt_spread, markdown_table
+from bench.stats import fmt, fmt_spread, markdown_table
 
 TARGET_LIMIT_FRACTION = 0.75
 TARGET_NAIVE_RATIO = 8.0

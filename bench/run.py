@@ -57,10 +57,6 @@ class Context:
         return machine.peak(self.threads, self.plan["peak_sizes"], self.plan["peak_seconds"])
 
 
-def section_peak(ctx: Context) -> None:
-    ctx.results["peak"] = ctx.timed("peak", ctx.peak)
-
-
 def section_calls(ctx: Context) -> None:
     from bench.calls import bench_model_calls, op_profile
 
@@ -114,7 +110,9 @@ def run(args: argparse.Namespace) -> int:
     ctx = Context(args, results)
     results["plan"] = {k: str(v) for k, v in ctx.plan.items()}
     results["models"] = [models.describe(ctx.paper), models.describe(ctx.cpu)]
-    for name in SECTIONS:
+    if "peak" in args.sections:
+        results["peak"] = ctx.timed("peak", ctx.peak)
+    for name in ("calls", "sampling"):
         if name in args.sections:
             globals()[f"section_{name}"](ctx)
     if "peak" in args.sections and set(args.sections) - {"peak"}:  # once more at the end: the machine drifts
@@ -131,13 +129,6 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _sections(text: str) -> list[str]:
-    names = [s.strip() for s in text.split(",") if s.strip()]
-    if unknown := sorted(set(names) - set(SECTIONS)):
-        raise argparse.ArgumentTypeError(f"unknown {unknown} (expected {','.join(SECTIONS)})")
-    return names
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.run", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="docs/bench", help="directory for results.json and tables.md")
@@ -149,10 +140,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", default="runs/bench", help="work directory: exports and quantized graphs")
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1,
                     help="threads of every measurement and of the matmul limit (default: nproc)")
-    ap.add_argument("--sections", type=_sections, default=list(SECTIONS),
-                    help=f"comma-separated subset of {','.join(SECTIONS)}")
+    ap.add_argument("--sections", type=lambda s: [x.strip() for x in s.split(",") if x.strip()],
+                    default=list(SECTIONS), help=f"comma-separated subset of {','.join(SECTIONS)}")
     ap.add_argument("--log-level", default="INFO")
     args = ap.parse_args(argv)
+    if unknown := sorted(set(args.sections) - set(SECTIONS)):
+        ap.error(f"--sections: unknown {unknown} (expected {','.join(SECTIONS)})")
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     for noisy in ("httpx", "onnxscript", "onnx_ir", "torch.onnx", "torch.export", "service.engine", "model.runtime.bundle"):
         logging.getLogger(noisy).setLevel(logging.WARNING)

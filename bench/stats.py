@@ -1,4 +1,5 @@
-"""Small statistics for noisy timings: medians with spread, percentiles, interleaved repeats."""
+"""Statistics for noisy timings (medians with spread, percentiles, interleaved repeats) and the
+markdown tables and number formatting of every report."""
 
 from __future__ import annotations
 
@@ -8,21 +9,19 @@ from typing import Callable, Sequence
 
 
 def median(xs: Sequence[float]) -> float:
-    """Median of a non-empty sequence (mean of the two middle values for an even count)."""
+    """Median (mean of the two middle values for an even count); NaN for none."""
     s = sorted(float(x) for x in xs)
-    if not s:
-        return float("nan")
     n = len(s)
-    return s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
+    return float("nan") if not n else s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
 
 
 def percentile(xs: Sequence[float], q: float) -> float:
     """The q-th percentile (0..100) with linear interpolation between order statistics (numpy's default)."""
+    if not 0.0 <= q <= 100.0:
+        raise ValueError(f"percentile: q must be in [0, 100], got {q}")
     s = sorted(float(x) for x in xs)
     if not s:
         return float("nan")
-    if not 0.0 <= q <= 100.0:
-        raise ValueError(f"percentile: q must be in [0, 100], got {q}")
     pos = (len(s) - 1) * q / 100.0
     lo, hi = math.floor(pos), math.ceil(pos)
     return s[lo] + (s[hi] - s[lo]) * (pos - lo)
@@ -35,8 +34,8 @@ def spread(xs: Sequence[float]) -> tuple[float, float, float]:
 
 
 def time_calls(fn: Callable[[], object], repeats: int, min_seconds: float = 0.0, warmup: int = 1) -> list[float]:
-    """Seconds per call of ``fn``: ``warmup`` untimed calls, then at least ``repeats`` timed calls
-    and at least ``min_seconds`` in total (one timing per call, time.perf_counter)."""
+    """Seconds per call of ``fn``: ``warmup`` untimed calls, then at least ``repeats`` timed calls and
+    at least ``min_seconds`` in total."""
     for _ in range(warmup):
         fn()
     out: list[float] = []
@@ -53,11 +52,44 @@ def per_call(fn: Callable[[], object], seconds: float) -> float:
     return median(time_calls(fn, repeats=1, min_seconds=seconds, warmup=0))
 
 
-def interleave(cases: dict[str, Callable[[], float]], rounds: int) -> dict[str, list[float]]:
-    """Run each case once per round, in turn (A B C A B C ...), so that a drift of the machine's
-    speed hits every case alike; each case returns one measurement. Returns the lists per case."""
-    out: dict[str, list[float]] = {k: [] for k in cases}
+def interleave(cases: dict, rounds: int) -> dict[object, list[float]]:
+    """Each case once per round, in turn (A B C A B C ...), so that a drift of the machine's speed hits
+    every case alike; each returns one measurement."""
+    out: dict = {k: [] for k in cases}
     for _ in range(rounds):
         for name, fn in cases.items():
             out[name].append(float(fn()))
     return out
+
+
+def fmt(x, digits: int = 3) -> str:
+    """A number with ``digits`` significant digits (integers above that stay whole); '-' for None/NaN."""
+    if x is None or isinstance(x, str):
+        return "-" if x is None else x
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    x = float(x)
+    if math.isnan(x) or math.isinf(x):
+        return "-"
+    if x == 0:
+        return "0"
+    mag = math.floor(math.log10(abs(x)))
+    return f"{x:,.0f}" if mag >= digits - 1 else f"{x:.{max(0, digits - 1 - mag)}f}"
+
+
+def fmt_spread(med, lo, hi, digits: int = 3) -> str:
+    """'median (min-max)'."""
+    return "-" if med is None else f"{fmt(med, digits)} ({fmt(lo, digits)}-{fmt(hi, digits)})"
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence], align: str | None = None) -> str:
+    """A GitHub markdown table, cells through ``fmt`` unless already strings; ``align``: 'l' or 'r' per
+    column (default: the first left, the rest right)."""
+    n = len(header)
+    align = align or ("l" + "r" * (n - 1))
+    if len(align) != n or any(len(r) != n for r in rows):
+        raise ValueError(f"expected {n} alignment characters and cells in every row")
+    lines = ["| " + " | ".join(str(h) for h in header) + " |",
+             "| " + " | ".join("---:" if a == "r" else "---" for a in align) + " |"]
+    lines += ["| " + " | ".join(c if isinstance(c, str) else fmt(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)

@@ -20,8 +20,7 @@ import httpx
 from bench import REPO
 from bench.live import Server, Stream, request_inputs, stream_start_pb, stub
 from bench.machine import cpu_model
-from bench.stats import median, percentile
-from bench.tables import markdown_table
+from bench.stats import markdown_table, median, percentile
 from model.eval.sources import parse_sampler
 from model.runtime.bundle import read_manifest, resolve_bundle
 
@@ -52,13 +51,6 @@ CONFIGS = {
 def pattern_name(chunk: int) -> str:
     """The client pattern of ``chunk`` controls per message: ``joystick`` (1) or ``chunkN``."""
     return "joystick" if chunk == 1 else f"chunk{chunk}"
-
-
-def stream_target(pattern: str) -> int:
-    return STREAM_TARGETS[pattern]
-
-
-# ----------------------------------------------------------------------------------- one load
 
 
 async def grpc_streams(target: str, bundle: str, n: int, seconds: float, chunk: int, sampler: str | None = None) -> dict:
@@ -150,9 +142,6 @@ def stream_search(server: Server, bundle: Path, chunk: int, n: int, seconds: flo
             "ladder_top_passed": fail is None, "trials": trials}
 
 
-# ----------------------------------------------------------------------------------- the run
-
-
 def measure_setting(name: str, cfg: dict, seconds: float, ladder_seconds: float, quick: bool) -> dict:
     """Each client pattern at its target load, then ``stream_search``'s ladder (none with ``quick``)."""
     bundle = resolve_bundle(cfg["bundle"])
@@ -160,7 +149,7 @@ def measure_setting(name: str, cfg: dict, seconds: float, ladder_seconds: float,
     with Server.bench(bundle, cfg["threads"], env=cfg["env"]) as server:
         grpc_trial(server, bundle, 2, 2.0, 1)  # warm-up
         for chunk in (1, 4):
-            target = stream_target(pattern_name(chunk))
+            target = STREAM_TARGETS[pattern_name(chunk)]
             s = stream_search(server, bundle, chunk, target, seconds, sampler=cfg.get("sampler"),
                               walk_seconds=ladder_seconds, walk=0 if quick else 64)
             out["patterns"].append({"pattern": s["pattern"], "target": target, "at_target": s["trials"][0],

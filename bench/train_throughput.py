@@ -12,8 +12,7 @@ import tempfile
 from pathlib import Path
 
 from bench.flops import Dims, decoder_graph, encoder_graph
-from bench.stats import median, time_calls
-from bench.tables import markdown_table
+from bench.stats import markdown_table, median, time_calls
 
 log = logging.getLogger("bench.train_throughput")
 
@@ -34,18 +33,9 @@ def _trainer(preset: str, data: str, batch: int, k: int, autocast: str, threads:
     return Trainer(cfg, load_prepared(data), Path(data).name, out, Dist(), progress=False)
 
 
-def time_steps(trainer, steps: int, seed: int) -> float:
-    """Median seconds per optimiser step (batch cut, loss, backward, Adam, EMA) after one untimed step."""
-    import numpy as np
-
-    rng = np.random.default_rng(seed)
-    n, b = len(trainer.windows), trainer.cfg.train.batch_size
-    return median(time_calls(lambda: trainer.optimizer_step(*trainer.windows.get(rng.integers(0, n, size=b)), 0.1),
-                             repeats=steps, warmup=1))
-
-
 def run(args) -> dict:
     """The settings interleaved over rounds; the training GFLOP/s is 3x the analytic forward count."""
+    import numpy as np
     import torch
 
     from bench.machine import peak
@@ -60,9 +50,11 @@ def run(args) -> dict:
              for t in args.threads for a in {"", *args.autocast}}
     per = {s: [] for s in settings}
     for r in range(args.rounds):
-        for s in settings:
+        for s in settings:  # median seconds per optimiser step (batch cut, loss, backward, Adam, EMA)
             torch.set_num_threads(s[0])
-            per[s].append(time_steps(trainers[s], args.steps, seed=r))
+            tr, rng = trainers[s], np.random.default_rng(r)
+            per[s].append(median(time_calls(lambda: tr.optimizer_step(*tr.windows.get(
+                rng.integers(0, len(tr.windows), size=s[1])), 0.1), repeats=args.steps, warmup=1)))
             log.info("round %d %s: %.3f s/step", r, s, per[s][-1])
     rows = []
     for (t, b, k, a), ts in per.items():

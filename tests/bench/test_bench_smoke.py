@@ -12,8 +12,7 @@ import pytest
 
 from bench import flops as F
 from bench import report
-from bench.stats import interleave, median, percentile, spread
-from bench.tables import fmt, fmt_spread, markdown_table
+from bench.stats import fmt, fmt_spread, interleave, markdown_table, median, percentile, spread
 
 # The tiny preset (model.nn.config._tiny) at the humanoid3d pose size.
 TINY = F.Dims(history_frames=10, horizon_frames=10, pose_dim=45, control_dim=3, width=16, heads=2, ff_width=32,
