@@ -63,9 +63,10 @@ def _machine(results: dict) -> str:
             ("torch", m.get("torch") or "-")]
     rows.append(("onnxruntime threads (sections 1-2)", str(results["threads"])))
     if e := results.get("engine_config"):
-        rows.append(("engine configuration (sections 3-4)",
-                     f"{e['intra_threads']} onnxruntime thread(s), rows split across {e['row_split']} (one autoregressive "
-                     f"step at batch {e['batch']}: " + ", ".join(f"{k}: {fmt(v)} ms" for k, v in e["probe_ms"].items()) + ")"))
+        t, k = e["intra_threads"], e["row_split"]
+        rows.append(("engine configuration (sections 3-4)", f"{t} onnxruntime thread{'s' * (t != 1)}"
+                     + (f", rows split across {k} threads" if k > 1 else "") + f" (one autoregressive step at batch "
+                     f"{e['batch']}: " + ", ".join(f"{k}: {fmt(v)} ms" for k, v in e["probe_ms"].items()) + ")"))
     rows.append(("1-minute load average at start / end", f"{m.get('load_avg_1m')} / {end.get('load_avg_1m')}"))
     if c:
         top = ", ".join(f"{x['name']} {fmt(x['mean_cores'], 2)}" for x in c.get("top", [])) or "-"
