@@ -24,6 +24,7 @@ import httpx
 import numpy as np
 
 from bench import REPO
+from bench.machine import proc_cpu_s
 from bench.stats import percentile
 from modiff.v1 import modiff_pb2 as pb
 from modiff.v1 import modiff_pb2_grpc as pb_grpc
@@ -111,8 +112,6 @@ class Server:
 
     def cpu_s(self) -> float | None:
         """User + system CPU seconds of the server process so far."""
-        from bench.machine import proc_cpu_s
-
         return proc_cpu_s(self.proc.pid) if self.proc else None
 
     def log_text(self) -> str:

@@ -12,9 +12,19 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import onnx
+import torch
 
 from bench import REPO, SHIPPED
 from bench import flops as F
+from model.nn.config import get_preset
+from model.nn.export import check_parity, export_model, load_run
+from model.nn.network import MoDiff
+from model.nn.train import CHECKPOINT
+from model.runtime.bundle import write_manifest
+from model.runtime.normalization import Normalization
+from model.runtime.quantize import quantize_bundle
+from model.skeleton import get_skeleton
 
 log = logging.getLogger(__name__)
 
@@ -39,8 +49,6 @@ class ModelUnderTest:
 
     def torch_model(self):
         """(MoDiff in eval mode, Config) with this bundle's weights."""
-        from model.nn.export import load_run
-
         if self.torch_run is None:
             raise RuntimeError(f"{self.label}: no torch weights for this bundle (pass --torch-weights RUN_DIR)")
         return load_run(self.torch_run)[:2]
@@ -50,15 +58,6 @@ def random_export(preset: str, work: Path) -> ModelUnderTest:
     """A randomly initialised ``preset`` model (the same dense work as a trained one) exported through
     ``model.nn.export.export_model``, with the statistics of the preset's prepared data when present;
     cached in ``work`` while the preset's config is unchanged."""
-    import torch
-
-    from model.nn.config import get_preset
-    from model.nn.export import export_model
-    from model.nn.network import MoDiff
-    from model.nn.train import CHECKPOINT
-    from model.runtime.normalization import Normalization
-    from model.skeleton import get_skeleton
-
     skeleton = get_skeleton(PRESET_SKELETON[preset])
     P = skeleton.pose_dim
     cfg = get_preset(preset).replace(model={"pose_dim": P})
@@ -87,10 +86,6 @@ def _from_bundle(bundle_dir: Path, label: str, torch_run: Path | None, torch_sou
                  shipped: bool = False) -> ModelUnderTest:
     """The bundle's dimensions from its manifest and preset, checked against its encoder graph's
     ``cross_k`` output (else the FLOP count would not match the bundle)."""
-    import onnx
-
-    from model.nn.config import get_preset
-
     manifest = json.loads((Path(bundle_dir) / "manifest.json").read_text())
     preset = manifest["model"].get("preset", "cpu")
     cfg = get_preset(preset).model
@@ -111,8 +106,6 @@ def _from_bundle(bundle_dir: Path, label: str, torch_run: Path | None, torch_sou
 def find_run(bundle_dir: Path, first: str | None = None) -> Path | None:
     """A training run whose (EMA) weights reproduce ``bundle_dir``'s encoder and decoder outputs:
     ``first`` (a run directory), then ``runs/*``, newest first."""
-    from model.nn.export import check_parity, load_run
-
     runs = sorted((REPO / "runs").glob("*/checkpoint.pt"), key=lambda p: p.stat().st_mtime, reverse=True)
     for run in ([Path(first)] if first else []) + [p.parent for p in runs]:
         try:
@@ -145,8 +138,6 @@ def with_frames_per_step(mut: ModelUnderTest, work: Path, frames_per_step: int) 
     """A copy of the bundle with another default ``frames_per_step`` in its manifest (the service takes
     it from the manifest only). Copied, not linked: a bundle re-exported during a run cannot
     invalidate the copy's checksums."""
-    from model.runtime.bundle import write_manifest
-
     if int(mut.default_sampler.get("frames_per_step", 1)) == frames_per_step:
         return mut
     out = Path(work) / f"{Path(mut.bundle_dir).name}-k{frames_per_step}"
@@ -165,8 +156,6 @@ def with_frames_per_step(mut: ModelUnderTest, work: Path, frames_per_step: int) 
 def int8_bundle(mut: ModelUnderTest, work: Path) -> ModelUnderTest:
     """The same bundle with both graphs int8-quantized (``modiff quantize``) into
     ``work/NAME-int8-bundle``, redone when the source changed."""
-    from model.runtime.quantize import quantize_bundle
-
     src = json.loads((Path(mut.bundle_dir) / "manifest.json").read_text())
     out = Path(work) / f"{Path(mut.bundle_dir).name}-int8-bundle"
     try:

@@ -11,19 +11,21 @@ import os
 import tempfile
 from pathlib import Path
 
+import numpy as np
+import torch
+
 from bench.flops import Dims, decoder_graph, encoder_graph
+from bench.machine import peak
 from bench.stats import markdown_table, median, time_calls
+from model.data.dataset import load_prepared
+from model.nn.config import get_preset
+from model.nn.train import Dist, Trainer
+from model.runtime.schedule import PREDICTIONS
 
 log = logging.getLogger("bench.train_throughput")
 
 
 def _trainer(preset: str, data: str, batch: int, k: int, autocast: str, threads: int, prediction: str):
-    import torch
-
-    from model.data.dataset import load_prepared
-    from model.nn.config import get_preset
-    from model.nn.train import Dist, Trainer
-
     torch.set_num_threads(threads)
     cfg = get_preset(preset).replace(
         train={"batch_size": batch, "autocast": autocast, "max_steps": 10**6, "eval_every": 10**9,
@@ -35,12 +37,6 @@ def _trainer(preset: str, data: str, batch: int, k: int, autocast: str, threads:
 
 def run(args) -> dict:
     """The settings interleaved over rounds; the training GFLOP/s is 3x the analytic forward count."""
-    import numpy as np
-    import torch
-
-    from bench.machine import peak
-    from model.nn.config import get_preset
-
     d = Dims.from_config(get_preset(args.preset).model)
     enc, dec = encoder_graph(d), decoder_graph(d)
     settings = [(t, b, k, a) for t in args.threads for b in args.batch for k in args.k for a in args.autocast]
@@ -83,8 +79,6 @@ def table(res: dict) -> str:
 
 
 def main(argv=None) -> int:
-    from model.runtime.schedule import PREDICTIONS
-
     ints = lambda s: [int(x) for x in s.split(",")]  # noqa: E731
     ap = argparse.ArgumentParser(prog="python -m bench.train_throughput", description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="cpu")
