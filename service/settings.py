@@ -43,7 +43,7 @@ class Settings(BaseSettings):
                                   "frame early, once the previous frame's control is in (its frames are ready when "
                                   "their controls arrive; a control change shows at most stream_frames_per_step "
                                   "frames later)")
-    stream_load_target: float = Field(0.5, gt=0, le=1, description="self-benchmark: the share of each frame period "
+    stream_load_target: float = Field(0.4, gt=0, le=1, description="self-benchmark: the share of each frame period "
                                       "the model may take (docs/BENCHMARKS.md, 'Real-time streams')")
     max_queue: int = Field(64, ge=0, description="requests waiting for a slot in the batch; beyond: 429 / RESOURCE_EXHAUSTED")
     max_batch_rows: int = Field(64, ge=1, description="rows per encoder or decoder call")
