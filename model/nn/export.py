@@ -131,13 +131,12 @@ def _strip_debug_info(path: Path) -> None:
 
 
 def _session(path: Path):
+    """The graph as a bundle session runs it (``model.runtime.bundle.session_options``), one thread."""
     import onnxruntime as ort
 
-    so = ort.SessionOptions()
-    so.log_severity_level = 3
-    so.intra_op_num_threads = 1
-    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    from model.runtime.bundle import session_options
+
+    return ort.InferenceSession(str(path), session_options(1), providers=["CPUExecutionProvider"])
 
 
 def check_parity(model: MoDiff, cfg: Config, out: Path, batches: tuple[int, ...] = (1, 5), inputs: list[dict] | None = None,
