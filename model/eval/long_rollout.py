@@ -205,7 +205,7 @@ def markdown(report: dict) -> str:
     st = report["stance_rate"]
     lines.append(f"| stances instead (heel below {st['v_tol']:g} cm/s for >= {st['min_frames']} frames): recorded / "
                  f"rollout, whole | {st['recorded_rate']:.2f} / {st['whole_rate']:.2f} | "
-                 f"{st['whole_rate'] / st['recorded_rate']:.2f} |")
+                 f"{st['whole_rate'] / st['recorded_rate'] if st['recorded_rate'] > 0 else float('nan'):.2f} |")
     lines.append(f"| frames with a bone >15% off, whole rollout | {report['bones_off_15']:.1%} | |")
     if report["first_window_out_s"] is not None:
         lines += ["", f"First window out of the band starts at {report['first_window_out_s']:g} s."]

@@ -474,10 +474,11 @@ def footstep_onsets(speeds: np.ndarray, v_tol: float, min_frames: int = 1) -> np
     """Where footsteps start: ``(N, T', H)`` bool, True at the first sample of every footstep.
 
     A footstep is a run of at least ``min_frames`` samples below ``v_tol`` (as ``footstep_sweep``
-    counts them), but a run that touches the window's start began before it and is left out:
-    counting it (as f_est does) would add about one footstep per heel and clip whatever the
-    clip's length, so the rate of short recorded clips would be biased up against long rollouts.
-    A run cut by the window's end began inside it and counts whatever its length so far.
+    counts them), with two differences at the window's edges. A run that touches the window's
+    start began before it and is left out: counting it (as f_est does) would add about one
+    footstep per heel and clip whatever the clip's length, so the rate of short recorded clips
+    would be biased up against long rollouts. A run cut by the window's end began inside it and
+    counts whatever its length so far (``footstep_sweep`` requires ``min_frames`` of it too).
     """
     s = np.asarray(speeds, dtype=np.float64)
     if s.ndim != 3:
