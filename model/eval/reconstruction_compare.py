@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from model.runtime.cli import limb_joints as limb
+from model.runtime.cli import sampler_from_args
 from model.runtime.reconstruction import METHODS as RUNTIME_METHODS
 
 log = logging.getLogger(__name__)
@@ -107,7 +108,6 @@ def run(args: argparse.Namespace) -> int:
     from model.eval.protocol import load_test_set
     from model.runtime.bundle import load_bundle
     from model.runtime.reconstruction import reconstruct_many
-    from model.runtime.samplers import SamplerSpec
 
     bundle = load_bundle(args.bundle, intra_threads=args.threads)
     m = bundle.manifest
@@ -120,12 +120,7 @@ def run(args: argparse.Namespace) -> int:
     gap = args.gap or T_h
     poses, controls = test.poses[:, :F], test.controls[:, :F]  # (N, F, P), (N, F, 3)
     N = len(poses)
-    if args.sampler or args.steps:
-        name = args.sampler or m.default_sampler.name
-        steps = args.steps or (m.default_sampler.steps if name == m.default_sampler.name else m.schedule.steps)
-        sampler = SamplerSpec(name, steps)
-    else:
-        sampler = m.default_sampler
+    sampler = sampler_from_args(args, m)
     fps_ = args.frames_per_step or m.frames_per_step
     log.info("%d clips x %d frames, sampler %s %d, %d frames per step", N, F, sampler.name, sampler.steps, fps_)
 

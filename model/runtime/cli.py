@@ -179,7 +179,7 @@ def missing_mask(specs: list[str], skeleton, F: int) -> np.ndarray:
     return mask
 
 
-def _sampler(args, manifest):
+def sampler_from_args(args, manifest):
     """The sampler the flags ask for, checked against the bundle (the CLI is the runtime's boundary)."""
     from model.runtime.samplers import SamplerSpec
 
@@ -251,7 +251,7 @@ def _generate(args, bundle) -> int:
             raise SystemExit("--controls: the clip has no frames after the history")
     if frames < 1:
         raise SystemExit("--frames: expected >= 1")
-    sampler = _sampler(args, m)
+    sampler = sampler_from_args(args, m)
     res = generate(bundle, hist_p, hist_c, controls[:frames], seed=args.seed, sampler=sampler,
                    frames_per_step=args.frames_per_step, frames=frames)
     controls = controls[:frames]
@@ -284,7 +284,7 @@ def _reconstruct(args, bundle) -> int:
     damaged.reshape(F, J, 3)[removed] = np.nan
     if removed.all():
         raise SystemExit("--missing: removes every joint of every frame; nothing is left to reconstruct from")
-    sampler = _sampler(args, m)
+    sampler = sampler_from_args(args, m)
     res = reconstruct(bundle, damaged, ctl, method=args.method, seed=args.seed, sampler=sampler,
                       frames_per_step=args.frames_per_step)
     err = np.linalg.norm((res.poses - truth).reshape(F, J, 3), axis=-1)[res.filled]  # (n_filled,)
