@@ -28,6 +28,7 @@ log = logging.getLogger(__name__)
 
 FPS, LATENCY_BUDGET_MS, MIN_STREAM_FPS = 20.0, 100.0, 19.5
 STREAM_TARGETS = {"joystick": 32, "chunk4": 48}  # real-time streams at p99 < 100 ms (issue 14)
+CLIENT_LEAD_S = 0.5  # the load client starts its streams this long after it starts (connections first)
 
 
 def _setting(bundle: str = "default", threads: int = 1, sampler: str | None = None, frames_per_step: int = 4,
@@ -65,7 +66,7 @@ async def grpc_streams(target: str, bundle: str, n: int, seconds: float, chunk: 
     async with grpc.aio.insecure_channel(target, options=[("grpc.max_receive_message_length", 8 << 20)]) as channel:
         grpc_stub = stub(channel)
         await channel.channel_ready()
-        t_start = time.perf_counter() + 0.5
+        t_start = time.perf_counter() + CLIENT_LEAD_S
 
         def paced(k: int):
             async def controls(_):
@@ -100,10 +101,10 @@ async def grpc_streams(target: str, bundle: str, n: int, seconds: float, chunk: 
     return out
 
 
-def grpc_trial(server: Server, bundle: Path, n: int, seconds: float, chunk: int, sampler: str | None = None) -> dict:
+def grpc_trial(server: Server, n: int, seconds: float, chunk: int, sampler: str | None = None) -> dict:
     """One load of ``n`` streams from a second process (``python -m bench.streams client JSON``), with
     the server's CPU over it: ``server_cpu_cores``, ``server_cpu_ms_per_frame`` (None where unreadable)."""
-    args = {"target": server.grpc_target, "bundle": str(bundle), "n": n, "seconds": seconds, "chunk": chunk,
+    args = {"target": server.grpc_target, "bundle": str(server.bundle), "n": n, "seconds": seconds, "chunk": chunk,
             "sampler": sampler}
     cpu0 = server.cpu_s()
     p = subprocess.run([sys.executable, "-m", "bench.streams", "client", json.dumps(args)], cwd=str(REPO),
@@ -113,7 +114,7 @@ def grpc_trial(server: Server, bundle: Path, n: int, seconds: float, chunk: int,
     r = json.loads(p.stdout.strip().splitlines()[-1])
     cpu1 = server.cpu_s()
     used = None if cpu0 is None or cpu1 is None else cpu1 - cpu0
-    r["server_cpu_cores"] = None if used is None else used / (r["seconds"] + 0.5)  # + the client's lead
+    r["server_cpu_cores"] = None if used is None else used / (r["seconds"] + CLIENT_LEAD_S)
     r["server_cpu_ms_per_frame"] = used * 1e3 / r["frames"] if used is not None and r["frames"] else None
     log.info("gRPC %s x %d streams: admitted %d, refused %d, p99 %.1f ms, min stream %.2f fps, %d errors: %s",
              r["pattern"], n, r["admitted"], r["refused"], r["p99_ms"] or -1, r["min_stream_fps"], r["errors"],
@@ -121,19 +122,19 @@ def grpc_trial(server: Server, bundle: Path, n: int, seconds: float, chunk: int,
     return r
 
 
-def stream_search(server: Server, bundle: Path, chunk: int, n: int, seconds: float, *, sampler: str | None = None,
+def stream_search(server: Server, chunk: int, n: int, seconds: float, *, sampler: str | None = None,
                   walk_seconds: float | None = None, walk: int = 64) -> dict:
     """The largest real-time load of one client pattern: ``n`` streams for ``seconds``, then 1.25 times
     as many after a pass (0.7 times after a failure) until the verdict turns, 128 streams pass or 2
     fail, at most ``walk`` loads of ``walk_seconds``. The largest pass, the first failure above it,
     every trial in order."""
-    trials = [grpc_trial(server, bundle, n, seconds, chunk, sampler)]
+    trials = [grpc_trial(server, n, seconds, chunk, sampler)]
     up = trials[0]["passed"]
     for _ in range(walk):
         if not (n < 128 if up else n > 2):
             break
         n = int(n * 1.25) + 1 if up else max(1, int(n * 0.7))
-        trials.append(grpc_trial(server, bundle, n, walk_seconds or seconds, chunk, sampler))
+        trials.append(grpc_trial(server, n, walk_seconds or seconds, chunk, sampler))
         if trials[-1]["passed"] != up:
             break
     best = max((t["streams"] for t in trials if t["passed"]), default=0)
@@ -144,13 +145,12 @@ def stream_search(server: Server, bundle: Path, chunk: int, n: int, seconds: flo
 
 def measure_setting(name: str, cfg: dict, seconds: float, ladder_seconds: float, quick: bool) -> dict:
     """Each client pattern at its target load, then ``stream_search``'s ladder (none with ``quick``)."""
-    bundle = resolve_bundle(cfg["bundle"])
     out: dict = {"setting": name, **cfg, "patterns": []}
-    with Server.bench(bundle, cfg["threads"], env=cfg["env"]) as server:
-        grpc_trial(server, bundle, 2, 2.0, 1)  # warm-up
+    with Server.bench(resolve_bundle(cfg["bundle"]), cfg["threads"], env=cfg["env"]) as server:
+        grpc_trial(server, 2, 2.0, 1)  # warm-up
         for chunk in (1, 4):
             target = STREAM_TARGETS[pattern_name(chunk)]
-            s = stream_search(server, bundle, chunk, target, seconds, sampler=cfg.get("sampler"),
+            s = stream_search(server, chunk, target, seconds, sampler=cfg.get("sampler"),
                               walk_seconds=ladder_seconds, walk=0 if quick else 64)
             out["patterns"].append({"pattern": s["pattern"], "target": target, "at_target": s["trials"][0],
                                     "ladder": s["trials"][1:], "largest_passing": s["max_realtime_streams"]})
@@ -159,12 +159,11 @@ def measure_setting(name: str, cfg: dict, seconds: float, ladder_seconds: float,
 
 def measure_admission(cfg: dict, seconds: float) -> dict:
     """The capacity from the start-up self-benchmark (``GET /model``), then twice that many joystick streams."""
-    bundle = resolve_bundle(cfg["bundle"])
-    with Server.bench(bundle, cfg["threads"], env={**cfg["env"], "MODIFF_STREAM_CAPACITY": 0}) as server:
+    with Server.bench(resolve_bundle(cfg["bundle"]), cfg["threads"], env={**cfg["env"], "MODIFF_STREAM_CAPACITY": 0}) as server:
         limits = httpx.get(server.url + "/model", timeout=10).json()["limits"]
         capacity = int(limits["stream_capacity"])
-        grpc_trial(server, bundle, 2, 2.0, 1)  # warm-up
-        r = grpc_trial(server, bundle, 2 * capacity, seconds, 1)
+        grpc_trial(server, 2, 2.0, 1)  # warm-up
+        r = grpc_trial(server, 2 * capacity, seconds, 1)
     checks = {
         "admitted_the_capacity": r["admitted"] == capacity,
         "refused_the_rest": r["refused"] == capacity,

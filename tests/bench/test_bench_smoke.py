@@ -226,9 +226,9 @@ def test_stream_search(monkeypatch, capacity, kwargs, loads, best, first_failure
     first load ``seconds``, the rest ``walk_seconds``."""
     from bench import streams
 
-    monkeypatch.setattr(streams, "grpc_trial", lambda server, bundle, n, seconds, *a: {
+    monkeypatch.setattr(streams, "grpc_trial", lambda server, n, seconds, *a: {
         "streams": n, "seconds": seconds, "passed": n <= capacity})
-    s = streams.stream_search(None, None, 1, 32, 30.0, walk_seconds=10.0, **kwargs)
+    s = streams.stream_search(None, 1, 32, 30.0, walk_seconds=10.0, **kwargs)
     assert [t["streams"] for t in s["trials"]] == loads
     assert [t["seconds"] for t in s["trials"]] == [30.0] + [10.0] * (len(loads) - 1)
     assert (s["max_realtime_streams"], s["first_failure"], s["ladder_top_passed"]) == (best, first_failure,

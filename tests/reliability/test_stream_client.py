@@ -66,7 +66,7 @@ def test_bench_streams_load_client_measures_admitted_and_refused_streams(live):
     from bench.streams import grpc_trial
 
     capacity = int(httpx.get(live.url + "/model", timeout=10).json()["limits"]["stream_capacity"])
-    r = grpc_trial(live, live.bundle, capacity + 1, 2.0, 4)
+    r = grpc_trial(live, capacity + 1, 2.0, 4)
     assert (r["pattern"], r["admitted"], r["refused"], r["errors"]) == ("chunk4", capacity, 1, 0), r
     assert r["refused_codes"] == ["RESOURCE_EXHAUSTED"] and r["refused_without_retry_after"] == 0
     assert r["frames"] == r["expected"] == capacity * 40
