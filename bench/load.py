@@ -48,6 +48,7 @@ class Sizes:
     stream_window_s: float = 2.0  # RSS / CPU sampling window
     stream_sampler: dict | None = None  # the long stream's sampler (None: the model's default)
     shutdown_load: int = 16  # streams, and as many REST requests, in flight at SIGTERM
+    overload_factor: float = 2.0  # open-loop arrivals at this many times the measured capacity
 
 
 QUICK = Sizes(frames=4, capacity_s=4.0, overload_s=5.0, soak_s=15.0,
@@ -101,9 +102,10 @@ async def open_loop(url: str, base: dict, rate: float, seconds: float, frames: i
             **tally.summary()}
 
 
-def run_overload(server: Server, base: dict, sizes: Sizes, factor: float) -> dict:
-    """Capacity (closed loop at max_active_jobs clients), then ``factor`` x capacity open loop, then
-    capacity again (recovery)."""
+def run_overload(server: Server, base: dict, sizes: Sizes) -> dict:
+    """Capacity (closed loop at max_active_jobs clients), then ``sizes.overload_factor`` x capacity
+    open loop, then capacity again (recovery)."""
+    factor = sizes.overload_factor
     clients, limit = int(base["model"]["limits"]["max_active_jobs"]), sizes.max_requests
     body_for = lambda k: generate_body(base["generate"], sizes.frames, k)  # noqa: E731
     cap = asyncio.run(closed_loop(server.url, body_for, clients, sizes.capacity_s, sizes.frames, limit))
@@ -360,13 +362,17 @@ def write_report(out: Path, result: dict) -> None:
     (out / "load.md").write_text("\n".join(lines) + "\n")
 
 
+# the runs that share one server, in order (the shutdown run starts its own)
+ONE_SERVER_RUNS = {"overload": run_overload, "soak": run_soak, "long_stream": run_long_stream}
+
+
 def run(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.load", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=Path("load-out"), help="where load.json and load.md go")
     p.add_argument("--bundle", type=Path, default=SHIPPED, help="bundle directory (default: the shipped one)")
     p.add_argument("--quick", action="store_true", help="the CI-sized run (small limits, seconds)")
     p.add_argument("--only", choices=SECTIONS, action="append", help="run only these parts")
-    p.add_argument("--overload-factor", type=float, default=2.0)
+    p.add_argument("--overload-factor", type=float, help="open-loop arrivals over capacity (default 2)")
     p.add_argument("--soak-s", type=float, help="soak duration (default: 15 quick, 180 full)")
     p.add_argument("--stream-s", type=float, help="long stream duration (default: 20 quick, 1800 full)")
     p.add_argument("--grace-s", type=float, default=3.0, help="MODIFF_SHUTDOWN_GRACE_S of the shutdown run")
@@ -374,20 +380,20 @@ def run(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("httpx").setLevel(logging.WARNING)  # one line per request would be most of the output
     sizes = dataclasses.replace(QUICK if args.quick else FULL,
-                                **{k: v for k, v in (("soak_s", args.soak_s), ("stream_s", args.stream_s)) if v})
+                                **{k: v for k, v in (("soak_s", args.soak_s), ("stream_s", args.stream_s),
+                                                     ("overload_factor", args.overload_factor)) if v})
     parts = args.only or list(SECTIONS)
     result: dict = {"size": "quick" if args.quick else "full", "frames": sizes.frames,
                     "command": "python -m bench.load " + " ".join(argv if argv is not None else sys.argv[1:])}
     result["bundle"] = "shipped" if args.bundle == SHIPPED else args.bundle.name
-    if on_one_server := [n for n in ("overload", "soak", "long_stream") if n in parts]:
+    if on_one_server := [n for n in ONE_SERVER_RUNS if n in parts]:
         server = Server(args.bundle, env=sizes.service_env).start()
         try:
             base = bodies(server.url)
             result["model"] = {k: base["model"][k] for k in ("name", "version", "limits")}
             for name in on_one_server:
                 log.info("%s run", name)
-                result[name] = (run_overload(server, base, sizes, args.overload_factor) if name == "overload"
-                                else globals()[f"run_{name}"](server, base, sizes))
+                result[name] = ONE_SERVER_RUNS[name](server, base, sizes)
         finally:
             result["exit_code"] = server.stop()
             result["server_log_has_traceback"] = "Traceback" in server.log_text()

@@ -112,9 +112,9 @@ def run(args: argparse.Namespace) -> int:
     results["models"] = [models.describe(ctx.paper), models.describe(ctx.cpu)]
     if "peak" in args.sections:
         results["peak"] = ctx.timed("peak", ctx.peak)
-    for name in ("calls", "sampling"):
+    for name, section in (("calls", section_calls), ("sampling", section_sampling)):
         if name in args.sections:
-            globals()[f"section_{name}"](ctx)
+            section(ctx)
     if "peak" in args.sections and set(args.sections) - {"peak"}:  # once more at the end: the machine drifts
         start, end = results["peak"], ctx.timed("peak (again)", ctx.peak)
         results.update(peak_start=start, peak_end=end, peak=max(start, end, key=lambda r: r["peak_gflops"]))
