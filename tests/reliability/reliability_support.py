@@ -14,6 +14,8 @@ from pathlib import Path
 import httpx
 from hypothesis import strategies as st
 
+from bench.live import GAUGES, parse_metrics
+
 P, T_H, STEPS = 45, 10, 100  # the analytic humanoid3d bundle: 15 joints, T_h = 10, 100 diffusion steps
 MAX_FRAMES = 40
 MAX_BODY = 256 * 1024
@@ -22,7 +24,6 @@ LIVE_ENV = {
     "MODIFF_MAX_QUEUE": 8, "MODIFF_MAX_STREAMS": 4, "MODIFF_MAX_STREAM_PENDING": 50, "MODIFF_REQUEST_TIMEOUT_S": 20,
     "MODIFF_STREAM_IDLE_TIMEOUT_S": 5, "MODIFF_SHUTDOWN_GRACE_S": 3,
 }
-GAUGES = ("modiff_active_jobs", "modiff_queue_depth", "modiff_active_streams", "modiff_active_reconstructions")
 
 TRIED: collections.Counter = collections.Counter()  # bad inputs tried, by "transport/request/kind"
 
@@ -192,9 +193,8 @@ def assert_healthy(url: str, timeout: float = 10.0) -> None:
     while True:
         assert httpx.get(url + "/healthz", timeout=5).status_code == 200
         assert httpx.get(url + "/readyz", timeout=5).status_code == 200
-        text = httpx.get(url + "/metrics", timeout=5).text
-        values = {line.split(" ")[0]: float(line.split(" ")[1]) for line in text.splitlines()
-                  if line.split(" ")[0] in GAUGES}
+        metrics = parse_metrics(httpx.get(url + "/metrics", timeout=5).text)
+        values = {g: metrics[g] for g in GAUGES if g in metrics}
         if all(values.get(g) == 0 for g in GAUGES):
             return
         if time.monotonic() > deadline:
