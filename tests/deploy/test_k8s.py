@@ -155,7 +155,7 @@ def test_resources_and_threads(container, configmap):
     data = configmap["data"]
     threads = int(data["MODIFF_INTRA_OP_THREADS"]) * int(data.get("MODIFF_ROW_SPLIT", "1"))
     assert 1 <= threads < int(res["limits"]["cpu"]), (
-        "model threads leave a CPU of the limit to the event loop and gRPC (docs/BENCHMARKS.md, section 5)"
+        "model threads leave a CPU of the limit to the event loop and gRPC (docs/BENCHMARKS.md, 'Real-time streams')"
     )
 
 

@@ -27,14 +27,14 @@ async def _code(call) -> tuple[grpc.StatusCode, str]:
     raise AssertionError("the call succeeded")
 
 
-async def _admitted_stream(stub, body, controls, **kwargs):
+async def _admitted_stream(stub, body, **kwargs):
     """A stream opened as docs/API.md asks of a client: the start message, then, once admitted,
-    ``controls``, and no half-close (so only a deadline or the idle timeout ends it). A write
+    its controls, and no half-close (so only a deadline or the idle timeout ends it). A write
     still in flight when the call ends is reported by grpc as INTERNAL, not the server's status."""
     call = stub.StreamGenerate(**kwargs)
     await call.write(stream_start(body))
     assert dict(await call.initial_metadata())["modiff-admission"] == "admitted"
-    await call.write(chunk(controls))
+    await call.write(chunk(body["controls"]))
     return call
 
 
@@ -417,10 +417,11 @@ async def test_deadline_and_cancel_free_the_slot(grpc_app):
         call.cancel()
         await wait_until(lambda: engine.stats().batch == (0, 0) and engine.inflight == 0, timeout=2)
         # A stream with a deadline ends with DEADLINE_EXCEEDED too, and frees its slot.
-        # The deadline leaves time for the writes; the stream then waits for more controls.
+        # The deadline leaves time for the writes and the 3 frames; the stream then waits for more
+        # controls, and the deadline ends it there.
         body = generate_body(engine, frames=3, sampler=SLOW_SAMPLER)
-        code, _, got = await _stream_code(await _admitted_stream(stub, body, body["controls"], timeout=1.0))
-        assert code == grpc.StatusCode.DEADLINE_EXCEEDED and len(got) <= 3
+        code, _, got = await _stream_code(await _admitted_stream(stub, body, timeout=1.0))
+        assert code == grpc.StatusCode.DEADLINE_EXCEEDED and len(got) == 3
         await wait_until(lambda: engine.stats().streams == 0 and engine.stats().batch == (0, 0), timeout=2)
 
 
@@ -429,7 +430,7 @@ async def test_idle_stream_times_out(grpc_app):
     async with grpc_app(stream_idle_timeout_s=1.0) as (engine, channel):
         stub = pb_grpc.MotionServiceStub(channel)
         body = generate_body(engine, frames=2, sampler={"name": "ddim", "steps": 2})
-        code, details, got = await _stream_code(await _admitted_stream(stub, body, body["controls"]))
+        code, details, got = await _stream_code(await _admitted_stream(stub, body))
         assert code == grpc.StatusCode.DEADLINE_EXCEEDED and "idle" in details and len(got) == 2
         await wait_until(lambda: engine.stats().streams == 0)
 

@@ -351,6 +351,18 @@ def test_footstep_onsets_leave_out_a_run_cut_by_the_start():
     assert M.footstep_rate(onsets, FPS) == pytest.approx(7 / 2.0)  # 7 footsteps in 40 samples = 2 s
 
 
+def test_stance_rate_ignores_one_frame_dips():
+    """A recorded heel that dips below v_tol for single frames inside its stance counts each dip
+    as a footstep at v_tol^95, but only the whole stance as one."""
+    speeds = np.full((1, 40, 1), 20.0)
+    for start in (5, 25):  # two stances of 8 frames at 5 cm/s, each with 3 one-frame dips to 0.5
+        speeds[0, start:start + 8, 0] = 5.0
+        speeds[0, [start + 1, start + 3, start + 5], 0] = 0.5
+    dips = M.footstep_onsets(speeds, 1.0)
+    stances = M.footstep_onsets(speeds, M.STANCE_V_TOL_CM_S, M.STANCE_MIN_FRAMES)
+    assert dips.sum() == 6 and stances.sum() == 2
+
+
 def test_windowed_footstep_rate_sees_the_gait_stop():
     steady = M.footstep_onsets(periodic_speeds(400), 5.0)
     starts, rates = M.windowed_footstep_rate(steady, FPS, window_s=4.0, step_s=1.0)

@@ -115,20 +115,6 @@ def test_a_gait_that_stops_after_10_s_fails_and_says_when():
     assert report["stance_rate"]["whole_rate"] == pytest.approx(39 / 20)
 
 
-def test_stance_rate_ignores_one_frame_dips():
-    """A recorded heel that dips below v_tol for single frames inside its stance counts each dip
-    as a footstep at v_tol^95, but only the whole stance as one."""
-    from model.eval import metrics as M
-
-    speeds = np.full((1, 40, 1), 20.0)
-    for start in (5, 25):  # two stances of 8 frames at 5 cm/s, each with 3 one-frame dips to 0.5
-        speeds[0, start:start + 8, 0] = 5.0
-        speeds[0, [start + 1, start + 3, start + 5], 0] = 0.5
-    dips = M.footstep_onsets(speeds, 1.0)
-    stances = M.footstep_onsets(speeds, M.STANCE_V_TOL_CM_S, M.STANCE_MIN_FRAMES)
-    assert dips.sum() == 6 and stances.sum() == 2
-
-
 def test_eval_rollout_command_on_a_bundle(tmp_path, analytic_bundle_dir):
     from tests.model.eval.test_eval_report import write_data
 

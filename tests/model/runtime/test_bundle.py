@@ -104,7 +104,8 @@ def test_sessions_leave_out_the_skip_layer_norm_fusion(tmp_path):
         return {n.op_type for n in onnx.load(so.optimized_model_filepath).graph.node}
 
     assert "SkipLayerNormalization" in optimized_ops(disabled_optimizers=())
-    assert optimized_ops() >= {"Add", "LayerNormalization"} and "SkipLayerNormalization" not in optimized_ops()
+    ops = optimized_ops()
+    assert ops >= {"Add", "LayerNormalization"} and "SkipLayerNormalization" not in ops
 
 
 def test_write_manifest_hashes_files(bundle_copy):
