@@ -4,8 +4,8 @@ Weights of every MatMul / Gemm are stored as int8 (per output channel); activati
 quantized on the fly per call, so the bundle needs no calibration data and serves through the
 same runtime (input and output names, shapes and manifest fields unchanged). On the x86 cores
 this project runs on, onnxruntime executes these as int8 GEMMs (AVX512-VNNI / AMX), about 1.4x
-faster per call than fp32 on the shipped model (``docs/BENCHMARKS.md`` section 1, with the
-quality of the result beside it in section 6).
+faster per call than fp32 on the shipped model (``docs/BENCHMARKS.md`` section 1; the quality of
+the result: ``modiff eval``, ``docs/eval/default-int8/report.md``).
 
 The derived manifest records ``model.precision = "int8"`` and ``model.quantized_from`` (name,
 version and graph hashes of the source), so a stale variant is detectable after a re-export.
@@ -59,8 +59,8 @@ def quantize_bundle(src: str | Path, dst: str | Path) -> Path:
     if (src / CARD).is_file():
         note = (f"> **int8 variant** of `{model.get('name')}` {model.get('version')}, written by `modiff quantize` "
                 "(onnxruntime dynamic quantization, int8 weights per output channel). The card below describes "
-                "the source model; the variant's speed and quality beside the source's are in `docs/BENCHMARKS.md` "
-                "(sections 1, 3-6).\n\n")
+                "the source model; the variant's speed beside the source's is in `docs/BENCHMARKS.md` "
+                "(sections 1, 3-4), its quality in `docs/eval/default-int8/report.md`.\n\n")
         (dst / CARD).write_text(note + (src / CARD).read_text(encoding="utf-8"), encoding="utf-8")
     model["quantized_from"] = {"name": model.get("name"), "version": model.get("version"),
                                **{f"{p}_sha256": manifest[p]["sha256"] for p in GRAPHS}}
