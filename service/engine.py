@@ -318,18 +318,21 @@ class Engine:
 
     async def _generate(self, spec: GenerateSpec, timeout_s: float | None) -> Generation:
         seed = self.seed_of(spec.session_id, spec.seed)
-        ticket = GenerationTicket(self._job(spec, seed, streaming=False), deadline=self._deadline(timeout_s),
-                                  label=spec.session_id)
+        job = self._job(spec, seed, streaming=False)
+        ticket = GenerationTicket(job, deadline=self._deadline(timeout_s), label=spec.session_id)
         chunks, _ = await self._run(ticket)
         frames = np.concatenate(chunks) if chunks else np.zeros((0, self.bundle.manifest.pose_dim), np.float32)
         trajectory = generation_trajectory(spec.history_controls[-1], spec.controls)
-        lock = self._foot_lock(spec)
+        lock = self._foot_lock(spec, job)
         if lock is not None:
             frames = lock.apply(frames, trajectory)
         return Generation(spec.session_id, frames, trajectory, seed, spec.sampler)
 
-    def _foot_lock(self, spec: GenerateSpec) -> FootLock | None:
-        return request_lock(self.bundle.manifest, spec.foot_lock, spec.history_poses, spec.history_controls)
+    def _foot_lock(self, spec: GenerateSpec, job: GenerationJob) -> FootLock | None:
+        """The lock of one request or stream: the spec's choice, primed with its history; the job's
+        frames per step place the seams between its steps (``model.runtime.footlock``)."""
+        return request_lock(self.bundle.manifest, spec.foot_lock, spec.history_poses, spec.history_controls,
+                            job.frames_per_step)
 
     @contextlib.asynccontextmanager
     async def open_stream(self, spec: GenerateSpec, timeout_s: float | None = None) -> AsyncIterator[GenerationStream]:
@@ -354,7 +357,7 @@ class Engine:
         try:
             with self._life.in_flight():
                 yield GenerationStream(self._batcher, ticket, spec, seed, s.max_stream_pending, s.retry_after_s,
-                                       self._foot_lock(spec))
+                                       self._foot_lock(spec, ticket.job))
         finally:
             self._batcher.cancel(ticket)
             self._streams -= 1

@@ -25,11 +25,13 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
+STREAM_K = 4  # frames a step of the streamed rows (the service's stream_frames_per_step)
 # One field changed at a time from the defaults (the chosen setting is the first row).
 CANDIDATES: tuple[dict, ...] = (
-    {}, {"height_on_cm": 5.0}, {"height_on_cm": 3.0}, {"speed_on_cm_s": 20.0}, {"speed_on_cm_s": 40.0},
-    {"lift_off_cm": 1.0}, {"lift_off_cm": 2.5}, {"slide_off_cm": 4.0}, {"slide_off_cm": 12.0},
-    {"blend_frames": 6}, {"smooth": False}, {"catch_up_cm_s": 1e6},
+    {}, {"height_on_cm": 5.0}, {"height_on_cm": 3.0}, {"speed_on_cm_s": 30.0}, {"speed_on_cm_s": 40.0},
+    {"speed_on_cm_s": 60.0}, {"lift_off_cm": 1.0}, {"lift_off_cm": 2.5}, {"slide_off_cm": 4.0},
+    {"slide_off_cm": 12.0}, {"blend_frames": 4}, {"blend_frames": 8}, {"smooth": False}, {"catch_up_cm_s": 1e6},
+    {"slide_fraction": 0.0}, {"slide_fraction": 0.1}, {"slide_fraction": 0.3},
 )
 
 
@@ -61,13 +63,13 @@ def run(args: argparse.Namespace) -> int:
     log.info("%d validation clips: generating, unstreamed and streamed", len(P))
     raw = {
         "unstreamed": np.stack([r.frames for r in generate_many(bundle, *inputs, seeds=seeds, foot_lock=False)]),
-        "streamed": np.stack([r.frames for r in stream_many(bundle, *inputs, seeds=seeds, frames_per_step=4,
+        "streamed": np.stack([r.frames for r in stream_many(bundle, *inputs, seeds=seeds, frames_per_step=STREAM_K,
                                                             lookahead=-1, foot_lock=False)]),
     }
     future = C[:, T_h:]
 
-    def locked(frames, cfg):
-        return np.stack([FootLock.after_history(sk, fps, cfg, P[i, :T_h], C[i, :T_h])
+    def locked(frames, cfg, frames_per_step):
+        return np.stack([FootLock.after_history(sk, fps, cfg, P[i, :T_h], C[i, :T_h], frames_per_step)
                          .apply(frames[i], generation_trajectory(C[i, T_h - 1], future[i])) for i in range(len(P))])
 
     rows = [("recorded", measure(P[:, T_h:], future, sk, fps), None),
@@ -76,7 +78,8 @@ def run(args: argparse.Namespace) -> int:
         cfg = dataclasses.replace(FootLockConfig(), **change)
         label = "defaults" if not change else ", ".join(f"{k} {v:g}" if not isinstance(v, bool) else f"{k} {v}"
                                                           for k, v in change.items())
-        rows.append((label, *(measure(locked(raw[k], cfg), future, sk, fps) for k in ("unstreamed", "streamed"))))
+        rows.append((label, *(measure(locked(raw[k], cfg, k_), future, sk, fps)
+                              for k, k_ in (("unstreamed", bundle.manifest.frames_per_step), ("streamed", STREAM_K)))))
         log.info("%s done", label)
     write(Path(args.out), rows, len(P), FootLockConfig())
     log.info("wrote %s", args.out)

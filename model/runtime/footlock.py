@@ -4,8 +4,12 @@ The network's heels do not come fully to rest on contact: they slide at about 10
 recorded ones stay under 4 (docs/EVALUATION.md, "Beyond the paper"). The lock pins a heel where
 it touched down, in world coordinates, and bends the leg to reach it: two-bone IK from the hip
 (never moved) keeps the thigh and shin at their generated lengths and the knee in its generated
-bend plane. A generated heel that slides on drags the pin behind it on a leash; when it lifts,
-the lock lets go and blends back to the generated heel over a few frames, so nothing jumps.
+bend plane. The pin keeps a fraction (``slide_fraction``, 0.2) of the generated heel's motion, so
+a planted heel rolls and settles by a few millimetres as recorded heels do (1-4 cm/s) instead of
+standing frozen; at the seam between two generation steps of several frames (a stream's 4), where
+the generated heel jumps as the next step re-plans (twice its speed elsewhere in a stance), the pin
+carries on with the heel's last step within the step before. A generated heel that slides on drags the pin behind it on a leash; when it
+lifts, the lock lets go and blends back to the generated heel over a few frames, so nothing jumps.
 
 Causal: frame t's output depends on frames up to t only, so a stream applies it to each frame as
 it goes out (``FootLock.step``) and a whole generation gets the same poses (``FootLock.apply``).
@@ -28,10 +32,11 @@ class FootLockConfig:
     """Thresholds of the lock, in cm and cm/s (the skeleton's ``unit_cm`` converts)."""
 
     height_on_cm: float = 8.0  # a heel touches down below this height (planted ankles read 0-8 cm)...
-    speed_on_cm_s: float = 30.0  # ... moving slower than this
+    speed_on_cm_s: float = 50.0  # ... moving slower than this
     lift_off_cm: float = 1.5  # the generated heel rose this far above the pin: the lock lets go
     slide_off_cm: float = 8.0  # a pinned heel follows a generated heel that slid further, this far behind
-    blend_frames: int = 4  # frames to blend from the pin back to the generated heel (0.2 s at 20 fps)...
+    slide_fraction: float = 0.2  # a pinned heel keeps this fraction of the generated heel's motion (0: held still)
+    blend_frames: int = 6  # frames to blend from the pin back to the generated heel (0.3 s at 20 fps)...
     catch_up_cm_s: float = 30.0  # ... or more, so that the blend adds at most this speed to the heel
     smooth: bool = True  # blend with a smoothstep (no velocity kink) rather than linearly
 
@@ -54,6 +59,8 @@ class FootLockConfig:
             if isinstance(v, bool) != (kind is bool) or not isinstance(v, number) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"{k}: expected a finite non-negative {kind.__name__}, got {v!r}")
             out[k] = kind(v)
+        if out.get("slide_fraction", 0.0) > 1.0:
+            raise ValueError(f"slide_fraction: expected a fraction in [0, 1], got {out['slide_fraction']!r}")
         return cls(**out)
 
 
@@ -94,7 +101,7 @@ def _two_bone(hip: Vec, knee: Vec, ankle: Vec, target: Vec) -> tuple[Vec, Vec]:
 class _Heel:
     """One heel's lock state, world coordinates (skeleton units)."""
 
-    __slots__ = ("prev", "pin", "offset", "blend", "frames")
+    __slots__ = ("prev", "pin", "offset", "blend", "frames", "slide")
 
     def __init__(self) -> None:
         self.prev: tuple[float, float] | None = None  # generated heel (x, z) in the last frame
@@ -102,13 +109,19 @@ class _Heel:
         self.offset: Vec = (0.0, 0.0, 0.0)  # output - generated heel when the lock let go
         self.blend = 0  # blend frames left
         self.frames = 1  # frames of the current blend
+        self.slide = (0.0, 0.0)  # the generated heel's last step (x, z) within a generation step
 
 
 class FootLock:
-    """The lock's state for one motion (a request or a stream): feed frames in order."""
+    """The lock's state for one motion (a request or a stream): feed frames in order.
+    ``frames_per_step``: the generation's frames per step; the changed frames 0, k, 2k, ... begin
+    its steps (with k = 1 every frame does, and there are no seams to step over)."""
 
-    def __init__(self, skeleton: Skeleton, fps: float, config: FootLockConfig | None = None) -> None:
+    def __init__(self, skeleton: Skeleton, fps: float, config: FootLockConfig | None = None,
+                 frames_per_step: int = 1) -> None:
         self.cfg = config or FootLockConfig()
+        self.frames_per_step = int(frames_per_step)
+        self._generated = 0  # frames changed so far: where the generation's steps begin
         self.fps = float(fps)
         self.unit = float(skeleton.unit_cm)
         self.legs = []  # (hip, knee, heel) per heel
@@ -120,16 +133,20 @@ class FootLock:
             self.legs.append((hip, knee, heel))
         self._heels = [_Heel() for _ in self.legs]
 
-    def _target(self, st: _Heel, p: Vec) -> Vec | None:
+    def _target(self, st: _Heel, p: Vec, seam: bool = False) -> Vec | None:
         """Advance one heel by a frame (its generated world position ``p``); where it must go, or
         None where the generated heel stays."""
         c, unit = self.cfg, self.unit
-        speed = (math.hypot(p[0] - st.prev[0], p[2] - st.prev[1]) * unit * self.fps
-                 if st.prev is not None else math.inf)
-        st.prev = (p[0], p[2])
+        prev, st.prev = st.prev, (p[0], p[2])
+        speed = math.hypot(p[0] - prev[0], p[2] - prev[1]) * unit * self.fps if prev is not None else math.inf
         if st.pin is not None:
             pin = st.pin
             if (p[1] - pin[1]) * unit <= c.lift_off_cm:  # still down: held, on a leash of slide_off_cm
+                if c.slide_fraction > 0.0 and prev is not None:  # ... keeping a fraction of the generated slide
+                    if not seam:
+                        st.slide = (p[0] - prev[0], p[2] - prev[1])
+                    f, (dx, dz) = c.slide_fraction, st.slide
+                    st.pin = pin = (pin[0] + f * dx, pin[1], pin[2] + f * dz)
                 dx, dz = p[0] - pin[0], p[2] - pin[2]
                 slid_cm = math.hypot(dx, dz) * unit
                 if slid_cm > c.slide_off_cm:  # the generated heel slid further: drag the pin behind it
@@ -147,7 +164,7 @@ class FootLock:
             out = (p[0] + st.offset[0] * w, p[1] + st.offset[1] * w, p[2] + st.offset[2] * w)
             st.blend -= 1
         elif p[1] * unit < c.height_on_cm and speed < c.speed_on_cm_s:  # touches down: pin it where it is
-            st.pin = p  # (never while blending: a heel that slid away catches up before it is pinned again)
+            st.pin, st.slide = p, (0.0, 0.0)  # (never while blending: a heel that slid away catches up before it is pinned again)
         return out
 
     def observe(self, pose: np.ndarray, root: np.ndarray) -> None:
@@ -166,9 +183,11 @@ class FootLock:
             return (x * cos_h + z * sin_h + X, y, -x * sin_h + z * cos_h + Z)
 
         out = None
+        seam = change and self.frames_per_step > 1 and self._generated % self.frames_per_step == 0
+        self._generated += change
         for (hip, knee, heel), st in zip(self.legs, self._heels):
             p = world(heel)
-            target = self._target(st, p)
+            target = self._target(st, p, seam)
             if target is None or not change or max(abs(t - w) for t, w in zip(target, p)) < 1e-9:
                 continue
             k, a = _two_bone(world(hip), world(knee), p, target)
@@ -186,11 +205,11 @@ class FootLock:
 
     @classmethod
     def after_history(cls, skeleton: Skeleton, fps: float, config: FootLockConfig, history_poses: np.ndarray,
-                      history_controls: np.ndarray) -> "FootLock":
+                      history_controls: np.ndarray, frames_per_step: int = 1) -> "FootLock":
         """A lock that has seen a request's history (poses (H, P), controls (H, 3)), placed as
         ``history_trajectory`` places it: the generated frames' roots then follow from
         ``generation_trajectory``, so a heel planted at the end of the history stays pinned."""
-        lock = cls(skeleton, fps, config)
+        lock = cls(skeleton, fps, config, frames_per_step)
         for p, r in zip(np.asarray(history_poses), history_trajectory(history_controls)):
             lock.observe(p, r)
         return lock

@@ -40,23 +40,26 @@ def _job(bundle: Bundle, history_poses, history_controls, controls, seed, rng, s
     )
 
 
-def request_lock(manifest: Manifest, foot_lock: bool | None, history_poses, history_controls) -> FootLock | None:
+def request_lock(manifest: Manifest, foot_lock: bool | None, history_poses, history_controls,
+                 frames_per_step: int) -> FootLock | None:
     """The planted-foot lock a request gets, primed with its history, or None: ``foot_lock`` None
     takes the bundle's choice (its manifest's ``foot_lock``), True the bundle's thresholds (or the
-    defaults), False none. The one place that decides it, for synthesis and the service alike."""
+    defaults), False none. ``frames_per_step``: the generation's, where its steps' seams fall. The
+    one place that decides it, for synthesis and the service alike."""
     if foot_lock is None:
         cfg = manifest.foot_lock
     else:
         cfg = (manifest.foot_lock or FootLockConfig()) if foot_lock else None
     if cfg is None:
         return None
-    return FootLock.after_history(manifest.skeleton, manifest.fps, cfg, history_poses, history_controls)
+    return FootLock.after_history(manifest.skeleton, manifest.fps, cfg, history_poses, history_controls,
+                                  frames_per_step)
 
 
 def _result(manifest: Manifest, job: GenerationJob, history_poses, history_controls, controls, n: int, seed,
             foot_lock: bool | None) -> GenerationResult:
     frames, trajectory = job.frames[:n], _trajectory(history_controls, controls, n)
-    lock = request_lock(manifest, foot_lock, history_poses, history_controls)
+    lock = request_lock(manifest, foot_lock, history_poses, history_controls, job.frames_per_step)
     if lock is not None:
         frames = lock.apply(frames, trajectory)
     return GenerationResult(frames, trajectory, seed, job.sampler, job.frames_per_step)

@@ -57,7 +57,7 @@ def _leg_lengths(frames, sk):
 
 def test_a_skating_planted_heel_is_pinned_with_the_legs_bones_kept(standing):
     pose, sk, fps = standing
-    cfg = FootLockConfig()
+    cfg = FootLockConfig(slide_fraction=0.0)  # held still
     speed = 0.005  # 10 cm/s at 20 fps: below the touch-down speed, a planted heel that slides
     hist, hctl, frames, traj = _glide(pose, 40, speed)
     lock = FootLock.after_history(sk, fps, cfg, hist, hctl)
@@ -76,9 +76,55 @@ def test_a_skating_planted_heel_is_pinned_with_the_legs_bones_kept(standing):
     assert not np.allclose(out, frames)
 
 
+@pytest.mark.parametrize("fraction", [0.2, 0.5])
+def test_a_planted_heel_keeps_only_its_slide_fraction_of_the_generated_slide(standing, fraction):
+    """The default: a pinned heel moves by slide_fraction of each generated step (10 cm/s in, 2 cm/s
+    out at 0.2), the gap to the generated heel growing at the rest until it reaches the leash."""
+    pose, sk, fps = standing
+    cfg = FootLockConfig(slide_fraction=fraction)
+    speed = 0.005  # 10 cm/s a frame at 20 fps
+    hist, hctl, frames, traj = _glide(pose, 60, speed)
+    out = FootLock.after_history(sk, fps, cfg, hist, hctl).apply(frames, traj)
+    raw_heels, heels = _heels(to_world(frames, traj), sk), _heels(to_world(out, traj), sk)
+    moved = np.linalg.norm(np.diff(heels[..., [0, 2]], axis=0), axis=-1) * 100 * fps  # cm/s
+    gap = np.linalg.norm((heels - raw_heels)[..., [0, 2]], axis=-1) * 100
+    on_leash = int(np.argmax(gap.min(axis=1) > cfg.slide_off_cm - 1e-4))
+    # the history's frames slid too: the leash is reached slide_off / ((1 - f) speed) frames after
+    # the touch-down (the history's first frame), less the T_H frames of history
+    assert abs(on_leash - (cfg.slide_off_cm / 100 / ((1 - fraction) * speed) - T_H)) <= 1.5
+    np.testing.assert_allclose(moved[: on_leash - 1], fraction * speed * 100 * fps, rtol=1e-3)
+    np.testing.assert_allclose(moved[on_leash + 1:], speed * 100 * fps, rtol=1e-3)  # then dragged
+    assert gap.max() <= cfg.slide_off_cm + 1e-4
+    np.testing.assert_allclose(_leg_lengths(out, sk), _leg_lengths(frames, sk), atol=1e-6)
+
+
+def test_the_pin_steps_over_the_jumps_at_the_seams_between_generation_steps(standing):
+    """With 4 frames a step the generated heel jumps where a step begins (frames 0, 4, 8, ...): the
+    pin keeps its fraction of the slide within the steps and carries it over the seams; told that
+    every frame is a step (k = 1), the same frames move it by its fraction of each jump too."""
+    pose, sk, fps = standing
+    cfg = FootLockConfig(slide_fraction=0.2, slide_off_cm=50.0)  # a long leash: only the fraction moves the pin
+    speed, jump, n = 0.001, 0.01, 24  # 2 cm/s of slide, 1 cm more into every step's first frame
+    hist, hctl, frames, traj = _glide(pose, n, speed)
+    seams = np.arange(n) // 4 + 1  # seams passed by frame j (frame 0 is one: the history's end)
+    frames = frames.reshape(n, -1, 3).copy()
+    frames[..., 2] += jump * seams[:, None]  # the whole body, forward (local z; heading 0)
+    frames = frames.reshape(n, -1)
+    raw = _heels(to_world(frames, traj), sk)
+    raw_step = np.linalg.norm(np.diff(raw[..., [0, 2]], axis=0), axis=-1)  # (n - 1, H): into frame j + 1
+    into_seam = (np.arange(1, n) % 4 == 0)
+    assert raw_step[into_seam].min() > 5 * raw_step[~into_seam].max()  # the input jumps at the seams
+    for k, expect_jumps in ((4, False), (1, True)):
+        out = FootLock.after_history(sk, fps, cfg, hist, hctl, frames_per_step=k).apply(frames, traj)
+        moved = np.linalg.norm(np.diff(_heels(to_world(out, traj), sk)[..., [0, 2]], axis=0), axis=-1)
+        np.testing.assert_allclose(moved[~into_seam], 0.2 * raw_step[~into_seam], rtol=1e-3)
+        np.testing.assert_allclose(moved[into_seam], 0.2 * (raw_step[into_seam] if expect_jumps else speed),
+                                   rtol=1e-3)
+
+
 def test_a_heel_that_keeps_sliding_is_led_on_a_leash_then_let_go_when_it_lifts(standing):
     pose, sk, fps = standing
-    cfg = FootLockConfig()
+    cfg = FootLockConfig(slide_fraction=0.0)
     speed = 0.005
     hist, hctl, frames, traj = _glide(pose, 60, speed)
     lift = np.clip(np.arange(60) - 39, 0, None) * 0.01  # from frame 40 the body rises 1 cm a frame
@@ -133,7 +179,7 @@ def test_config_parses_strictly_and_round_trips_through_a_manifest(tmp_path):
     assert FootLockConfig.from_dict({}) == FootLockConfig()
     for bad, field in (({"slide": 1.0}, "slide"), ({"blend_frames": 2.5}, "blend_frames"),
                        ({"speed_on_cm_s": -1.0}, "speed_on_cm_s"), ({"smooth": 1}, "smooth"),
-                       ({"height_on_cm": float("nan")}, "height_on_cm")):
+                       ({"height_on_cm": float("nan")}, "height_on_cm"), ({"slide_fraction": 1.5}, "slide_fraction")):
         with pytest.raises(ValueError, match=field):
             FootLockConfig.from_dict(bad)
     from model.runtime.bundle import read_manifest
