@@ -144,3 +144,27 @@ def test_served_feet_skate_no_more_than_the_recording_on_the_test_split(bundle, 
     recorded = foot_skate(world_positions(clips[:, T_h:, :P], clips[:, T_h:, P:]), m.skeleton, m.fps)
     generated = foot_skate(world_positions(gen, ctl), m.skeleton, m.fps)
     assert generated <= recorded, f"skating {generated:.1f} cm/s against {recorded:.1f} recorded"
+
+
+def test_served_footsteps_match_the_recording_on_the_test_split(bundle, test_split_rollouts):
+    """Issue 12's footstep targets at the served setting, each seed's 12 clips measured as `modiff
+    eval` measures them: v_tol^95 at most twice the recording's, and f_est within 15% of it. 2.3.0,
+    whose lock held planted heels frozen, failed both (v_tol^95 8-12, f_est -32%): a frozen heel
+    makes each stance one footstep at any tolerance, where recorded heels roll at 1-4 cm/s."""
+    from model.eval.metrics import footstep_analysis, heel_speeds, world_positions
+
+    clips, gen, _ = test_split_rollouts
+    m = bundle.manifest
+    T_h, P = m.history_frames, m.pose_dim
+
+    def footsteps(history, poses):  # measured from the history's last frame on, as `modiff eval` does
+        world = world_positions(np.concatenate([history, poses], axis=1), clips[:, :, P:])
+        return footstep_analysis(heel_speeds(world, m.skeleton, m.fps)[:, T_h - 1:], m.fps)
+
+    recorded = footsteps(clips[:, :T_h, :P], clips[:, T_h:, :P])
+    assert (recorded.f_est, recorded.v_tol95) == (152, 3.0)  # the evaluation's recorded row
+    for seed in range(3):
+        rows = slice(12 * seed, 12 * (seed + 1))
+        served = footsteps(clips[:, :T_h, :P], gen[rows])
+        assert served.v_tol95 <= 2 * recorded.v_tol95, f"seed {seed}: v_tol^95 {served.v_tol95:g} cm/s"
+        assert abs(served.f_est / recorded.f_est - 1) <= 0.15, f"seed {seed}: f_est {served.f_est} against 152"
