@@ -8,8 +8,9 @@ bend plane. The pin keeps a fraction (``slide_fraction``, 0.2) of the generated 
 a planted heel rolls and settles by a few millimetres as recorded heels do (1-4 cm/s) instead of
 standing frozen; at the seam between two generation steps of several frames (a stream's 4), where
 the generated heel jumps as the next step re-plans (twice its speed elsewhere in a stance), the pin
-carries on with the heel's last step within the step before. A generated heel that slides on drags the pin behind it on a leash; when it
-lifts, the lock lets go and blends back to the generated heel over a few frames, so nothing jumps.
+carries on with the heel's last step within the step before. A generated heel that slides on
+drags the pin behind it on a leash; when it lifts, the lock lets go and blends back to the
+generated heel over a few frames, so nothing jumps.
 
 Causal: frame t's output depends on frames up to t only, so a stream applies it to each frame as
 it goes out (``FootLock.step``) and a whole generation gets the same poses (``FootLock.apply``).
@@ -184,7 +185,8 @@ class FootLock:
 
         out = None
         seam = change and self.frames_per_step > 1 and self._generated % self.frames_per_step == 0
-        self._generated += change
+        if change:
+            self._generated += 1
         for (hip, knee, heel), st in zip(self.legs, self._heels):
             p = world(heel)
             target = self._target(st, p, seam)
