@@ -26,6 +26,7 @@ import numpy as np
 from bench import REPO
 from bench.machine import proc_cpu_s
 from bench.stats import percentile
+from model.data.dataset import load_prepared
 from modiff.v1 import modiff_pb2 as pb
 from modiff.v1 import modiff_pb2_grpc as pb_grpc
 
@@ -181,8 +182,7 @@ def request_inputs(manifest, frames: int) -> tuple[np.ndarray, np.ndarray, np.nd
     T_h, P = manifest.history_frames, manifest.pose_dim
     path = REPO / "data" / "prepared" / f"{manifest.skeleton.name}.npz"
     if path.is_file():
-        with np.load(path, allow_pickle=False) as z:
-            clip = z["clips"][0]
+        clip = load_prepared(path).clips[0]
         future = clip[T_h:, P:]
         return clip[:T_h, :P].copy(), clip[:T_h, P:].copy(), np.tile(future, (-(-frames // len(future)), 1))[:frames]
     pose, control = manifest.normalization.pose_mean, manifest.normalization.control_mean

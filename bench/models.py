@@ -11,12 +11,12 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import onnx
 import torch
 
 from bench import REPO, SHIPPED
 from bench import flops as F
+from model.data.dataset import load_prepared
 from model.nn.config import get_preset
 from model.nn.export import check_parity, export_model, load_run
 from model.nn.network import MoDiff
@@ -69,8 +69,7 @@ def random_export(preset: str, work: Path) -> ModelUnderTest:
         data = REPO / "data" / "prepared" / f"{skeleton.name}.npz"
         norm = {"pose_mean": [0.0] * P, "pose_std": [1.0] * P, "control_mean": [0.0] * 3, "control_std": [1.0] * 3}
         if data.is_file():
-            with np.load(data, allow_pickle=False) as z:
-                n = Normalization.fit(z["clips"], P)
+            n = Normalization.fit(load_prepared(data).clips, P)
             norm = {k: [float(v) for v in getattr(n, k)] for k in norm}
         torch.manual_seed(0)
         model = MoDiff(cfg.model).eval()

@@ -12,12 +12,12 @@ the error a rigid skeleton cannot follow), and the conversion time per frame. Pr
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 
+from model.data.dataset import load_prepared
 from model.runtime.bvh_writer import export_bvh
 from model.runtime.trajectory import frame_states, history_trajectory
 from model.skeleton import Skeleton
@@ -37,9 +37,8 @@ def _bone_errors(ex, skeleton: Skeleton, frames: slice = slice(None)) -> np.ndar
 
 
 def recorded(name: str) -> str:
-    with np.load(REPO / f"data/prepared/{name}.npz", allow_pickle=False) as z:
-        sk = Skeleton.from_dict(json.loads(str(z["skeleton"])))
-        clips, fps = z["clips"].astype(np.float64), float(z["fps"])
+    data = load_prepared(REPO / f"data/prepared/{name}.npz")
+    sk, clips, fps = data.skeleton, data.clips.astype(np.float64), data.fps
     P = sk.pose_dim
     exports = [export_bvh(sk, fps, c[:, :P], frame_states(c[:, P:])) for c in clips]
     err = np.concatenate([ex.position_error() for ex in exports]) * sk.unit_cm
@@ -55,8 +54,7 @@ def generated(bundle_dir: Path, seeds: int, frames: int) -> str:
     m = bundle.manifest
     sk, P, T_h = m.skeleton, m.pose_dim, m.history_frames
     data = REPO / "data/prepared" / m.training.get("data_file", f"{sk.name}.npz")
-    with np.load(data, allow_pickle=False) as z:
-        clips = z["clips"].astype(np.float32)
+    clips = load_prepared(data).clips
     v = float(np.hypot(m.normalization.control_mean[1], m.normalization.control_std[1]))
     w = np.radians(90.0) / m.fps
     errors, bone_errors, seconds, n_frames = [], [], 0.0, 0
