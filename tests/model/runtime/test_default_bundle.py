@@ -151,20 +151,22 @@ def test_served_footsteps_match_the_recording_on_the_test_split(bundle, test_spl
     eval` measures them: v_tol^95 at most twice the recording's, and f_est within 15% of it. 2.3.0,
     whose lock held planted heels frozen, failed both (v_tol^95 8-12, f_est -32%): a frozen heel
     makes each stance one footstep at any tolerance, where recorded heels roll at 1-4 cm/s."""
-    from model.eval.metrics import footstep_analysis, heel_speeds, world_positions
+    from model.eval.metrics import reference_bone_lengths
+    from model.eval.protocol import Protocol, measure_motion
 
     clips, gen, _ = test_split_rollouts
     m = bundle.manifest
     T_h, P = m.history_frames, m.pose_dim
+    reference = reference_bone_lengths(clips[:, :, :P], m.skeleton)
 
-    def footsteps(history, poses):  # measured from the history's last frame on, as `modiff eval` does
-        world = world_positions(np.concatenate([history, poses], axis=1), clips[:, :, P:])
-        return footstep_analysis(heel_speeds(world, m.skeleton, m.fps)[:, T_h - 1:], m.fps)
+    def footsteps(poses):  # the generated (or recorded) frames after each clip's recorded history
+        full = np.concatenate([clips[:, :T_h, :P], poses], axis=1)
+        return measure_motion(full, clips[:, :, P:], T_h, reference, m.skeleton, m.fps, Protocol())[1]
 
-    recorded = footsteps(clips[:, :T_h, :P], clips[:, T_h:, :P])
+    recorded = footsteps(clips[:, T_h:, :P])
     assert (recorded.f_est, recorded.v_tol95) == (152, 3.0)  # the evaluation's recorded row
     for seed in range(3):
         rows = slice(12 * seed, 12 * (seed + 1))
-        served = footsteps(clips[:, :T_h, :P], gen[rows])
+        served = footsteps(gen[rows])
         assert served.v_tol95 <= 2 * recorded.v_tol95, f"seed {seed}: v_tol^95 {served.v_tol95:g} cm/s"
         assert abs(served.f_est / recorded.f_est - 1) <= 0.15, f"seed {seed}: f_est {served.f_est} against 152"
