@@ -21,6 +21,8 @@ class PreparedData:
     start: (N,) first frame of each clip inside its segment.
     licence: terms of the source data ("" = not recorded); stored as an optional 0-d str
     `licence` (an addition to CONTRACTS that training copies into the bundle manifest).
+    style, content: (N,) per-clip style and content labels (e.g. "elderly", "walk-turn-left"),
+    or None for data without them; stored as optional str arrays `style` and `content`.
     """
 
     clips: np.ndarray
@@ -30,6 +32,8 @@ class PreparedData:
     segment: np.ndarray
     start: np.ndarray
     licence: str = ""
+    style: np.ndarray | None = None
+    content: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.clips)
@@ -39,6 +43,15 @@ class PreparedData:
             )
         if not (len(self.source) == len(self.segment) == len(self.start) == n):
             raise ValueError("source, segment and start must have one entry per clip")
+        for name in ("style", "content"):
+            labels = getattr(self, name)
+            if labels is not None and len(labels) != n:
+                raise ValueError(f"{name} must have one entry per clip ({n}), got {len(labels)}")
+
+    @property
+    def styles(self) -> tuple[str, ...]:
+        """The sorted distinct style labels (empty without style metadata)."""
+        return tuple(sorted(set(self.style.tolist()))) if self.style is not None else ()
 
     @property
     def pose_dim(self) -> int:
@@ -49,6 +62,8 @@ class PreparedData:
         return PreparedData(
             self.clips[index], self.skeleton, self.fps, self.source[index], self.segment[index], self.start[index],
             self.licence,
+            None if self.style is None else self.style[index],
+            None if self.content is None else self.content[index],
         )
 
 
@@ -66,6 +81,9 @@ def save_prepared(path: str | Path, data: PreparedData) -> None:
     )
     if data.licence:
         arrays["licence"] = np.array(data.licence)
+    for name in ("style", "content"):
+        if getattr(data, name) is not None:
+            arrays[name] = np.asarray(getattr(data, name), dtype=str)
     with open(path, "wb") as f:  # a file object: np.savez would otherwise append ".npz"
         np.savez_compressed(f, **arrays)
 
@@ -86,6 +104,8 @@ def load_prepared(path: str | Path) -> PreparedData:
                 segment=z["segment"].astype(np.int64),
                 start=z["start"].astype(np.int64),
                 licence=str(z["licence"]) if "licence" in z.files else "",
+                style=z["style"].astype(str) if "style" in z.files else None,
+                content=z["content"].astype(str) if "content" in z.files else None,
             )
     except (OSError, KeyError) as e:
         raise ValueError(f"{path}: cannot read prepared clips ({e})") from None

@@ -1,7 +1,13 @@
-"""One entry point for the motion readers: a source file in, a Take (world positions at 20 fps) out."""
+"""One entry point for the motion readers: a source file in, a Take (world positions at 20 fps) out.
+
+`take_labels` reads the content and style of a Bandai Namco Research Motiondataset take from its
+file name (`dataset-2_{content}_{style}_{id}.bvh`); every other file has no labels.
+"""
 
 from __future__ import annotations
 
+import re
+from dataclasses import dataclass
 from pathlib import Path
 
 from model.data.bvh import BvhError, read_bvh
@@ -16,9 +22,48 @@ KINDS = {".bvh": "bvh", ".txt": "deepmimic", ".json": "deepmimic", ".npz": "mogl
 KIND_SKELETON = {"bvh": None, "deepmimic": "humanoid3d"}
 CMU_BVH_SKELETON = "cmu21"
 
+# Bandai Namco Research Motiondataset 2: a file whose name starts with BANDAI_PREFIX is one of its
+# takes and must name a known content and style (the locomotion contents; not the hand gestures)
+BANDAI_PREFIX = "dataset-2_"
+BANDAI_CONTENTS = ("walk", "walk-turn-left", "walk-turn-right", "run")
+BANDAI_STYLES = ("active", "elderly", "exhausted", "feminine", "masculine", "normal", "youthful")
+_BANDAI_NAME = re.compile(r"dataset-2_(?P<content>[a-z-]+)_(?P<style>[a-z]+)_(?P<id>[0-9]+)\.bvh")
+
 
 class ReaderError(ValueError):
     """A file no reader can turn into a take of the requested skeleton; the message names it."""
+
+
+@dataclass(frozen=True)
+class TakeLabels:
+    """What a take shows: its content (e.g. "walk-turn-left") and style (e.g. "elderly")."""
+
+    content: str
+    style: str
+
+
+def take_labels(path: str | Path) -> TakeLabels | None:
+    """Content and style of a Bandai take from its file name; None for a file of no labelled set.
+
+    Raises:
+        ReaderError naming the file when its name starts with BANDAI_PREFIX but is not
+        `dataset-2_{content}_{style}_{id}.bvh` with a content of BANDAI_CONTENTS and a style of
+        BANDAI_STYLES.
+    """
+    name = Path(path).name
+    if not name.startswith(BANDAI_PREFIX):
+        return None
+    m = _BANDAI_NAME.fullmatch(name)
+    if m is None:
+        raise ReaderError(
+            f"{path}: a Bandai take name must be {BANDAI_PREFIX}{{content}}_{{style}}_{{id}}.bvh, got {name!r}"
+        )
+    content, style = m["content"], m["style"]
+    if content not in BANDAI_CONTENTS:
+        raise ReaderError(f"{path}: unknown Bandai content {content!r} (expected one of {', '.join(BANDAI_CONTENTS)})")
+    if style not in BANDAI_STYLES:
+        raise ReaderError(f"{path}: unknown Bandai style {style!r} (expected one of {', '.join(BANDAI_STYLES)})")
+    return TakeLabels(content, style)
 
 
 def file_kind(path: str | Path) -> str:
