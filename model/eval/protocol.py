@@ -71,28 +71,44 @@ class TestSet:
 SPLIT_PARTS = ("train", "val", "test")  # the parts of the training's segment split, in split()'s order
 
 
+def split_parts(data, fractions: tuple[float, float, float], seed: int):
+    """The training's (train, val, test) clip indices, as ``model.nn.data.split_clips`` makes them:
+    ``model.data.clips.split_data`` over a ``PreparedData`` (whole takes, stratified by content and
+    style when labelled; ``model.data.clips.split`` by segment where ``split_data`` does not exist
+    yet), ``model.data.clips.split`` over a bare segment array (a file without the metadata)."""
+    from model.data import clips
+
+    if isinstance(data, np.ndarray):
+        return clips.split(data, fractions, seed)
+    split_data = getattr(clips, "split_data", None)
+    if split_data is None:
+        return clips.split(np.asarray(data.segment), fractions, seed)
+    return split_data(data, fractions, seed)
+
+
 def test_indices(
-    segment: np.ndarray,
+    segment,
     val_fraction: float = DEFAULT_VAL_FRACTION,
     test_fraction: float = DEFAULT_TEST_FRACTION,
     seed: int = DEFAULT_SPLIT_SEED,
     part: str = "test",
 ) -> np.ndarray:
-    """Indices of the test clips: the test part of the training's segment split (``part="val"``:
-    its validation part, where thresholds are tuned without touching the test clips).
+    """Indices of the test clips: the test part of the training's split (``part="val"``: its
+    validation part, where thresholds are tuned without touching the test clips).
 
-    ``model.data.clips.split(segment, (1 - val - test, val, test), seed)`` is the split training
-    makes (``model.nn.train``); with the training's fractions and seed, evaluation holds back the
-    same whole segments, never trained on.
+    ``segment``: the file's ``PreparedData`` (``model.data.dataset``), split by take and, when it
+    has style labels, stratified as training splits it; or its (N,) segment array, split by
+    segment (``model.data.clips.split(segment, (1 - val - test, val, test), seed)``, the split of
+    unlabelled data). With the training's fractions and seed, evaluation holds back the same whole
+    takes, never trained on.
     """
-    from model.data.clips import split
-
     if not 0.0 < test_fraction < 1.0 or not 0.0 <= val_fraction < 1.0 - test_fraction:
         raise ValueError(f"split fractions: expected 0 < test < 1 and 0 <= val < 1 - test, "
                          f"got {val_fraction}, {test_fraction}")
     if part not in SPLIT_PARTS:
         raise ValueError(f"part: expected one of {SPLIT_PARTS}, got {part!r}")
-    parts = split(np.asarray(segment), (1.0 - val_fraction - test_fraction, val_fraction, test_fraction), seed)
+    by = segment if hasattr(segment, "segment") else np.asarray(segment)
+    parts = split_parts(by, (1.0 - val_fraction - test_fraction, val_fraction, test_fraction), seed)
     return np.asarray(parts[SPLIT_PARTS.index(part)], dtype=np.int64)
 
 
@@ -113,6 +129,8 @@ def load_test_set(
         max_clips: keep at most this many test clips, spread evenly over the split.
         val_fraction, test_fraction, seed: the training's split (``test_indices``).
     """
+    from model.data.dataset import PreparedData
+
     path = Path(path)
     with np.load(path, allow_pickle=False) as z:
         clips = np.asarray(z["clips"], np.float32)
@@ -120,9 +138,14 @@ def load_test_set(
         fps = float(z["fps"])
         segment = np.asarray(z["segment"]) if "segment" in z else np.arange(len(clips))
         names = [str(s) for s in z["source"]] if "source" in z else [""] * len(clips)
+        labels = {k: z[k].astype(str) for k in ("style", "content") if k in z}
+        start = np.asarray(z["start"]) if {"segment", "source", "start"} <= set(z.files) else None
     if clips.ndim != 3 or clips.shape[2] != skeleton.pose_dim + 3:
         raise ValueError(f"{path.name}: clips: expected (N, T, {skeleton.pose_dim + 3}), got {clips.shape}")
-    idx = np.arange(len(clips)) if all_clips else test_indices(segment, val_fraction, test_fraction, seed, part)
+    by = segment
+    if start is not None:  # a prepared file: split as training splits it
+        by = PreparedData(clips, skeleton, fps, np.asarray(names), segment, start, **labels)
+    idx = np.arange(len(clips)) if all_clips else test_indices(by, val_fraction, test_fraction, seed, part)
     if len(idx) == 0:
         raise ValueError(f"{path.name}: the {part} split is empty ({len(np.unique(segment))} segments)")
     if max_clips is not None and max_clips < len(idx):

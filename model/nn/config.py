@@ -23,6 +23,8 @@ class ModelConfig:
     horizon_frames: int = 10  # T_p, future poses denoised together per autoregressive step
     pose_dim: int = 45  # P = 3 J; set from the data's skeleton at training time
     control_dim: int = 3  # [dx, dz, dr] per frame
+    styles: tuple[str, ...] = ()  # K style names in one-hot order, set from the data's labels; (): no style input
+    style_ramp_frames: int = 10  # frames over which a change of style ramps at serving (0.5 s at 20 fps; manifest)
     width: int = 256  # D, token width of every transformer (paper: 256)
     heads: int = 4  # attention heads (paper: 4); width must divide by heads
     ff_width: int = 2048  # hidden width of each feed-forward block (nn.TransformerEncoderLayer's default)
@@ -50,6 +52,15 @@ class ModelConfig:
             raise ValueError(f"model.activation: expected 'relu' or 'gelu', got {self.activation!r}")
         if self.step_embed_dim % 2:
             raise ValueError("model.step_embed_dim must be even (sin and cos halves)")
+        if len(set(self.styles)) != len(self.styles) or not all(isinstance(n, str) and n for n in self.styles):
+            raise ValueError(f"model.styles: expected distinct non-empty names, got {list(self.styles)}")
+        if self.style_ramp_frames < 0:
+            raise ValueError(f"model.style_ramp_frames must be >= 0, got {self.style_ramp_frames}")
+
+    @property
+    def style_dim(self) -> int:
+        """K, the style weights beside each frame's control (0 without styles)."""
+        return len(self.styles)
 
 
 @dataclass(frozen=True)
@@ -166,8 +177,11 @@ class Config:
 
 
 def _model_fields(d: dict) -> dict:
-    """A stored model section; one written before ``norm_first`` existed had pre-norm GELU layers."""
+    """A stored model section; one written before ``norm_first`` existed had pre-norm GELU layers
+    (one written before ``styles`` has none: the defaults)."""
     d = dict(d)
+    if "styles" in d:
+        d["styles"] = tuple(d["styles"])
     if "norm_first" not in d:
         d.setdefault("norm_first", True)
         d.setdefault("activation", "gelu")

@@ -5,6 +5,10 @@ Two graphs, batch-first with a dynamic batch axis:
   (B, L, H, M, Dh): the decoder's per-layer cross-attention keys and values, computed once per
   autoregressive step;
 - ``decoder.onnx``: y_s (B, T_p, P), step (B,) int64, cross_k, cross_v -> eps (B, T_p, P).
+A styled model (``ModelConfig.styles``, K names) has a third encoder input ``style``
+(B, T_h+T_p, K), the frames' style weights, and the manifest a ``style`` section (names in
+one-hot order, the default style, the ramp of a change in frames); an unstyled model's graphs and
+manifest are exactly those without styles.
 Both are exported with ``torch.onnx.export(..., dynamo=True)`` and checked against PyTorch with
 onnxruntime (batch 1 and 5, mixed steps) before ``manifest.json`` is written
 (``model.runtime.bundle.write_manifest`` fills in the sha256 of each file).
@@ -46,6 +50,14 @@ class EncoderGraph(nn.Module):
         return ctx["cross_k"], ctx["cross_v"]  # (B, L, H, M, Dh) each
 
 
+class StyledEncoderGraph(EncoderGraph):
+    """encoder.onnx of a styled model: the same, with the frames' style weights (B, T_h+T_p, K)."""
+
+    def forward(self, motion: torch.Tensor, control: torch.Tensor, style: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        ctx = self.model.encode(motion, control, style)
+        return ctx["cross_k"], ctx["cross_v"]  # (B, L, H, M, Dh) each
+
+
 class DecoderGraph(nn.Module):
     """What decoder.onnx computes: one prediction (the noise, or the clean sample for an x0 model) from
     y_s, per-row steps and the context; its output is named after the prediction ("eps" / "x0")."""
@@ -59,16 +71,28 @@ class DecoderGraph(nn.Module):
 
 
 def example_inputs(cfg: Config, batch: int, seed: int = 0) -> dict[str, torch.Tensor]:
-    """Random normalized network inputs (motion, control, y_s, mixed steps) for export and parity checks."""
+    """Random normalized network inputs (motion, control, y_s, mixed steps; for a styled model
+    ``style``: random blends of the styles per frame) for export and parity checks."""
     m = cfg.model
     g = torch.Generator().manual_seed(seed)
     S = cfg.diffusion.schedule.steps
-    return {
+    x = {
         "motion": torch.randn(batch, m.history_frames, m.pose_dim, generator=g),
         "control": torch.randn(batch, m.history_frames + m.horizon_frames, m.control_dim, generator=g),
         "y_s": torch.randn(batch, m.horizon_frames, m.pose_dim, generator=g),
         "step": torch.randint(1, S + 1, (batch,), generator=g, dtype=torch.int64),
     }
+    if m.style_dim:  # drawn last: an unstyled model's inputs are those it always had
+        x["style"] = torch.softmax(2.0 * torch.randn(batch, m.history_frames + m.horizon_frames, m.style_dim,
+                                                     generator=g), dim=-1)
+    return x
+
+
+def encoder_inputs(cfg: Config) -> list[str]:
+    """encoder.onnx's input names: motion, control, and style for a styled model."""
+    from model.runtime.bundle import ENCODER_INPUTS, STYLE_INPUT
+
+    return list(ENCODER_INPUTS) + ([STYLE_INPUT] if cfg.model.style_dim else [])
 
 
 EXPORTERS = ("dynamo", "torchscript")
@@ -144,17 +168,18 @@ def check_parity(model: MoDiff, cfg: Config, out: Path, batches: tuple[int, ...]
     """Largest |onnxruntime - torch| over encoder and decoder outputs; raises if above ``atol``.
 
     Args:
-        inputs: optional list of input dicts (motion, control, y_s, step as tensors); random ones
-            at each batch size of ``batches`` when absent.
+        inputs: optional list of input dicts (motion, control, y_s, step as tensors, and style for a
+            styled model); random ones at each batch size of ``batches`` when absent.
     """
     enc, dec = _session(out / ENCODER_FILE), _session(out / DECODER_FILE)
     worst = 0.0
     cases = inputs if inputs is not None else [example_inputs(cfg, b, seed=100 + b) for b in batches]
+    names = encoder_inputs(cfg)
     for x in cases:
         with torch.no_grad():
-            ctx = model.encode(x["motion"], x["control"])
+            ctx = model.encode(*(x[n] for n in names))
             eps = model.denoise(x["y_s"], x["step"], ctx)
-        got_ctx = dict(zip(CONTEXT, enc.run(CONTEXT, {"motion": x["motion"].numpy(), "control": x["control"].numpy()})))
+        got_ctx = dict(zip(CONTEXT, enc.run(CONTEXT, {n: x[n].numpy() for n in names})))
         got_eps = dec.run(None, {"y_s": x["y_s"].numpy(), "step": x["step"].numpy(), **got_ctx})[0]
         for name in CONTEXT:
             worst = max(worst, float(np.abs(got_ctx[name] - ctx[name].numpy()).max()))
@@ -178,6 +203,7 @@ def export_model(
     default_sampler: dict | None = None,
     exporter: str = "dynamo",
     foot_lock: dict | None = None,
+    style_ramp_frames: int | None = None,
 ):
     """Write encoder.onnx, decoder.onnx and manifest.json for ``model`` into ``out``.
 
@@ -192,11 +218,14 @@ def export_model(
         exporter: "dynamo" (default) or "torchscript" (fast legacy tracer, see ``_onnx_export``).
         foot_lock: the manifest's ``foot_lock`` (``model.runtime.footlock.FootLockConfig`` fields):
             the bundle serves with planted heels pinned unless a request says otherwise; None: off.
+        style_ramp_frames: a styled model's ramp of a change of style in frames (default: the
+            config's ``model.style_ramp_frames``).
     Returns:
         the parsed ``model.runtime.bundle.Manifest`` as written.
     """
-    from model.runtime.bundle import ENCODER_INPUTS, FORMAT_VERSION, write_manifest
+    from model.runtime.bundle import FORMAT_VERSION, write_manifest
     from model.runtime.normalization import Normalization
+    from model.runtime.style import default_style
     from model.runtime.trajectory import CONTROL_SIGN
 
     out = Path(out)
@@ -204,15 +233,16 @@ def export_model(
     model = model.eval()
     m = cfg.model
     x = example_inputs(cfg, batch=3)
+    names = encoder_inputs(cfg)
     with torch.no_grad():
-        ctx = model.encode(x["motion"], x["control"])
-    _onnx_export(EncoderGraph(model), (x["motion"], x["control"]), out / ENCODER_FILE, ["motion", "control"], CONTEXT,
-                 exporter)
+        ctx = model.encode(*(x[n] for n in names))
+    graph = StyledEncoderGraph(model) if m.style_dim else EncoderGraph(model)
+    _onnx_export(graph, tuple(x[n] for n in names), out / ENCODER_FILE, names, CONTEXT, exporter)
     _onnx_export(DecoderGraph(model), (x["y_s"], x["step"], ctx["cross_k"], ctx["cross_v"]), out / DECODER_FILE,
                  ["y_s", "step", *CONTEXT], [cfg.diffusion.prediction], exporter)
     worst = check_parity(model, cfg, out)
-    log.info("exported %s and %s; onnxruntime matches torch to %.2g (batch 1 and 5, mixed steps)",
-             ENCODER_FILE, DECODER_FILE, worst)
+    log.info("exported %s and %s; onnxruntime matches torch to %.2g (batch 1 and 5, mixed steps%s)",
+             ENCODER_FILE, DECODER_FILE, worst, ", blended styles" if m.style_dim else "")
     sampler = {**cfg.diffusion.default_sampler.to_dict(), **(default_sampler or {})}
     manifest = {
         "format_version": FORMAT_VERSION,
@@ -227,13 +257,18 @@ def export_model(
         "schedule": cfg.diffusion.schedule.to_dict(),
         "normalization": Normalization.from_dict(normalization).to_dict(),
         "default_sampler": sampler,
-        "encoder": {"file": ENCODER_FILE, "inputs": list(ENCODER_INPUTS), "outputs": CONTEXT},
+        "encoder": {"file": ENCODER_FILE, "inputs": names, "outputs": CONTEXT},
         "decoder": {"file": DECODER_FILE, "context_inputs": CONTEXT, "output": cfg.diffusion.prediction},
         "training": {**training, "parity_max_abs_error": worst, "exporter": exporter},
         "control_sign": CONTROL_SIGN,
     }
     if foot_lock is not None:
         manifest["foot_lock"] = dict(foot_lock)
+    if m.style_dim:
+        ramp = m.style_ramp_frames if style_ramp_frames is None else int(style_ramp_frames)
+        manifest["style"] = {"names": list(m.styles), "default": default_style(m.styles), "ramp_frames": ramp}
+    elif style_ramp_frames is not None:
+        log.warning("style ramp frames: ignored, this model has no styles")
     return write_manifest(out, manifest)
 
 
@@ -251,7 +286,7 @@ def load_run(run_dir: str | Path, use_ema: bool = True) -> tuple[MoDiff, Config,
 
 def export_run(run_dir: str | Path, out: str | Path, name: str | None = None, version: str = "1.0.0",
                use_ema: bool = True, licence: str | None = None, default_sampler: dict | None = None,
-               exporter: str = "dynamo", foot_lock: dict | None = None):
+               exporter: str = "dynamo", foot_lock: dict | None = None, style_ramp_frames: int | None = None):
     """Export a training run directory to a bundle; returns the written Manifest."""
     model, cfg, ck = load_run(run_dir, use_ema)
     data = ck.get("data", {})
@@ -271,7 +306,7 @@ def export_run(run_dir: str | Path, out: str | Path, name: str | None = None, ve
     return export_model(
         model, cfg, out, normalization=ck["normalization"], skeleton=Skeleton.from_dict(ck["skeleton"]),
         fps=float(ck["fps"]), training=training, name=name, version=version, default_sampler=default_sampler,
-        exporter=exporter, foot_lock=foot_lock,
+        exporter=exporter, foot_lock=foot_lock, style_ramp_frames=style_ramp_frames,
     )
 
 
@@ -288,6 +323,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--foot-lock", action="store_true",
                         help="serve with planted heels pinned by default (model.runtime.footlock, its default "
                              "thresholds in the manifest; a request's foot_lock overrides it)")
+    parser.add_argument("--style-ramp-frames", type=int, default=None, metavar="N",
+                        help="a styled model: frames over which a change of style ramps (default: the run's "
+                             "model.style_ramp_frames)")
     parser.add_argument("--exporter", choices=EXPORTERS, default="dynamo", help="ONNX exporter (default dynamo)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
 
@@ -297,9 +335,13 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     sampler = {k: v for k, v in (("name", args.sampler), ("steps", args.sampler_steps),
                                  ("frames_per_step", args.frames_per_step)) if v is not None}
+    if args.style_ramp_frames is not None and args.style_ramp_frames < 0:
+        log.error("--style-ramp-frames: expected an integer >= 0, got %d", args.style_ramp_frames)
+        return 2
     manifest = export_run(args.run_dir, args.out, name=args.name, version=args.version, use_ema=not args.raw_weights,
                           licence=args.licence, default_sampler=sampler or None, exporter=args.exporter,
-                          foot_lock=FootLockConfig().to_dict() if args.foot_lock else None)
+                          foot_lock=FootLockConfig().to_dict() if args.foot_lock else None,
+                          style_ramp_frames=args.style_ramp_frames)
     log.info("bundle %s written to %s (%s, %d training steps)", manifest.model.get("name"), args.out,
              manifest.default_sampler.to_dict(), manifest.training.get("steps", 0))
     return 0

@@ -130,6 +130,7 @@ def diffusion_loss(
     prediction: str = "eps",
     loss: LossConfig = LossConfig(),
     geometry: Geometry | None = None,
+    style: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """The training loss of one batch and its parts.
 
@@ -143,6 +144,7 @@ def diffusion_loss(
         prediction: "eps" (the paper) or "x0".
         loss: K and the geometric weights (geometric terms need ``prediction = "x0"``).
         geometry: required when a geometric weight is set.
+        style: a styled model's per-frame style weights (B, T_h+T_p, K), beside ``control``.
     Returns:
         (scalar loss, {"mse": ..., "bone": ..., ...} as floats).
     """
@@ -167,7 +169,8 @@ def diffusion_loss(
     y0k = y0[:, None].expand(B, K, Tp, P).reshape(B * K, Tp, P)
     eps = noise.reshape(B * K, Tp, P)
     y_s = ab.sqrt() * y0k + (1.0 - ab).sqrt() * eps  # eq. 2
-    out = model(x_d, control, y_s, s.reshape(-1), repeat=K).float()  # forward, not encode/denoise: DDP hooks run
+    styled = {} if style is None else {"style": style}  # (B, T_h+T_p, K): a styled model only
+    out = model(x_d, control, y_s, s.reshape(-1), repeat=K, **styled).float()  # forward, not encode/denoise: DDP hooks run
     target = eps if prediction == "eps" else y0k
     mse = F.mse_loss(out, target)
     total = mse

@@ -12,6 +12,11 @@ share a position), and the future tokens y_s at T_h..T_h+T_p-1 (frames t+1..t+T_
 
 The encoder runs once per autoregressive step; ``Denoiser.project_memory`` turns its memory into
 the per-layer cross-attention keys/values that every diffusion step reuses.
+
+A styled model (``ModelConfig.styles``, K names) reads each frame's conditioning as [control (3),
+style weights (K)]: the control linear layer takes 3 + K inputs, so a one-hot style adds a learned
+embedding to the control token and a blend of one-hots (a ramp) the same blend of embeddings. With
+K = 0 the modules are exactly the unstyled ones (same parameter names and shapes).
 """
 
 from __future__ import annotations
@@ -35,7 +40,7 @@ class TransformerEncoder(nn.Module):
                      num_buckets=cfg.rel_buckets, max_distance=cfg.rel_max_distance, norm_first=cfg.norm_first,
                      activation=cfg.activation)
         self.motion_in = nn.Linear(cfg.pose_dim, D)
-        self.control_in = nn.Linear(cfg.control_dim, D)
+        self.control_in = nn.Linear(cfg.control_dim + cfg.style_dim, D)  # [control, style weights] per frame
         self.motion = TransformerStack(cfg.motion_layers, positions=motion_pos, **stack)
         self.control = TransformerStack(cfg.control_layers, positions=control_pos, **stack)
         # Motion and control tokens of one frame share a position; a learned modality embedding
@@ -46,6 +51,7 @@ class TransformerEncoder(nn.Module):
         self.register_buffer("memory_positions", positions, persistent=False)  # (M,), M = 2 T_h + T_p
 
     def forward(self, motion: torch.Tensor, control: torch.Tensor) -> torch.Tensor:
+        """motion (B, T_h, P), control (B, T_h+T_p, 3 + K) (with the style weights) -> memory (B, M, D)."""
         m = self.motion(self.motion_in(motion)) + self.modality[0]  # (B, T_h, D)
         c = self.control(self.control_in(control)) + self.modality[1]  # (B, T_h+T_p, D)
         return self.cross(torch.cat([m, c], dim=1))  # (B, M, D)
@@ -55,14 +61,15 @@ class LSTMEncoder(nn.Module):
     """TimeGrad-style encoder: one LSTM over the T_h + T_p frames of the window.
 
     Frame i's input is [pose_i, control_i, 1] for history frames and [0, control_i, 0] for future
-    ones, so the hidden state at every frame summarises the past motion and the controls so far.
+    ones (control_i with the frame's K style weights), so the hidden state at every frame
+    summarises the past motion and the controls so far.
     Its outputs (B, T_h+T_p, D) are the memory the same diffusion decoder attends to.
     """
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.horizon = cfg.horizon_frames
-        self.lstm = nn.LSTM(cfg.pose_dim + cfg.control_dim + 1, cfg.width, num_layers=cfg.lstm_layers,
+        self.lstm = nn.LSTM(cfg.pose_dim + cfg.control_dim + cfg.style_dim + 1, cfg.width, num_layers=cfg.lstm_layers,
                             batch_first=True, dropout=cfg.dropout if cfg.lstm_layers > 1 else 0.0)
         self.norm = nn.LayerNorm(cfg.width)
         self.register_buffer("memory_positions", torch.arange(cfg.history_frames + cfg.horizon_frames), persistent=False)
@@ -71,7 +78,7 @@ class LSTMEncoder(nn.Module):
         B, Th, P = motion.shape
         hist = torch.cat([motion, motion.new_ones(B, Th, 1)], dim=-1)  # (B, T_h, P+1)
         future = motion.new_zeros(B, self.horizon, P + 1)  # (B, T_p, P+1)
-        frames = torch.cat([torch.cat([hist, future], dim=1), control], dim=-1)  # (B, T_h+T_p, P+1+3)
+        frames = torch.cat([torch.cat([hist, future], dim=1), control], dim=-1)  # (B, T_h+T_p, P+1+3+K)
         out, _ = self.lstm(frames)  # (B, T_h+T_p, D)
         return self.norm(out)
 
@@ -130,8 +137,18 @@ class MoDiff(nn.Module):
         self.encoder = TransformerEncoder(cfg) if cfg.encoder == "transformer" else LSTMEncoder(cfg)
         self.denoiser = Denoiser(cfg, self.encoder.memory_positions)
 
-    def encode(self, motion: torch.Tensor, control: torch.Tensor) -> dict[str, torch.Tensor]:
-        """motion (B, T_h, P), control (B, T_h+T_p, 3), normalized -> {cross_k, cross_v}: (B, L, H, M, Dh)."""
+    def encode(self, motion: torch.Tensor, control: torch.Tensor,
+               style: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """motion (B, T_h, P), control (B, T_h+T_p, 3), normalized, and for a styled model the
+        frames' style weights (B, T_h+T_p, K) -> {cross_k, cross_v}: (B, L, H, M, Dh)."""
+        K = self.cfg.style_dim
+        if K:
+            if style is None or style.ndim != 3 or style.shape[-1] != K:
+                raise ValueError(f"style: this model takes (B, T_h+T_p, {K}) weights of {list(self.cfg.styles)}, "
+                                 f"got {None if style is None else tuple(style.shape)}")
+            control = torch.cat([control, style.to(control.dtype)], dim=-1)  # (B, T_h+T_p, 3 + K)
+        elif style is not None:
+            raise ValueError("style: this model has no styles")
         k, v = self.denoiser.project_memory(self.encoder(motion, control))
         return {"cross_k": k, "cross_v": v}
 
@@ -140,10 +157,11 @@ class MoDiff(nn.Module):
         return self.denoiser(y_s, step, context["cross_k"], context["cross_v"])
 
     def forward(self, motion: torch.Tensor, control: torch.Tensor, y_s: torch.Tensor, step: torch.Tensor,
-                repeat: int = 1) -> torch.Tensor:
+                repeat: int = 1, style: torch.Tensor | None = None) -> torch.Tensor:
         """Encode B windows once and denoise ``repeat`` samples of each: y_s and step have B * repeat
-        rows, window i's samples at rows i * repeat .. (i + 1) * repeat - 1 (training)."""
-        context = self.encode(motion, control)
+        rows, window i's samples at rows i * repeat .. (i + 1) * repeat - 1 (training). ``style``:
+        (B, T_h+T_p, K) for a styled model (``encode``)."""
+        context = self.encode(motion, control, style)
         if repeat > 1:
             context = {k: v.repeat_interleave(repeat, dim=0) for k, v in context.items()}
         return self.denoise(y_s, step, context)

@@ -69,6 +69,7 @@ def sample(
     sampler: SamplerSpec | None = None,
     frames_per_step: int = 1,
     prediction: str = "eps",
+    style: np.ndarray | None = None,
 ) -> np.ndarray:
     """Generate len(controls) frames autoregressively (paper Sec. III-C, Algorithm 2).
 
@@ -87,6 +88,10 @@ def sample(
         sampler: ``SamplerSpec`` (default: the paper's DDPM over all S steps).
         frames_per_step: frames committed per autoregressive step, 1..T_p.
         prediction: what the model's decoder predicts ("eps" or "x0", ``DiffusionConfig.prediction``).
+        style: a styled model's per-frame style weights, (F, K) or (B, F, K), row i for frame
+            i - T_h (the history's frames first); the window at generated frame j takes rows
+            j .. j + T_h + T_p - 1, the last row repeating past the end. None: the default style
+            (``model.runtime.style.default_style``) on every frame.
     Returns:
         float32 (N, P) or (B, N, P): the generated normalized poses.
     """
@@ -106,11 +111,16 @@ def sample(
     if len(rngs) != B:
         raise ValueError(f"rngs: expected {B} generators, got {len(rngs)}")
     motion, hist_ctrl = hm[:, -Th:], hc[:, -Th:]  # (B, T_h, P), (B, T_h, 3)
+    styles = _style_rows(model.cfg, style, B)  # (B, F, K) or None
     out = np.zeros((B, N, P), np.float32)
     done = 0
     while done < N:
         window = np.stack([control_window(hist_ctrl[b], ctrl[b], done, Tp) for b in range(B)])  # (B, T_h+T_p, 3)
-        context = model.encode(torch.from_numpy(motion), torch.from_numpy(window))
+        extra = ()
+        if styles is not None:
+            rows = np.minimum(done + np.arange(Th + Tp), styles.shape[1] - 1)
+            extra = (torch.from_numpy(np.ascontiguousarray(styles[:, rows])),)  # (B, T_h+T_p, K)
+        context = model.encode(torch.from_numpy(motion), torch.from_numpy(window), *extra)
         y0 = denoise_window(model, schedule, context, sampler, rngs, (Tp, P), prediction)  # (B, T_p, P)
         k = min(frames_per_step, N - done)
         out[:, done : done + k] = y0[:, :k]
@@ -118,3 +128,23 @@ def sample(
         hist_ctrl = np.concatenate([hist_ctrl, ctrl[:, done : done + k]], axis=1)[:, -Th:]
         done += k
     return out[0] if single else out
+
+
+def _style_rows(cfg, style: np.ndarray | None, batch: int) -> np.ndarray | None:
+    """Per-frame style weights (B, F, K) float32 for ``sample``, or None for an unstyled model."""
+    names = tuple(getattr(cfg, "styles", ()))
+    if not names:
+        if style is not None:
+            raise ValueError("style: this model has no styles")
+        return None
+    if style is None:
+        from model.runtime.style import default_style
+
+        style = np.zeros((1, len(names)), np.float32)
+        style[0, names.index(default_style(names))] = 1.0
+    style = np.asarray(style, np.float32)
+    if style.ndim == 2:
+        style = np.broadcast_to(style[None], (batch,) + style.shape)
+    if style.shape[0] != batch or style.shape[-1] != len(names):
+        raise ValueError(f"style: expected (F, {len(names)}) or ({batch}, F, {len(names)}), got {style.shape}")
+    return style

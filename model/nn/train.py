@@ -5,6 +5,10 @@ y_s = sqrt(a_bar_s) y0 + sqrt(1 - a_bar_s) eps, replace the motion context by it
 version at the same s with probability p_d (``dropout.diffusion_dropout``), and regress eps with
 MSE. The schedule is the numpy ``NoiseSchedule`` read through ``torch.from_numpy``.
 
+Labelled data (``PreparedData.style``) trains a styled model: ``model.styles`` is set from the
+data's style names (as ``pose_dim`` from its skeleton) and every window carries its clip's
+one-hot on each frame beside the controls (``model.nn.data``); unlabelled data trains as before.
+
 RUN_DIR gets ``train.log`` and ``checkpoint.pt`` (config, weights, EMA weights, optimizer, RNG
 states, normalization, skeleton, data provenance, step/epoch): a run resumes (``--resume``) and
 exports from the directory alone. Under torchrun (WORLD_SIZE > 1) the model is wrapped in
@@ -212,17 +216,22 @@ class Trainer:
         self.out, self.d, self.progress = out, d, progress
         self.data, self.data_file = data, data_file
         t = cfg.train
-        splits: Splits = make_splits(
-            data, (1.0 - t.val_fraction - t.test_fraction, t.val_fraction, t.test_fraction), t.split_seed, t.augment
-        )
         P = data.skeleton.pose_dim
         if cfg.model.pose_dim != P:
             cfg = cfg.replace(model={"pose_dim": P})
+        if cfg.model.styles and data.style is None:
+            raise ValueError(f"{data_file}: the model takes styles {list(cfg.model.styles)} but the data has no style labels")
+        if data.style is not None and not cfg.model.styles:
+            cfg = cfg.replace(model={"styles": data.styles})  # one-hot order: the sorted names
+        splits: Splits = make_splits(
+            data, (1.0 - t.val_fraction - t.test_fraction, t.val_fraction, t.test_fraction), t.split_seed, t.augment,
+            styles=cfg.model.styles,
+        )
         self.cfg = cfg
         self.splits = splits
         m = cfg.model
-        self.windows = Windows(splits.train, P, m.history_frames, m.horizon_frames)
-        self.val_windows = Windows(splits.val, P, m.history_frames, m.horizon_frames)
+        self.windows = Windows(splits.train, P, m.history_frames, m.horizon_frames, splits.train_style)
+        self.val_windows = Windows(splits.val, P, m.history_frames, m.horizon_frames, splits.val_style)
         if t.batch_size % d.world:
             raise ValueError(f"train.batch_size {t.batch_size} must be divisible by the number of processes {d.world}")
         self.steps_per_epoch = max(1, len(self.windows) // t.batch_size)
@@ -280,6 +289,10 @@ class Trainer:
         log.info("checkpoint: step %d, epoch %d -> %s", self.step, self.epoch, name)
 
     def load(self, ck: dict) -> None:
+        stored = Config.from_dict(ck["config"]).model.styles
+        if stored != self.cfg.model.styles:
+            raise ValueError(f"resume: the checkpoint's styles {list(stored)} differ from the data's "
+                             f"{list(self.cfg.model.styles)}")
         self.model.load_state_dict(ck["model"])
         if self.ema is not None and ck.get("ema") is not None:
             self.ema.load_state_dict(ck["ema"])
@@ -302,16 +315,18 @@ class Trainer:
         n = min(self.cfg.train.val_windows, len(self.val_windows))
         idx = g.choice(len(self.val_windows), size=n, replace=False)
         motion, control, y0 = self.val_windows.get(idx)
+        style = self.val_windows.style(idx)  # (n, T_h+T_p, K) or None
         s = torch.from_numpy(g.integers(1, self.schedule.steps + 1, size=n))
         noise = torch.from_numpy(g.standard_normal(y0.shape, dtype=np.float32))
-        return tuple(x.to(self.d.device) for x in (motion, control, y0, s, noise))
+        return tuple(None if x is None else x.to(self.d.device) for x in (motion, control, y0, s, noise, style))
 
-    def loss(self, model, motion, control, y0, rate, generator, s=None, noise=None, loss_cfg=None):
+    def loss(self, model, motion, control, y0, rate, generator, s=None, noise=None, loss_cfg=None, style=None):
         """``losses.diffusion_loss`` with this run's prediction, loss terms, geometry and autocast."""
         with torch.autocast(self.d.device.type, dtype=torch.bfloat16, enabled=self.cfg.train.autocast == "bf16"):
             return diffusion_loss(
                 model, motion, control, y0, self.alpha_bars, rate, generator, s, noise,
                 prediction=self.cfg.diffusion.prediction, loss=loss_cfg or self.cfg.loss, geometry=self.geometry,
+                style=style,
             )
 
     @torch.no_grad()
@@ -325,7 +340,7 @@ class Trainer:
         model = model or self.model
         was = model.training
         model.eval()
-        motion, control, y0, s, noise = self.val_batch
+        motion, control, y0, s, noise, style = self.val_batch
         sums: dict[str, float] = {}
         x0_model = self.cfg.diffusion.prediction == "x0"
         for i in range(0, len(y0), 256):
@@ -334,7 +349,8 @@ class Trainer:
             ab = self.alpha_bars[s[sl] - 1].view(-1, 1, 1)
             y_s = ab.sqrt() * y0[sl] + (1.0 - ab).sqrt() * noise[sl]
             with torch.autocast(self.d.device.type, dtype=torch.bfloat16, enabled=self.cfg.train.autocast == "bf16"):
-                out = model(motion[sl], control[sl], y_s, s[sl]).float()  # one forward for every number
+                out = model(motion[sl], control[sl], y_s, s[sl],
+                            style=None if style is None else style[sl]).float()  # one forward for every number
             x0 = out if x0_model else (y_s - (1.0 - ab).sqrt() * out) / ab.sqrt()
             target = y0[sl] if x0_model else noise[sl]
             g = geometric_terms(self.geometry, x0, y0[sl], motion[sl][:, -1], step_controls(control[sl], y0.shape[1]))
@@ -345,9 +361,10 @@ class Trainer:
         model.train(was)
         return {k: v / max(1, len(y0)) for k, v in sums.items()}
 
-    def optimizer_step(self, motion, control, y0, rate: float):
-        """One gradient step on a batch (loss, backward, clipping, Adam, EMA); returns (loss, parts)."""
-        loss, parts = self.loss(self.net, motion, control, y0, rate, self.noise_gen)
+    def optimizer_step(self, motion, control, y0, rate: float, style=None):
+        """One gradient step on a batch (loss, backward, clipping, Adam, EMA); returns (loss, parts).
+        ``style``: the windows' style weights (B, T_h+T_p, K) for a styled model."""
+        loss, parts = self.loss(self.net, motion, control, y0, rate, self.noise_gen, style=style)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         if self.cfg.train.grad_clip > 0:
@@ -375,12 +392,12 @@ class Trainer:
         B_local = t.batch_size // d.world
         log.info(
             "training %s (%s encoder, %d parameters) on %s: %d training windows from %d clips, %d validation "
-            "windows; batch %d, %d steps/epoch, %d steps; dropout %s; predicts %s on %s:%d; loss %s; %s",
+            "windows; batch %d, %d steps/epoch, %d steps; dropout %s; predicts %s on %s:%d; loss %s; %s; styles %s",
             self.cfg.preset, self.cfg.model.encoder, count_parameters(self.model), self.data_file, len(self.windows),
             len(self.splits.train), len(self.val_windows), t.batch_size, self.steps_per_epoch, self.total_steps,
             "on" if self.cfg.dropout.enabled else "off", self.cfg.diffusion.prediction,
             self.cfg.diffusion.schedule.kind, self.cfg.diffusion.schedule.steps, self.cfg.loss,
-            self.cfg.train.autocast or "fp32",
+            self.cfg.train.autocast or "fp32", ", ".join(self.cfg.model.styles) or "none",
         )
         bar = None
         if self.progress and d.main:
@@ -403,15 +420,18 @@ class Trainer:
                 t0 = time.perf_counter()
                 idx = perm[k * t.batch_size : (k + 1) * t.batch_size][d.rank * B_local : (d.rank + 1) * B_local]
                 motion, control, y0 = self.windows.get(idx)
+                style = self.windows.style(idx)  # a clip's style is constant: holding its future changes nothing
                 if t.hold_future > 0:
                     control = hold_future_controls(control, self.cfg.model.history_frames, t.hold_future,
                                                    self.hold_gen)
                 motion, control, y0 = (x.to(d.device, non_blocking=True) for x in (motion, control, y0))
+                if style is not None:
+                    style = style.to(d.device, non_blocking=True)
                 rate = self.dropout.rate_at_step(self.step, self.total_steps)
                 lr = lr_at(self.cfg, self.step, self.total_steps)
                 for g in self.opt.param_groups:
                     g["lr"] = lr
-                loss, parts = self.optimizer_step(motion, control, y0, rate)
+                loss, parts = self.optimizer_step(motion, control, y0, rate, style)
                 self.step += 1
                 self.seconds += time.perf_counter() - t0
                 if k == self.steps_per_epoch - 1:  # epoch done: the next permutation starts from here

@@ -11,6 +11,7 @@ which fills in the sha256 of each ONNX file and validates the result by reading 
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -22,9 +23,11 @@ from typing import Any
 import numpy as np
 
 from model.runtime.footlock import FootLockConfig
+from model.runtime import precision
 from model.runtime.normalization import Normalization
 from model.runtime.samplers import SamplerSpec
 from model.runtime.schedule import PREDICTIONS, NoiseSchedule
+from model.runtime.style import StyleSpec
 from model.runtime.trajectory import CONTROL_DIM, CONTROL_SIGN
 from model.skeleton import Skeleton
 
@@ -33,6 +36,7 @@ log = logging.getLogger(__name__)
 FORMAT_VERSION = 1  # newest manifest format this runtime reads
 MANIFEST_NAME = "manifest.json"
 ENCODER_INPUTS = ("motion", "control")
+STYLE_INPUT = "style"  # the encoder's third input, (B, T_h + T_p, K) style weights, in styled bundles only
 DECODER_INPUTS = ("y_s", "step")
 
 
@@ -77,7 +81,7 @@ class GraphSpec:
 
     file: str
     sha256: str
-    inputs: tuple[str, ...]  # encoder: ("motion", "control"); decoder: ("y_s", "step", *context)
+    inputs: tuple[str, ...]  # encoder: ("motion", "control"[, "style"]); decoder: ("y_s", "step", *context)
     outputs: tuple[str, ...]  # encoder: the context tensors; decoder: ("eps",)
 
 
@@ -102,6 +106,7 @@ class Manifest:
     training: dict = field(default_factory=dict)
     control_sign: str = CONTROL_SIGN
     foot_lock: FootLockConfig | None = None  # the served clean-up of planted feet (None: off)
+    style: StyleSpec | None = None  # style names, default and ramp (None: the encoder takes no style)
     extra: dict = field(default_factory=dict)  # unknown top-level keys, kept on a round trip
 
     @property
@@ -133,9 +138,9 @@ class Manifest:
         known = {
             "format_version", "model", "skeleton", "fps", "history_frames", "horizon_frames", "pose_dim",
             "control_dim", "schedule", "normalization", "default_sampler", "encoder", "decoder", "training",
-            "control_sign", "foot_lock",
+            "control_sign", "foot_lock", "style",
         }
-        missing = sorted(k for k in known - {"training", "control_sign", "foot_lock"} if k not in d)
+        missing = sorted(k for k in known - {"training", "control_sign", "foot_lock", "style"} if k not in d)
         if missing:
             raise ValueError(f"manifest: missing field(s) {missing}")
         try:
@@ -188,8 +193,14 @@ class Manifest:
             raise ValueError(f"encoder/decoder: missing or malformed field {e}") from None
         if decoder.outputs[0] not in PREDICTIONS:
             raise ValueError(f"decoder.output: expected one of {list(PREDICTIONS)}, got {decoder.outputs[0]!r}")
-        if tuple(encoder.inputs) != ENCODER_INPUTS:
-            raise ValueError(f"encoder.inputs: expected {list(ENCODER_INPUTS)}, got {list(encoder.inputs)}")
+        try:
+            style = StyleSpec.from_dict(d["style"]) if d.get("style") is not None else None
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"style: {e}") from None
+        inputs = ENCODER_INPUTS + ((STYLE_INPUT,) if style is not None else ())
+        if tuple(encoder.inputs) != inputs:
+            raise ValueError(f"encoder.inputs: expected {list(inputs)}, got {list(encoder.inputs)}"
+                             + (" (a style input needs the manifest's style section)" if style is None else ""))
         if not encoder.outputs:
             raise ValueError("encoder.outputs: expected at least one tensor name")
         ctx = decoder.inputs[len(DECODER_INPUTS):]
@@ -206,7 +217,7 @@ class Manifest:
             pose_dim=ints["pose_dim"], control_dim=ints["control_dim"], schedule=schedule,
             normalization=norm, default_sampler=sampler, frames_per_step=fps_, encoder=encoder,
             decoder=decoder, training=dict(d.get("training", {})),
-            control_sign=str(d.get("control_sign", CONTROL_SIGN)), foot_lock=foot_lock,
+            control_sign=str(d.get("control_sign", CONTROL_SIGN)), foot_lock=foot_lock, style=style,
             extra={k: v for k, v in d.items() if k not in known},
         )
 
@@ -233,6 +244,8 @@ class Manifest:
         }
         if self.foot_lock is not None:
             d["foot_lock"] = self.foot_lock.to_dict()
+        if self.style is not None:
+            d["style"] = self.style.to_dict()
         d.update(self.extra)
         return d
 
@@ -333,6 +346,10 @@ def _check_io(file: str, kind: str, args: dict, expected: dict[str, tuple[Any, t
 MIN_SPLIT_ROWS = 4  # rows per part below which a call is not split (thread hand-off would cost more)
 
 
+class PrecisionError(BundleError):
+    """A reduced-precision bundle off its fp32 source on this CPU by more than its stated tolerance."""
+
+
 class Bundle:
     """A loaded bundle: the manifest and one onnxruntime session per graph (created once).
 
@@ -346,6 +363,8 @@ class Bundle:
     better than one call on K intra-op threads, whose parallel regions are too short
     (``docs/BENCHMARKS.md``).
     """
+
+    precision_check: precision.PrecisionCheck | None = None  # set by load_bundle for a reduced-precision bundle
 
     def __init__(self, path: Path, manifest: Manifest, encoder_session, decoder_session, row_split: int = 1) -> None:
         if int(row_split) < 1:
@@ -378,12 +397,29 @@ class Bundle:
     def context_inputs(self) -> tuple[str, ...]:
         return self.manifest.context_inputs
 
-    def encode(self, motion_n: np.ndarray, control_n: np.ndarray) -> dict[str, np.ndarray]:
+    @property
+    def precision(self) -> str:
+        """The precision of the graphs serving: "fp32", or "int8" for a quantized bundle."""
+        return str(self.manifest.model.get("precision", "fp32"))
+
+    def extra_encoder_inputs(self) -> dict[str, tuple]:
+        """Encoder inputs beyond motion and control: name -> dims after the batch axis."""
+        return {a.name: tuple(a.shape[1:]) for a in self._enc.get_inputs() if a.name not in ENCODER_INPUTS}
+
+    def run_graph(self, part: str, feed: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Every output of one graph ("encoder" or "decoder") for a feed of all its inputs."""
+        session = {"encoder": self._enc, "decoder": self._dec}[part]
+        names = [o.name for o in session.get_outputs()]
+        return dict(zip(names, self._run(session, names, feed)))
+
+    def encode(self, motion_n: np.ndarray, control_n: np.ndarray, style: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Run the encoder once.
 
         Args:
             motion_n: normalized history poses, (B, T_h, P).
             control_n: normalized controls, (B, T_h + T_p, 3).
+            style: a styled bundle's style weights of the same frames, (B, T_h + T_p, K) (None: the
+                manifest's default style on every frame); must be None for a bundle without styles.
         Returns:
             {name: array} for every encoder output the decoder consumes, each batch-first (B, ...).
         """
@@ -394,7 +430,16 @@ class Bundle:
         assert motion_n.shape[1:] == (m.history_frames, m.pose_dim), f"motion {motion_n.shape}"
         assert control_n.shape == (len(motion_n), m.history_frames + m.horizon_frames, m.control_dim), \
             f"control {control_n.shape}"
-        outs = self._run(self._enc, self._ctx, {"motion": motion_n, "control": control_n})
+        feed = {"motion": motion_n, "control": control_n}
+        if m.style is not None:
+            if style is None:
+                style = np.broadcast_to(m.style.one_hot(m.style.default), control_n.shape[:2] + (m.style.width,))
+            style = np.ascontiguousarray(style, dtype=np.float32)
+            assert style.shape == control_n.shape[:2] + (m.style.width,), f"style {style.shape}"
+            feed[STYLE_INPUT] = style
+        else:
+            assert style is None, "style: this bundle has no style input"
+        outs = self._run(self._enc, self._ctx, feed)
         return dict(zip(self._ctx, outs))
 
     def denoise(self, y_s: np.ndarray, step: np.ndarray, context: dict[str, np.ndarray]) -> np.ndarray:
@@ -434,18 +479,23 @@ class Bundle:
         return [np.concatenate([r[i] for r in results], axis=0) for i in range(len(outputs))]
 
 
-def load_bundle(path: str | os.PathLike, intra_threads: int = 1, inter_threads: int = 1, row_split: int = 1) -> Bundle:
+def load_bundle(path: str | os.PathLike, intra_threads: int = 1, inter_threads: int = 1, row_split: int = 1,
+                precision_fallback: bool = False) -> Bundle:
     """Load and check a bundle directory.
 
     Checks, each failure a BundleError naming the file: manifest present, valid and not newer than
     FORMAT_VERSION; each ONNX file present with the manifest's sha256; each graph loadable by
     onnxruntime, with the manifest's input and output names, float32/int64 types, a dynamic batch
-    axis and the static dims T_h, T_p, P, 3 where the graph fixes them.
+    axis and the static dims T_h, T_p, P, 3 where the graph fixes them. A reduced-precision
+    bundle then runs its precision check on this CPU (``model.runtime.precision``).
 
     Args:
         path: the bundle directory.
         intra_threads, inter_threads: onnxruntime thread counts per session (spinning is off).
         row_split: threads across which the rows of one call are split (``Bundle``).
+        precision_fallback: a reduced-precision bundle that fails its check loads its fp32 source
+            (a sibling or shipped bundle with the graph hashes its manifest records) instead of
+            raising PrecisionError.
     """
     import onnxruntime as ort
 
@@ -476,7 +526,9 @@ def load_bundle(path: str | os.PathLike, intra_threads: int = 1, inter_threads: 
     dec_out = {a.name: a for a in dec.get_outputs()}
     ef, df = manifest.encoder.file, manifest.decoder.file
     _check_io(ef, "input", enc_in, {"motion": (f32, (None, T_h, P)), "control": (f32, (None, T_h + T_p, C))})
-    extra = sorted(set(enc_in) - set(ENCODER_INPUTS))
+    if manifest.style is not None:
+        _check_io(ef, "input", enc_in, {STYLE_INPUT: (f32, (None, T_h + T_p, manifest.style.width))})
+    extra = sorted(set(enc_in) - set(manifest.encoder.inputs))
     if extra:
         raise BundleError(f"{ef}: unexpected input(s) {extra}")
     _check_io(ef, "output", enc_out, {n: (None, None) for n in manifest.encoder.outputs})
@@ -490,4 +542,53 @@ def load_bundle(path: str | os.PathLike, intra_threads: int = 1, inter_threads: 
         raise BundleError(f"{df}: input(s) {extra} not listed in the manifest's decoder.context_inputs")
     _check_io(df, "output", dec_out, {manifest.decoder_output: (f32, (None, T_p, P))})
     log.info("loaded bundle %s (%s %s)", root.name, manifest.model.get("name"), manifest.model.get("version"))
-    return Bundle(root, manifest, enc, dec, row_split)
+    bundle = Bundle(root, manifest, enc, dec, row_split)
+    return _checked(bundle, precision_fallback, lambda p: load_bundle(p, intra_threads, inter_threads, row_split))
+
+
+def _checked(bundle: Bundle, fallback: bool, load) -> Bundle:
+    """``bundle`` once its precision check (if its manifest has one) passes on this CPU; else its
+    fp32 source loaded with ``load(path)`` when ``fallback``, else PrecisionError."""
+    spec = bundle.manifest.model.get("precision_check")
+    if not spec:
+        return bundle
+    name = bundle.path.name
+    ref = bundle.path / str(spec.get("file", precision.REFERENCE_FILE))
+    if not ref.is_file():
+        raise BundleError(f"{ref.name}: not found in bundle {name} (its manifest's model.precision_check names it)")
+    if file_sha256(ref) != spec.get("sha256"):
+        raise BundleError(f"{ref.name}: sha256 does not match the manifest's model.precision_check")
+    result = precision.check(bundle, ref, float(spec.get("tolerance", precision.DEFAULT_TOLERANCE)))
+    bundle.precision_check = result
+    if result.passed:
+        log.info("bundle %s: %s precision check passed: %s", name, bundle.precision, result.describe())
+        return bundle
+    message = (f"bundle {name} ({bundle.precision}) is off its fp32 source on this CPU: {result.describe()}; "
+               "onnxruntime's int8 kernels differ between CPUs")
+    source = _fp32_source(bundle) if fallback else None
+    if source is None:
+        hint = ("and no fp32 source with the graph hashes of its manifest's model.quantized_from was found" if fallback
+                else "serve its fp32 source instead, or allow the fallback (MODIFF_PRECISION_FALLBACK=1)")
+        raise PrecisionError(f"{message}; {hint}")
+    log.warning("%s; serving its fp32 source %s instead", message, source.name)
+    fp32 = load(source)
+    fp32.precision_check = dataclasses.replace(result, fallback_from=name)
+    return fp32
+
+
+def _fp32_source(bundle: Bundle) -> Path | None:
+    """The bundle a quantized one was made from: a sibling directory or a shipped bundle whose
+    graph hashes are those its manifest's ``model.quantized_from`` records."""
+    made_from = bundle.manifest.model.get("quantized_from", {})
+    here = bundle.path.resolve()
+    for parent in dict.fromkeys((here.parent, shipped_bundle().parent.resolve())):
+        for cand in sorted(parent.iterdir()) if parent.is_dir() else ():
+            if cand.resolve() == here or not (cand / MANIFEST_NAME).is_file():
+                continue
+            try:
+                d = json.loads((cand / MANIFEST_NAME).read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                continue
+            if precision.is_source(d, made_from):
+                return cand
+    return None

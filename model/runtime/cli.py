@@ -11,6 +11,12 @@ turning), and the last command is held if the segments are shorter. The controls
 history's last control (``command_controls``); ``--speed`` (m/s) and ``--turn-rate`` (rad/s) set
 the speed and turn rate of every segment that takes them, instead of the calibrated defaults.
 
+Styles (a bundle trained with style labels, its manifest's ``style`` section): ``--style NAME``
+is the style from the first frame (default: the manifest's ``style.default``), ``--style-change
+FRAME:NAME`` (repeatable) ramps to NAME from generated frame FRAME on over the manifest's
+``style.ramp_frames`` (``model.runtime.style``). An unknown name, or a style for a bundle without
+styles, exits with a message listing the bundle's styles.
+
 Missing parts (``--missing``, comma-separated, repeatable): ``right-arm``, ``left-arm``,
 ``right-leg``, ``left-leg`` (the shoulder or hip joint and every joint below it),
 ``joints:NAME+NAME`` (names or indices), each optionally limited to frames ``@A-B``;
@@ -56,6 +62,10 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                             help="speed in m/s of the named controls that take one (default: calibrated per command)")
         parser.add_argument("--turn-rate", type=float, default=None,
                             help="turn rate in rad/s of the named controls that take one (default: calibrated)")
+        parser.add_argument("--style", default=None,
+                            help="style from the first frame, for a bundle with styles (default: its manifest's)")
+        parser.add_argument("--style-change", action="append", default=None, metavar="FRAME:NAME",
+                            help="ramp to style NAME from generated frame FRAME on (repeatable), e.g. 40:exhausted")
     elif name == "reconstruct":
         parser.add_argument("--input", required=True, help="FILE.npz[:clip]: the motion to damage and reconstruct")
         parser.add_argument("--missing", action="append", required=True,
@@ -204,6 +214,30 @@ def sampler_from_args(args, manifest):
     return spec
 
 
+def style_from_args(args, manifest, frames: int) -> tuple[str | None, list[tuple[int, str]]]:
+    """``--style`` and ``--style-change`` checked against the bundle: (style, [(frame, name), ...]
+    sorted by frame)."""
+    from model.runtime.style import StyleError, no_styles_error
+
+    changes = []
+    for text in args.style_change or []:
+        frame, sep, name = text.partition(":")
+        if not sep or not frame.strip().isdigit() or not name.strip():
+            raise SystemExit(f"--style-change: {text!r}: expected FRAME:NAME, e.g. 40:exhausted")
+        if int(frame) >= frames:
+            raise SystemExit(f"--style-change: {text!r}: frame {int(frame)} is not generated (--frames {frames})")
+        changes.append((int(frame), name.strip()))
+    names = ([] if args.style is None else [("--style", args.style)]) + [("--style-change", n) for _, n in changes]
+    for flag, name in names:
+        try:
+            if manifest.style is None:
+                raise no_styles_error(name)
+            manifest.style.one_hot(name)
+        except StyleError as e:
+            raise SystemExit(f"{flag}: {e}") from None
+    return args.style, sorted(changes, key=lambda c: c[0])
+
+
 def _write(path: Path, **arrays) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez(path, **arrays)
@@ -252,8 +286,9 @@ def _generate(args, bundle) -> int:
     if frames < 1:
         raise SystemExit("--frames: expected >= 1")
     sampler = sampler_from_args(args, m)
+    style, changes = style_from_args(args, m, frames)
     res = generate(bundle, hist_p, hist_c, controls[:frames], seed=args.seed, sampler=sampler,
-                   frames_per_step=args.frames_per_step, frames=frames)
+                   frames_per_step=args.frames_per_step, frames=frames, style=style, style_changes=changes)
     controls = controls[:frames]
     if controls.shape[0] < frames:
         controls = np.concatenate([controls, np.repeat(controls[-1:], frames - controls.shape[0], axis=0)])
@@ -265,11 +300,19 @@ def _generate(args, bundle) -> int:
         observed[:T_h] = True
         _write_bvh(args.out, m, poses, np.concatenate([history_trajectory(hist_c), res.trajectory]), observed)
         return 0
+    styled = {}
+    if m.style is not None:  # the weights each generated frame was conditioned on, and their names
+        from model.runtime.style import StyleTrack
+
+        track = StyleTrack(m.style, style)
+        for frame, name in changes:
+            track.set_style(name, frame)
+        styled = {"style_weights": track.weights(np.arange(frames)), "style_names": json.dumps(list(m.style.names))}
     _write(args.out, frames=res.frames, trajectory=res.trajectory, world=to_world(res.frames, res.trajectory),
            controls=controls.astype(np.float32), history_poses=hist_p, history_controls=hist_c,
            seed=np.int64(args.seed), sampler=json.dumps(res.sampler.to_dict()),
            frames_per_step=np.int64(res.frames_per_step), skeleton=json.dumps(m.skeleton.to_dict()),
-           fps=np.float64(m.fps), model=json.dumps(m.model))
+           fps=np.float64(m.fps), model=json.dumps(m.model), **styled)
     return 0
 
 

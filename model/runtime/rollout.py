@@ -36,6 +36,12 @@ one when its control arrives and drops those past a half-close. A change of cont
 the poses at the next step, at most ``frames_per_step - 1`` frames later; the root follows the
 controls received at once. A stream that receives all controls before a frame is encoded gives
 exactly the frames of the equivalent non-streaming request.
+
+Style (a styled bundle, ``Manifest.style``): the job carries a ``model.runtime.style.StyleTrack``,
+its initial style (default: the manifest's) and the changes ``set_style`` adds, each ramping over
+the manifest's ``ramp_frames``. The encoder's ``style`` window holds the weights of exactly the
+frames of its control window (j-T_h .. j+T_p-1); like controls, styles are fixed when a window is
+encoded. A bundle without styles takes no style and its jobs run exactly as before.
 """
 
 from __future__ import annotations
@@ -47,6 +53,7 @@ import numpy as np
 
 from model.runtime.bundle import Bundle, Manifest
 from model.runtime.samplers import SamplerSpec
+from model.runtime.style import StyleTrack, no_styles_error
 
 
 class Phase(str, Enum):
@@ -103,6 +110,9 @@ class GenerationJob:
         keep_frames: keep the committed frames for ``frames`` / ``frames_n`` (default). A caller
             that takes each tick's frames as they come (the service) passes False, so that a
             stream of any length holds only the windows the model needs.
+        style: a styled bundle's initial style name (default: the manifest's ``style.default``);
+            it holds for the history frames too. ``StyleError`` for an unknown name or for any
+            style on a bundle without styles. Changes: ``set_style``.
 
     Memory: the job holds the last T_h poses and the controls from frame ``frames_done - T_h``
     on (a buffer that grows by doubling and drops what no window needs when it fills), so a
@@ -126,6 +136,7 @@ class GenerationJob:
         observed: np.ndarray | None = None,
         inpaint: bool = False,
         keep_frames: bool = True,
+        style: str | None = None,
     ) -> None:
         m = manifest
         self.manifest = m
@@ -142,6 +153,9 @@ class GenerationJob:
         assert -1 <= int(lookahead) < self.T_p, f"lookahead {lookahead} not in [-1, {self.T_p - 1}]"
         assert lookahead >= 0 or streaming, "lookahead -1 (prefetch) is for streams"
         self.lookahead = int(lookahead)
+        if m.style is None and style is not None:
+            raise no_styles_error(style)
+        self.style_track = StyleTrack(m.style, style) if m.style is not None else None
         self.rng = make_rng(seed, rng)
         self.seed = seed
 
@@ -229,6 +243,17 @@ class GenerationJob:
             self.total = self.controls_received
         self._update_ready()
 
+    def set_style(self, name: str, at_frame: int | None = None) -> None:
+        """Ramp to style ``name`` from generated frame ``at_frame`` on (default: the first
+        frame whose step has not started), over the manifest's ``style.ramp_frames``, starting from the
+        weights the track has there (a blend when it interrupts a ramp). Windows already encoded
+        keep their styles. StyleError: unknown name, or a bundle without styles."""
+        if self.style_track is None:
+            raise no_styles_error(name)
+        if at_frame is None:  # mid-step, the frames being denoised were encoded already
+            at_frame = self.frames_done + (self._commit_n if self.phase is Phase.DENOISE else 0)
+        self.style_track.set_style(name, at_frame)
+
     def _update_ready(self) -> None:
         """encode <-> starved <-> done transitions between autoregressive steps."""
         if self.phase not in (Phase.ENCODE, Phase.STARVED):
@@ -281,6 +306,15 @@ class GenerationJob:
         remaining = self.frames_per_step if self.total is None else self.total - j
         self._commit_n = max(1, min(self.frames_per_step, remaining))
         return self._hist, control
+
+    def style_window(self) -> np.ndarray | None:
+        """The encoder's style input for the next frame: the weights (T_h + T_p, K) of the frames
+        of ``window``'s controls, j-T_h .. j+T_p-1; None for a bundle without styles."""
+        if self.style_track is None:
+            return None
+        j = self.frames_done
+        self.style_track.forget_before(j - self.T_h)  # no later window reads an earlier frame
+        return self.style_track.weights(np.arange(j - self.T_h, j + self.T_p))
 
     def start_step(self, context: dict[str, np.ndarray], rows: tuple[dict[str, np.ndarray], int] | None = None) -> None:
         """After encoding: keep the context rows (each (1, ...)) and draw y_S (T_p, P).
@@ -418,7 +452,11 @@ def tick(bundle: Bundle, jobs) -> TickResult:
         windows = [j.window() for j in enc]
         motion = np.stack([w[0] for w in windows])  # (B, T_h, P)
         control = np.stack([w[1] for w in windows])  # (B, T_h + T_p, 3)
-        ctx = bundle.encode(motion, control)
+        styles = [j.style_window() for j in enc]
+        if styles[0] is None:  # a bundle without styles: the encoder call as it always was
+            ctx = bundle.encode(motion, control)
+        else:
+            ctx = bundle.encode(motion, control, style=np.stack(styles))  # (B, T_h + T_p, K)
         batch = {n: ctx[n] for n in bundle.context_inputs}
         for i, job in enumerate(enc):
             job.start_step({n: v[i:i + 1] for n, v in ctx.items()}, (batch, i))

@@ -3,6 +3,10 @@
 
 All drive ``GenerationJob`` with ``tick``, as the service's engine does, so a request gives the
 same frames here, batched here, or in the service.
+
+A styled bundle takes a style per request (default: its manifest's) and style changes
+``[(frame, name), ...]`` that ramp (``model.runtime.style``); ``StyleError`` (a ValueError) for an
+unknown name or for a style on a bundle without styles.
 """
 
 from __future__ import annotations
@@ -28,16 +32,19 @@ class GenerationResult:
 
 
 def _job(bundle: Bundle, history_poses, history_controls, controls, seed, rng, sampler, frames_per_step, frames,
-         **stream):
+         style=None, style_changes=(), **stream):
     m = bundle.manifest
     hp = np.asarray(history_poses, np.float32)
     assert hp.ndim == 2 and hp.shape[0] >= m.history_frames, f"history {hp.shape}"  # validated by the caller
     assert np.shape(history_controls) == (hp.shape[0], m.control_dim), f"history controls {np.shape(history_controls)}"
     assert np.isfinite(history_controls).all() and np.isfinite(controls).all(), "controls must be finite"
-    return GenerationJob(
+    job = GenerationJob(
         m, hp, history_controls, controls, seed=seed, rng=rng, sampler=sampler,
-        frames_per_step=frames_per_step, frames=frames, **stream,
+        frames_per_step=frames_per_step, frames=frames, style=style, **stream,
     )
+    for frame, name in sorted(style_changes or (), key=lambda c: c[0]):  # stable: same-frame changes keep their order
+        job.set_style(name, frame)
+    return job
 
 
 def request_lock(manifest: Manifest, foot_lock: bool | None, history_poses, history_controls,
@@ -83,11 +90,15 @@ def generate_many(
     frames_per_step: int | None = None,
     frames: int | None = None,
     foot_lock: bool | None = None,
+    styles: list[str | None] | None = None,
+    style_changes: list | None = None,
 ) -> list[GenerationResult]:
     """``generate`` for several requests, batched (one encoder / decoder call per tick for all).
 
     Args are lists with one entry per request (see ``generate``); ``seeds`` or ``rngs`` is
     required; ``sampler``, ``frames_per_step``, ``frames`` and ``foot_lock`` apply to every request.
+    ``styles`` (a name or None per request) and ``style_changes`` (a list of (frame, name) per
+    request) only for a styled bundle.
     """
     n = len(histories)
     if len(history_controls) != n or len(controls) != n:
@@ -100,9 +111,13 @@ def generate_many(
             raise ValueError(f"seeds: expected {n}, got {len(seeds)}")
         rngs = [make_rng(s) for s in seeds]
     seeds = list(seeds) if seeds is not None else [None] * n
+    styles = list(styles) if styles is not None else [None] * n
+    style_changes = list(style_changes) if style_changes is not None else [()] * n
+    if len(styles) != n or len(style_changes) != n:
+        raise ValueError(f"generate_many: {n} requests but {len(styles)} styles and {len(style_changes)} style changes")
     sampler = as_sampler(sampler)
-    jobs = [_job(bundle, h, hc, c, s, r, sampler, frames_per_step, frames)
-            for h, hc, c, s, r in zip(histories, history_controls, controls, seeds, rngs)]
+    jobs = [_job(bundle, h, hc, c, s, r, sampler, frames_per_step, frames, st, sc)
+            for h, hc, c, s, r, st, sc in zip(histories, history_controls, controls, seeds, rngs, styles, style_changes)]
     run_to_completion(bundle, jobs)
     return [_result(bundle.manifest, j, h, hc, c, j.total, s, foot_lock)
             for j, h, hc, c, s in zip(jobs, histories, history_controls, controls, seeds)]
@@ -180,6 +195,8 @@ def generate(
     frames_per_step: int | None = None,
     frames: int | None = None,
     foot_lock: bool | None = None,
+    style: str | None = None,
+    style_changes=(),
 ) -> GenerationResult:
     """Synthesize frames that follow a history under controls.
 
@@ -193,11 +210,18 @@ def generate(
         frames_per_step: frames kept per denoising loop, 1..T_p (default: the bundle's).
         frames: frames to generate (default N; frames beyond N repeat the last control).
         foot_lock: pin planted heels (``model.runtime.footlock``); None: the bundle's choice.
+        style: a styled bundle's style from the first frame (and for the history); None: the
+            manifest's default.
+        style_changes: [(frame, name), ...]: from generated frame ``frame`` on, ramp to ``name``
+            over the manifest's ``style.ramp_frames`` (``GenerationJob.set_style``).
     Returns:
         GenerationResult with frames (N, P) and trajectory (N, 3).
+    Raises:
+        StyleError: an unknown style name, or a style for a bundle without styles.
     """
     return generate_many(
         bundle, [history_poses], [history_controls], [controls],
         seeds=None if seed is None else [seed], rngs=None if rng is None else [rng],
         sampler=sampler, frames_per_step=frames_per_step, frames=frames, foot_lock=foot_lock,
+        styles=[style], style_changes=[style_changes],
     )[0]
