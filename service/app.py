@@ -25,7 +25,7 @@ from service.errors import CapacityExceeded, NotReady, ServiceError, Unauthentic
 from service.metrics import Metrics
 from service.middleware import BodyLimitMiddleware, MetricsMiddleware
 from service.routers import demo, export, generate, model, ops, reconstruct, stream_ws
-from service.schemas import format_pydantic_errors
+from service.schemas.validation import format_pydantic_errors
 from service.settings import Settings
 
 log = logging.getLogger(__name__)

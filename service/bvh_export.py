@@ -1,11 +1,13 @@
 """``"format": "bvh"``: a finished generation or reconstruction as a BVH take (both transports).
 
-The conversion is ``model.runtime.bvh_writer`` (no model call: the routes run it in a worker
-thread on the frames the engine returned). A generation's take is the history frames the model
-used, then the generated frames, on one world path; its bone offsets are measured on the history
-(the recorded frames). A reconstruction's take is the clip as returned, placed along its controls
-from the origin, with offsets measured on the observed joints. ``POST /bvh`` converts a take the
-client holds (the demo page's stream), frames and root states as the service sent them.
+Engine side: the conversion is ``model.runtime.bvh_writer`` on the manifest's skeleton, and
+transports reach it through their model's handle (``ServedModel.generation_bvh`` and siblings),
+running it in a worker thread on the frames the engine returned (no model call). A generation's
+take is the history frames the model used, then the generated frames, on one world path; its
+bone offsets are measured on the history (the recorded frames). A reconstruction's take is the
+clip as returned, placed along its controls from the origin, with offsets measured on the
+observed joints. ``POST /bvh`` converts a take the client holds (the demo page's stream), frames
+and root states as the service sent them.
 """
 
 from __future__ import annotations
@@ -15,8 +17,6 @@ import numpy as np
 from model.runtime.bundle import Manifest
 from model.runtime.bvh_writer import poses_to_bvh
 from model.runtime.trajectory import frame_states, history_trajectory
-
-MEDIA_TYPE = "text/plain"
 
 
 def generation_bvh(manifest: Manifest, history_poses: np.ndarray, history_controls: np.ndarray,
@@ -37,11 +37,3 @@ def reconstruction_bvh(manifest: Manifest, poses: np.ndarray, controls: np.ndarr
 def take_bvh(manifest: Manifest, frames: np.ndarray, trajectory: np.ndarray) -> str:
     """BVH text of frames (N, P) the service sent, on their root states (N, 3); offsets from all of them."""
     return poses_to_bvh(manifest.skeleton, manifest.fps, frames, trajectory)
-
-
-def attachment_headers(session_id: str, seed: int | None = None) -> dict[str, str]:
-    """HTTP headers of a BVH answer: a download file name and the seed (the JSON body's ``seed``), if any."""
-    headers = {"Content-Disposition": f'attachment; filename="{session_id}.bvh"'}
-    if seed is not None:
-        headers["X-Modiff-Seed"] = str(seed)
-    return headers

@@ -1,7 +1,8 @@
 """The one engine both transports call: lifecycle, admission, and the requests it serves.
 
-REST routes and the gRPC servicer validate a request into a spec (``service.schemas``) and hand
-it here. Every request becomes a ticket of the ``Batcher`` (``service.tickets``): a generation or
+REST routes, the WebSocket and the gRPC servicer validate a request into a spec
+(``service.schemas``) against their model's handle (``Engine.model()``, a ``ServedModel``) and
+hand it here. Every request becomes a ticket of the ``Batcher`` (``service.tickets``): a generation or
 a stream is one ``GenerationJob``, a reconstruction is rounds of them; the batcher's worker
 thread is the only place that runs model calls, batching all of them together. Results come
 back to the event loop through the ticket's queue. Nothing here blocks the event loop, and
@@ -33,12 +34,14 @@ from model.runtime.synthesis import request_lock
 from model.runtime.trajectory import generation_trajectory
 from service.batcher import Batcher
 from service.capacity import StreamCapacity, measure_capacity
-from service.errors import CapacityExceeded, NotReady
+from service.errors import CapacityExceeded, NotFound, NotReady
 from service.instrumented import InstrumentedBundle
 from service.lifecycle import Lifecycle
 from service.metrics import Metrics
-from service.model_info import ModelDescription
-from service.schemas import GenerateRequest, GenerateSpec, ModelLimits, ReconstructSpec, SamplerChoice
+from service.schemas.common import ModelLimits, SamplerChoice
+from service.schemas.generate import GenerateRequest, GenerateSpec
+from service.schemas.reconstruct import ReconstructSpec
+from service.served_model import ServedModel
 from service.settings import Settings
 from service.streams import GenerationStream
 from service.tickets import Done, Frames, GenerationTicket, ReconstructionTicket, StreamTicket, Ticket
@@ -98,7 +101,7 @@ class Engine:
         self.settings = settings
         self.metrics = metrics or Metrics()
         self.bundle: Bundle | None = bundle
-        self.model: ModelDescription | None = None
+        self._model: ServedModel | None = None
         self._life = Lifecycle()
         self._life.on_serving_change(lambda ready: self.metrics.ready.set(1 if ready else 0))
         self._batcher: Batcher | None = None
@@ -127,7 +130,7 @@ class Engine:
     @property
     def limits(self) -> ModelLimits | None:
         """What request validation checks against; None until the model is loaded."""
-        return None if self.model is None else self.model.limits
+        return None if self._model is None else self._model.limits
 
     def on_serving_change(self, callback: Callable[[bool], None]) -> None:
         """Call ``callback(serving)`` now and whenever readiness flips (the gRPC health service uses it)."""
@@ -148,9 +151,9 @@ class Engine:
             s = self.settings
             if self.bundle is None:
                 self.bundle = await asyncio.to_thread(load_bundle, s.bundle_path(), s.intra_op_threads,
-                                                      s.inter_op_threads, s.row_split)
-            self.model = ModelDescription(self.bundle.manifest, s)
-            self.metrics.set_model(self.model.name, self.model.version)
+                                                      s.inter_op_threads, s.row_split, s.precision_fallback)
+            self._model = ServedModel(self.bundle, s)
+            self.metrics.set_model(self._model.name, self._model.version)
             self._batcher = Batcher(
                 InstrumentedBundle(self.bundle, self.metrics), tick, max_active=s.max_active_jobs,
                 max_queue=s.max_queue, max_rows=s.max_batch_rows, retry_after_s=s.retry_after_s,
@@ -165,7 +168,7 @@ class Engine:
             self.metrics.stream_capacity.set(self.capacity.streams)
             self._life.set("ready")
             m = self.bundle.manifest
-            log.info("engine ready: %s %s (T_h=%d, T_p=%d, P=%d)", self.model.name, self.model.version,
+            log.info("engine ready: %s %s (T_h=%d, T_p=%d, P=%d)", self._model.name, self._model.version,
                      m.history_frames, m.horizon_frames, m.pose_dim)
 
     async def _stream_capacity(self) -> StreamCapacity:
@@ -207,30 +210,37 @@ class Engine:
 
     # ------------------------------------------------------------------ model description
 
-    def _loaded(self) -> ModelDescription:
-        if self.model is None:
-            raise NotReady("the model is loading", self.settings.retry_after_s)
-        return self.model
+    def model(self, name: str | None = None) -> ServedModel:
+        """The handle of a served model: what transports read and ask of it (``service.served_model``).
 
-    def model_ref(self) -> dict:
-        """{"name", "version"} of the loaded model."""
-        return self._loaded().ref()
+        Args:
+            name: the model's name; None (what every route passes today) is the one loaded model.
+        Returns:
+            Its ``ServedModel``.
+        Raises:
+            NotReady while the model is loading; NotFound for a name this server does not serve.
+        """
+        if self._model is None:
+            raise NotReady("the model is loading", self.settings.retry_after_s)
+        if name is not None and name != self._model.name:
+            raise NotFound(f"model: expected {self._model.name!r} (the model served here), got {name[:40]!r}")
+        return self._model
 
     def model_info(self) -> dict:
         """What ``GET /model`` and ``GetModelInfo`` return (API.md), plus the service's limits (with the
         stream capacity in force and the frames a stream's step commits)."""
-        info = self._loaded().info()
+        info = self.model().info()
         info["limits"].update(stream_frames_per_step=self.stream_frames_per_step,
                               stream_capacity=self.capacity.streams if self.capacity else None)
         return info
 
     def example_generate_request(self, frames: int = 4) -> dict:
         """A valid ``POST /generate`` body for the loaded model (its mean pose, walking forward)."""
-        return self._loaded().example_generate_request(frames)
+        return self.model().example_generate_request(frames)
 
     def example_reconstruct_request(self, frames: int | None = None) -> dict:
         """A valid ``POST /reconstruct`` body: the mean pose with the second half of the joints missing."""
-        return self._loaded().example_reconstruct_request(frames)
+        return self.model().example_reconstruct_request(frames)
 
     # ------------------------------------------------------------------ admission
 
@@ -392,5 +402,5 @@ class Engine:
     # ------------------------------------------------------------------ warm-up
 
     def _warmup_spec(self) -> GenerateSpec:
-        body = {**self.model.example_generate_request(frames=2), "session_id": "warmup"}
-        return GenerateRequest.model_validate(body).to_spec(self.model.limits)
+        body = {**self._model.example_generate_request(frames=2), "session_id": "warmup"}
+        return GenerateRequest.model_validate(body).to_spec(self._model.limits)

@@ -71,6 +71,13 @@ class NotReady(ServiceError):
         self.retry_after_s = retry_after_s
 
 
+class NotFound(ServiceError):
+    """No such resource: a page file, a model this server does not serve (HTTP 404, NOT_FOUND)."""
+
+    http_status = 404
+    grpc_code = "NOT_FOUND"
+
+
 class DeadlineExceeded(ServiceError):
     """The request ran past its deadline (HTTP 504, DEADLINE_EXCEEDED); its slot is freed."""
 

@@ -18,10 +18,13 @@ import numpy as np
 
 from modiff.v1 import modiff_pb2 as pb
 from modiff.v1 import modiff_pb2_grpc as pb_grpc
-from service.bvh_export import generation_bvh, reconstruction_bvh
-from service.engine import Engine, GenerationStream
+from service.engine import Engine, GenerationStream, ServedModel
 from service.errors import InvalidRequest, ServiceError
-from service.schemas import GenerateRequest, ReconstructRequest, StreamStartIn, parse_model, parse_request, rows_to_array
+from service.schemas.common import rows_to_array
+from service.schemas.generate import GenerateRequest
+from service.schemas.reconstruct import ReconstructRequest
+from service.schemas.stream import StreamStartIn
+from service.schemas.validation import parse_model, parse_request
 
 log = logging.getLogger(__name__)
 
@@ -87,41 +90,44 @@ def _sampler_pb(choice) -> pb.Sampler:
     return pb.Sampler(name=choice.name, steps=choice.steps)
 
 
+def _model_pb(model: ServedModel) -> pb.ModelRef:
+    return pb.ModelRef(**model.ref())
+
+
 class MotionServicer(pb_grpc.MotionServiceServicer):
     """The gRPC data plane; every method delegates to ``engine``."""
 
     def __init__(self, engine: Engine) -> None:
         self.engine = engine
 
-    def _model_ref(self) -> pb.ModelRef:
-        return pb.ModelRef(**self.engine.model_ref())
-
     async def Generate(self, request: pb.GenerateRequest, context) -> pb.GenerateResponse:
         """Unary generation: one frame per control."""
         engine = self.engine
         engine.require_ready()
+        model = engine.model()
         data = {
             "session_id": request.session_id, "history": _history(request.history),
             "controls": _controls(request.controls), "seed": _seed(request), "sampler": _sampler(request),
             "format": request.format or "json", "foot_lock": _foot_lock(request),
         }
         req = parse_model(GenerateRequest, data)
-        spec = req.to_spec(engine.limits)
+        spec = req.to_spec(model.limits)
         result = await engine.generate(spec, _timeout(context))
         bvh = ""
         if req.format == "bvh":
-            bvh = await asyncio.to_thread(generation_bvh, engine.bundle.manifest, spec.history_poses,
-                                          spec.history_controls, result.frames, result.trajectory)
+            bvh = await asyncio.to_thread(model.generation_bvh, spec.history_poses, spec.history_controls,
+                                          result.frames, result.trajectory)
         return pb.GenerateResponse(
             session_id=result.session_id, frames=_poses(result.frames),
             trajectory=[pb.RootState(x=x, z=z, heading=h) for x, z, h in result.trajectory.tolist()],
-            seed=result.seed, sampler=_sampler_pb(result.sampler), model=self._model_ref(), bvh=bvh,
+            seed=result.seed, sampler=_sampler_pb(result.sampler), model=_model_pb(model), bvh=bvh,
         )
 
     async def Reconstruct(self, request: pb.ReconstructRequest, context) -> pb.ReconstructResponse:
         """Fill missing joints (NaN in any of a joint's three values) and frames."""
         engine = self.engine
         engine.require_ready()
+        model = engine.model()
         data = {
             "session_id": request.session_id,
             "poses": [[None if v != v else v for v in p.values] for p in request.poses],  # NaN -> missing
@@ -129,16 +135,15 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
             "seed": _seed(request), "sampler": _sampler(request), "format": request.format or "json",
         }
         req = parse_model(ReconstructRequest, data)
-        spec = req.to_spec(engine.limits)
+        spec = req.to_spec(model.limits)
         result = await engine.reconstruct(spec, _timeout(context))
         bvh = ""
         if req.format == "bvh":
-            bvh = await asyncio.to_thread(reconstruction_bvh, engine.bundle.manifest, result.poses, spec.controls,
-                                          result.filled)
+            bvh = await asyncio.to_thread(model.reconstruction_bvh, result.poses, spec.controls, result.filled)
         return pb.ReconstructResponse(
             session_id=result.session_id, poses=_poses(result.poses),
             filled=[pb.JointMask(joints=row) for row in result.filled.tolist()],
-            seed=result.seed, sampler=_sampler_pb(result.sampler), model=self._model_ref(), bvh=bvh,
+            seed=result.seed, sampler=_sampler_pb(result.sampler), model=_model_pb(model), bvh=bvh,
         )
 
     async def GetModelInfo(self, request: pb.GetModelInfoRequest, context) -> pb.ModelInfo:
@@ -150,7 +155,7 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
             heels=sk["heels"], toes=sk["toes"], fps=info["fps"], history_frames=info["history_frames"],
             horizon_frames=info["horizon_frames"], pose_dim=info["pose_dim"], control_dim=info["control_dim"],
             diffusion_steps=info["diffusion_steps"], default_sampler=pb.Sampler(**info["default_sampler"]),
-            foot_lock=info["foot_lock"] is not None,
+            foot_lock=info["foot_lock"] is not None, precision=info["precision"]["serving"],
         )
 
     async def StreamGenerate(self, request_iterator, context) -> AsyncIterator[pb.StreamResponse]:
@@ -197,7 +202,7 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
         st = first.start
         data = {"session_id": st.session_id, "history": _history(st.history), "seed": _seed(st), "sampler": _sampler(st),
                 "lookahead": int(st.lookahead) if st.HasField("lookahead") else None, "foot_lock": _foot_lock(st)}
-        spec = parse_request(StreamStartIn, data, engine.limits, prefix="start.")
+        spec = parse_request(StreamStartIn, data, engine.model().limits, prefix="start.")
         async with engine.open_stream(spec, _timeout(context)) as stream:
             yield stream
 
@@ -213,7 +218,7 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
                 rows = _controls(message.controls.controls)
                 if not rows:
                     raise InvalidRequest(f"message {n}: controls.controls: expected at least one control, got 0")
-                stream.push(rows_to_array(rows, self.engine.limits.control_dim, "controls.controls"))
+                stream.push(rows_to_array(rows, self.engine.model().limits.control_dim, "controls.controls"))
             stream.close_input()
         except ServiceError as e:
             stream.fail(e)

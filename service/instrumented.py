@@ -20,10 +20,11 @@ class InstrumentedBundle:
     def __getattr__(self, name):
         return getattr(self._bundle, name)
 
-    def encode(self, motion_n: np.ndarray, control_n: np.ndarray) -> dict[str, np.ndarray]:
-        """``Bundle.encode``, timed: motion (B, T_h, P), control (B, T_h + T_p, C)."""
+    def encode(self, motion_n: np.ndarray, control_n: np.ndarray, style: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """``Bundle.encode``, timed: motion (B, T_h, P), control (B, T_h + T_p, C), a styled
+        bundle's style weights (B, T_h + T_p, K)."""
         t0 = time.perf_counter()
-        out = self._bundle.encode(motion_n, control_n)
+        out = self._bundle.encode(motion_n, control_n) if style is None else self._bundle.encode(motion_n, control_n, style)
         self._metrics.observe_call("encoder", int(motion_n.shape[0]), time.perf_counter() - t0)
         return out
 

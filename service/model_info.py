@@ -4,7 +4,8 @@ request validation checks against, and example requests for the OpenAPI document
 from __future__ import annotations
 
 from model.runtime.bundle import Manifest
-from service.schemas import ModelLimits
+from model.runtime.precision import PrecisionCheck
+from service.schemas.common import ModelLimits
 from service.settings import Settings
 
 # The settings a client may want to know, published under "limits" by GET /model.
@@ -15,9 +16,10 @@ LIMITS = ("max_frames_per_request", "max_active_jobs", "max_streams", "max_queue
 class ModelDescription:
     """The loaded model's facts (all from its manifest) and the service's limits."""
 
-    def __init__(self, manifest: Manifest, settings: Settings) -> None:
+    def __init__(self, manifest: Manifest, settings: Settings, check: PrecisionCheck | None = None) -> None:
         self.manifest = manifest
         self.settings = settings
+        self.check = check
         m = manifest
         self.name = str(m.model.get("name", "modiff"))
         self.version = str(m.model.get("version", "0"))
@@ -49,8 +51,14 @@ class ModelDescription:
             "frames_per_step": m.frames_per_step,
             "control_sign": m.control_sign,
             "foot_lock": None if m.foot_lock is None else m.foot_lock.to_dict(),
+            "precision": self.precision(),
             "limits": {name: getattr(self.settings, name) for name in LIMITS},
         }
+
+    def precision(self) -> dict:
+        """Which precision serves, and the result of a reduced-precision bundle's check on this CPU."""
+        return {"serving": str(self.manifest.model.get("precision", "fp32")),
+                "check": None if self.check is None else self.check.to_dict()}
 
     def _mean_pose_and_control(self) -> tuple[list[float], list[float]]:
         norm = self.manifest.normalization

@@ -19,7 +19,7 @@ import time
 
 import uvicorn
 
-from model.runtime.bundle import BundleError
+from service.runtime_api import BundleError
 from service.app import create_app
 from service.engine import Engine
 from service.grpc_server import create_grpc_server

@@ -11,7 +11,7 @@ from pathlib import Path
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from model.runtime.bundle import resolve_bundle
+from service.runtime_api import resolve_bundle
 
 
 class Settings(BaseSettings):
@@ -23,6 +23,9 @@ class Settings(BaseSettings):
     bundle: Path | None = Field(None, description="bundle directory, or the name of a shipped bundle "
                                 "(default, default-int8); default: the shipped modiff/bundles/default")
     warmup: bool = Field(True, description="run one short generation before reporting ready")
+    precision_fallback: bool = Field(False, description="an int8 bundle that fails its precision check on this "
+                                     "CPU serves its fp32 source (found beside it or shipped) instead of "
+                                     "failing start-up; GET /model says which precision serves")
 
     # Network
     host: str = Field("127.0.0.1", description="bind address of both servers (0.0.0.0 in a container)")

@@ -22,7 +22,7 @@ from model.runtime.footlock import FootLock
 from model.runtime.trajectory import integrate
 from service.batcher import Batcher
 from service.errors import CapacityExceeded, ServiceError
-from service.schemas import GenerateSpec
+from service.schemas.generate import GenerateSpec
 from service.tickets import ControlsArrived, Done, Failed, Frames, StreamTicket
 
 

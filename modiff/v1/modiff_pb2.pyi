@@ -179,7 +179,7 @@ class GetModelInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "version", "joints", "parents", "heels", "toes", "fps", "history_frames", "horizon_frames", "pose_dim", "control_dim", "diffusion_steps", "default_sampler", "foot_lock")
+    __slots__ = ("name", "version", "joints", "parents", "heels", "toes", "fps", "history_frames", "horizon_frames", "pose_dim", "control_dim", "diffusion_steps", "default_sampler", "foot_lock", "precision")
     NAME_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     JOINTS_FIELD_NUMBER: _ClassVar[int]
@@ -194,6 +194,7 @@ class ModelInfo(_message.Message):
     DIFFUSION_STEPS_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_SAMPLER_FIELD_NUMBER: _ClassVar[int]
     FOOT_LOCK_FIELD_NUMBER: _ClassVar[int]
+    PRECISION_FIELD_NUMBER: _ClassVar[int]
     name: str
     version: str
     joints: _containers.RepeatedScalarFieldContainer[str]
@@ -208,4 +209,5 @@ class ModelInfo(_message.Message):
     diffusion_steps: int
     default_sampler: Sampler
     foot_lock: bool
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., joints: _Optional[_Iterable[str]] = ..., parents: _Optional[_Iterable[int]] = ..., heels: _Optional[_Iterable[int]] = ..., toes: _Optional[_Iterable[int]] = ..., fps: _Optional[float] = ..., history_frames: _Optional[int] = ..., horizon_frames: _Optional[int] = ..., pose_dim: _Optional[int] = ..., control_dim: _Optional[int] = ..., diffusion_steps: _Optional[int] = ..., default_sampler: _Optional[_Union[Sampler, _Mapping]] = ..., foot_lock: _Optional[bool] = ...) -> None: ...
+    precision: str
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., joints: _Optional[_Iterable[str]] = ..., parents: _Optional[_Iterable[int]] = ..., heels: _Optional[_Iterable[int]] = ..., toes: _Optional[_Iterable[int]] = ..., fps: _Optional[float] = ..., history_frames: _Optional[int] = ..., horizon_frames: _Optional[int] = ..., pose_dim: _Optional[int] = ..., control_dim: _Optional[int] = ..., diffusion_steps: _Optional[int] = ..., default_sampler: _Optional[_Union[Sampler, _Mapping]] = ..., foot_lock: _Optional[bool] = ..., precision: _Optional[str] = ...) -> None: ...

@@ -12,7 +12,7 @@ from importlib import resources
 from fastapi import APIRouter
 from fastapi.responses import Response
 
-from service.errors import ServiceError
+from service.errors import NotFound
 
 FILES = {"index.html": "text/html; charset=utf-8", "demo.js": "text/javascript; charset=utf-8",
          "demo.css": "text/css; charset=utf-8"}
@@ -22,11 +22,6 @@ HEADERS = {
     "Cache-Control": "no-cache",
     "X-Content-Type-Options": "nosniff",
 }
-
-
-class NotFound(ServiceError):
-    http_status = 404
-    grpc_code = "NOT_FOUND"
 
 
 def _read(name: str) -> bytes:

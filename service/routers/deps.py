@@ -1,4 +1,4 @@
-"""What the HTTP routes share: the engine, the API-key check, error responses, disconnects."""
+"""What the HTTP routes share: the engine, the API-key check, error responses, BVH answers, disconnects."""
 
 from __future__ import annotations
 
@@ -10,9 +10,11 @@ from fastapi import Request
 from service.auth import bearer_ok
 from service.engine import Engine
 from service.errors import Cancelled, Unauthenticated
-from service.schemas import ErrorBody
+from service.schemas.common import ErrorBody
 
 T = TypeVar("T")
+
+BVH_MEDIA_TYPE = "text/plain"  # the media type of every BVH answer
 
 # OpenAPI for the error responses every POST route may give (all with an ErrorBody).
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
@@ -31,6 +33,14 @@ BVH_RESPONSE: dict[int | str, dict[str, Any]] = {
     200: {"description": "JSON by default; with \"format\": \"bvh\", the motion as a BVH file",
           "content": {"text/plain": {"schema": {"type": "string", "description": "a BVH file (centimetres, y up)"}}}},
 }
+
+
+def bvh_headers(session_id: str, seed: int | None = None) -> dict[str, str]:
+    """HTTP headers of a BVH answer: a download file name and the seed (the JSON body's ``seed``), if any."""
+    headers = {"Content-Disposition": f'attachment; filename="{session_id}.bvh"'}
+    if seed is not None:
+        headers["X-Modiff-Seed"] = str(seed)
+    return headers
 
 
 def get_engine(request: Request) -> Engine:

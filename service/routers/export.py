@@ -7,10 +7,9 @@ import asyncio
 from fastapi import APIRouter, Request
 from fastapi.responses import PlainTextResponse
 
-from service.bvh_export import MEDIA_TYPE, attachment_headers, take_bvh
-from service.routers.deps import ERROR_RESPONSES, get_engine
+from service.routers.deps import BVH_MEDIA_TYPE, ERROR_RESPONSES, bvh_headers, get_engine
 from service.routers.route import WorkRoute
-from service.schemas import BvhRequest
+from service.schemas.export import BvhRequest
 
 router = APIRouter(tags=["export"], route_class=WorkRoute, strict_content_type=False)
 
@@ -28,7 +27,7 @@ _JSON_ERRORS = {status: {"description": r["description"],
 async def bvh(body: BvhRequest, request: Request) -> PlainTextResponse:
     """``frames`` and ``trajectory`` as ``/generate`` returns them or a stream sends them (``pose``,
     ``root``); the answer is the skeleton's BVH, bone offsets fitted to all frames. No model call."""
-    engine = get_engine(request)
-    spec = body.to_spec(engine.limits)
-    text = await asyncio.to_thread(take_bvh, engine.bundle.manifest, spec.frames, spec.trajectory)
-    return PlainTextResponse(text, media_type=MEDIA_TYPE, headers=attachment_headers(spec.session_id))
+    model = get_engine(request).model()
+    spec = body.to_spec(model.limits)
+    text = await asyncio.to_thread(model.take_bvh, spec.frames, spec.trajectory)
+    return PlainTextResponse(text, media_type=BVH_MEDIA_TYPE, headers=bvh_headers(spec.session_id))

@@ -7,10 +7,12 @@ import asyncio
 from fastapi import APIRouter, Request
 from fastapi.responses import PlainTextResponse
 
-from service.bvh_export import MEDIA_TYPE, attachment_headers, generation_bvh
-from service.routers.deps import BVH_RESPONSE, ERROR_RESPONSES, cancel_on_disconnect, get_engine
+from service.routers.deps import (
+    BVH_MEDIA_TYPE, BVH_RESPONSE, ERROR_RESPONSES, bvh_headers, cancel_on_disconnect, get_engine,
+)
 from service.routers.route import WorkRoute
-from service.schemas import GenerateRequest, GenerateResponse, ModelRef, SamplerOut
+from service.schemas.common import ModelRef, SamplerOut
+from service.schemas.generate import GenerateRequest, GenerateResponse
 
 router = APIRouter(tags=["generation"], route_class=WorkRoute, strict_content_type=False)
 
@@ -21,13 +23,14 @@ async def generate(body: GenerateRequest, request: Request) -> GenerateResponse 
     """One frame per control; only the last ``history_frames`` history frames are used.
     ``"format": "bvh"`` answers the history and the generated frames as a BVH file (text/plain)."""
     engine = get_engine(request)
-    spec = body.to_spec(engine.limits)
+    model = engine.model()
+    spec = body.to_spec(model.limits)
     result = await cancel_on_disconnect(request, engine.generate(spec))
     if body.format == "bvh":
-        text = await asyncio.to_thread(generation_bvh, engine.bundle.manifest, spec.history_poses,
-                                       spec.history_controls, result.frames, result.trajectory)
-        return PlainTextResponse(text, media_type=MEDIA_TYPE, headers=attachment_headers(result.session_id, result.seed))
+        text = await asyncio.to_thread(model.generation_bvh, spec.history_poses, spec.history_controls,
+                                       result.frames, result.trajectory)
+        return PlainTextResponse(text, media_type=BVH_MEDIA_TYPE, headers=bvh_headers(result.session_id, result.seed))
     return GenerateResponse(
         session_id=result.session_id, frames=result.frames.tolist(), trajectory=result.trajectory.tolist(),
-        seed=result.seed, sampler=SamplerOut(**result.sampler.to_dict()), model=ModelRef(**engine.model_ref()),
+        seed=result.seed, sampler=SamplerOut(**result.sampler.to_dict()), model=ModelRef(**model.ref()),
     )

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, Request
 
 from service.routers.deps import get_engine, require_api_key
-from service.schemas import ModelInfoResponse
+from service.schemas.model import ModelInfoResponse
 
 router = APIRouter(tags=["model"], dependencies=[Depends(require_api_key)])
 

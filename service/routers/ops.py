@@ -7,7 +7,8 @@ from fastapi.responses import JSONResponse, Response
 
 from service.metrics import CONTENT_TYPE
 from service.routers.deps import get_engine
-from service.schemas import HealthResponse, ModelRef, ReadyResponse
+from service.schemas.common import ModelRef
+from service.schemas.ops import HealthResponse, ReadyResponse
 
 router = APIRouter(tags=["operations"])
 
@@ -25,7 +26,7 @@ async def readyz(request: Request) -> ReadyResponse | JSONResponse:
     """200 ``{"status": "ready", "model"}`` or 503 with ``Retry-After`` and the engine's state."""
     engine = get_engine(request)
     if engine.ready:
-        return ReadyResponse(status="ready", model=ModelRef(**engine.model_ref()))
+        return ReadyResponse(status="ready", model=ModelRef(**engine.model().ref()))
     body = ReadyResponse(status=engine.state).model_dump(exclude_none=True)
     return JSONResponse(body, status_code=503, headers={"Retry-After": str(request.app.state.settings.retry_after_s)})
 

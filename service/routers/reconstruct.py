@@ -7,10 +7,12 @@ import asyncio
 from fastapi import APIRouter, Request
 from fastapi.responses import PlainTextResponse
 
-from service.bvh_export import MEDIA_TYPE, attachment_headers, reconstruction_bvh
-from service.routers.deps import BVH_RESPONSE, ERROR_RESPONSES, cancel_on_disconnect, get_engine
+from service.routers.deps import (
+    BVH_MEDIA_TYPE, BVH_RESPONSE, ERROR_RESPONSES, bvh_headers, cancel_on_disconnect, get_engine,
+)
 from service.routers.route import WorkRoute
-from service.schemas import ModelRef, ReconstructRequest, ReconstructResponse, SamplerOut
+from service.schemas.common import ModelRef, SamplerOut
+from service.schemas.reconstruct import ReconstructRequest, ReconstructResponse
 
 router = APIRouter(tags=["reconstruction"], route_class=WorkRoute, strict_content_type=False)
 
@@ -21,13 +23,13 @@ async def reconstruct(body: ReconstructRequest, request: Request) -> Reconstruct
     """A joint is missing where any of its three values is null; observed values come back unchanged.
     ``"format": "bvh"`` answers the completed motion as a BVH file (text/plain)."""
     engine = get_engine(request)
-    spec = body.to_spec(engine.limits)
+    model = engine.model()
+    spec = body.to_spec(model.limits)
     result = await cancel_on_disconnect(request, engine.reconstruct(spec))
     if body.format == "bvh":
-        text = await asyncio.to_thread(reconstruction_bvh, engine.bundle.manifest, result.poses, spec.controls,
-                                       result.filled)
-        return PlainTextResponse(text, media_type=MEDIA_TYPE, headers=attachment_headers(result.session_id, result.seed))
+        text = await asyncio.to_thread(model.reconstruction_bvh, result.poses, spec.controls, result.filled)
+        return PlainTextResponse(text, media_type=BVH_MEDIA_TYPE, headers=bvh_headers(result.session_id, result.seed))
     return ReconstructResponse(
         session_id=result.session_id, poses=result.poses.tolist(), filled=result.filled.tolist(),
-        seed=result.seed, sampler=SamplerOut(**result.sampler.to_dict()), model=ModelRef(**engine.model_ref()),
+        seed=result.seed, sampler=SamplerOut(**result.sampler.to_dict()), model=ModelRef(**model.ref()),
     )

@@ -20,11 +20,11 @@ import numpy as np
 from fastapi import APIRouter, WebSocket
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
-from model.runtime.commands import COMMANDS, DEFAULT_SPEEDS
 from service.auth import bearer_ok
-from service.engine import Engine, GenerationStream
+from service.engine import Engine, GenerationStream, ServedModel
 from service.errors import Cancelled, CapacityExceeded, InvalidRequest, NotReady, ServiceError, Unauthenticated
-from service.schemas import StreamControlsIn, StreamStartIn, parse_model, parse_request
+from service.schemas.stream import StreamControlsIn, StreamStartIn
+from service.schemas.validation import parse_model, parse_request
 
 log = logging.getLogger(__name__)
 
@@ -104,6 +104,7 @@ class _Session:
     def __init__(self, websocket: WebSocket, engine: Engine) -> None:
         self.ws = websocket
         self.engine = engine
+        self.model: ServedModel | None = None  # the stream's model, once it starts
         self.count = 0
         self.last_control: np.ndarray | None = None
 
@@ -132,6 +133,7 @@ class _Session:
     async def run(self) -> None:
         engine = self.engine
         engine.require_ready()
+        self.model = model = engine.model()
         first = await self.receive()
         if first is None:
             raise Cancelled("the client closed before starting")
@@ -139,16 +141,15 @@ class _Session:
             raise InvalidRequest(f"start: expected the first message to be start, got {next(iter(first))}")
         start = first["start"]
         if isinstance(start, dict) and "history" not in start:  # standing, in the model's mean pose
-            start = {**start, "history": engine.example_generate_request(frames=1)["history"]}
-        spec = parse_request(StreamStartIn, start, engine.limits, prefix="start.")
+            start = {**start, "history": model.example_generate_request(frames=1)["history"]}
+        spec = parse_request(StreamStartIn, start, model.limits, prefix="start.")
         self.last_control = spec.history_controls[-1]
         async with engine.open_stream(spec) as stream:
             await self.ws.send_text(json.dumps({
                 "type": "started", "session_id": stream.session_id, "seed": stream.seed,
                 "sampler": stream.sampler.to_dict(), "lookahead": engine.stream_lookahead(spec.lookahead),
                 "frames_per_step": engine.stream_frames_per_step, "foot_lock": stream.foot_lock,
-                "model": engine.model_ref(),
-                "commands": {"names": list(COMMANDS), "defaults": DEFAULT_SPEEDS.to_dict()},
+                "model": model.ref(), "commands": model.commands(),
             }))
             reader = asyncio.create_task(self._read_controls(stream))
             sent = 0
@@ -187,7 +188,7 @@ class _Session:
                 if "controls" not in message:
                     raise InvalidRequest(f"message {n}: expected controls or end after start, got start")
                 try:
-                    rows = parse_model(StreamControlsIn, message).to_spec(self.engine.limits, start=self.last_control)
+                    rows = parse_model(StreamControlsIn, message).to_spec(self.model.limits, start=self.last_control)
                 except InvalidRequest as e:
                     lines = [f"message {n}: {line}" for line in e.errors]
                     raise InvalidRequest(lines[0], lines) from None

@@ -9,7 +9,9 @@ import numpy as np
 from model.runtime.synthesis import generate as runtime_generate
 from service.engine import Engine
 from service.metrics import Metrics
-from service.schemas import GenerateRequest, StreamStartIn, parse_request
+from service.schemas.generate import GenerateRequest
+from service.schemas.stream import StreamStartIn
+from service.schemas.validation import parse_request
 from service_support import generate_body, sample_value, varied, wait_until
 
 # onnxruntime's kernels are not batch-invariant to the last bit (a row's result may differ by an

@@ -11,7 +11,9 @@ import pytest
 
 from model.runtime.reconstruction import reconstruct as runtime_reconstruct
 from service.errors import DeadlineExceeded, NotReady
-from service.schemas import GenerateRequest, ReconstructRequest, parse_request
+from service.schemas.generate import GenerateRequest
+from service.schemas.reconstruct import ReconstructRequest
+from service.schemas.validation import parse_request
 from service_support import SLOW_SAMPLER, generate_body, sample_value, wait_until
 
 

@@ -158,7 +158,10 @@ async def test_random_json_never_gives_500(http_app, data):
 def test_schema_messages_without_a_server(loaded_bundle):
     """The validation layer works on its own (the gRPC servicer uses it the same way)."""
     from service.errors import InvalidRequest
-    from service.schemas import GenerateRequest, ModelLimits, StreamStartIn, parse_request
+    from service.schemas.common import ModelLimits
+    from service.schemas.generate import GenerateRequest
+    from service.schemas.stream import StreamStartIn
+    from service.schemas.validation import parse_request
 
     m = loaded_bundle.manifest  # the model's facts come from its manifest
     limits = ModelLimits(pose_dim=m.pose_dim, control_dim=m.control_dim, history_frames=m.history_frames,

@@ -150,6 +150,7 @@ def test_serve_a_shipped_bundle_by_name(monkeypatch, tmp_path):
         _wait_ready(url, proc)
         info = httpx.get(url + "/model").json()
         assert info["name"] == "modiff-humanoid3d-cpu-int8"
+        assert info["precision"]["serving"] == "int8" and info["precision"]["check"]["passed"]
         frames = info["history_frames"]
         body = {"session_id": "int8-1", "history": {"poses": [[0.0] * info["pose_dim"]] * frames,
                                                     "controls": [[0.0, 0.05, 0.0]] * frames},

@@ -52,7 +52,8 @@ def frames_of(messages) -> list[dict]:
 
 async def reference_stream(engine, start: dict, rows: np.ndarray) -> np.ndarray:
     """The same stream through the engine's own API, as gRPC's StreamGenerate drives it."""
-    from service.schemas import StreamStartIn, parse_request
+    from service.schemas.stream import StreamStartIn
+    from service.schemas.validation import parse_request
 
     spec = parse_request(StreamStartIn, start, engine.limits, prefix="start.")
     async with engine.open_stream(spec) as stream:

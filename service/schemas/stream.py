@@ -1,0 +1,64 @@
+"""A stream's messages: its start (gRPC ``StreamStart``, the WebSocket's ``start``) and the
+WebSocket's control messages."""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+from pydantic import ConfigDict, StrictBool, StrictInt
+
+from service.schemas.common import (
+    HistoryIn, ModelLimits, RequestModel, SamplerIn, check_sampler, check_sampler_name, check_seed,
+    check_session_id, fail, history_arrays,
+)
+from service.schemas.controls import ControlsIn, controls_to_array
+from service.schemas.generate import GenerateSpec
+
+
+class StreamStartIn(RequestModel):
+    """The first message of a stream (gRPC ``StreamStart``); messages name fields ``start.*``."""
+
+    model_config = ConfigDict(extra="forbid")
+    session_id: str
+    history: HistoryIn
+    seed: Optional[StrictInt] = None
+    sampler: Optional[SamplerIn] = None
+    lookahead: Optional[StrictInt] = None
+    foot_lock: Optional[StrictBool] = None
+
+    def _context_free_checks(self) -> None:
+        check_session_id(self.session_id, "start.session_id")
+        check_seed(self.seed, "start.seed")
+        check_sampler_name(self.sampler, "start.sampler")
+
+    def to_spec(self, limits: ModelLimits) -> GenerateSpec:
+        poses, hist_controls = history_arrays(self.history, limits, "start.history")
+        return GenerateSpec(self.session_id, poses, hist_controls, np.zeros((0, limits.control_dim), np.float32),
+                            self.seed, check_sampler(self.sampler, limits, "start.sampler"),
+                            check_lookahead(self.lookahead, limits, "start.lookahead"), foot_lock=self.foot_lock)
+
+
+class StreamControlsIn(RequestModel):
+    """A control message of the ``/v1/stream`` WebSocket: rows or command segments."""
+
+    model_config = ConfigDict(extra="forbid")
+    controls: ControlsIn
+
+    def _context_free_checks(self) -> None:
+        if not self.controls:
+            fail("controls: expected at least one control, got 0")
+
+    def to_spec(self, limits: ModelLimits, start: np.ndarray | None = None) -> np.ndarray:
+        """The controls (k, C); command segments ramp from ``start``, the stream's last control so far."""
+        return controls_to_array(self.controls, limits, "controls", start=start, check_rows_count=False)
+
+
+def check_lookahead(lookahead: int | None, limits: ModelLimits, field: str = "lookahead") -> int | None:
+    """A stream's lookahead (absent: None, the server's choice), or InvalidRequest outside [0, T_p - 1]."""
+    if lookahead is None:
+        return None
+    if not 0 <= lookahead < limits.horizon_frames:
+        fail(f"{field}: expected an integer in [0, {limits.horizon_frames - 1}] (future controls awaited "
+             f"before each frame, below the model's horizon of {limits.horizon_frames} frames), got {lookahead}")
+    return int(lookahead)
