@@ -35,9 +35,7 @@ class Dims:
     @property
     def memory_tokens(self) -> int:
         """M: tokens of the encoder memory the decoder attends to."""
-        if self.encoder == "lstm":
-            return self.history_frames + self.horizon_frames
-        return 2 * self.history_frames + self.horizon_frames
+        return (1 if self.encoder == "lstm" else 2) * self.history_frames + self.horizon_frames
 
 
 def linear(tokens: int, d_in: int, d_out: int) -> int:
@@ -101,13 +99,17 @@ def decoder_uncached(d: Dims) -> int:
     return decoder_graph(d) + kv_projection(d)
 
 
+def graph_flops(d: Dims) -> dict[str, int]:
+    """Per sample: each graph, and the decoder without the K/V cache."""
+    return {"encoder": encoder_graph(d), "decoder": decoder_graph(d), "decoder_uncached": decoder_uncached(d)}
+
+
 def flops_per_frame(d: Dims, calls: int, frames_per_step: int, cached: bool = True) -> float:
     """FLOPs per committed frame: the encoder once and the decoder ``calls`` times per autoregressive step
     of ``frames_per_step`` frames; ``cached=False``: Algorithm 2 literally, the whole network per call."""
     if calls < 1 or frames_per_step < 1:
         raise ValueError("calls and frames_per_step must be >= 1")
-    encoders = 1 if cached else calls
-    return (encoders * encoder_graph(d) + calls * decoder_graph(d)) / frames_per_step
+    return ((1 if cached else calls) * encoder_graph(d) + calls * decoder_graph(d)) / frames_per_step
 
 
 def frame_limit_fps(flops_per_frame_: float, peak_gflops: float) -> float:

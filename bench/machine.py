@@ -70,12 +70,6 @@ def _proc_stat(pid) -> tuple[int, int, int, str] | None:
         return None
 
 
-def proc_cpu_s(pid: int) -> float | None:
-    """User + system CPU seconds of a process so far."""
-    st = _proc_stat(pid)
-    return None if st is None else st[0] / os.sysconf("SC_CLK_TCK")
-
-
 def process_cpu_s() -> float:
     """CPU seconds used so far by this process and its finished children."""
     t = os.times()

@@ -23,6 +23,7 @@ from model.nn.network import MoDiff
 from model.nn.train import CHECKPOINT
 from model.runtime.bundle import write_manifest
 from model.runtime.normalization import Normalization
+from model.runtime.precision import is_source
 from model.runtime.quantize import quantize_bundle
 from model.skeleton import get_skeleton
 
@@ -31,6 +32,10 @@ log = logging.getLogger(__name__)
 # the preset -> the skeleton of its data: the paper trains on CMU locomotion (21 joints, P = 63),
 # the shipped cpu model on DeepMimic humanoid3d (15 joints, P = 45)
 PRESET_SKELETON = {"paper": "cmu21", "cpu": "humanoid3d"}
+
+
+def _manifest(bundle_dir: Path) -> dict:
+    return json.loads((Path(bundle_dir) / "manifest.json").read_text())
 
 
 @dataclass
@@ -59,12 +64,10 @@ def random_export(preset: str, work: Path) -> ModelUnderTest:
     ``model.nn.export.export_model``, with the statistics of the preset's prepared data when present;
     cached in ``work`` while the preset's config is unchanged."""
     skeleton = get_skeleton(PRESET_SKELETON[preset])
-    P = skeleton.pose_dim
-    cfg = get_preset(preset).replace(model={"pose_dim": P})
+    P, cfg = skeleton.pose_dim, get_preset(preset).replace(model={"pose_dim": skeleton.pose_dim})
     out, key = Path(work) / f"{preset}-random-seed0", json.dumps(cfg.to_dict(), sort_keys=True)
-    stamp = out / "config.json"
-    if not ((out / "manifest.json").is_file() and (out / CHECKPOINT).is_file() and stamp.is_file()
-            and stamp.read_text() == key):
+    if not ((out / "manifest.json").is_file() and (out / CHECKPOINT).is_file() and (out / "config.json").is_file()
+            and (out / "config.json").read_text() == key):
         log.info("exporting a random %s model (P=%d) to %s", preset, P, out)
         data = REPO / "data" / "prepared" / f"{skeleton.name}.npz"
         norm = {"pose_mean": [0.0] * P, "pose_std": [1.0] * P, "control_mean": [0.0] * 3, "control_std": [1.0] * 3}
@@ -77,7 +80,7 @@ def random_export(preset: str, work: Path) -> ModelUnderTest:
                      training={"data": [], "licence": "benchmark: random weights, not trained", "steps": 0,
                                "seconds": 0.0}, name=f"bench-{preset}-random", version="0.0.0")
         torch.save({"config": cfg.to_dict(), "model": model.state_dict()}, out / CHECKPOINT)
-        stamp.write_text(key)
+        (out / "config.json").write_text(key)
     return _from_bundle(out, f"{preset} (random weights)", out, "the export's own random weights")
 
 
@@ -85,9 +88,8 @@ def _from_bundle(bundle_dir: Path, label: str, torch_run: Path | None, torch_sou
                  shipped: bool = False) -> ModelUnderTest:
     """The bundle's dimensions from its manifest and preset, checked against its encoder graph's
     ``cross_k`` output (else the FLOP count would not match the bundle)."""
-    manifest = json.loads((Path(bundle_dir) / "manifest.json").read_text())
-    preset = manifest["model"].get("preset", "cpu")
-    cfg = get_preset(preset).model
+    manifest = _manifest(bundle_dir)
+    cfg = get_preset(preset := manifest["model"].get("preset", "cpu")).model
     dims = F.Dims.from_config(dataclasses.replace(
         cfg, pose_dim=int(manifest["pose_dim"]), history_frames=int(manifest["history_frames"]),
         horizon_frames=int(manifest["horizon_frames"]), encoder=manifest["model"].get("encoder", cfg.encoder)))
@@ -96,10 +98,8 @@ def _from_bundle(bundle_dir: Path, label: str, torch_run: Path | None, torch_sou
     shape = [d.dim_value if d.HasField("dim_value") else None for d in cross_k.type.tensor_type.shape.dim]
     if shape[1:] != [dims.decoder_layers, dims.heads, dims.memory_tokens, dims.width // dims.heads]:
         raise RuntimeError(f"{Path(bundle_dir).name}: cross_k is {shape}, not what the preset's dimensions give")
-    return ModelUnderTest(label=label, preset=preset, bundle_dir=Path(bundle_dir), dims=dims,
-                          default_sampler=dict(manifest["default_sampler"]),
-                          diffusion_steps=int(manifest["schedule"]["steps"]), torch_source=torch_source,
-                          shipped=shipped, torch_run=torch_run)
+    return ModelUnderTest(label, preset, Path(bundle_dir), dims, dict(manifest["default_sampler"]),
+                          int(manifest["schedule"]["steps"]), torch_source, shipped, torch_run)
 
 
 def find_run(bundle_dir: Path, first: str | None = None) -> Path | None:
@@ -122,14 +122,14 @@ def cpu_model(work: Path, bundle: str | None, torch_weights: str | None) -> Mode
         log.info("no shipped bundle (modiff/bundles/default): benchmarking a random cpu-preset export")
         return random_export("cpu", work)
     chosen = Path(bundle) if bundle else SHIPPED
-    shipped = chosen.resolve() == SHIPPED.resolve()
-    run = find_run(chosen, torch_weights)
-    source = f"training checkpoint {run.name}/checkpoint.pt (parity-checked against the bundle)" if run else None
-    if run is None:
+    if run := find_run(chosen, torch_weights):
+        source = f"training checkpoint {run.name}/checkpoint.pt (parity-checked against the bundle)"
+    else:
         log.warning("%s: no training checkpoint reproduces this bundle; the torch rows use random weights of "
                     "the same preset (pass --torch-weights RUN_DIR)", chosen)
         run = random_export(_from_bundle(chosen, "", None, "").preset, work).torch_run
         source = "random weights of the same preset (no matching checkpoint found)"
+    shipped = chosen.resolve() == SHIPPED.resolve()
     return _from_bundle(chosen, f"cpu ({'shipped' if shipped else chosen.name})", run, source, shipped)
 
 
@@ -139,11 +139,9 @@ def with_frames_per_step(mut: ModelUnderTest, work: Path, frames_per_step: int) 
     invalidate the copy's checksums."""
     if int(mut.default_sampler.get("frames_per_step", 1)) == frames_per_step:
         return mut
-    out = Path(work) / f"{Path(mut.bundle_dir).name}-k{frames_per_step}"
+    out, manifest = Path(work) / f"{Path(mut.bundle_dir).name}-k{frames_per_step}", _manifest(mut.bundle_dir)
     out.mkdir(parents=True, exist_ok=True)
-    manifest = json.loads((Path(mut.bundle_dir) / "manifest.json").read_text())
-    for part in ("encoder", "decoder"):
-        f = manifest[part]["file"]
+    for f in (manifest[part]["file"] for part in ("encoder", "decoder")):
         (out / f).unlink(missing_ok=True)  # an earlier version linked the graphs
         shutil.copyfile(Path(mut.bundle_dir) / f, out / f)
     manifest["default_sampler"] = {**manifest["default_sampler"], "frames_per_step": frames_per_step}
@@ -155,11 +153,9 @@ def with_frames_per_step(mut: ModelUnderTest, work: Path, frames_per_step: int) 
 def int8_bundle(mut: ModelUnderTest, work: Path) -> ModelUnderTest:
     """The same bundle with both graphs int8-quantized (``modiff quantize``) into
     ``work/NAME-int8-bundle``, redone when the source changed."""
-    src = json.loads((Path(mut.bundle_dir) / "manifest.json").read_text())
     out = Path(work) / f"{Path(mut.bundle_dir).name}-int8-bundle"
     try:
-        have = json.loads((out / "manifest.json").read_text())["model"]["quantized_from"]
-        fresh = all(have.get(f"{p}_sha256") == src[p]["sha256"] for p in ("encoder", "decoder"))
+        fresh = is_source(_manifest(mut.bundle_dir), _manifest(out)["model"]["quantized_from"])
     except (OSError, ValueError, KeyError):
         fresh = False
     if not fresh:
@@ -169,8 +165,6 @@ def int8_bundle(mut: ModelUnderTest, work: Path) -> ModelUnderTest:
 
 def describe(mut: ModelUnderTest) -> dict:
     """What the report says about a model (no machine paths)."""
-    d = mut.dims
     return {"label": mut.label, "preset": mut.preset, "bundle": Path(mut.bundle_dir).name, "shipped": mut.shipped,
-            "dims": dataclasses.asdict(d), "default_sampler": mut.default_sampler, "diffusion_steps": mut.diffusion_steps,
-            "torch_source": mut.torch_source,
-            "flops": {"encoder": F.encoder_graph(d), "decoder": F.decoder_graph(d), "decoder_uncached": F.decoder_uncached(d)}}
+            "dims": dataclasses.asdict(mut.dims), "default_sampler": mut.default_sampler,
+            "diffusion_steps": mut.diffusion_steps, "torch_source": mut.torch_source, "flops": F.graph_flops(mut.dims)}

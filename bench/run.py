@@ -27,15 +27,14 @@ FULL = dict(peak_sizes=(512, 1024, 2048), peak_seconds=1.0, call_batches=(1, 4, 
             profile_paper=(64,), profile_default=(32,), naive_budget_s=20.0)
 
 
-class Context:
-    """The arguments, the plan, the two models and the results of a run."""
+class Run:
+    """The arguments, the plan, the two models, the results of a run, and each section (a method)."""
 
     def __init__(self, args: argparse.Namespace, results: dict) -> None:
         from bench import models
 
         self.args, self.results, self.threads = args, results, args.threads
-        self.plan = QUICK if args.quick else FULL
-        self.work = Path(args.work).resolve()
+        self.plan, self.work = QUICK if args.quick else FULL, Path(args.work).resolve()
         self.paper = models.random_export("paper", self.work / "bundles")
         self.cpu = models.cpu_model(self.work / "bundles", args.bundle, args.torch_weights)
         self.spans: dict[str, tuple[float, float]] = {}  # measurement -> (start, end), for the contention monitor
@@ -56,73 +55,67 @@ class Context:
 
         return machine.peak(self.threads, self.plan["peak_sizes"], self.plan["peak_seconds"])
 
+    def calls(self) -> None:
+        from bench.calls import bench_model_calls, op_profile
 
-def section_calls(ctx: Context) -> None:
-    from bench.calls import bench_model_calls, op_profile
+        p, models = self.plan, (self.cpu, self.paper)
+        self.results["calls"] = self.timed("calls", lambda: [row for m in models for row in bench_model_calls(
+            m, self.work, p["call_batches"], p["call_rounds"], p["call_seconds"], self.threads)])
+        self.results["op_profiles"] = self.timed("op profiles", lambda: [
+            op_profile(m, g, max(p["call_batches"]), self.threads, p["profile_runs"]) for m in models[::-1]
+            for g in ("decoder", "encoder")])
 
-    p, models = ctx.plan, (ctx.cpu, ctx.paper)
-    ctx.results["calls"] = ctx.timed("calls", lambda: [
-        row for m in models
-        for row in bench_model_calls(m, ctx.work, p["call_batches"], p["call_rounds"], p["call_seconds"], ctx.threads)])
-    ctx.results["op_profiles"] = ctx.timed("op profiles", lambda: [
-        op_profile(m, g, max(p["call_batches"]), ctx.threads, p["profile_runs"]) for m in models[::-1]
-        for g in ("decoder", "encoder")])
+    def sampling(self) -> None:
+        from bench import models
+        from bench.sampling import Setting, bench_setting, engine_config
 
-
-def section_sampling(ctx: Context) -> None:
-    from bench import models
-    from bench.sampling import Setting, bench_setting, engine_config
-
-    p, cpu, paper, work = ctx.plan, ctx.cpu, ctx.paper, ctx.work
-    ds = cpu.default_sampler
-    default = (ds["name"], int(ds["steps"]), int(ds.get("frames_per_step", 1)), p["default_frames"])
-    paper_ddpm = ("ddpm", paper.diffusion_steps, 1, p["paper_frames"])
-    settings = [  # (what gives the model, the setting, against the naive loop, sessions to profile at)
-        (lambda: paper, Setting("paper-faithful", "Paper-faithful", *paper_ddpm), True, p["profile_paper"]),
-        (lambda: cpu, Setting("default", "Shipped default", *default), True, p["profile_default"]),
-        (lambda: models.with_frames_per_step(cpu, work / "bundles", 1),
-         Setting("paper-sampler-cpu", "Paper sampler on the cpu model", "ddpm", cpu.diffusion_steps, 1,
-                 p["paper_frames"]), False, ()),
-        (lambda: models.int8_bundle(cpu, work), Setting("default-int8", "Shipped default, int8 graphs", *default),
-         False, ()),
-        (lambda: models.int8_bundle(paper, work),
-         Setting("paper-faithful-int8", "Paper-faithful, int8 graphs", *paper_ddpm), False, ()),
-    ]
-    eng = ctx.results["engine_config"] = ctx.timed("engine config", lambda: engine_config(
-        cpu, ctx.threads, rounds=p["probe_rounds"], seconds=p["probe_seconds"]))
-    ctx.results["sampling"] = ctx.timed("sampling", lambda: [
-        bench_setting(model(), st, p["sessions"], p["rounds"], eng["intra_threads"], row_split=eng["row_split"],
-                      naive=naive, plain_frames=p["plain_frames"] if naive else None, profile_at=prof,
-                      naive_budget_s=p["naive_budget_s"], naive_max_threads=ctx.threads)
-        for model, st, naive, prof in settings])
+        p, cpu, paper, work, ds = self.plan, self.cpu, self.paper, self.work, self.cpu.default_sampler
+        default = (ds["name"], int(ds["steps"]), int(ds.get("frames_per_step", 1)), p["default_frames"])
+        paper_ddpm = ("ddpm", paper.diffusion_steps, 1, p["paper_frames"])
+        settings = [  # (what gives the model, the setting, against the naive loop, sessions to profile at)
+            (lambda: paper, Setting("paper-faithful", "Paper-faithful", *paper_ddpm), True, p["profile_paper"]),
+            (lambda: cpu, Setting("default", "Shipped default", *default), True, p["profile_default"]),
+            (lambda: models.with_frames_per_step(cpu, work / "bundles", 1),
+             Setting("paper-sampler-cpu", "Paper sampler on the cpu model", "ddpm", cpu.diffusion_steps, 1,
+                     p["paper_frames"]), False, ()),
+            (lambda: models.int8_bundle(cpu, work), Setting("default-int8", "Shipped default, int8 graphs", *default),
+             False, ()),
+            (lambda: models.int8_bundle(paper, work),
+             Setting("paper-faithful-int8", "Paper-faithful, int8 graphs", *paper_ddpm), False, ()),
+        ]
+        eng = self.results["engine_config"] = self.timed("engine config", lambda: engine_config(
+            cpu, self.threads, rounds=p["probe_rounds"], seconds=p["probe_seconds"]))
+        self.results["sampling"] = self.timed("sampling", lambda: [
+            bench_setting(model(), st, p["sessions"], p["rounds"], eng["intra_threads"], row_split=eng["row_split"],
+                          naive=naive, plain_frames=p["plain_frames"] if naive else None, profile_at=prof,
+                          naive_budget_s=p["naive_budget_s"], naive_max_threads=self.threads)
+            for model, st, naive, prof in settings])
 
 
 def run(args: argparse.Namespace) -> int:
     from bench import machine, models, report
 
-    t_start = time.perf_counter()
+    t_start, cpu0 = time.perf_counter(), machine.process_cpu_s()
     os.chdir(REPO)
-    cpu0 = machine.process_cpu_s()
     monitor = machine.ContentionMonitor(interval=2.0 if args.quick else 5.0).start()
     results: dict = {"command": "python -m bench.run " + shlex.join(sys.argv[1:]), "quick": args.quick,
                      "sections": args.sections, "threads": args.threads, "machine": machine.describe()}
     log.info("machine: %s", results["machine"])
-    ctx = Context(args, results)
-    results["plan"] = {k: str(v) for k, v in ctx.plan.items()}
-    results["models"] = [models.describe(ctx.paper), models.describe(ctx.cpu)]
+    r = Run(args, results)
+    results["plan"] = {k: str(v) for k, v in r.plan.items()}
+    results["models"] = [models.describe(r.paper), models.describe(r.cpu)]
     if "peak" in args.sections:
-        results["peak"] = ctx.timed("peak", ctx.peak)
-    for name, section in (("calls", section_calls), ("sampling", section_sampling)):
-        if name in args.sections:
-            section(ctx)
+        results["peak"] = r.timed("peak", r.peak)
+    for section in (r.calls, r.sampling):  # in this order, whatever the order of --sections
+        if section.__name__ in args.sections:
+            section()
     if "peak" in args.sections and set(args.sections) - {"peak"}:  # once more at the end: the machine drifts
-        start, end = results["peak"], ctx.timed("peak (again)", ctx.peak)
-        results.update(peak_start=start, peak_end=end, peak=max(start, end, key=lambda r: r["peak_gflops"]))
+        start, end = results["peak"], r.timed("peak (again)", r.peak)
+        results.update(peak_start=start, peak_end=end, peak=max(start, end, key=lambda x: x["peak_gflops"]))
     c = results["contention"] = monitor.stop()
-    c["per_section_other_cores"] = {k: monitor.between(*v) for k, v in ctx.spans.items()}
-    c["per_section_steal_cores"] = {k: monitor.between(*v, steal=True) for k, v in ctx.spans.items()}
-    results["machine_end"] = machine.describe()
-    results["seconds"] = time.perf_counter() - t_start
+    c["per_section_other_cores"] = {k: monitor.between(*v) for k, v in r.spans.items()}
+    c["per_section_steal_cores"] = {k: monitor.between(*v, steal=True) for k, v in r.spans.items()}
+    results["machine_end"], results["seconds"] = machine.describe(), time.perf_counter() - t_start
     results["cpu_cores_used"] = (machine.process_cpu_s() - cpu0) / results["seconds"]
     written = report.write_all(results, Path(args.out))
     log.info("wrote %s in %.0f s", ", ".join(str(p) for p in written), results["seconds"])

@@ -78,21 +78,18 @@ def engine_run(bundle, setting: Setting, n: int, frames: int, threads: int) -> d
     specs = [GenerateSpec(f"bench-{i}", hp, hc, ctrl, i, SamplerChoice(setting.sampler, setting.steps)) for i in range(n)]
 
     async def one(spec):
-        t = time.perf_counter()
-        r = await engine.generate(spec)
+        t, r = time.perf_counter(), await engine.generate(spec)
         return time.perf_counter() - t, len(r.frames), bool(np.all(np.isfinite(r.frames)))
 
     async def run():
         await engine.start()
-        t0 = time.perf_counter()
-        results = await asyncio.gather(*(one(s) for s in specs))
+        t0, results = time.perf_counter(), await asyncio.gather(*(one(s) for s in specs))
         wall = time.perf_counter() - t0
         await engine.stop()
         return wall, results
 
     wall, results = asyncio.run(run())
-    total = sum(r[1] for r in results)
-    if total != n * frames:
+    if (total := sum(r[1] for r in results)) != n * frames:
         raise RuntimeError(f"engine returned {total} frames, expected {n * frames}")
     value = engine.metrics.registry.get_sample_value
     return {"wall_s": wall, "frames": total, "aggregate_fps": total / wall,
@@ -155,8 +152,7 @@ class Naive:
         ``budget_s``, it stops after the request that crosses the budget: the completion times of the
         requests not served are extrapolated as i x the median request time (``requests_measured`` < N)."""
         torch.set_num_threads(self.threads)
-        t0 = time.perf_counter()
-        done_at, durations, total = [], [], 0
+        t0, done_at, durations, total = time.perf_counter(), [], [], 0
         for i in range(n):
             t1 = time.perf_counter()
             total += self.request(i, frames).shape[0]
@@ -173,24 +169,17 @@ class Naive:
 def profile_tick_loop(bundle, setting: Setting, n: int, frames: int) -> dict:
     """cProfile of ``run_to_completion`` over N jobs (the engine's work without the service): the top 12
     functions by own time."""
-    m = bundle.manifest
-    hp, hc, ctrl = request_inputs(m, frames)
+    m, (hp, hc, ctrl) = bundle.manifest, request_inputs(bundle.manifest, frames)
     jobs = [GenerationJob(m, hp, hc, ctrl, seed=i, sampler=SamplerSpec(setting.sampler, setting.steps),
                           frames_per_step=setting.frames_per_step) for i in range(n)]
-    prof = cProfile.Profile()
-    t0 = time.perf_counter()
+    prof, t0 = cProfile.Profile(), time.perf_counter()
     prof.runcall(run_to_completion, bundle, jobs)
-    wall = time.perf_counter() - t0
-    st = pstats.Stats(prof).stats
+    wall, st = time.perf_counter() - t0, pstats.Stats(prof).stats
     total = sum(v[2] for v in st.values())  # own time over all functions
     rows = [{"function": f"{Path(file).name}:{func}" if file != "~" else func, "calls": nc, "tottime_s": tt,
              "share": tt / total if total else float("nan")}
             for (file, _, func), (_, nc, tt, _, _) in sorted(st.items(), key=lambda kv: -kv[1][2])[:12]]
     return {"wall_s": wall, "profiled_s": total, "frames": n * frames, "fps": n * frames / wall, "top": rows}
-
-
-def _spread(out: dict, key: str, values: list[float]) -> None:
-    out[key + "_fps"], out[key + "_min"], out[key + "_max"] = spread(values)
 
 
 def bench_setting(mut: ModelUnderTest, setting: Setting, sessions: tuple[int, ...], rounds: int, threads: int,
@@ -204,20 +193,17 @@ def bench_setting(mut: ModelUnderTest, setting: Setting, sessions: tuple[int, ..
            "flops_per_frame": F.flops_per_frame(mut.dims, setting.steps, setting.frames_per_step), "threads": threads,
            "row_split": row_split, "width": mut.dims.width, "naive_budget_s": naive_budget_s, "rows": [],
            "profiles": {}}
-    nv = None
-    if naive:
-        nv = Naive(mut, setting, bundle.manifest)
+    nv = Naive(mut, setting, bundle.manifest) if naive else None
+    if nv is not None:
         probe = nv.probe_threads(tuple(sorted({1, threads, naive_max_threads or threads})))
         out["naive_thread_probe_ms"], out["naive_threads"] = {str(k): v * 1e3 for k, v in probe.items()}, nv.threads
         nv.request(0, setting.frames_per_step)  # warm-up
     engine_run(bundle, setting, 1, setting.frames_per_step, threads)  # warm-up
     for n in sessions:
-        frames = setting.frames[n]
-        eng, nai = [], []
+        frames, eng, nai = setting.frames[n], [], []
         for r in range(rounds):
             eng.append(engine_run(bundle, setting, n, frames, threads))
-            if nv is not None:
-                nai.append(nv.run(n, frames, naive_budget_s))
+            nai += [nv.run(n, frames, naive_budget_s)] if nv is not None else []
             log.info("%s / %s, %d sessions x %d frames, round %d: engine %.2f fps%s", mut.label, setting.key, n,
                      frames, r + 1, eng[-1]["aggregate_fps"], f", naive {nai[-1]['aggregate_fps']:.2f} fps" if nai else "")
         best = max(eng, key=lambda e: e["aggregate_fps"])
@@ -229,21 +215,20 @@ def bench_setting(mut: ModelUnderTest, setting: Setting, sessions: tuple[int, ..
                "mean_decoder_batch": best["decoder_rows"] / max(best["decoder_calls"], 1),
                "mean_encoder_batch": best["encoder_rows"] / max(best["encoder_calls"], 1),
                "finite": all(e["finite"] for e in eng)}
-        _spread(row, "engine_aggregate", [e["aggregate_fps"] for e in eng])
+        spreads = {"engine_aggregate": [e["aggregate_fps"] for e in eng]}
         if nai:
-            _spread(row, "naive_aggregate", [x["aggregate_fps"] for x in nai])
+            spreads.update(naive_aggregate=[x["aggregate_fps"] for x in nai],
+                           ratio=[e["aggregate_fps"] / x["aggregate_fps"] for e, x in zip(eng, nai)])
             row["naive_per_stream_fps"] = median([x["per_stream_fps"] for x in nai])
             row["naive_requests_measured"] = min(x["requests_measured"] for x in nai)
-            row["ratio"], row["ratio_min"], row["ratio_max"] = spread(
-                [e["aggregate_fps"] / x["aggregate_fps"] for e, x in zip(eng, nai)])
+        for key, values in spreads.items():  # "ratio", "ratio_min", "ratio_max"; "engine_aggregate_fps", ...
+            row[key if key == "ratio" else key + "_fps"], row[key + "_min"], row[key + "_max"] = spread(values)
         out["rows"].append(row)
     if nv is not None and plain_frames:
         t0 = time.perf_counter()
         nv.request(0, plain_frames, whole_network=True)
         wall = time.perf_counter() - t0
-        out["plain_algorithm2"] = {"frames": plain_frames, "wall_s": wall, "fps": plain_frames / wall,
-                                   "flops_per_frame": F.flops_per_frame(mut.dims, setting.steps,
-                                                                        setting.frames_per_step, cached=False)}
-    for n in profile_at:
-        out["profiles"][str(n)] = profile_tick_loop(bundle, setting, n, setting.frames[n])
+        out["plain_algorithm2"] = {"frames": plain_frames, "wall_s": wall, "fps": plain_frames / wall, "flops_per_frame":
+                                   F.flops_per_frame(mut.dims, setting.steps, setting.frames_per_step, cached=False)}
+    out["profiles"] = {str(n): profile_tick_loop(bundle, setting, n, setting.frames[n]) for n in profile_at}
     return out

@@ -1,30 +1,27 @@
-"""Statistics for noisy timings (medians with spread, percentiles, interleaved repeats) and the
-markdown tables and number formatting of every report."""
+"""Statistics for noisy timings (medians with spread, percentiles, interleaved repeats), the markdown
+tables and number formatting of every report, and its files (``write_outputs``)."""
 
 from __future__ import annotations
 
+import json
 import math
 import time
+from pathlib import Path
 from typing import Callable, Sequence
+
+import numpy as np
 
 
 def median(xs: Sequence[float]) -> float:
     """Median (mean of the two middle values for an even count); NaN for none."""
-    s = sorted(float(x) for x in xs)
-    n = len(s)
-    return float("nan") if not n else s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
+    return float(np.median(np.asarray(xs, dtype=float))) if len(xs) else float("nan")
 
 
 def percentile(xs: Sequence[float], q: float) -> float:
-    """The q-th percentile (0..100) with linear interpolation between order statistics (numpy's default)."""
+    """The q-th percentile (0..100), linear between order statistics (numpy's default); NaN for none."""
     if not 0.0 <= q <= 100.0:
         raise ValueError(f"percentile: q must be in [0, 100], got {q}")
-    s = sorted(float(x) for x in xs)
-    if not s:
-        return float("nan")
-    pos = (len(s) - 1) * q / 100.0
-    lo, hi = math.floor(pos), math.ceil(pos)
-    return s[lo] + (s[hi] - s[lo]) * (pos - lo)
+    return float(np.percentile(np.asarray(xs, dtype=float), q)) if len(xs) else float("nan")
 
 
 def spread(xs: Sequence[float]) -> tuple[float, float, float]:
@@ -85,11 +82,19 @@ def fmt_spread(med, lo, hi, digits: int = 3) -> str:
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence], align: str | None = None) -> str:
     """A GitHub markdown table, cells through ``fmt`` unless already strings; ``align``: 'l' or 'r' per
     column (default: the first left, the rest right)."""
-    n = len(header)
-    align = align or ("l" + "r" * (n - 1))
+    n, align = len(header), align or ("l" + "r" * (len(header) - 1))
     if len(align) != n or any(len(r) != n for r in rows):
         raise ValueError(f"expected {n} alignment characters and cells in every row")
     lines = ["| " + " | ".join(str(h) for h in header) + " |",
              "| " + " | ".join("---:" if a == "r" else "---" for a in align) + " |"]
     lines += ["| " + " | ".join(c if isinstance(c, str) else fmt(c) for c in r) + " |" for r in rows]
     return "\n".join(lines)
+
+
+def write_outputs(out: Path, name: str, result: dict, md: str, indent: int = 2, md_name: str = "") -> list[Path]:
+    """``out/NAME.json`` (every number) and ``out/NAME.md`` (the tables; ``md_name``.md); the two paths."""
+    Path(out).mkdir(parents=True, exist_ok=True)
+    paths = [Path(out) / f"{name}.json", Path(out) / f"{md_name or name}.md"]
+    paths[0].write_text(json.dumps(result, indent=indent, default=float) + "\n", encoding="utf-8")
+    paths[1].write_text(md, encoding="utf-8")
+    return paths

@@ -18,9 +18,9 @@ import grpc
 import httpx
 
 from bench import REPO
-from bench.live import Server, Stream, request_inputs, stream_start_pb, stub
+from bench.live import Server, Stream, bench_server, request_inputs, stream_start_pb, stub
 from bench.machine import cpu_model
-from bench.stats import markdown_table, median, percentile
+from bench.stats import markdown_table, median, percentile, write_outputs
 from model.eval.sources import parse_sampler
 from model.runtime.bundle import read_manifest, resolve_bundle
 
@@ -31,26 +31,18 @@ STREAM_TARGETS = {"joystick": 32, "chunk4": 48}  # real-time streams at p99 < 10
 CLIENT_LEAD_S = 0.5  # the load client starts its streams this long after it starts (connections first)
 
 
-def _setting(bundle: str = "default", threads: int = 1, sampler: str | None = None, frames_per_step: int = 4,
-             **env) -> dict:
+def _setting(bundle: str = "default", threads: int = 1, sampler: str | None = None, frames_per_step: int = 4, **env) -> dict:
     return {"bundle": bundle, "threads": threads, **({"sampler": sampler} if sampler else {}),
             "env": {"MODIFF_STREAM_FRAMES_PER_STEP": frames_per_step, **env}}
 
 
-CONFIGS = {
-    "hold4-1thread": _setting(),
-    "hold4-2threads": _setting(threads=2),
-    "hold4-rowsplit2": _setting(MODIFF_ROW_SPLIT=2),
-    "hold4-int8-1thread": _setting("default-int8"),
-    "hold4-int8-2threads": _setting("default-int8", threads=2),
-    "hold1-1thread": _setting(frames_per_step=1),
-    "hold4-noprefetch": _setting(MODIFF_STREAM_PREFETCH="false"),
-    "hold4-ddpm8": _setting(sampler="ddpm:8"),
-}
+CONFIGS = {"hold4-1thread": _setting(), "hold4-2threads": _setting(threads=2),
+           "hold4-rowsplit2": _setting(MODIFF_ROW_SPLIT=2), "hold4-int8-1thread": _setting("default-int8"),
+           "hold4-int8-2threads": _setting("default-int8", threads=2), "hold1-1thread": _setting(frames_per_step=1),
+           "hold4-noprefetch": _setting(MODIFF_STREAM_PREFETCH="false"), "hold4-ddpm8": _setting(sampler="ddpm:8")}
 
 
-def pattern_name(chunk: int) -> str:
-    """The client pattern of ``chunk`` controls per message: ``joystick`` (1) or ``chunkN``."""
+def pattern_name(chunk: int) -> str:  # the client pattern of ``chunk`` controls per message
     return "joystick" if chunk == 1 else f"chunk{chunk}"
 
 
@@ -60,9 +52,8 @@ async def grpc_streams(target: str, bundle: str, n: int, seconds: float, chunk: 
     in every StreamStart (default: the model's)."""
     total, period = int(round(seconds * FPS)), chunk / FPS
     hp, hc, ctrl = request_inputs(read_manifest(Path(bundle)), total)
-    body = {"history": {"poses": hp.tolist(), "controls": hc.tolist()}, "controls": []}
-    if sampler:
-        body["sampler"] = dict(zip(("name", "steps"), parse_sampler(sampler)))
+    body = {"history": {"poses": hp.tolist(), "controls": hc.tolist()}, "controls": [],
+            **({"sampler": dict(zip(("name", "steps"), parse_sampler(sampler)))} if sampler else {})}
     async with grpc.aio.insecure_channel(target, options=[("grpc.max_receive_message_length", 8 << 20)]) as channel:
         grpc_stub = stub(channel)
         await channel.channel_ready()
@@ -86,8 +77,7 @@ async def grpc_streams(target: str, bundle: str, n: int, seconds: float, chunk: 
         window = [i for i in range(int(FPS), total) if i in recv]  # the first second is warm-up
         latencies.append([(recv[i] - s.sent_at[i]) * 1e3 for i in window])
         fps.append(len(window) / (max(recv[i] for i in window) - s.sent_at[window[0]]) if len(window) > 1 else 0.0)
-    lat = [x for per in latencies for x in per]
-    errors = [f"{s.code}: {s.details}" for s in admitted if s.code != "OK"]
+    lat, errors = [x for per in latencies for x in per], [f"{s.code}: {s.details}" for s in admitted if s.code != "OK"]
     out = {"streams": n, "pattern": pattern_name(chunk), "seconds": seconds, "admitted": len(admitted),
            "refused": len(refused), "refused_codes": sorted({s.code for s in refused}),
            "refused_without_retry_after": sum(s.retry_after is None for s in refused),
@@ -104,15 +94,13 @@ async def grpc_streams(target: str, bundle: str, n: int, seconds: float, chunk: 
 def grpc_trial(server: Server, n: int, seconds: float, chunk: int, sampler: str | None = None) -> dict:
     """One load of ``n`` streams from a second process (``python -m bench.streams client JSON``), with
     the server's CPU over it: ``server_cpu_cores``, ``server_cpu_ms_per_frame`` (None where unreadable)."""
-    args = {"target": server.grpc_target, "bundle": str(server.bundle), "n": n, "seconds": seconds, "chunk": chunk,
-            "sampler": sampler}
-    cpu0 = server.cpu_s()
+    args, cpu0 = dict(target=server.grpc_target, bundle=str(server.bundle), n=n, seconds=seconds, chunk=chunk,
+                      sampler=sampler), server.cpu_s()
     p = subprocess.run([sys.executable, "-m", "bench.streams", "client", json.dumps(args)], cwd=str(REPO),
                        capture_output=True, text=True, timeout=seconds * 6 + 120)
     if p.returncode != 0:
         raise RuntimeError(f"load client failed: {p.stderr.strip().splitlines()[-3:]}")
-    r = json.loads(p.stdout.strip().splitlines()[-1])
-    cpu1 = server.cpu_s()
+    r, cpu1 = json.loads(p.stdout.strip().splitlines()[-1]), server.cpu_s()
     used = None if cpu0 is None or cpu1 is None else cpu1 - cpu0
     r["server_cpu_cores"] = None if used is None else used / (r["seconds"] + CLIENT_LEAD_S)
     r["server_cpu_ms_per_frame"] = used * 1e3 / r["frames"] if used is not None and r["frames"] else None
@@ -146,7 +134,7 @@ def stream_search(server: Server, chunk: int, n: int, seconds: float, *, sampler
 def measure_setting(name: str, cfg: dict, seconds: float, ladder_seconds: float, quick: bool) -> dict:
     """Each client pattern at its target load, then ``stream_search``'s ladder (none with ``quick``)."""
     out: dict = {"setting": name, **cfg, "patterns": []}
-    with Server.bench(resolve_bundle(cfg["bundle"]), cfg["threads"], env=cfg["env"]) as server:
+    with bench_server(resolve_bundle(cfg["bundle"]), cfg["threads"], env=cfg["env"]) as server:
         grpc_trial(server, 2, 2.0, 1)  # warm-up
         for chunk in (1, 4):
             target = STREAM_TARGETS[pattern_name(chunk)]
@@ -159,19 +147,15 @@ def measure_setting(name: str, cfg: dict, seconds: float, ladder_seconds: float,
 
 def measure_admission(cfg: dict, seconds: float) -> dict:
     """The capacity from the start-up self-benchmark (``GET /model``), then twice that many joystick streams."""
-    with Server.bench(resolve_bundle(cfg["bundle"]), cfg["threads"], env={**cfg["env"], "MODIFF_STREAM_CAPACITY": 0}) as server:
+    with bench_server(resolve_bundle(cfg["bundle"]), cfg["threads"], env={**cfg["env"], "MODIFF_STREAM_CAPACITY": 0}) as server:
         limits = httpx.get(server.url + "/model", timeout=10).json()["limits"]
         capacity = int(limits["stream_capacity"])
         grpc_trial(server, 2, 2.0, 1)  # warm-up
         r = grpc_trial(server, 2 * capacity, seconds, 1)
-    checks = {
-        "admitted_the_capacity": r["admitted"] == capacity,
-        "refused_the_rest": r["refused"] == capacity,
+    return {"capacity": capacity, "self_benchmark": limits, "offered": 2 * capacity, "trial": r, "checks": {
+        "admitted_the_capacity": r["admitted"] == capacity, "refused_the_rest": r["refused"] == capacity,
         "refusals_are_resource_exhausted": r["refused_codes"] in ([], ["RESOURCE_EXHAUSTED"]),
-        "every_refusal_has_retry_after": r["refused_without_retry_after"] == 0,
-        "admitted_streams_pass": r["passed"],
-    }
-    return {"capacity": capacity, "self_benchmark": limits, "offered": 2 * capacity, "trial": r, "checks": checks}
+        "every_refusal_has_retry_after": r["refused_without_retry_after"] == 0, "admitted_streams_pass": r["passed"]}}
 
 
 TRIAL_COLUMNS = {"streams": "streams", "admitted": "admitted", "refused": "refused", "p50_ms": "p50 ms",
@@ -213,9 +197,8 @@ def markdown(res: dict) -> str:
                              *(h for p in STREAM_TARGETS for h in (f"{p}: {STREAM_TARGETS[p]} streams p99 ms",
                                                                    f"largest passing {p} load"))],
                             rows, align="lll" + "r" * 6)]
-    for s in res["settings"]:
-        for p in s["patterns"]:
-            lines += ["", f"**{s['setting']}, {p['pattern']}**", "", trial_table([p["at_target"], *p["ladder"]])]
+    lines += [x for s in res["settings"] for p in s["patterns"]
+              for x in ("", f"**{s['setting']}, {p['pattern']}**", "", trial_table([p["at_target"], *p["ladder"]]))]
     if a := res.get("admission"):
         lines += ["", f"**Admission** ({res['admission_setting']}, stream capacity from the start-up self-benchmark: "
                   f"{a['capacity']} streams; offered {a['offered']} joystick streams)", "", trial_table([a["trial"]]), "",
@@ -246,11 +229,8 @@ def main(argv: list[str] | None = None) -> int:
                  "ladder_seconds": args.ladder_seconds,
                  "settings": [measure_setting(n, CONFIGS[n], args.seconds, args.ladder_seconds, args.quick) for n in names]}
     if not args.no_admission:
-        res["admission_setting"] = names[0]
-        res["admission"] = measure_admission(CONFIGS[names[0]], args.seconds)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "streams.json").write_text(json.dumps(res, indent=1) + "\n")
-    (args.out / "streams.md").write_text(text := markdown(res))
+        res["admission_setting"], res["admission"] = names[0], measure_admission(CONFIGS[names[0]], args.seconds)
+    write_outputs(args.out, "streams", res, text := markdown(res), indent=1)
     print(text)
     return 0 if all(res.get("admission", {}).get("checks", {}).values()) else 1
 

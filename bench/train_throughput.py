@@ -5,7 +5,6 @@ peak (bench/README.md; the results: docs/BENCHMARKS.md, "Training throughput")."
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import tempfile
@@ -16,7 +15,7 @@ import torch
 
 from bench.flops import Dims, decoder_graph, encoder_graph
 from bench.machine import peak
-from bench.stats import markdown_table, median, time_calls
+from bench.stats import markdown_table, median, time_calls, write_outputs
 from model.data.dataset import load_prepared
 from model.nn.config import get_preset
 from model.nn.train import Dist, Trainer
@@ -25,14 +24,14 @@ from model.runtime.schedule import PREDICTIONS
 log = logging.getLogger("bench.train_throughput")
 
 
-def _trainer(preset: str, data: str, batch: int, k: int, autocast: str, threads: int, prediction: str):
+def _trainer(args, threads: int, batch: int, k: int, autocast: str):
     torch.set_num_threads(threads)
-    cfg = get_preset(preset).replace(
+    cfg = get_preset(args.preset).replace(
         train={"batch_size": batch, "autocast": autocast, "max_steps": 10**6, "eval_every": 10**9,
                "checkpoint_every": 10**9, "log_every": 10**9},
-        loss={"noise_levels": k}, diffusion={"prediction": prediction})
+        loss={"noise_levels": k}, diffusion={"prediction": args.prediction})
     out = Path(tempfile.mkdtemp(prefix="modiff-tput-"))
-    return Trainer(cfg, load_prepared(data), Path(data).name, out, Dist(), progress=False)
+    return Trainer(cfg, load_prepared(args.data), Path(args.data).name, out, Dist(), progress=False)
 
 
 def run(args) -> dict:
@@ -40,7 +39,7 @@ def run(args) -> dict:
     d = Dims.from_config(get_preset(args.preset).model)
     enc, dec = encoder_graph(d), decoder_graph(d)
     settings = [(t, b, k, a) for t in args.threads for b in args.batch for k in args.k for a in args.autocast]
-    trainers = {s: _trainer(args.preset, args.data, s[1], s[2], s[3], s[0], args.prediction) for s in settings}
+    trainers = {s: _trainer(args, *s) for s in settings}
     peaks = {(t, a): peak(t, (512, 1024) if a != "bf16" else (1024,), 0.5,
                           engines=("torch-bf16" if a == "bf16" else "torch",))["peak_gflops"]
              for t in args.threads for a in {"", *args.autocast}}
@@ -96,9 +95,7 @@ def main(argv=None) -> int:
     res = run(args)
     print(table(res))
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(res, indent=2))
-        Path(args.out).with_suffix(".md").write_text(table(res) + "\n")
+        write_outputs(Path(args.out).parent, Path(args.out).stem, res, table(res) + "\n")
     return 0
 
 

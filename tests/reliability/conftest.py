@@ -1,5 +1,5 @@
 """Fixtures of the reliability tests: one live ``modiff serve`` (a subprocess on free loopback ports,
-started by ``bench.live.Server``) shared by the bad-input, fuzzing, misuse and limit tests, and the
+started by ``tests.fixtures.live.Server``) shared by the bad-input, fuzzing, misuse and limit tests, and the
 helpers of ``tests/service`` (``service_support``) on the path."""
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from tests.fixtures.service import _no_modiff_env, service_bundle_dir  # noqa: E
 def live(service_bundle_dir, tmp_path_factory):
     """A running ``modiff serve`` (limits in ``LIVE_ENV``); at the end it must drain and exit 0
     with no traceback in its log."""
-    from bench.live import Server
+    from tests.fixtures.live import Server
 
     server = Server(service_bundle_dir, env=LIVE_ENV, log_path=tmp_path_factory.mktemp("live") / "serve.log").start()
     yield server

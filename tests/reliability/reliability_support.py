@@ -14,7 +14,7 @@ from pathlib import Path
 import httpx
 from hypothesis import strategies as st
 
-from bench.live import GAUGES, parse_metrics
+from tests.fixtures.live import GAUGES, examples, parse_metrics
 
 P, T_H, STEPS = 45, 10, 100  # the analytic humanoid3d bundle: 15 joints, T_h = 10, 100 diffusion steps
 MAX_FRAMES = 40
@@ -32,15 +32,13 @@ WRONG_TYPES = ["x", True, {"a": 1}, [], [1.0]]
 
 
 def example_generate(url: str, frames: int = 3) -> dict:
-    body = httpx.get(url + "/openapi.json", timeout=10).json()["components"]["schemas"]["GenerateRequest"]["examples"][0]
-    body = copy.deepcopy(body)
+    body = copy.deepcopy(examples(url)["generate"])
     body["controls"] = body["controls"][:1] * frames
     return body
 
 
 def example_reconstruct(url: str, frames: int = 12) -> dict:
-    body = httpx.get(url + "/openapi.json", timeout=10).json()["components"]["schemas"]["ReconstructRequest"]["examples"][0]
-    body = copy.deepcopy(body)
+    body = copy.deepcopy(examples(url)["reconstruct"])
     body["poses"], body["controls"] = body["poses"][:frames], body["controls"][:frames]
     body["sampler"] = {"name": "ddim", "steps": 2}
     return body

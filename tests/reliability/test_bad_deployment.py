@@ -11,8 +11,8 @@ import time
 
 import pytest
 
-from bench.live import Server
 from reliability_support import TRIED
+from tests.fixtures.live import Server
 
 
 def _copy(src, dst):

@@ -128,7 +128,7 @@ async def test_wrong_pose_lengths(live, body):
 def _exhausted_streams(url: str) -> float:
     import httpx
 
-    from bench.live import parse_metrics
+    from tests.fixtures.live import parse_metrics
 
     m = parse_metrics(httpx.get(url + "/metrics", timeout=10).text)
     return m.get('modiff_requests_total{endpoint="StreamGenerate",outcome="RESOURCE_EXHAUSTED",transport="grpc"}', 0.0)
@@ -172,7 +172,8 @@ async def test_unread_frames_are_bounded_in_the_engine(service_bundle_dir):
     from service.engine import Engine
     from service.errors import CapacityExceeded
     from service.metrics import Metrics
-    from service.schemas import StreamStartIn, parse_request
+    from service.schemas.stream import StreamStartIn
+    from service.schemas.validation import parse_request
     from service_support import build_settings, wait_until
 
     engine = Engine(build_settings(service_bundle_dir, max_stream_pending=10), Metrics())

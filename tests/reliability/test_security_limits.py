@@ -22,11 +22,11 @@ import httpx
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from bench.live import parse_metrics
 from modiff.v1 import modiff_pb2 as pb
 from modiff.v1 import modiff_pb2_grpc as pb_grpc
 from reliability_support import MAX_BODY, MAX_FRAMES, TRIED, example_generate, example_reconstruct
 from service_support import build_settings, chunk, generate_pb, stream_start
+from tests.fixtures.live import parse_metrics
 
 KEY = "rel-key-0123456789"
 

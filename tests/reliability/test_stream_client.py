@@ -1,7 +1,7 @@
-"""``bench.live.Stream``, the one StreamGenerate client of bench.load and bench.streams, against the live
-server: every control's send time and every frame's receive time, in order; a cancel after the
-first frame; a stream past the capacity refused at the handshake, with its retry-after and
-nothing written."""
+"""``tests.fixtures.live.Stream``, the one StreamGenerate client of these tests, bench.load and
+bench.streams, against the live server: every control's send time and every frame's receive time,
+in order; a cancel after the first frame; a stream past the capacity refused at the handshake, with
+its retry-after and nothing written."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import asyncio
 import grpc
 import httpx
 
-from bench.live import Stream, generate_body, stream_start_pb, stub
 from reliability_support import example_generate
+from tests.fixtures.live import Stream, generate_body, stream_start_pb, stub
 
 
 def test_stream_client_records_the_handshake_every_control_and_every_frame(live):
@@ -56,19 +56,4 @@ def test_stream_client_records_the_handshake_every_control_and_every_frame(live)
     assert all(h.frames == [0] for h in holders)
     assert refused.refused and refused.code == "RESOURCE_EXHAUSTED" and refused.retry_after is not None
     assert refused.frames == [] and refused.sent_at == []  # no control before the server admitted the stream
-    assert all(v == 0 for v in live.wait_gauges_zero().values())
-
-
-def test_bench_streams_load_client_measures_admitted_and_refused_streams(live):
-    """``bench.streams.grpc_trial``: the load client in a second process against the live server, one
-    stream past the capacity: every admitted stream's frames with latencies, the refusal counted
-    with its code and retry-after, the server's CPU per frame. No verdict on speed."""
-    from bench.streams import grpc_trial
-
-    capacity = int(httpx.get(live.url + "/model", timeout=10).json()["limits"]["stream_capacity"])
-    r = grpc_trial(live, capacity + 1, 2.0, 4)
-    assert (r["pattern"], r["admitted"], r["refused"], r["errors"]) == ("chunk4", capacity, 1, 0), r
-    assert r["refused_codes"] == ["RESOURCE_EXHAUSTED"] and r["refused_without_retry_after"] == 0
-    assert r["frames"] == r["expected"] == capacity * 40
-    assert 0 <= r["p50_ms"] <= r["p99_ms"] <= r["max_ms"] and r["server_cpu_ms_per_frame"] > 0
     assert all(v == 0 for v in live.wait_gauges_zero().values())
