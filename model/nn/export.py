@@ -27,6 +27,7 @@ from torch import nn
 
 from model.nn.config import Config
 from model.nn.network import MoDiff
+from model.nn.run_dir import CHECKPOINT
 from model.runtime.footlock import FootLockConfig
 from model.skeleton import Skeleton
 
@@ -226,7 +227,7 @@ def export_model(
     from model.runtime.bundle import FORMAT_VERSION, write_manifest
     from model.runtime.normalization import Normalization
     from model.runtime.style import default_style
-    from model.runtime.trajectory import CONTROL_SIGN
+    from model.runtime.trajectory import DR_POSITIVE
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -260,7 +261,7 @@ def export_model(
         "encoder": {"file": ENCODER_FILE, "inputs": names, "outputs": CONTEXT},
         "decoder": {"file": DECODER_FILE, "context_inputs": CONTEXT, "output": cfg.diffusion.prediction},
         "training": {**training, "parity_max_abs_error": worst, "exporter": exporter},
-        "control_sign": CONTROL_SIGN,
+        "dr_positive": DR_POSITIVE,
     }
     if foot_lock is not None:
         manifest["foot_lock"] = dict(foot_lock)
@@ -274,8 +275,6 @@ def export_model(
 
 def load_run(run_dir: str | Path, use_ema: bool = True) -> tuple[MoDiff, Config, dict]:
     """Rebuild the trained network from ``RUN_DIR/checkpoint.pt`` (EMA weights when present)."""
-    from model.nn.train import CHECKPOINT
-
     ck = torch.load(Path(run_dir) / CHECKPOINT, map_location="cpu", weights_only=True)
     cfg = Config.from_dict(ck["config"])
     model = MoDiff(cfg.model)

@@ -161,10 +161,6 @@ class MoGlow(nn.Module):
         logp = -0.5 * (z.pow(2) + LOG_2PI).sum(dim=(1, 2))
         return -(logp + logdet)
 
-    def nll_per_dim(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """Mean NLL per modelled value (nats): nll / (T * C), averaged over the batch."""
-        return self.nll(x, cond).mean() / (x.shape[1] * x.shape[2])
-
 
 # ----------------------------------------------------------------------------- conditioning
 

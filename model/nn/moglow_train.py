@@ -26,7 +26,8 @@ from model.nn.data import Splits, Windows, make_splits
 from model.nn.moglow import MoGlow, pose_history_dropout, sequence_inputs
 from model.nn.moglow_config import MoGlowConfig, get_preset
 from model.nn.network import count_parameters
-from model.nn.train import CHECKPOINT, VAL_SEED, _add_file_log, run_record, save_checkpoint
+from model.nn.run_dir import (CHECKPOINT, VAL_SEED, LossWindow, add_file_log, progress_bar, remove_file_log,
+                              run_record, save_checkpoint)
 
 log = logging.getLogger(__name__)
 
@@ -205,23 +206,11 @@ class MoGlowTrainer:
         """Train until ``total_steps`` (or stop after step ``until``, checkpointed, as if interrupted)."""
         t = self.cfg.train
         stop = min(self.total_steps, until) if until is not None else self.total_steps
-        log.info(
-            "training MoGlow %s (K=%d, LSTM %dx%d, %d parameters, %d of %d pose values modelled) on %s: %d training "
-            "sequences of %d frames from %d clips, %d validation sequences; batch %d, %d steps/epoch, %d steps; "
-            "pose dropout %.2f",
-            self.cfg.preset, self.cfg.flow.flow_steps, self.cfg.flow.lstm_layers, self.cfg.flow.hidden,
-            count_parameters(self.model), self.cfg.flow.x_dim, self.cfg.flow.pose_dim, self.data_file,
-            len(self.windows), t.seq_frames, len(self.splits.train), len(self.val_windows), t.batch_size,
-            self.steps_per_epoch, self.total_steps, t.pose_dropout,
-        )
-        bar = None
-        if self.progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=self.total_steps, initial=self.step, unit="step", dynamic_ncols=True, mininterval=1.0)
+        self._log_start()
+        bar = progress_bar(self.total_steps, self.step) if self.progress else None
         self.model.train()
         nats_per_bit = math.log(2.0) / self.cfg.flow.x_dim  # bits per frame -> nats per value
-        window_loss, window_n, t_last, step_last = 0.0, 0, time.perf_counter(), self.step
+        window = LossWindow(self.step)
         last_val = float("nan")
         while self.step < stop:
             self.window_rng.bit_generator.state = self.epoch_rng_state
@@ -231,40 +220,22 @@ class MoGlowTrainer:
             for k in range(first, self.steps_per_epoch):
                 if self.step >= stop:
                     break
-                t0 = time.perf_counter()
-                x, cond = self._batch(perm[k * t.batch_size : (k + 1) * t.batch_size], t.pose_dropout)
-                lr = lr_at(self.cfg, self.step)
-                for g in self.opt.param_groups:
-                    g["lr"] = lr
-                # the published objective: NLL in bits per frame, mean over the batch
-                loss = self.model.nll(x, cond).mean() / (math.log(2.0) * x.shape[1])
-                self.opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if t.grad_clip_value > 0:
-                    torch.nn.utils.clip_grad_value_(self.model.parameters(), t.grad_clip_value)
-                if t.grad_clip_norm > 0:
-                    torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.grad_clip_norm)
-                self.opt.step()
-                self.step += 1
-                self.seconds += time.perf_counter() - t0
+                loss, lr = self._train_step(perm[k * t.batch_size : (k + 1) * t.batch_size])
                 if k == self.steps_per_epoch - 1:
                     self.epoch += 1
                     self.epoch_rng_state = next_epoch_state
                 lv = loss.item() * nats_per_bit
                 if not math.isfinite(lv):
                     raise FloatingPointError(f"step {self.step}: the NLL is {lv} (lower --lr?)")
-                window_loss += lv
-                window_n += 1
+                window.add(lv)
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix(nll=f"{lv:.4f}", val=f"{last_val:.4f}", refresh=False)
                 if self.step % t.log_every == 0 or self.step == self.total_steps:
-                    now = time.perf_counter()
-                    sps = (now - t_last) / max(1, self.step - step_last)
-                    self.history["train"].append([self.step, window_loss / window_n])
+                    mean, per_step = window.close(self.step)
+                    self.history["train"].append([self.step, mean])
                     log.info("step %d/%d epoch %d nll %.5f nats/dim lr %.2e %.3f s/step",
-                             self.step, self.total_steps, self.epoch, window_loss / window_n, lr, sps)
-                    window_loss, window_n, t_last, step_last = 0.0, 0, now, self.step
+                             self.step, self.total_steps, self.epoch, mean, lr, per_step)
                 if self.step % t.eval_every == 0 or self.step == self.total_steps:
                     last_val = self.validate()
                     self.history["val"].append([self.step, last_val])
@@ -275,6 +246,39 @@ class MoGlowTrainer:
         if bar is not None:
             bar.close()
         return {"step": self.step, "epoch": self.epoch, "seconds": self.seconds, "history": self.history}
+
+    def _log_start(self) -> None:
+        t, flow = self.cfg.train, self.cfg.flow
+        log.info(
+            "training MoGlow %s (K=%d, LSTM %dx%d, %d parameters, %d of %d pose values modelled) on %s: %d training "
+            "sequences of %d frames from %d clips, %d validation sequences; batch %d, %d steps/epoch, %d steps; "
+            "pose dropout %.2f",
+            self.cfg.preset, flow.flow_steps, flow.lstm_layers, flow.hidden, count_parameters(self.model),
+            flow.x_dim, flow.pose_dim, self.data_file, len(self.windows), t.seq_frames, len(self.splits.train),
+            len(self.val_windows), t.batch_size, self.steps_per_epoch, self.total_steps, t.pose_dropout,
+        )
+
+    def _train_step(self, idx: np.ndarray) -> tuple[torch.Tensor, float]:
+        """One optimiser step on the windows ``idx``, counted in ``step`` and ``seconds``; returns
+        (loss in bits per frame, lr)."""
+        t = self.cfg.train
+        t0 = time.perf_counter()
+        x, cond = self._batch(idx, t.pose_dropout)
+        lr = lr_at(self.cfg, self.step)
+        for g in self.opt.param_groups:
+            g["lr"] = lr
+        # the published objective: NLL in bits per frame, mean over the batch
+        loss = self.model.nll(x, cond).mean() / (math.log(2.0) * x.shape[1])
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if t.grad_clip_value > 0:
+            torch.nn.utils.clip_grad_value_(self.model.parameters(), t.grad_clip_value)
+        if t.grad_clip_norm > 0:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.grad_clip_norm)
+        self.opt.step()
+        self.step += 1
+        self.seconds += time.perf_counter() - t0
+        return loss, lr
 
 
 def train(cfg: MoGlowConfig, data_path: str | Path, out: str | Path, resume: bool = False, threads: int | None = None,
@@ -290,7 +294,7 @@ def train(cfg: MoGlowConfig, data_path: str | Path, out: str | Path, resume: boo
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(threads or max(1, os.cpu_count() or 1))
-    handler = _add_file_log(out)
+    handler = add_file_log(out)
     try:
         ck = torch.load(out / CHECKPOINT, map_location="cpu", weights_only=True) if resume else None
         trainer = MoGlowTrainer(cfg, load_prepared(data_path), Path(data_path).name, out, progress=progress)
@@ -301,8 +305,7 @@ def train(cfg: MoGlowConfig, data_path: str | Path, out: str | Path, resume: boo
                  trainer.seconds / max(1, trainer.step))
         return summary
     finally:
-        logging.getLogger("model").removeHandler(handler)
-        handler.close()
+        remove_file_log(handler)
 
 
 def load_moglow_run(run: str | Path) -> tuple[MoGlow, MoGlowConfig, dict]:

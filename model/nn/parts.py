@@ -21,6 +21,8 @@ from pathlib import Path
 
 import torch
 
+from model.nn.run_dir import CHECKPOINT
+
 log = logging.getLogger(__name__)
 
 MAX_PART_BYTES = 16 * 1024 * 1024
@@ -40,8 +42,6 @@ def slim_checkpoint(ck: dict) -> dict:
 
 def split(run_dir: str | Path, out_dir: str | Path, max_bytes: int = MAX_PART_BYTES) -> list[Path]:
     """Write RUN_DIR's slim checkpoint as OUT_DIR/checkpoint.part000... plus parts.json (sha256s)."""
-    from model.nn.train import CHECKPOINT
-
     ck = torch.load(Path(run_dir) / CHECKPOINT, map_location="cpu", weights_only=True)
     slim = slim_checkpoint(ck)
     slim["model"] = {k: v.detach().to("cpu", torch.float32) for k, v in slim["model"].items()}
@@ -65,8 +65,6 @@ def split(run_dir: str | Path, out_dir: str | Path, max_bytes: int = MAX_PART_BY
 
 def join(parts_dir: str | Path, run_dir: str | Path) -> Path:
     """Reassemble the parts into RUN_DIR/checkpoint.pt, checking every sha256; returns its path."""
-    from model.nn.train import CHECKPOINT
-
     parts_dir = Path(parts_dir)
     index = json.loads((parts_dir / INDEX).read_text())
     chunks = []

@@ -7,7 +7,7 @@ MSE. The schedule is the numpy ``NoiseSchedule`` read through ``torch.from_numpy
 
 Labelled data (``PreparedData.style``) trains a styled model: ``model.styles`` is set from the
 data's style names (as ``pose_dim`` from its skeleton) and every window carries its clip's
-one-hot on each frame beside the controls (``model.nn.data``); unlabelled data trains as before.
+one-hot on each frame beside the controls (``model.nn.data``); unlabelled data trains an unstyled model.
 
 RUN_DIR gets ``train.log`` and ``checkpoint.pt`` (config, weights, EMA weights, optimizer, RNG
 states, normalization, skeleton, data provenance, step/epoch): a run resumes (``--resume``) and
@@ -31,19 +31,18 @@ import torch
 
 from model.nn.config import ENCODERS, PREDICTIONS, PRESETS, Config, get_preset, schedule_for
 from model.data.dataset import PreparedData, load_prepared
-from model.nn.data import Splits, Windows, hold_future_controls, make_splits, provenance
+from model.nn.data import Splits, Windows, hold_future_controls, make_splits
 from model.nn.dropout import DropoutScheduler
 from model.nn.losses import Geometry, diffusion_loss, geometric_terms, step_controls
 from model.nn.network import MoDiff, count_parameters
+from model.nn.run_dir import (CHECKPOINT, VAL_SEED, LossWindow, add_file_log, progress_bar, remove_file_log,
+                              run_record, save_checkpoint)
 from model.runtime.schedule import NoiseSchedule
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT = "checkpoint.pt"
 BRANCH_CHECKPOINT = "checkpoint-dropout-start.pt"  # the last state trained with p_d = 0 (ablation branch point)
-LOG_FILE = "train.log"
 CHECKPOINT_FORMAT = 1
-VAL_SEED = 20240601  # fixed draws (windows, steps, noise) of the validation loss, identical for every run
 
 
 # ----------------------------------------------------------------------------------------- CLI
@@ -105,6 +104,12 @@ def config_from_args(args: argparse.Namespace) -> Config:
         train["time_limit_minutes"] = args.minutes
     if args.autocast is not None:
         train["autocast"] = "" if args.autocast == "fp32" else args.autocast
+    elif cfg.train.autocast == "bf16" and not _bf16_is_fast():
+        # a preset's bf16 on a CPU without bf16 units is emulated: ~10x slower than fp32 (an AVX2 EPYC:
+        # over 15 s a step of the cpu preset against 1.8 s in fp32)
+        log.warning("this CPU has no bf16 units (avx512_bf16 / amx_bf16) and no GPU: training in fp32 "
+                    "(--autocast bf16 forces bf16)")
+        train["autocast"] = ""
     if args.hold_future is not None:
         train["hold_future"] = args.hold_future
     diffusion, loss = {}, {}
@@ -119,6 +124,17 @@ def config_from_args(args: argparse.Namespace) -> Config:
     if diffusion.get("prediction") == "eps" and not any(k in loss for k in ("bone", "velocity", "foot")):
         loss.update(bone=0.0, velocity=0.0, foot=0.0)  # geometric terms need x0: an eps run drops them
     return cfg.replace(model=model, train=train, dropout=dropout, diffusion=diffusion, loss=loss)
+
+
+def _bf16_is_fast() -> bool:
+    """Whether bf16 autocast runs natively here: a CUDA device, or a CPU with bf16 matrix units."""
+    if torch.cuda.is_available():
+        return True
+    try:
+        flags = Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace").split()
+    except OSError:
+        return True  # not Linux: leave the preset's choice
+    return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
 def run(args: argparse.Namespace) -> int:
@@ -385,27 +401,13 @@ class Trainer:
 
         Returns a summary (step, epoch, seconds, loss history).
         """
-        t, d = self.cfg.train, self.d
+        t = self.cfg.train
         stop = min(self.total_steps, until) if until is not None else self.total_steps
-        limit_s = 60.0 * t.time_limit_minutes
         fit_t0, fit_step0 = time.perf_counter(), self.step
-        B_local = t.batch_size // d.world
-        log.info(
-            "training %s (%s encoder, %d parameters) on %s: %d training windows from %d clips, %d validation "
-            "windows; batch %d, %d steps/epoch, %d steps; dropout %s; predicts %s on %s:%d; loss %s; %s; styles %s",
-            self.cfg.preset, self.cfg.model.encoder, count_parameters(self.model), self.data_file, len(self.windows),
-            len(self.splits.train), len(self.val_windows), t.batch_size, self.steps_per_epoch, self.total_steps,
-            "on" if self.cfg.dropout.enabled else "off", self.cfg.diffusion.prediction,
-            self.cfg.diffusion.schedule.kind, self.cfg.diffusion.schedule.steps, self.cfg.loss,
-            self.cfg.train.autocast or "fp32", ", ".join(self.cfg.model.styles) or "none",
-        )
-        bar = None
-        if self.progress and d.main:
-            from tqdm import tqdm
-
-            bar = tqdm(total=self.total_steps, initial=self.step, unit="step", dynamic_ncols=True, mininterval=1.0)
+        self._log_start()
+        bar = progress_bar(self.total_steps, self.step) if self.progress and self.d.main else None
         self.model.train()
-        window_loss, window_n, t_last, step_last = 0.0, 0, time.perf_counter(), self.step
+        window = LossWindow(self.step)
         last_val = self.history["val"][-1][1] if self.history["val"] else float("nan")  # the bar's val
         while self.step < stop:
             # windows of this epoch: the permutation is redrawn from the epoch's saved RNG state,
@@ -417,99 +419,96 @@ class Trainer:
             for k in range(first, self.steps_per_epoch):
                 if self.step >= stop:
                     break
-                t0 = time.perf_counter()
-                idx = perm[k * t.batch_size : (k + 1) * t.batch_size][d.rank * B_local : (d.rank + 1) * B_local]
-                motion, control, y0 = self.windows.get(idx)
-                style = self.windows.style(idx)  # a clip's style is constant: holding its future changes nothing
-                if t.hold_future > 0:
-                    control = hold_future_controls(control, self.cfg.model.history_frames, t.hold_future,
-                                                   self.hold_gen)
-                motion, control, y0 = (x.to(d.device, non_blocking=True) for x in (motion, control, y0))
-                if style is not None:
-                    style = style.to(d.device, non_blocking=True)
-                rate = self.dropout.rate_at_step(self.step, self.total_steps)
-                lr = lr_at(self.cfg, self.step, self.total_steps)
-                for g in self.opt.param_groups:
-                    g["lr"] = lr
-                loss, parts = self.optimizer_step(motion, control, y0, rate, style)
-                self.step += 1
-                self.seconds += time.perf_counter() - t0
+                loss, lr, rate = self._train_step(perm[k * t.batch_size : (k + 1) * t.batch_size])
                 if k == self.steps_per_epoch - 1:  # epoch done: the next permutation starts from here
                     self.epoch += 1
                     self.epoch_rng_state = next_epoch_state
                 lv = loss.item()
-                window_loss += lv
-                window_n += 1
+                window.add(lv)
                 if self.step % t.log_every == 0 or self.step == self.total_steps:
-                    now = time.perf_counter()
-                    sps = (now - t_last) / max(1, self.step - step_last)
-                    self.history["train"].append([self.step, window_loss / window_n])
-                    log.info("step %d/%d epoch %d loss %.5f lr %.2e p_d %.2f %.3f s/step",
-                             self.step, self.total_steps, self.epoch, window_loss / window_n, lr, rate, sps)
-                    window_loss, window_n, t_last, step_last = 0.0, 0, now, self.step
-                if d.main and (self.step % t.eval_every == 0 or self.step == self.total_steps):
-                    val = self.validate(self.ema if self.ema is not None else self.model)
-                    last_val = val["loss"]
-                    self.history["val"].append([self.step, last_val])
-                    self.history.setdefault("val_parts", []).append([self.step, val])
-                    log.info("step %d validation loss %.5f (x0 mse %.4f, bone %.2f cm^2, velocity %.2f, foot %.2f)%s",
-                             self.step, last_val, val["x0"], val["bone"], val["velocity"], val["foot"],
-                             " (EMA weights)" if self.ema else "")
-                if limit_s > 0 and self.step - fit_step0 == TIME_PROBE_STEPS:
-                    # a time-boxed run: fix its length from the measured speed, so that the lr and
-                    # dropout schedules run their whole course inside the box
-                    elapsed = time.perf_counter() - fit_t0
-                    self.total_steps = min(self.total_steps, steps_within(limit_s, elapsed, self.step - fit_step0,
-                                                                          self.step, self.total_steps))
-                    stop = min(stop, self.total_steps)
-                    log.info("time limit %.1f min: %.3f s/step -> %d steps in all", t.time_limit_minutes,
-                             elapsed / (self.step - fit_step0), self.total_steps)
+                    self._log_train(window, lr, rate)
+                if self.d.main and (self.step % t.eval_every == 0 or self.step == self.total_steps):
+                    last_val = self._validate_and_log()
+                if t.time_limit_minutes > 0 and self.step - fit_step0 == TIME_PROBE_STEPS:
+                    stop = min(stop, self._fix_length(time.perf_counter() - fit_t0, self.step - fit_step0))
                 if bar is not None:  # after validation, so the bar shows this step's validation loss
                     bar.update(1)
                     bar.set_postfix(loss=f"{lv:.4f}", p_d=f"{rate:.2f}", val=f"{last_val:.4f}", refresh=False)
-                if self.step % t.checkpoint_every == 0 or self.step in (self.total_steps, stop):
-                    self.save()
-                if rate == 0.0 and self.dropout.rate_at_step(self.step, self.total_steps) > 0.0:
-                    # every step so far ran with p_d = 0: a no-dropout ablation can branch from here
-                    # (copy to a new RUN_DIR as checkpoint.pt, then --resume --no-dropout)
-                    self.save(BRANCH_CHECKPOINT)
+                self._checkpoint(rate, stop)
         if bar is not None:
             bar.close()
         return {"step": self.step, "epoch": self.epoch, "seconds": self.seconds, "history": self.history}
 
+    def _log_start(self) -> None:
+        t = self.cfg.train
+        log.info(
+            "training %s (%s encoder, %d parameters) on %s: %d training windows from %d clips, %d validation "
+            "windows; batch %d, %d steps/epoch, %d steps; dropout %s; predicts %s on %s:%d; loss %s; %s; styles %s",
+            self.cfg.preset, self.cfg.model.encoder, count_parameters(self.model), self.data_file, len(self.windows),
+            len(self.splits.train), len(self.val_windows), t.batch_size, self.steps_per_epoch, self.total_steps,
+            "on" if self.cfg.dropout.enabled else "off", self.cfg.diffusion.prediction,
+            self.cfg.diffusion.schedule.kind, self.cfg.diffusion.schedule.steps, self.cfg.loss,
+            t.autocast or "fp32", ", ".join(self.cfg.model.styles) or "none",
+        )
 
-def run_record(trainer) -> dict:
-    """The checkpoint fields both trainers (MoDiff's ``Trainer``, ``MoGlowTrainer``) keep about a
-    run: normalization, skeleton, frame rate, data provenance, progress and the parameter count."""
-    d = trainer.data
-    return {
-        "normalization": trainer.splits.normalization.to_dict(),
-        "skeleton": d.skeleton.to_dict(),
-        "fps": d.fps,
-        "data": provenance(d, trainer.data_file, trainer.splits, trainer.cfg.train.split_seed),
-        "step": trainer.step,
-        "epoch": trainer.epoch,
-        "total_steps": trainer.total_steps,
-        "seconds": trainer.seconds,
-        "parameters": count_parameters(trainer.model),
-    }
+    def _train_step(self, batch: np.ndarray) -> tuple[torch.Tensor, float, float]:
+        """One optimiser step on this process's share of ``batch`` (the global batch's window
+        indices), counted in ``step`` and ``seconds``; returns (loss, lr, p_d)."""
+        t, d = self.cfg.train, self.d
+        t0 = time.perf_counter()
+        B_local = t.batch_size // d.world
+        idx = batch[d.rank * B_local : (d.rank + 1) * B_local]
+        motion, control, y0 = self.windows.get(idx)
+        style = self.windows.style(idx)  # a clip's style is constant: holding its future changes nothing
+        if t.hold_future > 0:
+            control = hold_future_controls(control, self.cfg.model.history_frames, t.hold_future, self.hold_gen)
+        motion, control, y0 = (x.to(d.device, non_blocking=True) for x in (motion, control, y0))
+        if style is not None:
+            style = style.to(d.device, non_blocking=True)
+        rate = self.dropout.rate_at_step(self.step, self.total_steps)
+        lr = lr_at(self.cfg, self.step, self.total_steps)
+        for g in self.opt.param_groups:
+            g["lr"] = lr
+        loss, _ = self.optimizer_step(motion, control, y0, rate, style)
+        self.step += 1
+        self.seconds += time.perf_counter() - t0
+        return loss, lr, rate
 
+    def _log_train(self, window: LossWindow, lr: float, rate: float) -> None:
+        mean, per_step = window.close(self.step)
+        self.history["train"].append([self.step, mean])
+        log.info("step %d/%d epoch %d loss %.5f lr %.2e p_d %.2f %.3f s/step",
+                 self.step, self.total_steps, self.epoch, mean, lr, rate, per_step)
 
-def save_checkpoint(state: dict, path: Path) -> None:
-    """Write a checkpoint atomically (a temporary file, then a rename): an interrupted save never
-    leaves a truncated checkpoint.pt."""
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    def _validate_and_log(self) -> float:
+        """Validate (on the EMA weights when the run keeps them), record and log; returns the loss."""
+        val = self.validate(self.ema if self.ema is not None else self.model)
+        self.history["val"].append([self.step, val["loss"]])
+        self.history.setdefault("val_parts", []).append([self.step, val])
+        log.info("step %d validation loss %.5f (x0 mse %.4f, bone %.2f cm^2, velocity %.2f, foot %.2f)%s",
+                 self.step, val["loss"], val["x0"], val["bone"], val["velocity"], val["foot"],
+                 " (EMA weights)" if self.ema else "")
+        return val["loss"]
 
+    def _fix_length(self, elapsed: float, steps: int) -> int:
+        """A time-boxed run, ``steps`` steps and ``elapsed`` seconds into this fit: fix its length from
+        the measured speed, so that the lr and dropout schedules run their whole course inside the
+        box; returns the new ``total_steps``."""
+        t = self.cfg.train
+        self.total_steps = min(self.total_steps, steps_within(60.0 * t.time_limit_minutes, elapsed, steps,
+                                                              self.step, self.total_steps))
+        log.info("time limit %.1f min: %.3f s/step -> %d steps in all", t.time_limit_minutes, elapsed / steps,
+                 self.total_steps)
+        return self.total_steps
 
-def _add_file_log(out: Path) -> logging.Handler:
-    handler = logging.FileHandler(out / LOG_FILE, encoding="utf-8")
-    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-    logging.getLogger("model").addHandler(handler)
-    if logging.getLogger("model").getEffectiveLevel() > logging.INFO:
-        logging.getLogger("model").setLevel(logging.INFO)
-    return handler
+    def _checkpoint(self, rate: float, stop: int) -> None:
+        """Save every ``checkpoint_every`` steps and at the end; save the ablation branch point once."""
+        if self.step % self.cfg.train.checkpoint_every == 0 or self.step in (self.total_steps, stop):
+            self.save()
+        if rate == 0.0 and self.dropout.rate_at_step(self.step, self.total_steps) > 0.0:
+            # every step so far ran with p_d = 0: a no-dropout ablation can branch from here
+            # (copy to a new RUN_DIR as checkpoint.pt, then --resume --no-dropout)
+            self.save(BRANCH_CHECKPOINT)
 
 
 def train(cfg: Config, data_path: str | Path, out: str | Path, resume: bool = False, threads: int | None = None,
@@ -533,7 +532,7 @@ def train(cfg: Config, data_path: str | Path, out: str | Path, resume: bool = Fa
     try:
         if d.main:
             out.mkdir(parents=True, exist_ok=True)
-            handler = _add_file_log(out)
+            handler = add_file_log(out)
         ck = torch.load(out / CHECKPOINT, map_location="cpu", weights_only=True) if resume else None
         trainer = Trainer(cfg, load_prepared(data_path), Path(data_path).name, out, d, progress=progress)
         if ck is not None:
@@ -544,8 +543,7 @@ def train(cfg: Config, data_path: str | Path, out: str | Path, resume: bool = Fa
         return summary
     finally:
         if handler is not None:
-            logging.getLogger("model").removeHandler(handler)
-            handler.close()
+            remove_file_log(handler)
         if d.world > 1:
             import torch.distributed as dist
 

@@ -12,7 +12,7 @@ from model.data.dataset import load_prepared
 from model.nn.moglow import MoGlow, pose_history_dropout, sample, sequence_inputs
 from model.nn.moglow_config import FlowConfig, MoGlowConfig, get_preset
 from model.nn.moglow_train import BEST, MoGlowTrainer, constant_dims, load_moglow_run, lr_at, train
-from model.nn.train import CHECKPOINT, LOG_FILE
+from model.nn.run_dir import CHECKPOINT, LOG_FILE
 from model.runtime.rollout import make_rng
 
 # real_data and the one-thread guard come from tests/model/nn/conftest.py

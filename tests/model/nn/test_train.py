@@ -16,7 +16,8 @@ from model.data.dataset import load_prepared, save_prepared
 from model.runtime.normalization import Normalization
 from model.nn.config import Config, get_preset
 from model.nn.data import Windows, hold_future_controls
-from model.nn.train import BRANCH_CHECKPOINT, CHECKPOINT, LOG_FILE, Dist, Trainer, lr_at, train
+from model.nn.run_dir import CHECKPOINT, LOG_FILE
+from model.nn.train import BRANCH_CHECKPOINT, Dist, Trainer, lr_at, train
 from model.runtime.schedule import NoiseSchedule
 
 ROOT = Path(__file__).resolve().parents[3]
