@@ -24,7 +24,8 @@ from model.runtime.bundle import load_bundle
 from model.runtime.rollout import GenerationJob, run_to_completion
 from model.runtime.samplers import SamplerSpec
 from service.engine import Engine
-from service.schemas import GenerateSpec, SamplerChoice
+from model.runtime.samplers import SamplerSpec
+from service.schemas.generate import GenerateSpec
 from service.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -75,7 +76,7 @@ def engine_run(bundle, setting: Setting, n: int, frames: int, threads: int) -> d
                              stream_capacity=big, max_frames_per_request=max(600, frames), request_timeout_s=3600.0,
                              intra_op_threads=threads, inter_op_threads=1, metrics_enabled=False), bundle=bundle)
     hp, hc, ctrl = request_inputs(bundle.manifest, frames)
-    specs = [GenerateSpec(f"bench-{i}", hp, hc, ctrl, i, SamplerChoice(setting.sampler, setting.steps)) for i in range(n)]
+    specs = [GenerateSpec(f"bench-{i}", hp, hc, ctrl, i, SamplerSpec(setting.sampler, setting.steps)) for i in range(n)]
 
     async def one(spec):
         t, r = time.perf_counter(), await engine.generate(spec)

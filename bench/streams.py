@@ -21,8 +21,8 @@ from bench import REPO
 from bench.live import Server, Stream, bench_server, request_inputs, stream_start_pb, stub
 from bench.machine import cpu_model
 from bench.stats import markdown_table, median, percentile, write_outputs
-from model.eval.sources import parse_sampler
 from model.runtime.bundle import read_manifest, resolve_bundle
+from model.runtime.samplers import SamplerSpec
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +53,7 @@ async def grpc_streams(target: str, bundle: str, n: int, seconds: float, chunk: 
     total, period = int(round(seconds * FPS)), chunk / FPS
     hp, hc, ctrl = request_inputs(read_manifest(Path(bundle)), total)
     body = {"history": {"poses": hp.tolist(), "controls": hc.tolist()}, "controls": [],
-            **({"sampler": dict(zip(("name", "steps"), parse_sampler(sampler)))} if sampler else {})}
+            **({"sampler": SamplerSpec.parse(sampler).to_dict()} if sampler else {})}
     async with grpc.aio.insecure_channel(target, options=[("grpc.max_receive_message_length", 8 << 20)]) as channel:
         grpc_stub = stub(channel)
         await channel.channel_ready()

@@ -9,13 +9,14 @@ import logging
 import sys
 
 # subcommand -> (module, one-line help). Each module exposes add_arguments(parser) and run(args).
-COMMANDS: dict[str, tuple[str, str]] = {
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "prepare": ("model.data.prepare", "convert BVH / DeepMimic / MoGlow files into a 20 fps clip file"),
     "train": ("model.nn.train", "train MoDiff (or the LSTM variant) on a prepared clip file"),
     "export": ("model.nn.export", "export a training run to an ONNX bundle"),
     "quantize": ("model.runtime.quantize", "write the int8 variant of a bundle (faster, same interface)"),
     "eval": ("model.eval.cli", "footstep, bone-length and reconstruction evaluation with report"),
     "eval-rollout": ("model.eval.long_rollout", "footstep rate of a long rollout per test clip against the recorded one"),
+    "eval-styles": ("model.eval.styles", "style accuracy, speed, cadence and rollouts of a styled bundle per style"),
     "generate": ("model.runtime.cli", "generate motion from a bundle, without the service"),
     "reconstruct": ("model.runtime.cli", "fill missing joints and frames with a bundle"),
     "serve": ("service.cli", "run the HTTP and gRPC service"),
@@ -29,7 +30,7 @@ OUR_PACKAGES = {"model", "service", "modiff"}
 
 def _usage() -> str:
     lines = ["usage: modiff COMMAND [options]", "", "commands:"]
-    lines += [f"  {name:<12} {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += [f"  {name:<12} {help_}" for name, (_, help_) in SUBCOMMANDS.items()]
     lines += ["", "modiff COMMAND --help shows a command's options."]
     return "\n".join(lines)
 
@@ -40,14 +41,14 @@ def main(argv: list[str] | None = None) -> int:
         print(_usage())
         return 0
     name = argv[0]
-    if name not in COMMANDS:
+    if name not in SUBCOMMANDS:
         print(f"modiff: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     try:
-        module = importlib.import_module(COMMANDS[name][0])
+        module = importlib.import_module(SUBCOMMANDS[name][0])
     except ModuleNotFoundError as e:
         return _missing_extra(name, e)
-    parser = argparse.ArgumentParser(prog=f"modiff {name}", description=COMMANDS[name][1])
+    parser = argparse.ArgumentParser(prog=f"modiff {name}", description=SUBCOMMANDS[name][1])
     parser.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
     if getattr(module, "COMMAND_TAKES_NAME", False):
         module.add_arguments(parser, name)

@@ -4,8 +4,10 @@ Each iteration of the worker loop polls every ticket (expire, admit up to ``max_
 stream controls, retire), then calls the runtime's ``tick(bundle, jobs)`` over the runnable jobs
 of all tickets, generations, streams and reconstruction rounds alike, in chunks of at most
 ``max_rows``: one encoder call for the jobs starting an autoregressive step and one decoder call
-for every denoising job, whatever its diffusion step. Committed frames go back to the event loop
-at once (``Ticket.emit``); a ticket leaves as soon as it is done, and a cancelled, expired or
+for every denoising job, whatever its diffusion step. The frames the jobs give out (with their
+roots, and the foot lock where a job locks: the runtime's stage, so it runs here, never on the
+event loop), at a tick or when a stream's control lets its job give out a frame it generated
+ahead, go back to the event loop at once (``Ticket.emit``); a ticket leaves as soon as it is done, and a cancelled, expired or
 failed one leaves at once. ``stop()`` ends everything left with NotReady (503 / UNAVAILABLE).
 
 The worker thread is the only thread that touches a ``GenerationJob``; the event loop talks to
@@ -19,17 +21,17 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Callable, Mapping, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
-from model.runtime.rollout import GenerationJob
+from model.runtime.rollout import GenerationJob, TickResult
 from service.errors import CapacityExceeded, DeadlineExceeded, InternalError, NotReady, ServiceError
 from service.tickets import Event, Failed, Frames, StreamTicket, Ticket
 
 log = logging.getLogger(__name__)
 
-TickFn = Callable[[object, Sequence[GenerationJob]], Mapping[GenerationJob, np.ndarray]]
+TickFn = Callable[[object, Sequence[GenerationJob]], TickResult]
 
 @dataclass(frozen=True)
 class BatcherStats:
@@ -43,12 +45,13 @@ class Batcher:
 
     Args:
         bundle: what ``tick`` runs the models with (an instrumented ``Bundle``).
-        tick: ``model.runtime.rollout.tick``: (bundle, jobs) -> {job: raw frames (n, P)} committed.
+        tick: ``model.runtime.rollout.tick``: (bundle, jobs) -> {job: raw frames (n, P)} given out
+            (a ``TickResult``, with their roots).
         max_active: tickets in the batch at once (streams and reconstructions included).
         max_queue: tickets waiting for a slot; one more is refused with CapacityExceeded.
         max_rows: rows per model call; more runnable jobs are ticked in several chunks.
         retry_after_s: the Retry-After given with CapacityExceeded and NotReady.
-        on_frames: called in the worker with the number of generated frames sent out by a tick.
+        on_frames: called in the worker with the number of generated frames sent out by a tick or a poll.
         on_gauges: called with (active, waiting) after each change.
     """
 
@@ -167,16 +170,29 @@ class Batcher:
             admitted = True
         if admitted:
             self._gauges()
+        sent = 0
         for t in list(self._active):
             try:
-                end, at = t.poll(now)
+                events, at = t.poll(now)
             except Exception:  # a runtime refusal here is a bug on our side, not the client's
                 log.exception("polling a ticket failed (%s)", t.label)
-                end, at = Failed(InternalError("the request could not go on")), None
-            if end is not None:
-                self._finish(t, end)
+                events, at = [Failed(InternalError("the request could not go on"))], None
+            sent += self._send(t, events)
             due(at)
+        if sent:
+            self.on_frames(sent)
         return None if next_due is None else max(next_due - now, 0.0)
+
+    def _send(self, t: Ticket, events: list[Event]) -> int:
+        """Emit a ticket's frames, finish it on an ending event (lock held); returns the frames sent."""
+        frames = 0
+        for event in events:
+            if isinstance(event, Frames):
+                frames += len(event.frames)
+                t.emit(event)
+            else:
+                self._finish(t, event)
+        return frames
 
     def _run(self) -> None:
         while True:
@@ -195,7 +211,7 @@ class Batcher:
     def _tick_chunk(self, chunk: list[tuple[Ticket, GenerationJob]]) -> None:
         tickets = list(dict.fromkeys(t for t, _ in chunk))  # each once, in order
         try:
-            committed = self.tick(self.bundle, [j for _, j in chunk])
+            given = self.tick(self.bundle, [j for _, j in chunk])
         except Exception:
             log.exception("tick failed for %d jobs", len(chunk))
             with self._cond:
@@ -209,15 +225,10 @@ class Batcher:
                 if t.finished:
                     continue
                 try:
-                    events = t.collect(committed)
+                    events = t.collect(given)
                 except Exception:
                     log.exception("collecting a tick's results failed (%s)", t.label)
                     events = [Failed(InternalError("the model failed on this request"))]
-                for event in events:
-                    if isinstance(event, Frames):
-                        total += len(event.frames)
-                        t.emit(event)
-                    else:
-                        self._finish(t, event)
+                total += self._send(t, events)
         if total:
             self.on_frames(total)

@@ -4,9 +4,10 @@ REST routes, the WebSocket and the gRPC servicer validate a request into a spec
 (``service.schemas``) against their model's handle (``Engine.model()``, a ``ServedModel``) and
 hand it here. Every request becomes a ticket of the ``Batcher`` (``service.tickets``): a generation or
 a stream is one ``GenerationJob``, a reconstruction is rounds of them; the batcher's worker
-thread is the only place that runs model calls, batching all of them together. Results come
-back to the event loop through the ticket's queue. Nothing here blocks the event loop, and
-nothing imports torch.
+thread is the only place that runs model calls, batching all of them together, and where a job
+gives its frames out with their roots and, when asked, planted heels pinned (the foot lock).
+Results come back to the event loop through the ticket's queue. Nothing here blocks the event
+loop, and nothing imports torch.
 
 Lifecycle (``service.lifecycle``): ``start()`` loads the bundle and warms it (in a thread), then
 flips ``ready``; ``begin_drain()`` turns new work away (503 / UNAVAILABLE) while in-flight work
@@ -26,19 +27,16 @@ from typing import AsyncIterator, Callable
 import numpy as np
 
 from model.runtime.bundle import Bundle, load_bundle
-from model.runtime.footlock import FootLock
 from model.runtime.reconstruction import ReconstructionTask
 from model.runtime.rollout import GenerationJob, make_rng, seed_for, tick
 from model.runtime.samplers import SamplerSpec
-from model.runtime.synthesis import request_lock
-from model.runtime.trajectory import generation_trajectory
 from service.batcher import Batcher
 from service.capacity import StreamCapacity, measure_capacity
 from service.errors import CapacityExceeded, NotFound, NotReady
 from service.instrumented import InstrumentedBundle
 from service.lifecycle import Lifecycle
 from service.metrics import Metrics
-from service.schemas.common import ModelLimits, SamplerChoice
+from service.schemas.common import ModelLimits
 from service.schemas.generate import GenerateRequest, GenerateSpec
 from service.schemas.reconstruct import ReconstructSpec
 from service.served_model import ServedModel
@@ -57,7 +55,7 @@ class Generation:
     frames: np.ndarray
     trajectory: np.ndarray
     seed: int
-    sampler: SamplerChoice
+    sampler: SamplerSpec
 
 
 @dataclass(frozen=True)
@@ -68,7 +66,7 @@ class Reconstruction:
     poses: np.ndarray
     filled: np.ndarray
     seed: int
-    sampler: SamplerChoice
+    sampler: SamplerSpec
 
 
 @dataclass(frozen=True)
@@ -270,16 +268,16 @@ class Engine:
         t = self.settings.request_timeout_s if timeout_s is None else min(timeout_s, self.settings.request_timeout_s)
         return time.monotonic() + max(t, 0.0)
 
-    async def _run(self, ticket: Ticket) -> tuple[list[np.ndarray], Done]:
-        """Submit a unary ticket and await its end: (frames sent, the Done event). Raises its error;
-        cancelling the awaiting task takes the ticket out of the batch at once."""
+    async def _run(self, ticket: Ticket) -> tuple[list[Frames], Done]:
+        """Submit a unary ticket and await its end: (the frames sent, the Done event). Raises its
+        error; cancelling the awaiting task takes the ticket out of the batch at once."""
         self._submit(ticket)
-        chunks: list[np.ndarray] = []
+        chunks: list[Frames] = []
         try:
             while True:
                 event = await ticket.next_event()
                 if isinstance(event, Frames):
-                    chunks.append(event.frames)
+                    chunks.append(event)
                 elif isinstance(event, Done):
                     return chunks, event
                 else:
@@ -301,11 +299,14 @@ class Engine:
         return -1 if self.settings.stream_prefetch else 0
 
     def _job(self, spec: GenerateSpec, seed: int, streaming: bool) -> GenerationJob:
+        """The request's job: it gives its frames out with their roots and, when the spec (or the
+        bundle) asks, with planted heels pinned, on the batcher's worker thread."""
         return GenerationJob(
             self.bundle.manifest, spec.history_poses, spec.history_controls, spec.controls, seed=seed,
-            sampler=SamplerSpec(spec.sampler.name, spec.sampler.steps), streaming=streaming,
+            sampler=spec.sampler, streaming=streaming,
             frames_per_step=self.stream_frames_per_step if streaming else None,
             lookahead=self.stream_lookahead(spec.lookahead) if streaming else 0, keep_frames=False,
+            foot_lock=spec.foot_lock,
         )
 
     # ------------------------------------------------------------------ generation
@@ -331,18 +332,11 @@ class Engine:
         job = self._job(spec, seed, streaming=False)
         ticket = GenerationTicket(job, deadline=self._deadline(timeout_s), label=spec.session_id)
         chunks, _ = await self._run(ticket)
-        frames = np.concatenate(chunks) if chunks else np.zeros((0, self.bundle.manifest.pose_dim), np.float32)
-        trajectory = generation_trajectory(spec.history_controls[-1], spec.controls)
-        lock = self._foot_lock(spec, job)
-        if lock is not None:
-            frames = lock.apply(frames, trajectory)
+        if chunks:
+            frames, trajectory = np.concatenate([c.frames for c in chunks]), np.concatenate([c.roots for c in chunks])
+        else:
+            frames, trajectory = np.zeros((0, self.bundle.manifest.pose_dim), np.float32), np.zeros((0, 3), np.float32)
         return Generation(spec.session_id, frames, trajectory, seed, spec.sampler)
-
-    def _foot_lock(self, spec: GenerateSpec, job: GenerationJob) -> FootLock | None:
-        """The lock of one request or stream: the spec's choice, primed with its history; the job's
-        frames per step place the seams between its steps (``model.runtime.footlock``)."""
-        return request_lock(self.bundle.manifest, spec.foot_lock, spec.history_poses, spec.history_controls,
-                            job.frames_per_step)
 
     @contextlib.asynccontextmanager
     async def open_stream(self, spec: GenerateSpec, timeout_s: float | None = None) -> AsyncIterator[GenerationStream]:
@@ -359,15 +353,15 @@ class Engine:
                                    f"({self.capacity.source}); retry after {s.retry_after_s} s", s.retry_after_s)
         seed = self.seed_of(spec.session_id, spec.seed)
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
-        ticket = StreamTicket(self._job(spec, seed, streaming=True), deadline=deadline,
-                              idle_timeout=s.stream_idle_timeout_s, label=spec.session_id)
+        job = self._job(spec, seed, streaming=True)
+        ticket = StreamTicket(job, deadline=deadline, idle_timeout=s.stream_idle_timeout_s, label=spec.session_id)
         self._submit(ticket)
         self._streams += 1
         self.metrics.active_streams.set(self._streams)
         try:
             with self._life.in_flight():
                 yield GenerationStream(self._batcher, ticket, spec, seed, s.max_stream_pending, s.retry_after_s,
-                                       self._foot_lock(spec, ticket.job))
+                                       foot_lock=job.foot_lock is not None)
         finally:
             self._batcher.cancel(ticket)
             self._streams -= 1
@@ -386,7 +380,7 @@ class Engine:
         self.require_ready()
         seed = self.seed_of(spec.session_id, spec.seed)
         task = ReconstructionTask(self.bundle, spec.poses.copy(), spec.controls, spec.method, make_rng(seed),
-                                  SamplerSpec(spec.sampler.name, spec.sampler.steps), None)
+                                  spec.sampler, None)
         ticket = ReconstructionTicket(task, deadline=self._deadline(timeout_s), label=spec.session_id)
         self._reconstructions += 1
         self.metrics.reconstructions.set(self._reconstructions)

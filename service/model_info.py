@@ -26,8 +26,8 @@ class ModelDescription:
         self.limits = ModelLimits(
             pose_dim=m.pose_dim, control_dim=m.control_dim, history_frames=m.history_frames,
             horizon_frames=m.horizon_frames, diffusion_steps=m.schedule.steps,
-            default_sampler=(m.default_sampler.name, int(m.default_sampler.steps)),
-            max_frames=settings.max_frames_per_request, fps=float(m.fps), control_sign=m.control_sign,
+            default_sampler=m.default_sampler,
+            max_frames=settings.max_frames_per_request, fps=float(m.fps), dr_positive=m.dr_positive,
         )
 
     def ref(self) -> dict:

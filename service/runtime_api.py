@@ -3,7 +3,8 @@
 The engine side (``engine``, ``served_model``, ``model_info``, ``bvh_export``, ``batcher``,
 ``tickets``, ``instrumented``, ``capacity``, ``streams``) imports ``model.runtime`` directly.
 Every other service module that needs a runtime name takes it from here: the request schemas
-(the command vocabulary, its conversion to controls, the reconstruction methods), the settings
+(the command vocabulary, its conversion to controls, the reconstruction methods the service
+offers, the sampler names and ``SamplerSpec``, the one type of a sampler choice), the settings
 (a shipped bundle's name) and the process (the bundle's load error). Transports (``app``,
 ``routers/``, ``grpc_*``) import neither this nor the runtime: they ask the engine
 (``tests/test_import_rules.py``).
@@ -12,8 +13,9 @@ Every other service module that needs a runtime name takes it from here: the req
 from __future__ import annotations
 
 from model.runtime.bundle import BundleError, resolve_bundle
-from model.runtime.commands import COMMANDS, Command, check_commands, command_controls
-from model.runtime.reconstruction import MODEL_METHODS as RECONSTRUCTION_METHODS
+from model.runtime.commands import COMMAND_NAMES, Command, check_commands, command_controls
+from model.runtime.reconstruction import MODEL_METHODS
+from model.runtime.samplers import SAMPLER_NAMES, SamplerSpec
 
-__all__ = ["BundleError", "COMMANDS", "Command", "RECONSTRUCTION_METHODS", "check_commands", "command_controls",
-           "resolve_bundle"]
+__all__ = ["BundleError", "COMMAND_NAMES", "Command", "MODEL_METHODS", "SAMPLER_NAMES", "SamplerSpec",
+           "check_commands", "command_controls", "resolve_bundle"]

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from model.runtime.bundle import Bundle
-from model.runtime.commands import COMMANDS, DEFAULT_SPEEDS
+from model.runtime.commands import COMMAND_NAMES, DEFAULT_SPEEDS
 from service import bvh_export
 from service.model_info import ModelDescription
 from service.schemas.common import ModelLimits
@@ -65,7 +65,7 @@ class ServedModel:
 
     def commands(self) -> dict:
         """The command vocabulary a stream's controls may use: {"names", "defaults" (calibrated speeds)}."""
-        return {"names": list(COMMANDS), "defaults": DEFAULT_SPEEDS.to_dict()}
+        return {"names": list(COMMAND_NAMES), "defaults": DEFAULT_SPEEDS.to_dict()}
 
     # ------------------------------------------------------------------ BVH takes (blocking: call in a thread)
 

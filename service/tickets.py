@@ -1,8 +1,9 @@
 """The typed work items of the batcher, and the events they send back to the event loop.
 
 A ``Ticket`` is one request inside the batcher: which ``GenerationJob``s it has for the next tick
-(``jobs``), what its turn between ticks does (``poll``: feed stream controls, expire an idle
-stream) and what it makes of a tick's committed frames (``collect``). Three kinds: a unary
+(``jobs``), what its turn between ticks does (``poll``: feed stream controls and send the frames
+they let its job give out, expire an idle stream) and what it makes of the frames a tick gave out
+(``collect``). Three kinds: a unary
 generation, a stream, and a reconstruction (rounds of jobs from
 ``model.runtime.reconstruction.ReconstructionTask``). Only the batcher's worker thread touches
 the jobs; the event loop reads ``Event``s from the ticket's queue.
@@ -13,20 +14,22 @@ from __future__ import annotations
 import asyncio
 import logging
 from dataclasses import dataclass
-from typing import Mapping, Union
+from typing import Union
 
 import numpy as np
 
 from model.runtime.reconstruction import ReconstructionTask
-from model.runtime.rollout import GenerationJob, Phase
+from model.runtime.rollout import GenerationJob, Output, Phase, TickResult
 from service.errors import DeadlineExceeded, InternalError, ServiceError
 
 
 @dataclass(frozen=True)
 class Frames:
-    """Committed frames, raw units (k, P)."""
+    """Frames a job gave out: raw units (k, P), after the foot lock where it locks, and the root
+    (x, z, heading) of each, (k, 3)."""
 
     frames: np.ndarray
+    roots: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -50,7 +53,6 @@ class ControlsArrived:
 
 Event = Union[Frames, Done, Failed, ControlsArrived]
 log = logging.getLogger(__name__)
-Committed = Mapping[GenerationJob, np.ndarray]
 
 
 class Ticket:
@@ -82,11 +84,11 @@ class Ticket:
         """The jobs the next tick should advance (none: nothing to do now)."""
         raise NotImplementedError
 
-    def poll(self, now: float) -> tuple[Event | None, float | None]:
-        """Between ticks: (the event that ends the ticket or None, the next time it must be polled)."""
-        return None, None
+    def poll(self, now: float) -> tuple[list[Event], float | None]:
+        """Between ticks: (the events it gives now, an ending one last; the next time it must be polled)."""
+        return [], None
 
-    def collect(self, committed: Committed) -> list[Event]:
+    def collect(self, given: TickResult) -> list[Event]:
         """After a tick over some of ``jobs()``: the events it gives, an ending one (Done, Failed) last."""
         raise NotImplementedError
 
@@ -99,7 +101,7 @@ def _non_finite(label: str, values: np.ndarray) -> Failed | None:
 
 
 class GenerationTicket(Ticket):
-    """A unary generation: one job; its frames go out as each tick commits them."""
+    """A unary generation: one job; its frames go out as each tick gives them out."""
 
     def __init__(self, job: GenerationJob, **kw) -> None:
         super().__init__(**kw)
@@ -108,24 +110,29 @@ class GenerationTicket(Ticket):
     def jobs(self) -> list[GenerationJob]:
         return [self.job] if self.job.runnable else []
 
-    def poll(self, now: float) -> tuple[Event | None, float | None]:
-        return (Done() if self.job.done else None), None
+    def poll(self, now: float) -> tuple[list[Event], float | None]:
+        return self._events(None), None
 
-    def collect(self, committed: Committed) -> list[Event]:
-        frames = committed.get(self.job)
+    def collect(self, given: TickResult) -> list[Event]:
+        frames = given.get(self.job)
+        return self._events(None if frames is None else Output(frames, given.roots[self.job]))
+
+    def _events(self, out: Output | None) -> list[Event]:
+        """The frames the job gave out (checked finite), then Done once the job is done."""
         events: list[Event] = []
-        if frames is not None and len(frames):
-            bad = _non_finite(self.label, frames)
+        if out is not None and len(out.frames):
+            bad = _non_finite(self.label, out.frames)
             if bad is not None:
                 return [bad]
-            events.append(Frames(frames))
+            events.append(Frames(out.frames, out.roots))
         if self.job.done:
             events.append(Done())
         return events
 
 
 class StreamTicket(GenerationTicket):
-    """A stream: controls arrive from the event loop (``pending``), handed to the job between ticks.
+    """A stream: controls arrive from the event loop (``pending``), handed to the job between ticks;
+    a control may let the job give out a frame it generated ahead, which goes out at once.
 
     ``idle_timeout``: a stream starved of controls for this long ends with DeadlineExceeded.
     """
@@ -137,7 +144,7 @@ class StreamTicket(GenerationTicket):
         self.close_requested = False
         self.starved_since: float | None = None
 
-    def poll(self, now: float) -> tuple[Event | None, float | None]:
+    def poll(self, now: float) -> tuple[list[Event], float | None]:
         job = self.job
         if self.pending:
             self.starved_since = None
@@ -146,15 +153,16 @@ class StreamTicket(GenerationTicket):
             self.pending.clear()
         if self.close_requested and not job.closed:
             job.close()
-        if job.done:
-            return Done(), None
+        events = self._events(job.take_output())
+        if events and not isinstance(events[-1], Frames):  # done, or non-finite frames
+            return events, None
         if job.phase is Phase.STARVED and self.idle_timeout is not None:
             self.starved_since = self.starved_since or now
             due = self.starved_since + self.idle_timeout
             if now >= due:
-                return Failed(DeadlineExceeded(f"stream idle for {self.idle_timeout:g} s without controls")), None
-            return None, due
-        return None, None
+                return events + [Failed(DeadlineExceeded(f"stream idle for {self.idle_timeout:g} s without controls"))], None
+            return events, due
+        return events, None
 
 
 class ReconstructionTicket(Ticket):
@@ -168,10 +176,11 @@ class ReconstructionTicket(Ticket):
     def jobs(self) -> list[GenerationJob]:
         return [j for j in self.task.jobs if j.runnable]
 
-    def poll(self, now: float) -> tuple[Event | None, float | None]:
-        return self._settle(), None
+    def poll(self, now: float) -> tuple[list[Event], float | None]:
+        end = self._settle()
+        return ([] if end is None else [end]), None
 
-    def collect(self, committed: Committed) -> list[Event]:
+    def collect(self, given: TickResult) -> list[Event]:
         end = self._settle()
         return [] if end is None else [end]
 

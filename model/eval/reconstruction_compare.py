@@ -19,9 +19,8 @@ length RMSE of the bones that end in a filled joint (against the clip's recorded
 velocity RMSE over frame steps that touch a filled joint, and the wall time. Stochastic methods
 run with ``--seeds`` seeds; the table gives mean ± std over seeds. Runs on any bundle.
 
-Issue 12's targets are reported as ratios of position RMSE: a missing right arm against the
-``mean`` baseline (target <= 0.5x), dropped frames against linear interpolation (``naive``,
-target <= 0.8x).
+The targets are ratios of position RMSE: a missing right arm against the ``mean`` baseline
+(target <= 0.5x), dropped frames against linear interpolation (``naive``, target <= 0.8x).
 """
 
 from __future__ import annotations
@@ -37,12 +36,13 @@ import numpy as np
 
 from model.runtime.cli import limb_joints as limb
 from model.runtime.cli import sampler_from_args
-from model.runtime.reconstruction import METHODS as RUNTIME_METHODS
+from model.runtime.reconstruction import RECONSTRUCTION_METHODS as RUNTIME_METHODS
+from model.runtime.reconstruction import reconstruct_many
 
 log = logging.getLogger(__name__)
 
 METHODS = (*RUNTIME_METHODS, "mean")  # the runtime's, and pasting the training mean pose
-# The baseline each scenario's ratio is taken against, and the target ratio (issue 12).
+# The baseline each scenario's ratio is taken against, and the target ratio.
 BASELINES = {"right arm": ("mean", 0.5), "frames dropped": ("naive", 0.8)}
 
 
@@ -107,7 +107,6 @@ def _fmt(values: list[float], decimals: int = 2) -> str:
 def run(args: argparse.Namespace) -> int:
     from model.eval.protocol import load_test_set
     from model.runtime.bundle import load_bundle
-    from model.runtime.reconstruction import reconstruct_many
 
     bundle = load_bundle(args.bundle, intra_threads=args.threads)
     m = bundle.manifest
@@ -117,48 +116,67 @@ def run(args: argparse.Namespace) -> int:
         return 2
     T_h = m.history_frames
     F = min(args.frames or 3 * T_h, test.clips.shape[1])
-    gap = args.gap or T_h
     poses, controls = test.poses[:, :F], test.controls[:, :F]  # (N, F, P), (N, F, 3)
-    N = len(poses)
     sampler = sampler_from_args(args, m)
     fps_ = args.frames_per_step or m.frames_per_step
-    log.info("%d clips x %d frames, sampler %s %d, %d frames per step", N, F, sampler.name, sampler.steps, fps_)
+    log.info("%d clips x %d frames, sampler %s %d, %d frames per step", len(poses), F, sampler.name, sampler.steps, fps_)
 
     rows = []
-    for scen, removed in scenarios(m.skeleton, F, T_h, gap).items():
-        damaged = poses.copy()
-        damaged.reshape(N, F, -1, 3)[:, removed] = np.nan
-        mask = np.broadcast_to(removed, (N,) + removed.shape)
+    for scen, removed in scenarios(m.skeleton, F, T_h, args.gap or T_h).items():
         for method in args.methods:
-            seeds = [0] if method in ("naive", "mean") else list(range(args.seeds))
-            per_seed, seconds = [], 0.0
-            for k in seeds:
-                t0 = time.perf_counter()
-                if method == "mean":  # paste the training mean pose into every missing value
-                    pred = np.where(np.isnan(damaged), np.asarray(m.normalization.pose_mean, np.float32), damaged)
-                else:
-                    out = reconstruct_many(bundle, list(damaged), list(controls), method=method,
-                                           seeds=[k * 100_003 + i for i in range(N)], sampler=sampler,
-                                           frames_per_step=fps_)
-                    pred = np.stack([o.poses for o in out])
-                seconds += time.perf_counter() - t0
-                assert np.array_equal(pred[~np.isnan(damaged)], damaged[~np.isnan(damaged)])
-                per_seed.append(measure(pred, poses, mask, m.skeleton, m.fps))
-            row = {"scenario": scen, "method": method, "seconds_per_clip": seconds / (len(seeds) * N)}
-            for key in ("pos_rmse", "joint_err", "bone_rmse", "vel_rmse"):
-                row[key] = [s[key] for s in per_seed]
-            rows.append(row)
-            log.info("%s / %s: position RMSE %s cm (%.2f s per clip)", scen, method, _fmt(row["pos_rmse"]),
-                     row["seconds_per_clip"])
-
+            rows.append(compare_method(bundle, poses, controls, removed, scen, method, args.seeds, sampler, fps_))
     ratios(rows)
+    setup = (f"- bundle: `{Path(args.bundle).name}` ({m.model.get('name')} {m.model.get('version')}), "
+             f"sampler {sampler.name} {sampler.steps} steps, {fps_} frame(s) per step",
+             f"- data: `{test.file}`, {len(poses)} {'clips' if args.all_clips else 'held-back test clips'} "
+             f"x {F} frames at {m.fps:g} fps; seeds per stochastic method: {args.seeds}")
+    text = markdown(rows, setup)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text)
+        Path(args.out).with_suffix(".json").write_text(json.dumps(rows, indent=2) + "\n")
+        log.info("wrote %s", args.out)
+    sys.stdout.write(text)
+    return 0
+
+
+def compare_method(bundle, poses: np.ndarray, controls: np.ndarray, removed: np.ndarray, scenario: str, method: str,
+                   seeds: int, sampler, frames_per_step: int) -> dict:
+    """One table row: ``method`` fills the joints ``removed`` (F, J) from every clip of ``poses``
+    (N, F, P), with ``seeds`` seeds when it is stochastic; the errors per seed and the time per clip."""
+    m = bundle.manifest
+    N, F = poses.shape[:2]
+    damaged = poses.copy()
+    damaged.reshape(N, F, -1, 3)[:, removed] = np.nan
+    mask = np.broadcast_to(removed, (N,) + removed.shape)
+    runs = [0] if method in ("naive", "mean") else list(range(seeds))
+    per_seed, seconds = [], 0.0
+    for k in runs:
+        t0 = time.perf_counter()
+        if method == "mean":  # paste the training mean pose into every missing value
+            pred = np.where(np.isnan(damaged), np.asarray(m.normalization.pose_mean, np.float32), damaged)
+        else:
+            out = reconstruct_many(bundle, list(damaged), list(controls), method=method,
+                                   seeds=[k * 100_003 + i for i in range(N)], sampler=sampler,
+                                   frames_per_step=frames_per_step)
+            pred = np.stack([o.poses for o in out])
+        seconds += time.perf_counter() - t0
+        assert np.array_equal(pred[~np.isnan(damaged)], damaged[~np.isnan(damaged)])
+        per_seed.append(measure(pred, poses, mask, m.skeleton, m.fps))
+    row = {"scenario": scenario, "method": method, "seconds_per_clip": seconds / (len(runs) * N)}
+    for key in ("pos_rmse", "joint_err", "bone_rmse", "vel_rmse"):
+        row[key] = [s[key] for s in per_seed]
+    log.info("%s / %s: position RMSE %s cm (%.2f s per clip)", scenario, method, _fmt(row["pos_rmse"]),
+             row["seconds_per_clip"])
+    return row
+
+
+def markdown(rows: list[dict], setup: tuple[str, ...]) -> str:
+    """The report: ``setup`` (the bundle and data lines), the table of ``rows`` and the targets."""
     lines = [
         "# Reconstruction: paper (III-E) vs inpainting vs naive interpolation vs the mean pose",
         "",
-        f"- bundle: `{Path(args.bundle).name}` ({m.model.get('name')} {m.model.get('version')}), "
-        f"sampler {sampler.name} {sampler.steps} steps, {fps_} frame(s) per step",
-        f"- data: `{test.file}`, {N} {'clips' if args.all_clips else 'held-back test clips'} "
-        f"x {F} frames at {m.fps:g} fps; seeds per stochastic method: {args.seeds}",
+        *setup,
         "- errors over the filled joints only, against the recording; bone RMSE over bones ending in "
         "a filled joint, against each clip's recorded lengths; mean ± std over seeds",
         "",
@@ -180,14 +198,7 @@ def run(args: argparse.Namespace) -> int:
         for r in targets:
             lines.append(f"| {r['scenario']} | {r['method']} | {r['ratio']:.2f} x {r['baseline']} | "
                          f"<= {r['target']:g} | {'yes' if r['meets_target'] else 'no'} |")
-    text = "\n".join(lines) + "\n"
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(text)
-        Path(args.out).with_suffix(".json").write_text(json.dumps(rows, indent=2) + "\n")
-        log.info("wrote %s", args.out)
-    sys.stdout.write(text)
-    return 0
+    return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -14,12 +14,13 @@ only when a run directory is evaluated, so the metrics and the bundle path never
 
 from __future__ import annotations
 
-import importlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from model.runtime.reconstruction import reconstruct_many
+from model.runtime.synthesis import generate_many, stream_many
 from model.skeleton import Skeleton
 
 
@@ -121,20 +122,12 @@ def named_setting(name: str, stream: bool = False, stream_lookahead: int = -1,
 
 
 def parse_sampler(text: str) -> tuple[str, int]:
-    """``"ddpm:100"`` -> ("ddpm", 100); ``"ddpm"`` -> ("ddpm", 0) (the full schedule)."""
-    name, _, steps = text.strip().partition(":")
-    name = name.strip().lower()
-    if name not in ("ddpm", "ddim"):
-        raise ValueError(f"--sampler {text!r}: expected default, paper, ddpm[:STEPS] or ddim[:STEPS]")
-    if not steps:
-        return name, 0
-    try:
-        n = int(steps)
-    except ValueError:
-        raise ValueError(f"--sampler {text!r}: STEPS must be an integer") from None
-    if n < 1:
-        raise ValueError(f"--sampler {text!r}: STEPS must be >= 1")
-    return name, n
+    """``"ddpm:100"`` -> ("ddpm", 100); ``"ddpm"`` -> ("ddpm", 0) (the full schedule), read by the
+    runtime's one parser (``SamplerSpec.parse``; ValueError naming ``--sampler``)."""
+    from model.runtime.samplers import SamplerSpec
+
+    spec = SamplerSpec.parse(text, default_steps=0, field="--sampler", others=tuple(NAMED_SETTINGS))
+    return spec.name, spec.steps
 
 
 def settings_from(samplers: list[str] | None, frames_per_step: list[int] | None, stream: bool = False,
@@ -215,18 +208,16 @@ class BundleSource(Source):
         self.label = label or self.path.name or str(m.model.get("name", "model"))
 
     def generate(self, history, controls, seeds, setting):
-        synthesis = importlib.import_module("model.runtime.synthesis")
         name, steps, k = setting.resolve(self.schedule_steps, self.default_frames_per_step)
         if setting.stream:
-            return _call_stream_many(synthesis, self.bundle, history, controls, seeds, name, steps, k,
+            return _call_stream_many(self.bundle, history, controls, seeds, name, steps, k,
                                      setting.stream_lookahead, setting.foot_lock)
-        return _call_generate_many(synthesis, self.bundle, history, controls, seeds, name, steps, k, setting.foot_lock)
+        return _call_generate_many(self.bundle, history, controls, seeds, name, steps, k, setting.foot_lock)
 
     def reconstruct(self, poses, controls, seeds, setting):
         # Never streamed: the service's Reconstruct is one request that knows all its controls.
-        reconstruction = importlib.import_module("model.runtime.reconstruction")
         name, steps, k = setting.resolve(self.schedule_steps, self.default_frames_per_step)
-        return _call_reconstruct(reconstruction, self.bundle, poses, controls, seeds, name, steps, k)
+        return _call_reconstruct(self.bundle, poses, controls, seeds, name, steps, k)
 
 
 class RunSource(Source):
@@ -286,9 +277,8 @@ class RunSource(Source):
         return norm.denormalize_pose(out)
 
     def reconstruct(self, poses, controls, seeds, setting):
-        reconstruction = importlib.import_module("model.runtime.reconstruction")
         name, steps, k = setting.resolve(self.schedule_steps, self.default_frames_per_step)
-        return _call_reconstruct(reconstruction, self.bundle, poses, controls, seeds, name, steps, k)
+        return _call_reconstruct(self.bundle, poses, controls, seeds, name, steps, k)
 
 
 class TorchBundle:
@@ -338,21 +328,21 @@ class TorchBundle:
         return eps.numpy()
 
 
-def _call_generate_many(synthesis, bundle, history, controls, seeds, name, steps, k, foot_lock=None):
+def _call_generate_many(bundle, history, controls, seeds, name, steps, k, foot_lock=None):
     """``synthesis.generate_many`` over rows: (B, T_h, P), (B, T_h + F, 3) -> (B, F, P)."""
     t_h = history.shape[1]
-    out = synthesis.generate_many(
+    out = generate_many(
         bundle, [h for h in history], [c[:t_h] for c in controls], [c[t_h:] for c in controls],
         seeds=[int(s) for s in seeds], sampler={"name": name, "steps": steps}, frames_per_step=k, foot_lock=foot_lock,
     )
     return np.stack([np.asarray(o.frames, np.float32) for o in out])
 
 
-def _call_stream_many(synthesis, bundle, history, controls, seeds, name, steps, k, lookahead, foot_lock=None):
+def _call_stream_many(bundle, history, controls, seeds, name, steps, k, lookahead, foot_lock=None):
     """``synthesis.stream_many`` over rows (one joystick stream per row, with ``lookahead``):
     (B, T_h, P), (B, T_h + F, 3) -> (B, F, P)."""
     t_h = history.shape[1]
-    out = synthesis.stream_many(
+    out = stream_many(
         bundle, [h for h in history], [c[:t_h] for c in controls], [c[t_h:] for c in controls],
         seeds=[int(s) for s in seeds], sampler={"name": name, "steps": steps}, frames_per_step=k, lookahead=lookahead,
         foot_lock=foot_lock,
@@ -360,9 +350,9 @@ def _call_stream_many(synthesis, bundle, history, controls, seeds, name, steps, 
     return np.stack([np.asarray(o.frames, np.float32) for o in out])
 
 
-def _call_reconstruct(reconstruction, bundle, poses, controls, seeds, name, steps, k):
+def _call_reconstruct(bundle, poses, controls, seeds, name, steps, k):
     """``reconstruction.reconstruct_many`` (the paper's method) over rows: (B, F, P) -> (B, F, P)."""
-    out = reconstruction.reconstruct_many(
+    out = reconstruct_many(
         bundle, [p for p in poses], [c for c in controls], method="paper", seeds=[int(s) for s in seeds],
         sampler={"name": name, "steps": steps}, frames_per_step=k,
     )

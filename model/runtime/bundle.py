@@ -28,7 +28,7 @@ from model.runtime.normalization import Normalization
 from model.runtime.samplers import SamplerSpec
 from model.runtime.schedule import PREDICTIONS, NoiseSchedule
 from model.runtime.style import StyleSpec
-from model.runtime.trajectory import CONTROL_DIM, CONTROL_SIGN
+from model.runtime.trajectory import CONTROL_DIM, DR_POSITIVE, TURNS, control_sign_words, dr_positive_from_words
 from model.skeleton import Skeleton
 
 log = logging.getLogger(__name__)
@@ -104,7 +104,8 @@ class Manifest:
     encoder: GraphSpec
     decoder: GraphSpec
     training: dict = field(default_factory=dict)
-    control_sign: str = CONTROL_SIGN
+    dr_positive: str = DR_POSITIVE  # which way dr > 0 turns the character: "left" (towards +x) or "right"
+    control_sign_text: str | None = None  # the manifest's own ``control_sign`` words, kept verbatim (None: none)
     foot_lock: FootLockConfig | None = None  # the served clean-up of planted feet (None: off)
     style: StyleSpec | None = None  # style names, default and ramp (None: the encoder takes no style)
     extra: dict = field(default_factory=dict)  # unknown top-level keys, kept on a round trip
@@ -123,102 +124,37 @@ class Manifest:
         """What the decoder predicts, named by its output: "eps" (the noise) or "x0" (the clean sample)."""
         return self.decoder_output
 
+    @property
+    def control_sign(self) -> str:
+        """The turn convention in words, as GET /model states it: the manifest's own, or ``dr_positive``'s."""
+        return self.control_sign_text if self.control_sign_text is not None else control_sign_words(self.dr_positive)
+
     @classmethod
     def from_dict(cls, d: dict) -> "Manifest":
         """Parse and validate a manifest dict; raises ValueError naming the field on a problem."""
-        if not isinstance(d, dict):
-            raise ValueError("manifest: expected a JSON object")
-        version = d.get("format_version")
-        if not isinstance(version, int) or isinstance(version, bool) or version < 1:
-            raise ValueError(f"format_version: expected a positive integer, got {version!r}")
-        if version > FORMAT_VERSION:
-            raise ValueError(
-                f"format_version {version} is newer than this runtime supports ({FORMAT_VERSION}); upgrade modiff"
-            )
-        known = {
-            "format_version", "model", "skeleton", "fps", "history_frames", "horizon_frames", "pose_dim",
-            "control_dim", "schedule", "normalization", "default_sampler", "encoder", "decoder", "training",
-            "control_sign", "foot_lock", "style",
-        }
-        missing = sorted(k for k in known - {"training", "control_sign", "foot_lock", "style"} if k not in d)
+        version = _format_version(d)
+        missing = sorted(k for k in _KNOWN - _OPTIONAL if k not in d)
         if missing:
             raise ValueError(f"manifest: missing field(s) {missing}")
-        try:
-            skeleton = Skeleton.from_dict(d["skeleton"])
-        except (KeyError, TypeError, ValueError) as e:
-            raise ValueError(f"skeleton: {e}") from None
-        ints = {}
-        for k in ("history_frames", "horizon_frames", "pose_dim", "control_dim"):
-            v = d[k]
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"{k}: expected a positive integer, got {v!r}")
-            ints[k] = v
-        if ints["pose_dim"] != skeleton.pose_dim:
-            raise ValueError(f"pose_dim: {ints['pose_dim']} but skeleton {skeleton.name} has {skeleton.pose_dim}")
-        if ints["control_dim"] != CONTROL_DIM:
-            raise ValueError(f"control_dim: expected {CONTROL_DIM} ([dx, dz, dr]), got {ints['control_dim']}")
-        try:
-            schedule = NoiseSchedule.from_dict(d["schedule"])
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"schedule: {e}") from None
-        try:
-            norm = Normalization.from_dict(d["normalization"])
-        except (KeyError, TypeError, ValueError) as e:
-            raise ValueError(f"normalization: {e}") from None
-        if norm.pose_mean.shape != (ints["pose_dim"],) or norm.control_mean.shape != (ints["control_dim"],):
-            raise ValueError(
-                f"normalization: expected {ints['pose_dim']} pose and {ints['control_dim']} control statistics, "
-                f"got {norm.pose_mean.shape[0]} and {norm.control_mean.shape[0]}"
-            )
-        ds = d["default_sampler"]
-        try:
-            sampler = SamplerSpec(name=str(ds["name"]), steps=int(ds["steps"]))
-            sampler.validate(schedule)
-        except (KeyError, TypeError, ValueError) as e:
-            raise ValueError(f"default_sampler: {e}") from None
-        fps_ = int(ds.get("frames_per_step", 1))
-        if not 1 <= fps_ <= ints["horizon_frames"]:
-            raise ValueError(f"default_sampler.frames_per_step: expected 1..{ints['horizon_frames']}, got {fps_}")
-        enc, dec = d["encoder"], d["decoder"]
-        try:
-            encoder = GraphSpec(
-                file=str(enc["file"]), sha256=str(enc.get("sha256", "")),
-                inputs=tuple(enc.get("inputs", ENCODER_INPUTS)), outputs=tuple(enc["outputs"]),
-            )
-            decoder = GraphSpec(
-                file=str(dec["file"]), sha256=str(dec.get("sha256", "")),
-                inputs=DECODER_INPUTS + tuple(dec["context_inputs"]), outputs=(str(dec.get("output", "eps")),),
-            )
-        except (KeyError, TypeError) as e:
-            raise ValueError(f"encoder/decoder: missing or malformed field {e}") from None
-        if decoder.outputs[0] not in PREDICTIONS:
-            raise ValueError(f"decoder.output: expected one of {list(PREDICTIONS)}, got {decoder.outputs[0]!r}")
-        try:
-            style = StyleSpec.from_dict(d["style"]) if d.get("style") is not None else None
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"style: {e}") from None
-        inputs = ENCODER_INPUTS + ((STYLE_INPUT,) if style is not None else ())
-        if tuple(encoder.inputs) != inputs:
-            raise ValueError(f"encoder.inputs: expected {list(inputs)}, got {list(encoder.inputs)}"
-                             + (" (a style input needs the manifest's style section)" if style is None else ""))
-        if not encoder.outputs:
-            raise ValueError("encoder.outputs: expected at least one tensor name")
-        ctx = decoder.inputs[len(DECODER_INPUTS):]
-        unknown = [n for n in ctx if n not in encoder.outputs]
-        if unknown:
-            raise ValueError(f"decoder.context_inputs: {unknown} are not encoder outputs {list(encoder.outputs)}")
-        try:
-            foot_lock = FootLockConfig.from_dict(d["foot_lock"]) if d.get("foot_lock") is not None else None
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"foot_lock: {e}") from None
+        skeleton = _parse("skeleton", Skeleton.from_dict, d["skeleton"], KeyError)
+        ints = _window_sizes(d, skeleton)
+        schedule = _parse("schedule", NoiseSchedule.from_dict, d["schedule"])
+        norm = _normalization(d["normalization"], ints["pose_dim"], ints["control_dim"])
+        sampler, frames_per_step = _default_sampler(d["default_sampler"], schedule, ints["horizon_frames"])
+        encoder, decoder = _graphs(d["encoder"], d["decoder"])
+        style = _parse("style", StyleSpec.from_dict, d["style"]) if d.get("style") is not None else None
+        _check_graph_inputs(encoder, decoder, style)
+        foot_lock = (_parse("foot_lock", FootLockConfig.from_dict, d["foot_lock"])
+                     if d.get("foot_lock") is not None else None)
+        dr_positive, control_sign_text = _turn_convention(d)
         return cls(
             format_version=version, model=dict(d["model"]), skeleton=skeleton, fps=float(d["fps"]),
             history_frames=ints["history_frames"], horizon_frames=ints["horizon_frames"],
             pose_dim=ints["pose_dim"], control_dim=ints["control_dim"], schedule=schedule,
-            normalization=norm, default_sampler=sampler, frames_per_step=fps_, encoder=encoder,
-            decoder=decoder, training=dict(d.get("training", {})),
-            control_sign=str(d.get("control_sign", CONTROL_SIGN)), foot_lock=foot_lock, style=style,
-            extra={k: v for k, v in d.items() if k not in known},
+            normalization=norm, default_sampler=sampler, frames_per_step=frames_per_step, encoder=encoder,
+            decoder=decoder, training=dict(d.get("training", {})), dr_positive=dr_positive,
+            control_sign_text=control_sign_text, foot_lock=foot_lock, style=style,
+            extra={k: v for k, v in d.items() if k not in _KNOWN},
         )
 
     def to_dict(self) -> dict:
@@ -240,14 +176,133 @@ class Manifest:
             "decoder": {"file": self.decoder.file, "sha256": self.decoder.sha256,
                         "context_inputs": list(self.context_inputs), "output": self.decoder_output},
             "training": dict(self.training),
-            "control_sign": self.control_sign,
         }
+        if self.control_sign_text is not None:  # the convention as the manifest stated it
+            d["control_sign"] = self.control_sign_text
+        else:
+            d["dr_positive"] = self.dr_positive
         if self.foot_lock is not None:
             d["foot_lock"] = self.foot_lock.to_dict()
         if self.style is not None:
             d["style"] = self.style.to_dict()
         d.update(self.extra)
         return d
+
+
+# ------------------------------------------------------------------------ reading a manifest
+
+_KNOWN = {
+    "format_version", "model", "skeleton", "fps", "history_frames", "horizon_frames", "pose_dim",
+    "control_dim", "schedule", "normalization", "default_sampler", "encoder", "decoder", "training",
+    "dr_positive", "control_sign", "foot_lock", "style",
+}
+_OPTIONAL = {"training", "dr_positive", "control_sign", "foot_lock", "style"}
+
+
+def _parse(name: str, parse, value, *errors: type[Exception]):
+    """``parse(value)``, its TypeError / ValueError (and ``errors``) as a ValueError naming ``name``."""
+    try:
+        return parse(value)
+    except (TypeError, ValueError, *errors) as e:
+        raise ValueError(f"{name}: {e}") from None
+
+
+def _format_version(d) -> int:
+    if not isinstance(d, dict):
+        raise ValueError("manifest: expected a JSON object")
+    version = d.get("format_version")
+    if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+        raise ValueError(f"format_version: expected a positive integer, got {version!r}")
+    if version > FORMAT_VERSION:
+        raise ValueError(
+            f"format_version {version} is newer than this runtime supports ({FORMAT_VERSION}); upgrade modiff"
+        )
+    return version
+
+
+def _window_sizes(d: dict, skeleton: Skeleton) -> dict[str, int]:
+    """T_h, T_p, P and the control width, checked against the skeleton and CONTROL_DIM."""
+    ints = {}
+    for k in ("history_frames", "horizon_frames", "pose_dim", "control_dim"):
+        v = d[k]
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ValueError(f"{k}: expected a positive integer, got {v!r}")
+        ints[k] = v
+    if ints["pose_dim"] != skeleton.pose_dim:
+        raise ValueError(f"pose_dim: {ints['pose_dim']} but skeleton {skeleton.name} has {skeleton.pose_dim}")
+    if ints["control_dim"] != CONTROL_DIM:
+        raise ValueError(f"control_dim: expected {CONTROL_DIM} ([dx, dz, dr]), got {ints['control_dim']}")
+    return ints
+
+
+def _normalization(d, pose_dim: int, control_dim: int) -> Normalization:
+    norm = _parse("normalization", Normalization.from_dict, d, KeyError)
+    if norm.pose_mean.shape != (pose_dim,) or norm.control_mean.shape != (control_dim,):
+        raise ValueError(
+            f"normalization: expected {pose_dim} pose and {control_dim} control statistics, "
+            f"got {norm.pose_mean.shape[0]} and {norm.control_mean.shape[0]}"
+        )
+    return norm
+
+
+def _default_sampler(ds, schedule: NoiseSchedule, horizon_frames: int) -> tuple[SamplerSpec, int]:
+    """The manifest's default sampler and its frames committed per step (1..T_p)."""
+    try:
+        sampler = SamplerSpec(name=str(ds["name"]), steps=int(ds["steps"]))
+        sampler.validate(schedule)
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"default_sampler: {e}") from None
+    frames_per_step = int(ds.get("frames_per_step", 1))
+    if not 1 <= frames_per_step <= horizon_frames:
+        raise ValueError(f"default_sampler.frames_per_step: expected 1..{horizon_frames}, got {frames_per_step}")
+    return sampler, frames_per_step
+
+
+def _graphs(enc, dec) -> tuple[GraphSpec, GraphSpec]:
+    """The encoder's and decoder's GraphSpec (a decoder predicts one of PREDICTIONS)."""
+    try:
+        encoder = GraphSpec(
+            file=str(enc["file"]), sha256=str(enc.get("sha256", "")),
+            inputs=tuple(enc.get("inputs", ENCODER_INPUTS)), outputs=tuple(enc["outputs"]),
+        )
+        decoder = GraphSpec(
+            file=str(dec["file"]), sha256=str(dec.get("sha256", "")),
+            inputs=DECODER_INPUTS + tuple(dec["context_inputs"]), outputs=(str(dec.get("output", "eps")),),
+        )
+    except (KeyError, TypeError) as e:
+        raise ValueError(f"encoder/decoder: missing or malformed field {e}") from None
+    if decoder.outputs[0] not in PREDICTIONS:
+        raise ValueError(f"decoder.output: expected one of {list(PREDICTIONS)}, got {decoder.outputs[0]!r}")
+    return encoder, decoder
+
+
+def _check_graph_inputs(encoder: GraphSpec, decoder: GraphSpec, style: StyleSpec | None) -> None:
+    """The encoder takes a style input exactly when the manifest has styles; the decoder reads encoder outputs."""
+    inputs = ENCODER_INPUTS + ((STYLE_INPUT,) if style is not None else ())
+    if tuple(encoder.inputs) != inputs:
+        raise ValueError(f"encoder.inputs: expected {list(inputs)}, got {list(encoder.inputs)}"
+                         + (" (a style input needs the manifest's style section)" if style is None else ""))
+    if not encoder.outputs:
+        raise ValueError("encoder.outputs: expected at least one tensor name")
+    ctx = decoder.inputs[len(DECODER_INPUTS):]
+    unknown = [n for n in ctx if n not in encoder.outputs]
+    if unknown:
+        raise ValueError(f"decoder.context_inputs: {unknown} are not encoder outputs {list(encoder.outputs)}")
+
+
+def _turn_convention(d: dict) -> tuple[str, str | None]:
+    """(dr_positive, the manifest's ``control_sign`` words or None): which way dr > 0 turns, stated
+    as ``dr_positive`` or in words as ``control_sign`` (both must then agree; neither: the default)."""
+    dr = d.get("dr_positive")
+    if dr is not None and dr not in TURNS:
+        raise ValueError(f"dr_positive: expected one of {list(TURNS)}, got {dr!r}")
+    if d.get("control_sign") is None:
+        return dr or DR_POSITIVE, None
+    words = str(d["control_sign"])
+    said = dr_positive_from_words(words)
+    if dr is not None and dr != said:
+        raise ValueError(f"control_sign: {words!r} says dr > 0 turns {said}, dr_positive says {dr}")
+    return said, words
 
 
 def read_manifest(path: str | os.PathLike) -> Manifest:

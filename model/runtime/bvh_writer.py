@@ -1,6 +1,6 @@
 """BVH export: local poses and the root trajectory -> a BVH file (torch-free).
 
-HIERARCHY from the skeleton (its joint names; offsets from ``model.runtime.ik.fit_offsets``),
+HIERARCHY from the skeleton (its joint names; offsets from ``model.runtime.joint_rotations.fit_offsets``),
 MOTION at the bundle's frame rate. Units: centimetres (positions times ``Skeleton.unit_cm``),
 y up, the rest pose facing +z; the root carries ``Xposition Yposition Zposition`` in the world
 frame (the trajectory's placement, ``model.runtime.trajectory.to_world``) and every joint
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.runtime.ik import FORWARD, fit_offsets, solve_rotations
+from model.runtime.joint_rotations import FORWARD, fit_offsets, solve_rotations
 from model.runtime.quaternions import forward_kinematics, qmatrix
 from model.runtime.trajectory import to_world
 from model.skeleton import Skeleton

@@ -32,7 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from model.runtime.reconstruction import METHODS
+from model.runtime.reconstruction import RECONSTRUCTION_METHODS
+from model.runtime.samplers import SAMPLER_NAMES, SamplerSpec
 
 COMMAND_TAKES_NAME = True
 log = logging.getLogger(__name__)
@@ -44,9 +45,11 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--bundle", default=None,
                         help="bundle directory or shipped bundle name (default, default-int8; default: the shipped default)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument("--sampler", choices=("ddpm", "ddim"), default=None, help="sampler (default: the bundle's)")
+    parser.add_argument("--sampler", default=None, metavar="NAME[:STEPS]",
+                        help=f"sampler, NAME one of {', '.join(SAMPLER_NAMES)}, e.g. ddim:4 (default: the bundle's)")
     parser.add_argument("--steps", type=int, default=None,
-                        help="network calls per frame: 1..S (default: the bundle's; with --sampler alone, S for ddpm)")
+                        help="network calls per frame, 1..S, when --sampler names none (default: the bundle's; "
+                             "with --sampler NAME alone, S for ddpm)")
     parser.add_argument("--frames-per-step", type=int, default=None, help="frames kept per denoising loop (1..T_p)")
     parser.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (default 1)")
     parser.add_argument("--out", type=Path, required=True,
@@ -70,7 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
         parser.add_argument("--input", required=True, help="FILE.npz[:clip]: the motion to damage and reconstruct")
         parser.add_argument("--missing", action="append", required=True,
                             help="right-arm, left-leg, joints:NAME+NAME, each with optional @A-B; frames:A-B")
-        parser.add_argument("--method", choices=METHODS, default="paper",
+        parser.add_argument("--method", choices=RECONSTRUCTION_METHODS, default="paper",
                             help="paper (Sec. III-E, default), inpaint (masked diffusion) or naive (interpolation)")
     else:
         raise ValueError(f"model.runtime.cli: unknown command {name!r}")
@@ -110,13 +113,13 @@ def load_clip(text: str, pose_dim: int) -> tuple[np.ndarray, np.ndarray]:
 def named_controls(spec: str, frames: int, manifest, start=None, speed: float | None = None,
                    turn_rate: float | None = None) -> np.ndarray:
     """Controls (frames, 3) from ``NAME[:FRAMES],...`` (see the module docstring), ramped from ``start``."""
-    from model.runtime.commands import COMMANDS, Command, command_controls, takes
+    from model.runtime.commands import COMMAND_NAMES, Command, command_controls, takes
 
     segs = []
     for seg in [s.strip() for s in spec.split(",") if s.strip()]:
         name, _, count = seg.partition(":")
-        if name not in COMMANDS:
-            raise SystemExit(f"--controls: unknown control {name!r} (expected one of {', '.join(COMMANDS)})")
+        if name not in COMMAND_NAMES:
+            raise SystemExit(f"--controls: unknown control {name!r} (expected one of {', '.join(COMMAND_NAMES)})")
         if count and not count.isdigit():
             raise SystemExit(f"--controls: {seg!r}: expected NAME or NAME:FRAMES")
         segs.append([name, int(count) if count else None])
@@ -136,7 +139,7 @@ def named_controls(spec: str, frames: int, manifest, start=None, speed: float | 
         commands.append(Command(name, n, speed if "speed" in takes(name) else None,
                                 turn_rate if "turn_rate" in takes(name) else None))
     try:
-        out = command_controls(commands, manifest.fps, manifest.control_sign, start=start, field="--controls")
+        out = command_controls(commands, manifest.fps, manifest.dr_positive, start=start, field="--controls")
     except ValueError as e:
         raise SystemExit(str(e)) from None
     return out[:frames]
@@ -190,20 +193,28 @@ def missing_mask(specs: list[str], skeleton, F: int) -> np.ndarray:
 
 
 def sampler_from_args(args, manifest):
-    """The sampler the flags ask for, checked against the bundle (the CLI is the runtime's boundary)."""
-    from model.runtime.samplers import SamplerSpec
-
+    """The sampler the flags ask for (``--sampler`` read by ``SamplerSpec.parse``), checked against
+    the bundle (the CLI is the runtime's boundary)."""
     k = args.frames_per_step
     if k is not None and not 1 <= k <= manifest.horizon_frames:
         raise SystemExit(f"--frames-per-step: expected 1..{manifest.horizon_frames} (the model's horizon), got {k}")
 
+    default = manifest.default_sampler
     if args.sampler is None and args.steps is None:
-        return manifest.default_sampler
-    name = args.sampler or manifest.default_sampler.name
-    if args.steps is not None:
+        return default
+    try:
+        asked = SamplerSpec.parse(args.sampler, default_steps=0, field="--sampler") if args.sampler else None
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+    name = asked.name if asked is not None else default.name
+    if asked is not None and asked.steps:  # NAME:STEPS
+        if args.steps is not None:
+            raise SystemExit(f"--steps: --sampler {args.sampler} gives the steps already")
+        steps = asked.steps
+    elif args.steps is not None:
         steps = args.steps
-    elif name == manifest.default_sampler.name:
-        steps = manifest.default_sampler.steps
+    elif name == default.name:
+        steps = default.steps
     else:
         steps = manifest.schedule.steps
     spec = SamplerSpec(name=name, steps=int(steps))

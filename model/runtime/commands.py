@@ -3,7 +3,7 @@
 The one place where a command becomes a control trajectory: ``modiff generate --controls``, the
 ``controls`` segments of ``POST /generate``, the ``/v1/stream`` WebSocket and the browser demo all
 call ``command_controls``. Each command sets a target control per frame (metres and radians per
-frame at the bundle's fps, ``dr`` with the manifest's ``control_sign``); the trajectory follows the
+frame at the bundle's fps, ``dr`` with the manifest's ``dr_positive``); the trajectory follows the
 target under an acceleration limit per axis, so a change of command ramps instead of stepping, and
 splitting a command list anywhere (one frame per message, as a game sends them) gives the same rows.
 
@@ -14,11 +14,12 @@ data/prepared/humanoid3d.npz`` prints them) and are listed in ``docs/API.md``.
 from __future__ import annotations
 
 import argparse
-import re
 from dataclasses import dataclass, replace
 from typing import Iterable, Sequence
 
 import numpy as np
+
+from model.runtime.trajectory import left_turn_sign
 
 # target (lateral, forward, yaw) as multiples of (speed, speed, turn_rate); the params a command takes
 _TABLE: dict[str, tuple[tuple[float, float, float], str, tuple[str, ...]]] = {
@@ -34,7 +35,7 @@ _TABLE: dict[str, tuple[tuple[float, float, float], str, tuple[str, ...]]] = {
     "spin-left":     ((0.0, 0.0, 1.0),   "",       ("turn_rate",)),
     "spin-right":    ((0.0, 0.0, -1.0),  "",       ("turn_rate",)),
 }
-COMMANDS = tuple(_TABLE)
+COMMAND_NAMES = tuple(_TABLE)  # the names of the motion commands, in the table's order
 MAX_SPEED = 12.0  # m/s: a sprinter's top speed; beyond it a request is a mistake
 MAX_TURN_RATE = 4 * np.pi  # rad/s: two turns a second
 
@@ -75,25 +76,13 @@ def takes(name: str) -> tuple[str, ...]:
     return _TABLE[name][2]
 
 
-def left_turn_sign(control_sign: str) -> float:
-    """+1 when ``dr > 0`` turns left in the manifest's ``control_sign`` wording, -1 when it turns right.
-
-    Raises ValueError for a wording that says neither (``"dr > 0 turns left (towards +x)"``,
-    ``"dr < 0 turns left"``, ``"dr > 0 turns right"`` are understood).
-    """
-    m = re.search(r"dr\s*([<>])\s*0\s+turns\s+(left|right)", control_sign)
-    if m is None:
-        raise ValueError(f"control_sign: expected 'dr > 0 turns left' or 'dr > 0 turns right', got {control_sign!r}")
-    return 1.0 if (m.group(1) == ">") == (m.group(2) == "left") else -1.0
-
-
 def check_commands(commands: Sequence[Command], field: str = "commands") -> None:
     """ValueError naming ``field[i].key`` for an unknown command, a parameter it does not take,
     a frame count below 1 or a speed / turn rate outside [0, MAX_SPEED] / [0, MAX_TURN_RATE]."""
     for i, c in enumerate(commands):
         at = f"{field}[{i}]"
         if c.name not in _TABLE:
-            raise ValueError(f"{at}.command: expected one of {list(COMMANDS)}, got {str(c.name)[:40]!r}")
+            raise ValueError(f"{at}.command: expected one of {list(COMMAND_NAMES)}, got {str(c.name)[:40]!r}")
         if isinstance(c.frames, bool) or not isinstance(c.frames, (int, np.integer)) or c.frames < 1:
             raise ValueError(f"{at}.frames: expected an integer >= 1, got {c.frames!r}")
         takes = _TABLE[c.name][2]
@@ -107,10 +96,10 @@ def check_commands(commands: Sequence[Command], field: str = "commands") -> None
                 raise ValueError(f"{at}.{key}: expected a number in [0, {top:g}] {unit}, got {value!r}")
 
 
-def targets(commands: Sequence[Command], fps: float, control_sign: str,
+def targets(commands: Sequence[Command], fps: float, dr_positive: str,
             speeds: CommandSpeeds = DEFAULT_SPEEDS) -> np.ndarray:
     """The unramped target control of every frame: (sum of frames, 3) float64, per frame at ``fps``."""
-    sign = left_turn_sign(control_sign)
+    sign = left_turn_sign(dr_positive)
     rows = []
     for c in commands:
         (a, b, y), default, _ = _TABLE[c.name]
@@ -120,7 +109,7 @@ def targets(commands: Sequence[Command], fps: float, control_sign: str,
     return np.concatenate(rows) if rows else np.zeros((0, 3))
 
 
-def command_controls(commands: Sequence[Command], fps: float, control_sign: str,
+def command_controls(commands: Sequence[Command], fps: float, dr_positive: str,
                      start: Iterable[float] | None = None, speeds: CommandSpeeds = DEFAULT_SPEEDS,
                      field: str = "commands") -> np.ndarray:
     """Controls for a list of commands, ramped from ``start``.
@@ -128,7 +117,7 @@ def command_controls(commands: Sequence[Command], fps: float, control_sign: str,
     Args:
         commands: the segments, in order; each holds its command for ``frames`` frames.
         fps: the bundle's frame rate (per-frame units = per-second units / fps).
-        control_sign: the manifest's ``control_sign`` (which sign of dr turns left).
+        dr_positive: the manifest's ``dr_positive``: which way dr > 0 turns ("left" or "right").
         start: the control the trajectory ramps from (the last history control, or the last
             control of a stream); default standing still.
         speeds: the command speeds and the acceleration limits of the ramp.
@@ -140,7 +129,7 @@ def command_controls(commands: Sequence[Command], fps: float, control_sign: str,
         ValueError naming ``field[i].key`` (see ``check_commands``).
     """
     check_commands(commands, field)
-    goal = targets(commands, fps, control_sign, speeds)  # (N, 3)
+    goal = targets(commands, fps, dr_positive, speeds)  # (N, 3)
     step = np.array([speeds.accel, speeds.accel, speeds.yaw_accel]) / fps**2  # largest change per frame
     u = np.zeros(3) if start is None else np.asarray(list(start), np.float64).reshape(3)
     out = np.empty_like(goal)

@@ -12,9 +12,12 @@ carries on with the heel's last step within the step before. A generated heel th
 drags the pin behind it on a leash; when it lifts, the lock lets go and blends back to the
 generated heel over a few frames, so nothing jumps.
 
-Causal: frame t's output depends on frames up to t only, so a stream applies it to each frame as
-it goes out (``FootLock.step``) and a whole generation gets the same poses (``FootLock.apply``).
-Only the knees and heels of the legs are changed; the root, and so the trajectory, is not.
+Causal: frame t's output depends on frames up to t only. It runs where a generation's frames are
+given out: ``model.runtime.rollout.GenerationJob`` locks each frame once its root is known
+(``FootLock.step``), the same code for a request, a stream, the CLI and the evaluation; a whole
+generation gets the same poses at once (``FootLock.apply``). ``lock_config`` decides whether a
+request is locked. Only the knees and heels of the legs are changed; the root, and so the
+trajectory, is not.
 """
 
 from __future__ import annotations
@@ -65,6 +68,15 @@ class FootLockConfig:
         return cls(**out)
 
 
+def lock_config(bundle: FootLockConfig | None, asked: bool | None) -> FootLockConfig | None:
+    """The thresholds a request is locked with, or None (no lock): ``asked`` None takes the
+    bundle's choice (its manifest's ``foot_lock``, None when off), True the bundle's thresholds (or
+    the defaults), False none."""
+    if asked is None:
+        return bundle
+    return (bundle or FootLockConfig()) if asked else None
+
+
 _EPS = 1e-9
 Vec = tuple[float, float, float]
 
@@ -80,7 +92,7 @@ def _dot(u: Vec, v: Vec) -> float:
 def _two_bone(hip: Vec, knee: Vec, ankle: Vec, target: Vec) -> tuple[Vec, Vec]:
     """Knee and ankle that put the ankle at ``target`` (as near as the leg reaches), thigh and shin
     lengths as in (hip, knee, ankle), the knee in the plane of the generated bend. Plain floats:
-    a stream runs this for every frame it sends, on the event loop's thread."""
+    it runs for every frame a locked generation gives out (the service's on its worker thread)."""
     hk, ka, to = _sub(knee, hip), _sub(ankle, knee), _sub(target, hip)
     a, b, d = math.sqrt(_dot(hk, hk)), math.sqrt(_dot(ka, ka)), math.sqrt(_dot(to, to))
     if d < _EPS or a < _EPS or b < _EPS:

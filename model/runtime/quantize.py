@@ -78,11 +78,15 @@ def quantize_bundle(src: str | Path, dst: str | Path, windows: np.ndarray | None
             shutil.copyfile(f, dst / f.name)
     if (src / CARD).is_file():
         note = (f"> **int8 variant** of `{model.get('name')}` {model.get('version')}, written by `modiff quantize` "
-                "(onnxruntime dynamic quantization, 7-bit weights per output channel, uint8 activations). At load "
-                "it checks itself against stored fp32 outputs and refuses to serve (or serves its fp32 source) "
-                f"where it is more than {tolerance:.0%} off. The card below describes the source model; the "
-                "variant's speed and error beside the source's on CPUs with and without VNNI are in "
-                "`docs/BENCHMARKS.md`, its motion quality in `docs/eval/default-int8/report.md`.\n\n")
+                "(onnxruntime dynamic quantization, 7-bit weights per output channel, uint8 activations). 7-bit "
+                "weights keep onnxruntime's AVX2 kernel (CPUs without VNNI) from saturating; on VNNI and AMX CPUs, "
+                "which never saturate, they cost a little accuracy and no speed (the same kernels; measured by "
+                "`python -m bench.quantization`). At load the variant checks itself "
+                "against fp32 outputs it stores and refuses to serve (or, with `MODIFF_PRECISION_FALLBACK=1`, "
+                f"serves its fp32 source) where it is more than {tolerance:.0%} off. The card below describes the "
+                "source model; the variant's speed and error beside the source's are in `docs/BENCHMARKS.md` "
+                "(\"int8 on CPUs with and without VNNI\"), its motion quality in "
+                "`docs/eval/default-int8/report.md`.\n\n")
         (dst / CARD).write_text(note + (src / CARD).read_text(encoding="utf-8"), encoding="utf-8")
     model["quantized_from"] = {"name": model.get("name"), "version": model.get("version"),
                                **{f"{p}_sha256": manifest[p]["sha256"] for p in GRAPHS}}

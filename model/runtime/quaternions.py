@@ -1,7 +1,7 @@
 """Unit quaternions (w, x, y, z), rotation matrices and forward kinematics, in numpy (torch-free).
 
 The one quaternion implementation of the project: the readers (`model.data`) and the BVH export
-(`model.runtime.ik`, `model.runtime.bvh_writer`) use it alike.
+(`model.runtime.joint_rotations`, `model.runtime.bvh_writer`) use it alike.
 """
 
 from __future__ import annotations
@@ -151,9 +151,3 @@ def qcontinuous(q: np.ndarray) -> np.ndarray:
         flip = np.sum(q[t] * q[t - 1], axis=-1, keepdims=True) < 0
         q[t] = np.where(flip, -q[t], q[t])
     return q
-
-
-def qangle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Geodesic angle in radians (...) between the rotations of unit quaternions a and b (..., 4)."""
-    dot = np.abs(np.sum(a * b, axis=-1))
-    return 2.0 * np.arccos(np.clip(dot, 0.0, 1.0))

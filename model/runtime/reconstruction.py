@@ -2,35 +2,9 @@
 
 A joint is missing in a frame when any of its three values is NaN (API.md); a missing joint is
 regenerated as a whole and marked in ``filled``; every observed joint is returned bit for bit.
-
-Methods:
-
-``"paper"``: the paper's procedure, as read here. Repeat until nothing is missing: let A be the
-first frame with a missing joint; take the history window of T_h frames that starts
-``T_h // 2`` frames before A (clipped to the motion), so it holds the observed frames just before
-the hole; (1) generate T_h frames forward from that window, its missing values fed as 0 in
-normalized space (the mean pose; not what diffusion data dropout trains on, which is the
-forward-diffused context x_s); (2) reverse the
-generated frames and the controls in time (``trajectory.reverse_controls``: the augmentation's time
-reversal) and, with that reversed context, generate backwards from the window's last frame down
-to A; (3) fill the holes of frames A .. window end with the backward frames. Every committed frame
-(forward or backward) takes the observed values where the motion has them before it is fed back
-as context, so the passes stay on the observed motion wherever it exists. Frames after the last
-frame with any observed joint are filled by the forward pass directly (coming back from a
-generated future would add nothing); once only those remain, they are generated forward from the
-T_h frames before them. Each round fills at least frame A, so the loop ends.
-
-``"inpaint"``: masked diffusion (RePaint-style, without resampling jumps). A forward pass
-generates frames T_h .. F-1 from the first T_h frames (missing values as 0); a backward pass
-over the reversed motion then generates frames T_h-1 .. 0 when they have holes. In both, before
-every network call the observed entries of the sample are replaced by the observed values
-diffused to the current step, so the observed joints steer the whole denoising.
-
-``"naive"``: the baseline: linear interpolation in time per value, held constant before the first
-and after the last observation; the bundle's mean pose where a joint is never observed.
-
-Each request runs as a sequence of ``GenerationJob`` rounds; ``reconstruct_many`` drives the
-rounds of several requests together with ``tick``, so their network calls are batched.
+``RECONSTRUCTION_METHODS``: ``"paper"`` (the paper's forward-then-backward procedure), ``"inpaint"`` (masked
+diffusion) and ``"naive"`` (linear interpolation); each is described in model/runtime/README.md
+("Reconstruction"). ``reconstruct_many`` batches the network calls of several requests.
 """
 
 from __future__ import annotations
@@ -45,7 +19,7 @@ from model.runtime.samplers import SamplerSpec, as_sampler
 from model.runtime.trajectory import step_back
 
 MODEL_METHODS = ("paper", "inpaint")  # the methods that run the model (the service offers these)
-METHODS = MODEL_METHODS + ("naive",)
+RECONSTRUCTION_METHODS = MODEL_METHODS + ("naive",)  # every method ``reconstruct`` takes (the CLI's)
 
 
 class Reconstruction(NamedTuple):
@@ -217,8 +191,8 @@ def reconstruct_many(
     frames_per_step: int | None = None,
 ) -> list[Reconstruction]:
     """``reconstruct`` for several motions; their job rounds share encoder and decoder calls."""
-    if method not in METHODS:
-        raise ValueError(f"method: expected one of {list(METHODS)}, got {method!r}")
+    if method not in RECONSTRUCTION_METHODS:
+        raise ValueError(f"method: expected one of {list(RECONSTRUCTION_METHODS)}, got {method!r}")
     m = bundle.manifest
     n = len(poses)
     if len(controls) != n:

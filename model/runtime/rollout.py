@@ -1,59 +1,25 @@
 """One request's autoregressive diffusion rollout as a state machine, and the batched tick.
 
-A ``GenerationJob`` holds one request's state in normalized space: the last T_h poses, the
-controls received so far, its own ``np.random.Generator`` and its sampler plan. It moves through
-
-    encode -> denoise (one plan entry per tick) -> commit frames -> encode ... -> done
-
-and, for a streaming request, waits in ``starved`` when it has no control for its next frame.
-``tick(bundle, jobs)`` advances every job by one network call: one encoder call for all jobs in
-``encode`` (those then take their first denoising step in the same tick) and one decoder call for
-all jobs in ``denoise``, whatever their step, followed by one vectorized update per sampler kind.
-Every per-row operation is independent of the other rows, so a job yields the same frames
-batched or alone.
-
-Window (docs/CONTRACTS.md, "Windows"): before generating frame j (0-based) the job has the poses
-of frames j-T_h .. j-1 (history frames first) and uses the controls of frames j-T_h .. j+T_p-1.
-Controls beyond the last one received repeat the last one.
-
-Randomness (docs/CONTRACTS.md): per autoregressive step the job draws ``y_S`` (T_p, P) float32,
-then, for ``ddpm`` only, one ``z`` (T_p, P) just before every update whose ``s_prev > 0``. An
-inpainting job (reconstruction) additionally draws the noise of the forward-diffused observed
-values, (T_p, P), just before each network call; plain generation never does.
-
-Streaming look-ahead: a streaming job may generate frame j as soon as control j has arrived
-(``lookahead = 0``, the API's "one frame per control as soon as it is ready"); the look-ahead
-controls j+1 .. j+T_p-1 that have not arrived yet are padded with the last received control, as
-for the end of a finite request. With ``lookahead = k`` it waits until controls j .. j+k have
-arrived (or the stream is closed); with ``lookahead = -1`` (prefetch) a step at frame j starts
-once control j-1 is in (the first step still waits for control 0), one frame early, so that its frames are ready when
-their controls arrive. The controls are fixed when the window is encoded, and an
-open stream commits ``frames_per_step`` frames per step whether or not their own controls have
-arrived: a frame past the last control received is generated with that control held (the hold
-policy, docs/API.md "Streams"). The job's ``frames_done`` may so run up to ``frames_per_step - 1``
-frames ahead of the controls; whoever hands the frames out (``service.streams``) releases each
-one when its control arrives and drops those past a half-close. A change of control so shows in
-the poses at the next step, at most ``frames_per_step - 1`` frames later; the root follows the
-controls received at once. A stream that receives all controls before a frame is encoded gives
-exactly the frames of the equivalent non-streaming request.
-
-Style (a styled bundle, ``Manifest.style``): the job carries a ``model.runtime.style.StyleTrack``,
-its initial style (default: the manifest's) and the changes ``set_style`` adds, each ramping over
-the manifest's ``ramp_frames``. The encoder's ``style`` window holds the weights of exactly the
-frames of its control window (j-T_h .. j+T_p-1); like controls, styles are fixed when a window is
-encoded. A bundle without styles takes no style and its jobs run exactly as before.
+A ``GenerationJob`` holds one request's state in normalized space (the last T_h poses, the controls
+received so far, its own ``np.random.Generator``, its sampler plan, its roots and foot lock);
+``tick(bundle, jobs)`` advances every job by one network call: one encoder call for the jobs that
+start a step, one decoder call for every denoising job whatever its step. Windows, randomness,
+streaming look-ahead, giving frames out and style: model/runtime/README.md ("How a request runs").
 """
 
 from __future__ import annotations
 
 import hashlib
 from enum import Enum
+from typing import NamedTuple
 
 import numpy as np
 
 from model.runtime.bundle import Bundle, Manifest
+from model.runtime.footlock import FootLock, lock_config
 from model.runtime.samplers import SamplerSpec
 from model.runtime.style import StyleTrack, no_styles_error
+from model.runtime.trajectory import RootTrack
 
 
 class Phase(str, Enum):
@@ -78,6 +44,14 @@ def make_rng(seed: int | None = None, rng: np.random.Generator | None = None) ->
     if not 0 <= int(seed) < 2**63:
         raise ValueError(f"seed: expected an integer in [0, 2^63), got {seed}")
     return np.random.Generator(np.random.PCG64(int(seed)))
+
+
+class Output(NamedTuple):
+    """Frames a job gave out: raw poses (n, P), after the foot lock where the job locks, and the
+    root (X, Z, heading) of each, (n, 3) float32."""
+
+    frames: np.ndarray
+    roots: np.ndarray
 
 
 class GenerationJob:
@@ -107,16 +81,22 @@ class GenerationJob:
             committed frames take these values where known (reconstruction).
         inpaint: with ``observed``, replace the known entries of the sample by their forward-
             diffused values before every network call (RePaint-style masked diffusion).
-        keep_frames: keep the committed frames for ``frames`` / ``frames_n`` (default). A caller
-            that takes each tick's frames as they come (the service) passes False, so that a
-            stream of any length holds only the windows the model needs.
+        keep_frames: keep the committed frames for ``frames`` / ``frames_n`` and the frames given
+            out for ``output`` (default). A caller that takes each tick's frames as they come (the
+            service) passes False, so that a stream of any length holds only the windows the
+            model needs.
         style: a styled bundle's initial style name (default: the manifest's ``style.default``);
             it holds for the history frames too. ``StyleError`` for an unknown name or for any
             style on a bundle without styles. Changes: ``set_style``.
+        foot_lock: pin planted heels of the frames given out (``model.runtime.footlock``): True
+            with the manifest's thresholds (or the defaults), None the manifest's choice, False
+            (default) none. The lock is primed with ``history_poses`` and ``history_controls`` as
+            given (all of them, not only the last T_h), on the first frame it locks.
 
     Memory: the job holds the last T_h poses and the controls from frame ``frames_done - T_h``
-    on (a buffer that grows by doubling and drops what no window needs when it fills), so a
-    push costs O(k) amortized and a stream of hours holds as much as one of seconds.
+    on (a buffer that grows by doubling and drops what no window needs when it fills), the
+    frames committed and not yet given out (at most a step's) and the controls their roots still
+    need, so a push costs O(k) amortized and a stream of hours holds as much as one of seconds.
     """
 
     def __init__(
@@ -137,6 +117,7 @@ class GenerationJob:
         inpaint: bool = False,
         keep_frames: bool = True,
         style: str | None = None,
+        foot_lock: bool | None = False,
     ) -> None:
         m = manifest
         self.manifest = m
@@ -195,6 +176,17 @@ class GenerationJob:
 
         self._keep_frames = bool(keep_frames)
         self._frames_n: list[np.ndarray] = []  # committed normalized frames, each (P,), if kept
+        # Giving out: committed raw frames wait in _ungiven until their roots are known.
+        self.foot_lock = lock_config(m.foot_lock, foot_lock)  # the thresholds in force, None: no lock
+        self._lock: FootLock | None = None  # primed on the first frame it locks
+        self._lock_history = (np.array(history_poses), np.array(history_controls)) if self.foot_lock else None
+        self._roots = RootTrack(hc[-1])
+        if controls is not None and np.size(controls):
+            self._roots.push(np.asarray(controls, np.float32).reshape(-1, self.C))
+        self._ungiven: list[np.ndarray] = []  # raw frames (P,) committed, not given out yet
+        self._given = 0  # frames given out
+        self._outbox: list[Output] = []  # given out, not yet taken (``take_output``)
+        self._kept: list[Output] = []  # everything given out, if keep_frames
         self._y: np.ndarray | None = None  # (T_p, P) current sample
         self._k = 0  # index into plan
         self.context: dict[str, np.ndarray] | None = None  # encoder outputs, each (1, ...)
@@ -222,17 +214,14 @@ class GenerationJob:
         """Future controls known so far (frames that may be generated)."""
         return self._c_first + self._c_len - self.T_h
 
-    @property
-    def controls_held(self) -> int:
-        """Control rows the job holds now (history window included): bounded for a stream."""
-        return self._cbuf.shape[0]
-
     def push_controls(self, controls: np.ndarray) -> None:
         """Streaming: append raw controls (k, C); a starved job becomes ready."""
         if not self.streaming or self.closed:
             raise RuntimeError("push_controls: not an open streaming job")
         c = np.asarray(controls, np.float32).reshape(-1, self.C)
         self._append(self.manifest.normalization.normalize_control(c))
+        self._roots.push(c)
+        self._give_out()
         self._update_ready()
 
     def close(self) -> None:
@@ -241,6 +230,7 @@ class GenerationJob:
         if not self.closed:
             self.closed = True
             self.total = self.controls_received
+            self._give_out()
         self._update_ready()
 
     def set_style(self, name: str, at_frame: int | None = None) -> None:
@@ -284,15 +274,66 @@ class GenerationJob:
         return self.phase is Phase.ENCODE or self.phase is Phase.DENOISE
 
     @property
+    def has_output(self) -> bool:
+        """True when frames were given out that ``take_output`` has not taken yet."""
+        return bool(self._outbox)
+
+    def take_output(self) -> Output | None:
+        """The frames given out since the last call, with their roots; None when there are none."""
+        if not self._outbox:
+            return None
+        out, self._outbox = self._outbox, []
+        return out[0] if len(out) == 1 else Output(np.concatenate([o.frames for o in out]),
+                                                   np.concatenate([o.roots for o in out]))
+
+    @property
+    def output(self) -> Output:
+        """Every frame given out so far with its root (a job made with ``keep_frames``), up to
+        ``total`` once it is known (a stream may have given out frames past its half-close before
+        it came, as its caller drops them): once done, the ``total`` frames (locked, when the job
+        locks) and their trajectory."""
+        if not self._keep_frames:
+            raise RuntimeError("output: this job was made with keep_frames=False")
+        if not self._kept:
+            return Output(np.empty((0, self.P), np.float32), np.empty((0, 3), np.float32))
+        n = self.total
+        return Output(np.concatenate([o.frames for o in self._kept])[:n], np.concatenate([o.roots for o in self._kept])[:n])
+
+    def _give_out(self) -> None:
+        """Give out the committed frames whose roots are known (all of them once the job is
+        closed, the last control held past the end), locked when the job locks; a closed stream's
+        frames past its last control are dropped."""
+        if self.total is not None:
+            del self._ungiven[max(self.total - self._given, 0):]
+        n = len(self._ungiven) if self.closed else min(len(self._ungiven), self._roots.known)
+        if n == 0:
+            return
+        frames, roots = np.stack(self._ungiven[:n]), self._roots.take(n, hold=self.closed)  # (n, P), (n, 3)
+        del self._ungiven[:n]
+        if self.foot_lock is not None:
+            if self._lock is None:
+                m, (hp, hc) = self.manifest, self._lock_history
+                self._lock = FootLock.after_history(m.skeleton, m.fps, self.foot_lock, hp, hc, self.frames_per_step)
+                self._lock_history = None
+            frames = self._lock.apply(frames, roots)
+        self._given += n
+        out = Output(frames, roots)
+        self._outbox.append(out)
+        if self._keep_frames:
+            self._kept.append(out)
+
+    @property
     def frames_n(self) -> np.ndarray:
-        """Committed frames in normalized space, (n, P) (a job made with ``keep_frames``)."""
+        """Committed frames in normalized space, (n, P) (a job made with ``keep_frames``): the
+        network's, before the foot lock."""
         if not self._keep_frames:
             raise RuntimeError("frames: this job was made with keep_frames=False")
         return np.stack(self._frames_n) if self._frames_n else np.empty((0, self.P), np.float32)
 
     @property
     def frames(self) -> np.ndarray:
-        """Committed frames in raw units, (n, P) (a job made with ``keep_frames``)."""
+        """Committed frames in raw units, (n, P) (a job made with ``keep_frames``): the network's,
+        before the foot lock; ``output`` has the frames given out."""
         return self.manifest.normalization.denormalize_pose(self.frames_n)
 
     # ----- the steps tick drives ----------------------------------------------------------
@@ -368,7 +409,8 @@ class GenerationJob:
         return np.zeros((self.T_p, self.P), np.float32)
 
     def finish_step(self, y_prev: np.ndarray) -> np.ndarray | None:
-        """Store the updated sample; after the last plan entry commit frames and return them raw."""
+        """Store the updated sample; after the last plan entry commit frames, give out those whose
+        roots are known (``take_output``) and return the committed frames raw (before the lock)."""
         self._y = y_prev
         self._k += 1
         if self._k < len(self.plan):
@@ -389,24 +431,26 @@ class GenerationJob:
         self._y = None
         self.phase = Phase.ENCODE
         self._update_ready()
-        return self.manifest.normalization.denormalize_pose(new)
+        raw = self.manifest.normalization.denormalize_pose(new)  # (n, P)
+        self._ungiven.extend(raw)
+        self._give_out()
+        return raw
 
 
 class TickResult(dict):
-    """``{job: raw frames (n, P)}`` for the jobs that committed frames in this tick, plus counts:
-    ``encoder_batch`` (rows encoded), ``decoder_batch`` (rows denoised = diffusion steps executed),
-    ``frames_committed`` and ``jobs_finished``."""
+    """``{job: raw frames (n, P)}`` for the jobs that gave frames out in this tick (after the foot
+    lock where a job locks; also those a ``push_controls`` gave out since the job's last tick),
+    ``roots`` ``{job: (n, 3)}`` the root of each of those frames, plus counts: ``encoder_batch``
+    (rows encoded), ``decoder_batch`` (rows denoised = diffusion steps executed),
+    ``frames_committed`` (frames the network committed) and ``jobs_finished``."""
 
     def __init__(self) -> None:
         super().__init__()
+        self.roots: dict[GenerationJob, np.ndarray] = {}
         self.encoder_batch = 0
         self.decoder_batch = 0
         self.frames_committed = 0
         self.jobs_finished = 0
-
-    @property
-    def steps_executed(self) -> int:
-        return self.decoder_batch
 
 
 def _batch_context(jobs: list[GenerationJob], names: tuple[str, ...]) -> dict[str, np.ndarray]:
@@ -434,12 +478,13 @@ def _batch_context(jobs: list[GenerationJob], names: tuple[str, ...]) -> dict[st
 
 
 def tick(bundle: Bundle, jobs) -> TickResult:
-    """Advance every job by one network call; returns the frames committed per job.
+    """Advance every job by one network call; returns the frames given out per job, with their roots.
 
     Jobs in ``encode`` are encoded together (one encoder call) and take their first denoising
     step in this tick; all jobs in ``denoise`` share one decoder call (rows at any steps), then one
     ``Sampler.step`` over the rows of each sampler kind. Jobs in ``starved`` or
-    ``done`` are skipped. All jobs must belong to ``bundle``.
+    ``done`` make no call; every job passed gives out what it has (``GenerationJob.take_output``).
+    All jobs must belong to ``bundle``.
     """
     result = TickResult()
     jobs = list(jobs)
@@ -463,8 +508,17 @@ def tick(bundle: Bundle, jobs) -> TickResult:
         result.encoder_batch = len(enc)
 
     den = [j for j in jobs if j.phase is Phase.DENOISE]
-    if not den:
-        return result
+    if den:
+        _denoise(bundle, den, result)
+    for job in jobs:
+        out = job.take_output()
+        if out is not None:
+            result[job], result.roots[job] = out
+    return result
+
+
+def _denoise(bundle: Bundle, den: list[GenerationJob], result: TickResult) -> None:
+    """One decoder call over the denoising jobs, then one vectorized update per sampler kind."""
     y = np.stack([j.sample_for_network() for j in den])  # (B, T_p, P)
     s = np.array([j.step for j in den], dtype=np.int64)  # (B,)
     s_prev = np.array([j.step_prev for j in den], dtype=np.int64)  # (B,)
@@ -480,12 +534,10 @@ def tick(bundle: Bundle, jobs) -> TickResult:
         y_prev[r] = sampler.step(y[r], out[r], s[r], s_prev[r], z)
     result.decoder_batch = len(den)
     for i, job in enumerate(den):
-        out = job.finish_step(y_prev[i])
-        if out is not None:
-            result[job] = out
-            result.frames_committed += out.shape[0]
+        committed = job.finish_step(y_prev[i])
+        if committed is not None:
+            result.frames_committed += committed.shape[0]
             result.jobs_finished += job.done
-    return result
 
 
 def run_to_completion(bundle: Bundle, jobs) -> None:

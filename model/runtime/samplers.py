@@ -1,7 +1,10 @@
 """Samplers over a noise schedule, as objects (diffusers' schedulers), vectorized over rows.
 
-``SamplerSpec`` is a request's setting (a name and a number of network calls); ``spec.build(
-schedule, prediction)`` gives the ``Sampler`` that runs it: ``timesteps()`` (the plan),
+``SamplerSpec`` is a request's setting (a name and a number of network calls), the one type of a
+sampler choice everywhere: the CLI, the evaluation and the benchmarks read it from text
+(``SamplerSpec.parse("ddim:4")``), the service's request models build it (``from_dict``,
+``check_name``, ``checked``) and answer with ``to_dict``; the names are ``SAMPLER_NAMES``, the
+keys of ``SAMPLERS``. ``spec.build(schedule, prediction)`` gives the ``Sampler`` that runs it: ``timesteps()`` (the plan),
 ``needs_noise(s_prev)`` and ``step(sample, output, s, s_prev, z)``. ``output`` is what the
 decoder predicts, the noise (``prediction = "eps"``, the paper) or the clean sample (``"x0"``);
 ``split`` turns it into both. Every sampler kind lives in ``SAMPLERS`` and nowhere else: the
@@ -29,11 +32,70 @@ class SamplerSpec:
     name: str = "ddpm"
     steps: int = 100
 
+    @classmethod
+    def parse(cls, text: str, default_steps: int | None = None, field: str = "sampler",
+              others: tuple[str, ...] = ()) -> "SamplerSpec":
+        """A setting from text: ``"NAME:STEPS"`` or ``"NAME"``, NAME one of SAMPLER_NAMES in any case.
+
+        Args:
+            text: e.g. ``"ddim:4"``, ``"DDPM"``.
+            default_steps: the steps of a text without STEPS (None: STEPS is required). A caller
+                that resolves them later against a model passes a placeholder (0) and sees it back.
+            field: how messages name the input (a flag, e.g. ``--sampler``).
+            others: names the caller takes besides (the evaluation's named settings), listed in
+                the message of an unknown name.
+        Returns:
+            The SamplerSpec; its steps are not checked against a schedule (``validate``).
+        Raises:
+            ValueError naming ``field`` and the text: an unknown name, STEPS not an integer >= 1,
+            STEPS missing without ``default_steps``.
+        """
+        name, sep, steps = str(text).strip().partition(":")
+        name = name.strip().lower()
+        if name not in SAMPLER_NAMES:
+            forms = [*others, *(f"{n}[:STEPS]" for n in SAMPLER_NAMES)]
+            raise ValueError(f"{field} {text!r}: expected {', '.join(forms[:-1])} or {forms[-1]}")
+        if not steps.strip():
+            if sep or default_steps is None:
+                raise ValueError(f"{field} {text!r}: expected NAME:STEPS, e.g. {SAMPLER_NAMES[-1]}:4")
+            return cls(name, int(default_steps))
+        try:
+            n = int(steps)
+        except ValueError:
+            raise ValueError(f"{field} {text!r}: STEPS must be an integer") from None
+        if n < 1:
+            raise ValueError(f"{field} {text!r}: STEPS must be >= 1")
+        return cls(name, n)
+
+    @classmethod
+    def from_dict(cls, d: dict, field: str = "sampler") -> "SamplerSpec":
+        """A setting from ``{"name": str, "steps": int}`` (``to_dict``'s form); ValueError naming
+        ``field`` for another shape. The name and steps are checked by ``check_name`` / ``checked``."""
+        if not isinstance(d, dict) or set(d) != {"name", "steps"}:
+            got = sorted(d) if isinstance(d, dict) else type(d).__name__
+            raise ValueError(f"{field}: expected an object with name and steps, got {got}")
+        name, steps = d["name"], d["steps"]
+        if not isinstance(name, str) or isinstance(steps, bool) or not isinstance(steps, (int, np.integer)):
+            raise ValueError(f"{field}: expected a name (string) and steps (integer), got {name!r}, {steps!r}")
+        return cls(name, int(steps))
+
+    @staticmethod
+    def check_name(name: str, field: str = "sampler") -> None:
+        """ValueError (``field.name: expected one of [...], got ...``) unless ``name`` is in SAMPLER_NAMES."""
+        if name not in SAMPLER_NAMES:
+            raise ValueError(f"{field}.name: expected one of {list(SAMPLER_NAMES)}, got {str(name)[:40]!r}")
+
+    def checked(self, diffusion_steps: int, field: str = "sampler") -> "SamplerSpec":
+        """This setting, or ValueError naming ``field``: a name not in SAMPLER_NAMES, steps
+        outside [1, diffusion_steps]."""
+        self.check_name(self.name, field)
+        if not 1 <= int(self.steps) <= diffusion_steps:
+            raise ValueError(f"{field}.steps: expected an integer in [1, {diffusion_steps}], got {self.steps}")
+        return self
+
     def validate(self, schedule: NoiseSchedule) -> None:
-        if self.name not in SAMPLERS:
-            raise ValueError(f"sampler.name: expected one of {list(SAMPLERS)}, got {self.name!r}")
-        if not 1 <= int(self.steps) <= schedule.steps:
-            raise ValueError(f"sampler.steps: expected an integer in [1, {schedule.steps}], got {self.steps}")
+        """``checked`` against the schedule's steps."""
+        self.checked(schedule.steps)
 
     def timesteps(self, schedule: NoiseSchedule) -> np.ndarray:
         """The decreasing steps visited, e.g. [S, ..., 1] for the full schedule.
@@ -61,11 +123,12 @@ class SamplerSpec:
 
 
 def as_sampler(sampler) -> "SamplerSpec | None":
-    """A SamplerSpec from a SamplerSpec, a {"name", "steps"} dict, or None (kept: the default)."""
+    """A SamplerSpec from a SamplerSpec, a {"name", "steps"} dict (``SamplerSpec.from_dict``), or
+    None (kept: the default)."""
     if sampler is None or isinstance(sampler, SamplerSpec):
         return sampler
     if isinstance(sampler, dict):
-        return SamplerSpec(name=str(sampler["name"]), steps=int(sampler["steps"]))
+        return SamplerSpec.from_dict(sampler)
     raise TypeError(f"sampler: expected SamplerSpec, dict or None, got {type(sampler).__name__}")
 
 
@@ -143,24 +206,13 @@ def ddpm_step_x0(
     return (mean + _keep_noise(s_prev, sample) * np.sqrt(b) * z).astype(np.float32)
 
 
-def ddim_step(
-    schedule: NoiseSchedule,
-    sample: np.ndarray,
-    eps: np.ndarray,
-    s: np.ndarray,
-    s_prev: np.ndarray,
-) -> np.ndarray:
-    """Deterministic DDIM step (Song et al. 2021, eta = 0).
-
-        x0_hat = (y_s - sqrt(1 - a_bar_s) eps) / sqrt(a_bar_s)
-        y_prev = sqrt(a_bar_prev) x0_hat + sqrt(1 - a_bar_prev) eps
-    With a perfect noise predictor this lands on x0 exactly, for any plan.
-    """
-    return ddim_update(schedule, sample, predict_x0(schedule, sample, eps, s), eps, s_prev)
-
-
 def ddim_update(schedule: NoiseSchedule, sample: np.ndarray, x0: np.ndarray, eps: np.ndarray, s_prev: np.ndarray) -> np.ndarray:
-    """y_prev = sqrt(a_bar_prev) x0 + sqrt(1 - a_bar_prev) eps (DDIM, eta = 0), from both estimates."""
+    """Deterministic DDIM step (Song et al. 2021, eta = 0) from both estimates of ``Sampler.split``:
+
+        y_prev = sqrt(a_bar_prev) x0 + sqrt(1 - a_bar_prev) eps
+    With a perfect noise predictor (x0 = (y_s - sqrt(1 - a_bar_s) eps) / sqrt(a_bar_s)) this lands
+    on x0 exactly, for any plan.
+    """
     ab_prev = schedule.alpha_bar_rows(s_prev, sample)
     return (np.sqrt(ab_prev) * x0 + np.sqrt(1.0 - ab_prev) * eps).astype(np.float32)
 
@@ -233,4 +285,4 @@ class DDIMSampler(Sampler):
 
 
 SAMPLERS: dict[str, type[Sampler]] = {c.name: c for c in (DDPMSampler, DDIMSampler)}
-SAMPLER_NAMES = tuple(SAMPLERS)
+SAMPLER_NAMES = tuple(SAMPLERS)  # the one list of sampler names: parsing, validation, the API's enum

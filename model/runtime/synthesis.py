@@ -2,7 +2,8 @@
 ``stream_many`` (a batch of joystick streams, one control per frame).
 
 All drive ``GenerationJob`` with ``tick``, as the service's engine does, so a request gives the
-same frames here, batched here, or in the service.
+same frames here, batched here, or in the service: the job gives out the frames with their
+trajectory and, when asked, pins planted heels (``foot_lock``, the job's own stage).
 
 A styled bundle takes a style per request (default: its manifest's) and style changes
 ``[(frame, name), ...]`` that ramp (``model.runtime.style``); ``StyleError`` (a ValueError) for an
@@ -15,11 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.runtime.bundle import Bundle, Manifest
-from model.runtime.footlock import FootLock, FootLockConfig
+from model.runtime.bundle import Bundle
 from model.runtime.rollout import GenerationJob, make_rng, run_to_completion
 from model.runtime.samplers import SamplerSpec, as_sampler
-from model.runtime.trajectory import generation_trajectory
 
 
 @dataclass(frozen=True)
@@ -32,51 +31,24 @@ class GenerationResult:
 
 
 def _job(bundle: Bundle, history_poses, history_controls, controls, seed, rng, sampler, frames_per_step, frames,
-         style=None, style_changes=(), **stream):
+         foot_lock, style=None, style_changes=(), **stream):
     m = bundle.manifest
-    hp = np.asarray(history_poses, np.float32)
-    assert hp.ndim == 2 and hp.shape[0] >= m.history_frames, f"history {hp.shape}"  # validated by the caller
-    assert np.shape(history_controls) == (hp.shape[0], m.control_dim), f"history controls {np.shape(history_controls)}"
+    shape = np.shape(history_poses)  # the poses go to the job as given: it primes the foot lock with them
+    assert len(shape) == 2 and shape[0] >= m.history_frames, f"history {shape}"  # validated by the caller
+    assert np.shape(history_controls) == (shape[0], m.control_dim), f"history controls {np.shape(history_controls)}"
     assert np.isfinite(history_controls).all() and np.isfinite(controls).all(), "controls must be finite"
     job = GenerationJob(
-        m, hp, history_controls, controls, seed=seed, rng=rng, sampler=sampler,
-        frames_per_step=frames_per_step, frames=frames, style=style, **stream,
+        m, history_poses, history_controls, controls, seed=seed, rng=rng, sampler=sampler,
+        frames_per_step=frames_per_step, frames=frames, style=style, foot_lock=foot_lock, **stream,
     )
     for frame, name in sorted(style_changes or (), key=lambda c: c[0]):  # stable: same-frame changes keep their order
         job.set_style(name, frame)
     return job
 
 
-def request_lock(manifest: Manifest, foot_lock: bool | None, history_poses, history_controls,
-                 frames_per_step: int) -> FootLock | None:
-    """The planted-foot lock a request gets, primed with its history, or None: ``foot_lock`` None
-    takes the bundle's choice (its manifest's ``foot_lock``), True the bundle's thresholds (or the
-    defaults), False none. ``frames_per_step``: the generation's, where its steps' seams fall. The
-    one place that decides it, for synthesis and the service alike."""
-    if foot_lock is None:
-        cfg = manifest.foot_lock
-    else:
-        cfg = (manifest.foot_lock or FootLockConfig()) if foot_lock else None
-    if cfg is None:
-        return None
-    return FootLock.after_history(manifest.skeleton, manifest.fps, cfg, history_poses, history_controls,
-                                  frames_per_step)
-
-
-def _result(manifest: Manifest, job: GenerationJob, history_poses, history_controls, controls, n: int, seed,
-            foot_lock: bool | None) -> GenerationResult:
-    frames, trajectory = job.frames[:n], _trajectory(history_controls, controls, n)
-    lock = request_lock(manifest, foot_lock, history_poses, history_controls, job.frames_per_step)
-    if lock is not None:
-        frames = lock.apply(frames, trajectory)
+def _result(job: GenerationJob, seed) -> GenerationResult:
+    frames, trajectory = job.output  # the job's ``total`` frames (a stream drops those past its close)
     return GenerationResult(frames, trajectory, seed, job.sampler, job.frames_per_step)
-
-
-def _trajectory(history_controls, controls, n: int) -> np.ndarray:
-    c = np.asarray(controls, np.float32).reshape(-1, 3)
-    if c.shape[0] < n:  # frames beyond the last control repeat it
-        c = np.concatenate([c, np.repeat(c[-1:], n - c.shape[0], axis=0)])
-    return generation_trajectory(np.asarray(history_controls, np.float32).reshape(-1, 3)[-1], c[:n])
 
 
 def generate_many(
@@ -116,11 +88,10 @@ def generate_many(
     if len(styles) != n or len(style_changes) != n:
         raise ValueError(f"generate_many: {n} requests but {len(styles)} styles and {len(style_changes)} style changes")
     sampler = as_sampler(sampler)
-    jobs = [_job(bundle, h, hc, c, s, r, sampler, frames_per_step, frames, st, sc)
+    jobs = [_job(bundle, h, hc, c, s, r, sampler, frames_per_step, frames, foot_lock, st, sc)
             for h, hc, c, s, r, st, sc in zip(histories, history_controls, controls, seeds, rngs, styles, style_changes)]
     run_to_completion(bundle, jobs)
-    return [_result(bundle.manifest, j, h, hc, c, j.total, s, foot_lock)
-            for j, h, hc, c, s in zip(jobs, histories, history_controls, controls, seeds)]
+    return [_result(j, s) for j, s in zip(jobs, seeds)]
 
 
 def stream_many(
@@ -153,7 +124,7 @@ def stream_many(
     configured). ``lookahead``: controls beyond control j a stream awaits before generating
     frame j (the API's ``lookahead``, 0 = as soon as control j arrives; -1 = the service's default
     prefetch, ``stream_prefetch``: a step starts once the control before it is in).
-    ``foot_lock``: as for ``generate`` (the lock is causal: a stream locks each frame as it goes out).
+    ``foot_lock``: as for ``generate`` (the lock is causal: the job locks each frame as it gives it out).
     Returns:
         one ``GenerationResult`` per request: its first F committed frames (a stream drops the
         frames committed past its half-close) and the trajectory of its F controls.
@@ -170,7 +141,7 @@ def stream_many(
         raise ValueError("controls must be finite")
     sampler = as_sampler(sampler)
     jobs = [_job(bundle, h, hc, np.empty((0, m.control_dim), np.float32), s, None, sampler, frames_per_step, None,
-                 streaming=True, lookahead=lookahead, keep_frames=True)
+                 foot_lock, streaming=True, lookahead=lookahead, keep_frames=True)
             for h, hc, s in zip(histories, history_controls, seeds)]
     for i in range(max((len(c) for c in controls), default=0)):
         for job, c in zip(jobs, controls):
@@ -180,8 +151,7 @@ def stream_many(
     for job in jobs:
         job.close()
     run_to_completion(bundle, jobs)
-    return [_result(m, j, h, hc, c, len(c), s, foot_lock)
-            for j, h, hc, c, s in zip(jobs, histories, history_controls, controls, seeds)]
+    return [_result(j, s) for j, s in zip(jobs, seeds)]
 
 
 def generate(

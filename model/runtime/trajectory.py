@@ -8,10 +8,39 @@ b sin h, -a sin h + b cos h)`` maps local (lateral, forward) to world (X, Z). A 
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 
 CONTROL_DIM = 3  # a control is [dx, dz, dr]
-CONTROL_SIGN = "dr > 0 turns left (towards +x)"  # the convention, as the manifest states it
+TURNS = ("left", "right")  # the ways dr > 0 may turn a model's character (a manifest's ``dr_positive``)
+DR_POSITIVE = "left"  # the convention: dr > 0 turns left, towards +x
+CONTROL_SIGN = "dr > 0 turns left (towards +x)"  # the convention in words: GET /model's ``control_sign``
+
+
+def control_sign_words(dr_positive: str) -> str:
+    """The words GET /model states for the convention ``dr_positive`` ("left" or "right")."""
+    return CONTROL_SIGN if dr_positive == "left" else "dr > 0 turns right (towards -x)"
+
+
+def dr_positive_from_words(words: str) -> str:
+    """Which way dr > 0 turns ("left" or "right"), read from ``control_sign`` words: a manifest
+    that states the convention in words (the shipped bundles do), or GET /model's answer.
+
+    ``"dr > 0 turns left (towards +x)"``, ``"dr < 0 turns left"`` and ``"dr > 0 turns right"`` are
+    understood; ValueError naming ``control_sign`` for words that say neither.
+    """
+    m = re.search(r"dr\s*([<>])\s*0\s+turns\s+(left|right)", words)
+    if m is None:
+        raise ValueError(f"control_sign: expected 'dr > 0 turns left' or 'dr > 0 turns right', got {words!r}")
+    return m.group(2) if m.group(1) == ">" else TURNS[1 - TURNS.index(m.group(2))]
+
+
+def left_turn_sign(dr_positive: str) -> float:
+    """The sign of dr that turns left: +1 when dr > 0 turns left, -1 when it turns right."""
+    if dr_positive not in TURNS:
+        raise ValueError(f"dr_positive: expected one of {list(TURNS)}, got {dr_positive!r}")
+    return 1.0 if dr_positive == "left" else -1.0
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:
@@ -61,6 +90,55 @@ def generation_trajectory(last_history_control: np.ndarray, controls: np.ndarray
         return np.empty((0, 3), np.float32)
     steps = np.concatenate([np.asarray(last_history_control, np.float64).reshape(1, 3), c[:-1]])
     return integrate(steps).astype(np.float32)
+
+
+class RootTrack:
+    """The root state (X, Z, h) of each generated frame, integrated as its controls become known.
+
+    The one place a generation's roots are computed (``GenerationJob`` owns one, for a request or a
+    stream alike). Frame 0's root is the last history control applied to the origin (0, 0, 0) at
+    the last history frame; frame j's is control j-1 applied to frame j-1's, so a frame's root is
+    known once the control before it is. The sums run in order, frame after frame, as
+    ``integrate`` runs them, so roots taken in any chunks equal ``generation_trajectory`` bit for
+    bit. Holds the controls not yet used and the last state: bounded for a stream of any length.
+
+    Args:
+        last_history_control: the raw control (3,) of the last history frame.
+    """
+
+    def __init__(self, last_history_control: np.ndarray) -> None:
+        self._state = (0.0, 0.0, 0.0)  # (X, Z, h) of the last frame taken; the last history frame's at first
+        self._steps: list[np.ndarray] = [np.asarray(last_history_control, np.float32).reshape(CONTROL_DIM)]
+        self._last = self._steps[0]  # the last step received: the one held past the end
+
+    def push(self, controls: np.ndarray) -> None:
+        """Raw controls (k, 3) of the next generated frames, in order."""
+        c = np.asarray(controls, np.float32).reshape(-1, CONTROL_DIM)
+        if len(c):
+            self._steps.extend(c)
+            self._last = c[-1]
+
+    @property
+    def known(self) -> int:
+        """Frames whose root can be taken now (without holding the last control)."""
+        return len(self._steps)
+
+    def take(self, n: int, hold: bool = False) -> np.ndarray:
+        """The roots (n, 3) float32 of the next ``n`` frames; ``hold``: past the controls received,
+        the last one repeats (a finite request's frames beyond its controls)."""
+        assert 0 <= n <= self.known or hold, f"{n} roots from {self.known} known controls"
+        steps, self._steps = self._steps[:n], self._steps[n:]
+        steps += [self._last] * (n - len(steps))
+        if n == 0:
+            return np.empty((0, 3), np.float32)
+        u = np.asarray(steps, dtype=np.float64)  # (n, 3)
+        X, Z, h = self._state
+        heading = np.cumsum(np.concatenate([[h], u[:, 2]]))  # (n + 1,): before the first step, then after each
+        wx, wz = rotate(heading[:-1], u[:, 0], u[:, 1])
+        out = np.stack([np.cumsum(np.concatenate([[X], wx]))[1:], np.cumsum(np.concatenate([[Z], wz]))[1:],
+                        heading[1:]], axis=1)  # (n, 3)
+        self._state = tuple(float(v) for v in out[-1])
+        return out.astype(np.float32)
 
 
 def history_trajectory(history_controls: np.ndarray) -> np.ndarray:

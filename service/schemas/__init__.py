@@ -10,17 +10,11 @@ frame limits, and that a reconstruction observes something. ``to_spec`` returns 
 Every failure is an ``InvalidRequest`` whose messages read ``field.path[i]: expected ..., got ...``,
 for example ``history.poses[3]: expected 63 numbers, got 60``.
 
-- ``common``: shared field types and checks, ``ModelLimits``, ``SamplerChoice``, ``SamplerOut``,
-  ``ModelRef``, ``ErrorBody``
+- ``common``: shared field types and checks, ``ModelLimits``, ``SamplerIn`` / ``SamplerOut`` (a
+  sampler as JSON; ``check_sampler`` gives the runtime's ``SamplerSpec``), ``ModelRef``, ``ErrorBody``
 - ``controls``: ``controls`` as rows or command segments (``CommandIn``, ``controls_to_array``)
 - ``generate``, ``reconstruct``, ``stream``, ``export`` (``POST /bvh``): each resource's request,
   its spec and its response
 - ``model`` (``GET /model``), ``ops`` (``/healthz``, ``/readyz``): response models
 - ``validation``: pydantic errors as the API's messages, ``parse_model`` / ``parse_request``
 """
-
-# bench/sampling.py imports these two from the package.
-from service.schemas.common import SamplerChoice
-from service.schemas.generate import GenerateSpec
-
-__all__ = ["GenerateSpec", "SamplerChoice"]

@@ -10,8 +10,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt, model_validator
 
 from service.errors import InvalidRequest
+from service.runtime_api import SAMPLER_NAMES, SamplerSpec
 
-SAMPLER_NAMES = ("ddpm", "ddim")
 FORMATS = ("json", "bvh")  # response formats of POST /generate and /reconstruct (and gRPC `format`)
 SESSION_ID_RE = re.compile(r"[A-Za-z0-9._:-]{1,128}")
 SEED_LIMIT = 2**53
@@ -26,29 +26,19 @@ class ModelLimits:
     control_dim: int
     history_frames: int
     diffusion_steps: int
-    default_sampler: tuple[str, int]
+    default_sampler: SamplerSpec
     max_frames: int
     horizon_frames: int  # T_p: a stream's lookahead is at most T_p - 1
     fps: float  # command speeds (per second) become per-frame controls at this rate
-    control_sign: str  # the manifest's: which sign of dr turns left
-
-
-@dataclass(frozen=True)
-class SamplerChoice:
-    """A validated sampler: name in SAMPLER_NAMES, 1 <= steps <= diffusion steps."""
-
-    name: str
-    steps: int
-
-    def to_dict(self) -> dict:
-        return {"name": self.name, "steps": self.steps}
+    dr_positive: str  # the manifest's: which way dr > 0 turns ("left" or "right")
 
 
 # --------------------------------------------------------------------------- request parts
 
 
 class SamplerIn(BaseModel):
-    """A sampler choice: ``ddpm`` (the paper's, with the model's diffusion steps) or ``ddim``."""
+    """A sampler choice as JSON: ``ddpm`` (the paper's, with the model's diffusion steps) or
+    ``ddim``; ``check_sampler`` turns it into the runtime's ``SamplerSpec``."""
 
     model_config = ConfigDict(extra="forbid")
     name: str = Field(description="sampler name", json_schema_extra={"enum": list(SAMPLER_NAMES)})
@@ -85,6 +75,8 @@ class RequestModel(BaseModel):
 
 
 class SamplerOut(BaseModel):
+    """A ``SamplerSpec`` as JSON (its ``to_dict``)."""
+
     name: str
     steps: int
 
@@ -133,20 +125,23 @@ def check_format(fmt: str, field: str = "format") -> str:
 
 
 def check_sampler_name(sampler: SamplerIn | None, field: str = "sampler") -> None:
-    """InvalidRequest for a sampler name other than SAMPLER_NAMES."""
-    if sampler is not None and sampler.name not in SAMPLER_NAMES:
-        fail(f"{field}.name: expected one of {list(SAMPLER_NAMES)}, got {sampler.name[:40]!r}")
+    """InvalidRequest for a sampler name other than SAMPLER_NAMES (``SamplerSpec.check_name``)."""
+    if sampler is not None:
+        try:
+            SamplerSpec.check_name(sampler.name, field)
+        except ValueError as e:
+            fail(str(e))
 
 
-def check_sampler(sampler: SamplerIn | None, limits: ModelLimits, field: str = "sampler") -> SamplerChoice:
-    """The sampler choice (the model's default when absent), range-checked against the model."""
+def check_sampler(sampler: SamplerIn | None, limits: ModelLimits, field: str = "sampler") -> SamplerSpec:
+    """The runtime's ``SamplerSpec`` of a request (the model's default when absent), its name and
+    steps checked against the model (``SamplerSpec.checked``)."""
     if sampler is None:
-        name, steps = limits.default_sampler
-        return SamplerChoice(name, int(steps))
-    check_sampler_name(sampler, field)
-    if not 1 <= sampler.steps <= limits.diffusion_steps:
-        fail(f"{field}.steps: expected an integer in [1, {limits.diffusion_steps}], got {sampler.steps}")
-    return SamplerChoice(sampler.name, int(sampler.steps))
+        return limits.default_sampler
+    try:
+        return SamplerSpec.from_dict(sampler.model_dump(), field).checked(limits.diffusion_steps, field)
+    except ValueError as e:
+        fail(str(e))
 
 
 def check_frame_count(n: int, field: str, limits: ModelLimits, minimum: int = 1) -> None:

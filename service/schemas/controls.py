@@ -8,7 +8,7 @@ from typing import Annotated, Any, Optional, Union
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, StrictFloat, StrictInt, Tag
 
-from service.runtime_api import COMMANDS, Command, check_commands, command_controls
+from service.runtime_api import COMMAND_NAMES, Command, check_commands, command_controls
 from service.schemas.common import ModelLimits, check_frame_count, fail, rows_to_array
 
 
@@ -16,7 +16,7 @@ class CommandIn(BaseModel):
     """A command segment: ``command`` held for ``frames`` frames (``model.runtime.commands``)."""
 
     model_config = ConfigDict(extra="forbid")
-    command: str = Field(description="command token", json_schema_extra={"enum": list(COMMANDS)})
+    command: str = Field(description="command token", json_schema_extra={"enum": list(COMMAND_NAMES)})
     frames: StrictInt = Field(description="frames the command is held, >= 1")
     speed: Optional[StrictFloat] = Field(None, description="m/s (walk, run, turn-*, strafe-*, backward); "
                                          "absent: the command's calibrated default")
@@ -53,7 +53,7 @@ def controls_to_array(controls: list, limits: ModelLimits, field: str, start: np
         except ValueError as e:
             fail(str(e))
         check_frame_count(sum(c.frames for c in commands), f"{field} (frames of all segments)", limits)
-        return command_controls(commands, limits.fps, limits.control_sign, start=start, field=field)
+        return command_controls(commands, limits.fps, limits.dr_positive, start=start, field=field)
     if check_rows_count:
         check_frame_count(len(controls), field, limits)
     return rows_to_array(controls, limits.control_dim, field)

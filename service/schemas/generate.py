@@ -8,8 +8,9 @@ from typing import Optional
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt
 
+from service.runtime_api import SamplerSpec
 from service.schemas.common import (
-    FORMATS, HistoryIn, ModelLimits, ModelRef, RequestModel, SamplerChoice, SamplerIn, SamplerOut, check_format,
+    FORMATS, HistoryIn, ModelLimits, ModelRef, RequestModel, SamplerIn, SamplerOut, check_format,
     check_sampler, check_sampler_name, check_seed, check_session_id, history_arrays,
 )
 from service.schemas.controls import ControlsIn, controls_to_array
@@ -24,7 +25,7 @@ class GenerateSpec:
     history_controls: np.ndarray  # (T_h, 3)
     controls: np.ndarray  # (N, 3); for a stream, (0, 3) and controls arrive later
     seed: int | None  # None: derive from session_id
-    sampler: SamplerChoice
+    sampler: SamplerSpec
     lookahead: int | None = None  # streams only: future controls awaited before a step (None: the server's)
     foot_lock: bool | None = None  # pin planted heels (None: the bundle's choice)
 

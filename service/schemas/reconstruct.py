@@ -8,9 +8,9 @@ from typing import Optional
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt
 
-from service.runtime_api import RECONSTRUCTION_METHODS as METHODS
+from service.runtime_api import MODEL_METHODS, SamplerSpec
 from service.schemas.common import (
-    FORMATS, ModelLimits, ModelRef, RequestModel, SamplerChoice, SamplerIn, SamplerOut, check_format,
+    FORMATS, ModelLimits, ModelRef, RequestModel, SamplerIn, SamplerOut, check_format,
     check_frame_count, check_sampler, check_sampler_name, check_seed, check_session_id, fail, rows_to_array,
 )
 
@@ -24,7 +24,7 @@ class ReconstructSpec:
     controls: np.ndarray  # (F, 3)
     method: str
     seed: int | None
-    sampler: SamplerChoice
+    sampler: SamplerSpec
 
 
 class ReconstructRequest(RequestModel):
@@ -34,7 +34,7 @@ class ReconstructRequest(RequestModel):
     session_id: str = Field(description="1-128 characters from [A-Za-z0-9._:-]", examples=["clip-3"])
     poses: list[list[Optional[StrictFloat]]] = Field(description="F poses, null where missing")
     controls: list[list[StrictFloat]] = Field(description="one [dx, dz, dr] per pose")
-    method: str = Field("paper", json_schema_extra={"enum": list(METHODS)},
+    method: str = Field("paper", json_schema_extra={"enum": list(MODEL_METHODS)},
                         description="'paper' (generate forward, reverse time, fill) or 'inpaint'")
     seed: Optional[StrictInt] = Field(None, description="integer in [0, 2^53); absent: derived from session_id")
     sampler: Optional[SamplerIn] = None
@@ -46,8 +46,8 @@ class ReconstructRequest(RequestModel):
         check_seed(self.seed)
         check_sampler_name(self.sampler)
         check_format(self.format)
-        if self.method not in METHODS:
-            fail(f"method: expected one of {list(METHODS)}, got {self.method[:40]!r}")
+        if self.method not in MODEL_METHODS:
+            fail(f"method: expected one of {list(MODEL_METHODS)}, got {self.method[:40]!r}")
 
     def to_spec(self, limits: ModelLimits) -> ReconstructSpec:
         check_frame_count(len(self.poses), "poses", limits)

@@ -27,7 +27,7 @@ import httpx
 import numpy as np
 import pytest
 
-from model.runtime.commands import left_turn_sign
+from model.runtime.trajectory import dr_positive_from_words, left_turn_sign
 from service_support import bvh_positions, free_port
 from tests.fixtures.processes import stop_process
 
@@ -202,7 +202,7 @@ def test_a_key_press_turns_the_character_the_commanded_way(scenario, key, comman
     """The first control sent after the key goes down carries its command (no frame in between),
     and the reported heading moves the commanded way from the next frame on (docs/API.md: the
     delay is at most two frame periods plus the control-to-frame latency)."""
-    left = left_turn_sign(scenario["model_info"]["control_sign"])  # +1: dr > 0 turns left
+    left = left_turn_sign(dr_positive_from_words(scenario["model_info"]["control_sign"]))  # +1: dr > 0 turns left
     press = next(k for k in scenario["key_log"] if k["code"] == key)
     log = {f["index"]: f for f in scenario["log"]}
     k = min(i for i, f in log.items() if f["command"] == command)
@@ -218,7 +218,7 @@ def test_a_key_press_turns_the_character_the_commanded_way(scenario, key, comman
 
 
 def test_the_gamepad_and_the_buttons_steer_too(scenario):
-    left = left_turn_sign(scenario["model_info"]["control_sign"])
+    left = left_turn_sign(dr_positive_from_words(scenario["model_info"]["control_sign"]))
     log = scenario["log"]
     pad = [f for f in log if f["input"] == "gamepad"]
     assert pad and {f["command"] for f in pad} == {"turn-right"}  # stick to the right, forward

@@ -137,3 +137,30 @@ async def test_gauges_follow_the_queue_and_return_to_zero(make_settings, loaded_
         assert engine.inflight == 0
     finally:
         await engine.stop()
+
+
+async def test_a_frame_generated_ahead_goes_out_when_the_poll_hands_its_job_the_control(loaded_bundle):
+    """Under the hold policy a step commits frames ahead of their controls; the job gives each out
+    (with its root, and the lock when it locks) once the control before it is in, so the ticket's
+    poll sends it at once, before the next tick's model calls."""
+    from model.runtime.rollout import GenerationJob, tick
+    from model.runtime.samplers import SamplerSpec
+    from service.tickets import Frames, StreamTicket
+
+    m = loaded_bundle.manifest
+    hist = np.zeros((m.history_frames, m.pose_dim), np.float32)
+    hctl = np.tile(np.array([0.0, 0.05, 0.0], np.float32), (m.history_frames, 1))
+    job = GenerationJob(m, hist, hctl, streaming=True, frames_per_step=4, seed=1, sampler=SamplerSpec("ddim", 2),
+                        keep_frames=False)
+    ticket = StreamTicket(job)
+    ticket.pending.append(hctl[:1])
+    events, _ = ticket.poll(0.0)
+    assert events == []  # frame 0 is not generated yet
+    given = 0
+    while job.runnable:  # one step: frames 0-3, of which 0 and 1 have their roots
+        given += len(tick(loaded_bundle, [job]).get(job, []))
+    assert job.frames_done == 4 and given == 2
+    ticket.pending.append(hctl[:2])  # controls 1 and 2: frames 2 and 3 can go
+    events, _ = ticket.poll(0.0)
+    assert [type(e) for e in events] == [Frames] and events[0].frames.shape[0] == 2
+    assert events[0].roots.shape == (2, 3) and not job.runnable  # no model call was needed

@@ -93,3 +93,40 @@ async def test_a_locked_stream_gets_the_requests_frames(grpc_app, default_bundle
                 locked = frames_of(unary.frames)
             else:
                 assert np.abs(frames_of(unary.frames) - locked).max() > 1e-3
+
+
+async def test_the_lock_runs_on_the_batchers_worker_thread(http_app, default_bundle, walking_body, monkeypatch):
+    """The lock is the generation job's stage: a request's and a stream's frames are locked on the
+    batcher's worker thread, never on the event loop, and the stream hands out what it gave."""
+    import threading
+
+    from model.runtime.footlock import FootLock
+    from service.schemas.generate import GenerateRequest
+    from service.schemas.stream import StreamStartIn
+
+    threads: set[str] = set()
+    step = FootLock.step
+
+    def spy(self, *args, **kw):
+        threads.add(threading.current_thread().name)
+        return step(self, *args, **kw)
+
+    monkeypatch.setattr(FootLock, "step", spy)
+    async with http_app(loaded=default_bundle, stream_frames_per_step=4) as (app, _):
+        engine = app.state.engine
+        limits = engine.model().limits
+        unary = await engine.generate(GenerateRequest.model_validate({**walking_body, "foot_lock": True}).to_spec(limits))
+        start = {k: v for k, v in walking_body.items() if k != "controls"}
+        spec = StreamStartIn.model_validate({**start, "foot_lock": True}).to_spec(limits)
+        async with engine.open_stream(spec) as stream:
+            assert stream.foot_lock
+            frames = stream.frames()
+            got = []
+            for c in walking_body["controls"]:  # one control at a time, each frame read before the next
+                stream.push(np.array([c], np.float32))
+                got.append(await frames.__anext__())
+            stream.close_input()
+            got += [f async for f in frames]
+    assert threads == {"modiff-batcher"}, threads
+    assert [f.index for f in got] == list(range(FRAMES))
+    np.testing.assert_array_equal(np.stack([f.root for f in got]), unary.trajectory)  # the same roots

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from model.runtime.commands import Command, command_controls
-from model.runtime.trajectory import generation_trajectory
+from model.runtime.trajectory import dr_positive_from_words, generation_trajectory
 from service_support import generate_body
 
 SEGMENTS = [{"command": "walk", "frames": 6}, {"command": "turn-left", "frames": 5, "turn_rate": 0.9},
@@ -20,7 +20,8 @@ async def test_segments_give_the_same_frames_as_their_rows(http_app):
         info = engine.model_info()
         start = np.array(body["history"]["controls"][-1], np.float32)
         rows = command_controls([Command("walk", 6), Command("turn-left", 5, turn_rate=0.9),
-                                 Command("strafe-right", 3, speed=0.3)], info["fps"], info["control_sign"], start=start)
+                                 Command("strafe-right", 3, speed=0.3)], info["fps"],
+                                dr_positive_from_words(info["control_sign"]), start=start)
         by_rows = await client.post("/generate", json={**body, "controls": rows.tolist()})
         by_segments = await client.post("/generate", json={**body, "controls": SEGMENTS})
     assert by_rows.status_code == by_segments.status_code == 200, by_segments.text

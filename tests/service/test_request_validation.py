@@ -157,6 +157,7 @@ async def test_random_json_never_gives_500(http_app, data):
 
 def test_schema_messages_without_a_server(loaded_bundle):
     """The validation layer works on its own (the gRPC servicer uses it the same way)."""
+    from model.runtime.samplers import SamplerSpec
     from service.errors import InvalidRequest
     from service.schemas.common import ModelLimits
     from service.schemas.generate import GenerateRequest
@@ -165,8 +166,8 @@ def test_schema_messages_without_a_server(loaded_bundle):
 
     m = loaded_bundle.manifest  # the model's facts come from its manifest
     limits = ModelLimits(pose_dim=m.pose_dim, control_dim=m.control_dim, history_frames=m.history_frames,
-                         diffusion_steps=m.schedule.steps, default_sampler=("ddim", 20), max_frames=50,
-                         horizon_frames=m.horizon_frames, fps=m.fps, control_sign=m.control_sign)
+                         diffusion_steps=m.schedule.steps, default_sampler=SamplerSpec("ddim", 20), max_frames=50,
+                         horizon_frames=m.horizon_frames, fps=m.fps, dr_positive=m.dr_positive)
     assert (m.pose_dim, m.history_frames) == (P, T_H)
     hist = {"poses": [[0.0] * P] * T_H, "controls": [[0.0, 0.05, 0.0]] * T_H}
     ok = parse_request(GenerateRequest, {"session_id": "a", "history": hist, "controls": [[0, 0.05, 0]]}, limits)

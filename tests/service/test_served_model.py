@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.runtime.commands import COMMANDS, DEFAULT_SPEEDS
+from model.runtime.commands import COMMAND_NAMES, DEFAULT_SPEEDS
 from service import bvh_export
 from service.engine import Engine
 from service.errors import NotFound, NotReady
@@ -26,7 +26,7 @@ async def test_the_handle_is_the_loaded_model_and_only_it(make_settings, loaded_
         assert model.limits == engine.limits and model.limits.pose_dim == loaded_bundle.manifest.pose_dim
         facts, served = model.info(), engine.model_info()
         assert facts.pop("limits").items() <= served.pop("limits").items() and facts == served
-        assert model.commands() == {"names": list(COMMANDS), "defaults": DEFAULT_SPEEDS.to_dict()}
+        assert model.commands() == {"names": list(COMMAND_NAMES), "defaults": DEFAULT_SPEEDS.to_dict()}
     finally:
         await engine.stop()
 

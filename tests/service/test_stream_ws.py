@@ -11,7 +11,7 @@ import pytest
 from starlette.testclient import TestClient
 
 from model.runtime.commands import Command, command_controls
-from model.runtime.trajectory import integrate
+from model.runtime.trajectory import dr_positive_from_words, integrate
 from service_support import build_settings, generate_body, sample_value
 
 WALK = [0.0, 0.05, 0.0]
@@ -113,7 +113,7 @@ def test_command_segments_ramp_across_messages(client_for):
     hist_last = np.array(start["start"]["history"]["controls"][-1], np.float32)
     info = engine.model_info()
     rows = command_controls([Command("turn-left", 6, turn_rate=1.0), Command("run", 4)], info["fps"],
-                            info["control_sign"], start=hist_last)
+                            dr_positive_from_words(info["control_sign"]), start=hist_last)
     roots = integrate(np.concatenate([hist_last[None], rows[:-1]]))
     got = np.array([[f["root"]["x"], f["root"]["z"], f["root"]["heading"]] for f in frames_of(messages)])
     np.testing.assert_allclose(got, roots, atol=1e-5)

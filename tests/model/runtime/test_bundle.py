@@ -3,6 +3,7 @@
 import hashlib
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -41,6 +42,46 @@ def test_manifest_fields_and_round_trip(analytic_bundle_dir):
 def test_manifest_keeps_unknown_fields(bundle_copy):
     _edit_manifest(bundle_copy, notes={"by": "tests"})
     assert read_manifest(bundle_copy).to_dict()["notes"] == {"by": "tests"}
+
+
+SHIPPED = Path(__file__).resolve().parents[3] / "modiff" / "bundles"
+
+
+@pytest.mark.parametrize("name", ["default", "default-int8"])
+def test_a_shipped_manifest_states_the_turn_convention_in_words_and_keeps_them(name):
+    """The shipped manifests state it as ``control_sign`` words: read as data, shown and written back as they are."""
+    d = json.loads((SHIPPED / name / "manifest.json").read_text())
+    m = Manifest.from_dict(d)
+    assert m.dr_positive == "left" and m.control_sign == d["control_sign"] == "dr > 0 turns left (towards +x)"
+    assert m.to_dict()["control_sign"] == d["control_sign"] and "dr_positive" not in m.to_dict()
+
+
+@pytest.mark.parametrize("stated,dr_positive,words", [
+    ({"dr_positive": "left"}, "left", "dr > 0 turns left (towards +x)"),
+    ({"dr_positive": "right"}, "right", "dr > 0 turns right (towards -x)"),
+    ({}, "left", "dr > 0 turns left (towards +x)"),
+    ({"control_sign": "dr < 0 turns left"}, "right", "dr < 0 turns left"),
+    ({"dr_positive": "left", "control_sign": "dr > 0 turns left"}, "left", "dr > 0 turns left"),
+])
+def test_the_turn_convention_is_data(analytic_bundle_dir, stated, dr_positive, words):
+    d = {k: v for k, v in json.loads((analytic_bundle_dir / "manifest.json").read_text()).items()
+         if k not in ("dr_positive", "control_sign")}
+    m = Manifest.from_dict({**d, **stated})
+    assert (m.dr_positive, m.control_sign) == (dr_positive, words)
+    again = Manifest.from_dict(m.to_dict())
+    assert (again.dr_positive, again.control_sign) == (dr_positive, words)
+    assert "control_sign" in m.to_dict() if "control_sign" in stated else m.to_dict()["dr_positive"] == dr_positive
+
+
+@pytest.mark.parametrize("stated,field", [
+    ({"dr_positive": "up"}, "dr_positive"),
+    ({"control_sign": "positive is anticlockwise"}, "control_sign"),
+    ({"dr_positive": "right", "control_sign": "dr > 0 turns left (towards +x)"}, "control_sign"),
+])
+def test_a_turn_convention_that_says_neither_way_or_both_is_refused(bundle_copy, stated, field):
+    _edit_manifest(bundle_copy, **stated)
+    with pytest.raises(BundleError, match=f"manifest.json: {field}"):
+        read_manifest(bundle_copy)
 
 
 def test_encode_and_denoise_match_the_analytic_model(analytic_bundle_dir):

@@ -1,5 +1,5 @@
-"""BVH export (model.runtime.ik, model.runtime.bvh_writer), read back by an independent reader (bvhio)
-and by our own (model.data.bvh, what `modiff prepare` reads)."""
+"""BVH export (model.runtime.joint_rotations, model.runtime.bvh_writer), read back by an
+independent reader (bvhio) and by our own (model.data.bvh, what `modiff prepare` reads)."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import pytest
 from model.data.prepare import add_arguments, run
 from model.data.readers import read_take
 from model.runtime.bvh_writer import LEG_ORDER, EULER_ORDER, euler_angles, export_bvh, rotation_orders
-from model.runtime.ik import fit_offsets, solve_rotations
-from model.runtime.quaternions import forward_kinematics, qangle, qaxis, qmul, qnormalize
+from model.runtime.joint_rotations import fit_offsets, solve_rotations
+from model.runtime.quaternions import forward_kinematics, qaxis, qmul, qnormalize
 from model.runtime.trajectory import frame_states, generation_trajectory, history_trajectory, integrate
 from model.skeleton import CMU21, HUMANOID3D, Skeleton
 from tests.fixtures.bvh import bvhio_positions
@@ -43,6 +43,11 @@ def direction_steps(world: np.ndarray, skeleton: Skeleton) -> np.ndarray:
     return np.degrees(np.arccos(np.clip((v[1:] * v[:-1]).sum(-1), -1, 1))).max(axis=1)
 
 
+def rotation_degrees(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The geodesic angle (degrees) between the rotations of unit quaternions a and b (..., 4)."""
+    return np.degrees(2.0 * np.arccos(np.clip(np.abs(np.sum(a * b, axis=-1)), 0.0, 1.0)))
+
+
 # --------------------------------------------------------------------------- Euler angles
 
 
@@ -56,7 +61,7 @@ def test_euler_angles_compose_back_to_the_rotation_in_file_order(order):
     q = np.concatenate([q, lock, -lock])[:, None]  # (T, 1, 4)
     e = euler_angles(q, order)
     back = qmul(qmul(qaxis(order[0], e[..., 0]), qaxis(order[1], e[..., 1])), qaxis(order[2], e[..., 2]))
-    assert np.degrees(qangle(back, q)).max() < 1e-5
+    assert rotation_degrees(back, q).max() < 1e-5
 
 
 def test_euler_angles_are_unwrapped_in_time():
@@ -191,7 +196,7 @@ def test_rotations_of_every_recorded_humanoid3d_clip_are_finite_and_continuous()
         ex = export_bvh(sk, fps, clip[:, :P], frame_states(clip[:, P:]))
         _, q = solve_rotations(sk, ex.offsets, ex.world)
         assert np.isfinite(q).all() and np.isfinite(ex.euler).all()
-        worst_q = max(worst_q, float(np.degrees(qangle(q[1:], q[:-1])).max()))
+        worst_q = max(worst_q, float(rotation_degrees(q[1:], q[:-1]).max()))
         worst_e = max(worst_e, float(np.abs(np.diff(ex.euler, axis=0)).max()))
     # the fastest bone of these clips turns by about 40 degrees in a frame; a twist flip would be ~180
     assert worst_q < 45.0 and worst_e < 45.0, (worst_q, worst_e)
@@ -205,7 +210,7 @@ def test_cmu21_rotations_turn_no_faster_than_the_data():
     for clip in clips:
         ex = export_bvh(sk, fps, clip[:, :P], frame_states(clip[:, P:]))
         _, q = solve_rotations(sk, ex.offsets, ex.world)
-        steps = np.degrees(qangle(q[1:], q[:-1])).max(axis=1)
+        steps = rotation_degrees(q[1:], q[:-1]).max(axis=1)
         assert np.isfinite(ex.euler).all()
         assert (steps <= 2 * direction_steps(ex.world, sk) + 10.0).all()
 
@@ -235,7 +240,7 @@ def test_no_twist_flip_through_a_straight_or_hyperextended_knee_and_a_circling_s
     sk = HUMANOID3D
     off = fit_offsets(sk, world)
     _, q = solve_rotations(sk, off, world)
-    steps = np.degrees(qangle(q[1:], q[:-1]))  # (N - 1, J)
+    steps = rotation_degrees(q[1:], q[:-1])  # (N - 1, J)
     data = direction_steps(world, sk)  # about 3 degrees per frame
     assert data.max() < 6.0
     assert steps.max() < 10.0, {sk.joints[j]: float(steps[:, j].max()) for j in range(sk.num_joints)}

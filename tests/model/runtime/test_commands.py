@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from model.runtime.commands import (
-    COMMANDS, DEFAULT_SPEEDS, Command, calibrate, command_controls, left_turn_sign, rounded, targets,
+    COMMAND_NAMES, DEFAULT_SPEEDS, Command, calibrate, command_controls, rounded, targets,
 )
-from model.runtime.trajectory import integrate
+from model.runtime.trajectory import dr_positive_from_words, integrate, left_turn_sign
 
 DATA = Path(__file__).resolve().parents[3] / "data" / "prepared" / "humanoid3d.npz"
-LEFT = "dr > 0 turns left (towards +x)"
+LEFT = "left"  # a manifest's dr_positive: dr > 0 turns left
 
 
 def test_default_speeds_are_the_ones_measured_on_the_recorded_data():
@@ -61,11 +61,13 @@ def test_splitting_commands_one_frame_at_a_time_gives_the_same_rows():
     np.testing.assert_allclose(np.array(rows), whole, atol=1e-7)
 
 
-@pytest.mark.parametrize("sign_text,left", [(LEFT, 1.0), ("dr > 0 turns right", -1.0), ("dr < 0 turns left", -1.0),
+@pytest.mark.parametrize("sign_text,left", [("dr > 0 turns left (towards +x)", 1.0), ("dr > 0 turns right", -1.0),
+                                            ("dr < 0 turns left", -1.0),
                                             ("dr < 0 turns right (towards -x)", 1.0)])
 def test_turn_left_follows_the_manifest_sign(sign_text, left):
-    assert left_turn_sign(sign_text) == left
-    c = command_controls([Command("turn-left", 60)], 20.0, sign_text)
+    dr_positive = dr_positive_from_words(sign_text)  # a manifest's control_sign words, or GET /model's
+    assert left_turn_sign(dr_positive) == left
+    c = command_controls([Command("turn-left", 60)], 20.0, dr_positive)
     assert np.sign(c[-1, 2]) == left and c[-1, 2] == pytest.approx(left * DEFAULT_SPEEDS.turn_rate / 20.0, rel=1e-5)
     heading = integrate(c)[:, 2]
     assert left * (heading[-1] - heading[0]) > 0.5  # 3 s at 39 deg/s, less the ramp
@@ -73,7 +75,9 @@ def test_turn_left_follows_the_manifest_sign(sign_text, left):
 
 def test_unknown_sign_wording_is_refused():
     with pytest.raises(ValueError, match="control_sign"):
-        left_turn_sign("positive is anticlockwise")
+        dr_positive_from_words("positive is anticlockwise")
+    with pytest.raises(ValueError, match="dr_positive"):  # the commands take the data, not the words
+        command_controls([Command("turn-left", 5)], 20.0, "dr > 0 turns left")
 
 
 def test_targets_are_physical_speeds_at_the_bundle_fps():
@@ -83,7 +87,7 @@ def test_targets_are_physical_speeds_at_the_bundle_fps():
         np.testing.assert_allclose(t * fps, [[0, DEFAULT_SPEEDS.walk, 0], [DEFAULT_SPEEDS.strafe, 0, 0],
                                              [0, -DEFAULT_SPEEDS.strafe, 0], [0, 0, -DEFAULT_SPEEDS.turn_rate],
                                              [0, 2.0, 0]], atol=1e-12)
-    assert set(COMMANDS) >= {"walk", "run", "stop", "turn-left", "turn-right", "strafe-left", "strafe-right"}
+    assert set(COMMAND_NAMES) >= {"walk", "run", "stop", "turn-left", "turn-right", "strafe-left", "strafe-right"}
 
 
 @pytest.mark.parametrize("command,message", [

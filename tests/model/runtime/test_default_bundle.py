@@ -114,10 +114,10 @@ def test_split_rollouts(bundle):
 
 
 def test_no_generated_frame_stretches_a_bone_on_the_test_split(bundle, test_split_rollouts):
-    """Issue 12's frame-level bar, at the default sampler: over 12 held-back clips x 3 seeds, no
+    """The frame-level bar, at the default sampler: over 12 held-back clips x 3 seeds, no
     generated frame has a bone more than 15% off its recorded length (worst frames, not means).
 
-    The eps-model under deterministic DDIM failed this on particular noise draws at any step
+    The eps-model under deterministic DDIM fails this on particular noise draws at any step
     count (40% of frames off, worst 2.8x; docs/EVALUATION.md, "Why DDIM broke bones")."""
     from model.eval.metrics import frame_bone_errors, reference_bone_lengths
 
@@ -134,8 +134,8 @@ def test_no_generated_frame_stretches_a_bone_on_the_test_split(bundle, test_spli
 
 def test_served_feet_skate_no_more_than_the_recording_on_the_test_split(bundle, test_split_rollouts):
     """Skating at the served setting (the manifest's foot lock included): mean heel speed while the
-    heel is on the floor (below 2.5 cm) at most the recorded clips' (6.7 cm/s). Issue 12 asks for
-    2x; the network alone measures 11-12 cm/s (docs/eval/default), the lock brings it to about 2-3."""
+    heel is on the floor (below 2.5 cm) at most the recorded clips' (6.7 cm/s), where the target
+    allows 2x; the network alone measures 11-12 cm/s (docs/eval/default), the lock brings it to about 2-3."""
     from model.eval.metrics import foot_skate, world_positions
 
     clips, gen, ctl = test_split_rollouts
@@ -147,10 +147,10 @@ def test_served_feet_skate_no_more_than_the_recording_on_the_test_split(bundle, 
 
 
 def test_served_footsteps_match_the_recording_on_the_test_split(bundle, test_split_rollouts):
-    """Issue 12's footstep targets at the served setting, each seed's 12 clips measured as `modiff
-    eval` measures them: v_tol^95 at most twice the recording's, and f_est within 15% of it. 2.3.0,
-    whose lock held planted heels frozen, failed both (v_tol^95 8-12, f_est -32%): a frozen heel
-    makes each stance one footstep at any tolerance, where recorded heels roll at 1-4 cm/s."""
+    """The footstep targets at the served setting, each seed's 12 clips measured as `modiff eval`
+    measures them: v_tol^95 at most twice the recording's, and f_est within 15% of it. A lock that
+    holds planted heels frozen fails both (v_tol^95 8-12, f_est -32%): a frozen heel makes each
+    stance one footstep at any tolerance, where recorded heels roll at 1-4 cm/s."""
     from model.eval.metrics import reference_bone_lengths
     from model.eval.protocol import Protocol, measure_motion
 

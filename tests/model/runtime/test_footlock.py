@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 
 from model.data.dataset import load_prepared
-from model.runtime.bundle import Manifest
-from model.runtime.footlock import FootLock, FootLockConfig
+from model.runtime.bundle import Manifest, load_bundle, shipped_bundle
+from model.runtime.footlock import FootLock, FootLockConfig, lock_config
+from model.runtime.rollout import GenerationJob, tick
+from model.runtime.samplers import SamplerSpec
 from model.runtime.trajectory import generation_trajectory, to_world
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -191,3 +193,55 @@ def test_config_parses_strictly_and_round_trips_through_a_manifest(tmp_path):
     assert without.foot_lock is None and "foot_lock" not in without.to_dict()
     with pytest.raises(ValueError, match="foot_lock"):
         Manifest.from_dict({**manifest, "foot_lock": {"blend_frames": -2}})
+
+
+def test_lock_config_follows_the_request_then_the_bundle():
+    mine = FootLockConfig(slide_off_cm=6.0)
+    assert lock_config(mine, None) is mine and lock_config(None, None) is None  # absent: the bundle's choice
+    assert lock_config(mine, True) is mine and lock_config(None, True) == FootLockConfig()
+    assert lock_config(mine, False) is None
+
+
+def test_the_generation_job_locks_each_frame_as_it_gives_it_out():
+    """The lock is a stage of GenerationJob: a stream fed one control at a time (4 frames a step,
+    prefetch, so frames are generated ahead of their controls) gives each frame out once the
+    control before it is in (at the push when it was generated ahead), with the root integrated
+    from the controls and heels pinned: exactly the lock applied afterwards to the network's frames
+    on the whole trajectory, as a request gets it."""
+    bundle = load_bundle(shipped_bundle("default"), intra_threads=1)
+    m = bundle.manifest
+    data = load_prepared(DATA)
+    from model.eval.protocol import test_indices
+
+    clip = data.clips[test_indices(data.segment)[0]]
+    P, F = m.pose_dim, 24
+    hist, hctl, ctl = clip[:T_H, :P], clip[:T_H, P:], clip[T_H:T_H + F, P:]
+    job = GenerationJob(m, hist, hctl, streaming=True, frames_per_step=4, lookahead=-1, seed=3,
+                        sampler=SamplerSpec("ddim", 4), foot_lock=True, keep_frames=True)
+    assert job.foot_lock == (m.foot_lock or FootLockConfig())
+    frames, roots, at_push = [], [], 0
+    for i in range(F):
+        job.push_controls(ctl[i:i + 1])
+        if job.has_output:  # a frame generated ahead: its root's control has just come
+            at_push += 1
+            out = job.take_output()
+            frames += list(out.frames)
+            roots += list(out.roots)
+        while job.runnable:
+            res = tick(bundle, [job])
+            frames += list(res.get(job, []))
+            roots += list(res.roots.get(job, []))
+        assert len(frames) == i + 2  # frames 0 .. i + 1: the last one's root needs control i
+    job.close()
+    assert job.done and at_push > F // 2
+    traj = generation_trajectory(hctl[-1], ctl)
+    expected = FootLock.after_history(m.skeleton, m.fps, job.foot_lock, hist, hctl, 4).apply(job.frames[:F], traj)
+    np.testing.assert_array_equal(np.array(frames[:F]), expected)
+    assert np.array(roots[:F]).tobytes() == traj.tobytes()
+    np.testing.assert_array_equal(job.output.frames, expected)  # a kept job's output: its F frames
+    assert np.abs(expected - job.frames[:F]).max() > 1e-3  # the lock pinned something
+    plain = GenerationJob(m, hist, hctl, ctl, seed=3, sampler=SamplerSpec("ddim", 4))  # default: no lock
+    while plain.runnable:
+        tick(bundle, [plain])
+    assert plain.foot_lock is None
+    np.testing.assert_array_equal(plain.output.frames, plain.frames)

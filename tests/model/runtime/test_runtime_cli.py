@@ -51,6 +51,9 @@ def test_a_clip_of_another_skeleton_is_refused(analytic_bundle_dir, tmp_path):
     (["--history-start", "75"], r"--history-start: expected 0\.\.70, got 75"),
     (["--threads", "-1"], r"--threads: expected an integer >= 0"),
     (["--sampler", "ddim", "--steps", "0"], r"--steps: "),
+    (["--sampler", "euler"], r"--sampler 'euler': expected ddpm\[:STEPS\] or ddim\[:STEPS\]"),
+    (["--sampler", "ddim:x"], r"--sampler 'ddim:x': STEPS must be an integer"),
+    (["--sampler", "ddim:3"], r"--steps: --sampler ddim:3 gives the steps already"),
 ])
 def test_bad_flags_name_the_flag(analytic_bundle_dir, tmp_path, flags, message):
     with pytest.raises(SystemExit, match=message):
@@ -61,3 +64,18 @@ def test_reconstructing_from_nothing_is_refused(analytic_bundle_dir, tmp_path):
     with pytest.raises(SystemExit, match="--missing: removes every joint of every frame"):
         main(["reconstruct", "--bundle", str(analytic_bundle_dir), "--input", f"{DATA}:0", "--missing", "frames:0-79",
               "--out", str(tmp_path / "x.npz")])
+
+
+def test_sampler_name_and_steps_in_one_flag(analytic_bundle_dir, tmp_path):
+    """``--sampler ddim:2`` is read by the runtime's one parser (``SamplerSpec.parse``) and runs as
+    ``--sampler ddim --steps 2``."""
+    def run(out, *flags):
+        assert main(["generate", "--bundle", str(analytic_bundle_dir), "--history", f"{DATA}:0", "--controls", "walk",
+                     "--frames", "4", "--out", str(out), "--log-level", "WARNING", *flags]) == 0
+        with np.load(out) as z:
+            return z["frames"], str(z["sampler"])
+
+    one, sampler = run(tmp_path / "one.npz", "--sampler", "DDIM:2")
+    two, _ = run(tmp_path / "two.npz", "--sampler", "ddim", "--steps", "2")
+    np.testing.assert_array_equal(one, two)
+    assert sampler == '{"name": "ddim", "steps": 2}'

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from model.runtime.samplers import SamplerSpec, as_sampler, ddim_step, ddpm_step, next_steps, predict_x0
+from model.runtime.samplers import DDIMSampler, SamplerSpec, as_sampler, ddpm_step, next_steps, predict_x0
 from model.runtime.schedule import NoiseSchedule, ScheduleConfig
 
 SCHED = NoiseSchedule()
@@ -53,14 +53,13 @@ def test_as_sampler():
 @pytest.mark.parametrize("schedule", [SCHED, COSINE])
 @pytest.mark.parametrize("n", [1, 2, 5, 17, "full"])
 def test_ddim_with_perfect_predictor_recovers_x0(schedule, n):
-    steps = schedule.steps if n == "full" else n
-    plan = SamplerSpec("ddim", steps).timesteps(schedule)
+    sampler = DDIMSampler(schedule, schedule.steps if n == "full" else n)  # an eps-predicting decoder
     rng = np.random.default_rng(1)
     x0 = rng.normal(size=(3, 4, 5))
     y = rng.standard_normal(x0.shape)
-    for s, sp in zip(plan, next_steps(plan)):
+    for s, sp in zip(sampler.timesteps(), sampler.next_steps()):
         ss, spp = np.full(3, s), np.full(3, sp)
-        y = ddim_step(schedule, y.astype(np.float64), perfect_eps(schedule, y, x0, ss), ss, spp).astype(np.float64)
+        y = sampler.step(y, perfect_eps(schedule, y, x0, ss), ss, spp).astype(np.float64)
     np.testing.assert_allclose(y, x0, atol=2e-5)
 
 
@@ -120,8 +119,9 @@ def test_mixed_step_batch_equals_per_row_updates(kind):
         batch = ddpm_step(SCHED, y, eps, s, s_prev, z)
         rows = [ddpm_step(SCHED, y[i:i + 1], eps[i:i + 1], s[i:i + 1], s_prev[i:i + 1], z[i:i + 1]) for i in range(4)]
     else:
-        batch = ddim_step(SCHED, y, eps, s, s_prev)
-        rows = [ddim_step(SCHED, y[i:i + 1], eps[i:i + 1], s[i:i + 1], s_prev[i:i + 1]) for i in range(4)]
+        ddim = DDIMSampler(SCHED, 100)
+        batch = ddim.step(y, eps, s, s_prev)
+        rows = [ddim.step(y[i:i + 1], eps[i:i + 1], s[i:i + 1], s_prev[i:i + 1]) for i in range(4)]
     np.testing.assert_array_equal(batch, np.concatenate(rows))
     assert batch.dtype == np.float32
 
@@ -134,7 +134,7 @@ def test_predict_x0_inverts_add_noise():
 
 
 # ----------------------------------------------------------------------------- sampler objects
-from model.runtime.samplers import SAMPLERS, DDIMSampler, DDPMSampler, ddpm_step_x0, predict_eps  # noqa: E402
+from model.runtime.samplers import SAMPLERS, DDPMSampler, ddpm_step_x0, predict_eps  # noqa: E402
 
 NATIVE8 = NoiseSchedule(ScheduleConfig(steps=8, kind="cosine"))
 
@@ -192,3 +192,38 @@ def test_only_the_ancestral_sampler_draws_noise():
     ddpm, ddim = SamplerSpec("ddpm", 8).build(NATIVE8, "x0"), SamplerSpec("ddim", 8).build(NATIVE8, "x0")
     assert [ddpm.needs_noise(sp) for sp in ddpm.next_steps()] == [True] * 7 + [False]
     assert not any(ddim.needs_noise(sp) for sp in ddim.next_steps())
+
+
+# ----------------------------------------------------------------------------- the one sampler choice
+from model.runtime.samplers import SAMPLER_NAMES  # noqa: E402
+
+
+def test_sampler_spec_parses_text_and_json_with_one_list_of_names():
+    assert SAMPLER_NAMES == tuple(SAMPLERS) == ("ddpm", "ddim")
+    assert SamplerSpec.parse("ddim:4") == SamplerSpec("ddim", 4) == SamplerSpec.parse(" DDIM : 4 ")
+    assert SamplerSpec.parse("ddpm", default_steps=0) == SamplerSpec("ddpm", 0)  # a placeholder, kept
+    for text, message in (("euler:10", r"sampler 'euler:10': expected ddpm\[:STEPS\] or ddim\[:STEPS\]"),
+                          ("ddim:0", "STEPS must be >= 1"), ("ddim:x", "STEPS must be an integer"),
+                          ("ddim", "expected NAME:STEPS"), ("ddim:", "expected NAME:STEPS")):
+        with pytest.raises(ValueError, match=message):
+            SamplerSpec.parse(text)
+    with pytest.raises(ValueError, match="^--sampler 'x'"):
+        SamplerSpec.parse("x", field="--sampler")
+    spec = SamplerSpec("ddim", 5)
+    assert SamplerSpec.from_dict(spec.to_dict()) == spec
+    for bad in ({"name": "ddim"}, {"name": "ddim", "steps": 2, "eta": 0}, {"name": "ddim", "steps": True},
+                {"name": 3, "steps": 2}, "ddim:2"):
+        with pytest.raises(ValueError, match="^sampler: expected"):
+            SamplerSpec.from_dict(bad)
+
+
+def test_sampler_spec_checks_name_and_steps_with_the_messages_the_service_answers():
+    with pytest.raises(ValueError) as e:
+        SamplerSpec("euler" * 10, 4).checked(100, "start.sampler")
+    assert str(e.value) == f"start.sampler.name: expected one of ['ddpm', 'ddim'], got {('euler' * 10)[:40]!r}"
+    with pytest.raises(ValueError) as e:
+        SamplerSpec("ddim", 101).checked(100)
+    assert str(e.value) == "sampler.steps: expected an integer in [1, 100], got 101"
+    assert SamplerSpec("ddim", 100).checked(100) == SamplerSpec("ddim", 100)
+    with pytest.raises(ValueError, match=r"sampler.steps: expected an integer in \[1, 100\], got 0"):
+        SamplerSpec("ddpm", 0).validate(SCHED)

@@ -96,7 +96,7 @@ def test_named_controls_for_the_cli(bundle):
     c = named_controls("walk,turn-left:3,turn-right:2", 10, m, start=start)
     assert c.shape == (10, 3)
     same = command_controls([Command("walk", 5), Command("turn-left", 3), Command("turn-right", 2)], m.fps,
-                            m.control_sign, start=start)
+                            m.dr_positive, start=start)
     np.testing.assert_array_equal(c, same)  # the CLI's named controls are the runtime's commands
     assert np.all(np.diff(c[5:8, 2]) > 0) and np.all(np.diff(c[7:, 2]) < 0)  # dr > 0 turns left; ramped
     np.testing.assert_allclose(named_controls("stop", 3, m), 0.0)

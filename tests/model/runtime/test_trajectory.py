@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from model.runtime.trajectory import (
+    RootTrack,
     controls_from_states,
     frame_states,
     generation_trajectory,
@@ -124,3 +125,26 @@ def test_reversed_controls_retrace_the_path_backwards():
 
 def test_wrap_angle():
     np.testing.assert_allclose(wrap_angle(np.array([0.0, 3 * math.pi, -3.5 * math.pi])), [0.0, -math.pi, 0.5 * math.pi])
+
+
+@pytest.mark.parametrize("chunks", [[1], [4], [3, 1, 7], [60]])
+def test_root_track_gives_the_generation_trajectory_bit_for_bit_in_any_chunks(chunks):
+    """A job takes its roots a step (or a pushed control) at a time: the same sums as the whole
+    trajectory at once, so a stream's roots are a request's; past the controls the last is held."""
+    rng = np.random.default_rng(4)
+    last, ctl = rng.normal(0, 0.1, 3).astype(np.float32), rng.normal(0, 0.1, (60, 3)).astype(np.float32)
+    whole = generation_trajectory(last, ctl)
+    track, got, i = RootTrack(last), [], 0
+    for c in np.array_split(ctl, 6):  # controls arrive in parts; every root they make known is taken
+        track.push(c)
+        while track.known:
+            got.append(track.take(min(chunks[i % len(chunks)], track.known)))
+            i += 1
+    got = np.concatenate(got)[:60]  # the 61st root (after the last control) is past the request
+    assert got.dtype == np.float32 and got.tobytes() == whole.tobytes()
+    held = RootTrack(last)
+    held.push(ctl[:2])
+    more = held.take(5, hold=True)  # frames 3 and 4 repeat control 1
+    np.testing.assert_array_equal(more, generation_trajectory(last, np.concatenate([ctl[:2], ctl[1:2].repeat(3, 0)])))
+    with pytest.raises(AssertionError, match="known"):
+        RootTrack(last).take(2)

@@ -1,6 +1,6 @@
 """How closely a BVH export follows the positions it was made from (the numbers of docs/SERVICE.md).
 
-    python -m model.eval.bvh_export [--bundle modiff/bundles/default] [--seeds 4] [--frames 80]
+    python -m model.eval.bvh_export_check [--bundle modiff/bundles/default] [--seeds 4] [--frames 80]
 
 Recorded clips (every clip of data/prepared/humanoid3d.npz and cmu21.npz): the joint position
 error of the exported rigid skeleton, mean / 90th percentile / max in cm. Generated clips (the
