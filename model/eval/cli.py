@@ -59,6 +59,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
     parser.add_argument("--max-clips", type=int, default=None, help="evaluate at most N held-back clips")
     parser.add_argument("--horizon", type=int, default=None, help="frames to generate (default: the rest of each clip)")
+    parser.add_argument("--split", choices=("segment", "take"), default="segment",
+                        help="how the test clips are held back: 'segment' (default: the training's split by 4 s "
+                             "segment, so test segments may share a take with training segments) or 'take' (the "
+                             "same fractions and seed over whole takes, a clip's take being its source file; "
+                             "report.json's data.training_split says which of them the training's segment split "
+                             "trained on)")
     parser.add_argument("--split-val", type=float, default=None,
                         help="validation fraction of the training's segment split (default: the training default, 0.1)")
     parser.add_argument("--split-test", type=float, default=None,
@@ -120,12 +126,17 @@ def run(args: argparse.Namespace) -> int:
             val_fraction=P.DEFAULT_VAL_FRACTION if args.split_val is None else args.split_val,
             test_fraction=P.DEFAULT_TEST_FRACTION if args.split_test is None else args.split_test,
             seed=P.DEFAULT_SPLIT_SEED if args.split_seed is None else args.split_seed,
-            all_clips=args.all_clips,
+            all_clips=args.all_clips, split=args.split,
         )
     except (OSError, KeyError, ValueError) as e:
         log.error("--data %s: %s", args.data, e)
         return 2
-    log.info("%d test clips from %s (%s)", len(test.indices), test.file, ", ".join(sorted(set(test.sources))))
+    log.info("%d test clips from %s (%s; split by %s)", len(test.indices), test.file,
+             ", ".join(sorted(set(test.sources))), test.split)
+    trained = [i for i, part in zip(test.indices.tolist(), test.training_parts or []) if part == "train"]
+    if trained and not args.all_clips:
+        log.warning("%d of the %d test clips are in the training part of the training's segment split (a model "
+                    "trained on it has trained on them): %s", len(trained), len(test.indices), trained)
     sources = []
     for text in args.bundle:
         label, path = parse_source_arg(text)

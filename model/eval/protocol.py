@@ -1,15 +1,17 @@
 """The evaluation protocol of the paper's Tables I and II, batched over clips and seeds.
 
-Test clips are the test segments of a prepared clip file (the training's split, never trained
-on). Each clip is conditioned on its first T_h recorded frames and on its recorded controls, and
-the model generates the rest; the recorded clips, measured by the same code, give the reference
-row.
+Test clips are the test part of a split of a prepared clip file: by segment (``split="segment"``,
+the training's split, so never trained on), or by take (``split="take"``: whole source takes, so
+no test clip shares a take with a training clip of a model trained on that split). Each clip is
+conditioned on its first T_h recorded frames and on its recorded controls, and the model
+generates the rest; the recorded clips, measured by the same code, give the reference row.
 
 - Table I ("complete"): the history is complete.
 - Table II ("incomplete"): the right-arm joints of the T_h history frames are missing. The model
   generates the continuation from that incomplete context (``INCOMPLETE_CONTEXTS``: the raw
   coordinates set to 0, the paper's wording; the training mean pose; or filled by reconstruction
-  first) and reconstructs the missing joints with the runtime's reconstruct.
+  first) and reconstructs the missing joints with the runtime's reconstruct, fed the same
+  context (``RECONSTRUCTION_FEEDS``): raw zeros for the "zero" context, the mean pose otherwise.
 
 Every clip is sampled with ``seeds`` seeds; one model call takes all clips and seeds together.
 Metrics are computed per seed over all test clips, then reported as mean and spread over seeds.
@@ -40,6 +42,21 @@ INCOMPLETE_CONTEXTS = {
     "mean": "missing joints replaced by the training mean pose (0 after normalization)",
     "reconstructed": "missing joints filled by reconstruction first",
 }
+# What Table II's reconstruction (RMSE_re) is fed in place of the missing joints, per context.
+# "mean" is the runtime's reconstruct as the service runs it (missing values are 0 in normalized
+# space); "zero" feeds its forward pass the raw zeros of the generation context (``_reconstruct_history``).
+# The "reconstructed" context is the mean-fed reconstruction itself.
+RECONSTRUCTION_FEEDS = {"zero": "zero", "mean": "mean", "reconstructed": "mean"}
+RECONSTRUCTION_DESCRIPTIONS = {
+    "zero": "reconstruction fed the missing joints as raw zeros (its forward pass generates from the zeroed history)",
+    "mean": "reconstruction fed the missing joints as the training mean pose (the runtime's reconstruct, "
+            "missing values 0 after normalization)",
+}
+# How the test clips are chosen (``load_test_set``'s ``split``).
+SPLITS = {
+    "segment": "split by segment (the training's split: model.data.clips.split_data over the clips' segment)",
+    "take": "split by take (the same split over whole takes, a clip's take being its source file)",
+}
 WORST_FRAMES = 8  # worst frames listed per row in report.json (the figure draws the first 4)
 SEED_STRIDE = 1_000_003  # row seed = (seed0 + k) * SEED_STRIDE + clip index in the file
 # The training's split (model.nn.config.TrainConfig: val_fraction, test_fraction, split_seed).
@@ -58,6 +75,10 @@ class TestSet:
     indices: np.ndarray  # (N,) index of each clip in the file
     sources: list[str]  # source file name per clip
     file: str  # the data file's name (no directory)
+    split: str = "segment"  # how the clips were chosen (SPLITS)
+    # Part ("train", "val", "test") of each clip in the training's segment split (the same
+    # fractions and seed): "train" = a model trained on that split has trained on the clip.
+    training_parts: list[str] | None = None
 
     @property
     def poses(self) -> np.ndarray:
@@ -120,6 +141,7 @@ def load_test_set(
     seed: int = DEFAULT_SPLIT_SEED,
     all_clips: bool = False,
     part: str = "test",
+    split: str = "segment",
 ) -> TestSet:
     """Read a prepared clip file and keep its test clips (or every clip with ``all_clips``, or
     another part of the split with ``part``).
@@ -127,10 +149,16 @@ def load_test_set(
     Args:
         path: the ``.npz`` written by ``modiff prepare``.
         max_clips: keep at most this many test clips, spread evenly over the split.
-        val_fraction, test_fraction, seed: the training's split (``test_indices``).
+        val_fraction, test_fraction, seed: the split's fractions and seed (``test_indices``).
+        split: "segment" (the training's split) or "take": the same split over whole takes (a
+            clip's take is its ``source``), so a test take has no clip in the training part.
+            ``TestSet.training_parts`` says where each kept clip lies in the training's segment
+            split (the same fractions and seed), i.e. whether a model trained on it saw the clip.
     """
     from model.data.dataset import PreparedData
 
+    if split not in SPLITS:
+        raise ValueError(f"split: expected one of {list(SPLITS)}, got {split!r}")
     path = Path(path)
     with np.load(path, allow_pickle=False) as z:
         clips = np.asarray(z["clips"], np.float32)
@@ -142,15 +170,32 @@ def load_test_set(
         start = np.asarray(z["start"]) if {"segment", "source", "start"} <= set(z.files) else None
     if clips.ndim != 3 or clips.shape[2] != skeleton.pose_dim + 3:
         raise ValueError(f"{path.name}: clips: expected (N, T, {skeleton.pose_dim + 3}), got {clips.shape}")
-    by = segment
-    if start is not None:  # a prepared file: split as training splits it
-        by = PreparedData(clips, skeleton, fps, np.asarray(names), segment, start, **labels)
-    idx = np.arange(len(clips)) if all_clips else test_indices(by, val_fraction, test_fraction, seed, part)
+    if split == "take" and not any(names):
+        raise ValueError(f"{path.name}: no `source` per clip, so no takes to split by (use the segment split)")
+    groups = segment if split == "segment" else take_index(names)
+
+    def split_by(group: np.ndarray):
+        if start is None:  # a bare clip file: split by the groups alone
+            return group
+        # a prepared file: split as training splits it, with the groups as its segments
+        return PreparedData(clips, skeleton, fps, np.asarray(names), group, start, **labels)
+
+    idx = np.arange(len(clips)) if all_clips else test_indices(split_by(groups), val_fraction, test_fraction, seed,
+                                                               part)
     if len(idx) == 0:
-        raise ValueError(f"{path.name}: the {part} split is empty ({len(np.unique(segment))} segments)")
+        raise ValueError(f"{path.name}: the {part} split is empty ({len(np.unique(groups))} {split}s)")
     if max_clips is not None and max_clips < len(idx):
         idx = idx[np.unique(np.linspace(0, len(idx) - 1, max_clips).round().astype(int))]
-    return TestSet(clips[idx], skeleton, fps, idx, [names[i] for i in idx], path.name)
+    training = split_parts(split_by(segment), (1.0 - val_fraction - test_fraction, val_fraction, test_fraction), seed)
+    part_of = {int(i): name for name, members in zip(SPLIT_PARTS, training) for i in members}
+    return TestSet(clips[idx], skeleton, fps, idx, [names[i] for i in idx], path.name, split=split,
+                   training_parts=[part_of[int(i)] for i in idx])
+
+
+def take_index(names) -> np.ndarray:
+    """(N,) index of each clip's take: the take is the clip's source file, which all the
+    segments cut from one take share (a looped cycle is one segment and one take)."""
+    return np.unique(np.asarray(names).astype(str), return_inverse=True)[1].astype(np.int64)
 
 
 @dataclass(frozen=True)
@@ -305,6 +350,29 @@ def _progress(total: int, enabled: bool):
     return tqdm(total=total, desc="modiff eval", unit="call")
 
 
+@dataclass
+class _Inputs:
+    """The arrays every model of one evaluation is measured on (``_inputs``)."""
+
+    poses: np.ndarray  # (N, T_h + F, P) recorded poses: history, then the frames to generate
+    controls: np.ndarray  # (N, T_h + F, 3) recorded controls
+    reference: np.ndarray  # (N, B) recorded bone lengths (cm), whole clips
+    seeds: np.ndarray  # (K, N) row seeds
+    arm: list[int]  # the right-arm joints, missing in Table II's history
+    arm_cols: np.ndarray  # (P,) bool: their pose values
+    arm_bones: list[int]  # the bones whose child joint is missing
+    T_h: int
+    F: int
+    skeleton: Skeleton
+    fps: float
+    indices: np.ndarray  # (N,) clip index in the file
+
+    @property
+    def bone_names(self) -> list[str]:
+        sk = self.skeleton
+        return [f"{sk.joints[p]}-{sk.joints[c]}" for p, c in sk.bones()]
+
+
 def evaluate(
     test: TestSet,
     sources: list[Source],
@@ -324,6 +392,30 @@ def evaluate(
     """
     if not sources:
         raise ValueError("evaluate: no model to evaluate (give --bundle or --run)")
+    inp = _inputs(test, protocol, _history_frames(test, sources))
+    recorded, recorded_peak = _recorded_row(inp, protocol)
+    bar = _progress(len(settings) * sum(_calls(s, protocol) for s in sources), progress)
+    results, examples, worst = [], {}, {}
+    try:
+        for setting in settings:
+            results.append(_evaluate_setting(setting, sources, recorded, recorded_peak, inp, protocol, bar,
+                                             examples, worst))
+    finally:
+        if bar is not None:
+            bar.close()
+    report = {
+        "data": _data_section(test, inp),
+        "protocol": protocol.to_dict(),
+        "bones": inp.bone_names,
+        "models": [s.describe() for s in sources],
+        "settings": results,
+    }
+    return EvalResult(report, examples, inp.controls[0], worst)
+
+
+def _history_frames(test: TestSet, sources: list[Source]) -> int:
+    """The models' common T_h, after checking that each fits the data (skeleton, fps), with a
+    warning for a model whose training data or test split may differ from this test set."""
     sk, fps = test.skeleton, test.fps
     for s in sources:
         if s.skeleton.pose_dim != sk.pose_dim or s.skeleton.joints != sk.joints:
@@ -339,114 +431,187 @@ def evaluate(
     t_hs = {s.history_frames for s in sources}
     if len(t_hs) != 1:
         raise ValueError(f"models differ in history length T_h {sorted(t_hs)}: the reference rows would differ")
-    T_h = t_hs.pop()
+    return t_hs.pop()
+
+
+def _inputs(test: TestSet, protocol: Protocol, T_h: int) -> _Inputs:
+    """The recorded frames, reference bone lengths, row seeds and Table II's missing arm."""
+    sk = test.skeleton
     N, T, P = test.poses.shape
     F = T - T_h if protocol.horizon is None else min(int(protocol.horizon), T - T_h)
     if F < 1:
         raise ValueError(f"clips of {T} frames leave nothing to generate after T_h = {T_h}")
-    K = protocol.seeds
-    poses = test.poses[:, : T_h + F].astype(np.float64)  # (N, T_h + F, P)
-    controls = test.controls[:, : T_h + F].astype(np.float64)
-    reference = M.reference_bone_lengths(test.poses, sk)  # (N, B), whole recorded clips
-    seeds = row_seeds(test.indices, K, protocol.seed0)  # (K, N)
     arm = M.right_arm_joints(sk)
-    arm_bones = M.bones_touching(sk, arm)
     arm_cols = np.zeros(P, bool)
     for j in arm:
         arm_cols[3 * j: 3 * j + 3] = True
+    return _Inputs(
+        poses=test.poses[:, : T_h + F].astype(np.float64), controls=test.controls[:, : T_h + F].astype(np.float64),
+        reference=M.reference_bone_lengths(test.poses, sk),
+        seeds=row_seeds(test.indices, protocol.seeds, protocol.seed0),
+        arm=arm, arm_cols=arm_cols, arm_bones=M.bones_touching(sk, arm), T_h=T_h, F=F, skeleton=sk, fps=test.fps,
+        indices=test.indices,
+    )
 
-    # The recorded data: the same code on the same frames.
+
+def _recorded_row(inp: _Inputs, protocol: Protocol) -> tuple[Measurement, float]:
+    """The recorded data's row (the same code on the same frames) and its peak footstep count
+    (f_est_rel = f_est / this)."""
     recorded = Measurement("Recorded data", recorded=True)
-    values, steps, per_bone, (frame_err, frame_bone) = measure_motion(poses, controls, T_h, reference, sk, fps,
-                                                                      protocol)
-    recorded_peak = steps.f_max  # the recorded data's peak count: f_est_rel = f_est / this
-    values["f_est_rel"] = _ratio(steps.f_est, recorded_peak)
+    values, steps, per_bone, (frame_err, frame_bone) = measure_motion(
+        inp.poses, inp.controls, inp.T_h, inp.reference, inp.skeleton, inp.fps, protocol)
+    values["f_est_rel"] = _ratio(steps.f_est, steps.f_max)
     recorded.add(values)
     recorded.add_footsteps(steps, per_bone)
-    recorded.extra["worst_frames"] = _worst_list(frame_err[None], frame_bone[None], None, test.indices, T_h, sk)
-    bone_names = [f"{sk.joints[p]}-{sk.joints[c]}" for p, c in sk.bones()]
+    recorded.extra["worst_frames"] = _worst_list(frame_err[None], frame_bone[None], None, inp.indices, inp.T_h,
+                                                 inp.skeleton)
+    return recorded, steps.f_max
 
+
+def _feeds(src: Source, protocol: Protocol) -> list[str]:
+    """The reconstructions Table II needs from ``src`` (``RECONSTRUCTION_FEEDS``), "mean" first:
+    the mean-fed one always (the service's; the "reconstructed" context is it), the zero-fed one
+    when the "zero" context is measured. None for a source that cannot reconstruct."""
+    if not (protocol.incomplete and src.can_reconstruct):
+        return []
+    return ["mean"] + (["zero"] if any(c == "zero" for _, c in protocol.conditions) else [])
+
+
+def _calls(src: Source, protocol: Protocol) -> int:
+    """Model calls per setting for ``src``: one generate, and for Table II one reconstruct fed
+    the mean pose and two (forward, then backward) fed raw zeros."""
+    return 1 + sum({"mean": 1, "zero": 2}[f] for f in _feeds(src, protocol))
+
+
+def _evaluate_setting(setting, sources, recorded, recorded_peak, inp, protocol, bar, examples, worst) -> dict:
+    """report.json's entry of one setting: Table I ("complete") and each Table II condition."""
     conditions = ["complete"] + [key for key, _ in protocol.conditions]
-    calls = sum(1 + (protocol.incomplete and s.can_reconstruct) for s in sources)  # (reconstruct and) generate
-    bar = _progress(len(settings) * calls, progress)
-    results, examples, worst = [], {}, {}
-    try:
-        for setting in settings:
-            rows_of = {c: [recorded] for c in conditions}
-            for c in conditions:
-                examples[(setting.slug, c)] = {"Recorded data": poses[0]}
-                worst[(setting.slug, c)] = {}
-            for src in sources:
-                rows = _evaluate_source(src, setting, protocol, poses, controls, T_h, F, reference, seeds,
-                                        arm_cols, arm_bones, sk, fps, bar, examples, worst, test.indices,
-                                        recorded_peak)
-                for c in conditions:
-                    rows_of[c].append(rows[c])
-            entry = {"setting": setting.to_dict(), "label": setting.label, "slug": setting.slug,
-                     "complete": {"rows": [r.summary() for r in rows_of["complete"]]}}
-            for key, context in protocol.conditions:
-                inc = [r.summary() for r in rows_of[key]]
-                for metric in ("rmse_ge", "rmse_re", "pos_rmse_re"):
-                    inc[0]["metrics"][metric] = {"mean": None, "std": None, "per_seed": []}
-                entry[key] = {"context": context, "description": INCOMPLETE_CONTEXTS[context], "rows": inc}
-            results.append(entry)
-    finally:
-        if bar is not None:
-            bar.close()
-    report = {
-        "data": {"file": test.file, "clips": int(N), "clip_indices": test.indices.tolist(),
-                 "sources": sorted(set(test.sources)),
-                 "frames": int(T_h + F), "history_frames": int(T_h), "generated_frames": int(F), "fps": fps,
-                 "skeleton": sk.name, "unit_cm": sk.unit_cm, "missing_joints": [sk.joints[j] for j in arm],
-                 "heel_joints": [sk.joints[j] for j in sk.heels], "toe_joints": [sk.joints[j] for j in sk.toes]},
-        "protocol": protocol.to_dict(),
-        "bones": bone_names,
-        "models": [s.describe() for s in sources],
-        "settings": results,
-    }
-    return EvalResult(report, examples, controls[0], worst)
+    rows_of = {c: [recorded] for c in conditions}
+    for c in conditions:
+        examples[(setting.slug, c)] = {"Recorded data": inp.poses[0]}
+        worst[(setting.slug, c)] = {}
+    for src in sources:
+        rows = _evaluate_source(src, setting, protocol, inp, bar, examples, worst, recorded_peak)
+        for c in conditions:
+            rows_of[c].append(rows[c])
+    entry = {"setting": setting.to_dict(), "label": setting.label, "slug": setting.slug,
+             "complete": {"rows": [r.summary() for r in rows_of["complete"]]}}
+    for key, context in protocol.conditions:
+        inc = [r.summary() for r in rows_of[key]]
+        for metric in ("rmse_ge", "rmse_re", "pos_rmse_re"):
+            inc[0]["metrics"][metric] = {"mean": None, "std": None, "per_seed": []}
+        feed = RECONSTRUCTION_FEEDS[context]
+        entry[key] = {"context": context, "description": INCOMPLETE_CONTEXTS[context], "rows": inc,
+                      "reconstruction": feed, "reconstruction_description": RECONSTRUCTION_DESCRIPTIONS[feed]}
+    return entry
 
 
-def _evaluate_source(src, setting, protocol, poses, controls, T_h, F, reference, seeds, arm_cols, arm_bones,
-                     sk, fps, bar, examples, worst, clip_indices, recorded_peak):
+def _data_section(test: TestSet, inp: _Inputs) -> dict:
+    """report.json's ``data``: the file, the clips and what Table II leaves out."""
+    sk = test.skeleton
+    parts = test.training_parts or []
+    return {"file": test.file, "clips": int(len(test.indices)), "clip_indices": test.indices.tolist(),
+            "sources": sorted(set(test.sources)),
+            "split": test.split, "split_description": SPLITS.get(test.split, test.split),
+            # where the clips lie in the training's segment split (same fractions and seed):
+            # "train" = a model trained on that split (the shipped default) has trained on them
+            "training_split": {name: [int(i) for i, q in zip(test.indices, parts) if q == name]
+                               for name in SPLIT_PARTS} if parts else None,
+            "frames": int(inp.T_h + inp.F), "history_frames": int(inp.T_h), "generated_frames": int(inp.F),
+            "fps": test.fps, "skeleton": sk.name, "unit_cm": sk.unit_cm,
+            "missing_joints": [sk.joints[j] for j in inp.arm],
+            "heel_joints": [sk.joints[j] for j in sk.heels], "toe_joints": [sk.joints[j] for j in sk.toes]}
+
+
+def _evaluate_source(src, setting, protocol, inp, bar, examples, worst, recorded_peak):
     """Table I (and II) rows of one model under one setting: {condition key: Measurement}."""
-    K, N = seeds.shape
-    P = poses.shape[-1]
+    K, N = inp.seeds.shape
+    P = inp.poses.shape[-1]
+    T_h, F = inp.T_h, inp.F
     run_as = setting.concrete(src)  # "default" -> this model's own sampler
-    hist = np.broadcast_to(poses[None, :, :T_h], (K, N, T_h, P)).reshape(K * N, T_h, P)
-    ctl = np.broadcast_to(controls[None], (K,) + controls.shape).reshape(K * N, T_h + F, 3)
-    flat_seeds = seeds.reshape(-1)
+    hist = np.broadcast_to(inp.poses[None, :, :T_h], (K, N, T_h, P)).reshape(K * N, T_h, P)
+    ctl = np.broadcast_to(inp.controls[None], (K,) + inp.controls.shape).reshape(K * N, T_h + F, 3)
+    flat_seeds = inp.seeds.reshape(-1)
     conditions = [("complete", None)] + protocol.conditions
 
-    filled = None
-    if protocol.incomplete and src.can_reconstruct:
-        # Reconstruction window: the T_h past frames with the right arm missing, then T_h frames
-        # to come (all missing) under their recorded controls: the paper generates those forward,
-        # reverses time and fills the holes (Sec. III-E).
-        W = min(2 * T_h, T_h + F)
-        window = np.broadcast_to(poses[None, :, :W], (K, N, W, P)).reshape(K * N, W, P).astype(np.float32).copy()
-        window[:, :T_h, arm_cols] = np.nan
-        window[:, T_h:] = np.nan
-        t0 = time.perf_counter()
-        out = src.reconstruct(window, ctl[:, :W].astype(np.float32), flat_seeds, run_as)
-        _tick(bar, f"{src.label}: reconstruct", t0)
-        filled = np.asarray(out, np.float64)[:, :T_h]  # (K*N, T_h, P)
+    filled = {feed: _reconstruct_history(src, run_as, inp, ctl, flat_seeds, bar, feed)
+              for feed in _feeds(src, protocol)}  # RECONSTRUCTION_FEEDS -> (K*N, T_h, P)
+    contexts = [hist] + [_incomplete_history(src, hist, context, filled.get("mean"), inp.arm_cols)
+                         for _, context in conditions[1:]]
+    generated = _generate(src, run_as, contexts, ctl, flat_seeds, F, bar).reshape(len(contexts), K, N, F, P)
 
-    # One generate call for every clip and seed, complete and incomplete contexts together.
-    contexts = [hist]
-    for _, context in conditions[1:]:
-        if context == "reconstructed" and filled is None:
-            log.warning("%s cannot reconstruct: its reconstructed Table II context is the mean-pose one", src.label)
-            context = "mean"
-        if context == "reconstructed":
-            contexts.append(filled)
-            continue
-        damaged = hist.copy()
-        # "zero": the paper's "set to zero" (raw coordinates 0). "mean": the training mean pose,
-        # which the network sees as 0 after normalization: milder, and not what diffusion data
-        # dropout trains on (dropout feeds the forward-diffused context x_s, Sec. III-D).
-        damaged[:, :, arm_cols] = 0.0 if context == "zero" else src.pose_mean[arm_cols]
-        contexts.append(damaged)
+    rows = {}
+    for c, (condition, context) in enumerate(conditions):
+        rec = filled.get(RECONSTRUCTION_FEEDS[context]) if context else None  # this condition's reconstruction
+        row, errs, which = _measure_generated(src, condition, generated[c], rec, inp, protocol, recorded_peak)
+        row.extra["sampler"] = {**run_as.to_dict(), "label": run_as.label}
+        row.extra["worst_frames"] = _worst_list(errs, which, inp.seeds, inp.indices, T_h, inp.skeleton)
+        gen = generated[c]
+        worst[(setting.slug, condition)][src.label] = [
+            (inp.poses[n, T_h + f], gen[k, n, f], f"clip {inp.indices[n]}, seed {inp.seeds[k, n]}, frame {T_h + f}: "
+                                                  f"{errs[k, n, f]:.0%} off")
+            for k, n, f in M.worst_frames(errs, 4)]
+        example = np.concatenate([inp.poses[0, :T_h], gen[0, 0]], axis=0)
+        if condition != "complete":
+            example[:T_h] = rec[0] if rec is not None else contexts[c][0]  # reconstructed arm in green
+        examples[(setting.slug, condition)][src.label] = example
+        rows[condition] = row
+    return rows
+
+
+def _reconstruct_history(src, run_as, inp: _Inputs, ctl, flat_seeds, bar, feed: str = "mean") -> np.ndarray:
+    """Table II's reconstruction (``RMSE_re``): ``(K*N, T_h, P)`` history frames with the right arm
+    filled by ``src.reconstruct``.
+
+    The window: the T_h past frames with the right arm missing, then T_h frames to come (all
+    missing) under their recorded controls: the paper generates those forward, reverses time and
+    fills the holes (Sec. III-E). ``feed`` "mean": one call, the missing values fed as the mean
+    pose (the runtime's reconstruct). ``feed`` "zero": the same procedure with the forward pass
+    fed raw zeros, in two calls: (1) the forward pass alone, from the history with its arm set to
+    0 and observed; (2) the window with the arm missing and those forward frames observed, whose
+    forward pass then keeps the observed frames and whose backward pass fills the arm. The row's
+    noise draws are the mean-fed call's (a row's forward and backward jobs draw the same noise
+    whatever their context), so the two feeds differ in what the forward pass saw only.
+    """
+    K, N = inp.seeds.shape
+    P, T_h = inp.poses.shape[-1], inp.T_h
+    W = min(2 * T_h, T_h + inp.F)
+    window = np.broadcast_to(inp.poses[None, :, :W], (K, N, W, P)).reshape(K * N, W, P).astype(np.float32).copy()
+    window[:, T_h:] = np.nan
+    controls = ctl[:, :W].astype(np.float32)
+    if feed == "zero":
+        forward = window.copy()
+        forward[:, :T_h, inp.arm_cols] = 0.0
+        t0 = time.perf_counter()
+        ahead = np.asarray(src.reconstruct(forward, controls, flat_seeds, run_as), np.float32)
+        _tick(bar, f"{src.label}: reconstruct, forward pass from raw zeros", t0)
+        window[:, T_h:] = ahead[:, T_h:W]
+    window[:, :T_h, inp.arm_cols] = np.nan
+    t0 = time.perf_counter()
+    out = src.reconstruct(window, controls, flat_seeds, run_as)
+    _tick(bar, f"{src.label}: reconstruct" + (", backward pass" if feed == "zero" else ""), t0)
+    return np.asarray(out, np.float64)[:, :T_h]
+
+
+def _incomplete_history(src, hist: np.ndarray, context: str, filled, arm_cols: np.ndarray) -> np.ndarray:
+    """The ``(K*N, T_h, P)`` history that Table II's generation under ``context`` starts from."""
+    if context == "reconstructed" and filled is None:
+        log.warning("%s cannot reconstruct: its reconstructed Table II context is the mean-pose one", src.label)
+        context = "mean"
+    if context == "reconstructed":
+        return filled
+    damaged = hist.copy()
+    # "zero": the paper's "set to zero" (raw coordinates 0). "mean": the training mean pose,
+    # which the network sees as 0 after normalization: milder, and not what diffusion data
+    # dropout trains on (dropout feeds the forward-diffused context x_s, Sec. III-D).
+    damaged[:, :, arm_cols] = 0.0 if context == "zero" else src.pose_mean[arm_cols]
+    return damaged
+
+
+def _generate(src, run_as, contexts: list[np.ndarray], ctl, flat_seeds, F: int, bar) -> np.ndarray:
+    """One generate call for every clip and seed, complete and incomplete contexts together:
+    ``(len(contexts) * K * N, F, P)``."""
+    P = contexts[0].shape[-1]
     batch_hist = np.concatenate(contexts).astype(np.float32)
     batch_ctl = np.concatenate([ctl] * len(contexts)).astype(np.float32)
     batch_seeds = np.concatenate([flat_seeds] * len(contexts))
@@ -455,44 +620,37 @@ def _evaluate_source(src, setting, protocol, poses, controls, T_h, F, reference,
     _tick(bar, f"{src.label}: generate {len(batch_seeds)} x {F} frames", t0)
     if generated.shape != (len(batch_seeds), F, P):
         raise ValueError(f"{src.label}: generate returned {generated.shape}, expected {(len(batch_seeds), F, P)}")
-    generated = generated.reshape(len(contexts), K, N, F, P)
+    return generated
 
-    rows = {}
-    for c, (condition, _) in enumerate(conditions):
-        row = Measurement(src.label)
-        gen = generated[c]  # (K, N, F, P)
-        errs, which = [], []
-        for k in range(K):
-            full = np.concatenate([poses[:, :T_h], gen[k]], axis=1)  # recorded history + generation
-            values, steps, per_bone, (err, bone) = measure_motion(full, controls, T_h, reference, sk, fps, protocol)
-            values["f_est_rel"] = _ratio(steps.f_est, recorded_peak)
-            if condition != "complete":
-                values["rmse_ge"] = values["rmse"]
-                values["rmse_re"] = values["pos_rmse_re"] = float("nan")  # a source without reconstruction
-                if filled is not None:
-                    past = filled.reshape(K, N, T_h, P)[k]
-                    values["rmse_re"] = M.bone_length_errors(past, reference, sk, bones=arm_bones)[0]
-                    mask = np.broadcast_to(arm_cols, past.shape)
-                    values["pos_rmse_re"] = M.masked_rmse(past, poses[:, :T_h], mask, sk.unit_cm)
-            row.add(values)
-            row.add_footsteps(steps, per_bone)
-            errs.append(err)
-            which.append(bone)
-        div = M.diversity(gen, sk.unit_cm)
-        row.per_seed["diversity"] = [div]
-        errs, which = np.stack(errs), np.stack(which)  # (K, N, F)
-        row.extra["sampler"] = {**run_as.to_dict(), "label": run_as.label}
-        row.extra["worst_frames"] = _worst_list(errs, which, seeds, clip_indices, T_h, sk)
-        worst[(setting.slug, condition)][src.label] = [
-            (poses[n, T_h + f], gen[k, n, f], f"clip {clip_indices[n]}, seed {seeds[k, n]}, frame {T_h + f}: "
-                                             f"{errs[k, n, f]:.0%} off")
-            for k, n, f in M.worst_frames(errs, 4)]
-        example = np.concatenate([poses[0, :T_h], gen[0, 0]], axis=0)
+
+def _measure_generated(src, condition: str, gen: np.ndarray, filled, inp: _Inputs, protocol: Protocol,
+                       recorded_peak: float):
+    """The row of one condition's generated frames ``gen`` ``(K, N, F, P)`` (and, for Table II,
+    of its reconstruction ``filled`` ``(K*N, T_h, P)``, None without one); with every seed's
+    per-frame bone errors and bones ``(K, N, F)``."""
+    K, N = inp.seeds.shape
+    T_h, sk, P = inp.T_h, inp.skeleton, inp.poses.shape[-1]
+    row = Measurement(src.label)
+    errs, which = [], []
+    for k in range(K):
+        full = np.concatenate([inp.poses[:, :T_h], gen[k]], axis=1)  # recorded history + generation
+        values, steps, per_bone, (err, bone) = measure_motion(full, inp.controls, T_h, inp.reference, sk, inp.fps,
+                                                              protocol)
+        values["f_est_rel"] = _ratio(steps.f_est, recorded_peak)
         if condition != "complete":
-            example[:T_h] = filled[0] if filled is not None else contexts[c][0]  # reconstructed arm in green
-        examples[(setting.slug, condition)][src.label] = example
-        rows[condition] = row
-    return rows
+            values["rmse_ge"] = values["rmse"]
+            values["rmse_re"] = values["pos_rmse_re"] = float("nan")  # a source without reconstruction
+            if filled is not None:
+                past = filled.reshape(K, N, T_h, P)[k]
+                values["rmse_re"] = M.bone_length_errors(past, inp.reference, sk, bones=inp.arm_bones)[0]
+                mask = np.broadcast_to(inp.arm_cols, past.shape)
+                values["pos_rmse_re"] = M.masked_rmse(past, inp.poses[:, :T_h], mask, sk.unit_cm)
+        row.add(values)
+        row.add_footsteps(steps, per_bone)
+        errs.append(err)
+        which.append(bone)
+    row.per_seed["diversity"] = [M.diversity(gen, sk.unit_cm)]
+    return row, np.stack(errs), np.stack(which)  # errs, which: (K, N, F)
 
 
 def _worst_list(errs, which, seeds, clip_indices, T_h, sk) -> list[dict]:

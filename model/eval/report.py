@@ -53,6 +53,13 @@ SUMMARY = ("f_est", "f_est_rel", "v_tol95", "rmse", "bones_off_15", "bone_worst"
 TITLES = {"complete": "Table I: complete input",
           "incomplete": "Table II: incomplete input (right arm of the past frames missing)"}
 NOT_PEAKED = "†"  # marks f_est / v_tol^95 of a row whose footstep curve has not peaked in the sweep
+# Table II's columns name what the missing arm was: the generation context (RMSE_ge and the
+# footstep columns) and what the reconstruction was fed (RMSE_re), which differ for the "reconstructed"
+# context and, in reports written before both were measured, for "zero" (whose RMSE_re was mean-fed).
+CONTEXT_NAMES = {"zero": "raw zeros", "mean": "mean pose", "reconstructed": "reconstructed first"}
+FEED_NAMES = {"zero": "fed raw zeros", "mean": "fed the mean pose"}
+PAPER_STEPS = 100  # the paper's S: its Algorithm 2 (our "paper" setting) runs DDPM over all S steps
+PUBLISHED_MOGLOW_HIDDEN = 512  # the published locomotion MoGlow's coupling LSTM width
 
 
 def conditions(entry: dict) -> list[str]:
@@ -66,7 +73,22 @@ def condition_title(entry: dict, key: str) -> str:
         return TITLES["complete"]
     what = entry[key].get("description")
     head = TITLES["incomplete"] if key == "incomplete" else "Table II variant: incomplete input"
-    return f"{head}; {what}" if what else head
+    head = f"{head}; {what}" if what else head
+    return f"{head}; RMSE_re: {FEED_NAMES[_feed(entry[key])]}"
+
+
+def _feed(condition: dict) -> str:
+    """What a Table II condition's reconstruction was fed ("zero" or "mean"); "mean" in reports
+    written before the reconstruction followed the context (it was always the mean-fed one)."""
+    return condition.get("reconstruction") or "mean"
+
+
+def context_headers(condition: dict) -> dict[str, str]:
+    """Table II column headers that name the context: "RMSE_ge, raw zeros (cm)", "RMSE_re, fed the mean pose (cm)"."""
+    gen = CONTEXT_NAMES.get(condition.get("context"), condition.get("context") or "?")
+    feed = FEED_NAMES[_feed(condition)]
+    return {"rmse_ge": f"RMSE_ge, {gen} (cm)", "rmse_re": f"RMSE_re, {feed} (cm)",
+            "pos_rmse_re": f"position RMSE_re, {feed} (cm)"}
 
 
 def not_peaked(row: dict) -> int:
@@ -113,24 +135,27 @@ def format_value(entry: dict | None, decimals: int) -> str:
     return text
 
 
-def markdown_table(rows: list[dict], columns: tuple[str, ...], names: list[str] | None = None) -> str:
+def markdown_table(rows: list[dict], columns: tuple[str, ...], names: list[str] | None = None,
+                   headers: dict[str, str] | None = None) -> str:
     """One table: the first row is the recorded data, bold marks the model value closest to it.
 
-    ``names`` replaces the rows' model names in the first column. f_est and v_tol^95 of a row
-    whose footstep curve has not peaked in the sweep carry ``NOT_PEAKED``.
+    ``names`` replaces the rows' model names in the first column, ``headers`` the headers of the
+    columns it names. A column ``"KEY:TAG"`` is formatted as the metric ``KEY``. f_est and
+    v_tol^95 of a row whose footstep curve has not peaked in the sweep carry ``NOT_PEAKED``.
     """
-    header = "| Model | " + " | ".join(COLUMNS[c][0] for c in columns) + " |"
+    headers = headers or {}
+    header = "| Model | " + " | ".join(headers.get(c, COLUMNS[c.split(":")[0]][0]) for c in columns) + " |"
     lines = [header, "|" + "---|" * (len(columns) + 1)]
     recorded, models = rows[0], rows[1:]
     bold = {}
     for c in columns:
-        _, decimals, rule = COLUMNS[c]
+        _, decimals, rule = COLUMNS[c.split(":")[0]]
         target = _mean(recorded, c) if rule == "recorded" else (0.0 if rule == "zero" else None)
         bold[c] = closest_rows([_mean(r, c) for r in models], target, decimals)
     for i, row in enumerate(rows):
         cells = []
         for c in columns:
-            text = format_value(row.get("metrics", {}).get(c), COLUMNS[c][1])
+            text = format_value(row.get("metrics", {}).get(c), COLUMNS[c.split(":")[0]][1])
             if i > 0 and (i - 1) in bold[c] and text != "-":
                 text = f"**{text}**"
             if c in ("f_est", "v_tol95") and not_peaked(row) and text != "-":
@@ -164,18 +189,100 @@ def _worst_note(rows: list[dict], n: int = 4) -> list[str]:
 
 
 def summary_rows(report: dict) -> tuple[list[dict], list[str]]:
-    """The rows of ``summary_table`` and their names ("model, sampler")."""
+    """The rows of ``summary_table`` and their names ("model, sampler"; a "paper" row also names
+    the DDPM steps it ran: "[DDPM-8]")."""
     rows, names = [], []
+    steps = schedule_steps(report)
     for entry in report["settings"]:
         table = entry["complete"]["rows"]
         if not rows:
             rows.append(table[0])
             names.append(table[0]["model"])
+        name = entry.get("setting", {}).get("name", entry.get("slug"))
         for r in table[1:]:
             rows.append(r)
-            names.append(f"{r['model']}, {r.get('sampler', {}).get('label', entry['label'])}"
-                         + (" [default]" if entry.get("setting", {}).get("name", entry.get("slug")) == "default" else ""))
+            ran = f" [DDPM-{steps[r['model']]}]" if name == "paper" and steps.get(r["model"]) else ""
+            names.append(f"{r['model']}, {r.get('sampler', {}).get('label', entry['label'])}{ran}"
+                         + (" [default]" if name == "default" else ""))
     return rows, names
+
+
+def schedule_steps(report: dict) -> dict[str, int]:
+    """Model label -> its diffusion schedule's length S (models without one, MoGlow, left out)."""
+    return {m["label"]: int(m["diffusion_steps"]) for m in report.get("models", []) if m.get("diffusion_steps")}
+
+
+def paper_sampler_note(report: dict) -> str:
+    """What the "paper" setting ran for each model: DDPM over its own schedule, which is the
+    paper's 100 steps only for a model trained on S = 100."""
+    steps = schedule_steps(report)
+    if not steps:
+        return ""
+    ran = ", ".join(f"{label}: DDPM over S = {s} steps" for label, s in steps.items())
+    off = [label for label, s in steps.items() if s != PAPER_STEPS]
+    text = f"`paper` = the paper's Algorithm 2 (DDPM over the model's whole schedule, one frame kept per step): {ran}."
+    if off:
+        text += (f" The paper's schedule has S = {PAPER_STEPS} steps: these rows are DDPM-{steps[off[0]]}"
+                 if len({steps[label] for label in off}) == 1 else
+                 f" The paper's schedule has S = {PAPER_STEPS} steps: these rows are not")
+        text += f" over the model's own schedule, not the paper's {PAPER_STEPS}-step sampler."
+    return text
+
+
+def model_details(m: dict) -> str:
+    """One model as measured: kind, size and training budget (a MoGlow row names its LSTM width
+    against the published model's and its training steps)."""
+    info, tr = m.get("model") or {}, m.get("training") or {}
+    parts = []
+    if m.get("kind") == "moglow":
+        hidden = info.get("hidden")
+        parts.append(f"MoGlow `{info.get('preset', '?')}` preset: K = {info.get('flow_steps', '?')} flow steps, "
+                     f"{info.get('lstm_layers', '?')}-layer coupling LSTMs of width {hidden}"
+                     + (f" (the published model: {PUBLISHED_MOGLOW_HIDDEN})"
+                        if hidden and hidden != PUBLISHED_MOGLOW_HIDDEN else ""))
+        if info.get("pose_dropout") is not None:
+            parts.append(f"pose dropout {info['pose_dropout']:g}")
+    else:
+        name = " ".join(str(x) for x in (info.get("name"), info.get("version")) if x)
+        parts.append(" ".join(x for x in (name, f"`{info['preset']}` preset" if info.get("preset") else "") if x)
+                     or m.get("kind", "model"))
+        if m.get("diffusion_steps"):
+            parts.append(f"S = {m['diffusion_steps']} diffusion steps")
+    if tr.get("steps"):
+        parts.append(f"{tr['steps']} training steps")
+    return f"{m['label']}: " + ", ".join(p for p in parts if p)
+
+
+def context_table(entry: dict) -> str:
+    """Table II's bone-length columns under every context of one setting, each named: RMSE_ge per
+    generation context, RMSE_re per reconstruction feed (empty when only one context was run)."""
+    keys = [k for k in conditions(entry) if k != "complete"]
+    if len(keys) < 2:
+        return ""
+    columns, headers, metrics = [], {}, [dict() for _ in entry[keys[0]]["rows"]]
+    feeds_done = set()
+    for key in keys:
+        cond = entry[key]
+        h = context_headers(cond)
+        col = f"rmse_ge:{cond['context']}"
+        columns.append(col)
+        headers[col] = h["rmse_ge"]
+        for i, r in enumerate(cond["rows"]):
+            metrics[i][col] = r.get("metrics", {}).get("rmse_ge")
+    for key in keys:
+        cond = entry[key]
+        feed = _feed(cond)
+        if feed in feeds_done:
+            continue
+        feeds_done.add(feed)
+        col = f"rmse_re:{feed}"
+        columns.append(col)
+        headers[col] = context_headers(cond)["rmse_re"]
+        for i, r in enumerate(cond["rows"]):
+            metrics[i][col] = r.get("metrics", {}).get("rmse_re")
+    rows = [{"model": r["model"], "recorded": r.get("recorded", False), "metrics": m}
+            for r, m in zip(entry[keys[0]]["rows"], metrics)]
+    return markdown_table(rows, tuple(columns), headers=headers)
 
 
 def summary_table(report: dict) -> str:
@@ -189,13 +296,16 @@ def markdown_report(report: dict, figures: dict[str, list[str]] | None = None) -
     """The whole report.md: data and protocol, then per setting Table I and II and their figures."""
     d, p = report["data"], report["protocol"]
     seeds = p["seeds"]
+    which = ("the test takes of a split by take, whole takes held back"
+             if d.get("split") == "take" else "the training's held-back test segments")
     lines = [
         "# MoDiff evaluation",
         "",
-        f"Data: `{d['file']}`, {d['clips']} test clips (the training's held-back test segments: "
+        f"Data: `{d['file']}`, {d['clips']} test clips ({which}: "
         f"{', '.join(d['sources'])}) of {d['frames']} frames at {d['fps']:g} fps "
         f"(skeleton {d['skeleton']}); each clip conditioned on its first {d['history_frames']} recorded frames and "
-        f"its recorded controls, {d['generated_frames']} frames generated; {seeds} seed(s) per clip.",
+        f"its recorded controls, {d['generated_frames']} frames generated; {seeds} seed(s) per clip."
+        + training_overlap_note(d),
         "",
         f"Footsteps: a heel is in contact while its horizontal speed in the world frame is below v_tol, swept over "
         f"{p['v_tols'][0]:g}..{p['v_tols'][-1]:g} cm/s; v_tol^95 = the smallest swept v_tol whose total "
@@ -205,6 +315,8 @@ def markdown_report(report: dict, figures: dict[str, list[str]] | None = None) -
         f"(± std over seeds). Definitions: docs/EVALUATION.md.",
         "",
         "Models: " + ", ".join(f"{m['label']} ({m['kind']} `{m['path']}`)" for m in report["models"]) + ".",
+        "",
+        "As measured: " + "; ".join(model_details(m) for m in report["models"]) + ".",
         "",
         f"Frames: the generated frames, each against the recorded clip's mean bone lengths; a frame is off when "
         f"some bone is more than 15% off (`bones_off_15`: the fraction of such frames; worst: the largest relative "
@@ -225,19 +337,45 @@ def markdown_report(report: dict, figures: dict[str, list[str]] | None = None) -
         lines += _not_peaked_note(rows, p["v_tols"][-1], names)
     for entry in report["settings"]:
         lines += ["", f"## Sampler {entry['label']}"]
+        if entry.get("setting", {}).get("name") == "paper" and paper_sampler_note(report):
+            lines += ["", paper_sampler_note(report)]
         for condition in conditions(entry):
             rows = entry[condition]["rows"]
             main, extra = (TABLE_I, EXTRA_I) if condition == "complete" else (TABLE_II, EXTRA_II)
-            lines += ["", f"### {condition_title(entry, condition)}", "", markdown_table(rows, main)]
+            headers = None if condition == "complete" else context_headers(entry[condition])
+            lines += ["", f"### {condition_title(entry, condition)}", "", markdown_table(rows, main, headers=headers)]
             lines += _not_peaked_note(rows, p["v_tols"][-1])
             lines += ["", "Additional metrics (foot skating: mean heel speed while the heel is below "
                       f"{p['skate_height_cm']:g} cm; diversity: mean pairwise distance between seeds):", "",
-                      markdown_table(rows, extra), "", "Frames and foot skating under the field's definitions:", "",
+                      markdown_table(rows, extra, headers=headers), "",
+                      "Frames and foot skating under the field's definitions:", "",
                       markdown_table(rows, FRAMES + SKATING)]
             lines += _worst_note(rows)
             for fig in (figures or {}).get(f"{entry['slug']}/{condition}", []):
                 lines += ["", f"![{fig}]({fig})"]
+        by_context = context_table(entry)
+        if by_context:
+            lines += ["", "### Table II by context: what the missing right arm was", "",
+                      "RMSE_ge: generated from the history with the arm as named; RMSE_re: the paper's reconstruction "
+                      "(forward, then backward in time) with its forward pass fed the arm as named "
+                      "(docs/EVALUATION.md, \"Protocol\").", "", by_context]
     return "\n".join(lines) + "\n"
+
+
+def training_overlap_note(d: dict) -> str:
+    """A sentence on the test clips that the training's segment split trained on (empty when none,
+    or when the report does not say)."""
+    parts = d.get("training_split")
+    if not parts:
+        return ""
+    trained = parts.get("train") or []
+    if not trained:
+        return (" None of these clips is in the training part of the training's split by segment (the same fractions "
+                "and seed)." if d.get("split") == "take" else "")
+    return (f" **{len(trained)} of these {d['clips']} clips are in the training part of the training's split by "
+            f"segment** (the same fractions and seed; clips {', '.join(str(i) for i in trained)}): a model trained "
+            "on that split, as the shipped default is, has trained on them, so its rows on them measure how it fits "
+            "its training takes, not how it generalizes to unseen ones.")
 
 
 # ---------------------------------------------------------------------------------------------

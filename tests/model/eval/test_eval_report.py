@@ -236,11 +236,15 @@ def test_incomplete_table(evaluated):
     # 1 cm of noise on every filled coordinate: position RMSE about 1 cm.
     assert noisy["metrics"]["pos_rmse_re"]["mean"] == pytest.approx(1.0, rel=0.2)
     assert noisy["metrics"]["rmse_re"]["mean"] > 0.3
-    # One reconstruct and one generate call (complete + incomplete contexts together) per setting.
+    # Per setting: the mean-fed reconstruction, the zero-fed one (forward, then backward) and one
+    # generate call (complete + incomplete contexts together).
     kinds = [c[0] for c in oracle_src.calls]
-    assert kinds == ["reconstruct", "generate"] * 2
+    assert kinds == ["reconstruct", "reconstruct", "reconstruct", "generate"] * 2
     n_rows = 2 * 12  # seeds x clips
-    assert [c[1] for c in oracle_src.calls] == [n_rows, 2 * n_rows] * 2
+    assert [c[1] for c in oracle_src.calls] == [n_rows, n_rows, n_rows, 2 * n_rows] * 2
+    entry = result.report["settings"][0]["incomplete"]
+    assert entry["context"] == "zero" and entry["reconstruction"] == "zero"
+    assert "raw zeros" in entry["reconstruction_description"]
 
 
 def test_report_files(evaluated):
@@ -256,7 +260,8 @@ def test_report_files(evaluated):
     md = (out / "report.md").read_text()
     assert md.count("### Table I: complete input") == 2 and md.count("### Table II") == 2
     assert "| Model | f_est | v_tol^95 (cm/s) | μ (s) | σ (s) | RMSE (cm) |" in md
-    assert "| RMSE_ge (cm) | RMSE_re (cm) |" in md
+    assert "| RMSE_ge, raw zeros (cm) | RMSE_re, fed raw zeros (cm) |" in md
+    assert "RMSE_re: fed raw zeros" in md  # the Table II heading names both
     lines = [l for l in md.splitlines() if l.startswith("| oracle |")]
     assert lines and all("**" in l for l in lines)
     first_table = md.split("### Table I")[1].split("\n\n")[1].splitlines()
@@ -355,7 +360,7 @@ def test_a_training_run_through_the_reference_sampler(tmp_path):
     assert result.report["models"][0]["kind"] == "run"
 
 
-# --- issue 12: named samplers, Table II contexts, frames, worst frames, unpeaked curves -------------
+# --- named samplers, Table II contexts, frames, worst frames, unpeaked curves -------------
 
 
 def test_named_sampler_settings():
@@ -397,7 +402,7 @@ def test_table_two_contexts_zero_is_raw_zero_and_mean_is_the_mean_pose(tmp_path)
     assert np.all(zero[..., arm] == 0.0) and np.array_equal(zero[..., ~arm], complete[..., ~arm])
     np.testing.assert_allclose(mean[..., arm], np.broadcast_to(src.pose_mean[arm], mean[..., arm].shape), rtol=1e-6)
     # "default" ran as the model's own sampler, and the rows say so.
-    assert [c[2] for c in src.calls] == [Setting("ddim", 10, 4)] * 2
+    assert [c[2] for c in src.calls] == [Setting("ddim", 10, 4)] * 4  # 3 reconstruct calls (mean, zero), 1 generate
     entry = result.report["settings"][0]
     assert entry["incomplete"]["context"] == "zero" and "raw coordinates 0" in entry["incomplete"]["description"]
     assert entry["incomplete_mean"]["context"] == "mean" and "mean pose" in entry["incomplete_mean"]["description"]
@@ -614,3 +619,145 @@ def test_foot_lock_choices_cross_every_setting_and_stay_apart():
     assert args.foot_lock == ["on", "off"]
     with pytest.raises(SystemExit):
         parser.parse_args(["--data", "d", "--out", "o", "--foot-lock", "maybe"])
+
+
+# --- Table II: the reconstruction is fed the context it is reported under ----------------------------
+
+
+class FeedRecordingOracle(OracleSource):
+    """An oracle that keeps every reconstruct window it is given."""
+
+    def reconstruct(self, poses, controls, seeds, setting):
+        self.windows = getattr(self, "windows", []) + [np.array(poses)]
+        return super().reconstruct(poses, controls, seeds, setting)
+
+
+def test_table_two_rmse_re_is_fed_the_named_context(tmp_path):
+    test = P.load_test_set(write_data(tmp_path / "clips.npz"), all_clips=True)
+    src = FeedRecordingOracle(test.clips, "oracle", noise=0.01)
+    protocol = P.Protocol(seeds=1, incomplete_context="zero", extra_contexts=("mean", "reconstructed"))
+    result = P.evaluate(test, [src], [Setting()], protocol, progress=False)
+    arm = np.zeros(SK.pose_dim, bool)
+    for j in (6, 7, 8):
+        arm[3 * j: 3 * j + 3] = True
+    mean_fed, zero_forward, zero_backward = src.windows
+    # the mean-fed window: the arm missing, the future missing (the runtime feeds them as the mean pose)
+    assert np.isnan(mean_fed[:, :10][..., arm]).all() and np.isnan(mean_fed[:, 10:]).all()
+    assert not np.isnan(mean_fed[:, :10][..., ~arm]).any()
+    # zero-fed: the forward pass sees the arm as observed raw zeros ...
+    assert np.all(zero_forward[:, :10][..., arm] == 0.0) and np.isnan(zero_forward[:, 10:]).all()
+    # ... and the backward pass fills the arm from that forward pass's frames
+    assert np.isnan(zero_backward[:, :10][..., arm]).all() and not np.isnan(zero_backward[:, 10:]).any()
+    entry = result.report["settings"][0]
+    assert [entry[k]["reconstruction"] for k in ("incomplete", "incomplete_mean", "incomplete_reconstructed")] == [
+        "zero", "mean", "mean"]
+    mean_re = entry["incomplete_mean"]["rows"][1]["metrics"]["pos_rmse_re"]["mean"]
+    assert entry["incomplete_reconstructed"]["rows"][1]["metrics"]["pos_rmse_re"]["mean"] == mean_re
+    md = R.markdown_report(result.report)
+    table = md.split("### Table II by context")[1]
+    assert ("| RMSE_ge, raw zeros (cm) | RMSE_ge, mean pose (cm) | RMSE_ge, reconstructed first (cm) "
+            "| RMSE_re, fed raw zeros (cm) | RMSE_re, fed the mean pose (cm) |") in table
+    assert "| RMSE_ge, mean pose (cm) | RMSE_re, fed the mean pose (cm) |" in md
+
+
+def test_zero_fed_reconstruction_is_the_runtimes_procedure_with_another_forward_context(analytic_bundle_dir):
+    """Split in two calls, the reconstruction given its own mean-fed forward frames is the one-call
+    reconstruction bit for bit: the two-call procedure changes the forward pass's context only."""
+    from model.eval.sources import BundleSource
+
+    src = BundleSource(analytic_bundle_dir)
+    rng = np.random.default_rng(0)
+    norm = src.bundle.manifest.normalization
+    poses = norm.denormalize_pose(rng.normal(size=(2, 20, SK.pose_dim))).astype(np.float32)
+    controls = norm.denormalize_control(rng.normal(size=(2, 20, 3))).astype(np.float32)
+    seeds, setting = np.array([3, 4]), Setting("ddim", 2, 1)
+    arm = np.zeros(SK.pose_dim, bool)
+    arm[18:27] = True
+    window = poses.copy()
+    window[:, :10, arm] = np.nan
+    window[:, 10:] = np.nan
+    one = src.reconstruct(window, controls, seeds, setting)
+    second = window.copy()
+    second[:, 10:] = one[:, 10:]
+    np.testing.assert_array_equal(src.reconstruct(second, controls, seeds, setting), one)
+
+
+def test_split_by_take_holds_back_whole_takes(tmp_path):
+    path = tmp_path / "clips.npz"
+    write_data(path, n_segments=8)
+    with np.load(path) as z:
+        data = {k: z[k] for k in z.files}
+    data["source"] = np.array([f"take{s // 2}.txt" for s in data["segment"]])  # two segments per take
+    np.savez(path, **data)
+    by_segment, by_take = P.load_test_set(path, test_fraction=0.25), P.load_test_set(path, test_fraction=0.25,
+                                                                                    split="take")
+    takes = set(by_take.sources)
+    assert by_take.split == "take" and by_segment.split == "segment"
+    assert set(np.flatnonzero(np.isin(data["source"], list(takes)))) == set(by_take.indices)  # whole takes
+    from model.data.clips import split
+
+    take = P.take_index(data["source"])
+    assert by_take.indices.tolist() == split(take, (0.65, 0.1, 0.25), 0)[2].tolist()
+    # where the take split's clips lie in the training's (segment) split, clip by clip
+    seg_parts = split(data["segment"], (0.65, 0.1, 0.25), 0)
+    part_of = {int(i): name for name, idx in zip(("train", "val", "test"), seg_parts) for i in idx}
+    assert by_take.training_parts == [part_of[int(i)] for i in by_take.indices]
+    assert by_segment.training_parts == ["test"] * len(by_segment.indices)
+    with pytest.raises(ValueError, match="split"):
+        P.load_test_set(path, split="clip")
+
+
+def test_report_says_which_test_clips_the_training_split_trained_on(tmp_path):
+    path = tmp_path / "clips.npz"
+    write_data(path, n_segments=10)
+    with np.load(path) as z:
+        data = {k: z[k] for k in z.files}
+    data["source"] = np.array([f"take{s // 2}.txt" for s in data["segment"]])
+    np.savez(path, **data)
+    test = P.load_test_set(path, split="take", test_fraction=0.2)
+    result = P.evaluate(test, [OracleSource(test.clips, "oracle")], [Setting()],
+                        P.Protocol(seeds=1, incomplete=False), progress=False)
+    d = result.report["data"]
+    assert d["split"] == "take" and sorted(sum(d["training_split"].values(), [])) == sorted(test.indices.tolist())
+    trained = [int(i) for i, q in zip(test.indices, test.training_parts) if q == "train"]
+    assert d["training_split"]["train"] == trained
+    md = R.markdown_report(result.report)
+    assert "the test takes of a split by take" in md
+    if trained:
+        assert f"**{len(trained)} of these {len(test.indices)} clips are in the training part" in md
+
+
+def test_cli_split_option(tmp_path, analytic_bundle_dir):
+    from model.eval import cli
+
+    parser = argparse.ArgumentParser()
+    cli.add_arguments(parser)
+    assert parser.parse_args(["--data", "d", "--out", "o"]).split == "segment"
+    assert parser.parse_args(["--data", "d", "--out", "o", "--split", "take"]).split == "take"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--data", "d", "--out", "o", "--split", "clip"])
+    data = write_data(tmp_path / "clips.npz", n_segments=10)
+    out = tmp_path / "report"
+    args = parser.parse_args(["--bundle", f"analytic={analytic_bundle_dir}", "--data", str(data), "--out", str(out),
+                              "--sampler", "ddim:2", "--seeds", "1", "--split", "take", "--split-test", "0.3",
+                              "--no-incomplete", "--no-progress"])
+    assert cli.run(args) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["data"]["split"] == "take"
+
+
+def test_paper_sampler_rows_and_moglow_rows_say_what_ran():
+    report = {"models": [{"label": "m", "kind": "bundle", "path": "m", "diffusion_steps": 8,
+                          "model": {"name": "x", "version": "2.0.0", "preset": "cpu"}, "training": {"steps": 9300}},
+                         {"label": "g", "kind": "moglow", "path": "g", "diffusion_steps": None,
+                          "model": {"name": "moglow", "preset": "cpu", "flow_steps": 16, "hidden": 128,
+                                    "lstm_layers": 2, "pose_dropout": 0.7}, "training": {"steps": 2400}}]}
+    note = R.paper_sampler_note(report)
+    assert "m: DDPM over S = 8 steps" in note and "DDPM-8" in note and "not the paper's 100-step sampler" in note
+    assert "width 128 (the published model: 512)" in R.model_details(report["models"][1])
+    assert "2400 training steps" in R.model_details(report["models"][1])
+    rec = {"model": "Recorded data", "metrics": {}}
+    row = {"model": "m", "metrics": {}, "sampler": {"label": "paper (DDPM over the full schedule, 1 frame per step)"}}
+    entry = {"setting": {"name": "paper"}, "label": "paper", "slug": "paper", "complete": {"rows": [rec, row]}}
+    _, names = R.summary_rows({**report, "settings": [entry]})
+    assert names[1].endswith("[DDPM-8]")

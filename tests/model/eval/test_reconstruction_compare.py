@@ -1,4 +1,4 @@
-"""model/eval/reconstruction_compare.py: the issue-12 ratios against each scenario's baseline."""
+"""model/eval/reconstruction_compare.py: the target ratios against each scenario's baseline."""
 
 from __future__ import annotations
 
