@@ -18,30 +18,26 @@ import numpy as np
 
 from bench import GRAPHS, REPO, SHIPPED, machine, sessions
 from bench.stats import fmt, interleave, markdown_table, median, per_call, write_outputs
+from model.runtime.quantize import QUANTIZATION, quantize_graph
 
 log = logging.getLogger("bench")
 
 DATA = REPO / "data" / "prepared" / "humanoid3d.npz"
-# name -> quantize_dynamic options (weight type, range); "int8, 7-bit weights" is the shipped choice
-VARIANTS = {"int8, 8-bit weights": {"weight_type": "QInt8", "reduce_range": False},
-            "int8, 7-bit weights (shipped)": {"weight_type": "QInt8", "reduce_range": True},
-            "uint8 weights": {"weight_type": "QUInt8", "reduce_range": False}}
+# name -> quantize_dynamic options; the shipped row is modiff quantize's own options
+VARIANTS = {"int8, 8-bit weights": {"weight_type": "QInt8", "per_channel": True, "reduce_range": False},
+            "int8, 7-bit weights (shipped)": QUANTIZATION,
+            "uint8 weights": {"weight_type": "QUInt8", "per_channel": True, "reduce_range": False}}
 
 
 def quantize_variants(src: Path, work: Path) -> dict[str, Path]:
     """Each variant's graphs under ``work`` (made once; the quantizer is deterministic)."""
-    from onnxruntime.quantization import QuantType, quantize_dynamic
-
     out = {}
-    logging.getLogger().setLevel(logging.ERROR)  # the quantizer logs every tensor on the root logger
     for name, opts in VARIANTS.items():
         d = out[name] = work / name.split(" (")[0].replace(", ", "-").replace(" ", "-")
         d.mkdir(parents=True, exist_ok=True)
         for g in GRAPHS:
             if not (d / f"{g}.onnx").is_file():
-                quantize_dynamic(str(src / f"{g}.onnx"), str(d / f"{g}.onnx"), per_channel=True,
-                                 weight_type=getattr(QuantType, opts["weight_type"]), reduce_range=opts["reduce_range"])
-    logging.getLogger().setLevel(logging.INFO)
+                quantize_graph(src / f"{g}.onnx", d / f"{g}.onnx", **opts)
     return out
 
 

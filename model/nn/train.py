@@ -37,6 +37,7 @@ from model.nn.losses import Geometry, diffusion_loss, geometric_terms, step_cont
 from model.nn.network import MoDiff, count_parameters
 from model.nn.run_dir import (CHECKPOINT, VAL_SEED, LossWindow, add_file_log, progress_bar, remove_file_log,
                               run_record, save_checkpoint)
+from model.runtime.precision import cpu_flags
 from model.runtime.schedule import NoiseSchedule
 
 log = logging.getLogger(__name__)
@@ -130,11 +131,8 @@ def _bf16_is_fast() -> bool:
     """Whether bf16 autocast runs natively here: a CUDA device, or a CPU with bf16 matrix units."""
     if torch.cuda.is_available():
         return True
-    try:
-        flags = Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace").split()
-    except OSError:
-        return True  # not Linux: leave the preset's choice
-    return "avx512_bf16" in flags or "amx_bf16" in flags
+    flags = cpu_flags()
+    return flags is None or "avx512_bf16" in flags or "amx_bf16" in flags  # not Linux: the preset's choice
 
 
 def run(args: argparse.Namespace) -> int:

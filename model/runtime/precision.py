@@ -24,8 +24,8 @@ REFERENCE_ROWS = 4  # windows in the reference file
 INT8_FLAGS = ("avx2", "avx512f", "avx512bw", "avx512_vnni", "avx_vnni", "amx_int8", "asimddp", "i8mm")
 
 
-def cpu_features() -> str:
-    """The machine and the int8-relevant CPU flags it has, e.g. "x86_64: avx2" (Linux; else the machine only)."""
+def cpu_flags() -> set[str] | None:
+    """The CPU's feature flags (Linux /proc/cpuinfo: x86 "flags", arm64 "Features"); None where unreadable."""
     flags: set[str] = set()
     try:
         with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
@@ -34,7 +34,13 @@ def cpu_features() -> str:
                 if key.strip() in ("flags", "Features"):
                     flags.update(value.split())
     except OSError:
-        pass
+        return None
+    return flags
+
+
+def cpu_features() -> str:
+    """The machine and the int8-relevant CPU flags it has, e.g. "x86_64: avx2" (Linux; else the machine only)."""
+    flags = cpu_flags() or set()
     have = [f for f in INT8_FLAGS if f in flags]
     return f"{platform.machine() or 'unknown'}: {', '.join(have) if have else 'none of ' + '/'.join(INT8_FLAGS)}"
 

@@ -4,7 +4,7 @@ Weights of every MatMul / Gemm are stored as 7-bit signed integers per output ch
 (``reduce_range``); activations are quantized to uint8 on the fly per call, so the variant needs
 no calibration and serves through the same runtime (input and output names, shapes and manifest
 fields unchanged). 7-bit weights keep onnxruntime's AVX2 kernel (no VNNI) from saturating its
-pairwise 16-bit sums, which made 8-bit weights 8-35% off fp32 there; on VNNI and AMX cores, which
+pairwise 16-bit sums, which made 8-bit weights 12% off fp32 there; on VNNI and AMX cores, which
 never saturate, they cost a little accuracy and no speed (the measurement: ``python -m
 bench.quantization``, docs/BENCHMARKS.md "int8 on CPUs with and without VNNI").
 
@@ -33,7 +33,23 @@ GRAPHS = ("encoder", "decoder")
 CARD = "MODEL_CARD.md"
 
 
-QUANTIZATION = dict(per_channel=True, reduce_range=True)  # with int8 weights: see the module docstring
+# quantize_dynamic's options for the shipped variant: signed 8-bit storage of 7-bit weights, per channel
+QUANTIZATION = dict(weight_type="QInt8", per_channel=True, reduce_range=True)
+
+
+def quantize_graph(src: Path, dst: Path, weight_type: str, per_channel: bool, reduce_range: bool) -> None:
+    """One ONNX graph through onnxruntime's dynamic quantization (``weight_type`` "QInt8" or
+    "QUInt8"), with the quantizer's per-tensor logging on the root logger held back."""
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(max(level, logging.ERROR))
+    try:
+        quantize_dynamic(str(src), str(dst), weight_type=getattr(QuantType, weight_type), per_channel=per_channel,
+                         reduce_range=reduce_range)
+    finally:
+        root.setLevel(level)
 
 
 def quantize_bundle(src: str | Path, dst: str | Path, windows: np.ndarray | None = None,
@@ -49,8 +65,6 @@ def quantize_bundle(src: str | Path, dst: str | Path, windows: np.ndarray | None
             to serve on a CPU.
     Raises BundleError when ``src`` is not a bundle or is already quantized.
     """
-    from onnxruntime.quantization import QuantType, quantize_dynamic
-
     src, dst = Path(src), Path(dst)
     try:
         manifest = json.loads((src / MANIFEST_NAME).read_text(encoding="utf-8"))
@@ -60,15 +74,8 @@ def quantize_bundle(src: str | Path, dst: str | Path, windows: np.ndarray | None
     if model.get("precision") == "int8":
         raise BundleError(f"{src.name}: already int8 (quantized from {model.get('quantized_from', {}).get('name')})")
     dst.mkdir(parents=True, exist_ok=True)
-    root = logging.getLogger()
-    level = root.level
-    root.setLevel(max(level, logging.ERROR))  # the quantizer logs every tensor (and advice) on the root logger
-    try:
-        for part in GRAPHS:
-            name = manifest[part]["file"]
-            quantize_dynamic(str(src / name), str(dst / name), weight_type=QuantType.QInt8, **QUANTIZATION)
-    finally:
-        root.setLevel(level)
+    for part in GRAPHS:
+        quantize_graph(src / manifest[part]["file"], dst / manifest[part]["file"], **QUANTIZATION)
     arrays = precision.reference_arrays(load_bundle(src), windows)
     with open(dst / precision.REFERENCE_FILE, "wb") as f:
         np.savez_compressed(f, **arrays)
