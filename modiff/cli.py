@@ -16,7 +16,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "quantize": ("model.runtime.quantize", "write the int8 variant of a bundle (faster, same interface)"),
     "eval": ("model.eval.cli", "footstep, bone-length and reconstruction evaluation with report"),
     "eval-rollout": ("model.eval.long_rollout", "footstep rate of a long rollout per test clip against the recorded one"),
-    "eval-styles": ("model.eval.styles", "style accuracy, speed, cadence and rollouts of a styled bundle per style"),
+    "eval-styles": ("model.eval.styles.cli", "style accuracy, speed, cadence and rollouts of a styled bundle per style"),
     "generate": ("model.runtime.cli", "generate motion from a bundle, without the service"),
     "reconstruct": ("model.runtime.cli", "fill missing joints and frames with a bundle"),
     "serve": ("service.cli", "run the HTTP and gRPC service"),

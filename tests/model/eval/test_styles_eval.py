@@ -1,4 +1,4 @@
-"""``model.eval.styles``: the styled model's evaluation tools.
+"""``model.eval.styles``: the styled model's evaluation tools (one module per concern).
 
 The pieces are checked where the answer is known by construction (a synthetic walk with a chosen
 cadence and speed; two synthetic "styles" that differ in cadence and arm swing; takes cut into
@@ -18,7 +18,14 @@ import pytest
 from model.data.clips import slice_clips
 from model.data.dataset import PreparedData, load_prepared, save_prepared
 from model.eval import metrics as M
-from model.eval import styles as S
+from model.eval.styles.classifier import (SELECT_TOLERANCE, accuracy, balanced_accuracy, confusion_matrix,
+                                          fit_classifier, recalls, select_classifier, shuffled_labels)
+from model.eval.styles.figures import GIF_LIMIT_BYTES, plot_confusion
+from model.eval.styles.gait import CADENCE_SENSITIVITY, alternating_steps, cadence, gait, root_speed
+from model.eval.styles.generation import generate_rows
+from model.eval.styles.rollout import rollout_measure
+from model.eval.styles.takes import assemble_takes
+from model.eval.styles.windows import body_features, cut_windows, features, window_starts, windows_of
 from model.skeleton import HUMANOID3D
 from tests.fixtures.poses import random_rest_pose
 
@@ -77,15 +84,15 @@ def walk(cadence: float, speed: float, frames: int, arm: float = 0.1, seed: int 
 @pytest.mark.parametrize("cadence,speed", [(96.0, 0.8), (118.0, 1.3), (131.0, 1.5)])
 def test_gait_of_a_synthetic_walk_returns_its_cadence_speed_and_strides(cadence, speed):
     poses, controls = walk(cadence, speed, 400)
-    g = S.gait([poses], [controls], SK, FPS, start=10)
+    g = gait([poses], [controls], SK, FPS, start=10)
     assert g.speed == pytest.approx(speed, rel=1e-5)  # the root trajectory's speed
     assert g.cadence == pytest.approx(cadence, rel=0.02)  # steps per minute from the heel contacts
     assert g.stride == pytest.approx(2 * speed * 60 / cadence, rel=0.02)
     assert g.stride_speed == pytest.approx(speed, rel=0.03)
     # the cadence does not depend on where the measurement starts or on the heading-free tolerance
-    assert S.gait([poses], [controls], SK, FPS, start=57).cadence == pytest.approx(cadence, rel=0.03)
-    for v in S.CADENCE_SENSITIVITY:
-        assert S.gait([poses], [controls], SK, FPS, v_tol=v).cadence == pytest.approx(cadence, rel=0.02)
+    assert gait([poses], [controls], SK, FPS, start=57).cadence == pytest.approx(cadence, rel=0.03)
+    for v in CADENCE_SENSITIVITY:
+        assert gait([poses], [controls], SK, FPS, v_tol=v).cadence == pytest.approx(cadence, rel=0.02)
 
 
 def test_a_heel_that_dips_twice_in_one_stance_is_one_step_and_a_missed_stance_is_no_step():
@@ -96,18 +103,18 @@ def test_a_heel_that_dips_twice_in_one_stance_is_one_step_and_a_missed_stance_is
     sp[25:28, 0] = 0.0  # left stance ...
     sp[30:33, 0] = 0.0  # ... dipping below the tolerance a second time (jitter): no new step
     sp[45:52, 1] = 0.0  # right
-    t, h = S.alternating_steps(sp, v_tol=20.0, min_frames=2)
+    t, h = alternating_steps(sp, v_tol=20.0, min_frames=2)
     np.testing.assert_array_equal(t, [5, 15, 25, 45])
     np.testing.assert_array_equal(h, [0, 1, 0, 1])
-    assert S.cadence(sp, FPS) == pytest.approx(60 * FPS * 3 / 40)  # 3 intervals over 40 samples
+    assert cadence(sp, FPS) == pytest.approx(60 * FPS * 3 / 40)  # 3 intervals over 40 samples
     only_left = sp.copy()
     only_left[:, 1] = 100.0  # the right heel never plants: one foot's stances are one step
-    assert np.isnan(S.cadence(only_left, FPS))
+    assert np.isnan(cadence(only_left, FPS))
 
 
 def test_root_speed_is_the_controls_speed():
     c = np.tile([[0.03, 0.04, 0.1]], (11, 1))  # 5 cm per frame
-    assert S.root_speed(c, FPS) == pytest.approx(0.05 * FPS)
+    assert root_speed(c, FPS) == pytest.approx(0.05 * FPS)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -127,7 +134,7 @@ def test_takes_cut_into_clips_are_put_back_together():
                         np.concatenate([[r[4]] * len(r[3]) for r in rows]), np.concatenate([r[3] for r in rows]),
                         style=np.concatenate([[NAMES[r[4]]] * len(r[3]) for r in rows]),
                         content=np.concatenate([["walk"] * len(r[3]) for r in rows]))
-    takes = S.assemble_takes(data)
+    takes = assemble_takes(data)
     assert len(takes) == 3
     for k, (poses, controls, _, _, seg) in enumerate(rows):
         np.testing.assert_array_equal(takes.poses[k], poses)
@@ -135,21 +142,21 @@ def test_takes_cut_into_clips_are_put_back_together():
         np.testing.assert_array_equal(takes.controls[k][-1], controls[-2])  # ... the last repeats the previous
         assert takes.style[k] == NAMES[seg] and takes.segment[k] == seg
     # a subset of the clips: only those takes
-    part = S.assemble_takes(data, np.flatnonzero(data.segment == 1))
+    part = assemble_takes(data, np.flatnonzero(data.segment == 1))
     assert len(part) == 1 and part.segment[0] == 1 and len(part.poses[0]) == 120
 
 
 def test_windows_and_body_features_are_invariant_to_where_the_walk_is_and_which_way_it_faces():
     poses, controls = walk(110.0, 1.1, 100)
-    w = S.cut_windows(poses, 30, 10, skip=5)
+    w = cut_windows(poses, 30, 10, skip=5)
     assert w.shape == (7, 30, SK.pose_dim)  # starts 5, 15, ..., 65
     np.testing.assert_array_equal(w[2], poses[25:55])
-    f = S.body_features(w, FPS)
+    f = body_features(w, FPS)
     turned = controls.copy()
     turned[:, 2] = 0.05  # the same local poses walked on a circle, started elsewhere: the same features
-    np.testing.assert_array_equal(S.features(w, S.cut_windows(turned, 30, 10, 5), FPS, "body"), f)
-    assert not np.allclose(S.features(w, S.cut_windows(turned, 30, 10, 5), FPS, "body+root")[:, -1],
-                           S.features(w, S.cut_windows(controls, 30, 10, 5), FPS, "body+root")[:, -1])
+    np.testing.assert_array_equal(features(w, cut_windows(turned, 30, 10, 5), FPS, "body"), f)
+    assert not np.allclose(features(w, cut_windows(turned, 30, 10, 5), FPS, "body+root")[:, -1],
+                           features(w, cut_windows(controls, 30, 10, 5), FPS, "body+root")[:, -1])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -174,42 +181,42 @@ def two_style_takes(n: int, seed: int):
 
 def test_the_classifier_separates_two_styles_and_a_shuffled_label_control_falls_to_chance():
     names = ("slow", "fast")
-    tr = S.windows_of(*two_style_takes(20, seed=1), window=30, stride=10)
-    te = S.windows_of(*two_style_takes(20, seed=2), window=30, stride=10)
-    Xtr, Xte = S.body_features(tr.poses, FPS), S.body_features(te.poses, FPS)
+    tr = windows_of(*two_style_takes(20, seed=1), window=30, stride=10)
+    te = windows_of(*two_style_takes(20, seed=2), window=30, stride=10)
+    Xtr, Xte = body_features(tr.poses, FPS), body_features(te.poses, FPS)
     for kind in ("logreg", "mlp"):
-        clf = S.fit_classifier(Xtr, tr.label, names, kind, 1e-2)
-        cm = S.confusion_matrix(te.label, clf.predict(Xte), 2)
-        assert S.accuracy(cm) > 0.95, (kind, cm)
-    shuffled = S.shuffled_labels(tr.label, tr.row, seed=0)
+        clf = fit_classifier(Xtr, tr.label, names, kind, 1e-2)
+        cm = confusion_matrix(te.label, clf.predict(Xte), 2)
+        assert accuracy(cm) > 0.95, (kind, cm)
+    shuffled = shuffled_labels(tr.label, tr.row, seed=0)
     for r in np.unique(tr.row):  # one label per take, and the labels are the takes' labels permuted
         assert len(set(shuffled[tr.row == r].tolist())) == 1
     first = np.unique(tr.row, return_index=True)[1]  # a window of each take
     assert sorted(shuffled[first]) == sorted(tr.label[first])
-    control = S.fit_classifier(Xtr, shuffled, names, "logreg", 1e-2)
-    acc = S.accuracy(S.confusion_matrix(te.label, control.predict(Xte), 2))
+    control = fit_classifier(Xtr, shuffled, names, "logreg", 1e-2)
+    acc = accuracy(confusion_matrix(te.label, control.predict(Xte), 2))
     assert 0.25 < acc < 0.75, acc  # chance is 0.5
     # deterministic for a seed
-    a = S.fit_classifier(Xtr, tr.label, names, "mlp", 1e-2, seed=4)
-    b = S.fit_classifier(Xtr, tr.label, names, "mlp", 1e-2, seed=4)
+    a = fit_classifier(Xtr, tr.label, names, "mlp", 1e-2, seed=4)
+    b = fit_classifier(Xtr, tr.label, names, "mlp", 1e-2, seed=4)
     np.testing.assert_array_equal(a.logits(Xte), b.logits(Xte))
 
 
 def test_selection_uses_the_validation_windows_and_prefers_the_simplest_setting_near_the_best():
     names = ("slow", "fast")
-    tr = S.windows_of(*two_style_takes(8, seed=1), window=30, stride=10)
-    va = S.windows_of(*two_style_takes(8, seed=3), window=30, stride=10)
-    Xtr, Xva = S.body_features(tr.poses, FPS), S.body_features(va.poses, FPS)
+    tr = windows_of(*two_style_takes(8, seed=1), window=30, stride=10)
+    va = windows_of(*two_style_takes(8, seed=3), window=30, stride=10)
+    Xtr, Xva = body_features(tr.poses, FPS), body_features(va.poses, FPS)
     grid = (("logreg", 1e-1), ("logreg", 1e-3))
-    clf, table = S.select_classifier(Xtr, tr.label, Xva, va.label, names, grid=grid)
+    clf, table = select_classifier(Xtr, tr.label, Xva, va.label, names, grid=grid)
     assert [r["chosen"] for r in table].count(True) == 1
     best = max(r["val_balanced_accuracy"] for r in table)
     chosen = next(i for i, r in enumerate(table) if r["chosen"])
-    assert table[chosen]["val_balanced_accuracy"] >= best - S.SELECT_TOLERANCE
-    assert all(r["val_balanced_accuracy"] < best - S.SELECT_TOLERANCE for r in table[:chosen])
+    assert table[chosen]["val_balanced_accuracy"] >= best - SELECT_TOLERANCE
+    assert all(r["val_balanced_accuracy"] < best - SELECT_TOLERANCE for r in table[:chosen])
     assert (clf.kind, clf.l2) == grid[chosen]
     # validation labels that say the opposite make the selection pick by them (it reads them)
-    _, flipped = S.select_classifier(Xtr, tr.label, Xva, 1 - va.label, names, grid=grid)
+    _, flipped = select_classifier(Xtr, tr.label, Xva, 1 - va.label, names, grid=grid)
     for f, r in zip(flipped, table):
         assert f["val_balanced_accuracy"] == pytest.approx(1 - r["val_balanced_accuracy"])
 
@@ -217,15 +224,15 @@ def test_selection_uses_the_validation_windows_and_prefers_the_simplest_setting_
 def test_confusion_matrix_rows_sum_to_the_counts_and_accuracies_read_it(tmp_path):
     y = np.array([0, 0, 0, 1, 1, 2, 2, 2, 2])
     p = np.array([0, 1, 0, 1, 1, 2, 0, 2, 2])
-    cm = S.confusion_matrix(y, p, 4)
+    cm = confusion_matrix(y, p, 4)
     np.testing.assert_array_equal(cm.sum(1), [3, 2, 4, 0])
     np.testing.assert_array_equal(cm.sum(0), np.bincount(p, minlength=4))
-    assert S.accuracy(cm) == pytest.approx(7 / 9)
-    r = S.recalls(cm)
+    assert accuracy(cm) == pytest.approx(7 / 9)
+    r = recalls(cm)
     np.testing.assert_allclose(r[:3], [2 / 3, 1.0, 3 / 4])
     assert np.isnan(r[3])
-    assert S.balanced_accuracy(cm) == pytest.approx((2 / 3 + 1 + 3 / 4) / 3)
-    S.plot_confusion(cm, ["a", "b", "c", "d"], tmp_path / "cm.png", "test")
+    assert balanced_accuracy(cm) == pytest.approx((2 / 3 + 1 + 3 / 4) / 3)
+    plot_confusion(cm, ["a", "b", "c", "d"], tmp_path / "cm.png", "test")
     assert (tmp_path / "cm.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -238,15 +245,15 @@ def test_rollout_windows_report_the_cadence_of_each_window():
     poses, controls = walk(cad, 1.1, T_h + 200)
     slow, slow_c = walk(cad / 2, 0.55, T_h + 200)
     ref = M.reference_bone_lengths(poses[None, :T_h], SK)[0]
-    rep = S.rollout_measure([poses, slow], [controls, slow_c], [ref] * 2, SK, FPS, T_h, cad, None)
+    rep = rollout_measure([poses, slow], [controls, slow_c], [ref] * 2, SK, FPS, T_h, cad, None)
     assert [(w["start_s"], w["end_s"]) for w in rep["windows"]] == [(0, 5), (5, 10)]
     per = np.array([w["cadence_spm_per_row"] for w in rep["windows"]])  # (windows, rows)
     np.testing.assert_allclose(per[:, 0], cad, rtol=0.05)
     np.testing.assert_allclose(per[:, 1], cad / 2, rtol=0.1)
     assert not rep["cadence_within_all_windows"]  # half the rows at half the cadence: 3/4 of it pooled
-    fast = S.rollout_measure([poses, poses], [controls, controls], [ref] * 2, SK, FPS, T_h, cad, None)
+    fast = rollout_measure([poses, poses], [controls, controls], [ref] * 2, SK, FPS, T_h, cad, None)
     assert fast["cadence_within_all_windows"] and all(abs(w["ratio"] - 1) < 0.05 for w in fast["windows"])
-    off = S.rollout_measure([slow], [slow_c], [ref], SK, FPS, T_h, cad, None)
+    off = rollout_measure([slow], [slow_c], [ref], SK, FPS, T_h, cad, None)
     assert not any(w["within"] for w in off["windows"])
     assert all(w["ratio"] == pytest.approx(0.5, rel=0.1) for w in off["windows"])
 
@@ -261,11 +268,11 @@ def test_rollout_frames_with_a_bone_off_are_counted_per_window():
     broken[T_h + 30:T_h + 33, 3 * heel + 1] -= 0.3  # the heel 30 cm lower: its bone far off, 3 frames
     broken[T_h + 150, 3 * heel + 1] += 0.01  # 1 cm: within 15%
     ref = M.reference_bone_lengths(rigid[None, :T_h], SK)[0]
-    rep = S.rollout_measure([rigid, broken], [controls, controls], [ref] * 2, SK, FPS, T_h, 100.0, None)
+    rep = rollout_measure([rigid, broken], [controls, controls], [ref] * 2, SK, FPS, T_h, 100.0, None)
     assert rep["frames"] == 2 * F and rep["frames_bone_off"] == 3 and not rep["no_bone_off"]
     assert [w["frames_bone_off"] for w in rep["windows"]] == [3, 0]
-    assert rep["bone_worst"] > S.BONE_OFF
-    clean = S.rollout_measure([rigid], [controls], [ref], SK, FPS, T_h, 100.0, None)
+    assert rep["bone_worst"] > M.BONE_OFF
+    clean = rollout_measure([rigid], [controls], [ref], SK, FPS, T_h, 100.0, None)
     assert clean["no_bone_off"] and clean["frames_bone_off"] == 0 and clean["bone_worst"] < 1e-6
 
 
@@ -319,7 +326,7 @@ def test_the_lock_variant_is_what_generate_with_the_foot_lock_returns(styled_bun
     c = load_prepared(styled_data).clips[3]
     h, hc, u = c[:T_h, :P], c[:T_h, P:], c[T_h:T_h + 12, P:]
     sampler = SamplerSpec("ddim", 2)
-    g = S.generate_rows(bundle, [h, h], [hc, hc], [u, u], [7, 7], ["elderly", "active"], sampler=sampler)
+    g = generate_rows(bundle, [h, h], [hc, hc], [u, u], [7, 7], ["elderly", "active"], sampler=sampler)
     for r, style in enumerate(["elderly", "active"]):
         for v, lock in (("network", False), ("lock", True)):
             want = generate(bundle, h, hc, u, seed=7, sampler=sampler, foot_lock=lock, style=style).frames
@@ -348,7 +355,7 @@ def test_the_command_runs_end_to_end_on_the_tiny_bundle(styled_bundle, styled_da
     data = load_prepared(styled_data)
     take_len = [int(data.start[data.segment == data.segment[c]].max() + data.clips.shape[1])
                 for c in r["data"]["split"]["test_clips"]]  # the humanoid3d clips of a take leave no gap
-    per_take = [len(S.window_starts(T_h + min(n - T_h, 30), 10, 5, T_h + 2)) for n in take_len]
+    per_take = [len(window_starts(T_h + min(n - T_h, 30), 10, 5, T_h + 2)) for n in take_len]
     assert sum(per_take) > 0
     for v in ("network", "lock"):
         a = r["accuracy"][v]["body"]
@@ -378,7 +385,7 @@ def test_the_command_runs_end_to_end_on_the_tiny_bundle(styled_bundle, styled_da
         assert (out / f).read_bytes()[:4] == b"\x89PNG"
     for f in ("styles_walk.gif", "style_change.gif", "styles_recorded.gif"):
         b = (out / f).read_bytes()
-        assert b[:6] == b"GIF89a" and len(b) < S.GIF_LIMIT_BYTES
+        assert b[:6] == b"GIF89a" and len(b) < GIF_LIMIT_BYTES
     assert r["gifs"]["styles"]["panels"] == len(names) and r["gifs"]["change"]["panels"] == 1
     # deterministic for a seed: the same command again gives the same report
     again = tmp_path / "again"
