@@ -205,6 +205,8 @@ def export_model(
     exporter: str = "dynamo",
     foot_lock: dict | None = None,
     style_ramp_frames: int | None = None,
+    license: str | None = None,
+    commands: dict | None = None,
 ):
     """Write encoder.onnx, decoder.onnx and manifest.json for ``model`` into ``out``.
 
@@ -221,6 +223,9 @@ def export_model(
             the bundle serves with planted heels pinned unless a request says otherwise; None: off.
         style_ramp_frames: a styled model's ramp of a change of style in frames (default: the
             config's ``model.style_ramp_frames``).
+        license: the manifest's ``license``, an SPDX identifier (None: none written).
+        commands: the manifest's ``commands`` section, a ``SpeedTable.to_dict()`` (None: none,
+            the runtime's calibrated defaults).
     Returns:
         the parsed ``model.runtime.bundle.Manifest`` as written.
     """
@@ -270,6 +275,10 @@ def export_model(
         manifest["style"] = {"names": list(m.styles), "default": default_style(m.styles), "ramp_frames": ramp}
     elif style_ramp_frames is not None:
         log.warning("style ramp frames: ignored, this model has no styles")
+    if license is not None:
+        manifest["license"] = license
+    if commands is not None:
+        manifest["commands"] = dict(commands)
     return write_manifest(out, manifest)
 
 
@@ -283,11 +292,66 @@ def load_run(run_dir: str | Path, use_ema: bool = True) -> tuple[MoDiff, Config,
     return model.eval(), cfg, ck
 
 
+class CalibrationError(ValueError):
+    """A prepared file the command speeds cannot be measured on (``--calibrate-commands``)."""
+
+
+def command_table(prepared: str | Path, cfg: Config, ck: dict):
+    """The command speeds (``model.runtime.commands.SpeedTable``) of a run's training clips in a
+    prepared file: per style when the file has style and content labels (rows only for the
+    model's styles), else ``calibrate`` over them as the default row.
+
+    The training clips are the checkpoint's recorded ``data.indices.train``, or the run's split
+    of the file (``model.nn.data.split_clips``) when it records none. CalibrationError naming the
+    file when it is unreadable, the indices do not fit it, or its labelled clips lack a content.
+    """
+    from model.data.dataset import load_prepared
+    from model.nn.data import split_clips
+    from model.runtime.commands import SpeedTable, calibrate_table
+
+    try:
+        data = load_prepared(prepared)
+    except ValueError as e:
+        raise CalibrationError(str(e)) from None
+    recorded = (ck.get("data") or {}).get("indices", {}).get("train")
+    if recorded is not None:
+        train = np.asarray(recorded, np.int64)
+        if train.size and (train.min() < 0 or train.max() >= len(data.clips)):
+            raise CalibrationError(f"{prepared}: the run's training clips (up to index {train.max()}) are not in "
+                                   f"this file ({len(data.clips)} clips)")
+    else:
+        t = cfg.train
+        train = split_clips(data, (1.0 - t.val_fraction - t.test_fraction, t.val_fraction, t.test_fraction),
+                            t.split_seed)[0]
+
+    def pick(labels):
+        return None if labels is None else labels[train]
+
+    try:
+        table = calibrate_table(data.clips[train], data.fps, pick(data.style), pick(data.content))
+    except ValueError as e:
+        raise CalibrationError(f"{prepared}: {e}") from None
+    names = set(cfg.model.styles or ())
+    dropped = sorted(set(table.styles) - names)
+    if dropped:
+        log.warning("command speeds of styles %s left out: the model does not take them", dropped)
+    table = SpeedTable(table.default, {k: v for k, v in table.styles.items() if k in names})
+    log.info("command speeds from %d training clips of %s: default %s, %d style row(s)", len(train),
+             Path(prepared).name, table.default.to_dict(), len(table.styles))
+    return table
+
+
 def export_run(run_dir: str | Path, out: str | Path, name: str | None = None, version: str = "1.0.0",
                use_ema: bool = True, licence: str | None = None, default_sampler: dict | None = None,
-               exporter: str = "dynamo", foot_lock: dict | None = None, style_ramp_frames: int | None = None):
-    """Export a training run directory to a bundle; returns the written Manifest."""
+               exporter: str = "dynamo", foot_lock: dict | None = None, style_ramp_frames: int | None = None,
+               license: str | None = None, calibrate_commands: str | Path | None = None):
+    """Export a training run directory to a bundle; returns the written Manifest.
+
+    ``license``: the manifest's SPDX ``license``; ``calibrate_commands``: a prepared file whose
+    training clips give the manifest's ``commands`` section (``command_table``).
+    """
     model, cfg, ck = load_run(run_dir, use_ema)
+    commands = command_table(calibrate_commands, cfg, ck).to_dict() if calibrate_commands is not None else None
     data = ck.get("data", {})
     val = ck.get("history", {}).get("val") or []
     training = {
@@ -305,7 +369,8 @@ def export_run(run_dir: str | Path, out: str | Path, name: str | None = None, ve
     return export_model(
         model, cfg, out, normalization=ck["normalization"], skeleton=Skeleton.from_dict(ck["skeleton"]),
         fps=float(ck["fps"]), training=training, name=name, version=version, default_sampler=default_sampler,
-        exporter=exporter, foot_lock=foot_lock, style_ramp_frames=style_ramp_frames,
+        exporter=exporter, foot_lock=foot_lock, style_ramp_frames=style_ramp_frames, license=license,
+        commands=commands,
     )
 
 
@@ -316,6 +381,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--version", default="1.0.0", help="model version (default 1.0.0)")
     parser.add_argument("--raw-weights", action="store_true", help="export the raw weights, not the EMA")
     parser.add_argument("--licence", default=None, help="licence text of the training data for the manifest")
+    parser.add_argument("--license", default=None, metavar="SPDX",
+                        help="the model's licence for the manifest's license field, an SPDX identifier "
+                             "(MIT, CC-BY-NC-4.0, ...)")
+    parser.add_argument("--calibrate-commands", default=None, type=Path, metavar="PREPARED.npz",
+                        help="measure the command speeds on the run's training clips of this prepared file "
+                             "(per style when it has style labels) and write them into the manifest")
     parser.add_argument("--sampler", choices=("ddpm", "ddim"), default=None, help="default sampler override")
     parser.add_argument("--sampler-steps", type=int, default=None, help="default sampler steps override")
     parser.add_argument("--frames-per-step", type=int, default=None, help="default frames kept per step override")
@@ -337,10 +408,26 @@ def run(args: argparse.Namespace) -> int:
     if args.style_ramp_frames is not None and args.style_ramp_frames < 0:
         log.error("--style-ramp-frames: expected an integer >= 0, got %d", args.style_ramp_frames)
         return 2
-    manifest = export_run(args.run_dir, args.out, name=args.name, version=args.version, use_ema=not args.raw_weights,
-                          licence=args.licence, default_sampler=sampler or None, exporter=args.exporter,
-                          foot_lock=FootLockConfig().to_dict() if args.foot_lock else None,
-                          style_ramp_frames=args.style_ramp_frames)
+    if args.license is not None:
+        from model.runtime.bundle import check_license
+
+        try:
+            check_license(args.license)
+        except ValueError as e:
+            log.error("--%s", e)
+            return 2
+    if args.calibrate_commands is not None and not args.calibrate_commands.is_file():
+        log.error("--calibrate-commands: %s: no such file", args.calibrate_commands)
+        return 2
+    try:
+        manifest = export_run(args.run_dir, args.out, name=args.name, version=args.version,
+                              use_ema=not args.raw_weights, licence=args.licence, default_sampler=sampler or None,
+                              exporter=args.exporter, foot_lock=FootLockConfig().to_dict() if args.foot_lock else None,
+                              style_ramp_frames=args.style_ramp_frames, license=args.license,
+                              calibrate_commands=args.calibrate_commands)
+    except CalibrationError as e:
+        log.error("--calibrate-commands: %s", e)
+        return 2
     log.info("bundle %s written to %s (%s, %d training steps)", manifest.model.get("name"), args.out,
              manifest.default_sampler.to_dict(), manifest.training.get("steps", 0))
     return 0

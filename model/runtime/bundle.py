@@ -16,12 +16,14 @@ import hashlib
 import json
 import logging
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from model.runtime.commands import DEFAULT_TABLE, SpeedTable
 from model.runtime.footlock import FootLockConfig
 from model.runtime import precision
 from model.runtime.normalization import Normalization
@@ -108,7 +110,14 @@ class Manifest:
     control_sign_text: str | None = None  # the manifest's own ``control_sign`` words, kept verbatim (None: none)
     foot_lock: FootLockConfig | None = None  # the served clean-up of planted feet (None: off)
     style: StyleSpec | None = None  # style names, default and ramp (None: the encoder takes no style)
+    license: str | None = None  # the model's licence: an SPDX identifier or expression ("MIT", "MIT AND Zlib")
+    commands: SpeedTable | None = None  # the manifest's ``commands`` section as given (None: none)
     extra: dict = field(default_factory=dict)  # unknown top-level keys, kept on a round trip
+
+    @property
+    def command_speeds(self) -> SpeedTable:
+        """The command speeds of this model: its ``commands`` section, else the calibrated defaults."""
+        return self.commands if self.commands is not None else DEFAULT_TABLE
 
     @property
     def context_inputs(self) -> tuple[str, ...]:
@@ -147,13 +156,15 @@ class Manifest:
         foot_lock = (_parse("foot_lock", FootLockConfig.from_dict, d["foot_lock"])
                      if d.get("foot_lock") is not None else None)
         dr_positive, control_sign_text = _turn_convention(d)
+        license = check_license(d["license"]) if d.get("license") is not None else None
+        commands = _commands(d["commands"], style) if d.get("commands") is not None else None
         return cls(
             format_version=version, model=dict(d["model"]), skeleton=skeleton, fps=float(d["fps"]),
             history_frames=ints["history_frames"], horizon_frames=ints["horizon_frames"],
             pose_dim=ints["pose_dim"], control_dim=ints["control_dim"], schedule=schedule,
             normalization=norm, default_sampler=sampler, frames_per_step=frames_per_step, encoder=encoder,
             decoder=decoder, training=dict(d.get("training", {})), dr_positive=dr_positive,
-            control_sign_text=control_sign_text, foot_lock=foot_lock, style=style,
+            control_sign_text=control_sign_text, foot_lock=foot_lock, style=style, license=license, commands=commands,
             extra={k: v for k, v in d.items() if k not in _KNOWN},
         )
 
@@ -185,6 +196,10 @@ class Manifest:
             d["foot_lock"] = self.foot_lock.to_dict()
         if self.style is not None:
             d["style"] = self.style.to_dict()
+        if self.license is not None:
+            d["license"] = self.license
+        if self.commands is not None:
+            d["commands"] = self.commands.to_dict()
         d.update(self.extra)
         return d
 
@@ -194,9 +209,9 @@ class Manifest:
 _KNOWN = {
     "format_version", "model", "skeleton", "fps", "history_frames", "horizon_frames", "pose_dim",
     "control_dim", "schedule", "normalization", "default_sampler", "encoder", "decoder", "training",
-    "dr_positive", "control_sign", "foot_lock", "style",
+    "dr_positive", "control_sign", "foot_lock", "style", "license", "commands",
 }
-_OPTIONAL = {"training", "dr_positive", "control_sign", "foot_lock", "style"}
+_OPTIONAL = {"training", "dr_positive", "control_sign", "foot_lock", "style", "license", "commands"}
 
 
 def _parse(name: str, parse, value, *errors: type[Exception]):
@@ -288,6 +303,30 @@ def _check_graph_inputs(encoder: GraphSpec, decoder: GraphSpec, style: StyleSpec
     unknown = [n for n in ctx if n not in encoder.outputs]
     if unknown:
         raise ValueError(f"decoder.context_inputs: {unknown} are not encoder outputs {list(encoder.outputs)}")
+
+
+_SPDX_ID = r"[A-Za-z0-9.+-]+"
+SPDX_PATTERN = re.compile(rf"{_SPDX_ID}(?: (?:AND|OR) {_SPDX_ID})*")  # "MIT", "CC-BY-NC-4.0", "MIT AND Zlib"
+
+
+def check_license(value) -> str:
+    """An SPDX licence identifier (letters, digits, ``.``, ``+``, ``-``), or several joined by
+    `` AND `` / `` OR ``; ValueError naming ``license`` otherwise."""
+    if not isinstance(value, str) or not SPDX_PATTERN.fullmatch(value):
+        raise ValueError(f"license: expected an SPDX identifier such as 'MIT' or 'CC-BY-NC-4.0' (several joined by "
+                         f"' AND ' / ' OR '), got {value!r:.60}")
+    return value
+
+
+def _commands(d, style: StyleSpec | None) -> SpeedTable:
+    """The ``commands`` section: a SpeedTable whose style rows are styles of the model."""
+    table = _parse("commands", SpeedTable.from_dict, d)
+    names = style.names if style is not None else ()
+    unknown = [n for n in table.styles if n not in names]
+    if unknown:
+        have = f"the model's styles are {list(names)}" if names else "the model has no styles"
+        raise ValueError(f"commands.styles: {unknown} are not styles of this model ({have})")
+    return table
 
 
 def _turn_convention(d: dict) -> tuple[str, str | None]:

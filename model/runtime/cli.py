@@ -9,7 +9,8 @@ backward, spin-left, spin-right); segments without FRAMES share the frames of ``
 the others leave (``walk,turn-left:20`` with ``--frames 100``: 80 frames of walking, then 20 of
 turning), and the last command is held if the segments are shorter. The controls ramp from the
 history's last control (``command_controls``); ``--speed`` (m/s) and ``--turn-rate`` (rad/s) set
-the speed and turn rate of every segment that takes them, instead of the calibrated defaults.
+the speed and turn rate of every segment that takes them, instead of the calibrated defaults
+(the manifest's ``commands`` speeds of the style in effect, else ``commands.DEFAULT_SPEEDS``).
 
 Styles (a bundle trained with style labels, its manifest's ``style`` section): ``--style NAME``
 is the style from the first frame (default: the manifest's ``style.default``), ``--style-change
@@ -111,9 +112,13 @@ def load_clip(text: str, pose_dim: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def named_controls(spec: str, frames: int, manifest, start=None, speed: float | None = None,
-                   turn_rate: float | None = None) -> np.ndarray:
-    """Controls (frames, 3) from ``NAME[:FRAMES],...`` (see the module docstring), ramped from ``start``."""
-    from model.runtime.commands import COMMAND_NAMES, Command, command_controls, takes
+                   turn_rate: float | None = None, style: str | None = None,
+                   style_changes=()) -> np.ndarray:
+    """Controls (frames, 3) from ``NAME[:FRAMES],...`` (see the module docstring), ramped from ``start``,
+    at the manifest's command speeds (``Manifest.command_speeds``) of the style in effect: ``style``
+    (None: the manifest's default style) from the first frame, then each of ``style_changes``
+    ((frame, name), sorted by frame) from its frame on."""
+    from model.runtime.commands import COMMAND_NAMES, DEFAULT_TABLE, Command, command_controls, takes
 
     segs = []
     for seg in [s.strip() for s in spec.split(",") if s.strip()]:
@@ -138,11 +143,35 @@ def named_controls(spec: str, frames: int, manifest, start=None, speed: float | 
     for name, n in segs:
         commands.append(Command(name, n, speed if "speed" in takes(name) else None,
                                 turn_rate if "turn_rate" in takes(name) else None))
+    spec_style = getattr(manifest, "style", None)
+    initial = style if style is not None else (spec_style.default if spec_style is not None else None)
+    table = getattr(manifest, "command_speeds", DEFAULT_TABLE)
     try:
-        out = command_controls(commands, manifest.fps, manifest.dr_positive, start=start, field="--controls")
+        out = command_controls(_with_style_changes(commands, style_changes), manifest.fps, manifest.dr_positive,
+                               start=start, speeds=table, field="--controls", style=initial)
     except ValueError as e:
         raise SystemExit(str(e)) from None
     return out[:frames]
+
+
+def _with_style_changes(commands: list, changes) -> list:
+    """``commands`` cut at the frames of ``changes`` ((frame, name), sorted by frame), each piece from
+    a change on naming its style (several at one frame: the last)."""
+    from dataclasses import replace
+
+    out, at, k = [], 0, 0
+    for c in commands:
+        end, pos, style = at + c.frames, at, c.style
+        while k < len(changes) and changes[k][0] < end:
+            f, name = changes[k]
+            k += 1
+            if f > pos:
+                out.append(replace(c, frames=f - pos, style=style))
+                pos = f
+            style = name
+        out.append(replace(c, frames=end - pos, style=style))
+        at = end
+    return out
 
 
 def _frame_range(text: str, F: int) -> np.ndarray:
@@ -286,7 +315,11 @@ def _generate(args, bundle) -> int:
     named = parse_clip_arg(args.controls)[0].suffix != ".npz"
     if named:
         frames = args.frames or 100
-        controls = named_controls(args.controls, frames, m, start=hist_c[-1], speed=args.speed, turn_rate=args.turn_rate)
+        if frames < 1:
+            raise SystemExit("--frames: expected >= 1")
+        style, changes = style_from_args(args, m, frames)
+        controls = named_controls(args.controls, frames, m, start=hist_c[-1], speed=args.speed, turn_rate=args.turn_rate,
+                                  style=style, style_changes=changes)
     else:
         _, fctl = load_clip(args.controls, m.pose_dim)
         same = parse_clip_arg(args.controls) == parse_clip_arg(args.history)
@@ -297,7 +330,8 @@ def _generate(args, bundle) -> int:
     if frames < 1:
         raise SystemExit("--frames: expected >= 1")
     sampler = sampler_from_args(args, m)
-    style, changes = style_from_args(args, m, frames)
+    if not named:
+        style, changes = style_from_args(args, m, frames)
     res = generate(bundle, hist_p, hist_c, controls[:frames], seed=args.seed, sampler=sampler,
                    frames_per_step=args.frames_per_step, frames=frames, style=style, style_changes=changes)
     controls = controls[:frames]

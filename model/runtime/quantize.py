@@ -13,6 +13,7 @@ source's outputs for them (``model.runtime.precision``), and ``load_bundle`` com
 outputs with them. The manifest records ``model.precision = "int8"``, ``model.precision_check``
 (file, hash, tolerance) and ``model.quantized_from`` (name, version and graph hashes of the
 source), so a stale variant is detectable after a re-export and the fp32 source can be found.
+Every other manifest field is the source's as it is (``style``, ``license``, ``commands``, ...).
 """
 
 from __future__ import annotations
