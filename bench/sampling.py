@@ -95,7 +95,7 @@ def engine_run(bundle, setting: Setting, n: int, frames: int, threads: int) -> d
     value = engine.metrics.registry.get_sample_value
     return {"wall_s": wall, "frames": total, "aggregate_fps": total / wall,
             "per_stream_fps": median([r[1] / r[0] for r in results]), "finite": all(r[2] for r in results),
-            **{f"{part}_{k}": value(name, {"model": part}) for part in ("encoder", "decoder")
+            **{f"{part}_{k}": value(name, {"model": engine.model().name, "graph": part}) for part in ("encoder", "decoder")
                for k, name in (("s", "modiff_model_call_seconds_sum"), ("calls", "modiff_model_call_seconds_count"),
                                ("rows", "modiff_batch_size_sum"))}}
 

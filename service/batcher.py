@@ -33,6 +33,32 @@ log = logging.getLogger(__name__)
 
 TickFn = Callable[[object, Sequence[GenerationJob]], TickResult]
 
+class Slots:
+    """The request slots every model's batcher draws from: ``capacity`` tickets in all (running or
+    waiting), so several models on one machine are admitted together, not each as if alone."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self._used = 0
+        self._lock = threading.Lock()
+
+    def take(self) -> bool:
+        """Take a slot; False when all are taken."""
+        with self._lock:
+            if self._used >= self.capacity:
+                return False
+            self._used += 1
+            return True
+
+    def give_back(self) -> None:
+        with self._lock:
+            self._used -= 1
+
+    @property
+    def used(self) -> int:
+        return self._used
+
+
 @dataclass(frozen=True)
 class BatcherStats:
     """What the batcher holds now: tickets in the batch and tickets waiting for a slot."""
@@ -49,6 +75,7 @@ class Batcher:
             (a ``TickResult``, with their roots).
         max_active: tickets in the batch at once (streams and reconstructions included).
         max_queue: tickets waiting for a slot; one more is refused with CapacityExceeded.
+        slots: the slots shared with other models' batchers (default: max_active + max_queue of its own).
         max_rows: rows per model call; more runnable jobs are ticked in several chunks.
         retry_after_s: the Retry-After given with CapacityExceeded and NotReady.
         on_frames: called in the worker with the number of generated frames sent out by a tick or a poll.
@@ -57,13 +84,14 @@ class Batcher:
 
     def __init__(self, bundle, tick: TickFn, *, max_active: int, max_queue: int, max_rows: int,
                  retry_after_s: int = 1, on_frames: Callable[[int], None] | None = None,
-                 on_gauges: Callable[[int, int], None] | None = None) -> None:
+                 on_gauges: Callable[[int, int], None] | None = None, slots: Slots | None = None) -> None:
         self.bundle = bundle
         self.tick = tick
         self.max_active, self.max_queue, self.max_rows = max_active, max_queue, max_rows
         self.retry_after_s = retry_after_s
         self.on_frames = on_frames or (lambda n: None)
         self.on_gauges = on_gauges or (lambda a, w: None)
+        self.slots = slots or Slots(max_active + max_queue)
         self._cond = threading.Condition()
         self._active: list[Ticket] = []
         self._waiting: deque[Ticket] = deque()
@@ -96,21 +124,24 @@ class Batcher:
         with self._cond:
             if self._stopping:
                 raise NotReady("the service is shutting down", self.retry_after_s)
-            if len(self._active) + len(self._waiting) >= self.max_active + self.max_queue:
+            if not self.slots.take():
                 raise CapacityExceeded(
-                    f"at capacity: {len(self._active)} jobs running and {len(self._waiting)} waiting",
-                    self.retry_after_s,
+                    f"at capacity: {self.slots.used} jobs running or waiting ({len(self._active)} running and "
+                    f"{len(self._waiting)} waiting for this model)", self.retry_after_s,
                 )
+            ticket.holds_slot = True
             self._waiting.append(ticket)
             self._gauges()
             self._cond.notify()
 
-    def push_controls(self, ticket: StreamTicket, controls: np.ndarray) -> None:
-        """Hand a stream more control frames (raw, (k, C)); the worker passes them to its job."""
+    def push_controls(self, ticket: StreamTicket, controls: np.ndarray,
+                      styles: tuple[tuple[int, str], ...] = ()) -> None:
+        """Hand a stream more control frames (raw, (k, C)) and the style changes they start
+        ((offset into them, style name)); the worker passes them to its job."""
         with self._cond:
             if ticket.finished:
                 return
-            ticket.pending.append(controls)
+            ticket.pending.append((controls, tuple(styles)))
             self._cond.notify()
 
     def close_input(self, ticket: StreamTicket) -> None:
@@ -136,6 +167,9 @@ class Batcher:
     def _finish(self, t: Ticket, end: Event | None) -> None:
         """Take a ticket out (lock held) and send it its ending event (none when cancelled)."""
         t.finished = True
+        if t.holds_slot:
+            t.holds_slot = False
+            self.slots.give_back()
         if t in self._active:
             self._active.remove(t)
         else:

@@ -21,7 +21,7 @@ import grpc
 from modiff.v1 import modiff_pb2
 from service.auth import bearer_ok
 from service.errors import CapacityExceeded, NotReady, ServiceError, Unauthenticated
-from service.metrics import Metrics
+from service.metrics import Metrics, boxed_model, request_model_box
 
 log = logging.getLogger(__name__)
 
@@ -73,26 +73,27 @@ class ErrorInterceptor(grpc.aio.ServerInterceptor):
     async def _guard(self, method: str, context):
         """Map what the handler raises to a status, then count and time the call."""
         start, outcome = time.perf_counter(), None
-        try:
-            yield
-        except grpc.aio.AbortError:  # already a status (context.abort)
-            raise
-        except asyncio.CancelledError:  # the client cancelled, or its deadline passed
-            remaining = context.time_remaining()
-            outcome = "DEADLINE_EXCEEDED" if remaining is not None and remaining <= 0 else "CANCELLED"
-            raise
-        except Exception as exc:
-            await self._abort(context, exc)
-        finally:
-            if outcome is None:
-                code = context.code()
-                outcome = code.name if isinstance(code, grpc.StatusCode) else "OK"
-            elapsed = time.perf_counter() - start
-            self.metrics.requests.labels("grpc", method, outcome).inc()
-            self.metrics.request_latency.labels("grpc", method).observe(elapsed)
-            # MotionService calls at INFO (like uvicorn's access log); health probes at DEBUG.
-            level = logging.INFO if method in MOTION_METHODS else logging.DEBUG
-            log.log(level, "grpc %s %s %.3fs", method, outcome, elapsed)
+        with request_model_box() as box:
+            try:
+                yield
+            except grpc.aio.AbortError:  # already a status (context.abort)
+                raise
+            except asyncio.CancelledError:  # the client cancelled, or its deadline passed
+                remaining = context.time_remaining()
+                outcome = "DEADLINE_EXCEEDED" if remaining is not None and remaining <= 0 else "CANCELLED"
+                raise
+            except Exception as exc:
+                await self._abort(context, exc)
+            finally:
+                if outcome is None:
+                    code = context.code()
+                    outcome = code.name if isinstance(code, grpc.StatusCode) else "OK"
+                elapsed, model = time.perf_counter() - start, boxed_model(box)
+                self.metrics.requests.labels("grpc", method, outcome, model).inc()
+                self.metrics.request_latency.labels("grpc", method, model).observe(elapsed)
+                # MotionService calls at INFO (like uvicorn's access log); health probes at DEBUG.
+                level = logging.INFO if method in MOTION_METHODS else logging.DEBUG
+                log.log(level, "grpc %s %s %s %.3fs", method, model, outcome, elapsed)
 
     async def intercept_service(self, continuation, handler_call_details):
         handler = await continuation(handler_call_details)

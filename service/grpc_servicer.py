@@ -20,11 +20,11 @@ from modiff.v1 import modiff_pb2 as pb
 from modiff.v1 import modiff_pb2_grpc as pb_grpc
 from service.engine import Engine, GenerationStream, ServedModel
 from service.errors import InvalidRequest, ServiceError
-from service.schemas.common import rows_to_array
+from service.schemas.common import check_style, rows_to_array
 from service.schemas.generate import GenerateRequest
 from service.schemas.reconstruct import ReconstructRequest
 from service.schemas.stream import StreamStartIn
-from service.schemas.validation import parse_model, parse_request
+from service.schemas.validation import parse_model
 
 log = logging.getLogger(__name__)
 
@@ -73,6 +73,11 @@ def _seed(message) -> int | None:
     return int(message.seed) if message.HasField("seed") else None
 
 
+def _name(value: str) -> str | None:
+    """A proto string field as the REST value: empty is absent."""
+    return value or None
+
+
 def _foot_lock(message) -> bool | None:
     return bool(message.foot_lock) if message.HasField("foot_lock") else None
 
@@ -94,6 +99,19 @@ def _model_pb(model: ServedModel) -> pb.ModelRef:
     return pb.ModelRef(**model.ref())
 
 
+def _model_info_pb(info: dict) -> pb.ModelInfo:
+    """``GET /model``'s dict as a ``ModelInfo``."""
+    sk = info["skeleton"]
+    return pb.ModelInfo(
+        name=info["name"], version=info["version"], joints=sk["joints"], parents=sk["parents"],
+        heels=sk["heels"], toes=sk["toes"], fps=info["fps"], history_frames=info["history_frames"],
+        horizon_frames=info["horizon_frames"], pose_dim=info["pose_dim"], control_dim=info["control_dim"],
+        diffusion_steps=info["diffusion_steps"], default_sampler=pb.Sampler(**info["default_sampler"]),
+        foot_lock=info["foot_lock"] is not None, precision=info["precision"]["serving"],
+        license=info["license"], styles=info["styles"], default=info["default"],
+    )
+
+
 class MotionServicer(pb_grpc.MotionServiceServicer):
     """The gRPC data plane; every method delegates to ``engine``."""
 
@@ -104,11 +122,12 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
         """Unary generation: one frame per control."""
         engine = self.engine
         engine.require_ready()
-        model = engine.model()
+        model = engine.model(_name(request.model))
         data = {
             "session_id": request.session_id, "history": _history(request.history),
             "controls": _controls(request.controls), "seed": _seed(request), "sampler": _sampler(request),
             "format": request.format or "json", "foot_lock": _foot_lock(request),
+            "model": _name(request.model), "style": _name(request.style),
         }
         req = parse_model(GenerateRequest, data)
         spec = req.to_spec(model.limits)
@@ -127,12 +146,13 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
         """Fill missing joints (NaN in any of a joint's three values) and frames."""
         engine = self.engine
         engine.require_ready()
-        model = engine.model()
+        model = engine.model(_name(request.model))
         data = {
             "session_id": request.session_id,
             "poses": [[None if v != v else v for v in p.values] for p in request.poses],  # NaN -> missing
             "controls": _controls(request.controls), "method": request.method or "paper",
             "seed": _seed(request), "sampler": _sampler(request), "format": request.format or "json",
+            "model": _name(request.model),
         }
         req = parse_model(ReconstructRequest, data)
         spec = req.to_spec(model.limits)
@@ -147,16 +167,12 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
         )
 
     async def GetModelInfo(self, request: pb.GetModelInfoRequest, context) -> pb.ModelInfo:
-        """The loaded model's description (same content as ``GET /model``)."""
-        info = self.engine.model_info()
-        sk = info["skeleton"]
-        return pb.ModelInfo(
-            name=info["name"], version=info["version"], joints=sk["joints"], parents=sk["parents"],
-            heels=sk["heels"], toes=sk["toes"], fps=info["fps"], history_frames=info["history_frames"],
-            horizon_frames=info["horizon_frames"], pose_dim=info["pose_dim"], control_dim=info["control_dim"],
-            diffusion_steps=info["diffusion_steps"], default_sampler=pb.Sampler(**info["default_sampler"]),
-            foot_lock=info["foot_lock"] is not None, precision=info["precision"]["serving"],
-        )
+        """A served model's description (same content as ``GET /model``; ``model`` empty: the default)."""
+        return _model_info_pb(self.engine.model_info(_name(request.model)))
+
+    async def ListModels(self, request: pb.ListModelsRequest, context) -> pb.ModelList:
+        """Every served model (same content as ``GET /v1/models``)."""
+        return pb.ModelList(models=[_model_info_pb(info) for info in self.engine.models_info()])
 
     async def StreamGenerate(self, request_iterator, context) -> AsyncIterator[pb.StreamResponse]:
         """Bidirectional stream: a start message, then control chunks; one frame per control, in order.
@@ -168,14 +184,14 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
         messages = request_iterator.__aiter__()
         async with contextlib.AsyncExitStack() as stack:
             try:
-                stream = await stack.enter_async_context(self._admit(messages, context))
+                stream, model, style = await stack.enter_async_context(self._admit(messages, context))
             except ServiceError:
                 await context.send_initial_metadata(((ADMISSION_KEY, "refused"),))
                 await _drain(messages)
                 raise
             await context.send_initial_metadata(((ADMISSION_KEY, "admitted"),
-                                                 (FRAMES_PER_STEP_KEY, str(engine.stream_frames_per_step))))
-            reader = asyncio.create_task(self._read_controls(messages, stream))
+                                                 (FRAMES_PER_STEP_KEY, str(engine.stream_frames_per_step_of(model.name)))))
+            reader = asyncio.create_task(self._read_controls(messages, stream, model, style))
             try:
                 async for frame in stream.frames():
                     x, z, h = frame.root.tolist()
@@ -188,9 +204,9 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
                     reader.exception()  # retrieved: the same error already ended frames()
 
     @contextlib.asynccontextmanager
-    async def _admit(self, messages, context) -> AsyncIterator[GenerationStream]:
-        """Read and validate the start message and open the stream (NotReady, InvalidRequest or
-        CapacityExceeded when it cannot be)."""
+    async def _admit(self, messages, context) -> AsyncIterator[tuple[GenerationStream, ServedModel, str | None]]:
+        """Read and validate the start message and open the stream: (it, its model, its style);
+        NotReady, NotFound, InvalidRequest or CapacityExceeded when it cannot be."""
         engine = self.engine
         engine.require_ready()
         try:
@@ -200,15 +216,19 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
         if first.WhichOneof("kind") != "start":
             raise InvalidRequest(f"start: expected the first message to be start, got {first.WhichOneof('kind') or 'an empty message'}")
         st = first.start
+        model = engine.model(_name(st.model))
         data = {"session_id": st.session_id, "history": _history(st.history), "seed": _seed(st), "sampler": _sampler(st),
-                "lookahead": int(st.lookahead) if st.HasField("lookahead") else None, "foot_lock": _foot_lock(st)}
-        spec = parse_request(StreamStartIn, data, engine.model().limits, prefix="start.")
+                "lookahead": int(st.lookahead) if st.HasField("lookahead") else None, "foot_lock": _foot_lock(st),
+                "model": _name(st.model), "style": _name(st.style)}
+        spec = parse_model(StreamStartIn, data, prefix="start.").to_spec(model.limits)
         async with engine.open_stream(spec, _timeout(context)) as stream:
-            yield stream
+            yield stream, model, spec.style or model.limits.default_style
 
-    async def _read_controls(self, messages, stream: GenerationStream) -> None:
-        """Feed control chunks to the stream as they arrive; half-close ends its input."""
+    async def _read_controls(self, messages, stream: GenerationStream, model: ServedModel, style: str | None) -> None:
+        """Feed control chunks to the stream as they arrive (a chunk's style from its first control
+        on); half-close ends its input."""
         n = 0
+        limits = model.limits
         try:
             async for message in messages:
                 n += 1
@@ -218,7 +238,10 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
                 rows = _controls(message.controls.controls)
                 if not rows:
                     raise InvalidRequest(f"message {n}: controls.controls: expected at least one control, got 0")
-                stream.push(rows_to_array(rows, self.engine.model().limits.control_dim, "controls.controls"))
+                changes = ()
+                if message.controls.style:
+                    changes = ((0, check_style(message.controls.style, limits, f"message {n}: controls.style")),)
+                stream.push(rows_to_array(rows, limits.control_dim, "controls.controls"), changes)
             stream.close_input()
         except ServiceError as e:
             stream.fail(e)

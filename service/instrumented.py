@@ -11,11 +11,13 @@ from service.metrics import Metrics
 
 
 class InstrumentedBundle:
-    """``bundle`` with ``encode`` and ``denoise`` recorded in ``metrics`` (rows, seconds, steps)."""
+    """``bundle`` with ``encode`` and ``denoise`` recorded in ``metrics`` (rows, seconds, steps)
+    under the model's name."""
 
-    def __init__(self, bundle: Bundle, metrics: Metrics) -> None:
+    def __init__(self, bundle: Bundle, metrics: Metrics, name: str) -> None:
         self._bundle = bundle
         self._metrics = metrics
+        self._name = name
 
     def __getattr__(self, name):
         return getattr(self._bundle, name)
@@ -25,12 +27,12 @@ class InstrumentedBundle:
         bundle's style weights (B, T_h + T_p, K)."""
         t0 = time.perf_counter()
         out = self._bundle.encode(motion_n, control_n) if style is None else self._bundle.encode(motion_n, control_n, style)
-        self._metrics.observe_call("encoder", int(motion_n.shape[0]), time.perf_counter() - t0)
+        self._metrics.observe_call(self._name, "encoder", int(motion_n.shape[0]), time.perf_counter() - t0)
         return out
 
     def denoise(self, y_s: np.ndarray, step: np.ndarray, context: dict[str, np.ndarray]) -> np.ndarray:
         """``Bundle.denoise``, timed: y_s (B, T_p, P), step (B,)."""
         t0 = time.perf_counter()
         out = self._bundle.denoise(y_s, step, context)
-        self._metrics.observe_call("decoder", int(y_s.shape[0]), time.perf_counter() - t0)
+        self._metrics.observe_call(self._name, "decoder", int(y_s.shape[0]), time.perf_counter() - t0)
         return out

@@ -2,10 +2,18 @@
 
 Each app gets its own ``CollectorRegistry`` (``Metrics()``), so tests and several apps in one
 process never share series. Labels are few and bounded: endpoint (a fixed set of names),
-outcome (a fixed set of codes), model (encoder / decoder); never a session id.
+outcome (a fixed set of codes), model (the served models' names; ``none`` for a request turned
+away before it named one), graph (encoder / decoder); never a session id.
+
+A request's model reaches the transport's counters through ``request_model``: the transport opens
+a box for each request (``request_model_box``), and ``Engine.model()`` writes into it the model
+the request resolved to.
 """
 
 from __future__ import annotations
+
+import contextlib
+from contextvars import ContextVar
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
@@ -18,6 +26,35 @@ LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 
 CALL_BUCKETS = (5e-5, 1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0)
 
 CONTENT_TYPE = CONTENT_TYPE_LATEST
+NO_MODEL = "none"  # the model label of a request that was turned away before it named a model
+
+_REQUEST_MODEL: ContextVar[dict | None] = ContextVar("modiff_request_model", default=None)
+
+
+@contextlib.contextmanager
+def request_model_box():
+    """Open a box for one request's model (a transport, around the request); yields it."""
+    box: dict = {}
+    token = _REQUEST_MODEL.set(box)
+    try:
+        yield box
+    finally:
+        try:
+            _REQUEST_MODEL.reset(token)
+        except ValueError:  # a streaming call's generator resumed in another context: its box just stays
+            pass
+
+
+def note_request_model(name: str) -> None:
+    """Record the model the current request resolved to (no-op outside a request)."""
+    box = _REQUEST_MODEL.get()
+    if box is not None:
+        box["model"] = name
+
+
+def boxed_model(box: dict) -> str:
+    """The model label of a finished request."""
+    return box.get("model", NO_MODEL)
 
 
 class Metrics:
@@ -28,49 +65,60 @@ class Metrics:
         r = self.registry
         self.requests = Counter(
             "modiff_requests", "Requests by endpoint (generate, reconstruct, stream, model) and outcome (a status code name)",
-            ["transport", "endpoint", "outcome"], registry=r,
+            ["transport", "endpoint", "outcome", "model"], registry=r,
         )
         self.request_latency = Histogram(
             "modiff_request_latency_seconds", "Time from a request's arrival to its last byte of answer",
-            ["transport", "endpoint"], buckets=LATENCY_BUCKETS, registry=r,
+            ["transport", "endpoint", "model"], buckets=LATENCY_BUCKETS, registry=r,
         )
-        self.frames = Counter("modiff_frames_generated", "Frames committed by generation jobs (streams included)", registry=r)
+        self.frames = Counter("modiff_frames_generated", "Frames committed by generation jobs (streams included)",
+                              ["model"], registry=r)
         self.diffusion_steps = Counter(
-            "modiff_diffusion_steps", "Denoising updates executed (one per decoder row)", registry=r,
+            "modiff_diffusion_steps", "Denoising updates executed (one per decoder row)", ["model"], registry=r,
         )
         self.batch_size = Histogram(
-            "modiff_batch_size", "Rows per model call", ["model"], buckets=BATCH_BUCKETS, registry=r,
+            "modiff_batch_size", "Rows per model call", ["model", "graph"], buckets=BATCH_BUCKETS, registry=r,
         )
         self.model_latency = Histogram(
-            "modiff_model_call_seconds", "Duration of one onnxruntime call", ["model"],
+            "modiff_model_call_seconds", "Duration of one onnxruntime call", ["model", "graph"],
             buckets=CALL_BUCKETS, registry=r,
         )
-        self.queue_depth = Gauge("modiff_queue_depth", "Generation jobs waiting for a slot", registry=r)
-        self.active_jobs = Gauge("modiff_active_jobs", "Generation jobs in the batch (streams included)", registry=r)
-        self.active_streams = Gauge("modiff_active_streams", "Open StreamGenerate calls", registry=r)
-        self.stream_capacity = Gauge("modiff_stream_capacity", "Streams admitted at once (settings or the "
-                                     "start-up self-benchmark)", registry=r)
-        self.reconstructions = Gauge("modiff_active_reconstructions", "Reconstructions running or waiting", registry=r)
+        self.queue_depth = Gauge("modiff_queue_depth", "Generation jobs waiting for a slot", ["model"], registry=r)
+        self.active_jobs = Gauge("modiff_active_jobs", "Generation jobs in the batch (streams included)", ["model"],
+                                 registry=r)
+        self.active_streams = Gauge("modiff_active_streams", "Open StreamGenerate calls", ["model"], registry=r)
+        self.stream_capacity = Gauge("modiff_stream_capacity", "Streams of this model alone admitted at once (settings "
+                                     "or the start-up self-benchmark); the models share the machine", ["model"],
+                                     registry=r)
+        self.stream_load = Gauge("modiff_stream_load", "Share of the machine's real-time stream capacity the open "
+                                 "streams of all models take (admission refuses a stream that would pass 1)", registry=r)
+        self.reconstructions = Gauge("modiff_active_reconstructions", "Reconstructions running or waiting", ["model"],
+                                     registry=r)
         self.rejected = Counter(
-            "modiff_rejected", "Requests turned away before any work: capacity or not ready", ["reason"], registry=r,
+            "modiff_rejected", "Requests turned away before any work: capacity or not ready", ["reason", "model"],
+            registry=r,
         )
-        self.model_info = Gauge("modiff_model_info", "The loaded model (value 1)", ["name", "version"], registry=r)
+        self.admitted_streams = Counter("modiff_streams_admitted", "Streams admitted", ["model"], registry=r)
+        self.model_info = Gauge("modiff_model_info", "A served model (value 1; default=\"true\" for the one requests "
+                                "naming none get)", ["name", "version", "default", "license"], registry=r)
         self.ready = Gauge("modiff_ready", "1 while the service accepts work", registry=r)
-        for part in ("encoder", "decoder"):  # present from the start, so dashboards see zeros
-            self.batch_size.labels(part)
-            self.model_latency.labels(part)
 
-    def observe_call(self, part: str, rows: int, seconds: float) -> None:
-        """Record one model call of ``rows`` rows (part: 'encoder' or 'decoder')."""
-        self.batch_size.labels(part).observe(rows)
-        self.model_latency.labels(part).observe(seconds)
-        if part == "decoder":
-            self.diffusion_steps.inc(rows)
+    def add_model(self, name: str, version: str, default: bool, license: str) -> None:
+        """Publish a served model (modiff_model_info) and create its series, so dashboards see zeros."""
+        self.model_info.labels(name, version, "true" if default else "false", license).set(1)
+        for graph in ("encoder", "decoder"):
+            self.batch_size.labels(name, graph)
+            self.model_latency.labels(name, graph)
+        for series in (self.frames, self.diffusion_steps, self.queue_depth, self.active_jobs, self.active_streams,
+                       self.reconstructions, self.admitted_streams):
+            series.labels(name)
 
-    def set_model(self, name: str, version: str) -> None:
-        """Publish the loaded model's name and version as the labels of modiff_model_info."""
-        self.model_info.clear()
-        self.model_info.labels(name, version).set(1)
+    def observe_call(self, model: str, graph: str, rows: int, seconds: float) -> None:
+        """Record one call of ``model``'s ``graph`` ('encoder' or 'decoder') on ``rows`` rows."""
+        self.batch_size.labels(model, graph).observe(rows)
+        self.model_latency.labels(model, graph).observe(seconds)
+        if graph == "decoder":
+            self.diffusion_steps.labels(model).inc(rows)
 
     def exposition(self) -> bytes:
         """The Prometheus text exposition of this registry."""

@@ -12,7 +12,7 @@ import json
 import time
 
 from service.errors import error_body
-from service.metrics import Metrics
+from service.metrics import Metrics, boxed_model, request_model_box
 
 # Path -> endpoint label; anything else is "other" (bounded label set).
 ENDPOINTS = {
@@ -97,11 +97,13 @@ class MetricsMiddleware:
                 status["code"] = message["status"]
             await send(message)
 
-        try:
-            await self.app(scope, receive, send_wrapper)
-        except asyncio.CancelledError:
-            status["code"] = 499  # the client went away (nginx's code for it)
-            raise
-        finally:
-            self.metrics.requests.labels("http", endpoint, str(status["code"])).inc()
-            self.metrics.request_latency.labels("http", endpoint).observe(time.perf_counter() - start)
+        with request_model_box() as box:
+            try:
+                await self.app(scope, receive, send_wrapper)
+            except asyncio.CancelledError:
+                status["code"] = 499  # the client went away (nginx's code for it)
+                raise
+            finally:
+                model = boxed_model(box)
+                self.metrics.requests.labels("http", endpoint, str(status["code"]), model).inc()
+                self.metrics.request_latency.labels("http", endpoint, model).observe(time.perf_counter() - start)

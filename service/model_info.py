@@ -8,26 +8,43 @@ from model.runtime.precision import PrecisionCheck
 from service.schemas.common import ModelLimits
 from service.settings import Settings
 
+NO_LICENSE = "NOASSERTION"  # SPDX's word for a licence the bundle does not state
+
 # The settings a client may want to know, published under "limits" by GET /model.
 LIMITS = ("max_frames_per_request", "max_active_jobs", "max_streams", "max_queue", "max_batch_rows",
           "max_stream_pending", "max_body_bytes", "request_timeout_s", "stream_idle_timeout_s")
 
 
 class ModelDescription:
-    """The loaded model's facts (all from its manifest) and the service's limits."""
+    """A served model's facts (all from its manifest) and the service's limits.
 
-    def __init__(self, manifest: Manifest, settings: Settings, check: PrecisionCheck | None = None) -> None:
+    Args:
+        manifest: the bundle's manifest.
+        settings: the service settings (the limits published beside the facts).
+        check: a reduced-precision bundle's check on this CPU.
+        bundle: the bundle directory's name (``default``, ``styles``): a second name requests may use.
+        default: whether requests that name no model go to this one.
+    """
+
+    def __init__(self, manifest: Manifest, settings: Settings, check: PrecisionCheck | None = None,
+                 bundle: str = "", default: bool = True) -> None:
         self.manifest = manifest
         self.settings = settings
         self.check = check
+        self.bundle = bundle
+        self.default = default
         m = manifest
         self.name = str(m.model.get("name", "modiff"))
         self.version = str(m.model.get("version", "0"))
+        self.license = m.license or NO_LICENSE
+        self.styles = tuple(m.style.names) if m.style is not None else ()
         self.limits = ModelLimits(
             pose_dim=m.pose_dim, control_dim=m.control_dim, history_frames=m.history_frames,
             horizon_frames=m.horizon_frames, diffusion_steps=m.schedule.steps,
             default_sampler=m.default_sampler,
             max_frames=settings.max_frames_per_request, fps=float(m.fps), dr_positive=m.dr_positive,
+            model=self.name, skeleton=m.skeleton.name, styles=self.styles,
+            default_style=m.style.default if m.style is not None else None, speeds=m.command_speeds,
         )
 
     def ref(self) -> dict:
@@ -53,6 +70,11 @@ class ModelDescription:
             "foot_lock": None if m.foot_lock is None else m.foot_lock.to_dict(),
             "precision": self.precision(),
             "limits": {name: getattr(self.settings, name) for name in LIMITS},
+            "license": self.license,
+            "styles": list(self.styles),
+            "style": None if m.style is None else m.style.to_dict(),
+            "default": self.default,
+            "bundle": self.bundle,
         }
 
     def precision(self) -> dict:

@@ -12,10 +12,18 @@ offers, the sampler names and ``SamplerSpec``, the one type of a sampler choice)
 
 from __future__ import annotations
 
-from model.runtime.bundle import BundleError, resolve_bundle
-from model.runtime.commands import COMMAND_NAMES, Command, check_commands, command_controls
+from model.runtime.bundle import BundleError, resolve_bundle, shipped_bundle
+from model.runtime.commands import COMMAND_NAMES, Command, check_commands, command_controls, segment_styles
 from model.runtime.reconstruction import MODEL_METHODS
 from model.runtime.samplers import SAMPLER_NAMES, SamplerSpec
 
 __all__ = ["BundleError", "COMMAND_NAMES", "Command", "MODEL_METHODS", "SAMPLER_NAMES", "SamplerSpec",
-           "check_commands", "command_controls", "resolve_bundle"]
+           "check_commands", "command_controls", "resolve_bundle", "segment_styles", "shipped_bundles"]
+
+
+def shipped_bundles() -> list:
+    """The bundles shipped in the package (directories of ``modiff/bundles`` with a manifest),
+    ``default`` first, then by name."""
+    root = shipped_bundle().parent
+    found = sorted(p for p in root.iterdir() if (p / "manifest.json").is_file()) if root.is_dir() else []
+    return sorted(found, key=lambda p: (p.name != "default", p.name))

@@ -1,6 +1,6 @@
 """The handle of one served model: all a transport may know or do with the model it serves.
 
-The engine owns one per loaded bundle and hands it out with ``Engine.model()``. A transport
+The engine owns one per loaded bundle and hands it out with ``Engine.model(name)``. A transport
 reads the model's facts from it (reference, validation limits, ``GET /model``'s description,
 example requests, the command vocabulary) and has it write the BVH take of a finished request;
 it never sees the bundle, its manifest or ``model.runtime``. A handle is read-only once built.
@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from model.runtime.bundle import Bundle
-from model.runtime.commands import COMMAND_NAMES, DEFAULT_SPEEDS
+from model.runtime.commands import COMMAND_NAMES
 from service import bvh_export
 from service.model_info import ModelDescription
 from service.schemas.common import ModelLimits
@@ -24,11 +24,13 @@ class ServedModel:
     Args:
         bundle: the loaded bundle (its manifest and, for a reduced-precision bundle, its check).
         settings: the service settings (the limits published beside the model's facts).
+        default: whether requests that name no model go to this one.
     """
 
-    def __init__(self, bundle: Bundle, settings: Settings) -> None:
+    def __init__(self, bundle: Bundle, settings: Settings, default: bool = True) -> None:
         self._manifest = bundle.manifest
-        self._description = ModelDescription(bundle.manifest, settings, bundle.precision_check)
+        self._description = ModelDescription(bundle.manifest, settings, bundle.precision_check, bundle.path.name,
+                                             default)
 
     # ------------------------------------------------------------------ facts
 
@@ -36,6 +38,30 @@ class ServedModel:
     def name(self) -> str:
         """The model's name (the manifest's ``model.name``)."""
         return self._description.name
+
+    @property
+    def bundle_name(self) -> str:
+        """The bundle directory's name (``default``, ``styles``): requests may name the model by it too."""
+        return self._description.bundle
+
+    @property
+    def default(self) -> bool:
+        """True for the model that requests naming none go to."""
+        return self._description.default
+
+    @property
+    def styles(self) -> tuple[str, ...]:
+        """The model's styles (empty: a model without styles)."""
+        return self._description.styles
+
+    @property
+    def license(self) -> str:
+        """The model's licence as an SPDX id (NOASSERTION when its manifest states none)."""
+        return self._description.license
+
+    def answers_to(self, name: str) -> bool:
+        """Whether a request's ``model`` means this one: its name or its bundle's name."""
+        return name in (self.name, self.bundle_name)
 
     @property
     def version(self) -> str:
@@ -63,9 +89,14 @@ class ServedModel:
         """A valid ``POST /reconstruct`` body: the mean pose with the second half of the joints missing."""
         return self._description.example_reconstruct_request(frames)
 
-    def commands(self) -> dict:
-        """The command vocabulary a stream's controls may use: {"names", "defaults" (calibrated speeds)}."""
-        return {"names": list(COMMAND_NAMES), "defaults": DEFAULT_SPEEDS.to_dict()}
+    def commands(self, style: str | None = None) -> dict:
+        """The command vocabulary a stream's controls may use: {"names", "defaults" (the speeds calibrated
+        for ``style``, or the model's overall ones)} and, for a styled model, "styles" (each style's)."""
+        table = self._manifest.command_speeds
+        out = {"names": list(COMMAND_NAMES), "defaults": table.for_style(style).to_dict()}
+        if self.styles:
+            out["styles"] = {name: table.for_style(name).to_dict() for name in self.styles}
+        return out
 
     # ------------------------------------------------------------------ BVH takes (blocking: call in a thread)
 

@@ -105,7 +105,11 @@ async def serve_forever(settings: Settings, ready_event: asyncio.Event | None = 
         try:
             await engine.start()
         except BundleError as e:
-            log.error("cannot load the bundle %s: %s", settings.bundle_path(), e)
+            path = getattr(e, "bundle_path", None)  # set for a named bundle that cannot load
+            if path is not None:
+                log.error("cannot load the bundle %s: %s", path, e)
+            else:
+                log.error("cannot serve the models: %s", e)
             code = 2
             stop.set()
         if ready_event is not None and code == 0:

@@ -7,11 +7,12 @@ else in ``service/`` reads the environment.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 from pydantic import Field, SecretStr, field_validator, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from service.runtime_api import resolve_bundle
+from service.runtime_api import resolve_bundle, shipped_bundles
 
 
 class Settings(BaseSettings):
@@ -20,8 +21,14 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="MODIFF_", extra="ignore", frozen=True)
 
     # Model
-    bundle: Path | None = Field(None, description="bundle directory, or the name of a shipped bundle "
-                                "(default, default-int8); default: the shipped modiff/bundles/default")
+    bundle: Path | None = Field(None, description="one bundle to serve: a directory, or the name of a shipped "
+                                "bundle (default, default-int8, styles, ...); the same as bundles=[it]")
+    bundles: Annotated[list[str], NoDecode] = Field(
+        default_factory=list, description="the bundles to serve, comma-separated in MODIFF_BUNDLES (directories or "
+        "shipped names); each must load. Neither this nor bundle: every shipped bundle that loads on this machine")
+    default_model: str | None = Field(None, description="the model a request that names none goes to (a name from "
+                                      "GET /v1/models, a shipped name or a bundle directory); default: the one called "
+                                      "default if served, else the first")
     warmup: bool = Field(True, description="run one short generation before reporting ready")
     precision_fallback: bool = Field(False, description="an int8 bundle that fails its precision check on this "
                                      "CPU serves its fp32 source (found beside it or shipped) instead of "
@@ -73,6 +80,18 @@ class Settings(BaseSettings):
     metrics_enabled: bool = Field(True, description="serve /metrics")
     shutdown_grace_s: float = Field(10.0, ge=0, description="time in-flight work gets to finish on SIGTERM")
 
+    @field_validator("bundles", mode="before")
+    @classmethod
+    def _comma_separated(cls, v):
+        if isinstance(v, str):
+            return [part.strip() for part in v.split(",") if part.strip()]
+        return v
+
+    @field_validator("default_model", mode="before")
+    @classmethod
+    def _empty_name_is_none(cls, v):
+        return None if v == "" else v
+
     @field_validator("api_key", mode="before")
     @classmethod
     def _empty_key_is_none(cls, v):
@@ -94,8 +113,22 @@ class Settings(BaseSettings):
         return self
 
     def bundle_path(self) -> Path:
-        """The bundle directory to load: ``bundle`` (a directory, or a shipped bundle's name) or the default."""
-        return resolve_bundle(self.bundle)
+        """The first bundle directory to serve (the one bundle of a single-model server)."""
+        return self.bundle_paths()[0]
+
+    def bundle_paths(self) -> list[Path]:
+        """The bundle directories to serve: ``bundles``, else ``bundle``, else every shipped bundle
+        (``default`` first)."""
+        if self.bundles:
+            return [resolve_bundle(b) for b in self.bundles]
+        if self.bundle is not None:
+            return [resolve_bundle(self.bundle)]
+        return shipped_bundles()
+
+    def bundles_named(self) -> bool:
+        """True when the bundles were named (each must load); False when serving every shipped one
+        (one that cannot load on this machine is left out with a warning)."""
+        return bool(self.bundles) or self.bundle is not None
 
     def tls_enabled(self) -> bool:
         """True when both a certificate and a key are configured."""

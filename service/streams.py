@@ -56,8 +56,9 @@ class GenerationStream:
         """Control frames received whose generated frame the client has not been given yet."""
         return self._unread
 
-    def push(self, controls: np.ndarray) -> None:
-        """Append validated raw controls (k, C), each answered by one frame in order.
+    def push(self, controls: np.ndarray, styles: tuple[tuple[int, str], ...] = ()) -> None:
+        """Append validated raw controls (k, C), each answered by one frame in order, and the style
+        changes they start ((offset into them, style name), checked against the model's styles).
 
         Raises CapacityExceeded when more than ``max_stream_pending`` would be waiting: to be
         generated, or generated and not yet taken by the client (one that never reads cannot make
@@ -69,7 +70,7 @@ class GenerationStream:
             raise CapacityExceeded(
                 f"controls: more than {self._max_pending} control frames are waiting to be generated or read; "
                 "read frames before sending more", self._retry_after_s)
-        self._batcher.push_controls(self._ticket, controls)
+        self._batcher.push_controls(self._ticket, controls, styles)
         self._unread += len(controls)
         if self._ahead:  # frames generated ahead can go now
             self._ticket.events.put_nowait(ControlsArrived())

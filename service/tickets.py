@@ -68,6 +68,7 @@ class Ticket:
         self.loop = asyncio.get_running_loop()
         self.events: asyncio.Queue[Event] = asyncio.Queue()
         self.finished = False  # done, failed or cancelled: out of the batcher
+        self.holds_slot = False  # one of the batcher's shared slots is taken for it (submit to finish)
 
     def emit(self, event: Event) -> None:
         """Send an event to the event loop (from any thread)."""
@@ -140,7 +141,8 @@ class StreamTicket(GenerationTicket):
     def __init__(self, job: GenerationJob, *, idle_timeout: float | None = None, **kw) -> None:
         super().__init__(job, **kw)
         self.idle_timeout = idle_timeout
-        self.pending: list[np.ndarray] = []  # raw controls (k, C) not yet handed to the job
+        self.pending: list[tuple[np.ndarray, tuple[tuple[int, str], ...]]] = []  # raw controls (k, C) not yet
+        # handed to the job, each with its style changes (offset into those controls, style name)
         self.close_requested = False
         self.starved_since: float | None = None
 
@@ -148,7 +150,10 @@ class StreamTicket(GenerationTicket):
         job = self.job
         if self.pending:
             self.starved_since = None
-            for controls in self.pending:
+            for controls, styles in self.pending:
+                first = job.controls_received  # the frame this message's first control answers
+                for offset, name in styles:  # validated against the model's styles at the boundary
+                    job.set_style(name, at_frame=first + offset)
                 job.push_controls(controls)
             self.pending.clear()
         if self.close_requested and not job.closed:

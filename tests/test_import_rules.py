@@ -18,6 +18,7 @@ ALLOWED = {
     "model/nn": ("model.nn", "model.runtime", "model.data", "model.skeleton"),
     "model/eval": ("model.eval", "model.runtime", "model.data", "model.skeleton", "model.nn"),
     "service": ("service", "model.runtime", "modiff.v1"),
+    "modiff/client": ("modiff.client", "modiff.v1"),  # what a user installs to call a server: no model, no service
 }
 LAZY_ONLY = {"model/eval": ("model.nn",)}  # allowed inside a function, never at module level
 
@@ -25,13 +26,14 @@ LAZY_ONLY = {"model/eval": ("model.nn",)}  # allowed inside a function, never at
 # few runtime names the schemas, settings and server need to everything else).
 RUNTIME_SIDE = ("service/engine.py", "service/served_model.py", "service/model_info.py", "service/bvh_export.py",
                 "service/batcher.py", "service/tickets.py", "service/instrumented.py", "service/capacity.py",
-                "service/streams.py", "service/runtime_api.py")
+                "service/streams.py", "service/runtime_api.py", "service/model_worker.py")
 # The transports: they talk to the engine only (and read service.schemas).
 TRANSPORTS = ("service/routers/", "service/app.py", "service/grpc_servicer.py", "service/grpc_interceptors.py",
               "service/grpc_server.py")
 # What a transport never imports: the runtime, its names, and the engine's inside.
 TRANSPORT_FORBIDDEN = ("model.runtime", "service.runtime_api", "service.batcher", "service.tickets",
-                       "service.instrumented", "service.capacity", "service.model_info", "service.bvh_export")
+                       "service.instrumented", "service.capacity", "service.model_info", "service.bvh_export",
+                       "service.model_worker")
 # What a transport never reads: the engine's bundle and the bundle's manifest (it asks engine.model()).
 TRANSPORT_FORBIDDEN_ATTRIBUTES = ("bundle", "manifest")
 

@@ -57,7 +57,7 @@ class ModelRef(_message.Message):
     def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ...) -> None: ...
 
 class GenerateRequest(_message.Message):
-    __slots__ = ("session_id", "history", "controls", "seed", "sampler", "format", "foot_lock")
+    __slots__ = ("session_id", "history", "controls", "seed", "sampler", "format", "foot_lock", "model", "style")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     HISTORY_FIELD_NUMBER: _ClassVar[int]
     CONTROLS_FIELD_NUMBER: _ClassVar[int]
@@ -65,6 +65,8 @@ class GenerateRequest(_message.Message):
     SAMPLER_FIELD_NUMBER: _ClassVar[int]
     FORMAT_FIELD_NUMBER: _ClassVar[int]
     FOOT_LOCK_FIELD_NUMBER: _ClassVar[int]
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    STYLE_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     history: History
     controls: _containers.RepeatedCompositeFieldContainer[Control]
@@ -72,7 +74,9 @@ class GenerateRequest(_message.Message):
     sampler: Sampler
     format: str
     foot_lock: bool
-    def __init__(self, session_id: _Optional[str] = ..., history: _Optional[_Union[History, _Mapping]] = ..., controls: _Optional[_Iterable[_Union[Control, _Mapping]]] = ..., seed: _Optional[int] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ..., format: _Optional[str] = ..., foot_lock: _Optional[bool] = ...) -> None: ...
+    model: str
+    style: str
+    def __init__(self, session_id: _Optional[str] = ..., history: _Optional[_Union[History, _Mapping]] = ..., controls: _Optional[_Iterable[_Union[Control, _Mapping]]] = ..., seed: _Optional[int] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ..., format: _Optional[str] = ..., foot_lock: _Optional[bool] = ..., model: _Optional[str] = ..., style: _Optional[str] = ...) -> None: ...
 
 class GenerateResponse(_message.Message):
     __slots__ = ("session_id", "frames", "trajectory", "seed", "sampler", "model", "bvh")
@@ -93,7 +97,7 @@ class GenerateResponse(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., frames: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., trajectory: _Optional[_Iterable[_Union[RootState, _Mapping]]] = ..., seed: _Optional[int] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ..., model: _Optional[_Union[ModelRef, _Mapping]] = ..., bvh: _Optional[str] = ...) -> None: ...
 
 class ReconstructRequest(_message.Message):
-    __slots__ = ("session_id", "poses", "controls", "method", "seed", "sampler", "format")
+    __slots__ = ("session_id", "poses", "controls", "method", "seed", "sampler", "format", "model")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     POSES_FIELD_NUMBER: _ClassVar[int]
     CONTROLS_FIELD_NUMBER: _ClassVar[int]
@@ -101,6 +105,7 @@ class ReconstructRequest(_message.Message):
     SEED_FIELD_NUMBER: _ClassVar[int]
     SAMPLER_FIELD_NUMBER: _ClassVar[int]
     FORMAT_FIELD_NUMBER: _ClassVar[int]
+    MODEL_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     poses: _containers.RepeatedCompositeFieldContainer[Pose]
     controls: _containers.RepeatedCompositeFieldContainer[Control]
@@ -108,7 +113,8 @@ class ReconstructRequest(_message.Message):
     seed: int
     sampler: Sampler
     format: str
-    def __init__(self, session_id: _Optional[str] = ..., poses: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., controls: _Optional[_Iterable[_Union[Control, _Mapping]]] = ..., method: _Optional[str] = ..., seed: _Optional[int] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ..., format: _Optional[str] = ...) -> None: ...
+    model: str
+    def __init__(self, session_id: _Optional[str] = ..., poses: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., controls: _Optional[_Iterable[_Union[Control, _Mapping]]] = ..., method: _Optional[str] = ..., seed: _Optional[int] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ..., format: _Optional[str] = ..., model: _Optional[str] = ...) -> None: ...
 
 class JointMask(_message.Message):
     __slots__ = ("joints",)
@@ -135,26 +141,32 @@ class ReconstructResponse(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., poses: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., filled: _Optional[_Iterable[_Union[JointMask, _Mapping]]] = ..., seed: _Optional[int] = ..., model: _Optional[_Union[ModelRef, _Mapping]] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ..., bvh: _Optional[str] = ...) -> None: ...
 
 class StreamStart(_message.Message):
-    __slots__ = ("session_id", "history", "seed", "sampler", "lookahead", "foot_lock")
+    __slots__ = ("session_id", "history", "seed", "sampler", "lookahead", "foot_lock", "model", "style")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     HISTORY_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     SAMPLER_FIELD_NUMBER: _ClassVar[int]
     LOOKAHEAD_FIELD_NUMBER: _ClassVar[int]
     FOOT_LOCK_FIELD_NUMBER: _ClassVar[int]
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    STYLE_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     history: History
     seed: int
     sampler: Sampler
     lookahead: int
     foot_lock: bool
-    def __init__(self, session_id: _Optional[str] = ..., history: _Optional[_Union[History, _Mapping]] = ..., seed: _Optional[int] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ..., lookahead: _Optional[int] = ..., foot_lock: _Optional[bool] = ...) -> None: ...
+    model: str
+    style: str
+    def __init__(self, session_id: _Optional[str] = ..., history: _Optional[_Union[History, _Mapping]] = ..., seed: _Optional[int] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ..., lookahead: _Optional[int] = ..., foot_lock: _Optional[bool] = ..., model: _Optional[str] = ..., style: _Optional[str] = ...) -> None: ...
 
 class ControlChunk(_message.Message):
-    __slots__ = ("controls",)
+    __slots__ = ("controls", "style")
     CONTROLS_FIELD_NUMBER: _ClassVar[int]
+    STYLE_FIELD_NUMBER: _ClassVar[int]
     controls: _containers.RepeatedCompositeFieldContainer[Control]
-    def __init__(self, controls: _Optional[_Iterable[_Union[Control, _Mapping]]] = ...) -> None: ...
+    style: str
+    def __init__(self, controls: _Optional[_Iterable[_Union[Control, _Mapping]]] = ..., style: _Optional[str] = ...) -> None: ...
 
 class StreamRequest(_message.Message):
     __slots__ = ("start", "controls")
@@ -175,11 +187,13 @@ class StreamResponse(_message.Message):
     def __init__(self, index: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., root: _Optional[_Union[RootState, _Mapping]] = ...) -> None: ...
 
 class GetModelInfoRequest(_message.Message):
-    __slots__ = ()
-    def __init__(self) -> None: ...
+    __slots__ = ("model",)
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    model: str
+    def __init__(self, model: _Optional[str] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "version", "joints", "parents", "heels", "toes", "fps", "history_frames", "horizon_frames", "pose_dim", "control_dim", "diffusion_steps", "default_sampler", "foot_lock", "precision")
+    __slots__ = ("name", "version", "joints", "parents", "heels", "toes", "fps", "history_frames", "horizon_frames", "pose_dim", "control_dim", "diffusion_steps", "default_sampler", "foot_lock", "precision", "license", "styles", "default")
     NAME_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     JOINTS_FIELD_NUMBER: _ClassVar[int]
@@ -195,6 +209,9 @@ class ModelInfo(_message.Message):
     DEFAULT_SAMPLER_FIELD_NUMBER: _ClassVar[int]
     FOOT_LOCK_FIELD_NUMBER: _ClassVar[int]
     PRECISION_FIELD_NUMBER: _ClassVar[int]
+    LICENSE_FIELD_NUMBER: _ClassVar[int]
+    STYLES_FIELD_NUMBER: _ClassVar[int]
+    DEFAULT_FIELD_NUMBER: _ClassVar[int]
     name: str
     version: str
     joints: _containers.RepeatedScalarFieldContainer[str]
@@ -210,4 +227,17 @@ class ModelInfo(_message.Message):
     default_sampler: Sampler
     foot_lock: bool
     precision: str
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., joints: _Optional[_Iterable[str]] = ..., parents: _Optional[_Iterable[int]] = ..., heels: _Optional[_Iterable[int]] = ..., toes: _Optional[_Iterable[int]] = ..., fps: _Optional[float] = ..., history_frames: _Optional[int] = ..., horizon_frames: _Optional[int] = ..., pose_dim: _Optional[int] = ..., control_dim: _Optional[int] = ..., diffusion_steps: _Optional[int] = ..., default_sampler: _Optional[_Union[Sampler, _Mapping]] = ..., foot_lock: _Optional[bool] = ..., precision: _Optional[str] = ...) -> None: ...
+    license: str
+    styles: _containers.RepeatedScalarFieldContainer[str]
+    default: bool
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., joints: _Optional[_Iterable[str]] = ..., parents: _Optional[_Iterable[int]] = ..., heels: _Optional[_Iterable[int]] = ..., toes: _Optional[_Iterable[int]] = ..., fps: _Optional[float] = ..., history_frames: _Optional[int] = ..., horizon_frames: _Optional[int] = ..., pose_dim: _Optional[int] = ..., control_dim: _Optional[int] = ..., diffusion_steps: _Optional[int] = ..., default_sampler: _Optional[_Union[Sampler, _Mapping]] = ..., foot_lock: _Optional[bool] = ..., precision: _Optional[str] = ..., license: _Optional[str] = ..., styles: _Optional[_Iterable[str]] = ..., default: _Optional[bool] = ...) -> None: ...
+
+class ListModelsRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class ModelList(_message.Message):
+    __slots__ = ("models",)
+    MODELS_FIELD_NUMBER: _ClassVar[int]
+    models: _containers.RepeatedCompositeFieldContainer[ModelInfo]
+    def __init__(self, models: _Optional[_Iterable[_Union[ModelInfo, _Mapping]]] = ...) -> None: ...

@@ -55,6 +55,11 @@ class MotionServiceStub:
                 request_serializer=modiff_dot_v1_dot_modiff__pb2.GetModelInfoRequest.SerializeToString,
                 response_deserializer=modiff_dot_v1_dot_modiff__pb2.ModelInfo.FromString,
                 _registered_method=True)
+        self.ListModels = channel.unary_unary(
+                '/modiff.v1.MotionService/ListModels',
+                request_serializer=modiff_dot_v1_dot_modiff__pb2.ListModelsRequest.SerializeToString,
+                response_deserializer=modiff_dot_v1_dot_modiff__pb2.ModelList.FromString,
+                _registered_method=True)
 
 
 class MotionServiceServicer:
@@ -89,6 +94,12 @@ class MotionServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def ListModels(self, request, context):
+        """Missing associated documentation comment in .proto file."""
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_MotionServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -111,6 +122,11 @@ def add_MotionServiceServicer_to_server(servicer, server):
                     servicer.GetModelInfo,
                     request_deserializer=modiff_dot_v1_dot_modiff__pb2.GetModelInfoRequest.FromString,
                     response_serializer=modiff_dot_v1_dot_modiff__pb2.ModelInfo.SerializeToString,
+            ),
+            'ListModels': grpc.unary_unary_rpc_method_handler(
+                    servicer.ListModels,
+                    request_deserializer=modiff_dot_v1_dot_modiff__pb2.ListModelsRequest.FromString,
+                    response_serializer=modiff_dot_v1_dot_modiff__pb2.ModelList.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -222,6 +238,33 @@ class MotionService:
             '/modiff.v1.MotionService/GetModelInfo',
             modiff_dot_v1_dot_modiff__pb2.GetModelInfoRequest.SerializeToString,
             modiff_dot_v1_dot_modiff__pb2.ModelInfo.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ListModels(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/modiff.v1.MotionService/ListModels',
+            modiff_dot_v1_dot_modiff__pb2.ListModelsRequest.SerializeToString,
+            modiff_dot_v1_dot_modiff__pb2.ModelList.FromString,
             options,
             channel_credentials,
             insecure,

@@ -27,7 +27,7 @@ _JSON_ERRORS = {status: {"description": r["description"],
 async def bvh(body: BvhRequest, request: Request) -> PlainTextResponse:
     """``frames`` and ``trajectory`` as ``/generate`` returns them or a stream sends them (``pose``,
     ``root``); the answer is the skeleton's BVH, bone offsets fitted to all frames. No model call."""
-    model = get_engine(request).model()
+    model = get_engine(request).model(body.model)
     spec = body.to_spec(model.limits)
     text = await asyncio.to_thread(model.take_bvh, spec.frames, spec.trajectory)
     return PlainTextResponse(text, media_type=BVH_MEDIA_TYPE, headers=bvh_headers(spec.session_id))

@@ -23,7 +23,7 @@ async def generate(body: GenerateRequest, request: Request) -> GenerateResponse 
     """One frame per control; only the last ``history_frames`` history frames are used.
     ``"format": "bvh"`` answers the history and the generated frames as a BVH file (text/plain)."""
     engine = get_engine(request)
-    model = engine.model()
+    model = engine.model(body.model)
     spec = body.to_spec(model.limits)
     result = await cancel_on_disconnect(request, engine.generate(spec))
     if body.format == "bvh":

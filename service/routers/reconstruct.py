@@ -23,7 +23,7 @@ async def reconstruct(body: ReconstructRequest, request: Request) -> Reconstruct
     """A joint is missing where any of its three values is null; observed values come back unchanged.
     ``"format": "bvh"`` answers the completed motion as a BVH file (text/plain)."""
     engine = get_engine(request)
-    model = engine.model()
+    model = engine.model(body.model)
     spec = body.to_spec(model.limits)
     result = await cancel_on_disconnect(request, engine.reconstruct(spec))
     if body.format == "bvh":

@@ -1,9 +1,10 @@
 """``/v1/stream``: the gRPC ``StreamGenerate`` over a WebSocket, for browsers and light clients.
 
-JSON text messages. Client: ``{"start": {...}}`` first (``StreamStart`` as JSON; ``history`` may be
-left out: the model's mean pose, standing), then ``{"controls": [...]}`` (rows ``[dx, dz, dr]`` or
-command segments ``{"command", "frames", ...}`` that ramp from the stream's last control), then
-``{"end": true}`` (gRPC's half-close). Server: ``started``, one ``frame`` per control frame in
+JSON text messages. Client: ``{"start": {...}}`` first (``StreamStart`` as JSON, with ``model`` and
+``style`` if wanted; ``history`` may be left out: the model's mean pose, standing), then
+``{"controls": [...]}`` (rows ``[dx, dz, dr]`` or command segments ``{"command", "frames", ...,
+"style"?}`` that ramp from the stream's last control; ``"style"`` beside ``controls`` changes the
+style from the message's first control on), then ``{"end": true}`` (gRPC's half-close). Server: ``started``, one ``frame`` per control frame in
 order, ``end``; or one ``error`` naming the field, then a close with code 4000 + the HTTP status.
 Same engine calls, limits, validation, auth and metrics as ``grpc_servicer.StreamGenerate``.
 """
@@ -24,7 +25,8 @@ from service.auth import bearer_ok
 from service.engine import Engine, GenerationStream, ServedModel
 from service.errors import Cancelled, CapacityExceeded, InvalidRequest, NotReady, ServiceError, Unauthenticated
 from service.schemas.stream import StreamControlsIn, StreamStartIn
-from service.schemas.validation import parse_model, parse_request
+from service.metrics import boxed_model, request_model_box
+from service.schemas.validation import parse_model
 
 log = logging.getLogger(__name__)
 
@@ -62,9 +64,22 @@ def _key_offered(websocket: WebSocket) -> str | None:
 async def stream(websocket: WebSocket) -> None:
     """One stream per connection; see the module docstring and docs/API.md for the messages."""
     engine: Engine = websocket.app.state.engine
-    started, outcome = time.perf_counter(), "OK"
+    started, outcome = time.perf_counter(), "CANCELLED"
     offered = websocket.scope.get("subprotocols", ())
     await websocket.accept(subprotocol=SUBPROTOCOL if SUBPROTOCOL in offered else None)
+    with request_model_box() as box:
+        try:
+            outcome = await _serve(websocket, engine)
+        finally:
+            elapsed, model = time.perf_counter() - started, boxed_model(box)
+            engine.metrics.requests.labels("ws", "stream", outcome, model).inc()
+            engine.metrics.request_latency.labels("ws", "stream", model).observe(elapsed)
+            log.info("ws stream %s %s %.3fs", model, outcome, elapsed)
+
+
+async def _serve(websocket: WebSocket, engine: Engine) -> str:
+    """Run one connection's stream; returns its outcome (a gRPC status name)."""
+    outcome = "OK"
     try:
         if not bearer_ok(_key_offered(websocket), websocket.app.state.api_key):
             raise Unauthenticated("authorization: expected header 'Authorization: Bearer <API key>' "
@@ -80,11 +95,7 @@ async def stream(websocket: WebSocket) -> None:
         log.exception("unhandled error in a %s stream", PATH)
         outcome = "INTERNAL"
         await _send_error(websocket, ServiceError("internal error"))
-    finally:
-        elapsed = time.perf_counter() - started
-        engine.metrics.requests.labels("ws", "stream", outcome).inc()
-        engine.metrics.request_latency.labels("ws", "stream").observe(elapsed)
-        log.info("ws stream %s %.3fs", outcome, elapsed)
+    return outcome
 
 
 async def _send_error(websocket: WebSocket, error: ServiceError) -> None:
@@ -107,6 +118,7 @@ class _Session:
         self.model: ServedModel | None = None  # the stream's model, once it starts
         self.count = 0
         self.last_control: np.ndarray | None = None
+        self.style: str | None = None  # a styled model's style now (after the last message's changes)
 
     async def receive(self) -> dict | None:
         """The next message as a JSON object; None when the client closed the connection."""
@@ -125,31 +137,35 @@ class _Session:
             body = json.loads(data)
         except (ValueError, RecursionError):
             raise InvalidRequest(f"message {n}: expected a JSON object (the message is not valid JSON)") from None
-        if not isinstance(body, dict) or len(body) != 1 or next(iter(body)) not in ("start", "controls", "end"):
+        if not isinstance(body, dict) or sorted(body) not in (["start"], ["controls"], ["end"], ["controls", "style"]):
             got = sorted(body) if isinstance(body, dict) else type(body).__name__
-            raise InvalidRequest(f"message {n}: expected an object with one key, start, controls or end, got {got}")
+            raise InvalidRequest(f"message {n}: expected an object with one key, start, controls or end (controls "
+                                 f"may come with style), got {got}")
         return body
 
     async def run(self) -> None:
         engine = self.engine
         engine.require_ready()
-        self.model = model = engine.model()
         first = await self.receive()
         if first is None:
             raise Cancelled("the client closed before starting")
         if "start" not in first:
             raise InvalidRequest(f"start: expected the first message to be start, got {next(iter(first))}")
         start = first["start"]
+        name = start.get("model") if isinstance(start, dict) else None
+        self.model = model = engine.model(name if isinstance(name, str) else None)
         if isinstance(start, dict) and "history" not in start:  # standing, in the model's mean pose
             start = {**start, "history": model.example_generate_request(frames=1)["history"]}
-        spec = parse_request(StreamStartIn, start, model.limits, prefix="start.")
+        spec = parse_model(StreamStartIn, start, prefix="start.").to_spec(model.limits)
         self.last_control = spec.history_controls[-1]
+        self.style = spec.style or model.limits.default_style
         async with engine.open_stream(spec) as stream:
             await self.ws.send_text(json.dumps({
                 "type": "started", "session_id": stream.session_id, "seed": stream.seed,
                 "sampler": stream.sampler.to_dict(), "lookahead": engine.stream_lookahead(spec.lookahead),
-                "frames_per_step": engine.stream_frames_per_step, "foot_lock": stream.foot_lock,
-                "model": model.ref(), "commands": model.commands(),
+                "frames_per_step": engine.stream_frames_per_step_of(spec.model), "foot_lock": stream.foot_lock,
+                "model": model.ref(), "commands": model.commands(self.style),
+                "style": self.style, "styles": list(model.styles),
             }))
             reader = asyncio.create_task(self._read_controls(stream))
             sent = 0
@@ -188,12 +204,15 @@ class _Session:
                 if "controls" not in message:
                     raise InvalidRequest(f"message {n}: expected controls or end after start, got start")
                 try:
-                    rows = parse_model(StreamControlsIn, message).to_spec(self.model.limits, start=self.last_control)
+                    rows, styles = parse_model(StreamControlsIn, message).to_spec(
+                        self.model.limits, start=self.last_control, style=self.style)
                 except InvalidRequest as e:
                     lines = [f"message {n}: {line}" for line in e.errors]
                     raise InvalidRequest(lines[0], lines) from None
-                stream.push(rows)
+                stream.push(rows, styles)
                 self.last_control = rows[-1]
+                if styles:
+                    self.style = styles[-1][1]
         except ServiceError as e:
             stream.fail(e)
             raise

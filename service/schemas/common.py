@@ -31,6 +31,16 @@ class ModelLimits:
     horizon_frames: int  # T_p: a stream's lookahead is at most T_p - 1
     fps: float  # command speeds (per second) become per-frame controls at this rate
     dr_positive: str  # the manifest's: which way dr > 0 turns ("left" or "right")
+    model: str = ""  # the model's name: a spec validated against these limits runs on it
+    skeleton: str = ""  # its skeleton's name (named when a pose has the wrong width)
+    styles: tuple[str, ...] = ()  # its styles (empty: a model without styles)
+    default_style: str | None = None  # the style of a request that names none
+    speeds: object = None  # its command speeds (the runtime's SpeedTable; None: the calibrated defaults)
+
+    @property
+    def pose_hint(self) -> str:
+        """What a pose of this model is, for a width error: model, skeleton and joints."""
+        return f" (a pose of model {self.model!r}: skeleton {self.skeleton}, {self.pose_dim // 3} joints)"
 
 
 # --------------------------------------------------------------------------- request parts
@@ -144,22 +154,41 @@ def check_sampler(sampler: SamplerIn | None, limits: ModelLimits, field: str = "
         fail(str(e))
 
 
+def check_model_name(model: str | None, field: str = "model") -> None:
+    """InvalidRequest for a model name that cannot be one (which names exist is the engine's to say)."""
+    if model is not None and not SESSION_ID_RE.fullmatch(model):
+        fail(f"{field}: expected a model name from GET /v1/models (1-128 characters from [A-Za-z0-9._:-]), "
+             f"got {model[:40]!r}")
+
+
+def check_style(style: str | None, limits: ModelLimits, field: str = "style") -> str | None:
+    """The request's style (None: the model's default), or InvalidRequest naming the allowed ones."""
+    if style is None:
+        return None
+    if not limits.styles:
+        fail(f"{field}: model {limits.model!r} has no styles, got {style[:40]!r} (leave {field} out)")
+    if style not in limits.styles:
+        fail(f"{field}: expected one of {list(limits.styles)} (the styles of model {limits.model!r}), got {style[:40]!r}")
+    return style
+
+
 def check_frame_count(n: int, field: str, limits: ModelLimits, minimum: int = 1) -> None:
     """InvalidRequest unless minimum <= n <= limits.max_frames."""
     if not minimum <= n <= limits.max_frames:
         fail(f"{field}: expected {minimum} to {limits.max_frames} frames, got {n}")
 
 
-def rows_to_array(rows: list, width: int, field: str, allow_missing: bool = False) -> np.ndarray:
+def rows_to_array(rows: list, width: int, field: str, allow_missing: bool = False, hint: str = "") -> np.ndarray:
     """A list of rows of ``width`` numbers -> float32 (len, width) array, every value finite as float32.
 
     With ``allow_missing``, ``None`` becomes NaN (missing); a NaN, an infinity or a value beyond
     float32 given as a number is still rejected (JSON marks a missing value with ``null``; the gRPC
-    servicer turns its NaNs into ``None`` first). Raises InvalidRequest naming the first bad row or value.
+    servicer turns its NaNs into ``None`` first). Raises InvalidRequest naming the first bad row or
+    value; ``hint`` follows a width error (what a row of this width is).
     """
     for i, row in enumerate(rows):
         if len(row) != width:
-            fail(f"{field}[{i}]: expected {width} numbers, got {len(row)}")
+            fail(f"{field}[{i}]: expected {width} numbers, got {len(row)}{hint}")
     if not rows:
         return np.zeros((0, width), np.float32)
     if allow_missing:
@@ -178,7 +207,7 @@ def rows_to_array(rows: list, width: int, field: str, allow_missing: bool = Fals
 def history_arrays(history: HistoryIn, limits: ModelLimits, field: str = "history") -> tuple[np.ndarray, np.ndarray]:
     """The last history_frames poses (T_h, P) and controls (T_h, C) of a history, checked."""
     T_h, P, C = limits.history_frames, limits.pose_dim, limits.control_dim
-    poses = rows_to_array(history.poses, P, f"{field}.poses")
+    poses = rows_to_array(history.poses, P, f"{field}.poses", hint=limits.pose_hint)
     if len(history.poses) < T_h:
         fail(f"{field}.poses: expected at least {T_h} frames (history_frames), got {len(history.poses)}")
     controls = rows_to_array(history.controls, C, f"{field}.controls")

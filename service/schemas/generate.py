@@ -11,7 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt
 from service.runtime_api import SamplerSpec
 from service.schemas.common import (
     FORMATS, HistoryIn, ModelLimits, ModelRef, RequestModel, SamplerIn, SamplerOut, check_format,
-    check_sampler, check_sampler_name, check_seed, check_session_id, history_arrays,
+    check_model_name, check_sampler, check_sampler_name, check_seed, check_session_id, check_style, history_arrays,
 )
 from service.schemas.controls import ControlsIn, controls_to_array
 
@@ -28,6 +28,9 @@ class GenerateSpec:
     sampler: SamplerSpec
     lookahead: int | None = None  # streams only: future controls awaited before a step (None: the server's)
     foot_lock: bool | None = None  # pin planted heels (None: the bundle's choice)
+    model: str = ""  # the model it was validated against (ModelLimits.model), which runs it
+    style: str | None = None  # a styled model's style at the first frame (None: the model's default)
+    style_changes: tuple[tuple[int, str], ...] = ()  # (generated frame, style) changes that ramp from there
 
 
 class GenerateRequest(RequestModel):
@@ -44,18 +47,25 @@ class GenerateRequest(RequestModel):
                         description="'json' (default) or 'bvh': the history and generated frames as a BVH file (text/plain)")
     foot_lock: Optional[StrictBool] = Field(None, description="pin planted heels (bending the knees to reach); "
                                             "absent: the model's choice (GET /model: foot_lock)")
+    model: Optional[str] = Field(None, description="a name from GET /v1/models; absent: the default model")
+    style: Optional[str] = Field(None, description="one of the model's styles (GET /v1/models); absent: its default")
 
     def _context_free_checks(self) -> None:
         check_session_id(self.session_id)
+        check_model_name(self.model)
         check_seed(self.seed)
         check_sampler_name(self.sampler)
         check_format(self.format)
 
     def to_spec(self, limits: ModelLimits) -> GenerateSpec:
+        """Checked against ``limits``, those of the model ``self.model`` names (the route looks it up)."""
+        style = check_style(self.style, limits)
         poses, hist_controls = history_arrays(self.history, limits)
-        controls = controls_to_array(self.controls, limits, "controls", start=hist_controls[-1])
+        controls, changes = controls_to_array(self.controls, limits, "controls", start=hist_controls[-1],
+                                              style=style or limits.default_style)
         return GenerateSpec(self.session_id, poses, hist_controls, controls, self.seed,
-                            check_sampler(self.sampler, limits), foot_lock=self.foot_lock)
+                            check_sampler(self.sampler, limits), foot_lock=self.foot_lock, model=limits.model,
+                            style=style, style_changes=changes)
 
 
 class GenerateResponse(BaseModel):

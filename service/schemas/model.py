@@ -31,6 +31,12 @@ class PrecisionOut(BaseModel):
                                                "at start-up; null for an fp32 bundle")
 
 
+class StyleOut(BaseModel):
+    names: list[str]
+    default: str = Field(description="the style of a request that names none")
+    ramp_frames: int = Field(description="frames over which a change of style ramps (0: at once)")
+
+
 class ModelInfoResponse(BaseModel):
     """``GET /model``: what a client needs to build requests for the loaded model."""
 
@@ -51,3 +57,17 @@ class ModelInfoResponse(BaseModel):
                           "null: off by default")
     precision: PrecisionOut
     limits: dict[str, float | int] = Field(description="the service's limits (settings)")
+    license: str = Field(description="SPDX id of the model's licence (e.g. MIT, CC-BY-NC-4.0: non-commercial use "
+                         "only); NOASSERTION when its bundle states none")
+    styles: list[str] = Field(description="the model's styles, for a request's style (empty: a model without styles)")
+    style: Optional[StyleOut] = Field(None, description="a styled model's default style and the frames over "
+                                      "which a change of style ramps; null without styles")
+    default: bool = Field(description="true for the model that requests naming none go to")
+    bundle: str = Field(description="the name of the bundle's directory (a shipped bundle's name, e.g. default, "
+                        "styles); requests may name the model by it too")
+
+
+class ModelListResponse(BaseModel):
+    """``GET /v1/models``: every model this server serves."""
+
+    models: list[ModelInfoResponse]

@@ -11,7 +11,8 @@ from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt
 from service.runtime_api import MODEL_METHODS, SamplerSpec
 from service.schemas.common import (
     FORMATS, ModelLimits, ModelRef, RequestModel, SamplerIn, SamplerOut, check_format,
-    check_frame_count, check_sampler, check_sampler_name, check_seed, check_session_id, fail, rows_to_array,
+    check_frame_count, check_model_name, check_sampler, check_sampler_name, check_seed, check_session_id, fail,
+    rows_to_array,
 )
 
 
@@ -25,6 +26,7 @@ class ReconstructSpec:
     method: str
     seed: int | None
     sampler: SamplerSpec
+    model: str = ""  # the model it was validated against (ModelLimits.model), which runs it
 
 
 class ReconstructRequest(RequestModel):
@@ -40,9 +42,11 @@ class ReconstructRequest(RequestModel):
     sampler: Optional[SamplerIn] = None
     format: str = Field("json", json_schema_extra={"enum": list(FORMATS)},
                         description="'json' (default) or 'bvh': the reconstructed clip as a BVH file (text/plain)")
+    model: Optional[str] = Field(None, description="a name from GET /v1/models; absent: the default model")
 
     def _context_free_checks(self) -> None:
         check_session_id(self.session_id)
+        check_model_name(self.model)
         check_seed(self.seed)
         check_sampler_name(self.sampler)
         check_format(self.format)
@@ -51,7 +55,7 @@ class ReconstructRequest(RequestModel):
 
     def to_spec(self, limits: ModelLimits) -> ReconstructSpec:
         check_frame_count(len(self.poses), "poses", limits)
-        poses = rows_to_array(self.poses, limits.pose_dim, "poses", allow_missing=True)
+        poses = rows_to_array(self.poses, limits.pose_dim, "poses", allow_missing=True, hint=limits.pose_hint)
         if len(self.controls) != len(self.poses):
             fail(f"controls: expected {len(self.poses)} controls (one per pose), got {len(self.controls)}")
         controls = rows_to_array(self.controls, limits.control_dim, "controls")
@@ -62,7 +66,7 @@ class ReconstructRequest(RequestModel):
         poses = poses.reshape(F, -1, 3)
         poses[missing] = np.nan  # a joint with any missing value is missing as a whole
         return ReconstructSpec(self.session_id, poses.reshape(F, -1), controls, self.method, self.seed,
-                               check_sampler(self.sampler, limits))
+                               check_sampler(self.sampler, limits), model=limits.model)
 
 
 class ReconstructResponse(BaseModel):

@@ -9,10 +9,10 @@ import numpy as np
 from pydantic import ConfigDict, StrictBool, StrictInt
 
 from service.schemas.common import (
-    HistoryIn, ModelLimits, RequestModel, SamplerIn, check_sampler, check_sampler_name, check_seed,
-    check_session_id, fail, history_arrays,
+    HistoryIn, ModelLimits, RequestModel, SamplerIn, check_model_name, check_sampler, check_sampler_name, check_seed,
+    check_session_id, check_style, fail, history_arrays,
 )
-from service.schemas.controls import ControlsIn, controls_to_array
+from service.schemas.controls import ControlsIn, StyleChanges, controls_to_array
 from service.schemas.generate import GenerateSpec
 
 
@@ -26,32 +26,48 @@ class StreamStartIn(RequestModel):
     sampler: Optional[SamplerIn] = None
     lookahead: Optional[StrictInt] = None
     foot_lock: Optional[StrictBool] = None
+    model: Optional[str] = None  # a name from GET /v1/models; absent: the default model
+    style: Optional[str] = None  # one of the model's styles; absent: its default
 
     def _context_free_checks(self) -> None:
         check_session_id(self.session_id, "start.session_id")
+        check_model_name(self.model, "start.model")
         check_seed(self.seed, "start.seed")
         check_sampler_name(self.sampler, "start.sampler")
 
     def to_spec(self, limits: ModelLimits) -> GenerateSpec:
+        style = check_style(self.style, limits, "start.style")
         poses, hist_controls = history_arrays(self.history, limits, "start.history")
         return GenerateSpec(self.session_id, poses, hist_controls, np.zeros((0, limits.control_dim), np.float32),
                             self.seed, check_sampler(self.sampler, limits, "start.sampler"),
-                            check_lookahead(self.lookahead, limits, "start.lookahead"), foot_lock=self.foot_lock)
+                            check_lookahead(self.lookahead, limits, "start.lookahead"), foot_lock=self.foot_lock,
+                            model=limits.model, style=style)
 
 
 class StreamControlsIn(RequestModel):
-    """A control message of the ``/v1/stream`` WebSocket: rows or command segments."""
+    """A control message of the ``/v1/stream`` WebSocket (gRPC ``ControlChunk``): rows or command
+    segments, and optionally the style from its first control on."""
 
     model_config = ConfigDict(extra="forbid")
     controls: ControlsIn
+    style: Optional[str] = None
 
     def _context_free_checks(self) -> None:
         if not self.controls:
             fail("controls: expected at least one control, got 0")
 
-    def to_spec(self, limits: ModelLimits, start: np.ndarray | None = None) -> np.ndarray:
-        """The controls (k, C); command segments ramp from ``start``, the stream's last control so far."""
-        return controls_to_array(self.controls, limits, "controls", start=start, check_rows_count=False)
+    def to_spec(self, limits: ModelLimits, start: np.ndarray | None = None,
+                style: str | None = None) -> tuple[np.ndarray, StyleChanges]:
+        """The controls (k, C) and the style changes they start (offset, name); command segments
+        ramp from ``start``, the stream's last control so far, at the speeds of the style in effect
+        (``style``, the stream's current one, until this message or a segment names another)."""
+        changes: StyleChanges = ()
+        if self.style is not None:
+            changes = ((0, check_style(self.style, limits)),)
+            style = self.style
+        rows, segment_changes = controls_to_array(self.controls, limits, "controls", start=start,
+                                                  check_rows_count=False, style=style)
+        return rows, changes + segment_changes
 
 
 def check_lookahead(lookahead: int | None, limits: ModelLimits, field: str = "lookahead") -> int | None:

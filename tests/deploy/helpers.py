@@ -302,6 +302,7 @@ def promql_for_prometheus(expr: str) -> str:
         .replace("$__range", "5m")
         .replace('=~"$job"', '=~".*"')
         .replace('=~"$instance"', '=~".*"')
+        .replace('=~"$model"', '=~".*"')
     )
 
 

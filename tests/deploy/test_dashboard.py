@@ -108,3 +108,21 @@ def test_dashboard_queries_are_valid_promql(tmp_path):
     path.write_text(yaml.safe_dump(rules))
     proc = subprocess.run([promtool, "check", "rules", str(path)], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_the_dashboard_has_a_model_variable_that_every_model_series_follows():
+    """Several models serve from one process: a `model` variable, and each query of a series with a
+    `model` label filters on it (modiff_model_info by its `name`)."""
+    import re
+
+    dash = json.loads(DASHBOARD.read_text())
+    variables = {v["name"]: v for v in dash["templating"]["list"]}
+    assert "label_values(modiff_model_info" in variables["model"]["definition"] and variables["model"]["includeAll"]
+    for expr in dashboard_exprs():
+        if expr.startswith("label_values("):  # the variables' own queries
+            continue
+        for name, selector in re.findall(r"(modiff_[a-z_]+)\{([^}]*)\}", expr):
+            if name in ("modiff_ready",):
+                continue
+            want = 'name=~"$model"' if name == "modiff_model_info" else 'model=~"$model"'
+            assert want in selector, f"{name} in {expr!r} does not follow the model variable"

@@ -141,7 +141,7 @@ def test_prometheus_scrapes_modiff(modiff_server, tmp_path):
         failures = {}
         for expr in dashboard_exprs():
             if expr.startswith("label_values("):
-                metric = expr[len("label_values("):].split(",")[0].strip()
+                metric = expr[len("label_values("):].rsplit(",", 1)[0].strip()  # the selector may hold commas
                 expr = f"count by (job, instance) ({promql_for_prometheus(metric)})"
             try:
                 prom.query(promql_for_prometheus(expr))

@@ -14,7 +14,7 @@ from pathlib import Path
 import httpx
 from hypothesis import strategies as st
 
-from tests.fixtures.live import GAUGES, examples, parse_metrics
+from tests.fixtures.live import GAUGES, examples, parse_metrics, series_total
 
 P, T_H, STEPS = 45, 10, 100  # the analytic humanoid3d bundle: 15 joints, T_h = 10, 100 diffusion steps
 MAX_FRAMES = 40
@@ -192,8 +192,8 @@ def assert_healthy(url: str, timeout: float = 10.0) -> None:
         assert httpx.get(url + "/healthz", timeout=5).status_code == 200
         assert httpx.get(url + "/readyz", timeout=5).status_code == 200
         metrics = parse_metrics(httpx.get(url + "/metrics", timeout=5).text)
-        values = {g: metrics[g] for g in GAUGES if g in metrics}
-        if all(values.get(g) == 0 for g in GAUGES):
+        values = {g: series_total(metrics, g) for g in GAUGES}
+        if all(values[g] == 0 for g in GAUGES):
             return
         if time.monotonic() > deadline:
             raise AssertionError(f"gauges not back to zero: {values}")

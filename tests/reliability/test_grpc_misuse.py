@@ -115,11 +115,11 @@ async def test_wrong_pose_lengths(live, body):
             req.history.poses[6].values.extend([0.1] * n)
             with pytest.raises(grpc.aio.AioRpcError) as e:
                 await stub.Generate(req, timeout=10)
-            assert (e.value.code(), e.value.details()) == (grpc.StatusCode.INVALID_ARGUMENT, f"history.poses[6]: expected {P} numbers, got {n}")
+            assert (e.value.code(), e.value.details()) == (grpc.StatusCode.INVALID_ARGUMENT, f"history.poses[6]: expected {P} numbers, got {n} (a pose of model 'analytic-humanoid3d': skeleton humanoid3d, 15 joints)")
             rec = pb.ReconstructRequest(session_id="r-2", poses=list(req.history.poses), controls=list(req.history.controls))
             with pytest.raises(grpc.aio.AioRpcError) as e:
                 await stub.Reconstruct(rec, timeout=10)
-            assert (e.value.code(), e.value.details()) == (grpc.StatusCode.INVALID_ARGUMENT, f"poses[6]: expected {P} numbers, got {n}")
+            assert (e.value.code(), e.value.details()) == (grpc.StatusCode.INVALID_ARGUMENT, f"poses[6]: expected {P} numbers, got {n} (a pose of model 'analytic-humanoid3d': skeleton humanoid3d, 15 joints)")
             assert_clean_error(e.value.details())
             TRIED["grpc/misuse/wrong_pose_length"] += 2
     assert_healthy(live.url)
@@ -131,7 +131,8 @@ def _exhausted_streams(url: str) -> float:
     from tests.fixtures.live import parse_metrics
 
     m = parse_metrics(httpx.get(url + "/metrics", timeout=10).text)
-    return m.get('modiff_requests_total{endpoint="StreamGenerate",outcome="RESOURCE_EXHAUSTED",transport="grpc"}', 0.0)
+    return sum(v for k, v in m.items() if k.startswith("modiff_requests_total{") and 'endpoint="StreamGenerate"' in k
+               and 'outcome="RESOURCE_EXHAUSTED"' in k and 'transport="grpc"' in k)
 
 
 async def test_client_that_never_reads(live, body):
@@ -174,7 +175,7 @@ async def test_unread_frames_are_bounded_in_the_engine(service_bundle_dir):
     from service.metrics import Metrics
     from service.schemas.stream import StreamStartIn
     from service.schemas.validation import parse_request
-    from service_support import build_settings, wait_until
+    from service_support import build_settings, sample_value, wait_until
 
     engine = Engine(build_settings(service_bundle_dir, max_stream_pending=10), Metrics())
     await engine.start()
@@ -185,7 +186,7 @@ async def test_unread_frames_are_bounded_in_the_engine(service_bundle_dir):
         control = np.asarray(example["controls"][:1], np.float32)
         async with engine.open_stream(spec) as stream:
             stream.push(np.repeat(control, 8, axis=0))
-            await wait_until(lambda: engine.metrics.frames._value.get() >= 8)  # generated, none read
+            await wait_until(lambda: sample_value(engine.metrics, "modiff_frames_generated_total") >= 8)  # generated, none read
             with pytest.raises(CapacityExceeded, match="more than 10 control frames"):
                 stream.push(np.repeat(control, 3, axis=0))
             frames = stream.frames()

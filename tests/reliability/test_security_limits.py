@@ -113,7 +113,9 @@ async def test_with_a_key_only_health_is_open(service_bundle_dir):
         assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
         health = await health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(), timeout=10)
         assert health.status == health_pb2.HealthCheckResponse.SERVING
-        assert engine.metrics.registry.get_sample_value("modiff_frames_generated_total") in (None, 0.0)
+        frames = [s.value for f in engine.metrics.registry.collect() for s in f.samples
+                  if s.name == "modiff_frames_generated_total"]
+        assert frames and sum(frames) == 0.0
 
 
 def _model_calls(url: str) -> float:

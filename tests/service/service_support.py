@@ -106,9 +106,15 @@ async def wait_until(predicate, timeout: float = 10.0, interval: float = 0.005) 
 
 
 def sample_value(metrics, name: str, labels: dict | None = None) -> float:
-    """A sample's value from the engine's own registry (0 when absent)."""
-    v = metrics.registry.get_sample_value(name, labels or {})
-    return 0.0 if v is None else v
+    """The sum of the samples called ``name`` whose labels include ``labels``, from the engine's own
+    registry (0 when there is none): with one model served, its value whatever the ``model`` label."""
+    want = labels or {}
+    total = 0.0
+    for family in metrics.registry.collect():
+        for sample in family.samples:
+            if sample.name == name and all(sample.labels.get(k) == v for k, v in want.items()):
+                total += sample.value
+    return total
 
 
 def bvh_positions(text: str, joints, tmp_path: Path) -> tuple[np.ndarray, float]:

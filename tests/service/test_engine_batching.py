@@ -40,9 +40,9 @@ async def test_concurrent_requests_are_batched_and_match_alone(make_settings, lo
         together = await asyncio.gather(*(engine.generate(_spec(engine, b)) for b in bodies))
         m = engine.metrics
         for model in ("encoder", "decoder"):
-            calls = sample_value(m, "modiff_batch_size_count", {"model": model})
-            rows = sample_value(m, "modiff_batch_size_sum", {"model": model})
-            singles = sample_value(m, "modiff_batch_size_bucket", {"model": model, "le": "1.0"})
+            calls = sample_value(m, "modiff_batch_size_count", {"graph": model})
+            rows = sample_value(m, "modiff_batch_size_sum", {"graph": model})
+            singles = sample_value(m, "modiff_batch_size_bucket", {"graph": model, "le": "1.0"})
             assert calls > 0 and rows / calls > 1.5 and singles < calls, (model, calls, rows, singles)
         steps = sum(12 * b["sampler"]["steps"] for b in bodies)
         assert sample_value(m, "modiff_diffusion_steps_total") == steps
@@ -67,8 +67,8 @@ async def test_one_row_per_call_is_bit_exact_under_load(make_settings, loaded_bu
     bodies = [varied(base, k) for k in range(4)]
     try:
         together = await asyncio.gather(*(engine.generate(_spec(engine, b)) for b in bodies))
-        assert sample_value(engine.metrics, "modiff_batch_size_bucket", {"model": "decoder", "le": "1.0"}) == \
-            sample_value(engine.metrics, "modiff_batch_size_count", {"model": "decoder"})
+        assert sample_value(engine.metrics, "modiff_batch_size_bucket", {"graph": "decoder", "le": "1.0"}) == \
+            sample_value(engine.metrics, "modiff_batch_size_count", {"graph": "decoder"})
         for t, b in zip(together, bodies):
             ref = runtime_generate(loaded_bundle, np.array(b["history"]["poses"]), np.array(b["history"]["controls"]),
                                    np.array(b["controls"]), seed=b["seed"], sampler=b["sampler"])
@@ -84,10 +84,10 @@ async def test_rows_per_call_are_bounded(make_settings, loaded_bundle):
         results = await asyncio.gather(*(engine.generate(_spec(engine, varied(base, k))) for k in range(7)))
         assert all(r.frames.shape == (4, 45) for r in results)
         for model in ("encoder", "decoder"):
-            calls = sample_value(engine.metrics, "modiff_batch_size_count", {"model": model})
-            at_most_2 = sample_value(engine.metrics, "modiff_batch_size_bucket", {"model": model, "le": "2.0"})
+            calls = sample_value(engine.metrics, "modiff_batch_size_count", {"graph": model})
+            at_most_2 = sample_value(engine.metrics, "modiff_batch_size_bucket", {"graph": model, "le": "2.0"})
             assert calls > 0 and at_most_2 == calls
-            assert sample_value(engine.metrics, "modiff_batch_size_bucket", {"model": model, "le": "1.0"}) < calls
+            assert sample_value(engine.metrics, "modiff_batch_size_bucket", {"graph": model, "le": "1.0"}) < calls
     finally:
         await engine.stop()
 
@@ -105,8 +105,8 @@ async def test_a_job_joins_a_running_batch_and_leaves_when_done(make_settings, l
         long_result = await long_task
         assert short_result.frames.shape == (2, 45) and long_result.frames.shape == (40, 45)
         # Rows at different diffusion steps shared decoder calls while both ran.
-        assert sample_value(engine.metrics, "modiff_batch_size_bucket", {"model": "decoder", "le": "1.0"}) < \
-            sample_value(engine.metrics, "modiff_batch_size_count", {"model": "decoder"})
+        assert sample_value(engine.metrics, "modiff_batch_size_bucket", {"graph": "decoder", "le": "1.0"}) < \
+            sample_value(engine.metrics, "modiff_batch_size_count", {"graph": "decoder"})
         alone = await engine.generate(_spec(engine, short))
         np.testing.assert_allclose(short_result.frames, alone.frames, rtol=0, atol=BATCH_ATOL)
     finally:
@@ -153,14 +153,14 @@ async def test_a_frame_generated_ahead_goes_out_when_the_poll_hands_its_job_the_
     job = GenerationJob(m, hist, hctl, streaming=True, frames_per_step=4, seed=1, sampler=SamplerSpec("ddim", 2),
                         keep_frames=False)
     ticket = StreamTicket(job)
-    ticket.pending.append(hctl[:1])
+    ticket.pending.append((hctl[:1], ()))
     events, _ = ticket.poll(0.0)
     assert events == []  # frame 0 is not generated yet
     given = 0
     while job.runnable:  # one step: frames 0-3, of which 0 and 1 have their roots
         given += len(tick(loaded_bundle, [job]).get(job, []))
     assert job.frames_done == 4 and given == 2
-    ticket.pending.append(hctl[:2])  # controls 1 and 2: frames 2 and 3 can go
+    ticket.pending.append((hctl[:2], ()))  # controls 1 and 2: frames 2 and 3 can go
     events, _ = ticket.poll(0.0)
     assert [type(e) for e in events] == [Frames] and events[0].frames.shape[0] == 2
     assert events[0].roots.shape == (2, 3) and not job.runnable  # no model call was needed

@@ -103,7 +103,7 @@ async def test_invalid_arguments(grpc_app):
         r = pb.GenerateRequest()
         r.CopyFrom(good)
         r.history.poses[3].values.pop()
-        cases.append((r, f"history.poses[3]: expected {P} numbers, got {P - 1}"))
+        cases.append((r, f"history.poses[3]: expected {P} numbers, got {P - 1} (a pose of model 'analytic-humanoid3d': skeleton humanoid3d, 15 joints)"))
         r = pb.GenerateRequest()
         r.CopyFrom(good)
         r.controls[1].dz = math.inf
@@ -131,8 +131,12 @@ async def test_invalid_arguments(grpc_app):
         for request, message in cases:
             code, details = await _code(stub.Generate(request))
             assert (code, details) == (grpc.StatusCode.INVALID_ARGUMENT, message)
-        assert sample_value(engine.metrics, "modiff_requests_total",
-                            {"transport": "grpc", "endpoint": "Generate", "outcome": "INVALID_ARGUMENT"}) == len(cases)
+        # the interceptor counts a call once its status is out: the last one may still be counting
+        await wait_until(lambda: sample_value(engine.metrics, "modiff_requests_total", {
+            "transport": "grpc", "endpoint": "Generate", "outcome": "INVALID_ARGUMENT"}) >= len(cases))
+        assert sample_value(engine.metrics, "modiff_requests_total", {
+            "transport": "grpc", "endpoint": "Generate", "outcome": "INVALID_ARGUMENT",
+            "model": "analytic-humanoid3d"}) == len(cases)
 
 
 async def _lockstep(stub, body, controls):
@@ -316,7 +320,7 @@ async def test_stream_invalid_messages(grpc_app):
             empty: "start: expected a start message first, got none",
             second_start: "message 2: expected controls after start, got start",
             bad_control: "controls.controls[0][1]: expected a finite float32 number, got nan",
-            bad_history: f"start.history.poses[2]: expected {P} numbers, got {P + 1}",
+            bad_history: f"start.history.poses[2]: expected {P} numbers, got {P + 1} (a pose of model 'analytic-humanoid3d': skeleton humanoid3d, 15 joints)",
             empty_chunk: "message 1: controls.controls: expected at least one control, got 0",
             bad_lookahead: ("start.lookahead: expected an integer in [0, 9] (future controls awaited before each "
                             "frame, below the model's horizon of 10 frames), got 10"),
@@ -498,8 +502,8 @@ async def test_concurrent_grpc_calls_are_batched(grpc_app):
         base = generate_body(engine, frames=6, sampler={"name": "ddpm", "steps": 8})
         bodies = [varied(base, k) for k in range(5)]
         together = await asyncio.gather(*(stub.Generate(generate_pb(b)) for b in bodies))
-        calls = sample_value(engine.metrics, "modiff_batch_size_count", {"model": "decoder"})
-        rows = sample_value(engine.metrics, "modiff_batch_size_sum", {"model": "decoder"})
+        calls = sample_value(engine.metrics, "modiff_batch_size_count", {"graph": "decoder"})
+        rows = sample_value(engine.metrics, "modiff_batch_size_sum", {"graph": "decoder"})
         assert rows / calls > 1.5
         for t, b in zip(together, bodies):
             alone = await stub.Generate(generate_pb(b))

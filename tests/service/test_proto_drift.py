@@ -74,12 +74,13 @@ def test_the_contract_of_api_md():
     assert d.package == "modiff.v1"
     service = d.services_by_name["MotionService"]
     rpcs = {m.name: (m.input_type.name, m.output_type.name, m.client_streaming, m.server_streaming) for m in service.methods}
-    assert rpcs == {
+    assert rpcs.items() >= {
         "Generate": ("GenerateRequest", "GenerateResponse", False, False),
         "Reconstruct": ("ReconstructRequest", "ReconstructResponse", False, False),
         "StreamGenerate": ("StreamRequest", "StreamResponse", True, True),
         "GetModelInfo": ("GetModelInfoRequest", "ModelInfo", False, False),
-    }
+        "ListModels": ("ListModelsRequest", "ModelList", False, False),  # "Several models and styles"
+    }.items()
     fields = {
         "Pose": {"values": 1}, "Control": {"dx": 1, "dz": 2, "dr": 3}, "RootState": {"x": 1, "z": 2, "heading": 3},
         "History": {"poses": 1, "controls": 2}, "Sampler": {"name": 1, "steps": 2}, "ModelRef": {"name": 1, "version": 2},
@@ -94,6 +95,13 @@ def test_the_contract_of_api_md():
                       "history_frames": 8, "horizon_frames": 9, "pose_dim": 10, "control_dim": 11,
                       "diffusion_steps": 12, "default_sampler": 13},
     }
+    several_models = {  # API.md, "Several models and styles"
+        "GenerateRequest": {"model": 20, "style": 21}, "ReconstructRequest": {"model": 20},
+        "StreamStart": {"model": 20, "style": 21}, "ControlChunk": {"style": 20}, "GetModelInfoRequest": {"model": 1},
+        "ModelInfo": {"license": 20, "styles": 21, "default": 22}, "ListModelsRequest": {}, "ModelList": {"models": 1},
+    }
+    for message, extra in several_models.items():
+        fields[message] = {**fields.get(message, {}), **extra}
     for message, expected in fields.items():
         got = {f.name: f.number for f in d.message_types_by_name[message].fields}
         assert {k: got.get(k) for k in expected} == expected, message

@@ -67,8 +67,8 @@ async def test_reconstruction_is_batched_with_generation_and_matches_the_runtime
         rec = await engine.reconstruct(parse_request(ReconstructRequest, body, engine.limits))
         assert not background.done()  # 6000 decoder rows: it was there for every call of the reconstruction
         m = engine.metrics
-        assert sample_value(m, "modiff_batch_size_bucket", {"model": "decoder", "le": "1.0"}) < \
-            sample_value(m, "modiff_batch_size_count", {"model": "decoder"})
+        assert sample_value(m, "modiff_batch_size_bucket", {"graph": "decoder", "le": "1.0"}) < \
+            sample_value(m, "modiff_batch_size_count", {"graph": "decoder"})
         background.cancel()
         await asyncio.gather(background, return_exceptions=True)
         poses = np.array([[np.nan if v is None else v for v in row] for row in body["poses"]], np.float32)
@@ -91,8 +91,8 @@ async def test_reconstructions_running_when_the_engine_stops_get_503_at_once(mak
     spec = parse_request(ReconstructRequest, _body(engine, frames=200, steps=100), engine.limits)
     running = [asyncio.create_task(engine.reconstruct(spec)) for _ in range(2)]
     await wait_until(lambda: engine.stats().batch == (2, 0))
-    calls = sample_value(engine.metrics, "modiff_batch_size_count", {"model": "decoder"})
-    await wait_until(lambda: sample_value(engine.metrics, "modiff_batch_size_count", {"model": "decoder"}) > calls)
+    calls = sample_value(engine.metrics, "modiff_batch_size_count", {"graph": "decoder"})
+    await wait_until(lambda: sample_value(engine.metrics, "modiff_batch_size_count", {"graph": "decoder"}) > calls)
     await engine.stop()
     done, pending = await asyncio.wait(running, timeout=5)  # far below their 600 s deadline
     assert not pending

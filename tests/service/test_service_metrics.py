@@ -24,7 +24,8 @@ def _samples(text: str) -> dict[tuple, float]:
 
 
 def _value(samples, series, **labels) -> float:
-    return samples.get((series, tuple(sorted(labels.items()))), 0.0)
+    """The sum of the samples of ``series`` whose labels include ``labels``."""
+    return sum(v for (name, have), v in samples.items() if name == series and set(labels.items()) <= set(have))
 
 
 async def test_metrics_present_and_moving(http_app):
@@ -32,7 +33,7 @@ async def test_metrics_present_and_moving(http_app):
         before = await client.get("/metrics")
         assert before.status_code == 200 and before.headers["content-type"].startswith("text/plain")
         s0 = _samples(before.text)
-        assert _value(s0, "modiff_model_info", name="analytic-humanoid3d", version="0.0.1") == 1
+        assert _value(s0, "modiff_model_info", name="analytic-humanoid3d", version="0.0.1", default="true") == 1
         assert _value(s0, "modiff_ready") == 1
         body = generate_body(app.state.engine, frames=5, sampler={"name": "ddim", "steps": 4}, session_id="secret-session-42")
         assert (await client.post("/generate", json=body)).status_code == 200
@@ -43,11 +44,15 @@ async def test_metrics_present_and_moving(http_app):
             assert any(k[0] == name for k in s1), name
         assert _value(s1, "modiff_frames_generated_total") - _value(s0, "modiff_frames_generated_total") == 5
         assert _value(s1, "modiff_diffusion_steps_total") - _value(s0, "modiff_diffusion_steps_total") == 20
-        assert _value(s1, "modiff_requests_total", transport="http", endpoint="generate", outcome="200") == 1
-        assert _value(s1, "modiff_requests_total", transport="http", endpoint="generate", outcome="422") == 1
-        assert _value(s1, "modiff_batch_size_count", model="encoder") == 5
-        assert _value(s1, "modiff_batch_size_count", model="decoder") == 20
-        assert _value(s1, "modiff_model_call_seconds_count", model="decoder") == 20
+        model = "analytic-humanoid3d"
+        assert _value(s1, "modiff_requests_total", transport="http", endpoint="generate", outcome="200", model=model) == 1
+        # the body's types fail before the request names its model: counted under model "none"
+        assert _value(s1, "modiff_requests_total", transport="http", endpoint="generate", outcome="422",
+                      model="none") == 1
+        assert _value(s1, "modiff_frames_generated_total", model=model) - _value(s0, "modiff_frames_generated_total") == 5
+        assert _value(s1, "modiff_batch_size_count", model=model, graph="encoder") == 5
+        assert _value(s1, "modiff_batch_size_count", model=model, graph="decoder") == 20
+        assert _value(s1, "modiff_model_call_seconds_count", model=model, graph="decoder") == 20
         assert _value(s1, "modiff_request_latency_seconds_count", transport="http", endpoint="generate") == 2
         # Bounded labels: no session id, no raw paths.
         assert "secret-session-42" not in after.text
@@ -79,4 +84,4 @@ async def test_grpc_calls_are_counted(grpc_app):
         stub = pb_grpc.MotionServiceStub(channel)
         await stub.GetModelInfo(pb.GetModelInfoRequest())
         text = engine.metrics.exposition().decode()
-        assert re.search(r'modiff_requests_total\{endpoint="GetModelInfo",outcome="OK",transport="grpc"\} 1\.0', text)
+        assert re.search(r'modiff_requests_total\{endpoint="GetModelInfo",model="analytic-humanoid3d",outcome="OK",transport="grpc"\} 1\.0', text)
