@@ -40,17 +40,20 @@ def test_generate_request_json_is_made_from_the_prepared_clip():
 
 
 async def test_stream_client_example(grpc_app, capsys):
+    """The gRPC example (``modiff.client``'s blocking GrpcClient, in a thread beside this loop's server)."""
+    import asyncio
+
     client = _load("grpc_stream_client")
     async with grpc_app() as env:
         target = env.target
         args = client.parse_args(["--target", target, "--frames", "12", "--turn-at", "6", "--rate", "200",
                                   "--sampler", "ddim:4", "--wait", "5"])
-        assert await client.run(args) == 0
+        assert await asyncio.to_thread(client.run, args) == 0
     out = capsys.readouterr().out
     assert "frame   11" in out and "status OK" in out and "<- turning" in out
     async with grpc_app(stream_capacity=0, max_streams=0) as env:  # no stream admitted: the handshake says so
         args = client.parse_args(["--target", env.target, "--frames", "12", "--wait", "5"])
-        assert await client.run(args) == 1
+        assert await asyncio.to_thread(client.run, args) == 1
     out = capsys.readouterr().out
     assert "refused: RESOURCE_EXHAUSTED: at capacity" in out and "(retry after 1 s)" in out and "frame" not in out
 
@@ -72,7 +75,7 @@ async def test_service_md_stream_snippet(grpc_app, capsys, monkeypatch):
 
 
 async def test_ws_stream_client_example(make_settings, loaded_bundle, capsys):
-    """The WebSocket example against a real uvicorn server (the websockets package dials it)."""
+    """The WebSocket example against a real uvicorn server (``modiff.client``'s RestClient, in a thread)."""
     import asyncio
 
     import uvicorn
@@ -92,15 +95,15 @@ async def test_ws_stream_client_example(make_settings, loaded_bundle, capsys):
     try:
         await wait_until(lambda: server.started, timeout=30)
         client = _load("ws_stream_client")
-        args = client.parse_args(["--url", f"ws://127.0.0.1:{port}/v1/stream", "--frames", "12", "--turn-at", "6",
+        args = client.parse_args(["--url", f"http://127.0.0.1:{port}", "--frames", "12", "--turn-at", "6",
                                   "--rate", "200", "--sampler", "ddim:4"])
-        assert await client.run(args) == 0
+        assert await asyncio.to_thread(client.run, args) == 0
     finally:
         server.should_exit = True
         await task
         engine.begin_drain()
         await engine.stop()
     out = capsys.readouterr().out
-    assert "frame   11" in out and "closed 1000" in out and "<- turning" in out
+    assert "frame   11" in out and "12 frames, ended OK" in out and "<- turning" in out
     headings = [float(line.split("heading=")[1].split()[0]) for line in out.splitlines() if line.startswith("frame")]
     assert headings[7] > headings[6] and headings[11] > headings[7]  # turn-left: dr > 0 here, ramping up
