@@ -32,3 +32,30 @@ def test_the_page_names_no_other_host():
         assert not re.search(r"(?<![A-Za-z])(https?:)?//[A-Za-z0-9.-]+\.[A-Za-z]{2,}", text), path.name
         for ref in re.findall(r'(?:src|href)="([^"]+)"', text):
             assert ref.startswith("/demo/") or ref == "data:,", (path.name, ref)
+
+
+def test_the_page_has_the_model_and_style_controls():
+    """A model picker (filled from GET /v1/models), the licence beside the model's name with a
+    non-commercial note, a style picker with its ramp, and the hooks a test reads."""
+    html = (DEMO / "index.html").read_text()
+    script = (DEMO / "demo.js").read_text()
+    ids = set(re.findall(r'\bid="([^"]+)"', html))
+    assert {"model-picker", "model", "license", "nc-note", "style-row", "styles", "ramp", "style", "download"} <= ids
+    assert re.search(r'<select id="model-picker"', html)
+    assert re.search(r'<p id="nc-note"[^>]*\bhidden\b', html) and re.search(r'<div id="style-row" hidden', html)
+    assert re.search(r'<progress id="ramp"', html)
+    assert 'fetch("/v1/models"' in script  # the served models
+    assert "startMsg.model = " in script and "msg.style = pendingStyle.style" in script  # start names it; a change rides on controls
+    assert re.search(r"body = \{ session_id: state\.session, model: ", script)  # POST /bvh on the stream's skeleton
+    assert "Digit|Numpad" in script and "non-commercial use only" in script and "CC-BY-NC" in script
+    for hook in ("modelName", "modelBundle", "license", "nonCommercial", "joints", "bones", "styles", "rampFrames",
+                 "framesPerStep", "style", "styleInForce", "ramp", "styleChanges", "drops", "selectModel", "setStyle"):
+        assert re.search(rf"\b(state\.)?{hook}\b\s*[:=]", script), hook
+    for field in ("style", "styleFrom", "styleWeight", "styleInForce", "model"):  # the per-frame log
+        assert re.search(rf"state\.log\.push\(\{{[^}}]*\b{field}\b", script), field
+
+
+def test_the_help_names_the_style_keys():
+    html = (DEMO / "index.html").read_text()
+    help_ = html[html.index('<p id="help">'):]
+    assert "style-help" in help_ and "LB / RB style" in help_

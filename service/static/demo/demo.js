@@ -1,13 +1,18 @@
-// modiff demo: steer the loaded model's character live over the /v1/stream WebSocket.
+// modiff demo: steer a served model's character live over the /v1/stream WebSocket.
 //
 // Every 1/fps seconds the page sends the command of the moment (keyboard, gamepad or the buttons)
 // as one command segment, {"controls": [{"command": ..., "frames": 1}]}; the server turns it into a
 // ramped control (model.runtime.commands) and answers with one frame. Drawn on a 2D canvas with a
-// perspective camera that follows the root. Query: ?seed=N&session=ID&sampler=ddim:10&lookahead=K;
-// an API key goes in the fragment (#key=...), which never leaves the browser except to this server.
-// State for tests and tools: window.modiffDemo (heading in radians, per-frame log with the command
-// each frame's control carried, key presses with the first frame sent after them, figure box, the
-// take: the last LOG_KEEP frames as received). "download BVH" posts the take to POST /bvh.
+// perspective camera that follows the root. The model picker lists GET /v1/models (the default
+// selected); switching closes the stream and starts one on the new model, drawn on its own skeleton.
+// A styled model gets a style picker and the keys 1..K: the next control message carries
+// "style" (the change ramps over the model's style.ramp_frames frames).
+// Query: ?seed=N&session=ID&sampler=ddim:10&lookahead=K&model=NAME_OR_BUNDLE&style=NAME; an API key
+// goes in the fragment (#key=...), which never leaves the browser except to this server.
+// State for tests and tools: window.modiffDemo (model, style and ramp, heading in radians, per-frame
+// log with the command each frame's control carried and the style in force, key presses with the
+// first frame sent after them, style changes, figure box, drawn bones, the take: the last LOG_KEEP
+// frames as received). "download BVH" posts the take to POST /bvh with the stream's model.
 "use strict";
 
 (() => {
@@ -23,16 +28,36 @@
   const ctx = canvas.getContext("2d");
   const $ = (id) => document.getElementById(id);
 
+  // SPDX ids of licences that forbid commercial use (Creative Commons NonCommercial, any version/variant)
+  const NON_COMMERCIAL = /(^|[^A-Za-z0-9-])CC-BY-NC(-[A-Z0-9.]+)*($|[^A-Za-z0-9.-])/i;
+  const STYLE_KEYS = ["1", "2", "3", "4", "5", "6", "7", "8", "9", "0"]; // style k (0-based) is key STYLE_KEYS[k]
+
   const state = {
     status: "connecting", model: null, sampler: null, fps: 0, latency: { p50: null, p95: null },
     frames: 0, heading: 0, root: [0, 0, 0], command: "stop", input: "keyboard", error: null,
     controlSign: null, log: [], keyLog: [], figureBox: null, dpr: 1, background: COLORS.bg,
     session: null, take: { frames: [], trajectory: [] }, download: null,
+    // several models and styles
+    models: [], // [{name, bundle, version, license, styles, default}] as GET /v1/models lists them
+    modelName: null, modelBundle: null, license: null, nonCommercial: false,
+    joints: 0, bones: 0, // the stream's skeleton: its joint count, and the bones the last drawing drew
+    streams: 0, // streams started by this page
+    framesPerStep: null, styles: [], rampFrames: 0,
+    style: null, // the stream's style: the last one sent (a change ramps towards it), null without styles
+    styleInForce: null, // the style wholly in force in the last frame received (null while blending)
+    ramp: null, // during a change: {from, to, frame: frames since the change (last frame received), of: ramp_frames}
+    styleChanges: [], // [{style, from, frame: the first control that carries it, t, input}]
+    drops: [], // [{frame, frames}]: control frames the page's clock skipped because the stream fell behind
   };
   window.modiffDemo = state;
 
-  let info = null; // GET /model
-  let defaults = null; // the stream's command defaults (m/s, rad/s)
+  let models = []; // GET /v1/models
+  let info = null; // the stream's model (an element of models)
+  let defaults = null; // the stream's command defaults for the style in force (m/s, rad/s)
+  let styleSpeeds = null; // started.commands.styles: the defaults of each style
+  let startStyle = null; // the stream's style when it started
+  let pendingStyle = null; // a style asked for, sent with the next control message
+  let firstStream = true;
   let ws = null;
   let timer = null;
   let t0 = 0; // when frame 0's control was due
@@ -48,6 +73,7 @@
   let lastDraw = 0;
   let dirty = true; // a frame arrived since the last drawing
   let latched = "stop"; // the command the buttons hold
+  let padShoulders = [false, false]; // LB, RB as last seen (a press changes the style once)
   const keys = new Set();
 
   // ------------------------------------------------------------------ input
@@ -59,7 +85,22 @@
   const held = (names) => names.some((k) => keys.has(k));
   const STEERING = new Set(Object.values(KEY).flat());
 
+  // "Digit1" / "Numpad1" -> 0, ..., "Digit0" -> 9; null for any other key
+  function styleKeyIndex(code) {
+    const m = /^(?:Digit|Numpad)([0-9])$/.exec(code);
+    return m ? STYLE_KEYS.indexOf(m[1]) : null;
+  }
+
   window.addEventListener("keydown", (e) => {
+    const k = styleKeyIndex(e.code);
+    if (k !== null && !e.ctrlKey && !e.altKey && !e.metaKey && k < state.styles.length) {
+      if (!e.repeat) {
+        state.keyLog.push({ code: e.code, t: performance.now(), nextFrame: sent, style: state.styles[k] });
+        requestStyle(state.styles[k], "keyboard");
+      }
+      e.preventDefault();
+      return;
+    }
     if (!STEERING.has(e.code)) return;
     if (!e.repeat) state.keyLog.push({ code: e.code, t: performance.now(), nextFrame: sent });
     keys.add(e.code);
@@ -80,10 +121,26 @@
   }
   setLatched("stop");
 
-  function gamepadCommand() {
+  function firstPad() {
     const pads = navigator.getGamepads ? Array.from(navigator.getGamepads()).filter((p) => p && p.connected) : [];
-    if (!pads.length || !defaults) return null;
-    const pad = pads[0];
+    return pads.length ? pads[0] : null;
+  }
+
+  // LB / RB (standard mapping: buttons 4 and 5) step through the styles, one step a press.
+  function gamepadStyle() {
+    const pad = firstPad();
+    const now = [4, 5].map((b) => Boolean(pad && pad.buttons[b] && pad.buttons[b].pressed));
+    const [lb, rb] = [now[0] && !padShoulders[0], now[1] && !padShoulders[1]];
+    padShoulders = now;
+    if (!state.styles.length || lb === rb) return;
+    const n = state.styles.length;
+    const i = state.styles.indexOf(state.style);
+    requestStyle(state.styles[(i + (rb ? 1 : n - 1)) % n], "gamepad");
+  }
+
+  function gamepadCommand() {
+    const pad = firstPad();
+    if (!pad || !defaults) return null;
     const dead = 0.2;
     const x = pad.axes[0] || 0;
     const fwd = -(pad.axes[1] || 0);
@@ -121,47 +178,181 @@
 
   // ------------------------------------------------------------------ stream
 
+  const authHeaders = () => (apiKey ? { Authorization: "Bearer " + apiKey } : {});
+
+  // The served models: GET /v1/models (a server without it: GET /model, the one model).
+  async function loadModels() {
+    const headers = authHeaders();
+    let r = await fetch("/v1/models", { headers });
+    if (r.status === 404) {
+      r = await fetch("/model", { headers });
+      if (!r.ok) throw new Error(`GET /model: ${r.status} ${(await r.text()).slice(0, 200)}`);
+      return [{ ...(await r.json()), default: true }];
+    }
+    if (!r.ok) throw new Error(`GET /v1/models: ${r.status} ${(await r.text()).slice(0, 200)}`);
+    return (await r.json()).models;
+  }
+
+  const modelKey = (m) => m.bundle || m.name; // what a request names the model by
+  const isNonCommercial = (license) => NON_COMMERCIAL.test(license || "");
+
   async function start() {
     setStatus("connecting");
     $("restart").hidden = true;
-    const headers = apiKey ? { Authorization: "Bearer " + apiKey } : {};
-    const r = await fetch("/model", { headers });
-    if (!r.ok) throw new Error(`GET /model: ${r.status} ${(await r.text()).slice(0, 200)}`);
-    info = await r.json();
-    state.model = `${info.name} ${info.version}`;
-    state.controlSign = info.control_sign;
-    $("model").textContent = state.model;
+    models = await loadModels();
+    if (!models.length) throw new Error("GET /v1/models: this server serves no model");
+    state.models = models.map((m) => ({ name: m.name, bundle: m.bundle || null, version: m.version,
+      license: m.license || "NOASSERTION", styles: m.styles || [], default: Boolean(m.default) }));
+    const picker = $("model-picker");
+    picker.textContent = "";
+    for (const m of models) {
+      const option = document.createElement("option");
+      option.value = modelKey(m);
+      option.textContent = `${m.name} ${m.version}`;
+      option.title = `licence: ${m.license || "NOASSERTION"}`;
+      picker.appendChild(option);
+    }
+    const wanted = query.get("model");
+    const first = models.find((m) => wanted && (m.name === wanted || m.bundle === wanted))
+      || models.find((m) => m.default) || models[0];
+    picker.value = modelKey(first);
+    picker.disabled = models.length < 2;
+    picker.addEventListener("change", () => selectModel(picker.value));
+    useModel(first);
     connect();
   }
 
+  // Switch to another served model: the current stream ends (the connection closes, which cancels
+  // it on the server) and a new one starts on the new model, drawn on that model's skeleton.
+  function selectModel(key) {
+    const m = models.find((x) => modelKey(x) === key || x.name === key);
+    if (!m) throw new Error(`no served model ${key}`);
+    $("model-picker").value = modelKey(m);
+    if (m === info && ws && ws.readyState <= WebSocket.OPEN) return;
+    closeStream();
+    useModel(m);
+    connect();
+  }
+
+  function useModel(m) {
+    info = m;
+    state.model = `${m.name} ${m.version}`;
+    state.modelName = m.name;
+    state.modelBundle = m.bundle || null;
+    state.controlSign = m.control_sign;
+    state.license = m.license || "NOASSERTION";
+    state.nonCommercial = isNonCommercial(state.license);
+    state.joints = m.skeleton.joints.length;
+    state.styles = (m.styles || []).slice();
+    state.rampFrames = m.style ? m.style.ramp_frames : 0;
+    $("model").textContent = state.model;
+    const lic = $("license");
+    lic.textContent = state.license === "NOASSERTION" ? "licence not stated" : state.license;
+    lic.classList.toggle("nc", state.nonCommercial);
+    const note = $("nc-note");
+    note.classList.toggle("unknown", !state.nonCommercial);
+    if (state.nonCommercial) {
+      note.textContent = `non-commercial use only (${state.license})`;
+      note.hidden = false;
+    } else if (state.license === "NOASSERTION") {
+      note.textContent = "licence not stated (NOASSERTION): check the model's terms before use";
+      note.hidden = false;
+    } else {
+      note.hidden = true;
+    }
+    canvas.dataset.model = m.name;
+    buildStylePicker();
+  }
+
+  function buildStylePicker() {
+    const box = $("styles");
+    box.textContent = "";
+    state.styles.forEach((name, k) => {
+      const b = document.createElement("button");
+      b.type = "button";
+      b.dataset.style = name;
+      b.title = k < STYLE_KEYS.length ? `key ${STYLE_KEYS[k]}` : name;
+      if (k < STYLE_KEYS.length) {
+        const kbd = document.createElement("kbd");
+        kbd.textContent = STYLE_KEYS[k];
+        b.appendChild(kbd);
+      }
+      b.appendChild(document.createTextNode(name));
+      b.addEventListener("click", () => requestStyle(name, "buttons"));
+      box.appendChild(b);
+    });
+    $("style-row").hidden = !state.styles.length;
+    $("style-help").hidden = $("style-pad-help").hidden = !state.styles.length;
+    $("style-keys").textContent = STYLE_KEYS[Math.min(state.styles.length, STYLE_KEYS.length) - 1] || "";
+  }
+
+  // Ask for a style: the next control message carries it (from its first control on).
+  function requestStyle(name, input) {
+    if (!state.styles.includes(name)) throw new Error(`model ${state.modelName} has no style ${name}`);
+    pendingStyle = name === state.style ? null : { style: name, input };
+    markStyle(pendingStyle ? name : state.style);
+  }
+
+  function markStyle(name) {
+    for (const b of document.querySelectorAll("#styles button")) b.setAttribute("aria-pressed", String(b.dataset.style === name));
+  }
+
+  function closeStream() {
+    stopTicking();
+    if (ws) {
+      const old = ws;
+      ws = null;
+      old.onopen = old.onmessage = old.onclose = null;
+      if (old.readyState <= WebSocket.OPEN) old.close(1000, "model switched");
+    }
+  }
+
   function connect() {
+    closeStream();
     sent = received = 0;
     sentAt.clear(); commandAt.clear();
     arrivals.length = latencies.length = 0;
     state.log = []; path = []; current = null; camYaw = null;
     state.take = { frames: [], trajectory: [] };
+    state.frames = 0; state.fps = 0; state.latency = { p50: null, p95: null };
+    state.styleChanges = []; state.drops = []; state.ramp = null; state.framesPerStep = null;
+    state.style = state.styleInForce = null; state.bones = 0; state.figureBox = null;
+    state.error = null; state.download = null;
+    pendingStyle = null; startStyle = null; defaults = null; styleSpeeds = null;
+    canvas.dataset.frames = "0";
+    canvas.dataset.style = "";
     $("download").disabled = true;
+    $("sampler").textContent = "…";
+    updatePanel();
     const url = (location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/v1/stream";
-    ws = new WebSocket(url, apiKey ? ["modiff.v1", "bearer." + apiKey] : ["modiff.v1"]);
-    ws.onopen = () => {
+    const socket = new WebSocket(url, apiKey ? ["modiff.v1", "bearer." + apiKey] : ["modiff.v1"]);
+    ws = socket;
+    state.streams += 1;
+    setStatus("connecting");
+    socket.onopen = () => {
       const startMsg = { session_id: query.get("session") || "demo-" + Math.random().toString(36).slice(2, 10) };
       state.session = startMsg.session_id;
+      startMsg.model = modelKey(info);
       if (query.has("seed")) startMsg.seed = parseInt(query.get("seed"), 10);
       if (query.has("lookahead")) startMsg.lookahead = parseInt(query.get("lookahead"), 10);
       if (query.has("sampler")) {
         const [name, steps] = query.get("sampler").split(":");
         startMsg.sampler = { name, steps: parseInt(steps, 10) };
       }
-      ws.send(JSON.stringify({ start: startMsg }));
+      if (firstStream && query.has("style") && state.styles.includes(query.get("style"))) startMsg.style = query.get("style");
+      firstStream = false;
+      socket.send(JSON.stringify({ start: startMsg }));
     };
-    ws.onmessage = (event) => {
+    socket.onmessage = (event) => {
+      if (socket !== ws) return; // a stream this page has left
       const msg = JSON.parse(event.data);
       if (msg.type === "frame") onFrame(msg);
       else if (msg.type === "started") onStarted(msg);
       else if (msg.type === "error") onError(msg);
       else if (msg.type === "end") setStatus("ended");
     };
-    ws.onclose = (event) => {
+    socket.onclose = (event) => {
+      if (socket !== ws) return;
       stopTicking();
       if (state.status !== "error") setStatus(`closed (${event.code})`);
       $("restart").hidden = false;
@@ -169,10 +360,19 @@
   }
 
   function onStarted(msg) {
+    styleSpeeds = msg.commands.styles || null;
     defaults = msg.commands.defaults;
     state.sampler = `${msg.sampler.name}, ${msg.sampler.steps} steps`;
+    state.framesPerStep = msg.frames_per_step;
+    startStyle = msg.style || null;
+    state.style = state.styleInForce = startStyle;
+    if (Array.isArray(msg.styles) && msg.styles.length) state.styles = msg.styles.slice();
+    markStyle(state.style);
+    canvas.dataset.style = state.style || "";
     $("sampler").textContent = state.sampler;
+    $("restart").hidden = true;
     setStatus("streaming");
+    updatePanel();
     t0 = performance.now();
     timer = setInterval(tick, 500 / info.fps); // twice per frame: late ticks catch up
     tick();
@@ -192,26 +392,60 @@
 
   // Send the controls that are due: one frame per 1/fps seconds, at most MAX_IN_FLIGHT ahead.
   function tick() {
-    if (!ws || ws.readyState !== WebSocket.OPEN) return;
+    if (!ws || ws.readyState !== WebSocket.OPEN || !defaults) return;
     const now = performance.now();
     const period = 1000 / info.fps;
     let n = Math.floor((now - t0) / period) + 1 - sent;
     if (n <= 0) return;
     const room = MAX_IN_FLIGHT - (sent - received);
     if (n > Math.min(room, 3)) { // the server or this tab fell behind: drop the backlog, keep the pace
-      n = Math.max(Math.min(room, 3), 0);
+      const keep = Math.max(Math.min(room, 3), 0);
+      state.drops.push({ frame: sent, frames: n - keep });
+      n = keep;
       t0 = now - (sent + n - 1) * period;
     }
     if (n <= 0) return;
+    gamepadStyle();
+    const msg = {};
+    if (pendingStyle) { // the style changes from this message's first control on
+      msg.style = pendingStyle.style;
+      state.styleChanges.push({ style: pendingStyle.style, from: state.style, frame: sent, t: now, input: pendingStyle.input });
+      state.style = pendingStyle.style;
+      if (styleSpeeds && styleSpeeds[state.style]) defaults = styleSpeeds[state.style];
+      canvas.dataset.style = state.style;
+      pendingStyle = null;
+    }
     const c = currentCommand();
     state.command = c.command;
     state.input = c.input;
     const segment = { command: c.command, frames: n };
     if (c.speed !== undefined) segment.speed = c.speed;
     if (c.turn_rate !== undefined) segment.turn_rate = c.turn_rate;
-    ws.send(JSON.stringify({ controls: [segment] }));
+    msg.controls = [segment];
+    ws.send(JSON.stringify(msg));
     for (let i = sent; i < sent + n; i++) { sentAt.set(i, now); commandAt.set(i, c); }
     sent += n;
+  }
+
+  // The style schedule at frame i (docs/API.md, "Several models and styles"): a change sent with frame
+  // f's control leaves frame f in the old style and blends linearly to frame f + ramp_frames, the
+  // first wholly in the new one; a step the server had started before the change arrived holds the
+  // old style (at most frames_per_step - 1 frames), so the new one is surely wholly in force from
+  // frame f + max(ramp_frames, frames_per_step - 1) on. {style: the stream's style at i (the change's
+  // target), from, weight: the target's share by the ramp (1: wholly), since: i - f, inForce: the
+  // style wholly in force at i (null while blending)}
+  function styleAt(i) {
+    let change = null;
+    for (const c of state.styleChanges) if (c.frame <= i) change = c;
+    if (!change) {
+      return { style: startStyle, from: startStyle, weight: startStyle === null ? null : 1, since: null, inForce: startStyle };
+    }
+    const since = i - change.frame;
+    const ramp = state.rampFrames;
+    const weight = ramp > 0 ? Math.min(1, since / ramp) : 1;
+    const settled = Math.max(ramp, (state.framesPerStep || 1) - 1);
+    const inForce = since >= settled ? change.style : since <= 0 && ramp > 0 ? change.from : null;
+    return { style: change.style, from: change.from, weight, since, inForce };
   }
 
   function onFrame(msg) {
@@ -233,9 +467,14 @@
       sentAt.delete(msg.index);
     }
     const c = commandAt.get(msg.index) || {};
-    state.log.push({ index: msg.index, heading, x, z, t: now, command: c.command, input: c.input });
+    const s = styleAt(msg.index);
+    const inForce = s.inForce;
+    state.log.push({ index: msg.index, heading, x, z, t: now, command: c.command, input: c.input, model: info.name,
+                     style: s.style, styleFrom: s.from, styleWeight: s.weight, styleInForce: inForce });
     commandAt.delete(msg.index);
     if (state.log.length > LOG_KEEP) state.log.shift();
+    state.styleInForce = inForce;
+    state.ramp = s.weight !== null && s.weight < 1 ? { from: s.from, to: s.style, frame: s.since, of: state.rampFrames } : null;
     state.frames = received;
     state.heading = heading;
     state.root = [x, z, heading];
@@ -263,6 +502,21 @@
     $("heading").textContent = `${(state.heading * 180 / Math.PI).toFixed(1)}° (${state.heading.toFixed(3)} rad)`;
     $("command").textContent = state.command;
     $("input").textContent = state.input;
+    // the style: "elderly", or during a change "normal → elderly, ramp 4 / 10 frames"
+    const bar = $("ramp");
+    const last = state.styleChanges[state.styleChanges.length - 1];
+    if (!state.styles.length) {
+      $("style").textContent = "– (no styles)";
+    } else if (state.ramp || (last && last.frame >= state.frames)) { // changing (or sent, its frame not back yet)
+      const r = state.ramp || { from: last.from, to: last.style, frame: 0, of: state.rampFrames };
+      $("style").textContent = `${r.from} → ${r.to}, ramp ${Math.max(r.frame, 0)} / ${r.of} frames`;
+      bar.max = Math.max(r.of, 1);
+      bar.value = Math.max(r.frame, 0);
+      bar.classList.remove("idle");
+    } else {
+      $("style").textContent = state.style || "…";
+      bar.classList.add("idle");
+    }
   }
 
   // ------------------------------------------------------------------ drawing
@@ -363,7 +617,7 @@
       ctx.stroke();
     }
 
-    if (current && info) {
+    if (current && info && current.pose.length === 3 * info.skeleton.joints.length) {
       const joints = worldJoints(current.pose, current.root);
       const names = info.skeleton.joints, parents = info.skeleton.parents;
       // a shadow under the root
@@ -375,9 +629,11 @@
         ctx.fillStyle = COLORS.shadow;
         ctx.fill();
       }
-      const side = (j) => (names[j].startsWith("left") ? COLORS.left : names[j].startsWith("right") ? COLORS.right : COLORS.center);
+      // the character's left and right: "left_hip" (humanoid3d), "LeftUpLeg" (cmu21)
+      const side = (j) => (/^left/i.test(names[j]) ? COLORS.left : /^right/i.test(names[j]) ? COLORS.right : COLORS.center);
       ctx.lineCap = "round";
       let box = null;
+      let bones = 0;
       for (let j = 0; j < joints.length; j++) {
         const p = parents[j];
         const c = cam.toCam(joints[j]);
@@ -389,6 +645,7 @@
         if (p < 0) continue;
         ctx.beginPath();
         if (!line(cam, joints[p], joints[j])) continue;
+        bones += 1;
         const depth = Math.max(cam.toCam(joints[j])[2], cam.near);
         ctx.strokeStyle = side(j);
         ctx.lineWidth = Math.max(2, 28 / depth);
@@ -398,28 +655,30 @@
         const c = cam.toCam(joints[j]);
         if (c[2] <= cam.near) continue;
         const s = cam.screen(c);
-        const isHead = /head|neck/.test(names[j]) && !parents.includes(j) || /head/.test(names[j]);
+        const isHead = /head|neck/i.test(names[j]) && !parents.includes(j) || /head/i.test(names[j]);
         ctx.beginPath();
         ctx.arc(s[0], s[1], (isHead ? 60 : 18) / c[2], 0, 2 * Math.PI);
         ctx.fillStyle = side(j);
         ctx.fill();
       }
       state.figureBox = box && { x0: box[0], y0: box[1], x1: box[2], y1: box[3] };
+      state.bones = bones;
     }
     requestAnimationFrame(draw);
   }
 
   $("restart").addEventListener("click", () => { if (info) connect(); });
 
-  // The take so far as a BVH file: the server converts it (POST /bvh, the model's skeleton) and the
-  // page saves the answer. state.download: "saving", then "saved N frames" or the error.
+  // The take so far as a BVH file: the server converts it (POST /bvh, on the skeleton of the stream's
+  // model) and the page saves the answer. state.download: "saving", then "saved N frames" or the error.
   async function downloadBvh() {
     const n = state.take.frames.length;
     if (!n) return;
     state.download = "saving";
     const headers = { "Content-Type": "application/json" };
     if (apiKey) headers.Authorization = "Bearer " + apiKey;
-    const body = { session_id: state.session, frames: state.take.frames.slice(), trajectory: state.take.trajectory.slice() };
+    const body = { session_id: state.session, model: modelKey(info), frames: state.take.frames.slice(),
+                   trajectory: state.take.trajectory.slice() };
     try {
       const r = await fetch("/bvh", { method: "POST", headers, body: JSON.stringify(body) });
       if (!r.ok) throw new Error(`POST /bvh: ${r.status} ${(await r.text()).slice(0, 200)}`);
@@ -438,6 +697,10 @@
     }
   }
   $("download").addEventListener("click", () => { downloadBvh(); });
+  // for tests and tools: what the picker and the style keys do
+  state.selectModel = (nameOrBundle) => selectModel(nameOrBundle);
+  state.setStyle = (name) => requestStyle(name, "api");
+  state.isNonCommercial = isNonCommercial; // the rule behind the "non-commercial use only" note
   window.addEventListener("pagehide", () => { if (ws && ws.readyState === WebSocket.OPEN) ws.close(1000); });
 
   requestAnimationFrame(draw);
