@@ -31,8 +31,9 @@ services:
       MODIFF_INTRA_OP_THREADS: "1"
       # No value: taken from the shell that runs compose, and left unset when the shell has none.
       MODIFF_API_KEY:
-      # Another bundle: mount it read-only and point MODIFF_BUNDLE at it, e.g.
-      #   volumes: ["./bundle:/bundle:ro"]   and   MODIFF_BUNDLE: /bundle
+      # Every shipped bundle serves (styles is CC BY-NC: commercial use sets MODIFF_BUNDLES: default).
+      # Another bundle: mount it read-only and list it in MODIFF_BUNDLES, e.g.
+      #   volumes: ["./bundle:/bundle:ro"]   and   MODIFF_BUNDLES: default,/bundle
     ports:
       - "8000:8000"
       - "50051:50051"
