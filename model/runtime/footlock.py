@@ -16,7 +16,7 @@ Causal: frame t's output depends on frames up to t only. It runs where a generat
 given out: ``model.runtime.rollout.GenerationJob`` locks each frame once its root is known
 (``FootLock.step``), the same code for a request, a stream, the CLI and the evaluation; a whole
 generation gets the same poses at once (``FootLock.apply``). ``lock_config`` decides whether a
-request is locked. Only the knees and heels of the legs are changed; the root, and so the
+request is locked. Only the knees and heels of the legs (and the joints below a heel, the toes, moved with it) are changed; the root, and so the
 trajectory, is not.
 """
 
@@ -89,6 +89,18 @@ def _dot(u: Vec, v: Vec) -> float:
     return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
 
 
+def _below(parents, joint: int) -> tuple[int, ...]:
+    """Every joint below ``joint`` in the tree (its children, theirs, ...)."""
+    out: list[int] = []
+    for j, parent in enumerate(parents):
+        k = parent
+        while k >= 0 and k != joint:
+            k = parents[k]
+        if k == joint and j != joint:
+            out.append(j)
+    return tuple(out)
+
+
 def _two_bone(hip: Vec, knee: Vec, ankle: Vec, target: Vec) -> tuple[Vec, Vec]:
     """Knee and ankle that put the ankle at ``target`` (as near as the leg reaches), thigh and shin
     lengths as in (hip, knee, ankle), the knee in the plane of the generated bend. Plain floats:
@@ -137,13 +149,13 @@ class FootLock:
         self._generated = 0  # frames changed so far: where the generation's steps begin
         self.fps = float(fps)
         self.unit = float(skeleton.unit_cm)
-        self.legs = []  # (hip, knee, heel) per heel
+        self.legs = []  # (hip, knee, heel, the joints below the heel) per heel
         for heel in skeleton.heels:
             knee = skeleton.parents[heel]
             hip = skeleton.parents[knee] if knee >= 0 else -1
             if knee <= 0 or hip <= 0:
                 raise ValueError(f"foot lock: heel {skeleton.joints[heel]} is not the end of a hip-knee-heel chain")
-            self.legs.append((hip, knee, heel))
+            self.legs.append((hip, knee, heel, _below(skeleton.parents, heel)))
         self._heels = [_Heel() for _ in self.legs]
 
     def _target(self, st: _Heel, p: Vec, seam: bool = False) -> Vec | None:
@@ -199,7 +211,7 @@ class FootLock:
         seam = change and self.frames_per_step > 1 and self._generated % self.frames_per_step == 0
         if change:
             self._generated += 1
-        for (hip, knee, heel), st in zip(self.legs, self._heels):
+        for (hip, knee, heel, below), st in zip(self.legs, self._heels):
             p = world(heel)
             target = self._target(st, p, seam)
             if target is None or not change or max(abs(t - w) for t, w in zip(target, p)) < 1e-9:
@@ -210,6 +222,11 @@ class FootLock:
             for j, w in ((knee, k), (heel, a)):  # world -> local: undo the root's move and turn
                 dx, dz = w[0] - X, w[2] - Z
                 out[3 * j:3 * j + 3] = (dx * cos_h - dz * sin_h, w[1], dx * sin_h + dz * cos_h)
+            if below:  # the toes go with the heel (a rigid move), so the foot keeps its length
+                mx, my, mz = a[0] - p[0], a[1] - p[1], a[2] - p[2]
+                move = (mx * cos_h - mz * sin_h, my, mx * sin_h + mz * cos_h)
+                for j in below:
+                    out[3 * j:3 * j + 3] += move
         return q.copy() if out is None else out.astype(q.dtype)
 
     def apply(self, poses: np.ndarray, trajectory: np.ndarray) -> np.ndarray:

@@ -245,3 +245,29 @@ def test_the_generation_job_locks_each_frame_as_it_gives_it_out():
         tick(bundle, [plain])
     assert plain.foot_lock is None
     np.testing.assert_array_equal(plain.output.frames, plain.frames)
+
+
+def test_on_a_skeleton_with_toes_the_toes_move_with_the_pinned_heel():
+    """cmu21's heel joints are its ankles, with the toes below them: a pinned ankle takes its toe
+    along (a rigid move), so the foot keeps its length where the lock moves the ankle."""
+    from model.skeleton import CMU21
+
+    takes = np.load(Path(__file__).resolve().parents[2] / "fixtures" / "bandai" / "test_takes.zip")
+    sk, fps = CMU21, float(takes["fps"])
+    assert str(takes["skeleton"]) == "cmu21"
+    poses = takes["frames"][:, : sk.pose_dim].reshape(-1, sk.num_joints, 3)
+    # a recorded frame with both ankles planted (cmu21 ankles stand about 8 cm above the floor)
+    low = poses[:, list(sk.heels), 1].max(axis=1) < 0.09
+    pose = poses[np.flatnonzero(low)[0]].reshape(-1).astype(np.float32)
+    hist, hctl, frames, traj = _glide(pose, 40, 0.005)
+    out = FootLock.after_history(sk, fps, FootLockConfig(slide_fraction=0.0, height_on_cm=10.0), hist, hctl
+                                 ).apply(frames, traj)
+    j, raw = out.reshape(40, -1, 3), frames.reshape(40, -1, 3)
+    toes = [next(k for k in range(sk.num_joints) if sk.parents[k] == heel) for heel in sk.heels]
+    moved = np.linalg.norm(j[:, list(sk.heels)] - raw[:, list(sk.heels)], axis=-1)
+    assert moved.max() > 0.02  # the lock pinned the ankles: they no longer glide with the root
+    for heel, toe in zip(sk.heels, toes):
+        foot = np.linalg.norm(j[:, toe] - j[:, heel], axis=-1)
+        np.testing.assert_allclose(foot, np.linalg.norm(raw[:, toe] - raw[:, heel], axis=-1), atol=1e-6)
+        np.testing.assert_allclose(j[:, toe] - j[:, heel], raw[:, toe] - raw[:, heel], atol=1e-6)  # rigid
+    np.testing.assert_allclose(_leg_lengths(out, sk), _leg_lengths(frames, sk), atol=1e-6)
