@@ -73,6 +73,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seed of the split (default: the training default, 0)")
     parser.add_argument("--all-clips", action="store_true",
                         help="evaluate every clip of the file, not only the test split")
+    parser.add_argument("--by-style", action="store_true",
+                        help="also report every row on the test clips of each recorded style (data with style "
+                             "labels; the recorded data's rows too). A styled bundle generates each clip in its "
+                             "recorded style either way")
     parser.add_argument("--no-incomplete", action="store_true", help="skip Table II (incomplete input)")
     parser.add_argument("--incomplete-context", action="append", choices=("zero", "mean", "reconstructed"),
                         default=None,
@@ -115,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
             seeds=args.seeds, seed0=args.seed, horizon=args.horizon, v_tols=tuple(float(v) for v in v_tols),
             min_frames=args.min_step_frames, incomplete=not args.no_incomplete,
             skate_height_cm=P.Protocol.skate_height_cm if args.skate_height is None else args.skate_height,
-            incomplete_context=contexts[0], extra_contexts=tuple(contexts[1:]),
+            incomplete_context=contexts[0], extra_contexts=tuple(contexts[1:]), by_style=args.by_style,
         )
     except ValueError as e:
         log.error("%s", e)
@@ -131,8 +135,12 @@ def run(args: argparse.Namespace) -> int:
     except (OSError, KeyError, ValueError) as e:
         log.error("--data %s: %s", args.data, e)
         return 2
+    takes = sorted(set(test.sources))
     log.info("%d test clips from %s (%s; split by %s)", len(test.indices), test.file,
-             ", ".join(sorted(set(test.sources))), test.split)
+             ", ".join(takes) if len(takes) <= 12 else f"{len(takes)} takes", test.split)
+    if args.by_style and test.styles is None:
+        log.error("--by-style: %s has no style labels", test.file)
+        return 2
     trained = [i for i, part in zip(test.indices.tolist(), test.training_parts or []) if part == "train"]
     if trained and not args.all_clips:
         log.warning("%d of the %d test clips are in the training part of the training's segment split (a model "
@@ -154,7 +162,11 @@ def run(args: argparse.Namespace) -> int:
             log.error("--moglow %s: %s", path, e)
             return 2
     t0 = time.perf_counter()
-    result = P.evaluate(test, sources, settings, protocol, progress=not args.no_progress)
+    try:
+        result = P.evaluate(test, sources, settings, protocol, progress=not args.no_progress)
+    except ValueError as e:  # a style the model does not take (StyleError), data without the labels asked for
+        log.error("%s", e)
+        return 2
     result.report["seconds"] = round(time.perf_counter() - t0, 1)
     written = write_report(result, args.out, test.skeleton)
     log.info("evaluated %d model(s) x %d setting(s) in %.1f s; report: %s", len(sources), len(settings),

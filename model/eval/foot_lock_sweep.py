@@ -28,14 +28,15 @@ log = logging.getLogger(__name__)
 STREAM_K = 4  # frames a step of the streamed rows (the service's stream_frames_per_step)
 # One field changed at a time from the defaults (the chosen setting is the first row).
 CANDIDATES: tuple[dict, ...] = (
-    {}, {"height_on_cm": 5.0}, {"height_on_cm": 3.0}, {"speed_on_cm_s": 30.0}, {"speed_on_cm_s": 40.0},
+    {}, {"height_on_cm": 5.0}, {"height_on_cm": 3.0}, {"height_on_cm": 10.0}, {"height_on_cm": 12.0},
+    {"speed_on_cm_s": 30.0}, {"speed_on_cm_s": 40.0},
     {"speed_on_cm_s": 60.0}, {"lift_off_cm": 1.0}, {"lift_off_cm": 2.5}, {"slide_off_cm": 4.0},
     {"slide_off_cm": 12.0}, {"blend_frames": 4}, {"blend_frames": 8}, {"smooth": False}, {"catch_up_cm_s": 1e6},
     {"slide_fraction": 0.0}, {"slide_fraction": 0.1}, {"slide_fraction": 0.3},
 )
 
 
-def measure(poses: np.ndarray, controls: np.ndarray, sk, fps: float) -> dict:
+def measure(poses: np.ndarray, controls: np.ndarray, sk, fps: float, skate_height_cm: float | None = None) -> dict:
     """The columns of the table for generated (or recorded) frames (N, F, P) under controls (N, F, 3)."""
     from model.eval import metrics as M
 
@@ -43,7 +44,8 @@ def measure(poses: np.ndarray, controls: np.ndarray, sk, fps: float) -> dict:
     fs = M.footstep_analysis(M.heel_speeds(world, sk, fps), fps)
     legs = sorted({j for h in sk.heels for j in (h, sk.parents[h])})
     accel = np.linalg.norm(np.diff(world[:, :, legs] * sk.unit_cm, n=2, axis=1), axis=-1)
-    return {"skate": M.foot_skate(world, sk, fps), "v_tol95": fs.v_tol95, "f_est": fs.f_est,
+    height = M.DEFAULT_SKATE_HEIGHT_CM if skate_height_cm is None else skate_height_cm
+    return {"skate": M.foot_skate(world, sk, fps, height), "v_tol95": fs.v_tol95, "f_est": fs.f_est,
             "accel_p99": float(np.percentile(accel, 99))}
 
 
@@ -60,33 +62,42 @@ def run(args: argparse.Namespace) -> int:
     P, C, sk, fps = val.poses, val.controls, val.skeleton, val.fps
     seeds = list(range(len(P)))
     inputs = ([p[:T_h] for p in P], [c[:T_h] for c in C], [c[T_h:] for c in C])
-    log.info("%d validation clips: generating, unstreamed and streamed", len(P))
+    styles = {"styles": val.styles} if bundle.manifest.style is not None and val.styles is not None else {}
+    log.info("%d validation clips: generating, unstreamed and streamed%s", len(P), " (each in its style)" * bool(styles))
     raw = {
-        "unstreamed": np.stack([r.frames for r in generate_many(bundle, *inputs, seeds=seeds, foot_lock=False)]),
+        "unstreamed": np.stack([r.frames for r in generate_many(bundle, *inputs, seeds=seeds, foot_lock=False, **styles)]),
         "streamed": np.stack([r.frames for r in stream_many(bundle, *inputs, seeds=seeds, frames_per_step=STREAM_K,
-                                                            lookahead=-1, foot_lock=False)]),
+                                                            lookahead=-1, foot_lock=False, **styles)]),
     }
+    h = args.skate_height
     future = C[:, T_h:]
 
     def locked(frames, cfg, frames_per_step):
         return np.stack([FootLock.after_history(sk, fps, cfg, P[i, :T_h], C[i, :T_h], frames_per_step)
                          .apply(frames[i], generation_trajectory(C[i, T_h - 1], future[i])) for i in range(len(P))])
 
-    rows = [("recorded", measure(P[:, T_h:], future, sk, fps), None),
-            ("no lock", measure(raw["unstreamed"], future, sk, fps), measure(raw["streamed"], future, sk, fps))]
+    rows = [("recorded", measure(P[:, T_h:], future, sk, fps, h), None),
+            ("no lock", measure(raw["unstreamed"], future, sk, fps, h), measure(raw["streamed"], future, sk, fps, h))]
     for change in CANDIDATES:
         cfg = dataclasses.replace(FootLockConfig(), **change)
         label = "defaults" if not change else ", ".join(f"{k} {v:g}" if not isinstance(v, bool) else f"{k} {v}"
                                                           for k, v in change.items())
-        rows.append((label, *(measure(locked(raw[k], cfg, k_), future, sk, fps)
+        rows.append((label, *(measure(locked(raw[k], cfg, k_), future, sk, fps, h)
                               for k, k_ in (("unstreamed", bundle.manifest.frames_per_step), ("streamed", STREAM_K)))))
         log.info("%s done", label)
-    write(Path(args.out), rows, len(P), FootLockConfig())
+    write(Path(args.out), rows, len(P), FootLockConfig(), skate_height(h))
     log.info("wrote %s", args.out)
     return 0
 
 
-def write(out: Path, rows, n: int, defaults) -> None:
+def skate_height(height_cm: float | None) -> float:
+    """The skating threshold in force (cm): ``--skate-height`` or the metrics' default."""
+    from model.eval import metrics as M
+
+    return M.DEFAULT_SKATE_HEIGHT_CM if height_cm is None else height_cm
+
+
+def write(out: Path, rows, n: int, defaults, skate_height_cm: float) -> None:
     cols = ("skate", "v_tol95", "f_est", "accel_p99")
 
     def cells(m):
@@ -99,7 +110,7 @@ def write(out: Path, rows, n: int, defaults) -> None:
         "",
         f"`python -m model.eval.foot_lock_sweep` ({n} validation clips, one seed each; the test split is "
         "never used to choose). Each row is the defaults with one field changed; the lock is applied to "
-        "the same generated frames. Columns: heel skating below 2.5 cm (cm/s), v_tol^95 (cm/s), f_est "
+        f"the same generated frames. Columns: heel skating below {skate_height_cm:g} cm (cm/s), v_tol^95 (cm/s), f_est "
         "(footsteps at v_tol^95), leg joints' acceleration p99 (cm/frame^2). Unstreamed = all controls known; "
         "streamed = one control per frame, 4 frames a step, prefetch (as StreamGenerate serves a joystick).",
         "",
@@ -120,6 +131,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", required=True, help="prepared clip file (modiff prepare)")
     parser.add_argument("--out", required=True, help="Markdown file to write")
     parser.add_argument("--threads", type=int, default=1, help="onnxruntime threads (default 1)")
+    parser.add_argument("--skate-height", type=float, default=None, metavar="CM",
+                        help="heel height below which skating counts (default: the metrics' 2.5 cm; a skeleton whose "
+                             "heel joint is the ankle needs its planted ankle height plus 2.5)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     return run(args)

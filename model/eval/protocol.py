@@ -15,10 +15,15 @@ generates the rest; the recorded clips, measured by the same code, give the refe
 
 Every clip is sampled with ``seeds`` seeds; one model call takes all clips and seeds together.
 Metrics are computed per seed over all test clips, then reported as mean and spread over seeds.
+
+When the data has style labels, a styled model generates (and reconstructs) each clip in the
+clip's recorded style; ``Protocol.by_style`` also measures every row on the clips of each style
+alone (the recorded data's rows too), reported under each setting's ``by_style``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import time
@@ -79,6 +84,7 @@ class TestSet:
     # Part ("train", "val", "test") of each clip in the training's segment split (the same
     # fractions and seed): "train" = a model trained on that split has trained on the clip.
     training_parts: list[str] | None = None
+    styles: list[str] | None = None  # the recorded style of each clip (a labelled file), else None
 
     @property
     def poses(self) -> np.ndarray:
@@ -188,8 +194,9 @@ def load_test_set(
         idx = idx[np.unique(np.linspace(0, len(idx) - 1, max_clips).round().astype(int))]
     training = split_parts(split_by(segment), (1.0 - val_fraction - test_fraction, val_fraction, test_fraction), seed)
     part_of = {int(i): name for name, members in zip(SPLIT_PARTS, training) for i in members}
+    styles = [str(labels["style"][i]) for i in idx] if "style" in labels else None
     return TestSet(clips[idx], skeleton, fps, idx, [names[i] for i in idx], path.name, split=split,
-                   training_parts=[part_of[int(i)] for i in idx])
+                   training_parts=[part_of[int(i)] for i in idx], styles=styles)
 
 
 def take_index(names) -> np.ndarray:
@@ -216,6 +223,7 @@ class Protocol:
     # reported beside it under "incomplete_<context>".
     incomplete_context: str = "zero"
     extra_contexts: tuple[str, ...] = ()
+    by_style: bool = False  # also measure every row on the clips of each recorded style (labelled data)
 
     def __post_init__(self) -> None:
         if self.seeds < 1:
@@ -366,6 +374,7 @@ class _Inputs:
     skeleton: Skeleton
     fps: float
     indices: np.ndarray  # (N,) clip index in the file
+    styles: list[str] | None = None  # (N,) each clip's recorded style (labelled data), else None
 
     @property
     def bone_names(self) -> list[str]:
@@ -393,6 +402,9 @@ def evaluate(
     if not sources:
         raise ValueError("evaluate: no model to evaluate (give --bundle or --run)")
     inp = _inputs(test, protocol, _history_frames(test, sources))
+    _check_styles(test, sources)
+    if protocol.by_style and inp.styles is None:
+        raise ValueError(f"{test.file}: by style: the data has no style labels")
     recorded, recorded_peak = _recorded_row(inp, protocol)
     bar = _progress(len(settings) * sum(_calls(s, protocol) for s in sources), progress)
     results, examples, worst = [], {}, {}
@@ -450,8 +462,45 @@ def _inputs(test: TestSet, protocol: Protocol, T_h: int) -> _Inputs:
         reference=M.reference_bone_lengths(test.poses, sk),
         seeds=row_seeds(test.indices, protocol.seeds, protocol.seed0),
         arm=arm, arm_cols=arm_cols, arm_bones=M.bones_touching(sk, arm), T_h=T_h, F=F, skeleton=sk, fps=test.fps,
-        indices=test.indices,
+        indices=test.indices, styles=list(test.styles) if test.styles is not None else None,
     )
+
+
+def style_groups(inp: _Inputs) -> dict[str, np.ndarray]:
+    """Style name -> (n,) positions of its clips among the test clips, in sorted style order
+    (empty for data without style labels)."""
+    if inp.styles is None:
+        return {}
+    labels = np.asarray(inp.styles)
+    return {name: np.flatnonzero(labels == name) for name in sorted(set(inp.styles))}
+
+
+def _subset(inp: _Inputs, keep: np.ndarray) -> _Inputs:
+    """The inputs of the test clips at positions ``keep`` (their seeds unchanged)."""
+    return dataclasses.replace(
+        inp, poses=inp.poses[keep], controls=inp.controls[keep], reference=inp.reference[keep],
+        seeds=inp.seeds[:, keep], indices=inp.indices[keep],
+        styles=None if inp.styles is None else [inp.styles[i] for i in keep])
+
+
+def _row_styles(src: Source, inp: _Inputs, K: int) -> list[str] | None:
+    """The style of every (seed, clip) row, seed-major as the batches are, for a styled model on
+    labelled data (each clip in its recorded style); None otherwise (the calls get no style)."""
+    if not getattr(src, "styles", ()) or inp.styles is None:
+        return None
+    return list(inp.styles) * K
+
+
+def _check_styles(test: TestSet, sources: list[Source]) -> None:
+    """Every recorded style of the test clips must be one a styled model takes."""
+    if test.styles is None:
+        return
+    for s in sources:
+        names = tuple(getattr(s, "styles", ()) or ())
+        unknown = sorted(set(test.styles) - set(names))
+        if names and unknown:
+            raise ValueError(f"{s.label}: the test clips' styles {unknown} are not styles of this model "
+                             f"({', '.join(names)})")
 
 
 def _recorded_row(inp: _Inputs, protocol: Protocol) -> tuple[Measurement, float]:
@@ -487,23 +536,39 @@ def _evaluate_setting(setting, sources, recorded, recorded_peak, inp, protocol, 
     """report.json's entry of one setting: Table I ("complete") and each Table II condition."""
     conditions = ["complete"] + [key for key, _ in protocol.conditions]
     rows_of = {c: [recorded] for c in conditions}
+    groups = style_groups(inp) if protocol.by_style else {}
+    # per style: the recorded row of the style's clips and its peak count, then each model's rows
+    style_recorded = {name: _recorded_row(_subset(inp, keep), protocol) for name, keep in groups.items()}
+    style_rows = {name: {c: [style_recorded[name][0]] for c in conditions} for name in groups}
     for c in conditions:
         examples[(setting.slug, c)] = {"Recorded data": inp.poses[0]}
         worst[(setting.slug, c)] = {}
     for src in sources:
-        rows = _evaluate_source(src, setting, protocol, inp, bar, examples, worst, recorded_peak)
+        rows, per_style = _evaluate_source(src, setting, protocol, inp, bar, examples, worst, recorded_peak,
+                                           {name: (keep, style_recorded[name][1]) for name, keep in groups.items()})
         for c in conditions:
             rows_of[c].append(rows[c])
-    entry = {"setting": setting.to_dict(), "label": setting.label, "slug": setting.slug,
-             "complete": {"rows": [r.summary() for r in rows_of["complete"]]}}
+            for name in groups:
+                style_rows[name][c].append(per_style[name][c])
+    entry = {"setting": setting.to_dict(), "label": setting.label, "slug": setting.slug}
+    entry.update(_condition_entries(rows_of, protocol))
+    if groups:
+        entry["by_style"] = [{"style": name, "clips": int(len(keep)), "clip_indices": inp.indices[keep].tolist(),
+                              **_condition_entries(style_rows[name], protocol)} for name, keep in groups.items()]
+    return entry
+
+
+def _condition_entries(rows_of: dict, protocol: Protocol) -> dict:
+    """report.json's "complete" and Table II entries of one setting from its rows (recorded first)."""
+    out = {"complete": {"rows": [r.summary() for r in rows_of["complete"]]}}
     for key, context in protocol.conditions:
         inc = [r.summary() for r in rows_of[key]]
         for metric in ("rmse_ge", "rmse_re", "pos_rmse_re"):
             inc[0]["metrics"][metric] = {"mean": None, "std": None, "per_seed": []}
         feed = RECONSTRUCTION_FEEDS[context]
-        entry[key] = {"context": context, "description": INCOMPLETE_CONTEXTS[context], "rows": inc,
-                      "reconstruction": feed, "reconstruction_description": RECONSTRUCTION_DESCRIPTIONS[feed]}
-    return entry
+        out[key] = {"context": context, "description": INCOMPLETE_CONTEXTS[context], "rows": inc,
+                    "reconstruction": feed, "reconstruction_description": RECONSTRUCTION_DESCRIPTIONS[feed]}
+    return out
 
 
 def _data_section(test: TestSet, inp: _Inputs) -> dict:
@@ -520,11 +585,16 @@ def _data_section(test: TestSet, inp: _Inputs) -> dict:
             "frames": int(inp.T_h + inp.F), "history_frames": int(inp.T_h), "generated_frames": int(inp.F),
             "fps": test.fps, "skeleton": sk.name, "unit_cm": sk.unit_cm,
             "missing_joints": [sk.joints[j] for j in inp.arm],
+            # clips per recorded style (None: the data has no style labels)
+            "styles": None if test.styles is None else {name: int(len(keep))
+                                                        for name, keep in style_groups(inp).items()},
             "heel_joints": [sk.joints[j] for j in sk.heels], "toe_joints": [sk.joints[j] for j in sk.toes]}
 
 
-def _evaluate_source(src, setting, protocol, inp, bar, examples, worst, recorded_peak):
-    """Table I (and II) rows of one model under one setting: {condition key: Measurement}."""
+def _evaluate_source(src, setting, protocol, inp, bar, examples, worst, recorded_peak, groups=None):
+    """Table I (and II) rows of one model under one setting: ({condition key: Measurement},
+    {style: {condition key: Measurement}} of ``groups``, style -> (clip positions, the style's
+    recorded peak count))."""
     K, N = inp.seeds.shape
     P = inp.poses.shape[-1]
     T_h, F = inp.T_h, inp.F
@@ -532,13 +602,26 @@ def _evaluate_source(src, setting, protocol, inp, bar, examples, worst, recorded
     hist = np.broadcast_to(inp.poses[None, :, :T_h], (K, N, T_h, P)).reshape(K * N, T_h, P)
     ctl = np.broadcast_to(inp.controls[None], (K,) + inp.controls.shape).reshape(K * N, T_h + F, 3)
     flat_seeds = inp.seeds.reshape(-1)
+    styles = _row_styles(src, inp, K)  # each clip in its recorded style (a styled model), else None
     conditions = [("complete", None)] + protocol.conditions
 
-    filled = {feed: _reconstruct_history(src, run_as, inp, ctl, flat_seeds, bar, feed)
+    filled = {feed: _reconstruct_history(src, run_as, inp, ctl, flat_seeds, bar, feed, styles)
               for feed in _feeds(src, protocol)}  # RECONSTRUCTION_FEEDS -> (K*N, T_h, P)
     contexts = [hist] + [_incomplete_history(src, hist, context, filled.get("mean"), inp.arm_cols)
                          for _, context in conditions[1:]]
-    generated = _generate(src, run_as, contexts, ctl, flat_seeds, F, bar).reshape(len(contexts), K, N, F, P)
+    generated = _generate(src, run_as, contexts, ctl, flat_seeds, F, bar, styles).reshape(len(contexts), K, N, F, P)
+
+    per_style = {}
+    for name, (keep, peak) in (groups or {}).items():
+        sub = _subset(inp, keep)
+        per_style[name] = {}
+        for c, (condition, context) in enumerate(conditions):
+            rec = filled.get(RECONSTRUCTION_FEEDS[context]) if context else None
+            if rec is not None:
+                rec = rec.reshape(K, N, T_h, P)[:, keep].reshape(K * len(keep), T_h, P)
+            row, _, _ = _measure_generated(src, condition, generated[c][:, keep], rec, sub, protocol, peak)
+            row.extra["sampler"] = {**run_as.to_dict(), "label": run_as.label}
+            per_style[name][condition] = row
 
     rows = {}
     for c, (condition, context) in enumerate(conditions):
@@ -556,10 +639,11 @@ def _evaluate_source(src, setting, protocol, inp, bar, examples, worst, recorded
             example[:T_h] = rec[0] if rec is not None else contexts[c][0]  # reconstructed arm in green
         examples[(setting.slug, condition)][src.label] = example
         rows[condition] = row
-    return rows
+    return rows, per_style
 
 
-def _reconstruct_history(src, run_as, inp: _Inputs, ctl, flat_seeds, bar, feed: str = "mean") -> np.ndarray:
+def _reconstruct_history(src, run_as, inp: _Inputs, ctl, flat_seeds, bar, feed: str = "mean",
+                         styles: list[str] | None = None) -> np.ndarray:
     """Table II's reconstruction (``RMSE_re``): ``(K*N, T_h, P)`` history frames with the right arm
     filled by ``src.reconstruct``.
 
@@ -572,6 +656,7 @@ def _reconstruct_history(src, run_as, inp: _Inputs, ctl, flat_seeds, bar, feed: 
     forward pass then keeps the observed frames and whose backward pass fills the arm. The row's
     noise draws are the mean-fed call's (a row's forward and backward jobs draw the same noise
     whatever their context), so the two feeds differ in what the forward pass saw only.
+    ``styles``: each row's style (a styled model on labelled data), else None.
     """
     K, N = inp.seeds.shape
     P, T_h = inp.poses.shape[-1], inp.T_h
@@ -583,12 +668,12 @@ def _reconstruct_history(src, run_as, inp: _Inputs, ctl, flat_seeds, bar, feed: 
         forward = window.copy()
         forward[:, :T_h, inp.arm_cols] = 0.0
         t0 = time.perf_counter()
-        ahead = np.asarray(src.reconstruct(forward, controls, flat_seeds, run_as), np.float32)
+        ahead = np.asarray(_call(src.reconstruct, styles, forward, controls, flat_seeds, run_as), np.float32)
         _tick(bar, f"{src.label}: reconstruct, forward pass from raw zeros", t0)
         window[:, T_h:] = ahead[:, T_h:W]
     window[:, :T_h, inp.arm_cols] = np.nan
     t0 = time.perf_counter()
-    out = src.reconstruct(window, controls, flat_seeds, run_as)
+    out = _call(src.reconstruct, styles, window, controls, flat_seeds, run_as)
     _tick(bar, f"{src.label}: reconstruct" + (", backward pass" if feed == "zero" else ""), t0)
     return np.asarray(out, np.float64)[:, :T_h]
 
@@ -608,15 +693,23 @@ def _incomplete_history(src, hist: np.ndarray, context: str, filled, arm_cols: n
     return damaged
 
 
-def _generate(src, run_as, contexts: list[np.ndarray], ctl, flat_seeds, F: int, bar) -> np.ndarray:
+def _call(fn, styles, *args):
+    """``fn(*args)``, with ``styles=`` only when there are styles (a model without styles, or
+    data without labels, is called exactly as it always was)."""
+    return fn(*args) if styles is None else fn(*args, styles=styles)
+
+
+def _generate(src, run_as, contexts: list[np.ndarray], ctl, flat_seeds, F: int, bar,
+              styles: list[str] | None = None) -> np.ndarray:
     """One generate call for every clip and seed, complete and incomplete contexts together:
-    ``(len(contexts) * K * N, F, P)``."""
+    ``(len(contexts) * K * N, F, P)``; ``styles``: each (seed, clip) row's style, or None."""
     P = contexts[0].shape[-1]
     batch_hist = np.concatenate(contexts).astype(np.float32)
     batch_ctl = np.concatenate([ctl] * len(contexts)).astype(np.float32)
     batch_seeds = np.concatenate([flat_seeds] * len(contexts))
+    batch_styles = None if styles is None else list(styles) * len(contexts)
     t0 = time.perf_counter()
-    generated = np.asarray(src.generate(batch_hist, batch_ctl, batch_seeds, run_as), np.float64)
+    generated = np.asarray(_call(src.generate, batch_styles, batch_hist, batch_ctl, batch_seeds, run_as), np.float64)
     _tick(bar, f"{src.label}: generate {len(batch_seeds)} x {F} frames", t0)
     if generated.shape != (len(batch_seeds), F, P):
         raise ValueError(f"{src.label}: generate returned {generated.shape}, expected {(len(batch_seeds), F, P)}")

@@ -1,13 +1,17 @@
 """Compare the reconstruction methods of the runtime on real clips and write a markdown table.
 
     python -m model.eval.reconstruction_compare --bundle BUNDLE_DIR --data data/prepared/humanoid3d.npz \
-        --clips 16 --seeds 2 --out reconstruction.md
+        --clips 16 --seeds 2 --out reconstruction.md [--split take]
 
-Each test clip (the training's held-back split, ``model.eval.protocol.load_test_set``) is cut to a
-window of ``--frames`` frames (default 3 T_h) and damaged in three ways:
+Each test clip (the training's held-back split, ``model.eval.protocol.load_test_set``, by segment or
+with ``--split take`` by whole take) is cut to a window of ``--frames`` frames (default 3 T_h) and
+damaged in three ways:
 
-- ``right arm, past``: the right shoulder and every joint below it removed from the first T_h
-  frames (the paper's Table II setting); the later frames stay observed;
+- ``right arm, past``: the right arm removed from the first T_h frames (the paper's Table II
+  setting); the later frames stay observed. The right arm is the skeleton's right shoulder joint
+  (``Skeleton.shoulders``) and every joint below it, named in the report: on humanoid3d
+  right_shoulder, right_elbow, right_wrist; on cmu21 RightArm, RightForeArm, RightHand,
+  RightHandIndex1 (the same joints as ``modiff eval``'s Table II, ``metrics.right_arm_joints``);
 - ``right arm, all frames``: the same joints removed from every frame;
 - ``frames dropped``: ``--gap`` whole frames (default T_h) removed after the first T_h.
 
@@ -17,10 +21,13 @@ training mean pose pasted into every missing joint) fill the holes, and the fill
 compared with the recording: position RMSE and mean joint error over the filled joints, the bone
 length RMSE of the bones that end in a filled joint (against the clip's recorded lengths), the
 velocity RMSE over frame steps that touch a filled joint, and the wall time. Stochastic methods
-run with ``--seeds`` seeds; the table gives mean ± std over seeds. Runs on any bundle.
+run with ``--seeds`` seeds; the table gives mean ± std over seeds. Runs on any bundle. A styled
+bundle on data with style labels fills each clip in the clip's recorded style
+(``model.eval.sources.reconstruct_styled``).
 
 The targets are ratios of position RMSE: a missing right arm against the ``mean`` baseline
-(target <= 0.5x), dropped frames against linear interpolation (``naive``, target <= 0.8x).
+(``--arm-target``, default <= 0.5x), dropped frames against linear interpolation (``naive``,
+``--gap-target``, default <= 0.8x).
 """
 
 from __future__ import annotations
@@ -30,14 +37,15 @@ import json
 import logging
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
-from model.runtime.cli import limb_joints as limb
+from model.eval.metrics import right_arm_joints
+from model.eval.sources import reconstruct_styled
 from model.runtime.cli import sampler_from_args
 from model.runtime.reconstruction import RECONSTRUCTION_METHODS as RUNTIME_METHODS
-from model.runtime.reconstruction import reconstruct_many
 
 log = logging.getLogger(__name__)
 
@@ -46,16 +54,18 @@ METHODS = (*RUNTIME_METHODS, "mean")  # the runtime's, and pasting the training 
 BASELINES = {"right arm": ("mean", 0.5), "frames dropped": ("naive", 0.8)}
 
 
-def baseline_of(scenario: str) -> tuple[str, float]:
-    """(baseline method, target ratio) of a scenario name."""
-    return next(v for k, v in BASELINES.items() if k in scenario)
+def baseline_of(scenario: str, targets: dict[str, float] | None = None) -> tuple[str, float]:
+    """(baseline method, target ratio) of a scenario name; ``targets`` overrides the target of a
+    scenario kind ("right arm", "frames dropped")."""
+    kind, (base, target) = next((k, v) for k, v in BASELINES.items() if k in scenario)
+    return base, float((targets or {}).get(kind, target))
 
 
-def ratios(rows: list[dict]) -> None:
+def ratios(rows: list[dict], targets: dict[str, float] | None = None) -> None:
     """Add ``ratio`` (position RMSE over the scenario's baseline's), ``baseline`` and ``target``
-    to every row of a model method (in place)."""
+    to every row of a model method (in place); ``targets``: as for ``baseline_of``."""
     for r in rows:
-        base, target = baseline_of(r["scenario"])
+        base, target = baseline_of(r["scenario"], targets)
         ref = [b for b in rows if b["scenario"] == r["scenario"] and b["method"] == base]
         if r["method"] == base or not ref:
             continue
@@ -67,7 +77,7 @@ def ratios(rows: list[dict]) -> None:
 def scenarios(skeleton, F: int, T_h: int, gap: int) -> dict[str, np.ndarray]:
     """Named (F, J) bool masks of the joints to remove."""
     J = skeleton.num_joints
-    arm = limb(skeleton, skeleton.shoulders[1])
+    arm = right_arm_joints(skeleton)
     past = np.zeros((F, J), bool)
     past[:T_h, arm] = True
     every = np.zeros((F, J), bool)
@@ -110,9 +120,14 @@ def run(args: argparse.Namespace) -> int:
 
     bundle = load_bundle(args.bundle, intra_threads=args.threads)
     m = bundle.manifest
-    test = load_test_set(args.data, max_clips=args.clips, all_clips=args.all_clips)
-    if test.skeleton.pose_dim != m.pose_dim:
+    test = load_test_set(args.data, max_clips=args.clips or None, all_clips=args.all_clips, split=args.split)
+    if test.skeleton.pose_dim != m.pose_dim or test.skeleton.joints != m.skeleton.joints:
         log.error("%s: skeleton %s does not match the bundle's %s", Path(args.data).name, test.skeleton.name, m.skeleton.name)
+        return 2
+    styles = test.styles if m.style is not None else None  # each clip in its recorded style
+    if styles is not None and set(styles) - set(m.style.names):
+        log.error("%s: the clips' styles %s are not styles of the bundle (%s)", Path(args.data).name,
+                  sorted(set(styles) - set(m.style.names)), ", ".join(m.style.names))
         return 2
     T_h = m.history_frames
     F = min(args.frames or 3 * T_h, test.clips.shape[1])
@@ -124,12 +139,22 @@ def run(args: argparse.Namespace) -> int:
     rows = []
     for scen, removed in scenarios(m.skeleton, F, T_h, args.gap or T_h).items():
         for method in args.methods:
-            rows.append(compare_method(bundle, poses, controls, removed, scen, method, args.seeds, sampler, fps_))
-    ratios(rows)
+            rows.append(compare_method(bundle, poses, controls, removed, scen, method, args.seeds, sampler, fps_,
+                                       styles))
+    targets = {"right arm": args.arm_target, "frames dropped": args.gap_target}
+    ratios(rows, targets)
+    arm = [m.skeleton.joints[j] for j in right_arm_joints(m.skeleton)]
+    held = ("clips" if args.all_clips else
+            "held-back test clips (whole test takes of the split by take)" if args.split == "take" else
+            "held-back test clips (the training's split by segment)")
     setup = (f"- bundle: `{Path(args.bundle).name}` ({m.model.get('name')} {m.model.get('version')}), "
              f"sampler {sampler.name} {sampler.steps} steps, {fps_} frame(s) per step",
-             f"- data: `{test.file}`, {len(poses)} {'clips' if args.all_clips else 'held-back test clips'} "
-             f"x {F} frames at {m.fps:g} fps; seeds per stochastic method: {args.seeds}")
+             f"- data: `{test.file}`, {len(poses)} {held} from {len(set(test.sources))} takes "
+             f"x {F} frames at {m.fps:g} fps; seeds per stochastic method: {args.seeds}",
+             f"- right arm ({m.skeleton.name}): {', '.join(arm)} (the right shoulder joint and every joint below it)",
+             "- styles: " + ("each clip filled in its recorded style (" + ", ".join(
+                 f"{k} {v}" for k, v in sorted(Counter(styles).items())) + " clips)" if styles is not None else
+                 "the bundle's default style" if m.style is not None else "none (the bundle has no styles)"))
     text = markdown(rows, setup)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -141,9 +166,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def compare_method(bundle, poses: np.ndarray, controls: np.ndarray, removed: np.ndarray, scenario: str, method: str,
-                   seeds: int, sampler, frames_per_step: int) -> dict:
+                   seeds: int, sampler, frames_per_step: int, styles: list[str] | None = None) -> dict:
     """One table row: ``method`` fills the joints ``removed`` (F, J) from every clip of ``poses``
-    (N, F, P), with ``seeds`` seeds when it is stochastic; the errors per seed and the time per clip."""
+    (N, F, P), with ``seeds`` seeds when it is stochastic (each clip in its style of ``styles``,
+    None: the bundle's default); the errors per seed and the time per clip."""
     m = bundle.manifest
     N, F = poses.shape[:2]
     damaged = poses.copy()
@@ -156,9 +182,9 @@ def compare_method(bundle, poses: np.ndarray, controls: np.ndarray, removed: np.
         if method == "mean":  # paste the training mean pose into every missing value
             pred = np.where(np.isnan(damaged), np.asarray(m.normalization.pose_mean, np.float32), damaged)
         else:
-            out = reconstruct_many(bundle, list(damaged), list(controls), method=method,
-                                   seeds=[k * 100_003 + i for i in range(N)], sampler=sampler,
-                                   frames_per_step=frames_per_step)
+            out = reconstruct_styled(bundle, list(damaged), list(controls), method=method,
+                                     seeds=[k * 100_003 + i for i in range(N)], sampler=sampler,
+                                     frames_per_step=frames_per_step, styles=styles)
             pred = np.stack([o.poses for o in out])
         seconds += time.perf_counter() - t0
         assert np.array_equal(pred[~np.isnan(damaged)], damaged[~np.isnan(damaged)])
@@ -193,7 +219,7 @@ def markdown(rows: list[dict], setup: tuple[str, ...]) -> str:
                      f"{_fmt(r['bone_rmse'])} | {_fmt(r['vel_rmse'], 1)} | {r['seconds_per_clip']:.3f} |")
     targets = [r for r in rows if "ratio" in r and r["method"] in ("paper", "inpaint")]
     if targets:
-        lines += ["", "## Targets (issue 12): position RMSE as a ratio to the baseline", "",
+        lines += ["", "## Targets: position RMSE as a ratio to the baseline", "",
                   "| scenario | method | ratio | target | met |", "| --- | --- | --- | --- | --- |"]
         for r in targets:
             lines.append(f"| {r['scenario']} | {r['method']} | {r['ratio']:.2f} x {r['baseline']} | "
@@ -205,8 +231,16 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--bundle", type=Path, required=True, help="bundle directory")
     p.add_argument("--data", type=Path, required=True, help="prepared clip file (.npz)")
-    p.add_argument("--clips", type=int, default=16, help="test clips to use, spread over the split (default 16)")
+    p.add_argument("--clips", "--max-clips", dest="clips", type=int, default=16,
+                   help="test clips to use, spread over the split (default 16; 0 = every test clip)")
     p.add_argument("--all-clips", action="store_true", help="use every clip, not the held-back test split")
+    p.add_argument("--split", choices=("segment", "take"), default="segment",
+                   help="how the test clips are held back: 'segment' (default, the training's split) or 'take' "
+                        "(whole takes, as modiff eval --split take)")
+    p.add_argument("--arm-target", type=float, default=BASELINES["right arm"][1],
+                   help="target ratio of a missing right arm to the mean pose (default 0.5)")
+    p.add_argument("--gap-target", type=float, default=BASELINES["frames dropped"][1],
+                   help="target ratio of dropped frames to linear interpolation (default 0.8)")
     p.add_argument("--frames", type=int, default=None, help="window length in frames (default 3 T_h)")
     p.add_argument("--gap", type=int, default=None, help="whole frames dropped after the first T_h (default T_h)")
     p.add_argument("--seeds", type=int, default=2, help="seeds per stochastic method (default 2)")

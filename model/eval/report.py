@@ -207,6 +207,39 @@ def summary_rows(report: dict) -> tuple[list[dict], list[str]]:
     return rows, names
 
 
+def style_summary_rows(report: dict, condition: str = "complete") -> list[tuple[str, int, list[dict], list[str]]]:
+    """Per recorded style (``--by-style``): (style, clips, rows, names) of ``condition`` over every
+    setting, as ``summary_rows`` gives them for all clips (the style's recorded data first; each
+    name starts with the style). Empty for a report without per-style rows."""
+    out: dict[str, tuple[int, list[dict], list[str]]] = {}
+    steps = schedule_steps(report)
+    for entry in report["settings"]:
+        name = entry.get("setting", {}).get("name", entry.get("slug"))
+        for group in entry.get("by_style") or []:
+            if condition not in group:
+                continue
+            style, table = group["style"], group[condition]["rows"]
+            if style not in out:
+                out[style] = (group["clips"], [table[0]], [f"{style}: {table[0]['model']}"])
+            for r in table[1:]:
+                ran = f" [DDPM-{steps[r['model']]}]" if name == "paper" and steps.get(r["model"]) else ""
+                out[style][1].append(r)
+                out[style][2].append(f"{style}: {r['model']}, {r.get('sampler', {}).get('label', entry['label'])}"
+                                     f"{ran}" + (" [default]" if name == "default" else ""))
+    return [(style, n, rows, names) for style, (n, rows, names) in out.items()]
+
+
+def style_table(report: dict, condition: str, columns: tuple[str, ...], headers: dict[str, str] | None = None) -> str:
+    """One table of every style's rows (``style_summary_rows``), style by style: each style's
+    recorded data first, bold = the value closest to that style's recorded one (as ``markdown_table``)."""
+    lines = []
+    for style, n, rows, names in style_summary_rows(report, condition):
+        names = [f"{names[0]} ({n} clips)"] + names[1:]
+        table = markdown_table(rows, columns, names, headers).split("\n")
+        lines += table if not lines else table[2:]  # one header for all styles
+    return "\n".join(lines)
+
+
 def schedule_steps(report: dict) -> dict[str, int]:
     """Model label -> its diffusion schedule's length S (models without one, MoGlow, left out)."""
     return {m["label"]: int(m["diffusion_steps"]) for m in report.get("models", []) if m.get("diffusion_steps")}
@@ -305,7 +338,7 @@ def markdown_report(report: dict, figures: dict[str, list[str]] | None = None) -
         f"{', '.join(d['sources'])}) of {d['frames']} frames at {d['fps']:g} fps "
         f"(skeleton {d['skeleton']}); each clip conditioned on its first {d['history_frames']} recorded frames and "
         f"its recorded controls, {d['generated_frames']} frames generated; {seeds} seed(s) per clip."
-        + training_overlap_note(d),
+        + training_overlap_note(d) + styles_note(report),
         "",
         f"Footsteps: a heel is in contact while its horizontal speed in the world frame is below v_tol, swept over "
         f"{p['v_tols'][0]:g}..{p['v_tols'][-1]:g} cm/s; v_tol^95 = the smallest swept v_tol whose total "
@@ -335,6 +368,20 @@ def markdown_report(report: dict, figures: dict[str, list[str]] | None = None) -
         lines += ["", "## Summary: every model under every sampler setting (complete input)", "",
                   markdown_table(rows, SUMMARY, names)]
         lines += _not_peaked_note(rows, p["v_tols"][-1], names)
+    by_style = style_table(report, "complete", SUMMARY) if report["settings"] else ""
+    if by_style:
+        lines += ["", "## By style: every model under every sampler setting, on the test clips of each style "
+                  "(complete input)", "",
+                  "Each style's rows are measured on that style's test clips alone, the style's recorded data first "
+                  "(f_est and f_max are totals over those clips; f_est_rel against that style's recorded peak); "
+                  "a styled model generated every clip in the clip's recorded style.", "", by_style]
+        groups = style_summary_rows(report, "complete")
+        lines += _not_peaked_note([r for g in groups for r in g[2]], p["v_tols"][-1], [n for g in groups for n in g[3]])
+        inc = report["settings"][0].get("incomplete")
+        if inc is not None:
+            lines += ["", f"### By style: {condition_title(report['settings'][0], 'incomplete')}", "",
+                      style_table(report, "incomplete", ("f_est", "v_tol95", "rmse_ge", "rmse_re", "bones_off_15"),
+                                  context_headers(inc))]
     for entry in report["settings"]:
         lines += ["", f"## Sampler {entry['label']}"]
         if entry.get("setting", {}).get("name") == "paper" and paper_sampler_note(report):
@@ -360,6 +407,18 @@ def markdown_report(report: dict, figures: dict[str, list[str]] | None = None) -
                       "(forward, then backward in time) with its forward pass fed the arm as named "
                       "(docs/EVALUATION.md, \"Protocol\").", "", by_context]
     return "\n".join(lines) + "\n"
+
+
+def styles_note(report: dict) -> str:
+    """A sentence on the test clips' recorded styles and which models generated in them (empty
+    for data without style labels)."""
+    styles = report["data"].get("styles")
+    if not styles:
+        return ""
+    styled = [m["label"] for m in report.get("models", []) if m.get("styles")]
+    return (" Recorded styles of the test clips: " + ", ".join(f"{k} {v}" for k, v in styles.items()) + " clips; "
+            + (f"{', '.join(styled)} generated each clip in its recorded style." if styled
+               else "no model takes a style."))
 
 
 def training_overlap_note(d: dict) -> str:

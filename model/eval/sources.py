@@ -7,6 +7,10 @@ Both adapters expose the same two batched calls, in the data's own units (not no
 - ``reconstruct(poses, controls, seeds, setting) -> (B, F, P)``: fill the NaN values of ``poses``
   ``(B, F, P)`` under ``controls`` ``(B, F, 3)``; observed values come back unchanged.
 
+A styled model (``Source.styles``: its style names, empty for a model without styles) takes a
+keyword ``styles``, one style name per row (None: the model's default style), in both calls: the
+evaluation generates and reconstructs each test clip in its recorded style.
+
 Row ``b`` of a batch is one request with its own seed (docs/CONTRACTS.md, "Randomness"), so a batch
 of every clip and seed gives the same frames as the clips one by one. The PyTorch path is imported
 only when a run directory is evaluated, so the metrics and the bundle path never import torch.
@@ -19,7 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from model.runtime.reconstruction import reconstruct_many
+from model.runtime.reconstruction import ReconstructionTask, reconstruct_many
+from model.runtime.rollout import GenerationJob, make_rng, tick
+from model.runtime.samplers import as_sampler
+from model.runtime.style import StyleTrack
 from model.runtime.synthesis import generate_many, stream_many
 from model.skeleton import Skeleton
 
@@ -172,17 +179,25 @@ class Source:
     data_file: str | None = None  # the prepared file the model was trained on, when known
     info: dict  # model description for the report (name, encoder, dropout, ...)
     can_reconstruct: bool = True  # False: Table II generates from the zeroed context and leaves RMSE_re empty
+    # The model's style names (a styled model: ``generate`` and ``reconstruct`` take ``styles=``,
+    # one name per row); () for a model without styles, whose calls never get ``styles``.
+    styles: tuple[str, ...] = ()
 
-    def generate(self, history: np.ndarray, controls: np.ndarray, seeds: np.ndarray, setting: Setting) -> np.ndarray:
+    def generate(self, history: np.ndarray, controls: np.ndarray, seeds: np.ndarray, setting: Setting,
+                 styles: list[str | None] | None = None) -> np.ndarray:
         raise NotImplementedError
 
-    def reconstruct(self, poses: np.ndarray, controls: np.ndarray, seeds: np.ndarray, setting: Setting) -> np.ndarray:
+    def reconstruct(self, poses: np.ndarray, controls: np.ndarray, seeds: np.ndarray, setting: Setting,
+                    styles: list[str | None] | None = None) -> np.ndarray:
         raise NotImplementedError
 
     def describe(self) -> dict:
         """JSON-ready description of the source for report.json."""
-        return {"label": self.label, "kind": self.kind, "path": self.path.name, "history_frames": self.history_frames,
-                "horizon_frames": self.horizon_frames, "diffusion_steps": self.schedule_steps, **self.info}
+        d = {"label": self.label, "kind": self.kind, "path": self.path.name, "history_frames": self.history_frames,
+             "horizon_frames": self.horizon_frames, "diffusion_steps": self.schedule_steps, **self.info}
+        if self.styles:
+            d["styles"] = list(self.styles)
+        return d
 
 
 class BundleSource(Source):
@@ -204,20 +219,21 @@ class BundleSource(Source):
         self.default_sampler = (m.default_sampler.name, int(m.default_sampler.steps))
         self.pose_mean = np.asarray(m.normalization.pose_mean, np.float64)
         self.data_file = m.training.get("data_file") or None
+        self.styles = tuple(m.style.names) if m.style is not None else ()
         self.info = {"model": dict(m.model), "training": _training_summary(m.training)}
         self.label = label or self.path.name or str(m.model.get("name", "model"))
 
-    def generate(self, history, controls, seeds, setting):
+    def generate(self, history, controls, seeds, setting, styles=None):
         name, steps, k = setting.resolve(self.schedule_steps, self.default_frames_per_step)
         if setting.stream:
             return _call_stream_many(self.bundle, history, controls, seeds, name, steps, k,
-                                     setting.stream_lookahead, setting.foot_lock)
-        return _call_generate_many(self.bundle, history, controls, seeds, name, steps, k, setting.foot_lock)
+                                     setting.stream_lookahead, setting.foot_lock, styles)
+        return _call_generate_many(self.bundle, history, controls, seeds, name, steps, k, setting.foot_lock, styles)
 
-    def reconstruct(self, poses, controls, seeds, setting):
+    def reconstruct(self, poses, controls, seeds, setting, styles=None):
         # Never streamed: the service's Reconstruct is one request that knows all its controls.
         name, steps, k = setting.resolve(self.schedule_steps, self.default_frames_per_step)
-        return _call_reconstruct(self.bundle, poses, controls, seeds, name, steps, k)
+        return _call_reconstruct(self.bundle, poses, controls, seeds, name, steps, k, styles)
 
 
 class RunSource(Source):
@@ -253,10 +269,11 @@ class RunSource(Source):
         self.data_file = data.get("file") or None
         test = (data.get("indices") or {}).get("test")
         self.test_indices = [int(i) for i in test] if test else None
+        self.styles = tuple(m.style.names) if m.style is not None else ()
         self.info = {"model": dict(m.model), "training": _training_summary(m.training)}
         self.label = label or self.path.name or str(m.model.get("name", "model"))
 
-    def generate(self, history, controls, seeds, setting):
+    def generate(self, history, controls, seeds, setting, styles=None):
         from model.nn.reference_sampler import sample
         from model.runtime.rollout import make_rng
         from model.runtime.samplers import SamplerSpec
@@ -273,12 +290,13 @@ class RunSource(Source):
             self.network, self.bundle.schedule, norm.normalize_pose(history), norm.normalize_control(controls[:, :t_h]),
             norm.normalize_control(controls[:, t_h:]), [make_rng(int(s)) for s in seeds],
             sampler=SamplerSpec(name, steps), frames_per_step=k, prediction=self.bundle.manifest.prediction,
+            style=_style_rows(self.bundle.manifest, styles, len(seeds)),
         )
         return norm.denormalize_pose(out)
 
-    def reconstruct(self, poses, controls, seeds, setting):
+    def reconstruct(self, poses, controls, seeds, setting, styles=None):
         name, steps, k = setting.resolve(self.schedule_steps, self.default_frames_per_step)
-        return _call_reconstruct(self.bundle, poses, controls, seeds, name, steps, k)
+        return _call_reconstruct(self.bundle, poses, controls, seeds, name, steps, k, styles)
 
 
 class TorchBundle:
@@ -288,9 +306,15 @@ class TorchBundle:
     def __init__(self, network, cfg, checkpoint: dict) -> None:
         from model.runtime.bundle import FORMAT_VERSION, Manifest
 
+        from model.runtime.bundle import ENCODER_INPUTS, STYLE_INPUT
+        from model.runtime.style import default_style
+
         names = list(type(network).CONTEXT_NAMES)
         m = cfg.model
+        styles = tuple(getattr(m, "styles", ()) or ())
         self.network = network.eval()
+        style = ({"names": list(styles), "default": default_style(styles), "ramp_frames": int(m.style_ramp_frames)}
+                 if styles else None)
         self.manifest = Manifest.from_dict({
             "format_version": FORMAT_VERSION,
             "model": {"name": f"run-{cfg.preset}", "version": "run", "preset": cfg.preset, "encoder": m.encoder},
@@ -298,7 +322,9 @@ class TorchBundle:
             "history_frames": m.history_frames, "horizon_frames": m.horizon_frames, "pose_dim": m.pose_dim,
             "control_dim": m.control_dim, "schedule": cfg.diffusion.schedule.to_dict(),
             "normalization": checkpoint["normalization"], "default_sampler": cfg.diffusion.default_sampler.to_dict(),
-            "encoder": {"file": "checkpoint.pt", "outputs": names},
+            "encoder": {"file": "checkpoint.pt", "outputs": names,
+                        "inputs": list(ENCODER_INPUTS) + ([STYLE_INPUT] if styles else [])},
+            "style": style,
             "decoder": {"file": "checkpoint.pt", "context_inputs": names, "output": cfg.diffusion.prediction},
             "training": {"steps": int(checkpoint.get("step", 0)), "seconds": float(checkpoint.get("seconds", 0.0)),
                          "diffusion_dropout": bool(cfg.dropout.enabled),
@@ -308,13 +334,19 @@ class TorchBundle:
         self.normalization = self.manifest.normalization
         self.context_inputs = tuple(names)
 
-    def encode(self, motion_n: np.ndarray, control_n: np.ndarray) -> dict[str, np.ndarray]:
-        """Encoder outputs (numpy, batch-first) for normalized motion (B, T_h, P) and control (B, T_h+T_p, 3)."""
+    def encode(self, motion_n: np.ndarray, control_n: np.ndarray,
+               style: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Encoder outputs (numpy, batch-first) for normalized motion (B, T_h, P) and control (B, T_h+T_p, 3)
+        (and a styled network's style weights (B, T_h+T_p, K); None: its default style)."""
         import torch
 
+        spec = self.manifest.style
+        if spec is not None and style is None:
+            style = np.broadcast_to(spec.one_hot(spec.default), np.shape(control_n)[:2] + (spec.width,))
+        extra = () if spec is None else (torch.from_numpy(np.ascontiguousarray(style, np.float32)),)
         with torch.no_grad():
             ctx = self.network.encode(torch.from_numpy(np.ascontiguousarray(motion_n, np.float32)),
-                                      torch.from_numpy(np.ascontiguousarray(control_n, np.float32)))
+                                      torch.from_numpy(np.ascontiguousarray(control_n, np.float32)), *extra)
         return {k: v.numpy() for k, v in ctx.items()}
 
     def denoise(self, y_s: np.ndarray, step: np.ndarray, context: dict[str, np.ndarray]) -> np.ndarray:
@@ -328,35 +360,119 @@ class TorchBundle:
         return eps.numpy()
 
 
-def _call_generate_many(bundle, history, controls, seeds, name, steps, k, foot_lock=None):
-    """``synthesis.generate_many`` over rows: (B, T_h, P), (B, T_h + F, 3) -> (B, F, P)."""
+def _row_styles(styles, n: int) -> list[str | None] | None:
+    """``styles`` as a list of n names (None: every row in the model's default style)."""
+    if styles is None:
+        return None
+    styles = [None if s is None else str(s) for s in styles]
+    if len(styles) != n:
+        raise ValueError(f"styles: expected one per row ({n}), got {len(styles)}")
+    return None if all(s is None for s in styles) else styles
+
+
+def _style_rows(manifest, styles, n: int) -> np.ndarray | None:
+    """The reference sampler's ``style`` of rows ``styles``: (B, 1, K) one-hots (the last row
+    repeats over every frame), None for the default style (or a model without styles)."""
+    styles = _row_styles(styles, n)
+    if styles is None:
+        return None
+    spec = manifest.style
+    if spec is None:
+        from model.runtime.style import no_styles_error
+
+        raise no_styles_error(next(s for s in styles if s is not None))
+    return np.stack([spec.one_hot(spec.default if s is None else s) for s in styles])[:, None]
+
+
+def _call_generate_many(bundle, history, controls, seeds, name, steps, k, foot_lock=None, styles=None):
+    """``synthesis.generate_many`` over rows: (B, T_h, P), (B, T_h + F, 3) -> (B, F, P); ``styles``:
+    one style name per row (None: the manifest's default)."""
     t_h = history.shape[1]
     out = generate_many(
         bundle, [h for h in history], [c[:t_h] for c in controls], [c[t_h:] for c in controls],
         seeds=[int(s) for s in seeds], sampler={"name": name, "steps": steps}, frames_per_step=k, foot_lock=foot_lock,
+        styles=_row_styles(styles, len(seeds)),
     )
     return np.stack([np.asarray(o.frames, np.float32) for o in out])
 
 
-def _call_stream_many(bundle, history, controls, seeds, name, steps, k, lookahead, foot_lock=None):
+def _call_stream_many(bundle, history, controls, seeds, name, steps, k, lookahead, foot_lock=None, styles=None):
     """``synthesis.stream_many`` over rows (one joystick stream per row, with ``lookahead``):
-    (B, T_h, P), (B, T_h + F, 3) -> (B, F, P)."""
+    (B, T_h, P), (B, T_h + F, 3) -> (B, F, P). ``styles``: as for ``_call_generate_many``."""
+    styles = _row_styles(styles, len(seeds))
     t_h = history.shape[1]
     out = stream_many(
         bundle, [h for h in history], [c[:t_h] for c in controls], [c[t_h:] for c in controls],
         seeds=[int(s) for s in seeds], sampler={"name": name, "steps": steps}, frames_per_step=k, lookahead=lookahead,
-        foot_lock=foot_lock,
+        foot_lock=foot_lock, **({} if styles is None else {"styles": styles}),  # as a stream's start names it
     )
     return np.stack([np.asarray(o.frames, np.float32) for o in out])
 
 
-def _call_reconstruct(bundle, poses, controls, seeds, name, steps, k):
-    """``reconstruction.reconstruct_many`` (the paper's method) over rows: (B, F, P) -> (B, F, P)."""
-    out = reconstruct_many(
+def _call_reconstruct(bundle, poses, controls, seeds, name, steps, k, styles=None):
+    """``reconstruct_styled`` (the paper's method) over rows: (B, F, P) -> (B, F, P)."""
+    out = reconstruct_styled(
         bundle, [p for p in poses], [c for c in controls], method="paper", seeds=[int(s) for s in seeds],
-        sampler={"name": name, "steps": steps}, frames_per_step=k,
+        sampler={"name": name, "steps": steps}, frames_per_step=k, styles=styles,
     )
     return np.stack([np.asarray(o.poses, np.float32) for o in out])
+
+
+class _StyledReconstruction(ReconstructionTask):
+    """``ReconstructionTask`` whose generation jobs (forward and backward passes alike) run in
+    one style: the runtime's reconstruction takes none (it runs the manifest's default)."""
+
+    def __init__(self, *args, style: str, **kw) -> None:
+        self.style = style
+        super().__init__(*args, **kw)
+
+    def _job(self, *args, **kw) -> GenerationJob:
+        job = super()._job(*args, **kw)
+        job.style_track = StyleTrack(self.m.style, self.style)  # before its first step: every window in the style
+        return job
+
+
+def reconstruct_styled(bundle, poses: list[np.ndarray], controls: list[np.ndarray], method: str = "paper",
+                       seeds: list[int] | None = None, sampler=None, frames_per_step: int | None = None,
+                       styles: list[str | None] | None = None):
+    """``model.runtime.reconstruction.reconstruct_many`` with a style per motion (``styles``, a
+    name or None per motion; None: the manifest's default, i.e. ``reconstruct_many`` itself).
+
+    Every job of a styled motion's rounds runs in its style; the rows share the network calls,
+    and each draws its noise from its own seed, as ``reconstruct_many``'s do, so a motion in the
+    default style gives the same values either way.
+    """
+    styles = _row_styles(styles, len(poses))
+    if styles is None or method not in ("paper", "inpaint"):
+        return reconstruct_many(bundle, poses, controls, method=method, seeds=seeds, sampler=sampler,
+                                frames_per_step=frames_per_step)
+    from model.runtime.reconstruction import _prepare
+
+    m = bundle.manifest
+    if m.style is None:
+        from model.runtime.style import no_styles_error
+
+        raise no_styles_error(next(s for s in styles if s is not None))
+    for s in styles:
+        if s is not None:
+            m.style.one_hot(s)  # StyleError naming the known styles
+    if seeds is None or len(seeds) != len(poses):
+        raise ValueError(f"seeds: expected one per motion ({len(poses)})")
+    sampler = as_sampler(sampler)
+    if sampler is not None:
+        sampler.validate(m.schedule)
+    tasks = [_StyledReconstruction(bundle, *_prepare(m, p, c)[:2], method, make_rng(int(s)), sampler,
+                                   frames_per_step, style=st or m.style.default)
+             for p, c, s, st in zip(poses, controls, seeds, styles)]
+    while True:
+        active = [t for t in tasks if not t.finished]
+        if not active:
+            break
+        tick(bundle, [j for t in active for j in t.jobs if not j.done])
+        for t in active:
+            if all(j.done for j in t.jobs):
+                t.advance()
+    return [t.result() for t in tasks]
 
 
 def _training_summary(training: dict) -> dict:

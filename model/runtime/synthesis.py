@@ -104,6 +104,7 @@ def stream_many(
     frames_per_step: int | None = None,
     lookahead: int = 0,
     foot_lock: bool | None = None,
+    styles: list[str | None] | None = None,
 ) -> list[GenerationResult]:
     """What N joystick clients of ``StreamGenerate`` get, each sending one control per frame in lockstep.
 
@@ -125,6 +126,7 @@ def stream_many(
     frame j (the API's ``lookahead``, 0 = as soon as control j arrives; -1 = the service's default
     prefetch, ``stream_prefetch``: a step starts once the control before it is in).
     ``foot_lock``: as for ``generate`` (the lock is causal: the job locks each frame as it gives it out).
+    ``styles``: a styled bundle's style per stream (a name or None: the default), as a stream's start names it.
     Returns:
         one ``GenerationResult`` per request: its first F committed frames (a stream drops the
         frames committed past its half-close) and the trajectory of its F controls.
@@ -140,9 +142,12 @@ def stream_many(
     if not all(np.isfinite(c).all() for c in controls):
         raise ValueError("controls must be finite")
     sampler = as_sampler(sampler)
+    styles = list(styles) if styles is not None else [None] * n
+    if len(styles) != n:
+        raise ValueError(f"stream_many: {n} requests but {len(styles)} styles")
     jobs = [_job(bundle, h, hc, np.empty((0, m.control_dim), np.float32), s, None, sampler, frames_per_step, None,
-                 foot_lock, streaming=True, lookahead=lookahead, keep_frames=True)
-            for h, hc, s in zip(histories, history_controls, seeds)]
+                 foot_lock, st, (), streaming=True, lookahead=lookahead, keep_frames=True)
+            for h, hc, s, st in zip(histories, history_controls, seeds, styles)]
     for i in range(max((len(c) for c in controls), default=0)):
         for job, c in zip(jobs, controls):
             if i < len(c) and job.controls_received == i:  # this stream has not got control i yet

@@ -35,7 +35,7 @@ def test_reconstruction_compare_on_a_bundle(tmp_path, analytic_bundle_dir):
                     "--gap", "10", "--sampler", "ddim", "--steps", "2", "--out", str(out)]) == 0
     text = out.read_text()
     assert "| 10 frames dropped | paper |" in text and "x naive" in text and "x mean" in text
-    assert "## Targets (issue 12)" in text
+    assert "## Targets: position RMSE as a ratio to the baseline" in text
     # The mean baseline pastes the bundle's mean pose: on an arm missing in every frame it is
     # exactly the naive baseline (never observed -> mean pose).
     import json
