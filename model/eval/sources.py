@@ -23,10 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from model.runtime.reconstruction import ReconstructionTask, reconstruct_many
-from model.runtime.rollout import GenerationJob, make_rng, tick
-from model.runtime.samplers import as_sampler
-from model.runtime.style import StyleTrack
+from model.runtime.reconstruction import reconstruct_many
 from model.runtime.synthesis import generate_many, stream_many
 from model.skeleton import Skeleton
 
@@ -418,61 +415,23 @@ def _call_reconstruct(bundle, poses, controls, seeds, name, steps, k, styles=Non
     return np.stack([np.asarray(o.poses, np.float32) for o in out])
 
 
-class _StyledReconstruction(ReconstructionTask):
-    """``ReconstructionTask`` whose generation jobs (forward and backward passes alike) run in
-    one style: the runtime's reconstruction takes none (it runs the manifest's default)."""
-
-    def __init__(self, *args, style: str, **kw) -> None:
-        self.style = style
-        super().__init__(*args, **kw)
-
-    def _job(self, *args, **kw) -> GenerationJob:
-        job = super()._job(*args, **kw)
-        job.style_track = StyleTrack(self.m.style, self.style)  # before its first step: every window in the style
-        return job
-
-
 def reconstruct_styled(bundle, poses: list[np.ndarray], controls: list[np.ndarray], method: str = "paper",
                        seeds: list[int] | None = None, sampler=None, frames_per_step: int | None = None,
                        styles: list[str | None] | None = None):
     """``model.runtime.reconstruction.reconstruct_many`` with a style per motion (``styles``, a
-    name or None per motion; None: the manifest's default, i.e. ``reconstruct_many`` itself).
-
-    Every job of a styled motion's rounds runs in its style; the rows share the network calls,
-    and each draws its noise from its own seed, as ``reconstruct_many``'s do, so a motion in the
-    default style gives the same values either way.
-    """
+    name or None per motion; None: the manifest's default): every job of a styled motion's rounds
+    runs in its style. A style on a bundle without styles is refused (StyleError)."""
     styles = _row_styles(styles, len(poses))
-    if styles is None or method not in ("paper", "inpaint"):
-        return reconstruct_many(bundle, poses, controls, method=method, seeds=seeds, sampler=sampler,
-                                frames_per_step=frames_per_step)
-    from model.runtime.reconstruction import _prepare
-
-    m = bundle.manifest
-    if m.style is None:
+    if styles is not None and bundle.manifest.style is None:
         from model.runtime.style import no_styles_error
 
         raise no_styles_error(next(s for s in styles if s is not None))
-    for s in styles:
-        if s is not None:
-            m.style.one_hot(s)  # StyleError naming the known styles
-    if seeds is None or len(seeds) != len(poses):
-        raise ValueError(f"seeds: expected one per motion ({len(poses)})")
-    sampler = as_sampler(sampler)
-    if sampler is not None:
-        sampler.validate(m.schedule)
-    tasks = [_StyledReconstruction(bundle, *_prepare(m, p, c)[:2], method, make_rng(int(s)), sampler,
-                                   frames_per_step, style=st or m.style.default)
-             for p, c, s, st in zip(poses, controls, seeds, styles)]
-    while True:
-        active = [t for t in tasks if not t.finished]
-        if not active:
-            break
-        tick(bundle, [j for t in active for j in t.jobs if not j.done])
-        for t in active:
-            if all(j.done for j in t.jobs):
-                t.advance()
-    return [t.result() for t in tasks]
+    if styles is not None:
+        for s in styles:
+            if s is not None:
+                bundle.manifest.style.one_hot(s)  # StyleError naming the known styles
+    return reconstruct_many(bundle, poses, controls, method=method, seeds=seeds, sampler=sampler,
+                            frames_per_step=frames_per_step, styles=styles)
 
 
 def _training_summary(training: dict) -> dict:

@@ -63,11 +63,13 @@ class ReconstructionTask:
 
     Tick every job of ``jobs`` until done, then ``advance()``; after the last round ``finished``
     is True and ``result()`` the answer. ``poses`` must be prepared (``_prepare``): whole joints NaN.
+    ``style``: a styled bundle's style for every job of every round (None: the manifest's default).
     """
 
     def __init__(self, bundle: Bundle, poses: np.ndarray, controls: np.ndarray, method: str,
-                 rng: np.random.Generator, sampler: SamplerSpec | None, frames_per_step: int | None) -> None:
-        self.bundle, self.m = bundle, bundle.manifest
+                 rng: np.random.Generator, sampler: SamplerSpec | None, frames_per_step: int | None,
+                 style: str | None = None) -> None:
+        self.bundle, self.m, self.style = bundle, bundle.manifest, style
         self.cur = poses  # (F, P) raw, NaN = missing (whole joints)
         self.missing = missing_joints(poses)  # (F, J) what the result marks as filled
         self.ctrl = controls  # (F, 3) raw
@@ -91,7 +93,7 @@ class ReconstructionTask:
         norm = self.m.normalization
         return GenerationJob(
             self.m, hist_poses, hist_ctrl, controls, rng=self.rng, sampler=self.sampler,
-            frames_per_step=self.fps, observed=norm.normalize_pose(observed), inpaint=inpaint,
+            frames_per_step=self.fps, observed=norm.normalize_pose(observed), inpaint=inpaint, style=self.style,
         )
 
     @staticmethod
@@ -189,8 +191,10 @@ def reconstruct_many(
     rngs: list[np.random.Generator] | None = None,
     sampler: SamplerSpec | dict | None = None,
     frames_per_step: int | None = None,
+    styles: list[str | None] | None = None,
 ) -> list[Reconstruction]:
-    """``reconstruct`` for several motions; their job rounds share encoder and decoder calls."""
+    """``reconstruct`` for several motions; their job rounds share encoder and decoder calls.
+    ``styles``: a styled bundle's style per motion (a name or None: the default)."""
     if method not in RECONSTRUCTION_METHODS:
         raise ValueError(f"method: expected one of {list(RECONSTRUCTION_METHODS)}, got {method!r}")
     m = bundle.manifest
@@ -209,7 +213,11 @@ def reconstruct_many(
         if seeds is None:
             raise ValueError("seed: either seeds or rngs is required")
         rngs = [make_rng(s) for s in seeds]
-    tasks = [ReconstructionTask(bundle, p, c, method, r, sampler, frames_per_step) for (p, c, _), r in zip(checked, rngs)]
+    styles = list(styles) if styles is not None else [None] * n
+    if len(styles) != n:
+        raise ValueError(f"styles: expected {n} (one per motion), got {len(styles)}")
+    tasks = [ReconstructionTask(bundle, p, c, method, r, sampler, frames_per_step, style=st)
+             for (p, c, _), r, st in zip(checked, rngs, styles)]
     while True:
         active = [t for t in tasks if not t.finished]
         if not active:
