@@ -37,10 +37,10 @@ class ModelLimits:
     default_style: str | None = None  # the style of a request that names none
     speeds: object = None  # its command speeds (the runtime's SpeedTable; None: the calibrated defaults)
 
-    @property
-    def pose_hint(self) -> str:
-        """What a pose of this model is, for a width error: model, skeleton and joints."""
-        return f" (a pose of model {self.model!r}: skeleton {self.skeleton}, {self.pose_dim // 3} joints)"
+    def pose_hint(self, named: bool) -> str:
+        """What a pose of this model is, for a width error of a request that named the model (one
+        that names none keeps the message it always had): model, skeleton and joints."""
+        return f" (a pose of model {self.model!r}: skeleton {self.skeleton}, {self.pose_dim // 3} joints)" if named else ""
 
 
 # --------------------------------------------------------------------------- request parts
@@ -204,10 +204,11 @@ def rows_to_array(rows: list, width: int, field: str, allow_missing: bool = Fals
     return a.astype(np.float32)
 
 
-def history_arrays(history: HistoryIn, limits: ModelLimits, field: str = "history") -> tuple[np.ndarray, np.ndarray]:
+def history_arrays(history: HistoryIn, limits: ModelLimits, field: str = "history",
+                   named: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """The last history_frames poses (T_h, P) and controls (T_h, C) of a history, checked."""
     T_h, P, C = limits.history_frames, limits.pose_dim, limits.control_dim
-    poses = rows_to_array(history.poses, P, f"{field}.poses", hint=limits.pose_hint)
+    poses = rows_to_array(history.poses, P, f"{field}.poses", hint=limits.pose_hint(named))
     if len(history.poses) < T_h:
         fail(f"{field}.poses: expected at least {T_h} frames (history_frames), got {len(history.poses)}")
     controls = rows_to_array(history.controls, C, f"{field}.controls")

@@ -44,5 +44,5 @@ class BvhRequest(RequestModel):
             fail(f"trajectory: expected {len(self.frames)} rows (one per frame), got {len(self.trajectory)}")
 
     def to_spec(self, limits: ModelLimits) -> BvhSpec:
-        return BvhSpec(self.session_id, rows_to_array(self.frames, limits.pose_dim, "frames", hint=limits.pose_hint),
+        return BvhSpec(self.session_id, rows_to_array(self.frames, limits.pose_dim, "frames", hint=limits.pose_hint(self.model is not None)),
                        rows_to_array(self.trajectory, 3, "trajectory"))

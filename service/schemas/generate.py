@@ -60,7 +60,7 @@ class GenerateRequest(RequestModel):
     def to_spec(self, limits: ModelLimits) -> GenerateSpec:
         """Checked against ``limits``, those of the model ``self.model`` names (the route looks it up)."""
         style = check_style(self.style, limits)
-        poses, hist_controls = history_arrays(self.history, limits)
+        poses, hist_controls = history_arrays(self.history, limits, named=self.model is not None)
         controls, changes = controls_to_array(self.controls, limits, "controls", start=hist_controls[-1],
                                               style=style or limits.default_style)
         return GenerateSpec(self.session_id, poses, hist_controls, controls, self.seed,

@@ -55,7 +55,7 @@ class ReconstructRequest(RequestModel):
 
     def to_spec(self, limits: ModelLimits) -> ReconstructSpec:
         check_frame_count(len(self.poses), "poses", limits)
-        poses = rows_to_array(self.poses, limits.pose_dim, "poses", allow_missing=True, hint=limits.pose_hint)
+        poses = rows_to_array(self.poses, limits.pose_dim, "poses", allow_missing=True, hint=limits.pose_hint(self.model is not None))
         if len(self.controls) != len(self.poses):
             fail(f"controls: expected {len(self.poses)} controls (one per pose), got {len(self.controls)}")
         controls = rows_to_array(self.controls, limits.control_dim, "controls")

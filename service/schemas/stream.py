@@ -37,7 +37,7 @@ class StreamStartIn(RequestModel):
 
     def to_spec(self, limits: ModelLimits) -> GenerateSpec:
         style = check_style(self.style, limits, "start.style")
-        poses, hist_controls = history_arrays(self.history, limits, "start.history")
+        poses, hist_controls = history_arrays(self.history, limits, "start.history", named=self.model is not None)
         return GenerateSpec(self.session_id, poses, hist_controls, np.zeros((0, limits.control_dim), np.float32),
                             self.seed, check_sampler(self.sampler, limits, "start.sampler"),
                             check_lookahead(self.lookahead, limits, "start.lookahead"), foot_lock=self.foot_lock,

@@ -115,11 +115,11 @@ async def test_wrong_pose_lengths(live, body):
             req.history.poses[6].values.extend([0.1] * n)
             with pytest.raises(grpc.aio.AioRpcError) as e:
                 await stub.Generate(req, timeout=10)
-            assert (e.value.code(), e.value.details()) == (grpc.StatusCode.INVALID_ARGUMENT, f"history.poses[6]: expected {P} numbers, got {n} (a pose of model 'analytic-humanoid3d': skeleton humanoid3d, 15 joints)")
+            assert (e.value.code(), e.value.details()) == (grpc.StatusCode.INVALID_ARGUMENT, f"history.poses[6]: expected {P} numbers, got {n}")
             rec = pb.ReconstructRequest(session_id="r-2", poses=list(req.history.poses), controls=list(req.history.controls))
             with pytest.raises(grpc.aio.AioRpcError) as e:
                 await stub.Reconstruct(rec, timeout=10)
-            assert (e.value.code(), e.value.details()) == (grpc.StatusCode.INVALID_ARGUMENT, f"poses[6]: expected {P} numbers, got {n} (a pose of model 'analytic-humanoid3d': skeleton humanoid3d, 15 joints)")
+            assert (e.value.code(), e.value.details()) == (grpc.StatusCode.INVALID_ARGUMENT, f"poses[6]: expected {P} numbers, got {n}")
             assert_clean_error(e.value.details())
             TRIED["grpc/misuse/wrong_pose_length"] += 2
     assert_healthy(live.url)

@@ -152,7 +152,7 @@ async def test_post_bvh_converts_frames_the_client_holds(http_app, tmp_path):
 
 
 @pytest.mark.parametrize("change,message", [
-    (lambda b: b["frames"][2].pop(), "frames[2]: expected {P} numbers, got {P1} (a pose of model 'analytic-humanoid3d': skeleton humanoid3d, 15 joints)"),
+    (lambda b: b["frames"][2].pop(), "frames[2]: expected {P} numbers, got {P1}"),
     (lambda b: b["trajectory"].pop(), "trajectory: expected 4 rows (one per frame), got 3"),
     (lambda b: b["trajectory"][1].append(0.0), "trajectory[1]: expected 3 numbers, got 4"),
     (lambda b: b.update(frames=[], trajectory=[]), "frames: expected 1 to 12000 frames, got 0"),

@@ -103,7 +103,7 @@ async def test_invalid_arguments(grpc_app):
         r = pb.GenerateRequest()
         r.CopyFrom(good)
         r.history.poses[3].values.pop()
-        cases.append((r, f"history.poses[3]: expected {P} numbers, got {P - 1} (a pose of model 'analytic-humanoid3d': skeleton humanoid3d, 15 joints)"))
+        cases.append((r, f"history.poses[3]: expected {P} numbers, got {P - 1}"))
         r = pb.GenerateRequest()
         r.CopyFrom(good)
         r.controls[1].dz = math.inf
@@ -320,7 +320,7 @@ async def test_stream_invalid_messages(grpc_app):
             empty: "start: expected a start message first, got none",
             second_start: "message 2: expected controls after start, got start",
             bad_control: "controls.controls[0][1]: expected a finite float32 number, got nan",
-            bad_history: f"start.history.poses[2]: expected {P} numbers, got {P + 1} (a pose of model 'analytic-humanoid3d': skeleton humanoid3d, 15 joints)",
+            bad_history: f"start.history.poses[2]: expected {P} numbers, got {P + 1}",
             empty_chunk: "message 1: controls.controls: expected at least one control, got 0",
             bad_lookahead: ("start.lookahead: expected an integer in [0, 9] (future controls awaited before each "
                             "frame, below the model's horizon of 10 frames), got 10"),

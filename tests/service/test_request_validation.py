@@ -28,7 +28,7 @@ _DELETE = object()
 
 GENERATE_CASES = [
     # (path, new value, expected message)
-    (("history", "poses", 3), [0.0] * 42, f"history.poses[3]: expected {P} numbers, got 42 (a pose of model 'analytic-humanoid3d': skeleton humanoid3d, 15 joints)"),
+    (("history", "poses", 3), [0.0] * 42, f"history.poses[3]: expected {P} numbers, got 42"),
     (("history", "poses"), [[0.0] * P] * 4, f"history.poses: expected at least {T_H} frames (history_frames), got 4"),
     (("history", "controls"), [[0.0, 0.05, 0.0]] * 9, "history.controls: expected 10 controls (one per history pose), got 9"),
     (("history", "controls", 2), [0.0, 0.05], "history.controls[2]: expected 3 numbers, got 2"),
@@ -108,7 +108,7 @@ def _reconstruct_body(engine, frames=20):
 
 RECONSTRUCT_CASES = [
     (("poses",), [[None] * P] * 20, "poses: expected at least one observed joint (three numbers), got none"),
-    (("poses", 4), [0.0] * 44, f"poses[4]: expected {P} numbers, got 44 (a pose of model 'analytic-humanoid3d': skeleton humanoid3d, 15 joints)"),
+    (("poses", 4), [0.0] * 44, f"poses[4]: expected {P} numbers, got 44"),
     (("poses", 4, 2), float("inf"), "poses[4][2]: expected a finite float32 number, got inf"),
     (("controls",), [[0.0, 0.05, 0.0]] * 19, "controls: expected 20 controls (one per pose), got 19"),
     (("controls", 3, 2), None, "controls[3][2]: expected a number, got null"),
