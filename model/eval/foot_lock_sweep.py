@@ -44,8 +44,7 @@ def measure(poses: np.ndarray, controls: np.ndarray, sk, fps: float, skate_heigh
     fs = M.footstep_analysis(M.heel_speeds(world, sk, fps), fps)
     legs = sorted({j for h in sk.heels for j in (h, sk.parents[h])})
     accel = np.linalg.norm(np.diff(world[:, :, legs] * sk.unit_cm, n=2, axis=1), axis=-1)
-    height = M.DEFAULT_SKATE_HEIGHT_CM if skate_height_cm is None else skate_height_cm
-    return {"skate": M.foot_skate(world, sk, fps, height), "v_tol95": fs.v_tol95, "f_est": fs.f_est,
+    return {"skate": M.foot_skate(world, sk, fps, skate_height(skate_height_cm)), "v_tol95": fs.v_tol95, "f_est": fs.f_est,
             "accel_p99": float(np.percentile(accel, 99))}
 
 

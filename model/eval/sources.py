@@ -420,18 +420,10 @@ def reconstruct_styled(bundle, poses: list[np.ndarray], controls: list[np.ndarra
                        styles: list[str | None] | None = None):
     """``model.runtime.reconstruction.reconstruct_many`` with a style per motion (``styles``, a
     name or None per motion; None: the manifest's default): every job of a styled motion's rounds
-    runs in its style. A style on a bundle without styles is refused (StyleError)."""
-    styles = _row_styles(styles, len(poses))
-    if styles is not None and bundle.manifest.style is None:
-        from model.runtime.style import no_styles_error
-
-        raise no_styles_error(next(s for s in styles if s is not None))
-    if styles is not None:
-        for s in styles:
-            if s is not None:
-                bundle.manifest.style.one_hot(s)  # StyleError naming the known styles
+    runs in its style; the runtime's jobs refuse an unknown style, or any on a bundle without
+    styles (StyleError)."""
     return reconstruct_many(bundle, poses, controls, method=method, seeds=seeds, sampler=sampler,
-                            frames_per_step=frames_per_step, styles=styles)
+                            frames_per_step=frames_per_step, styles=_row_styles(styles, len(poses)))
 
 
 def _training_summary(training: dict) -> dict:
