@@ -44,6 +44,7 @@ from service.capacity import StreamCapacity, measure_capacity
 from service.errors import CapacityExceeded, NotFound, NotReady
 from service.lifecycle import Lifecycle
 from service.metrics import NO_MODEL, Metrics, note_request_model
+from service.model_info import model_name
 from service.model_worker import ModelWorker, stream_lookahead
 from service.schemas.common import ModelLimits
 from service.schemas.generate import GenerateRequest, GenerateSpec
@@ -219,9 +220,9 @@ class Engine:
     @staticmethod
     def _check_unique(bundle: Bundle, loaded: list[Bundle]) -> None:
         """BundleError when the bundle's model name or directory name is a served model's already."""
-        name = str(bundle.manifest.model.get("name", "modiff"))
+        name = model_name(bundle.manifest)
         for other in loaded:
-            taken = {str(other.manifest.model.get("name", "modiff")), other.path.name}
+            taken = {model_name(other.manifest), other.path.name}
             if name in taken or bundle.path.name in taken:
                 raise BundleError(f"its model {name!r} (directory {bundle.path.name!r}) has the name of the model "
                                   f"served from {other.path}; give one of them another name")
@@ -233,9 +234,9 @@ class Engine:
             return next((b for b in bundles if b.path.name == "default"), bundles[0])
         path = resolve_bundle(want)
         for b in bundles:
-            if want in (str(b.manifest.model.get("name", "")), b.path.name) or Path(b.path).resolve() == path.resolve():
+            if want in (model_name(b.manifest), b.path.name) or Path(b.path).resolve() == path.resolve():
                 return b
-        served = [str(b.manifest.model.get("name", "")) for b in bundles]
+        served = [model_name(b.manifest) for b in bundles]
         raise BundleError(f"default_model: {want!r} is not one of the served models {served}")
 
     async def _stream_capacity(self, worker: ModelWorker) -> StreamCapacity:

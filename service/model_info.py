@@ -15,6 +15,11 @@ LIMITS = ("max_frames_per_request", "max_active_jobs", "max_streams", "max_queue
           "max_stream_pending", "max_body_bytes", "request_timeout_s", "stream_idle_timeout_s")
 
 
+def model_name(manifest: Manifest) -> str:
+    """A model's name: the manifest's ``model.name`` (requests name the model by it)."""
+    return str(manifest.model.get("name", "modiff"))
+
+
 class ModelDescription:
     """A served model's facts (all from its manifest) and the service's limits.
 
@@ -34,7 +39,7 @@ class ModelDescription:
         self.bundle = bundle
         self.default = default
         m = manifest
-        self.name = str(m.model.get("name", "modiff"))
+        self.name = model_name(m)
         self.version = str(m.model.get("version", "0"))
         self.license = m.license or NO_LICENSE
         self.styles = tuple(m.style.names) if m.style is not None else ()
