@@ -15,9 +15,11 @@ from tests.fixtures.live import Server, Stream, generate_body, generate_pb, stre
 
 def bench_server(bundle: Path, threads: int, env: dict | None = None) -> Server:
     """A started server sized for a benchmark: stream and job caps of 256 (the model, not a limit,
-    decides), ``threads`` onnxruntime threads; ``env``: more ``MODIFF_*`` values."""
+    decides), no overload ladder (a load past the machine shows as late frames, not as streams
+    raised or ended), ``threads`` onnxruntime threads; ``env``: more ``MODIFF_*`` values."""
     caps = {k: 256 for k in ("MODIFF_MAX_STREAMS", "MODIFF_STREAM_CAPACITY", "MODIFF_MAX_ACTIVE_JOBS", "MODIFF_MAX_QUEUE")}
-    return Server(Path(bundle), env={**caps, "MODIFF_INTRA_OP_THREADS": threads, "MODIFF_INTER_OP_THREADS": 1,
+    return Server(Path(bundle), env={**caps, "MODIFF_STREAM_LADDER": "false",  # the machine itself, no overload moves
+                                     "MODIFF_INTRA_OP_THREADS": threads, "MODIFF_INTER_OP_THREADS": 1,
                                      "MODIFF_LOG_LEVEL": "WARNING", **(env or {})}).start(timeout=180.0)
 
 

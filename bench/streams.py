@@ -27,7 +27,7 @@ from model.runtime.samplers import SamplerSpec
 log = logging.getLogger(__name__)
 
 FPS, LATENCY_BUDGET_MS, MIN_STREAM_FPS = 20.0, 100.0, 19.5
-STREAM_TARGETS = {"joystick": 32, "chunk4": 48}  # real-time streams at p99 < 100 ms (issue 14)
+STREAM_TARGETS = {"joystick": 48, "chunk4": 48}  # real-time streams at p99 < 100 ms (issues 14, 27)
 CLIENT_LEAD_S = 0.5  # the load client starts its streams this long after it starts (connections first)
 
 
@@ -36,9 +36,12 @@ def _setting(bundle: str = "default", threads: int = 1, sampler: str | None = No
             "env": {"MODIFF_STREAM_FRAMES_PER_STEP": frames_per_step, **env}}
 
 
-CONFIGS = {"hold4-1thread": _setting(), "hold4-2threads": _setting(threads=2),
+OLD_TICKS = {"MODIFF_FINISH_STEPS_FIRST": 0, "MODIFF_STREAM_STEP_PHASES": "false"}  # the engine before issue 27
+CONFIGS = {"hold4-1thread": _setting(), "hold4-mixed-ticks": _setting(**OLD_TICKS),
+           "hold4-no-phases": _setting(MODIFF_STREAM_STEP_PHASES="false"), "hold4-2threads": _setting(threads=2),
            "hold4-rowsplit2": _setting(MODIFF_ROW_SPLIT=2), "hold4-int8-1thread": _setting("default-int8"),
-           "hold4-int8-2threads": _setting("default-int8", threads=2), "hold1-1thread": _setting(frames_per_step=1),
+           "hold4-int8-2threads": _setting("default-int8", threads=2),
+           "hold4-int8-rowsplit2": _setting("default-int8", MODIFF_ROW_SPLIT=2), "hold1-1thread": _setting(frames_per_step=1),
            "hold4-noprefetch": _setting(MODIFF_STREAM_PREFETCH="false"), "hold4-ddpm8": _setting(sampler="ddpm:8")}
 
 
@@ -219,7 +222,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ladder-seconds", type=float, default=10.0, help="seconds of each ladder load")
     ap.add_argument("--no-admission", action="store_true")
     ap.add_argument("--quick", action="store_true", help="the targets only, no ladder")
+    ap.add_argument("--joystick", type=int, default=STREAM_TARGETS["joystick"], help="streams of the joystick target load")
+    ap.add_argument("--chunk4", type=int, default=STREAM_TARGETS["chunk4"], help="streams of the chunk4 target load")
     args = ap.parse_args(argv)
+    STREAM_TARGETS.update(joystick=args.joystick, chunk4=args.chunk4)
     names = [c for c in args.configs.split(",") if c]
     if unknown := [c for c in names if c not in CONFIGS]:
         ap.error(f"--configs: unknown {unknown}; expected some of {list(CONFIGS)}")

@@ -25,7 +25,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from model.runtime.rollout import GenerationJob, TickResult
+from model.runtime.rollout import GenerationJob, Phase, TickResult
+from service.admission import Decision, StreamAdmission
 from service.errors import CapacityExceeded, DeadlineExceeded, InternalError, NotReady, ServiceError
 from service.tickets import Event, Failed, Frames, StreamTicket, Ticket
 
@@ -80,11 +81,25 @@ class Batcher:
         retry_after_s: the Retry-After given with CapacityExceeded and NotReady.
         on_frames: called in the worker with the number of generated frames sent out by a tick or a poll.
         on_gauges: called with (active, waiting) after each change.
+        finish_steps_first: while jobs are denoising, up to this many ticks in a row run only the
+            decoder for them: a started step finishes in its decoder calls while the encoder calls
+            of new steps wait (and batch together), at most this many ticks (a job with a long
+            sampler cannot hold the others back); 0: every tick runs the encoder for starters beside
+            the decoder.
+        admission: the model's live stream limit (``service.admission``): told how long the
+            worker works and, through the stream tickets, how late their frames are; every window
+            its decision is applied here (frames per step of the streams, the newest ended).
+        probe: reruns the self-benchmark on this thread when ``admission`` asks an idle worker to
+            (returns the streams it measured and a description).
+        on_ended: called with the number of streams the ladder ended.
     """
 
     def __init__(self, bundle, tick: TickFn, *, max_active: int, max_queue: int, max_rows: int,
                  retry_after_s: int = 1, on_frames: Callable[[int], None] | None = None,
-                 on_gauges: Callable[[int, int], None] | None = None, slots: Slots | None = None) -> None:
+                 on_gauges: Callable[[int, int], None] | None = None, slots: Slots | None = None,
+                 finish_steps_first: int = 4, admission: StreamAdmission | None = None,
+                 probe: Callable[[], tuple[int, str]] | None = None,
+                 on_ended: Callable[[int], None] | None = None) -> None:
         self.bundle = bundle
         self.tick = tick
         self.max_active, self.max_queue, self.max_rows = max_active, max_queue, max_rows
@@ -92,6 +107,11 @@ class Batcher:
         self.on_frames = on_frames or (lambda n: None)
         self.on_gauges = on_gauges or (lambda a, w: None)
         self.slots = slots or Slots(max_active + max_queue)
+        self.finish_steps_first = finish_steps_first
+        self._encoders_held = 0  # ticks in a row that ran the decoder only, encoder calls waiting
+        self.admission = admission
+        self.probe = probe
+        self.on_ended = on_ended or (lambda n: None)
         self._cond = threading.Condition()
         self._active: list[Ticket] = []
         self._waiting: deque[Ticket] = deque()
@@ -141,7 +161,7 @@ class Batcher:
         with self._cond:
             if ticket.finished:
                 return
-            ticket.pending.append((controls, tuple(styles)))
+            ticket.pending.append((controls, tuple(styles), time.monotonic()))
             self._cond.notify()
 
     def close_input(self, ticket: StreamTicket) -> None:
@@ -200,7 +220,10 @@ class Batcher:
                 due(t.deadline)
         admitted = False
         while self._waiting and len(self._active) < self.max_active:
-            self._active.append(self._waiting.popleft())
+            t = self._waiting.popleft()
+            if self.admission is not None and isinstance(t, StreamTicket):
+                t.set_frames_per_step(self.admission.frames_per_step)  # joins at the ladder's frames per step
+            self._active.append(t)
             admitted = True
         if admitted:
             self._gauges()
@@ -228,19 +251,86 @@ class Batcher:
                 self._finish(t, event)
         return frames
 
+    def _streams(self) -> list[StreamTicket]:
+        return [t for t in list(self._active) + list(self._waiting) if isinstance(t, StreamTicket)]
+
+    def _control(self) -> None:
+        """Close the admission window when it is due and apply its decision (lock held)."""
+        a = self.admission
+        if a is None or a.due() > 0:
+            return
+        streams = self._streams()
+        decision: Decision | None = a.control(len(streams))
+        if decision is None:
+            return
+        for t in streams:
+            t.set_frames_per_step(decision.frames_per_step)
+        newest = sorted(streams, key=lambda t: t.admitted_at, reverse=True)[:decision.end]
+        for t in newest:
+            log.warning("ending stream %s: the machine cannot serve it in real time any more", t.label)
+            self._finish(t, Failed(CapacityExceeded(
+                "stream ended: this server can no longer serve every open stream in real time (the newest are "
+                f"ended first); retry after {self.retry_after_s} s", self.retry_after_s)))
+        if newest:
+            self.on_ended(len(newest))
+
+    def _runnable(self) -> list[tuple[Ticket, GenerationJob]]:
+        runnable = [(t, j) for t in self._active for j in t.jobs()]
+        if self._encoders_held < self.finish_steps_first:
+            denoising = [(t, j) for t, j in runnable if j.phase is Phase.DENOISE]
+            if denoising and len(denoising) < len(runnable):
+                self._encoders_held += 1
+                return denoising
+        self._encoders_held = 0
+        return runnable
+
     def _run(self) -> None:
+        a = self.admission
+        busy_from = time.perf_counter()
         while True:
+            probe = False
             with self._cond:
                 while True:
                     if self._stopping:
                         return
                     wait = self._housekeeping(time.monotonic())
-                    runnable = [(t, j) for t in self._active for j in t.jobs()]
+                    self._control()
+                    runnable = self._runnable()
                     if runnable:
                         break
+                    if a is not None:
+                        a.note_idle(not self._active and not self._waiting)
+                        if self.probe is not None and a.probe_due():
+                            probe = True
+                            break
+                        wait = a.due() if wait is None else min(wait, a.due())
+                        a.observe_busy(time.perf_counter() - busy_from)
                     self._cond.wait(wait)
+                    busy_from = time.perf_counter()
+            if probe:
+                self._probe()
+                busy_from = time.perf_counter()
+                continue
+            if a is not None:
+                a.note_idle(False)
+            t_tick = time.perf_counter()
             for start in range(0, len(runnable), self.max_rows):
                 self._tick_chunk(runnable[start:start + self.max_rows])
+            if a is not None:
+                now = time.perf_counter()
+                a.observe_busy(now - busy_from, now - t_tick)
+                busy_from = now
+
+    def _probe(self) -> None:
+        """The idle self-benchmark (this thread runs every model call of the model)."""
+        try:
+            streams, detail = self.probe()
+        except Exception:
+            log.exception("the idle self-benchmark failed")
+            return
+        with self._cond:
+            if not self._streams():  # a stream that arrived meanwhile is measured live instead
+                self.admission.set_probe(streams, detail)
 
     def _tick_chunk(self, chunk: list[tuple[Ticket, GenerationJob]]) -> None:
         tickets = list(dict.fromkeys(t for t, _ in chunk))  # each once, in order

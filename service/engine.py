@@ -13,8 +13,11 @@ nothing imports torch.
 
 The models share the machine, so admission counts them together: the batchers draw their request
 slots from one pool (``max_active_jobs + max_queue`` in all), and a stream is admitted while the
-open streams of all models, each counted as the share of the machine its model's capacity
-gives it (1 / capacity alone), fit in one machine.
+open streams of all models, each counted as the share of the machine its model's live limit
+gives it (1 / limit alone), fit in one machine. Each limit starts from the model's start-up
+self-benchmark and then follows what its worker achieves (``service.admission``: the busy share
+of its thread and how late its stream frames go out), and the same controller runs the overload
+ladder (stop admitting, raise frames per step, end the newest streams) on the worker's thread.
 
 Lifecycle (``service.lifecycle``): ``start()`` loads the bundles and warms them (in a thread),
 then flips ``ready``; ``begin_drain()`` turns new work away (503 / UNAVAILABLE) while in-flight
@@ -40,7 +43,7 @@ from model.runtime.reconstruction import ReconstructionTask
 from model.runtime.rollout import make_rng, seed_for
 from model.runtime.samplers import SamplerSpec
 from service.batcher import Slots
-from service.capacity import StreamCapacity, measure_capacity
+from service.capacity import StreamCapacity
 from service.errors import CapacityExceeded, NotFound, NotReady
 from service.lifecycle import Lifecycle
 from service.metrics import NO_MODEL, Metrics, note_request_model
@@ -173,7 +176,8 @@ class Engine:
             bundles = self._given if self._given is not None else await asyncio.to_thread(self._load_bundles)
             default = self._default_bundle(bundles)
             for b in bundles:
-                worker = ModelWorker(b, s, self.metrics, self._slots, default=b is default)
+                worker = ModelWorker(b, s, self.metrics, self._slots, default=b is default,
+                                     on_limit=lambda: self.metrics.stream_load.set(self.stream_load))
                 self._workers.append(worker)
                 if b is default:
                     self._default = worker
@@ -186,7 +190,8 @@ class Engine:
                     await self._generate(worker, self._warmup_spec(worker), timeout_s=None)
                     log.info("warm-up generation of %s took %.3f s", worker.name, time.perf_counter() - t0)
                 worker.capacity = await self._stream_capacity(worker)
-                self.metrics.stream_capacity.labels(worker.name).set(worker.capacity.streams)
+                worker.admission.start(worker.capacity.streams, worker.capacity.source,
+                                       f"start-up {worker.capacity.source}: {worker.capacity.streams}")
             self._life.set("ready")
             for worker in self._workers:
                 m = worker.bundle.manifest
@@ -247,8 +252,7 @@ class Engine:
             return StreamCapacity(min(s.stream_capacity, s.max_streams), "settings", {})
         t0 = time.perf_counter()
         k = worker.stream_frames_per_step
-        cap = await asyncio.to_thread(measure_capacity, worker.bundle, worker.bundle.manifest.default_sampler, k,
-                                      s.stream_load_target, s.max_streams)
+        cap = await asyncio.to_thread(worker.measure_capacity)
         log.info("stream capacity of %s: %d (self-benchmark in %.2f s: %s ms per step by batch rows; %d frames per "
                  "step, load target %.2f, max_streams %d)", worker.name, cap.streams, time.perf_counter() - t0,
                  ", ".join(f"{b}: {ms:.1f}" for b, ms in cap.step_ms.items()), k, s.stream_load_target, s.max_streams)
@@ -325,7 +329,7 @@ class Engine:
         note_request_model(worker.name)
         info = worker.model.info()
         info["limits"].update(stream_frames_per_step=worker.stream_frames_per_step,
-                              stream_capacity=worker.capacity.streams if worker.capacity else None)
+                              stream_capacity=worker.limit if worker.capacity else None)
         return info
 
     def models_info(self) -> list[dict]:
@@ -360,11 +364,17 @@ class Engine:
         """The share of the machine's real-time stream capacity the open streams of all models take."""
         return float(self._load())
 
+    def stream_health(self) -> list[dict]:
+        """Each model's live stream limit, why it last moved, the ladder's level and the open streams
+        (``GET /healthz``); empty until the models are loaded."""
+        return [{"model": w.name, "open": w.streams, **w.admission.snapshot()} for w in self._workers
+                if w.capacity is not None]
+
     def _load(self) -> Fraction:
         total = Fraction(0)
         for w in self._workers:
             if w.streams:
-                cap = w.capacity.streams if w.capacity is not None else 0
+                cap = w.limit
                 total += Fraction(w.streams, cap) if cap else Fraction(1)
         return total
 
@@ -450,18 +460,19 @@ class Engine:
         self.require_ready()
         s = self.settings
         worker = self._worker(spec.model)
-        cap = worker.capacity.streams
+        cap = worker.limit
         open_now = sum(w.streams for w in self._workers)
         if cap == 0 or open_now >= s.max_streams or self._load() + Fraction(1, cap) > 1:
             self.metrics.rejected.labels("capacity", worker.name).inc()
             raise CapacityExceeded(f"at capacity: {open_now} streams open, this server's real-time capacity "
-                                   f"({worker.capacity.source}: {cap} streams of {worker.name!r} alone; the open "
-                                   f"streams take {self.stream_load:.0%} of it); retry after {s.retry_after_s} s",
+                                   f"({cap} streams of {worker.name!r} alone now, {worker.admission.reason}; the "
+                                   f"open streams take {self.stream_load:.0%} of it); retry after {s.retry_after_s} s",
                                    s.retry_after_s)
         seed = self.seed_of(spec.session_id, spec.seed)
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         job = worker.job(spec, seed, streaming=True)
-        ticket = StreamTicket(job, deadline=deadline, idle_timeout=s.stream_idle_timeout_s, label=spec.session_id)
+        ticket = StreamTicket(job, deadline=deadline, idle_timeout=s.stream_idle_timeout_s, label=spec.session_id,
+                              on_frames=worker.note_stream_frames, max_frames_per_step=spec.max_frames_per_step)
         self._submit(worker, ticket)
         self._set_streams(worker, +1)
         self.metrics.admitted_streams.labels(worker.name).inc()

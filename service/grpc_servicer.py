@@ -219,7 +219,8 @@ class MotionServicer(pb_grpc.MotionServiceServicer):
         model = engine.model(_name(st.model))
         data = {"session_id": st.session_id, "history": _history(st.history), "seed": _seed(st), "sampler": _sampler(st),
                 "lookahead": int(st.lookahead) if st.HasField("lookahead") else None, "foot_lock": _foot_lock(st),
-                "model": _name(st.model), "style": _name(st.style)}
+                "model": _name(st.model), "style": _name(st.style),
+                "max_frames_per_step": int(st.max_frames_per_step) if st.HasField("max_frames_per_step") else None}
         spec = parse_model(StreamStartIn, data, prefix="start.").to_spec(model.limits)
         async with engine.open_stream(spec, _timeout(context)) as stream:
             yield stream, model, spec.style or model.limits.default_style

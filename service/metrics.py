@@ -25,6 +25,9 @@ LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 
 # One encoder or decoder call: 50 us (analytic test graphs) to 1 s (batch 64 on two cores).
 CALL_BUCKETS = (5e-5, 1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0)
 
+# A stream frame's delay after its control: on time (0) to seconds behind.
+DELAY_BUCKETS = (0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5)
+
 CONTENT_TYPE = CONTENT_TYPE_LATEST
 NO_MODEL = "none"  # the model label of a request that was turned away before it named a model
 
@@ -87,9 +90,26 @@ class Metrics:
         self.active_jobs = Gauge("modiff_active_jobs", "Generation jobs in the batch (streams included)", ["model"],
                                  registry=r)
         self.active_streams = Gauge("modiff_active_streams", "Open StreamGenerate calls", ["model"], registry=r)
-        self.stream_capacity = Gauge("modiff_stream_capacity", "Streams of this model alone admitted at once (settings "
-                                     "or the start-up self-benchmark); the models share the machine", ["model"],
+        self.stream_capacity = Gauge("modiff_stream_capacity", "Streams of this model alone admitted at once now: the "
+                                     "live limit (service.admission; settings.stream_capacity fixes it); the models "
+                                     "share the machine", ["model"], registry=r)
+        self.stream_limit_changes = Counter("modiff_stream_limit_changes", "Moves of the live stream limit, by why: "
+                                            "overloaded, headroom, idle self-benchmark", ["model", "reason"], registry=r)
+        self.stream_ladder = Counter("modiff_stream_ladder", "Steps of the overload ladder: not_admitting, "
+                                     "raised_frames_per_step, ended_streams and back (admitting, "
+                                     "restored_frames_per_step, stopped_ending_streams)", ["model", "action"],
                                      registry=r)
+        self.streams_ended = Counter("modiff_streams_ended_overload", "Streams the ladder ended with "
+                                     "RESOURCE_EXHAUSTED (the newest first)", ["model"], registry=r)
+        self.stream_worker_busy = Gauge("modiff_stream_worker_busy_ratio", "Share of the last admission window the "
+                                        "model's worker thread spent working", ["model"], registry=r)
+        self.stream_late_ratio = Gauge("modiff_stream_late_frames_ratio", "Share of the last window's stream frames "
+                                       "given out later than stream_late_ms after their control", ["model"], registry=r)
+        self.stream_frames_per_step = Gauge("modiff_stream_frames_per_step", "Frames a stream's step commits now "
+                                            "(raised by the ladder under overload)", ["model"], registry=r)
+        self.stream_frame_delay = Histogram("modiff_stream_frame_delay_seconds", "From a stream control's arrival "
+                                            "to its frame given out by the worker (0: the frame was ready first)",
+                                            ["model"], buckets=DELAY_BUCKETS, registry=r)
         self.stream_load = Gauge("modiff_stream_load", "Share of the machine's real-time stream capacity the open "
                                  "streams of all models take (admission refuses a stream that would pass 1)", registry=r)
         self.reconstructions = Gauge("modiff_active_reconstructions", "Reconstructions running or waiting", ["model"],
@@ -110,7 +130,8 @@ class Metrics:
             self.batch_size.labels(name, graph)
             self.model_latency.labels(name, graph)
         for series in (self.frames, self.diffusion_steps, self.queue_depth, self.active_jobs, self.active_streams,
-                       self.reconstructions, self.admitted_streams):
+                       self.reconstructions, self.admitted_streams, self.streams_ended, self.stream_worker_busy,
+                       self.stream_late_ratio, self.stream_frames_per_step, self.stream_frame_delay):
             series.labels(name)
 
     def observe_call(self, model: str, graph: str, rows: int, seconds: float) -> None:

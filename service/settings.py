@@ -53,8 +53,49 @@ class Settings(BaseSettings):
                                   "frame early, once the previous frame's control is in (its frames are ready when "
                                   "their controls arrive; a control change shows at most stream_frames_per_step "
                                   "frames later)")
-    stream_load_target: float = Field(0.4, gt=0, le=1, description="self-benchmark: the share of each frame period "
+    stream_load_target: float = Field(0.75, gt=0, le=1, description="self-benchmark: the share of each frame period "
                                       "the model may take (docs/BENCHMARKS.md, 'Real-time streams')")
+    stream_adaptive: bool = Field(True, description="the admitted-stream limit follows what the worker achieves "
+                                  "(service.admission): it starts from the self-benchmark, falls when the worker is "
+                                  "overloaded or stream frames are late, rises when steps leave headroom; "
+                                  "stream_capacity > 0 fixes it")
+    stream_control_interval_s: float = Field(1.0, gt=0, description="the window over which the limit and the "
+                                             "ladder read the worker's busy share and late frames")
+    stream_busy_high: float = Field(0.98, gt=0, le=1, description="a window in which the worker was busier than "
+                                    "this is overloaded (the limit falls, then the ladder moves)")
+    stream_busy_low: float = Field(0.9, gt=0, le=1, description="below this busy share, with no frame late, a "
+                                   "window has headroom (the limit may rise); the gap to stream_busy_high is the "
+                                   "hysteresis")
+    stream_late_ms: float = Field(0.0, ge=0, description="a stream frame given out more than this after its "
+                                  "control arrived is late (0: one frame period)")
+    stream_late_share: float = Field(0.01, ge=0, le=1, description="a window with more late stream frames than "
+                                     "this share is overloaded")
+    stream_limit_min: int = Field(1, ge=0, description="the live limit never falls below this")
+    stream_limit_decrease: float = Field(0.8, gt=0, lt=1, description="overloaded: the limit falls to this share "
+                                         "of the open streams (multiplicative decrease)")
+    stream_limit_increase: int = Field(2, ge=1, description="headroom: the limit rises by at most this many "
+                                       "streams a window (additive increase), never past what the window's busy "
+                                       "share says fits")
+    stream_ladder: bool = Field(True, description="under overload, raise the frames a stream's step commits, "
+                                "then end the newest streams with RESOURCE_EXHAUSTED (service.admission)")
+    stream_max_frames_per_step: int = Field(8, ge=0, description="the most frames a step of a stream commits "
+                                            "when the ladder raises them (0: the model's T_p; a stream may ask for "
+                                            "less with max_frames_per_step)")
+    stream_raise_after_s: float = Field(2.0, gt=0, description="overloaded this long: raise frames per step")
+    stream_end_after_s: float = Field(3.0, gt=0, description="still late this long at the highest frames per "
+                                      "step: end the newest streams above the limit")
+    stream_restore_after_s: float = Field(10.0, gt=0, description="no frame late this long (and the worker below "
+                                          "stream_busy_low): frames per step come back down a rung")
+    stream_probe_idle_s: float = Field(5.0, ge=0, description="a model idle this long reruns its self-benchmark "
+                                       "(at most every stream_probe_every_s) and takes its limit (0: never)")
+    stream_probe_every_s: float = Field(30.0, gt=0, description="the least time between two idle self-benchmarks")
+    stream_step_phases: bool = Field(True, description="a stream's first step commits frames_per_step - (seed mod "
+                                     "frames_per_step) frames, so streams of different seeds that start together "
+                                     "step in different frame periods, not all in the same one")
+    finish_steps_first: int = Field(4, ge=0, description="while jobs are denoising, the batcher runs up to this "
+                                    "many decoder-only ticks in a row before it encodes new steps: a started step's "
+                                    "frames are out after its decoder calls, not after as many full ticks, and new "
+                                    "steps batch together (0: every tick runs both graphs)")
     max_queue: int = Field(64, ge=0, description="requests waiting for a slot in the batch; beyond: 429 / RESOURCE_EXHAUSTED")
     max_batch_rows: int = Field(64, ge=1, description="rows per encoder or decoder call")
     max_stream_pending: int = Field(600, ge=1, description="controls a stream may have buffered, not yet generated")
@@ -101,6 +142,13 @@ class Settings(BaseSettings):
     @classmethod
     def _empty_path_is_none(cls, v):
         return None if v == "" else v
+
+    @model_validator(mode="after")
+    def _busy_band(self):
+        if self.stream_busy_low >= self.stream_busy_high:
+            raise ValueError(f"stream_busy_low ({self.stream_busy_low}) must be below stream_busy_high "
+                             f"({self.stream_busy_high})")
+        return self
 
     @model_validator(mode="after")
     def _tls_pair(self):

@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import time
+from collections import deque
 from dataclasses import dataclass
-from typing import Union
+from typing import Callable, Union
 
 import numpy as np
 
@@ -136,25 +138,66 @@ class StreamTicket(GenerationTicket):
     a control may let the job give out a frame it generated ahead, which goes out at once.
 
     ``idle_timeout``: a stream starved of controls for this long ends with DeadlineExceeded.
+    ``on_frames``: each time frames go out, ``on_frames(delays)`` is called (worker thread) with
+    each frame's delay in seconds after its own control arrived (0 for a frame generated before
+    its control: on time).
+    ``max_frames_per_step``: the most frames a step of this stream may commit when the overload
+    ladder raises them (``set_frames_per_step``).
     """
 
-    def __init__(self, job: GenerationJob, *, idle_timeout: float | None = None, **kw) -> None:
+    def __init__(self, job: GenerationJob, *, idle_timeout: float | None = None,
+                 on_frames: Callable[[list[float]], None] | None = None, max_frames_per_step: int | None = None,
+                 **kw) -> None:
         super().__init__(job, **kw)
         self.idle_timeout = idle_timeout
-        self.pending: list[tuple[np.ndarray, tuple[tuple[int, str], ...]]] = []  # raw controls (k, C) not yet
-        # handed to the job, each with its style changes (offset into those controls, style name)
+        self.pending: list[tuple[np.ndarray, tuple[tuple[int, str], ...], float]] = []  # raw controls (k, C) not
+        # yet handed to the job, each with its style changes (offset into those controls, style name) and arrival
         self.close_requested = False
         self.starved_since: float | None = None
+        self.admitted_at = time.monotonic()
+        self.base_frames_per_step = job.frames_per_step
+        self.max_frames_per_step = max(job.frames_per_step, min(max_frames_per_step or job.T_p, job.T_p))
+        self.on_frames = on_frames
+        self._arrivals: deque[tuple[int, float]] = deque()  # (end index of a message's controls, arrival time)
+        if job.controls_received:
+            self._arrivals.append((job.controls_received, self.admitted_at))
+        self._out = 0  # frames given out so far
+
+    def set_frames_per_step(self, k: int) -> None:
+        """Commit ``k`` frames a step from the next step on, within [its own frames per step,
+        ``max_frames_per_step``] (worker thread)."""
+        self.job.frames_per_step = max(self.base_frames_per_step, min(k, self.max_frames_per_step))
+
+    def _events(self, out: Output | None) -> list[Event]:
+        events = super()._events(out)
+        if out is not None and len(out.frames) and self.on_frames is not None:
+            self._note_delays(len(out.frames))
+        return events
+
+    def _note_delays(self, n: int) -> None:
+        now, arrivals = time.monotonic(), self._arrivals
+        delays = [0.0] * n  # a frame given out before its control arrived is on time
+        for k, i in enumerate(range(self._out, self._out + n)):
+            if i < self.base_frames_per_step:
+                continue  # the first step cannot start before the stream does: its frames are not late
+            while arrivals and arrivals[0][0] <= i:  # controls of earlier frames only
+                arrivals.popleft()
+            if not arrivals:
+                break  # this frame's control is not here yet, nor those of the rest
+            delays[k] = now - arrivals[0][1]
+        self._out += n
+        self.on_frames(delays)
 
     def poll(self, now: float) -> tuple[list[Event], float | None]:
         job = self.job
         if self.pending:
             self.starved_since = None
-            for controls, styles in self.pending:
+            for controls, styles, arrived in self.pending:
                 first = job.controls_received  # the frame this message's first control answers
                 for offset, name in styles:  # validated against the model's styles at the boundary
                     job.set_style(name, at_frame=first + offset)
                 job.push_controls(controls)
+                self._arrivals.append((job.controls_received, arrived))
             self.pending.clear()
         if self.close_requested and not job.closed:
             job.close()

@@ -88,6 +88,11 @@ class GenerationJob:
         style: a styled bundle's initial style name (default: the manifest's ``style.default``);
             it holds for the history frames too. ``StyleError`` for an unknown name or for any
             style on a bundle without styles. Changes: ``set_style``.
+        step_phase: streaming only, 0..frames_per_step-1: the first step commits ``frames_per_step -
+            step_phase`` frames, so the later steps start at frames ``frames_per_step - step_phase``
+            (mod frames_per_step). Streams started together with different phases spread their
+            steps over the frame periods instead of all stepping in the same one (the service
+            takes the stream's seed modulo frames_per_step).
         foot_lock: pin planted heels of the frames given out (``model.runtime.footlock``): True
             with the manifest's thresholds (or the defaults), None the manifest's choice, False
             (default) none. The lock is primed with ``history_poses`` and ``history_controls`` as
@@ -118,6 +123,7 @@ class GenerationJob:
         keep_frames: bool = True,
         style: str | None = None,
         foot_lock: bool | None = False,
+        step_phase: int = 0,
     ) -> None:
         m = manifest
         self.manifest = m
@@ -134,6 +140,8 @@ class GenerationJob:
         assert -1 <= int(lookahead) < self.T_p, f"lookahead {lookahead} not in [-1, {self.T_p - 1}]"
         assert lookahead >= 0 or streaming, "lookahead -1 (prefetch) is for streams"
         self.lookahead = int(lookahead)
+        assert step_phase == 0 or (streaming and 0 <= step_phase < self.frames_per_step), f"step_phase {step_phase}"
+        self._first_step_frames = self.frames_per_step - int(step_phase)
         if m.style is None and style is not None:
             raise no_styles_error(style)
         self.style_track = StyleTrack(m.style, style) if m.style is not None else None
@@ -344,8 +352,9 @@ class GenerationJob:
         idx = np.minimum(np.arange(lo, lo + self.T_h + self.T_p), self._c_len - 1)  # repeat the last
         control = self._cbuf[idx]  # (T_h + T_p, C), a copy
         # An open stream holds its last control for the frames of the step it has none for yet.
-        remaining = self.frames_per_step if self.total is None else self.total - j
-        self._commit_n = max(1, min(self.frames_per_step, remaining))
+        k = self.frames_per_step if j else self._first_step_frames
+        remaining = k if self.total is None else self.total - j
+        self._commit_n = max(1, min(k, remaining))
         return self._hist, control
 
     def style_window(self) -> np.ndarray | None:

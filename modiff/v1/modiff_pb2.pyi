@@ -141,7 +141,7 @@ class ReconstructResponse(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., poses: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., filled: _Optional[_Iterable[_Union[JointMask, _Mapping]]] = ..., seed: _Optional[int] = ..., model: _Optional[_Union[ModelRef, _Mapping]] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ..., bvh: _Optional[str] = ...) -> None: ...
 
 class StreamStart(_message.Message):
-    __slots__ = ("session_id", "history", "seed", "sampler", "lookahead", "foot_lock", "model", "style")
+    __slots__ = ("session_id", "history", "seed", "sampler", "lookahead", "foot_lock", "model", "style", "max_frames_per_step")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     HISTORY_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
@@ -150,6 +150,7 @@ class StreamStart(_message.Message):
     FOOT_LOCK_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
     STYLE_FIELD_NUMBER: _ClassVar[int]
+    MAX_FRAMES_PER_STEP_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     history: History
     seed: int
@@ -158,7 +159,8 @@ class StreamStart(_message.Message):
     foot_lock: bool
     model: str
     style: str
-    def __init__(self, session_id: _Optional[str] = ..., history: _Optional[_Union[History, _Mapping]] = ..., seed: _Optional[int] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ..., lookahead: _Optional[int] = ..., foot_lock: _Optional[bool] = ..., model: _Optional[str] = ..., style: _Optional[str] = ...) -> None: ...
+    max_frames_per_step: int
+    def __init__(self, session_id: _Optional[str] = ..., history: _Optional[_Union[History, _Mapping]] = ..., seed: _Optional[int] = ..., sampler: _Optional[_Union[Sampler, _Mapping]] = ..., lookahead: _Optional[int] = ..., foot_lock: _Optional[bool] = ..., model: _Optional[str] = ..., style: _Optional[str] = ..., max_frames_per_step: _Optional[int] = ...) -> None: ...
 
 class ControlChunk(_message.Message):
     __slots__ = ("controls", "style")

@@ -14,9 +14,9 @@ router = APIRouter(tags=["operations"])
 
 
 @router.get("/healthz", response_model=HealthResponse, summary="Liveness: 200 while the process serves")
-async def healthz() -> HealthResponse:
-    """Always 200 while the event loop answers."""
-    return HealthResponse(status="ok")
+async def healthz(request: Request) -> HealthResponse:
+    """Always 200 while the event loop answers, with each model's live stream limit."""
+    return HealthResponse(status="ok", streams=get_engine(request).stream_health())
 
 
 @router.get("/readyz", response_model=ReadyResponse,

@@ -31,6 +31,7 @@ class GenerateSpec:
     model: str = ""  # the model it was validated against (ModelLimits.model), which runs it
     style: str | None = None  # a styled model's style at the first frame (None: the model's default)
     style_changes: tuple[tuple[int, str], ...] = ()  # (generated frame, style) changes that ramp from there
+    max_frames_per_step: int | None = None  # streams only: the overload ladder's bound (None: the server's)
 
 
 class GenerateRequest(RequestModel):

@@ -28,6 +28,7 @@ class StreamStartIn(RequestModel):
     foot_lock: Optional[StrictBool] = None
     model: Optional[str] = None  # a name from GET /v1/models; absent: the default model
     style: Optional[str] = None  # one of the model's styles; absent: its default
+    max_frames_per_step: Optional[StrictInt] = None  # the ladder raises this stream's steps at most to it
 
     def _context_free_checks(self) -> None:
         check_session_id(self.session_id, "start.session_id")
@@ -41,7 +42,9 @@ class StreamStartIn(RequestModel):
         return GenerateSpec(self.session_id, poses, hist_controls, np.zeros((0, limits.control_dim), np.float32),
                             self.seed, check_sampler(self.sampler, limits, "start.sampler"),
                             check_lookahead(self.lookahead, limits, "start.lookahead"), foot_lock=self.foot_lock,
-                            model=limits.model, style=style)
+                            model=limits.model, style=style,
+                            max_frames_per_step=check_max_frames_per_step(self.max_frames_per_step, limits,
+                                                                          "start.max_frames_per_step"))
 
 
 class StreamControlsIn(RequestModel):
@@ -68,6 +71,17 @@ class StreamControlsIn(RequestModel):
         rows, segment_changes = controls_to_array(self.controls, limits, "controls", start=start,
                                                   check_rows_count=False, style=style)
         return rows, changes + segment_changes
+
+
+def check_max_frames_per_step(k: int | None, limits: ModelLimits, field: str) -> int | None:
+    """A stream's bound on the frames per step the overload ladder may raise it to (absent: None, the
+    server's), or InvalidRequest outside [1, T_p]."""
+    if k is None:
+        return None
+    if not 1 <= k <= limits.horizon_frames:
+        fail(f"{field}: expected an integer in [1, {limits.horizon_frames}] (frames one step may commit, at most "
+             f"the model's horizon), got {k}")
+    return int(k)
 
 
 def check_lookahead(lookahead: int | None, limits: ModelLimits, field: str = "lookahead") -> int | None:

@@ -20,11 +20,11 @@ def queried_metrics() -> dict[str, str]:
     for expr in dashboard_exprs():
         for name in METRIC_RE.findall(expr):
             found.setdefault(name, f"dashboard: {expr}")
-    hpa = yaml.safe_load((K8S / "optional" / "hpa-queue-depth.yaml").read_text())
-    for metric in hpa["spec"]["metrics"]:
-        if metric["type"] in ("Pods", "Object", "External"):
-            name = metric[metric["type"].lower()]["metric"]["name"]
-            found.setdefault(name, "optional/hpa-queue-depth.yaml")
+    for path in sorted((K8S / "optional").glob("hpa-*.yaml")):
+        for metric in yaml.safe_load(path.read_text())["spec"]["metrics"]:
+            if metric["type"] in ("Pods", "Object", "External"):
+                name = metric[metric["type"].lower()]["metric"]["name"]
+                found.setdefault(name, f"optional/{path.name}")
     adapter = yaml.safe_load((K8S / "optional" / "prometheus-adapter-rules.yaml").read_text())
     for rule in yaml.safe_load(adapter["data"]["config.yaml"])["rules"]:
         for name in METRIC_RE.findall(rule["seriesQuery"]):

@@ -23,6 +23,7 @@ def build_settings(bundle_dir, **overrides):
 
     values = dict(bundle=bundle_dir, intra_op_threads=1, inter_op_threads=1, warmup=False, host="127.0.0.1",
                   stream_capacity=1000, stream_prefetch=False,  # no self-benchmark; frames not timing-dependent
+                  stream_ladder=False, stream_step_phases=False,  # no overload moves on a slow machine; phase 0
                   http_port=0, grpc_port=0, api_key=None, request_timeout_s=30.0, shutdown_grace_s=2.0)
     values.update(overrides)
     return Settings(**values)

@@ -153,14 +153,14 @@ async def test_a_frame_generated_ahead_goes_out_when_the_poll_hands_its_job_the_
     job = GenerationJob(m, hist, hctl, streaming=True, frames_per_step=4, seed=1, sampler=SamplerSpec("ddim", 2),
                         keep_frames=False)
     ticket = StreamTicket(job)
-    ticket.pending.append((hctl[:1], ()))
+    ticket.pending.append((hctl[:1], (), 0.0))
     events, _ = ticket.poll(0.0)
     assert events == []  # frame 0 is not generated yet
     given = 0
     while job.runnable:  # one step: frames 0-3, of which 0 and 1 have their roots
         given += len(tick(loaded_bundle, [job]).get(job, []))
     assert job.frames_done == 4 and given == 2
-    ticket.pending.append((hctl[:2], ()))  # controls 1 and 2: frames 2 and 3 can go
+    ticket.pending.append((hctl[:2], (), 0.0))  # controls 1 and 2: frames 2 and 3 can go
     events, _ = ticket.poll(0.0)
     assert [type(e) for e in events] == [Frames] and events[0].frames.shape[0] == 2
     assert events[0].roots.shape == (2, 3) and not job.runnable  # no model call was needed

@@ -231,12 +231,12 @@ def _stream_spec(engine, name):
 async def test_each_stream_counts_its_share_of_the_machine(two_models, monkeypatch):
     """Capacities measured alone (4 streams of one model, 2 of the other): a stream of each counts
     1/4 and 1/2 of the machine, and a stream is refused when the sum would pass 1."""
-    from service import engine as engine_module
+    from service import model_worker
     from service.capacity import StreamCapacity
     from service.errors import CapacityExceeded
 
     alone = {DEFAULT_NAME: 4, STYLED_NAME: 2}
-    monkeypatch.setattr(engine_module, "measure_capacity", lambda bundle, *a: StreamCapacity(
+    monkeypatch.setattr(model_worker, "measure_capacity", lambda bundle, *a: StreamCapacity(
         alone[bundle.manifest.model["name"]], "self-benchmark", {1: 1.0}))
     async with two_models(stream_capacity=0) as (app, client):
         engine = app.state.engine

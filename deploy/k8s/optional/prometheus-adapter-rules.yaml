@@ -1,5 +1,5 @@
-# OPTIONAL: the prometheus-adapter rule that exposes modiff_queue_depth as a per-pod custom metric
-# (for optional/hpa-queue-depth.yaml). This is the adapter's own config file in a ConfigMap; with
+# OPTIONAL: the prometheus-adapter rules that expose modiff_queue_depth and modiff_stream_load as
+# per-pod custom metrics (for optional/hpa-queue-depth.yaml and optional/hpa-stream-load.yaml). This is the adapter's own config file in a ConfigMap; with
 # the prometheus-community/prometheus-adapter Helm chart, put the same rule under rules.custom.
 # Prometheus must scrape the pods with `namespace` and `pod` labels (kubernetes_sd_configs
 # role: pod, honouring the prometheus.io/* annotations on the Deployment's pods).
@@ -21,4 +21,13 @@ data:
         name:
           matches: "^modiff_queue_depth$"
           as: "modiff_queue_depth"
+        metricsQuery: 'max(<<.Series>>{<<.LabelMatchers>>}) by (<<.GroupBy>>)'
+      - seriesQuery: 'modiff_stream_load{namespace!="",pod!=""}'
+        resources:
+          overrides:
+            namespace: {resource: "namespace"}
+            pod: {resource: "pod"}
+        name:
+          matches: "^modiff_stream_load$"
+          as: "modiff_stream_load"
         metricsQuery: 'max(<<.Series>>{<<.LabelMatchers>>}) by (<<.GroupBy>>)'
