@@ -81,16 +81,15 @@ async def client(target: str, bundle: str, plan: list[list[float]], seconds: flo
     return {"t0": t0, "streams": out}
 
 
-def _spin() -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-c", "while True: pass"])
+def _spin(n: int) -> list[subprocess.Popen]:
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
 
 
 def _latencies(rec: dict) -> list[tuple[float, float]]:
-    """(control sent at, ms to its frame) for each frame received (frame i answers control i)."""
-    first = int(round(rec["start_s"] * FPS))
+    """(control sent at, ms to its frame) for each frame received (frame i, counted from the
+    stream's start, answers the stream's control i)."""
     sent = rec["sent"]
-    return [(sent[i - first], (t - sent[i - first]) * 1e3) for i, t in zip(rec["frames"], rec["recv"])
-            if 0 <= i - first < len(sent)]
+    return [(sent[i], (t - sent[i]) * 1e3) for i, t in zip(rec["frames"], rec["recv"]) if 0 <= i < len(sent)]
 
 
 def summarise(res: dict, phases: dict[str, tuple[float, float]]) -> list[dict]:
@@ -137,11 +136,12 @@ def run(args) -> dict:
             cwd=str(REPO), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         t_launch = time.time()
         time.sleep(max(0.0, t_launch + LEAD_S + ns - time.time()))
-        hog = _spin()
+        hogs = _spin(args.neighbour_processes)
         neighbour_on = time.time()
         time.sleep(nd)
-        hog.kill()
-        hog.wait()
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
         neighbour_off = time.time()
         out, err = p.communicate(timeout=seconds * 4 + 120)
         stop.set()
@@ -156,7 +156,8 @@ def run(args) -> dict:
     ladder_lines = [ln.split(": ", 1)[-1] for ln in log_text.splitlines()
                     if "stream limit of" in ln or "streams of " in ln or "ending stream" in ln]
     return {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "machine": f"{cpu_model()}, {os.cpu_count()} cores",
-            "bundle": bundle.name, "plan": plan, "seconds": seconds, "neighbour": [on, off], "start": start_limit,
+            "bundle": bundle.name, "plan": plan, "seconds": seconds, "neighbour": [on, off],
+            "neighbour_processes": args.neighbour_processes, "start": start_limit,
             "phases": summarise(res, phases),
             "refused": [{"stream": r["stream"], "start_s": r["start_s"], "code": r["code"], "retry_after": r["retry_after"]}
                         for r in res["streams"] if r["refused"]],
@@ -192,7 +193,8 @@ def plot(res: dict, path: Path) -> None:
     ax1.step(t, [s["frames_per_step"] * 4 for s in res["limit"]], where="post", ls=":", label="frames per step x 4")
     ax1.set_ylabel("streams")
     ax1.legend(loc="lower left", fontsize=8)
-    ax1.set_title(f"{res['plan'][0][1]} joystick streams, a neighbour spinning on one core ({res['machine']})", fontsize=9)
+    ax1.set_title(f"{res['plan'][0][1]} joystick streams, a neighbour spinning on {res['neighbour_processes']} core(s) "
+                  f"({res['machine']})", fontsize=9)
     b = res["latency_1s"]
     ax2.plot([x["t"] + 0.5 for x in b], [x["p99_ms"] for x in b], marker="o", ms=3, label="p99 latency, all streams")
     ax2.axhline(BUDGET_MS, color="r", ls="--", lw=1, label=f"{BUDGET_MS:.0f} ms")
@@ -218,7 +220,8 @@ def markdown(res: dict) -> str:
     ended = ", ".join("#%d %s" % (r["stream"], r["code"]) for r in res["ended"])
     lines = [f"# A noisy neighbour (`python -m bench.neighbour`), {res['date']}", "",
              f"Machine: {res['machine']}. Bundle `{res['bundle']}`; start-up limit {res['start']['limit']} "
-             f"({res['start']['reason']}). Streams: {res['plan']} ([start s, count]); neighbour from "
+             f"({res['start']['reason']}). Streams: {res['plan']} ([start s, count]); neighbour "
+             f"({res['neighbour_processes']} process(es) spinning) from "
              f"{res['neighbour'][0]:.1f} s to {res['neighbour'][1]:.1f} s.", "",
              markdown_table(list(cols.values()), [[cell(k, r[k]) for k in cols] for r in res["phases"]], align="lrrrrrrrr"),
              "", f"Limit: min {min((s['limit'] for s in lim), default='-')}, max {max((s['limit'] for s in lim), default='-')}; "
@@ -240,13 +243,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--late-streams", type=int, default=4)
     ap.add_argument("--neighbour-start", type=float, default=10.0)
     ap.add_argument("--neighbour-seconds", type=float, default=15.0)
+    ap.add_argument("--neighbour-processes", type=int, default=1, help="processes spinning, one core each (default 1)")
+    ap.add_argument("--name", default="neighbour", help="output files' name (default neighbour)")
     ap.add_argument("--after", type=float, default=15.0, help="seconds of streams after the neighbour stops")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     res = run(args)
     args.out.mkdir(parents=True, exist_ok=True)
-    write_outputs(args.out, "neighbour", res, text := markdown(res), indent=1)
-    plot(res, args.out / "neighbour.png")
+    write_outputs(args.out, args.name, res, text := markdown(res), indent=1)
+    plot(res, args.out / f"{args.name}.png")
     print(text)
     return 0
 

@@ -6,8 +6,9 @@ model's batcher thread reports what it actually achieves: the seconds it spends 
 arrived (``observe_frames``). Every ``interval_s`` it calls ``control``, which reads that window:
 
 - **busy**, the share of the window the worker spent working, and **late**, the share of stream
-  frames given out more than ``late_s`` after their control. The window is *overloaded* when busy
-  > ``busy_high`` or late > ``late_share``; it has *headroom* when busy < ``busy_low`` and no frame
+  frames given out more than ``late_s`` after their control. The window is *overloaded* when late
+  > ``late_share``, or busy > ``busy_high`` in it and the window before (streams that start
+  together saturate the worker for a moment); it has *headroom* when busy < ``busy_low`` and no frame
   was late (the gap between the two is the hysteresis).
 - **Limit** (AIMD, late frames as the congestion signal): overloaded with streams open, the limit
   falls to ``decrease`` times what is open (never below ``min_limit``); with headroom, while the
@@ -145,6 +146,7 @@ class StreamAdmission:
         self.ticking = 0.0  # ... of it in ticks
         self.late = 0.0
         self._overloaded_run = 0  # overloaded windows in a row
+        self._busy_run = 0  # windows in a row with the worker above busy_high
         self._top_run = 0  # ... of them at the highest frames per step, with late frames
         self._calm_run = 0  # windows in a row with no late frame and the worker below busy_low
         now = clock()
@@ -212,7 +214,10 @@ class StreamAdmission:
         self.ticking = min(1.0, w.tick_s / elapsed) if elapsed > 0 else 0.0
         self.late = w.late / w.frames if w.frames else 0.0
         self.hooks.window(self.busy, self.late, self.frames_per_step)
-        overloaded = self.busy > c.busy_high or self.late > c.late_share
+        # a saturated worker counts from its second window in a row (a burst of streams starting
+        # together saturates one); late frames count at once
+        self._busy_run = self._busy_run + 1 if self.busy > c.busy_high else 0
+        overloaded = self._busy_run >= 2 or self.late > c.late_share
         headroom = self.busy < c.busy_low and w.late == 0
         if c.adaptive and open_streams:
             if overloaded:

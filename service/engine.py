@@ -472,7 +472,8 @@ class Engine:
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         job = worker.job(spec, seed, streaming=True)
         ticket = StreamTicket(job, deadline=deadline, idle_timeout=s.stream_idle_timeout_s, label=spec.session_id,
-                              on_frames=worker.note_stream_frames, max_frames_per_step=spec.max_frames_per_step)
+                              on_frames=worker.note_stream_frames, max_frames_per_step=spec.max_frames_per_step,
+                              warmup_frames=int(worker.bundle.manifest.fps))  # its first second
         self._submit(worker, ticket)
         self._set_streams(worker, +1)
         self.metrics.admitted_streams.labels(worker.name).inc()

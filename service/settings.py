@@ -53,7 +53,7 @@ class Settings(BaseSettings):
                                   "frame early, once the previous frame's control is in (its frames are ready when "
                                   "their controls arrive; a control change shows at most stream_frames_per_step "
                                   "frames later)")
-    stream_load_target: float = Field(0.75, gt=0, le=1, description="self-benchmark: the share of each frame period "
+    stream_load_target: float = Field(0.55, gt=0, le=1, description="self-benchmark: the share of each frame period "
                                       "the model may take (docs/BENCHMARKS.md, 'Real-time streams')")
     stream_adaptive: bool = Field(True, description="the admitted-stream limit follows what the worker achieves "
                                   "(service.admission): it starts from the self-benchmark, falls when the worker is "
@@ -66,8 +66,9 @@ class Settings(BaseSettings):
     stream_busy_low: float = Field(0.9, gt=0, le=1, description="below this busy share, with no frame late, a "
                                    "window has headroom (the limit may rise); the gap to stream_busy_high is the "
                                    "hysteresis")
-    stream_late_ms: float = Field(0.0, ge=0, description="a stream frame given out more than this after its "
-                                  "control arrived is late (0: one frame period)")
+    stream_late_ms: float = Field(100.0, ge=0, description="a stream frame given out more than this after its "
+                                  "control arrived is late (the latency budget; 0: one frame period); a stream's "
+                                  "first second is not counted")
     stream_late_share: float = Field(0.01, ge=0, le=1, description="a window with more late stream frames than "
                                      "this share is overloaded")
     stream_limit_min: int = Field(1, ge=0, description="the live limit never falls below this")

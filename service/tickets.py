@@ -140,14 +140,15 @@ class StreamTicket(GenerationTicket):
     ``idle_timeout``: a stream starved of controls for this long ends with DeadlineExceeded.
     ``on_frames``: each time frames go out, ``on_frames(delays)`` is called (worker thread) with
     each frame's delay in seconds after its own control arrived (0 for a frame generated before
-    its control: on time).
+    its control: on time, and for the stream's first ``warmup_frames``, at least its first step:
+    streams that start together wait for each other's first steps, which is no sign of overload).
     ``max_frames_per_step``: the most frames a step of this stream may commit when the overload
     ladder raises them (``set_frames_per_step``).
     """
 
     def __init__(self, job: GenerationJob, *, idle_timeout: float | None = None,
                  on_frames: Callable[[list[float]], None] | None = None, max_frames_per_step: int | None = None,
-                 **kw) -> None:
+                 warmup_frames: int = 0, **kw) -> None:
         super().__init__(job, **kw)
         self.idle_timeout = idle_timeout
         self.pending: list[tuple[np.ndarray, tuple[tuple[int, str], ...], float]] = []  # raw controls (k, C) not
@@ -158,6 +159,7 @@ class StreamTicket(GenerationTicket):
         self.base_frames_per_step = job.frames_per_step
         self.max_frames_per_step = max(job.frames_per_step, min(max_frames_per_step or job.T_p, job.T_p))
         self.on_frames = on_frames
+        self.warmup_frames = max(int(warmup_frames), job.frames_per_step)  # frames whose delay is not reported (0.0)
         self._arrivals: deque[tuple[int, float]] = deque()  # (end index of a message's controls, arrival time)
         if job.controls_received:
             self._arrivals.append((job.controls_received, self.admitted_at))
@@ -178,8 +180,8 @@ class StreamTicket(GenerationTicket):
         now, arrivals = time.monotonic(), self._arrivals
         delays = [0.0] * n  # a frame given out before its control arrived is on time
         for k, i in enumerate(range(self._out, self._out + n)):
-            if i < self.base_frames_per_step:
-                continue  # the first step cannot start before the stream does: its frames are not late
+            if i < self.warmup_frames:
+                continue  # a stream's first frames wait for its first steps, beside every stream starting with it
             while arrivals and arrivals[0][0] <= i:  # controls of earlier frames only
                 arrivals.popleft()
             if not arrivals:

@@ -73,6 +73,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seed of the split (default: the training default, 0)")
     parser.add_argument("--all-clips", action="store_true",
                         help="evaluate every clip of the file, not only the test split")
+    parser.add_argument("--part", choices=("test", "val"), default="test",
+                        help="which held-back part to evaluate: the test clips (default) or the validation clips "
+                             "(to choose a setting, such as a sampler, without touching the test clips)")
     parser.add_argument("--by-style", action="store_true",
                         help="also report every row on the test clips of each recorded style (data with style "
                              "labels; the recorded data's rows too). A styled bundle generates each clip in its "
@@ -130,13 +133,13 @@ def run(args: argparse.Namespace) -> int:
             val_fraction=P.DEFAULT_VAL_FRACTION if args.split_val is None else args.split_val,
             test_fraction=P.DEFAULT_TEST_FRACTION if args.split_test is None else args.split_test,
             seed=P.DEFAULT_SPLIT_SEED if args.split_seed is None else args.split_seed,
-            all_clips=args.all_clips, split=args.split,
+            all_clips=args.all_clips, split=args.split, part=args.part,
         )
     except (OSError, KeyError, ValueError) as e:
         log.error("--data %s: %s", args.data, e)
         return 2
     takes = sorted(set(test.sources))
-    log.info("%d test clips from %s (%s; split by %s)", len(test.indices), test.file,
+    log.info("%d %s clips from %s (%s; split by %s)", len(test.indices), args.part, test.file,
              ", ".join(takes) if len(takes) <= 12 else f"{len(takes)} takes", test.split)
     if args.by_style and test.styles is None:
         log.error("--by-style: %s has no style labels", test.file)

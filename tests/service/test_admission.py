@@ -49,7 +49,9 @@ def test_the_limit_starts_from_the_self_benchmark_and_nothing_moves_inside_a_win
 
 def test_overload_cuts_the_limit_below_the_open_streams_and_stops_admitting():
     a, clock, moves, limits = controller()
-    window(a, clock, 20, busy=0.9)  # 90% busy > 75%
+    window(a, clock, 20, busy=0.9)  # 90% busy > 75%, once: a burst of streams starting together does that
+    assert a.limit == 20 and moves == []
+    window(a, clock, 20, busy=0.9)  # twice in a row: overloaded
     assert a.limit == 16  # 0.8 x 20 open
     assert moves == ["not_admitting"] and a.snapshot()["level"] == "not_admitting"
     assert limits[-1] == (16, "overloaded")

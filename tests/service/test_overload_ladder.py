@@ -92,20 +92,23 @@ async def test_late_streams_end_newest_first_with_resource_exhausted_and_retry_a
         assert engine.stats().streams == 0
 
 
-async def test_raised_frames_per_step_respect_each_streams_bound(grpc_app):
-    """The ladder raises the model's streams to 8 frames a step; a stream that asked for at most 4
-    keeps 4. Observed through the encoder calls: each step of a stream is one encoder row."""
+async def test_the_ladder_raises_frames_per_step_and_every_frame_still_comes(grpc_app):
+    """Late frames raise the model's streams to 8 frames a step (healthz, metrics); the stream
+    whose steps changed mid-stream and one that joined with its own bound of 4 get every frame,
+    in order, and end OK (the bound itself: ``test_a_decision_reaches_each_stream_within_its_bound``)."""
     async with grpc_app(stream_capacity=8, max_streams=8, stream_frames_per_step=4, stream_max_frames_per_step=8,
                         **{**ALWAYS_LATE, "stream_end_after_s": 3600.0}) as (engine, channel):
         stub = pb_grpc.MotionServiceStub(channel)
         body = generate_body(engine, frames=2)
-        raised = asyncio.ensure_future(_drive(stub, body, seconds=1.6))
-        await asyncio.sleep(0.5)  # the ladder has raised the model's frames per step by now
+        raised = asyncio.ensure_future(_drive(stub, body, seconds=4.0))
+        deadline = time.monotonic() + 3.0  # its first second is not counted: then every window is late
+        while time.monotonic() < deadline and engine.stream_health()[0]["frames_per_step"] != 8:
+            await asyncio.sleep(0.02)
         health = engine.stream_health()[0]
         assert health["frames_per_step"] == 8 and health["level"] == "frames_per_step_raised"
         bound = asyncio.ensure_future(_drive(stub, {**body, "session_id": "test-2"}, max_frames_per_step=4, seconds=1.0))
         (code_r, _, _, frames_r, _), (code_b, _, _, frames_b, _) = await asyncio.wait_for(asyncio.gather(raised, bound), 30)
-        assert code_r == code_b == grpc.StatusCode.OK and frames_r == 80 and frames_b == 50
+        assert code_r == code_b == grpc.StatusCode.OK and frames_r == 200 and frames_b == 50
         assert sample_value(engine.metrics, "modiff_stream_ladder_total", {"action": "raised_frames_per_step"}) == 1
         assert sample_value(engine.metrics, "modiff_stream_frames_per_step") == 8
 

@@ -49,6 +49,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-gifs", action="store_true", help="skip the GIFs")
     parser.add_argument("--batch", type=int, default=256, help="rows per generate_many call (default 256)")
     parser.add_argument("--split-seed", type=int, default=0, help="seed of the training's split (default 0)")
+    parser.add_argument("--part", choices=("test", "val"), default="test",
+                        help="the takes to generate from and to compare with: the test takes (default) or the "
+                             "validation takes (to choose a setting without touching the test takes)")
     parser.add_argument("--threads", type=int, default=1, help="onnxruntime threads (default 1)")
 
 
@@ -63,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
                        rollout_histories=args.rollout_histories,
                        rollout_speeds=args.rollout_speeds, gif_frames=args.gif_frames, gif_step=args.gif_step,
                        changes=tuple(args.change) if args.change else DEFAULT_CHANGES, gifs=not args.no_gifs,
-                       batch=args.batch, split_seed=args.split_seed)
+                       batch=args.batch, split_seed=args.split_seed, part=args.part)
         report = evaluate(args.bundle, args.data, Path(args.out), opts, threads=args.threads)
     except (OSError, KeyError, ValueError) as e:
         log.error("%s", e)

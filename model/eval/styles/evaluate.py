@@ -47,6 +47,7 @@ class Options:
     grid: tuple = CLASSIFIER_GRID
     fractions: tuple = (0.8, 0.1, 0.1)
     split_seed: int = 0
+    part: str = "test"  # "val": the validation takes stand in for the test takes (choosing settings)
 
 
 def evaluate(bundle_dir, data_path, out: Path, opts: Options = Options(), threads: int = 1) -> dict:
@@ -79,6 +80,10 @@ def evaluate(bundle_dir, data_path, out: Path, opts: Options = Options(), thread
     sampler, k_step = parse_sampler(opts.sampler, m)
     s_label = sampler_label(m, sampler, k_step)
     parts = split_takes(data, opts.fractions, opts.split_seed)
+    if opts.part == "val":  # compare with, and generate from, the validation takes; the test takes stay unseen
+        parts = {**parts, "test": parts["val"]}
+    elif opts.part != "test":
+        raise ValueError(f"part: expected 'test' or 'val', got {opts.part!r}")
     train, val, test_all = parts["train"], parts["val"], parts["test"]
     skip0 = T_h + opts.skip
     log.info("takes: %d train, %d val, %d test; %s", len(train), len(val), len(test_all), s_label)
@@ -105,7 +110,7 @@ def evaluate(bundle_dir, data_path, out: Path, opts: Options = Options(), thread
                   "ramp_frames": m.style.ramp_frames, "foot_lock_in_manifest": m.foot_lock is not None,
                   "history_frames": T_h},
         "data": {"file": Path(data_path).name, "skeleton": sk.name, "fps": fps,
-                 "split": {"fractions": list(opts.fractions), "seed": opts.split_seed,
+                 "split": {"fractions": list(opts.fractions), "seed": opts.split_seed, "part": opts.part,
                            "takes": {"train": len(train), "val": len(val), "test": len(test_all)},
                            "test_takes_generated": len(test), "test_clips": test.clip.tolist()}},
         "sampler": s_label, "seeds": opts.seeds, "seed0": opts.seed0,

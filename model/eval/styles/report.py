@@ -67,7 +67,10 @@ def markdown(r: dict) -> str:
          f"{r['data']['split']['takes']['test']} test takes; {r['data']['split']['test_takes_generated']} test takes "
          f"generated from. Sampler: {sampler}; {seeds} seed(s) per take (seed = (seed0 + k) x 1000003 + the take's "
          f"first clip, the same for every requested style). Variants: "
-         + "; ".join(f"**{k}** = {v}" for k, v in r["variants"].items()) + ".", "",
+         + "; ".join(f"**{k}** = {v}" for k, v in r["variants"].items()) + "."
+         + (" **The validation takes stand in for the test takes here** (`--part val`: a run that chooses a "
+            "setting; every \"test\" below is a validation take)." if r["data"]["split"].get("part") == "val" else ""),
+         "",
          "## 1. Style accuracy", "",
          f"Classifier: {ch['kind']}" + (f" ({ch['hidden']} tanh units)" if ch["hidden"] else "") +
          f", L2 {ch['l2']:g}, on {ch['feature_dim']} features ({FEATURE_SETS[ch['features']]}) of "
