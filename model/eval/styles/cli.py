@@ -30,6 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
     parser.add_argument("--sampler", default="default", metavar="default|paper|NAME[:STEPS]",
                         help="sampler (default: the bundle's own)")
+    parser.add_argument("--frames-per-step", type=int, default=None, metavar="K",
+                        help="frames committed per autoregressive step (default: the sampler's; a service stream "
+                             "commits MODIFF_STREAM_FRAMES_PER_STEP, 4)")
     parser.add_argument("--window", type=int, default=WINDOW, help=f"classifier window, frames (default {WINDOW})")
     parser.add_argument("--stride", type=int, default=STRIDE, help=f"window stride, frames (default {STRIDE})")
     parser.add_argument("--skip", type=int, default=SKIP,
@@ -66,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
                        rollout_histories=args.rollout_histories,
                        rollout_speeds=args.rollout_speeds, gif_frames=args.gif_frames, gif_step=args.gif_step,
                        changes=tuple(args.change) if args.change else DEFAULT_CHANGES, gifs=not args.no_gifs,
-                       batch=args.batch, split_seed=args.split_seed, part=args.part)
+                       batch=args.batch, split_seed=args.split_seed, part=args.part,
+                       frames_per_step=args.frames_per_step)
         report = evaluate(args.bundle, args.data, Path(args.out), opts, threads=args.threads)
     except (OSError, KeyError, ValueError) as e:
         log.error("%s", e)

@@ -48,6 +48,7 @@ class Options:
     fractions: tuple = (0.8, 0.1, 0.1)
     split_seed: int = 0
     part: str = "test"  # "val": the validation takes stand in for the test takes (choosing settings)
+    frames_per_step: int | None = None  # None: the sampler's (``parse_sampler``)
 
 
 def evaluate(bundle_dir, data_path, out: Path, opts: Options = Options(), threads: int = 1) -> dict:
@@ -78,6 +79,10 @@ def evaluate(bundle_dir, data_path, out: Path, opts: Options = Options(), thread
         log.warning("the bundle was trained on %s, not %s: the test takes may not be held back", trained_on,
                     Path(data_path).name)
     sampler, k_step = parse_sampler(opts.sampler, m)
+    if opts.frames_per_step is not None:
+        if not 1 <= opts.frames_per_step <= m.horizon_frames:
+            raise ValueError(f"frames_per_step: expected 1..{m.horizon_frames}, got {opts.frames_per_step}")
+        k_step = opts.frames_per_step
     s_label = sampler_label(m, sampler, k_step)
     parts = split_takes(data, opts.fractions, opts.split_seed)
     if opts.part == "val":  # compare with, and generate from, the validation takes; the test takes stay unseen
