@@ -391,3 +391,24 @@ def test_the_command_runs_end_to_end_on_the_tiny_bundle(styled_bundle, styled_da
     again = tmp_path / "again"
     assert args[5] == "--out" and main([*args[:6], str(again), *args[7:]]) == 0
     assert json.loads((again / "report.json").read_text()) == r
+
+
+def test_part_val_generates_from_the_validation_takes_and_says_so(styled_bundle, styled_data, tmp_path):
+    """``--part val``: the takes generated from are validation takes, none of them a test take, and
+    the report says the validation takes stood in; ``--frames-per-step`` reaches the label."""
+    from modiff.cli import main
+    from model.eval.styles.takes import split_takes
+
+    out = tmp_path / "val"
+    args = ["eval-styles", "--bundle", str(styled_bundle), "--data", str(styled_data), "--out", str(out),
+            "--seeds", "1", "--sampler", "ddim:2", "--max-takes", "2", "--max-frames", "30", "--window", "10",
+            "--stride", "5", "--skip", "2", "--rollout-seconds", "1", "--rollout-window", "1", "--no-gifs",
+            "--part", "val", "--frames-per-step", "2", "--log-level", "WARNING"]
+    assert main(args) == 0
+    r = json.loads((out / "report.json").read_text())
+    parts = split_takes(load_prepared(styled_data), (0.8, 0.1, 0.1), 0)
+    val_clips, test_clips = set(parts["val"].clip.tolist()), set(parts["test"].clip.tolist())
+    used = set(r["data"]["split"]["test_clips"])
+    assert used and used <= val_clips and not used & test_clips
+    assert r["data"]["split"]["part"] == "val" and r["sampler"].startswith("ddim-2, 2 frame(s) per step")
+    assert "validation takes stand in for the test takes" in (out / "report.md").read_text()
