@@ -205,11 +205,25 @@ def test_hpa_and_pdb(deployment):
     assert pdb["spec"].get("maxUnavailable", 0) < hpa["spec"]["minReplicas"]
 
 
-def test_optional_queue_depth_hpa():
-    hpa = one("HorizontalPodAutoscaler", K8S / "optional")
-    assert hpa["apiVersion"] == "autoscaling/v2"
+def _optional_hpa(file: str) -> dict:
+    (hpa,) = [d for d in yaml.safe_load_all((K8S / "optional" / file).read_text()) if d]
+    assert hpa["kind"] == "HorizontalPodAutoscaler" and hpa["apiVersion"] == "autoscaling/v2"
+    # each is a drop-in for ../hpa.yaml: the same name and target, so only one can be applied
+    base = one("HorizontalPodAutoscaler")
+    assert hpa["metadata"]["name"] == base["metadata"]["name"] and hpa["spec"]["scaleTargetRef"] == base["spec"]["scaleTargetRef"]
+    return hpa
+
+
+@pytest.mark.parametrize("file,metric,target", [("hpa-queue-depth.yaml", "modiff_queue_depth", "2"),
+                                                ("hpa-stream-load.yaml", "modiff_stream_load", "700m")])
+def test_optional_custom_metric_hpas(file, metric, target):
+    """The queue-depth HPA (REST load) and the stream-load HPA (streams: the share of the live
+    limit taken), each on a per-pod custom metric that the adapter rule serves, CPU second."""
+    hpa = _optional_hpa(file)
     pods = [m for m in hpa["spec"]["metrics"] if m["type"] == "Pods"]
-    assert [m["pods"]["metric"]["name"] for m in pods] == ["modiff_queue_depth"]
+    assert [m["pods"]["metric"]["name"] for m in pods] == [metric]
+    assert pods[0]["pods"]["target"] == {"type": "AverageValue", "averageValue": target}
+    assert any(m["type"] == "Resource" and m["resource"]["name"] == "cpu" for m in hpa["spec"]["metrics"])
     adapter = one("ConfigMap", K8S / "optional")
     rules = yaml.safe_load(adapter["data"]["config.yaml"])["rules"]
-    assert any("modiff_queue_depth" in r["seriesQuery"] and r["name"]["as"] == "modiff_queue_depth" for r in rules)
+    assert any(metric in r["seriesQuery"] and r["name"]["as"] == metric for r in rules)
