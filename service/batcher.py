@@ -90,7 +90,7 @@ class Batcher:
             worker works and, through the stream tickets, how late their frames are; every window
             its decision is applied here (frames per step of the streams, the newest ended).
         probe: reruns the self-benchmark on this thread when ``admission`` asks an idle worker to
-            (returns the streams it measured and a description).
+            (returns the streams it measured and a description, or None: not now).
         on_ended: called with the number of streams the ladder ended.
     """
 
@@ -324,10 +324,13 @@ class Batcher:
     def _probe(self) -> None:
         """The idle self-benchmark (this thread runs every model call of the model)."""
         try:
-            streams, detail = self.probe()
+            result = self.probe()
         except Exception:
             log.exception("the idle self-benchmark failed")
             return
+        if result is None:  # not now (another model is measuring the machine)
+            return
+        streams, detail = result
         with self._cond:
             if not self._streams():  # a stream that arrived meanwhile is measured live instead
                 self.admission.set_probe(streams, detail)

@@ -30,6 +30,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import threading
 import time
 from dataclasses import dataclass
 from fractions import Fraction
@@ -119,6 +120,7 @@ class Engine:
         self._workers: list[ModelWorker] = []
         self._default: ModelWorker | None = None
         self._slots = Slots(settings.max_active_jobs + settings.max_queue)
+        self._probe_lock = threading.Lock()  # one idle self-benchmark at a time on this machine
         self._life = Lifecycle()
         self._life.on_serving_change(lambda ready: self.metrics.ready.set(1 if ready else 0))
         self._start_lock: asyncio.Lock | None = None
@@ -177,7 +179,8 @@ class Engine:
             default = self._default_bundle(bundles)
             for b in bundles:
                 worker = ModelWorker(b, s, self.metrics, self._slots, default=b is default,
-                                     on_limit=lambda: self.metrics.stream_load.set(self.stream_load))
+                                     on_limit=lambda: self.metrics.stream_load.set(self.stream_load),
+                                     probe_lock=self._probe_lock)
                 self._workers.append(worker)
                 if b is default:
                     self._default = worker

@@ -7,6 +7,7 @@ engine admits streams against the capacities of all workers together (``Engine.o
 
 from __future__ import annotations
 
+import threading
 from typing import Callable
 
 from model.runtime.bundle import Bundle
@@ -38,10 +39,12 @@ class ModelWorker:
         slots: the request slots shared by every model's batcher.
         default: whether requests that name no model go to this one.
         on_limit: called after the live stream limit moved (the engine republishes the stream load).
+        probe_lock: held while any model's idle self-benchmark runs (the engine's, one per machine):
+            two models measuring at once would each time the other's load.
     """
 
     def __init__(self, bundle: Bundle, settings: Settings, metrics: Metrics, slots: Slots, default: bool,
-                 on_limit: Callable[[], None] = lambda: None) -> None:
+                 on_limit: Callable[[], None] = lambda: None, probe_lock: threading.Lock | None = None) -> None:
         self.bundle = bundle
         self.settings = settings
         self.model = ServedModel(bundle, settings, default=default)
@@ -51,6 +54,7 @@ class ModelWorker:
         self.reconstructions = 0  # reconstructions running or waiting
         s, name, m = settings, self.name, bundle.manifest
         self.metrics = metrics
+        self._probe_lock = probe_lock or threading.Lock()
         self.admission = StreamAdmission(
             name, AdmissionConfig.from_settings(s, float(m.fps)), self.stream_frames_per_step,
             min(s.stream_max_frames_per_step or m.horizon_frames, m.horizon_frames), hooks=_Hooks(
@@ -77,9 +81,15 @@ class ModelWorker:
         return measure_capacity(self.bundle, self.bundle.manifest.default_sampler, self.stream_frames_per_step,
                                 s.stream_load_target, s.max_streams)
 
-    def _probe(self) -> tuple[int, str]:
-        """The idle self-benchmark, on the batcher's thread: (streams, what it measured)."""
-        cap = self.measure_capacity()
+    def _probe(self) -> tuple[int, str] | None:
+        """The idle self-benchmark, on the batcher's thread: (streams, what it measured); None when
+        another model's is running (this one tries again at its next idle moment)."""
+        if not self._probe_lock.acquire(blocking=False):
+            return None
+        try:
+            cap = self.measure_capacity()
+        finally:
+            self._probe_lock.release()
         return cap.streams, "ms per step by batch rows " + ", ".join(f"{b}: {ms:.1f}" for b, ms in cap.step_ms.items())
 
     def note_stream_frames(self, delays: list[float]) -> None:

@@ -180,3 +180,21 @@ async def test_max_frames_per_step_is_checked_at_the_start(grpc_app, value):
 
 def test_pb_start_has_the_field():
     assert pb.StreamStart(max_frames_per_step=3).HasField("max_frames_per_step")
+
+
+def test_one_idle_self_benchmark_at_a_time_on_the_machine(make_settings, loaded_bundle):
+    """Two models measuring at once would each time the other's load: while one model's idle
+    self-benchmark holds the engine's lock, another's is skipped (and retried when idle again)."""
+    import threading
+
+    from service.batcher import Slots
+    from service.metrics import Metrics
+    from service.model_worker import ModelWorker
+
+    s, lock = make_settings(max_streams=8), threading.Lock()
+    worker = ModelWorker(loaded_bundle, s, Metrics(), Slots(8), default=True, probe_lock=lock)
+    with lock:  # another model is measuring
+        assert worker._probe() is None
+    streams, detail = worker._probe()
+    assert 1 <= streams <= 8 and detail.startswith("ms per step by batch rows 1: ")
+    assert not lock.locked()
