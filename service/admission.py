@@ -17,7 +17,7 @@ arrived (``observe_frames``). Every ``interval_s`` it calls ``control``, which r
   streams make bigger batches, which cost less a row: a worker 85% busy can still give every
   frame out on time), so its thresholds sit near saturation, and late frames decide. A worker
   idle for ``probe_idle_s`` reruns the self-benchmark (at most every ``probe_every_s``) and takes
-  its number: a server started beside a busy process recovers its limit once the process ends,
+  its number (a lower one only when the one before agrees): a server started beside a busy process recovers its limit once the process ends,
   with no stream to measure.
 - **Ladder** (``ladder``): when the machine slows under the streams already admitted, the
   service keeps them real time before it keeps them exact. 1: the limit falls below the open
@@ -153,6 +153,7 @@ class StreamAdmission:
         self._window = Window(now)
         self._idle_since: float | None = now
         self._last_probe = now
+        self._probe_prev = 0  # the last self-benchmark's streams (``set_probe``)
 
     # ------------------------------------------------------------------ set-up
     def start(self, limit: int, source: str, reason: str) -> None:
@@ -160,6 +161,7 @@ class StreamAdmission:
         self.source = source
         self._set_limit(limit, reason)
         self._last_probe = self.clock()
+        self._probe_prev = limit  # the start-up measurement counts as the one before the first probe
 
     # ------------------------------------------------------------------ worker-thread side
     def observe_busy(self, seconds: float, ticking: float = 0.0) -> None:
@@ -191,11 +193,15 @@ class StreamAdmission:
         return now - self._idle_since >= c.probe_idle_s and now - self._last_probe >= c.probe_every_s
 
     def set_probe(self, limit: int, detail: str) -> None:
-        """The idle self-benchmark's number (no stream open, nothing to protect): taken as it is."""
+        """The idle self-benchmark's number (no stream open, nothing to protect). A higher one is
+        taken at once; a lower one only as far as the one before it agrees (the higher of the two),
+        so a single disturbed measurement does not cut the limit."""
         self._last_probe = self.clock()
         self._window = Window(self._last_probe)
-        if limit != self.limit:
-            self._set_limit(limit, f"idle self-benchmark: {detail}")
+        prev, self._probe_prev = self._probe_prev, limit
+        new = limit if limit >= self.limit else max(limit, prev)
+        if new != self.limit:
+            self._set_limit(new, f"idle self-benchmark: {detail}")
 
     def due(self) -> float:
         """Seconds until the next ``control`` is due (0: now)."""

@@ -141,8 +141,12 @@ def test_an_idle_worker_reruns_the_self_benchmark_and_takes_its_number():
     clock.t += 27.0
     assert a.probe_due()  # idle 31 s, last measurement 31 s ago
     a.set_probe(40, "ms per step 1: 5.0")
-    assert a.limit == 40 and limits[-1] == (40, "idle self-benchmark")
+    assert a.limit == 40 and limits[-1] == (40, "idle self-benchmark")  # higher: taken at once
     assert not a.probe_due()  # just measured
+    a.set_probe(4, "ms per step 1: 19.6")  # one disturbed measurement does not cut it ...
+    assert a.limit == 40
+    a.set_probe(12, "ms per step 1: 14.0")  # ... two in a row do, to the higher of the two
+    assert a.limit == 12 and limits[-1] == (12, "idle self-benchmark")
     a.note_idle(False)
     clock.t += 100.0
     assert not a.probe_due()  # busy: the live measurement decides
