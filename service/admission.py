@@ -102,14 +102,13 @@ class Window:
 
     start: float
     busy_s: float = 0.0
-    tick_s: float = 0.0
     frames: int = 0
     late: int = 0
     worst_delay_s: float = 0.0
 
 
 @dataclass
-class _Hooks:
+class Hooks:
     """Where a move is recorded (metrics), all optional."""
 
     limit: Callable[[int, str], None] = lambda limit, reason: None
@@ -130,12 +129,12 @@ class StreamAdmission:
     """
 
     def __init__(self, model: str, config: AdmissionConfig, frames_per_step: int, max_frames_per_step: int,
-                 hooks: _Hooks | None = None, clock: Callable[[], float] = time.monotonic) -> None:
+                 hooks: Hooks | None = None, clock: Callable[[], float] = time.monotonic) -> None:
         self.model, self.config = model, config
         self.base_frames_per_step = frames_per_step
         self.max_frames_per_step = max(frames_per_step, max_frames_per_step)
         self.frames_per_step = frames_per_step
-        self.hooks = hooks or _Hooks()
+        self.hooks = hooks or Hooks()
         self.clock = clock
         self.limit = 0
         self.source = "unset"
@@ -143,7 +142,6 @@ class StreamAdmission:
         self.changed_at = clock()
         self.level = 0
         self.busy = 0.0  # of the last window
-        self.ticking = 0.0  # ... of it in ticks
         self.late = 0.0
         self._overloaded_run = 0  # overloaded windows in a row
         self._busy_run = 0  # windows in a row with the worker above busy_high
@@ -164,11 +162,9 @@ class StreamAdmission:
         self._probe_prev = limit  # the start-up measurement counts as the one before the first probe
 
     # ------------------------------------------------------------------ worker-thread side
-    def observe_busy(self, seconds: float, ticking: float = 0.0) -> None:
-        """The worker spent ``seconds`` working, ``ticking`` of them in ticks (the model calls and the
-        steps' arithmetic: the part that scales with the steps a second)."""
+    def observe_busy(self, seconds: float) -> None:
+        """The worker spent ``seconds`` working (ticks and the polls between them)."""
         self._window.busy_s += seconds
-        self._window.tick_s += ticking
 
     def observe_frames(self, frames: int, late: int, worst_delay_s: float) -> None:
         """A stream gave out ``frames`` frames, ``late`` of them more than ``late_s`` after their control."""
@@ -217,7 +213,6 @@ class StreamAdmission:
             return None
         self._window = Window(now)
         self.busy = min(1.0, w.busy_s / elapsed) if elapsed > 0 else 0.0
-        self.ticking = min(1.0, w.tick_s / elapsed) if elapsed > 0 else 0.0
         self.late = w.late / w.frames if w.frames else 0.0
         self.hooks.window(self.busy, self.late, self.frames_per_step)
         # a saturated worker counts from its second window in a row (a burst of streams starting
@@ -249,12 +244,12 @@ class StreamAdmission:
             self._overloaded_run = self._top_run = 0
             self._calm_run = self._calm_run + 1 if not late and self.busy < c.busy_low else 0
             if self.level == 3:
-                self._move(2 if self.frames_per_step > self.base_frames_per_step else 1, "stopped_ending_streams",
+                self._move(self._raised_level(), "stopped_ending_streams",
                            f"worker busy {self.busy:.0%}, no frame late")
             if self.frames_per_step > self.base_frames_per_step and self._calm_run >= c.restore_after:
                 self._calm_run = 0
                 self.frames_per_step = max(self.base_frames_per_step, self.frames_per_step // 2)
-                self._move(2 if self.frames_per_step > self.base_frames_per_step else 1, "restored_frames_per_step",
+                self._move(self._raised_level(), "restored_frames_per_step",
                            f"worker busy {self.busy:.0%}: streams back to {self.frames_per_step} frames per step")
                 return Decision(self.frames_per_step)
             if self.level and open_streams <= self.limit and self.frames_per_step == self.base_frames_per_step:
@@ -277,6 +272,10 @@ class StreamAdmission:
                            f"frames per step: ending the {end} newest of {open_streams} streams")
                 return Decision(self.frames_per_step, end=end)
         return None
+
+    def _raised_level(self) -> int:
+        """The ladder's level below ending streams: 2 while frames per step are raised, else 1."""
+        return 2 if self.frames_per_step > self.base_frames_per_step else 1
 
     def _move(self, level: int, action: str, why: str) -> None:
         self.level = level

@@ -313,12 +313,11 @@ class Batcher:
                 continue
             if a is not None:
                 a.note_idle(False)
-            t_tick = time.perf_counter()
             for start in range(0, len(runnable), self.max_rows):
                 self._tick_chunk(runnable[start:start + self.max_rows])
             if a is not None:
                 now = time.perf_counter()
-                a.observe_busy(now - busy_from, now - t_tick)
+                a.observe_busy(now - busy_from)
                 busy_from = now
 
     def _probe(self) -> None:

@@ -42,6 +42,10 @@ class StreamCapacity:
     source: str  # "settings" or "self-benchmark"
     step_ms: dict[int, float]  # batch rows -> ms of one autoregressive step (self-benchmark only)
 
+    def step_text(self) -> str:
+        """The measured step times for a log line: "1: 4.6, 2: 7.5, ..." (ms by batch rows)."""
+        return ", ".join(f"{b}: {ms:.1f}" for b, ms in self.step_ms.items())
+
     def to_dict(self) -> dict:
         return {"streams": self.streams, "source": self.source,
                 "step_ms": {str(b): round(ms, 3) for b, ms in self.step_ms.items()}}

@@ -258,7 +258,7 @@ class Engine:
         cap = await asyncio.to_thread(worker.measure_capacity)
         log.info("stream capacity of %s: %d (self-benchmark in %.2f s: %s ms per step by batch rows; %d frames per "
                  "step, load target %.2f, max_streams %d)", worker.name, cap.streams, time.perf_counter() - t0,
-                 ", ".join(f"{b}: {ms:.1f}" for b, ms in cap.step_ms.items()), k, s.stream_load_target, s.max_streams)
+                 cap.step_text(), k, s.stream_load_target, s.max_streams)
         return cap
 
     def begin_drain(self) -> None:

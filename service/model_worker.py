@@ -12,7 +12,7 @@ from typing import Callable
 
 from model.runtime.bundle import Bundle
 from model.runtime.rollout import GenerationJob, tick
-from service.admission import AdmissionConfig, StreamAdmission, _Hooks
+from service.admission import AdmissionConfig, StreamAdmission, Hooks
 from service.batcher import Batcher, Slots
 from service.capacity import StreamCapacity, measure_capacity
 from service.instrumented import InstrumentedBundle
@@ -53,11 +53,10 @@ class ModelWorker:
         self.streams = 0  # open streams
         self.reconstructions = 0  # reconstructions running or waiting
         s, name, m = settings, self.name, bundle.manifest
-        self.metrics = metrics
         self._probe_lock = probe_lock or threading.Lock()
         self.admission = StreamAdmission(
             name, AdmissionConfig.from_settings(s, float(m.fps)), self.stream_frames_per_step,
-            min(s.stream_max_frames_per_step or m.horizon_frames, m.horizon_frames), hooks=_Hooks(
+            min(s.stream_max_frames_per_step or m.horizon_frames, m.horizon_frames), hooks=Hooks(
                 limit=lambda limit, reason: (metrics.stream_capacity.labels(name).set(limit),
                                              metrics.stream_limit_changes.labels(name, reason).inc(), on_limit()),
                 ladder=lambda action: metrics.stream_ladder.labels(name, action).inc(),
@@ -90,7 +89,7 @@ class ModelWorker:
             cap = self.measure_capacity()
         finally:
             self._probe_lock.release()
-        return cap.streams, "ms per step by batch rows " + ", ".join(f"{b}: {ms:.1f}" for b, ms in cap.step_ms.items())
+        return cap.streams, "ms per step by batch rows " + cap.step_text()
 
     def note_stream_frames(self, delays: list[float]) -> None:
         """A stream's frames went out with these delays after their controls (worker thread)."""

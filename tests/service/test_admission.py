@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import pytest
 
-from service.admission import AdmissionConfig, Decision, StreamAdmission, _Hooks
+from service.admission import AdmissionConfig, Decision, StreamAdmission, Hooks
 
 
 class Clock:
@@ -23,16 +23,15 @@ def controller(**config):
     """A controller at limit 20 with 4 frames per step (8 at most), thresholds 75% / 50% busy."""
     clock, moves, limits = Clock(), [], []
     cfg = AdmissionConfig(**{"interval_s": 1.0, "max_limit": 64, "busy_high": 0.75, "busy_low": 0.5, **config})
-    hooks = _Hooks(limit=lambda limit, reason: limits.append((limit, reason)), ladder=moves.append)
+    hooks = Hooks(limit=lambda limit, reason: limits.append((limit, reason)), ladder=moves.append)
     a = StreamAdmission("m", cfg, frames_per_step=4, max_frames_per_step=8, hooks=hooks, clock=clock)
     a.start(20, "self-benchmark", "start-up self-benchmark: 20")
     return a, clock, moves, limits
 
 
 def window(a, clock, open_streams, busy, frames=400, late=0, delay=0.01):
-    """One second of work: ``busy`` of it working (0.8 of that in ticks), ``frames`` stream frames of
-    which ``late`` late."""
-    a.observe_busy(busy * 1.0, 0.8 * busy)
+    """One second of work: ``busy`` of it working, ``frames`` stream frames of which ``late`` late."""
+    a.observe_busy(busy * 1.0)
     a.observe_frames(frames, late, delay)
     clock.t += 1.0
     return a.control(open_streams)
