@@ -10,7 +10,7 @@ import numpy as np
 
 from bench import REPO
 from model.data.dataset import load_prepared
-from tests.fixtures.live import Server, Stream, generate_body, generate_pb, stream_start_pb, stub  # noqa: F401
+from tests.fixtures.live import Server, Stream, generate_body, generate_pb, spinners, stream_start_pb, stub  # noqa: F401
 
 
 def bench_server(bundle: Path, threads: int, env: dict | None = None) -> Server:

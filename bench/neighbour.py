@@ -29,7 +29,7 @@ import grpc
 import httpx
 
 from bench import REPO
-from bench.live import Server, Stream, request_inputs, stream_start_pb, stub
+from bench.live import Server, Stream, request_inputs, spinners, stream_start_pb, stub
 from bench.machine import cpu_model
 from bench.stats import markdown_table, percentile, write_outputs
 from model.runtime.bundle import read_manifest, resolve_bundle
@@ -79,10 +79,6 @@ async def client(target: str, bundle: str, plan: list[list[float]], seconds: flo
                     "sent": [t - offset - t0 for t in s.sent_at], "recv": [t - offset - t0 for t in s.recv_at],
                     "frames": s.frames})
     return {"t0": t0, "streams": out}
-
-
-def _spin(n: int) -> list[subprocess.Popen]:
-    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
 
 
 def _latencies(rec: dict) -> list[tuple[float, float]]:
@@ -136,7 +132,7 @@ def run(args) -> dict:
             cwd=str(REPO), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         t_launch = time.time()
         time.sleep(max(0.0, t_launch + LEAD_S + ns - time.time()))
-        hogs = _spin(args.neighbour_processes)
+        hogs = spinners(args.neighbour_processes)
         neighbour_on = time.time()
         time.sleep(nd)
         for hog in hogs:

@@ -11,14 +11,12 @@ limits are read from ``GET /healthz``, which says why the limit moved.
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 import time
 
 import httpx
 import pytest
 
-from tests.fixtures.live import REPO, Server
+from tests.fixtures.live import REPO, Server, spinners
 
 
 def _streams(server: Server) -> dict:
@@ -29,16 +27,16 @@ def _streams(server: Server) -> dict:
 def test_a_server_started_beside_a_busy_process_recovers_its_stream_limit():
     env = {"MODIFF_BUNDLES": "default", "MODIFF_STREAM_CAPACITY": 0, "MODIFF_MAX_STREAMS": 256, "MODIFF_WARMUP": "false",
            "MODIFF_STREAM_PROBE_IDLE_S": 1.0, "MODIFF_STREAM_PROBE_EVERY_S": 2.0}
-    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(4 * (os.cpu_count() or 1))]
+    spinning = spinners(4 * (os.cpu_count() or 1))
     try:
         server = Server(REPO / "modiff" / "bundles" / "default", env=env).start(timeout=300.0)
         busy = _streams(server)
     except BaseException:
-        for p in spinners:
+        for p in spinning:
             p.kill()
         raise
     with server:
-        for p in spinners:
+        for p in spinning:
             p.kill()
             p.wait()
         assert busy["source"] == "self-benchmark" and busy["adaptive"] and busy["reason"].startswith("start-up")
